@@ -60,6 +60,7 @@ class Connection:
         self.state = SessionState.IDLE
         self._buffer = LineBuffer(max_line)
         self._eof = False
+        self.last_line = b""  # the raw bytes of the line behind the last event
 
     # -- receiving
 
@@ -79,6 +80,7 @@ class Connection:
                 self.state = SessionState.CLOSED
                 return CLOSED
             return NEED_DATA
+        self.last_line = line
         msg = codec.decode(line, self.their_role)
         self._track(msg)
         return msg

@@ -1,0 +1,403 @@
+"""The asyncio TCP link from the gateway to one controller.
+
+It owns one session at a time: connect (with a deadline and bounded exponential backoff),
+TCP_NODELAY, HELLO/WELCOME, a heartbeat, requests with deadlines matched to replies by
+sequence number, and reconnection when the session is lost. It never resends a request on
+its own: after a lost session, what to do next is the caller's decision (nothing resumes
+by itself). Unsolicited lines (DONE, FAULT, CLOSING) go to listeners.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import itertools
+import socket
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from enum import Enum
+from typing import Any, TypeVar
+
+import structlog
+
+from drivers.errors import (
+    ConnectFailed,
+    ControllerRefused,
+    HandshakeFailed,
+    LinkDown,
+    RequestTimeout,
+)
+from protocol import messages as m
+from protocol.connection import CLOSED, NEED_DATA, Connection
+from protocol.errors import ProtocolError
+from protocol.messages import Message, Role
+
+log = structlog.get_logger("link")
+
+R = TypeVar("R", bound=Message)
+
+READ_CHUNK = 65536
+# Four pings per read timeout: one lost or late ping never trips the controller's timeout.
+HEARTBEATS_PER_TIMEOUT = 4
+# Sequence numbers wrap within the protocol's SEQ range; 0 is reserved for "no request".
+SEQ_MAX = 99_999
+
+
+class LinkState(Enum):
+    """Where the link stands. Requests are accepted only in READY."""
+
+    DISCONNECTED = "disconnected"  # not started yet: no socket, no attempt under way
+    CONNECTING = "connecting"  # a TCP connect is in progress
+    HANDSHAKING = "handshaking"  # TCP is up, HELLO sent, WELCOME not yet received
+    READY = "ready"  # the session is open: requests go out, heartbeats flow
+    BACKOFF = "backoff"  # the last attempt or session failed; waiting before the next one
+    CLOSED = "closed"  # close() was called: no more attempts, every request fails
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    robot: str
+    host: str
+    port: int
+    read_timeout: float = 1.0  # s; sent in HELLO: the controller stops the arm after it
+    connect_timeout: float = 2.0  # s, one TCP connect plus handshake
+    request_timeout: float = 1.0  # s, default deadline of one request
+    backoff_initial: float = 0.05  # s, first wait after a failure
+    backoff_max: float = 2.0  # s; bounded so that a replugged cable is found quickly
+
+    def __post_init__(self) -> None:
+        if not 0.05 <= self.read_timeout <= 600:
+            raise ValueError(f"{self.robot}: read_timeout {self.read_timeout} outside 0.05..600 s")
+        for name in ("connect_timeout", "request_timeout", "backoff_initial", "backoff_max"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{self.robot}: {name} must be positive")
+
+
+Listener = Callable[[Message], None]
+StateListener = Callable[["LinkState"], None]
+
+
+class ControllerLink:
+    def __init__(self, config: LinkConfig) -> None:
+        self.config = config
+        self.state = LinkState.DISCONNECTED
+        self.welcome: m.Welcome | None = None
+        self._conn: Connection | None = None
+        self._writer: asyncio.StreamWriter | None = None
+        self._pending: dict[int, tuple[str, asyncio.Future[Message]]] = {}
+        self._seq = itertools.cycle(range(1, SEQ_MAX + 1))
+        self._listeners: list[Listener] = []
+        self._state_listeners: list[StateListener] = []
+        self._ready = asyncio.Event()
+        self._supervisor: asyncio.Task[None] | None = None
+        self._last_rx = 0.0
+        self.sessions = 0  # sessions opened so far
+        self.bad_lines = 0  # lines from the controller that did not parse
+        self.late_replies = 0  # replies whose request had already timed out
+        self.last_error: str | None = None
+
+    @property
+    def robot(self) -> str:
+        return self.config.robot
+
+    # ---------------------------------------------------------------- lifecycle
+
+    def add_listener(self, listener: Listener) -> Callable[[], None]:
+        """Unsolicited messages (DONE, FAULT, CLOSING) are passed to ``listener``."""
+        self._listeners.append(listener)
+        return lambda: self._listeners.remove(listener)
+
+    def add_state_listener(self, listener: StateListener) -> Callable[[], None]:
+        self._state_listeners.append(listener)
+        return lambda: self._state_listeners.remove(listener)
+
+    def start(self) -> None:
+        """Begin connecting in the background; reconnects until close()."""
+        if self._supervisor is None and self.state is not LinkState.CLOSED:
+            self._supervisor = asyncio.create_task(self._supervise(), name=f"link-{self.robot}")
+
+    async def wait_ready(self, timeout: float) -> None:
+        try:
+            await asyncio.wait_for(self._ready.wait(), timeout)
+        except TimeoutError:
+            reason = f" (last error: {self.last_error})" if self.last_error else ""
+            raise ConnectFailed(self.robot, f"not ready after {timeout:g} s{reason}") from None
+
+    async def connect(self, timeout: float | None = None) -> None:
+        """start() and wait until the session is open."""
+        self.start()
+        await self.wait_ready(timeout if timeout is not None else self.config.connect_timeout)
+
+    async def close(self) -> None:
+        """Say BYE if the session is open, then stop for good."""
+        if self.state is LinkState.READY:
+            with contextlib.suppress(Exception):
+                await self.request(m.Bye, timeout=0.5)
+        self._set_state(LinkState.CLOSED)
+        if self._supervisor is not None:
+            self._supervisor.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._supervisor
+            self._supervisor = None
+        self._drop("link closed")
+
+    async def __aenter__(self) -> ControllerLink:
+        await self.connect()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    def _set_state(self, state: LinkState) -> None:
+        if state is self.state or self.state is LinkState.CLOSED:
+            return
+        self.state = state
+        if state is LinkState.READY:
+            self._ready.set()
+        else:
+            self._ready.clear()
+        log.debug("link state", robot=self.robot, state=state.value)
+        for listener in list(self._state_listeners):
+            listener(state)
+
+    # ---------------------------------------------------------------- requests
+
+    async def request(self, cls: type[R], /, *, timeout: float | None = None, **fields: Any) -> Message:
+        """Send ``cls(seq=..., **fields)`` and return its reply (not ERR: that raises)."""
+        if self.state is not LinkState.READY or self._conn is None:
+            raise LinkDown(self.robot, f"{cls.VERB}: link is {self.state.value}")
+        seq = self._next_seq()
+        msg = cls(seq=seq, **fields)
+        fut: asyncio.Future[Message] = asyncio.get_running_loop().create_future()
+        self._pending[seq] = (cls.VERB, fut)
+        try:
+            self._write(self._conn.send(msg))
+            deadline = timeout if timeout is not None else self.config.request_timeout
+            try:
+                reply = await asyncio.wait_for(asyncio.shield(fut), deadline)
+            except TimeoutError:
+                raise RequestTimeout(self.robot, f"{cls.VERB} {seq}: no reply in {deadline:g} s") from None
+        finally:
+            self._pending.pop(seq, None)
+        if isinstance(reply, m.Err):
+            raise ControllerRefused(self.robot, cls.VERB, reply.code, reply.text)
+        return reply
+
+    async def expect(self, reply: type[R], cls: type[Message], /, **kw: Any) -> R:
+        """request() whose reply must be of class ``reply``."""
+        got = await self.request(cls, **kw)
+        if not isinstance(got, reply):
+            raise ProtocolError(f"{self.robot}: {cls.VERB} answered with {got.VERB}")
+        return got
+
+    def send_lines(self, msgs: Iterable[Message]) -> None:
+        """Send messages that take no reply (PT) in one write."""
+        if self.state is not LinkState.READY or self._conn is None:
+            raise LinkDown(self.robot, f"link is {self.state.value}")
+        conn = self._conn
+        self._write(b"".join(conn.send(msg) for msg in msgs))
+
+    def _next_seq(self) -> int:
+        for _ in range(SEQ_MAX):
+            seq = next(self._seq)
+            if seq not in self._pending:
+                return seq
+        raise LinkDown(self.robot, "every sequence number is pending")  # pragma: no cover
+
+    def _write(self, data: bytes) -> None:
+        assert self._writer is not None
+        self._writer.write(data)
+
+    # convenience wrappers for the requests everyone uses
+    async def get_state(self, timeout: float | None = None) -> m.State:
+        return await self.expect(m.State, m.GetState, timeout=timeout)
+
+    async def ping(self) -> m.Pong:
+        return await self.expect(m.Pong, m.Ping)
+
+    async def ok(self, cls: type[Message], /, **kw: Any) -> None:
+        await self.expect(m.Ok, cls, **kw)
+
+    # ---------------------------------------------------------------- the supervisor
+
+    async def _supervise(self) -> None:
+        backoff = self.config.backoff_initial
+        while True:
+            try:
+                reader = await self._open_session()
+            except (ConnectFailed, HandshakeFailed) as exc:
+                self.last_error = str(exc)
+                log.warning("connect failed", robot=self.robot, error=str(exc), retry_in=backoff)
+                self._set_state(LinkState.BACKOFF)
+                await asyncio.sleep(backoff)  # backoff between attempts, not synchronisation
+                backoff = min(backoff * 2.0, self.config.backoff_max)
+                continue
+            backoff = self.config.backoff_initial
+            reason = await self._run_session(reader)
+            self.last_error = reason
+            log.warning("session lost", robot=self.robot, reason=reason)
+            self._drop(reason)
+            self._set_state(LinkState.BACKOFF)
+            await asyncio.sleep(self.config.backoff_initial)
+
+    async def _open_session(self) -> asyncio.StreamReader:
+        cfg = self.config
+        self._set_state(LinkState.CONNECTING)
+        try:
+            reader, writer = await asyncio.wait_for(
+                asyncio.open_connection(cfg.host, cfg.port), cfg.connect_timeout
+            )
+        except (OSError, TimeoutError) as exc:
+            raise ConnectFailed(self.robot, f"connect to {cfg.host}:{cfg.port}: {exc!r}") from None
+        sock = writer.get_extra_info("socket")
+        if sock is not None:
+            # Nagle plus delayed ACK can hold a short line 40-200 ms: never wait to batch.
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        conn = Connection(Role.GATEWAY)
+        self._set_state(LinkState.HANDSHAKING)
+        seq = self._next_seq()
+        timeout_ms = round(cfg.read_timeout * 1000)
+        writer.write(conn.send(m.Hello(seq=seq, version=m.PROTOCOL_VERSION, timeout_ms=timeout_ms)))
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + cfg.connect_timeout
+        try:
+            while True:
+                remaining = deadline - loop.time()
+                if remaining <= 0:
+                    raise HandshakeFailed(self.robot, "no WELCOME in time")
+                try:
+                    data = await asyncio.wait_for(reader.read(READ_CHUNK), remaining)
+                except TimeoutError:
+                    raise HandshakeFailed(self.robot, "no WELCOME in time") from None
+                except OSError as exc:
+                    raise HandshakeFailed(self.robot, f"connection failed: {exc!r}") from None
+                conn.receive_data(data)
+                reply = self._first_reply(conn)
+                if reply is None:
+                    continue
+                if isinstance(reply, m.Welcome):
+                    break
+                if isinstance(reply, m.Err):
+                    raise HandshakeFailed(self.robot, f"HELLO refused: {reply.code} {reply.text}")
+                if isinstance(reply, m.Closing):
+                    raise HandshakeFailed(self.robot, f"controller closing: {reply.code} {reply.text}")
+        except HandshakeFailed:
+            writer.transport.abort()
+            raise
+        self.welcome = reply
+        self._conn, self._writer = conn, writer
+        self._last_rx = loop.time()
+        self.sessions += 1
+        log.info("session open", robot=self.robot, controller=reply.robot, model=reply.model,
+                 capacity=reply.capacity)  # fmt: skip
+        self._set_state(LinkState.READY)
+        return reader
+
+    def _first_reply(self, conn: Connection) -> Message | None:
+        while True:
+            try:
+                event = conn.next_event()
+            except ProtocolError as exc:
+                self.bad_lines += 1
+                log.warning("bad line from controller", robot=self.robot, error=str(exc))
+                continue
+            if event is NEED_DATA:
+                return None
+            if event is CLOSED:
+                raise HandshakeFailed(self.robot, "connection closed during the handshake")
+            assert isinstance(event, Message)
+            return event
+
+    async def _run_session(self, reader: asyncio.StreamReader) -> str:
+        """Read until the session ends; returns why it ended."""
+        hb = asyncio.create_task(self._heartbeat(), name=f"heartbeat-{self.robot}")
+        try:
+            return await self._read_loop(reader)
+        finally:
+            hb.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await hb
+
+    async def _read_loop(self, reader: asyncio.StreamReader) -> str:
+        conn = self._conn
+        assert conn is not None
+        loop = asyncio.get_running_loop()
+        while True:
+            try:
+                data = await reader.read(READ_CHUNK)
+            except OSError as exc:
+                return f"connection error: {exc!r}"
+            self._last_rx = loop.time()
+            conn.receive_data(data)
+            while True:
+                try:
+                    event = conn.next_event()
+                except ProtocolError as exc:
+                    self.bad_lines += 1
+                    log.warning("bad line from controller", robot=self.robot, error=str(exc))
+                    continue
+                if event is NEED_DATA:
+                    break
+                if event is CLOSED:
+                    return "connection closed by the controller"
+                assert isinstance(event, Message)
+                self._dispatch(event)
+                if isinstance(event, m.Closing):
+                    return f"controller closed the session: {event.code} {event.text}"
+
+    def _dispatch(self, msg: Message) -> None:
+        seq = getattr(msg, "seq", None) if isinstance(msg, m.REPLIES) else None
+        if seq is not None:
+            entry = self._pending.get(seq)
+            if entry is not None and not entry[1].done():
+                entry[1].set_result(msg)
+                return
+            if seq == 0 and isinstance(msg, m.Err):
+                log.error("controller could not parse a line", robot=self.robot,
+                          code=msg.code, text=msg.text)  # fmt: skip
+                return
+            self.late_replies += 1
+            log.warning("reply to no pending request", robot=self.robot, verb=msg.VERB, seq=seq)
+            return
+        for listener in list(self._listeners):
+            listener(msg)
+
+    async def _heartbeat(self) -> None:
+        """PING at a quarter of the read timeout; silence for a whole timeout drops the
+        session (the controller has stopped the arm on its side by then, or soon will)."""
+        cfg = self.config
+        interval = cfg.read_timeout / HEARTBEATS_PER_TIMEOUT
+        loop = asyncio.get_running_loop()
+        while True:
+            await asyncio.sleep(interval)  # the heartbeat period itself
+            if loop.time() - self._last_rx > cfg.read_timeout:
+                log.warning("controller silent", robot=self.robot, timeout=cfg.read_timeout)
+                if self._writer is not None:
+                    self._writer.transport.abort()  # the read loop then ends the session
+                return
+            conn = self._conn
+            if conn is None or self._writer is None:
+                return
+            seq = self._next_seq()
+            # The PONG is matched by the read loop to no pending request on purpose: a
+            # PING's only job is to keep both read timeouts fed, so it is not tracked.
+            fut: asyncio.Future[Message] = loop.create_future()
+            self._pending[seq] = ("PING", fut)
+            loop.call_later(cfg.read_timeout, self._forget, seq, fut)
+            self._write(conn.send(m.Ping(seq=seq)))
+
+    def _forget(self, seq: int, fut: asyncio.Future[Message]) -> None:
+        """Release a heartbeat's seq, unless it has been reused since."""
+        entry = self._pending.get(seq)
+        if entry is not None and entry[1] is fut:
+            del self._pending[seq]
+
+    def _drop(self, reason: str) -> None:
+        writer, self._writer, self._conn = self._writer, None, None
+        if writer is not None:
+            writer.transport.abort()
+        for verb, fut in self._pending.values():
+            if not fut.done():
+                fut.set_exception(LinkDown(self.robot, f"{verb}: session lost ({reason})"))
+                fut.exception()  # retrieved here: a heartbeat's future has no awaiter
+        self._pending.clear()

@@ -1,0 +1,1 @@
+"""cellsync gateway: the asyncio daemon, planning, execution, journal, API and ops CLI."""

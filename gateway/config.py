@@ -1,0 +1,217 @@
+"""The cell configuration: one TOML file, validated completely when loaded.
+
+Units: millimetres, degrees, seconds (keys say so where it helps: ``*_s``). The cell frame
+is the base frame of the first robot (the paper's "server robot"); every robot's ``base``
+is its pose in that frame, so the second robot's base is the paper's (X', Y', Z', alpha).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from gateway.errors import ConfigError
+from gateway.tomlcheck import Reader
+
+# V+ keeps 15 significant characters of a name; the protocol carries robot names as words.
+_NAME_RE = re.compile(r"[A-Za-z][A-Za-z0-9._-]{0,14}\Z")
+SIM_CONFIG = "sim-cell.toml"
+
+
+@dataclass(frozen=True)
+class BasePose:
+    x: float = 0.0
+    y: float = 0.0
+    z: float = 0.0
+    alpha: float = 0.0  # rotation about the cell's Z axis, degrees
+
+
+@dataclass(frozen=True)
+class Kinematics:
+    """Cobra s600 defaults from ../shared/reference/cobra-s600.md (URDF figures)."""
+
+    a1: float = 325.0
+    a2: float = 275.0
+    z_top: float = 387.0
+    tool_x: float = 0.0
+    tool_y: float = 0.0
+    joint_min: tuple[float, float, float, float] = (-105.0, -150.0, 0.0, -360.0)
+    joint_max: tuple[float, float, float, float] = (105.0, 150.0, 210.0, 360.0)
+    joint_speed: tuple[float, float, float, float] = (386.0, 720.0, 1100.0, 1200.0)
+    joint_accel: tuple[float, float, float, float] = (2000.0, 4000.0, 4000.0, 6000.0)
+    linear_accel: float = 5000.0
+
+
+@dataclass(frozen=True)
+class SimRobot:
+    """How the simulator starts this robot's controller (ignored on a real cell)."""
+
+    home: tuple[float, float, float, float] = (0.0, 90.0, 50.0, 0.0)
+    capacity: int = 2000
+    jog_mmps: float = 250.0
+    jog_degps: float = 60.0
+    scan_period_s: float = 0.016
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    name: str
+    host: str
+    port: int
+    base: BasePose = field(default_factory=BasePose)
+    arm: str = "lefty"  # the arm configuration runs use: lefty or righty
+    kinematics: Kinematics = field(default_factory=Kinematics)
+    sim: SimRobot = field(default_factory=SimRobot)
+
+
+@dataclass(frozen=True)
+class LinkSettings:
+    read_timeout_s: float = 1.0
+    connect_timeout_s: float = 2.0
+    request_timeout_s: float = 1.0
+
+
+@dataclass(frozen=True)
+class CellConfig:
+    name: str
+    robots: tuple[RobotConfig, ...]
+    link: LinkSettings = field(default_factory=LinkSettings)
+    source: str = "<memory>"
+
+    def robot(self, name: str) -> RobotConfig:
+        for r in self.robots:
+            if r.name == name:
+                return r
+        raise KeyError(f"no robot named {name!r} in {self.source}")
+
+
+def load(path: str | Path) -> CellConfig:
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(str(p), [f"cannot read: {exc.strerror}"]) from None
+    return loads(text, str(p))
+
+
+def load_default_sim() -> CellConfig:
+    text = resources.files("gateway").joinpath("examples").joinpath(SIM_CONFIG).read_text("utf-8")
+    return loads(text, f"<packaged {SIM_CONFIG}>")
+
+
+def loads(text: str, source: str = "<string>") -> CellConfig:
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(source, [f"not valid TOML: {exc}"]) from None
+    r = Reader()
+    cfg = _cell(r, doc, source)
+    if r.problems:
+        raise ConfigError(source, r.problems)
+    assert cfg is not None
+    return cfg
+
+
+def _cell(r: Reader, doc: dict[str, Any], source: str) -> CellConfig | None:
+    top = r.table(doc, "", {"cell", "link", "robot"})
+    cell = r.table(r.get(top, "cell", "cell", {}), "cell", {"name"})
+    name = r.string(cell, "name", "cell.name")
+    lk = r.table(r.get(top, "link", "link", {}), "link",
+                 {"read_timeout_s", "connect_timeout_s", "request_timeout_s"})  # fmt: skip
+    d = LinkSettings()
+    link = LinkSettings(
+        read_timeout_s=r.number(lk, "read_timeout_s", "link.read_timeout_s", d.read_timeout_s, 0.05, 600),
+        connect_timeout_s=r.number(lk, "connect_timeout_s", "link.connect_timeout_s", d.connect_timeout_s, 0.01, 600),
+        request_timeout_s=r.number(lk, "request_timeout_s", "link.request_timeout_s", d.request_timeout_s, 0.01, 600),
+    )  # fmt: skip
+    raw_robots = r.get(top, "robot", "robot")
+    robots: list[RobotConfig] = []
+    if raw_robots is not None:
+        if not isinstance(raw_robots, list) or not raw_robots:
+            r.fail("robot", "must be one or more [[robot]] tables")
+        else:
+            robots = [_robot(r, t, f"robot[{i}]") for i, t in enumerate(raw_robots)]
+    seen: dict[str, int] = {}
+    ends: dict[tuple[str, int], int] = {}
+    for i, rb in enumerate(robots):
+        if rb.name in seen:
+            r.fail(f"robot[{i}].name", f"{rb.name!r} is also robot[{seen[rb.name]}]'s name")
+        seen.setdefault(rb.name, i)
+        if (rb.host, rb.port) in ends:
+            r.fail(f"robot[{i}].port", f"{rb.host}:{rb.port} is also robot[{ends[rb.host, rb.port]}]'s")
+        ends.setdefault((rb.host, rb.port), i)
+    if robots and robots[0].base != BasePose():
+        r.fail("robot[0].base", "the first robot's base defines the cell frame: it must be all zero")
+    if r.problems:
+        return None
+    return CellConfig(name=name, robots=tuple(robots), link=link, source=source)
+
+
+def _robot(r: Reader, t: Any, key: str) -> RobotConfig:
+    t = r.table(t, key, {"name", "host", "port", "base", "arm", "kinematics", "sim"})
+    name = r.string(t, "name", f"{key}.name")
+    if name and not _NAME_RE.match(name):
+        r.fail(f"{key}.name", f"{name!r}: a letter, then up to 14 letters, digits, '.', '_' or '-'")
+    host = r.string(t, "host", f"{key}.host")
+    port = r.integer(t, "port", f"{key}.port", lo=1, hi=65535)
+    b = r.table(r.get(t, "base", f"{key}.base", {}), f"{key}.base", {"x", "y", "z", "alpha"})
+    base = BasePose(
+        x=r.number(b, "x", f"{key}.base.x", 0.0),
+        y=r.number(b, "y", f"{key}.base.y", 0.0),
+        z=r.number(b, "z", f"{key}.base.z", 0.0),
+        alpha=r.number(b, "alpha", f"{key}.base.alpha", 0.0, -360.0, 360.0),
+    )
+    arm = r.choice(t, "arm", f"{key}.arm", ("lefty", "righty"), "lefty")
+    kin = _kinematics(r, r.get(t, "kinematics", f"{key}.kinematics", {}), f"{key}.kinematics")
+    sim = _sim(r, r.get(t, "sim", f"{key}.sim", {}), f"{key}.sim", kin)
+    return RobotConfig(name=name, host=host, port=port, base=base, arm=arm, kinematics=kin, sim=sim)
+
+
+def _kinematics(r: Reader, t: Any, key: str) -> Kinematics:
+    t = r.table(t, key, {"a1", "a2", "z_top", "tool_x", "tool_y", "joint_min", "joint_max",
+                         "joint_speed", "joint_accel", "linear_accel"})  # fmt: skip
+    d = Kinematics()
+    k = Kinematics(
+        a1=r.number(t, "a1", f"{key}.a1", d.a1, positive=True),
+        a2=r.number(t, "a2", f"{key}.a2", d.a2, positive=True),
+        z_top=r.number(t, "z_top", f"{key}.z_top", d.z_top),
+        tool_x=r.number(t, "tool_x", f"{key}.tool_x", d.tool_x),
+        tool_y=r.number(t, "tool_y", f"{key}.tool_y", d.tool_y),
+        joint_min=_v4(r.vector(t, "joint_min", f"{key}.joint_min", 4, d.joint_min)),
+        joint_max=_v4(r.vector(t, "joint_max", f"{key}.joint_max", 4, d.joint_max)),
+        joint_speed=_v4(r.vector(t, "joint_speed", f"{key}.joint_speed", 4, d.joint_speed, positive=True)),
+        joint_accel=_v4(r.vector(t, "joint_accel", f"{key}.joint_accel", 4, d.joint_accel, positive=True)),
+        linear_accel=r.number(t, "linear_accel", f"{key}.linear_accel", d.linear_accel, positive=True),
+    )  # fmt: skip
+    for i, (lo, hi) in enumerate(zip(k.joint_min, k.joint_max, strict=True)):
+        if lo >= hi:  # NaN compares false: a bad entry was reported already
+            r.fail(f"{key}.joint_min[{i}]", f"{lo:g} must be below joint_max[{i}] {hi:g}")
+    for i in (0, 1, 3):
+        if abs(k.joint_min[i]) > 720 or abs(k.joint_max[i]) > 720:
+            r.fail(f"{key}.joint_max[{i}]", "a revolute joint's range must lie within +/-720 deg")
+    return k
+
+
+def _sim(r: Reader, t: Any, key: str, kin: Kinematics) -> SimRobot:
+    t = r.table(t, key, {"home", "capacity", "jog_mmps", "jog_degps", "scan_period_s"})
+    d = SimRobot()
+    s = SimRobot(
+        home=_v4(r.vector(t, "home", f"{key}.home", 4, d.home)),
+        capacity=r.integer(t, "capacity", f"{key}.capacity", d.capacity, lo=2, hi=999_999),
+        jog_mmps=r.number(t, "jog_mmps", f"{key}.jog_mmps", d.jog_mmps, positive=True),
+        jog_degps=r.number(t, "jog_degps", f"{key}.jog_degps", d.jog_degps, positive=True),
+        scan_period_s=r.number(t, "scan_period_s", f"{key}.scan_period_s", d.scan_period_s, 0.0, 1.0),
+    )  # fmt: skip
+    for i, v in enumerate(s.home):
+        if not kin.joint_min[i] <= v <= kin.joint_max[i] and math.isfinite(v):
+            r.fail(f"{key}.home[{i}]", f"{v:g} is outside the joint's range")
+    return s
+
+
+def _v4(v: tuple[float, ...]) -> tuple[float, float, float, float]:
+    return (v[0], v[1], v[2], v[3])

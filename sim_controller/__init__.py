@@ -1,0 +1,22 @@
+"""The fake cell: simulated SmartControllers driving simulated Cobra s600 arms in real time.
+
+It speaks the controller side of protocol/PROTOCOL.md over real TCP, so that the gateway
+connects to it exactly as to hardware. It imports the protocol package only.
+"""
+
+from sim_controller.arm import ArmSpec, SimArm
+from sim_controller.cell import SimCell
+from sim_controller.kinematics import ArmGeometry
+from sim_controller.program import ControllerProgram, ProgramSpec
+from sim_controller.server import SimController, SimControllerSpec
+
+__all__ = [
+    "ArmGeometry",
+    "ArmSpec",
+    "ControllerProgram",
+    "ProgramSpec",
+    "SimArm",
+    "SimCell",
+    "SimController",
+    "SimControllerSpec",
+]

@@ -1,0 +1,227 @@
+"""The simulated arm: where it is at any instant, and the motions that move it.
+
+A motion is a closed-form function of time (a trapezoidal velocity profile along a
+straight line in tool space, or in joint space), so the arm needs no tick loop: its pose
+is computed when asked, and the controller schedules one timer for the motion's end. The
+profile respects the requested speed, the linear and angular accelerations and every
+joint's speed limit (a straight line near the workspace boundary needs fast joints: the
+duration is stretched until none is exceeded).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from sim_controller.kinematics import ArmGeometry, Unreachable, forward, inverse, is_lefty
+
+Joints = tuple[float, float, float, float]
+Pose = tuple[float, float, float, float]
+
+# Points sampled along a straight line to check reachability and joint speeds. A Cobra
+# segment is at most a few hundred mm; 48 samples put them a few mm apart.
+PATH_SAMPLES = 48
+
+
+@dataclass(frozen=True)
+class ArmSpec:
+    geometry: ArmGeometry = field(default_factory=ArmGeometry)
+    # Joint speed limits: deg/s (mm/s for joint 3); from the URDF's rad/s figures.
+    joint_speed: Joints = (386.0, 720.0, 1100.0, 1200.0)
+    joint_accel: Joints = (2000.0, 4000.0, 4000.0, 6000.0)
+    linear_accel: float = 5000.0  # mm/s^2, Cartesian moves
+    angular_speed: float = 360.0  # deg/s, tool yaw in Cartesian moves
+    angular_accel: float = 3000.0  # deg/s^2
+    home: Joints = (0.0, 90.0, 50.0, 0.0)  # where the simulated arm starts (LEFTY)
+
+
+@dataclass(frozen=True)
+class Profile:
+    """Normalised trapezoid: s goes 0 -> 1 over ``total`` s with ``ramp`` s ramps."""
+
+    total: float
+    ramp: float
+
+    def at(self, t: float) -> float:
+        if self.total <= 0.0 or t >= self.total:
+            return 1.0
+        if t <= 0.0:
+            return 0.0
+        tr, tt = self.ramp, self.total
+        peak = 1.0 / (tt - tr)  # ds/dt at cruise
+        if tr <= 0.0:
+            return t / tt
+        if t < tr:
+            return 0.5 * peak / tr * t * t
+        if t <= tt - tr:
+            return peak * (t - 0.5 * tr)
+        rem = tt - t
+        return 1.0 - 0.5 * peak / tr * rem * rem
+
+    @property
+    def peak_rate(self) -> float:
+        return 1.0 / (self.total - self.ramp) if self.total > self.ramp else 0.0
+
+
+def trapezoid(distance: float, speed: float, accel: float) -> tuple[float, float]:
+    """(total, ramp) time of a rest-to-rest move of ``distance`` at ``speed``, ``accel``."""
+    if distance <= 0.0:
+        return (0.0, 0.0)
+    if distance >= speed * speed / accel:
+        ramp = speed / accel
+        return (distance / speed + ramp, ramp)
+    ramp = math.sqrt(distance / accel)
+    return (2.0 * ramp, ramp)
+
+
+def stretched(total: float, ramp: float, minimum: float) -> Profile:
+    """A profile lasting at least ``minimum`` s; ramps keep their length (V+ DURATION)."""
+    if minimum > total:
+        ramp = min(ramp, minimum / 2.0) if ramp > 0.0 else minimum / 4.0
+        total = minimum
+    return Profile(total, min(ramp, total / 2.0))
+
+
+@dataclass(frozen=True)
+class Motion:
+    """One planned move from a start instant. ``joints_at`` gives where the arm is."""
+
+    t0: float
+    profile: Profile
+    joints_at_s: Callable[[float], Joints]
+    target: Joints
+
+    @property
+    def t_end(self) -> float:
+        return self.t0 + self.profile.total
+
+    def joints_at(self, t: float) -> Joints:
+        if t >= self.t_end:
+            return self.target
+        return self.joints_at_s(self.profile.at(t - self.t0))
+
+
+class SimArm:
+    """Joint state of one simulated Cobra, advanced by closed-form motions."""
+
+    def __init__(self, spec: ArmSpec, clock: Callable[[], float]) -> None:
+        self.spec = spec
+        self._clock = clock
+        self._rest: Joints = spec.home
+        self._motion: Motion | None = None
+
+    # -- reading
+
+    def joints(self) -> Joints:
+        m = self._motion
+        if m is None:
+            return self._rest
+        now = self._clock()
+        if now >= m.t_end:
+            self._rest, self._motion = m.target, None
+            return self._rest
+        return m.joints_at(now)
+
+    def pose(self) -> Pose:
+        return forward(self.spec.geometry, self.joints())
+
+    def moving(self) -> bool:
+        self.joints()  # retires a motion whose end has passed
+        return self._motion is not None
+
+    def lefty(self) -> bool:
+        return is_lefty(self.joints())
+
+    @property
+    def motion_end(self) -> float | None:
+        return None if self._motion is None else self._motion.t_end
+
+    # -- commanding
+
+    def stop(self) -> None:
+        """Freeze at the current pose (a real arm decelerates in tens of ms)."""
+        self._rest, self._motion = self.joints(), None
+
+    def move_linear(self, target: Pose, speed: float, min_duration: float = 0.0) -> Motion:
+        """Straight line in tool space (V+ MOVES) to ``target``; raises Unreachable."""
+        g = self.spec.geometry
+        q0 = self.joints()
+        lefty = is_lefty(q0)
+        p0 = forward(g, q0)
+        dist = math.dist(p0[:3], target[:3])
+        turn = target[3] - p0[3]
+        if speed <= 0.0 and min_duration <= 0.0:
+            raise ValueError("a move needs a speed or a duration")
+        lin = trapezoid(dist, speed, self.spec.linear_accel) if speed > 0 else (0.0, 0.0)
+        rot = trapezoid(abs(turn), self.spec.angular_speed, self.spec.angular_accel)
+        total, ramp = max(lin, rot)
+        # Sample the line: every sample reachable in this configuration, and the joint
+        # travel per unit of path tells the joint speeds the profile would ask for.
+        samples: list[Joints] = [q0]
+        prev = q0
+        for i in range(1, PATH_SAMPLES + 1):
+            s = i / PATH_SAMPLES
+            p = _lerp(p0, target, s)
+            q = inverse(g, p, lefty, prev[3])
+            samples.append(q)
+            prev = q
+        need = 0.0  # the shortest cruise time that keeps every joint under its limit
+        for a, b in zip(samples, samples[1:], strict=False):
+            for j in range(4):
+                rate = abs(b[j] - a[j]) * PATH_SAMPLES  # joint travel per unit s
+                need = max(need, rate / self.spec.joint_speed[j])
+        profile = stretched(total, ramp, min_duration)
+        if need > 0.0 and profile.peak_rate > 1.0 / need:
+            cruise = need
+            profile = Profile(cruise + profile.ramp, profile.ramp)
+        final = samples[-1]
+
+        def at(s: float) -> Joints:
+            return inverse(g, _lerp(p0, target, s), lefty, _lerp(q0, final, s)[3])
+
+        return self._start(Motion(self._clock(), profile, at, final))
+
+    def move_joints(self, target: Joints, speed_scale: float = 1.0) -> Motion:
+        """Joint-interpolated move (V+ MOVE); ``speed_scale`` of each joint's max speed."""
+        g = self.spec.geometry
+        for i, v in enumerate(target):
+            if not g.q_min[i] - 1e-9 <= v <= g.q_max[i] + 1e-9:
+                raise Unreachable(
+                    f"joint {i + 1} would be {v:.3f}, outside {g.q_min[i]:g}..{g.q_max[i]:g}",
+                    joint_limit=True,
+                )
+        q0 = self.joints()
+        total, ramp = 0.0, 0.0
+        for j in range(4):
+            t = trapezoid(
+                abs(target[j] - q0[j]),
+                self.spec.joint_speed[j] * speed_scale,
+                self.spec.joint_accel[j],
+            )
+            total, ramp = max((total, ramp), t)
+        profile = Profile(total, min(ramp, total / 2.0))
+
+        def at(s: float) -> Joints:
+            return _lerp(q0, target, s)
+
+        return self._start(Motion(self._clock(), profile, at, target))
+
+    def _start(self, motion: Motion) -> Motion:
+        if motion.profile.total <= 0.0:
+            self._rest, self._motion = motion.target, None
+        else:
+            self._motion = motion
+        return motion
+
+
+def _lerp(a: tuple[float, ...], b: tuple[float, ...], s: float) -> tuple[float, float, float, float]:
+    return (
+        a[0] + (b[0] - a[0]) * s,
+        a[1] + (b[1] - a[1]) * s,
+        a[2] + (b[2] - a[2]) * s,
+        a[3] + (b[3] - a[3]) * s,
+    )
+
+
+__all__ = ["ArmSpec", "Motion", "Profile", "SimArm", "Unreachable"]

@@ -1,0 +1,527 @@
+"""What the V+ programs in protocol/vplus do, as the simulator runs it.
+
+This is the one piece of the simulator that a V+ interpreter will replace: it reacts to
+session messages, runs the segment loop and the jogs, and reports. It knows nothing of
+sockets: the server (server.py) feeds it messages and hands it a ``send`` function; it
+drives a SimArm and reads and writes a SignalBus. Each handler names the part of
+PROTOCOL.md it implements.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from enum import Enum
+
+from protocol import codec
+from protocol import messages as m
+from protocol.checksum import ADLER_MOD, normalise_line
+from protocol.errors import ProtocolError
+from protocol.messages import ErrorCode, Message, StateFlag, Trigger
+from sim_controller.arm import Motion, SimArm
+from sim_controller.kinematics import Unreachable
+from sim_controller.signals import SignalBus
+
+Send = Callable[[Message], None]
+
+
+@dataclass(frozen=True)
+class ProgramSpec:
+    robot: str = "r1"
+    model: str = "Cobra-s600"
+    capacity: int = 2000  # points the run buffer holds (PROTOCOL.md "Point buffer")
+    jog_mmps: float = 250.0  # jog speed caps (250 mm/s: a reduced-speed limit for jogging)
+    jog_degps: float = 60.0
+    go_input: int = 1001  # XDIO input wired to the cell's go line
+    done_output: int = 1  # XDIO output wired back as the done line
+    scan_period: float = 0.0  # input scan, s (CX 0.016, EX 0.001, 0 = react at once)
+
+
+class RunPhase(Enum):
+    """Where the open run stands (PROTOCOL.md "Runs")."""
+
+    LOADING = "loading"  # RUN received; points arriving
+    ARMED = "armed"  # ARM accepted; waiting for START
+    RUNNING = "running"  # started: segments execute as released
+    ENDED = "ended"  # last segment done, aborted or faulted; kept for STATE readback
+
+
+@dataclass
+class Run:
+    run_id: int
+    count: int
+    lefty: bool
+    phase: RunPhase = RunPhase.LOADING
+    trigger: Trigger = Trigger.NET
+    points: dict[int, m.Point] = field(default_factory=dict)
+    next_index: int = 0  # the index the next PT line must carry
+    sum_a: int = 1
+    sum_b: int = 0
+    load_error: tuple[ErrorCode, str] | None = None  # first bad PT line, sticky
+    done_segment: int = 0  # last segment completed
+    active_segment: int = 0  # segment moving now (0: none)
+
+
+class ControllerProgram:
+    def __init__(
+        self,
+        spec: ProgramSpec,
+        arm: SimArm,
+        signals: SignalBus,
+        loop: asyncio.AbstractEventLoop,
+        boot_time: float,
+    ) -> None:
+        self.spec = spec
+        self.arm = arm
+        self.signals = signals
+        self._loop = loop
+        self._boot = boot_time
+        self._send: Send | None = None
+        self.run: Run | None = None
+        self.fault = ErrorCode.NONE  # latched: cleared only by RESET
+        self.estop = False
+        self.power = True
+        self.manual = False
+        self._motion_timer: asyncio.TimerHandle | None = None
+        self._jog_timer: asyncio.TimerHandle | None = None
+        self._scan_timer: asyncio.TimerHandle | None = None
+        self._segment_started = 0.0
+        self.on_change: Callable[[], None] = lambda: None  # tests wait on this
+        signals.watch(self._on_signal)
+
+    # ---------------------------------------------------------------- clock and reports
+
+    def now(self) -> float:
+        """The controller clock: seconds since boot (V+ TIMER)."""
+        return self._loop.time() - self._boot
+
+    def _emit(self, msg: Message) -> None:
+        if self._send is not None:
+            self._send(msg)
+
+    def flags(self) -> StateFlag:
+        f = StateFlag(0)
+        if self.power:
+            f |= StateFlag.POWER
+        if self.estop:
+            f |= StateFlag.ESTOP
+        if self.fault:
+            f |= StateFlag.FAULT
+        if self.arm.moving():
+            f |= StateFlag.MOVING
+        if self.arm.lefty():
+            f |= StateFlag.LEFTY
+        if self.manual:
+            f |= StateFlag.MANUAL
+        if self.run is not None and self.run.phase is RunPhase.ARMED:
+            f |= StateFlag.ARMED
+        if self.run is not None and self.run.phase is RunPhase.RUNNING:
+            f |= StateFlag.RUNNING
+        return f
+
+    def state(self, seq: int) -> m.State:
+        q = self.arm.joints()
+        p = self.arm.pose()
+        run = self.run
+        return m.State(
+            seq=seq, time=round(self.now(), 3),
+            j1=q[0], j2=q[1], j3=q[2], j4=q[3], x=p[0], y=p[1], z=p[2], yaw=p[3],
+            flags=int(self.flags()), error=int(self.fault),
+            run=0 if run is None else run.run_id,
+            segment=0 if run is None else run.done_segment,
+        )  # fmt: skip
+
+    # ---------------------------------------------------------------- session (srv task)
+
+    def session_opened(self, send: Send) -> None:
+        self._send = send
+
+    def session_lost(self, code: ErrorCode) -> None:
+        """The session ended without BYE, or its read timeout expired (PROTOCOL.md
+        "Heartbeat"): stop the arm; an armed or running run ends with a latched fault."""
+        self._send = None
+        active = self.run is not None and self.run.phase in (RunPhase.ARMED, RunPhase.RUNNING)
+        self._halt()
+        if active:
+            self._latch(code, "session lost during a run")
+        self.on_change()
+
+    def bad_line(self, exc: ProtocolError) -> None:
+        code = ErrorCode.UNKNOWN_VERB if "unknown verb" in exc.reason else ErrorCode.SYNTAX
+        self._emit(m.Err(seq=0, code=code, text=_clip(exc.reason)))
+
+    def handle(self, msg: Message, raw: bytes) -> None:
+        handler = getattr(self, "_on_" + type(msg).__name__, None)
+        if handler is None:  # pragma: no cover - every gateway message has a handler
+            self._emit(m.Err(seq=_seq(msg), code=ErrorCode.INTERNAL, text="no handler"))
+            return
+        handler(msg, raw)
+        self.on_change()
+
+    def _err(self, seq: int, code: ErrorCode, text: str) -> None:
+        self._emit(m.Err(seq=seq, code=code, text=_clip(text)))
+
+    def _on_Hello(self, msg: m.Hello, raw: bytes) -> None:
+        s = self.spec
+        self._emit(m.Welcome(
+            seq=msg.seq, version=m.PROTOCOL_VERSION, robot=s.robot, model=s.model,
+            capacity=s.capacity, jog_mmps=s.jog_mmps, jog_degps=s.jog_degps,
+        ))  # fmt: skip
+
+    def _on_Ping(self, msg: m.Ping, raw: bytes) -> None:
+        self._emit(m.Pong(seq=msg.seq, time=round(self.now(), 4)))
+
+    def _on_GetState(self, msg: m.GetState, raw: bytes) -> None:
+        self._emit(self.state(msg.seq))
+
+    def _on_Bye(self, msg: m.Bye, raw: bytes) -> None:
+        self._halt()
+        self._emit(m.Ok(seq=msg.seq))
+
+    # ---------------------------------------------------------------- motion preconditions
+
+    def _motion_refusal(self) -> tuple[ErrorCode, str] | None:
+        if self.estop:
+            return ErrorCode.ESTOP, "e-stop is open"
+        if self.fault:
+            return ErrorCode.FAULTED, f"latched fault {int(self.fault)}: send RESET"
+        if not self.power:
+            return ErrorCode.POWER_OFF, "high power is off"
+        if self.manual:
+            return ErrorCode.MANUAL, "pendant in manual mode"
+        return None
+
+    # ---------------------------------------------------------------- runs (PROTOCOL.md "Runs")
+
+    def _on_RunOpen(self, msg: m.RunOpen, raw: bytes) -> None:
+        if self.run is not None and self.run.phase in (RunPhase.ARMED, RunPhase.RUNNING):
+            self._err(msg.seq, ErrorCode.BUSY, f"run {self.run.run_id} is {self.run.phase.value}")
+            return
+        self.run = Run(run_id=msg.run, count=msg.count, lefty=msg.config == m.ArmConfig.LEFTY)
+        self._emit(m.Ok(seq=msg.seq))
+
+    def _on_Point(self, msg: m.Point, raw: bytes) -> None:
+        run = self.run
+        if run is None or run.run_id != msg.run or run.phase is RunPhase.ENDED:
+            return  # no reply to PT: a later VERIFY for this run reports RUN_ID
+        if run.load_error is not None:
+            return  # the first error sticks until the next RUN
+        if msg.index != run.next_index:
+            run.load_error = (ErrorCode.SEQUENCE, f"point {msg.index}: expected {run.next_index}")
+            return
+        if msg.index >= run.count:
+            run.load_error = (ErrorCode.RANGE, f"point {msg.index}: run has {run.count} points")
+            return
+        # Slots are freed as segments complete: the point a segment starts from stays.
+        if msg.index - run.done_segment >= self.spec.capacity:
+            run.load_error = (ErrorCode.FULL, f"point {msg.index}: buffer of {self.spec.capacity}")
+            return
+        run.points[msg.index] = msg
+        run.next_index += 1
+        a, b = run.sum_a, run.sum_b
+        for byte in normalise_line(raw):  # the V+ loop: exact in reals, below 2^17
+            a = (a + byte) % ADLER_MOD
+            b = (b + a) % ADLER_MOD
+        run.sum_a, run.sum_b = a, b
+
+    def _on_Verify(self, msg: m.Verify, raw: bytes) -> None:
+        run = self.run
+        if run is None or run.run_id != msg.run:
+            self._err(msg.seq, ErrorCode.RUN_ID, f"run {msg.run} is not open")
+        elif run.load_error is not None:
+            self._err(msg.seq, run.load_error[0], run.load_error[1])
+        else:
+            self._emit(m.Loaded(
+                seq=msg.seq, run=run.run_id, count=run.next_index,
+                sum_a=run.sum_a, sum_b=run.sum_b,
+            ))  # fmt: skip
+
+    def _on_Arm(self, msg: m.Arm, raw: bytes) -> None:
+        run = self.run
+        if run is None or run.run_id != msg.run or run.phase is RunPhase.ENDED:
+            self._err(msg.seq, ErrorCode.RUN_ID, f"run {msg.run} is not open")
+            return
+        if run.phase is not RunPhase.LOADING:
+            self._err(msg.seq, ErrorCode.BUSY, f"run {run.run_id} is {run.phase.value}")
+            return
+        needed = min(run.count, self.spec.capacity)
+        if run.load_error is not None or run.next_index < needed:
+            self._err(msg.seq, ErrorCode.INCOMPLETE, f"{run.next_index} of {needed} points held")
+            return
+        refusal = self._motion_refusal()
+        if refusal is not None:
+            self._err(msg.seq, *refusal)
+            return
+        if self.arm.moving():
+            self._err(msg.seq, ErrorCode.BUSY, "arm is moving")
+            return
+        if self.arm.lefty() != run.lefty:
+            self._err(msg.seq, ErrorCode.CONFIG, "arm configuration differs from the run's")
+            return
+        p0, here = run.points[0], self.arm.pose()
+        off = math.dist(here[:3], (p0.x, p0.y, p0.z))
+        turn = abs(here[3] - p0.yaw)
+        if off > msg.tolerance or turn > msg.tolerance:
+            self._err(msg.seq, ErrorCode.NOT_AT_START,
+                      f"{off:.3f} mm and {turn:.3f} deg from point 0")  # fmt: skip
+            return
+        run.trigger = Trigger(msg.trigger)
+        run.phase = RunPhase.ARMED
+        self.signals.signal(self.spec.done_output, False)  # parity of segment 0
+        self._emit(m.Ok(seq=msg.seq))
+
+    def _on_Start(self, msg: m.Start, raw: bytes) -> None:
+        run = self.run
+        if run is None or run.run_id != msg.run:
+            self._err(msg.seq, ErrorCode.RUN_ID, f"run {msg.run} is not open")
+            return
+        if run.phase is not RunPhase.ARMED:
+            self._err(msg.seq, ErrorCode.NOT_ARMED, f"run {run.run_id} is {run.phase.value}")
+            return
+        refusal = self._motion_refusal()
+        if refusal is not None:
+            self._err(msg.seq, *refusal)
+            return
+        run.phase = RunPhase.RUNNING
+        self._emit(m.Ok(seq=msg.seq))
+        if run.trigger is Trigger.FREE:
+            self._start_segment(1)
+        elif run.trigger is Trigger.IO:
+            self._scan()
+
+    def _on_Go(self, msg: m.Go, raw: bytes) -> None:
+        run = self.run
+        if run is None or run.run_id != msg.run:
+            self._err(msg.seq, ErrorCode.RUN_ID, f"run {msg.run} is not open")
+            return
+        if run.phase is not RunPhase.RUNNING or run.trigger is not Trigger.NET:
+            self._err(msg.seq, ErrorCode.NOT_ARMED, "run is not running on NET trigger")
+            return
+        expected = run.done_segment + 1
+        if run.active_segment or msg.segment != expected:
+            self._err(msg.seq, ErrorCode.SEQUENCE,
+                      f"segment {msg.segment}: expected {expected}"
+                      + (f" after {run.active_segment} ends" if run.active_segment else ""))
+            return  # fmt: skip
+        self._emit(m.Ok(seq=msg.seq))
+        self._start_segment(msg.segment)
+
+    def _on_Abort(self, msg: m.Abort, raw: bytes) -> None:
+        if self.run is None or self.run.run_id != msg.run:
+            self._err(msg.seq, ErrorCode.RUN_ID, f"run {msg.run} is not open")
+            return
+        self._halt()
+        self._emit(m.Ok(seq=msg.seq))
+
+    def _on_Stop(self, msg: m.Stop, raw: bytes) -> None:
+        self._halt()
+        self._emit(m.Ok(seq=msg.seq))
+
+    def _on_Reset(self, msg: m.Reset, raw: bytes) -> None:
+        if self.estop:
+            self._err(msg.seq, ErrorCode.ESTOP, "e-stop is open")
+            return
+        self.fault = ErrorCode.NONE
+        self.power = True  # the V+ program does ENABLE POWER after a reset
+        self._emit(m.Ok(seq=msg.seq))
+
+    # ---------------------------------------------------------------- the segment loop
+
+    def _start_segment(self, k: int) -> None:
+        """MOVES to point k (PROTOCOL.md "Segment loop"); done after BREAK."""
+        run = self.run
+        assert run is not None
+        target = run.points.get(k)
+        if target is None:
+            self._fault(ErrorCode.UNDERRUN, f"segment {k}: point not loaded")
+            return
+        try:
+            motion = self.arm.move_linear(
+                (target.x, target.y, target.z, target.yaw), target.speed, target.duration
+            )
+        except Unreachable as exc:
+            code = ErrorCode.JOINT_LIMIT if exc.joint_limit else ErrorCode.UNREACHABLE
+            self._fault(code, f"segment {k}: {exc}")
+            return
+        run.active_segment = k
+        self._segment_started = self.now()
+        self._motion_timer = self._loop.call_at(motion.t_end, self._segment_done, k)
+
+    def _segment_done(self, k: int) -> None:
+        self._motion_timer = None
+        run = self.run
+        if run is None or run.active_segment != k:
+            return
+        self.arm.joints()  # BREAK: the motion has ended
+        p = self.arm.pose()
+        run.active_segment = 0
+        run.done_segment = k
+        run.points.pop(k - 1, None)  # free the slot of the point this segment left
+        self.signals.signal(self.spec.done_output, k % 2 == 1)
+        self._emit(m.Done(
+            run=run.run_id, segment=k, started=round(self._segment_started, 4),
+            ended=round(self.now(), 4), x=p[0], y=p[1], z=p[2], yaw=p[3],
+        ))  # fmt: skip
+        if k >= run.count - 1:
+            run.phase = RunPhase.ENDED
+        elif run.trigger is Trigger.FREE:
+            self._start_segment(k + 1)
+        elif run.trigger is Trigger.IO:
+            self._scan()
+        self.on_change()
+
+    def _on_signal(self, n: int, on: bool) -> None:
+        if n == self.spec.go_input:
+            self._scan()
+
+    def _scan(self) -> None:
+        """Sample the go input at the next scan instant (PROTOCOL.md "I/O trigger")."""
+        if self._scan_timer is not None:
+            return
+        period = self.spec.scan_period
+        if period <= 0.0:
+            self._sample_go()
+            return
+        now = self._loop.time()
+        tick = (math.floor((now - self._boot) / period) + 1) * period + self._boot
+        self._scan_timer = self._loop.call_at(tick, self._sample_go)
+
+    def _sample_go(self) -> None:
+        self._scan_timer = None
+        run = self.run
+        if run is None or run.phase is not RunPhase.RUNNING or run.trigger is not Trigger.IO:
+            return
+        if run.active_segment:
+            return
+        k = run.done_segment + 1
+        if self.signals.sig(self.spec.go_input) == (k % 2 == 1):
+            self._start_segment(k)
+            self.on_change()
+
+    # ---------------------------------------------------------------- jogs (PROTOCOL.md "Jog")
+
+    def _jog_refusal(self, seq: int) -> bool:
+        if self.run is not None and self.run.phase in (RunPhase.ARMED, RunPhase.RUNNING):
+            self._err(seq, ErrorCode.BUSY, f"run {self.run.run_id} is {self.run.phase.value}")
+            return True
+        refusal = self._motion_refusal()
+        if refusal is not None:
+            self._err(seq, *refusal)
+            return True
+        return False
+
+    def _on_JogJoint(self, msg: m.JogJoint, raw: bytes) -> None:
+        if self._jog_refusal(msg.seq):
+            return
+        cap = self.spec.jog_mmps if msg.axis == 3 else self.spec.jog_degps
+        if msg.speed > cap:
+            self._err(msg.seq, ErrorCode.SPEED_CAP, f"joint {msg.axis} jog over {cap:g}")
+            return
+        q = list(self.arm.joints())
+        q[msg.axis - 1] += msg.delta
+        scale = msg.speed / self.arm.spec.joint_speed[msg.axis - 1]
+        self._jog(msg.seq, lambda: self.arm.move_joints((q[0], q[1], q[2], q[3]), scale))
+
+    def _on_JogWorld(self, msg: m.JogWorld, raw: bytes) -> None:
+        if self._jog_refusal(msg.seq):
+            return
+        if msg.speed > self.spec.jog_mmps:
+            self._err(msg.seq, ErrorCode.SPEED_CAP, f"world jog over {self.spec.jog_mmps:g}")
+            return
+        p = self.arm.pose()
+        target = (p[0] + msg.dx, p[1] + msg.dy, p[2] + msg.dz, p[3] + msg.dyaw)
+        # Yaw at most jog_degps: the duration is at least the turn over the cap.
+        minimum = abs(msg.dyaw) / self.spec.jog_degps
+        self._jog(msg.seq, lambda: self.arm.move_linear(target, msg.speed, minimum))
+
+    def _on_JogVelocity(self, msg: m.JogVelocity, raw: bytes) -> None:
+        if self._jog_refusal(msg.seq):
+            return
+        v = (msg.v1, msg.v2, msg.v3, msg.v4)
+        ttl = msg.ttl_ms / 1000.0
+        s = self.spec
+        if msg.frame is m.JogFrame.JOINT:
+            caps = (s.jog_degps, s.jog_degps, s.jog_mmps, s.jog_degps)
+            over = [i + 1 for i in range(4) if abs(v[i]) > caps[i]]
+            if over:
+                self._err(msg.seq, ErrorCode.SPEED_CAP, f"joint {over[0]} over its jog cap")
+                return
+            g = self.arm.spec.geometry
+            q = self.arm.joints()
+            # A held jog stops at the soft limit, as a pendant jog does.
+            target = tuple(
+                min(max(q[i] + v[i] * ttl, g.q_min[i]), g.q_max[i]) for i in range(4)
+            )
+            scale = max(
+                (abs(v[i]) / self.arm.spec.joint_speed[i] for i in range(4)), default=0.0
+            )
+            tq = (target[0], target[1], target[2], target[3])
+            self._jog(msg.seq, lambda: self.arm.move_joints(tq, max(scale, 1e-6)))
+        else:
+            lin = math.sqrt(v[0] ** 2 + v[1] ** 2 + v[2] ** 2)
+            if lin > s.jog_mmps or abs(v[3]) > s.jog_degps:
+                self._err(msg.seq, ErrorCode.SPEED_CAP, "world jog over its cap")
+                return
+            p = self.arm.pose()
+            target_p = (p[0] + v[0] * ttl, p[1] + v[1] * ttl, p[2] + v[2] * ttl, p[3] + v[3] * ttl)
+            self._jog(msg.seq, lambda: self.arm.move_linear(target_p, max(lin, 1e-3), ttl))
+
+    def _jog(self, seq: int, start: Callable[[], Motion]) -> None:
+        self.arm.stop()  # a new jog replaces the one in progress
+        try:
+            motion = start()
+        except Unreachable as exc:
+            code = ErrorCode.JOINT_LIMIT if exc.joint_limit else ErrorCode.UNREACHABLE
+            self._err(seq, code, str(exc))
+            return
+        self._emit(m.Ok(seq=seq))
+        self._loop.call_at(motion.t_end, self.on_change)  # observers see the jog end
+
+    # ---------------------------------------------------------------- stopping and faults
+
+    def _halt(self) -> None:
+        """Stop the arm now and end any open run (V+ BRAKE in the motion task)."""
+        self.arm.stop()
+        if self._motion_timer is not None:
+            self._motion_timer.cancel()
+            self._motion_timer = None
+        if self._scan_timer is not None:
+            self._scan_timer.cancel()
+            self._scan_timer = None
+        if self.run is not None and self.run.phase is not RunPhase.ENDED:
+            self.run.phase = RunPhase.ENDED
+            self.run.active_segment = 0
+
+    def _latch(self, code: ErrorCode, text: str) -> None:
+        if not self.fault:
+            self.fault = code
+        self._emit(m.Fault(code=int(code), time=round(self.now(), 4), text=_clip(text)))
+
+    def _fault(self, code: ErrorCode, text: str) -> None:
+        self._halt()
+        self._latch(code, text)
+        self.on_change()
+
+    def set_estop(self, on: bool) -> None:
+        """The e-stop circuit opens (on) or closes. Opening cuts power and latches a fault."""
+        if on == self.estop:
+            return
+        self.estop = on
+        if on:
+            self.power = False
+            self._fault(ErrorCode.ESTOP, "e-stop opened")
+        self.on_change()
+
+
+def _seq(msg: Message) -> int:
+    return int(getattr(msg, "seq", 0))
+
+
+def _clip(text: str) -> str:
+    """Fit free text into a TEXT field: printable ASCII, at most its length."""
+    kind = codec.field_kinds(m.Err)["text"]
+    limit = getattr(kind, "max_len", 60)
+    clean = "".join(c if 32 <= ord(c) <= 126 else "?" for c in text).strip(" ")
+    return clean[:limit].rstrip(" ")
