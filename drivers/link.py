@@ -91,6 +91,7 @@ class ControllerLink:
         self._ready = asyncio.Event()
         self._supervisor: asyncio.Task[None] | None = None
         self._last_rx = 0.0
+        self._closing = False  # close() under way: the session's end is no surprise
         self.sessions = 0  # sessions opened so far
         self.bad_lines = 0  # lines from the controller that did not parse
         self.late_replies = 0  # replies whose request had already timed out
@@ -130,6 +131,7 @@ class ControllerLink:
 
     async def close(self) -> None:
         """Say BYE if the session is open, then stop for good."""
+        self._closing = True
         if self.state is LinkState.READY:
             with contextlib.suppress(Exception):
                 await self.request(m.Bye, timeout=0.5)
@@ -234,6 +236,9 @@ class ControllerLink:
                 continue
             backoff = self.config.backoff_initial
             reason = await self._run_session(reader)
+            if self._closing:
+                self._drop(reason)
+                return
             self.last_error = reason
             log.warning("session lost", robot=self.robot, reason=reason)
             self._drop(reason)

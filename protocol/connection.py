@@ -14,7 +14,8 @@ reported as events, and deciding how to answer a peer's breach is the endpoint's
 - The gateway's first message is HELLO and it sends nothing else until the controller
   has answered with WELCOME (or ERR, which leaves the session unopened).
 - A controller sends only ERR before it has received a HELLO.
-- After BYE (gateway) or CLOSING (controller), the sender sends nothing more.
+- After BYE the gateway sends nothing more; the controller may still answer it (OK or
+  ERR) and send CLOSING. After CLOSING the controller sends nothing more.
 - A malformed line is reported once, as ProtocolError from next_event(); the line is
   consumed, and the next call carries on with the next line.
 """
@@ -36,7 +37,8 @@ class SessionState(Enum):
     IDLE = "idle"  # no HELLO yet: the gateway may send only HELLO
     HELLO_SENT = "hello_sent"  # HELLO sent/received, WELCOME not yet: nothing else may go
     OPEN = "open"  # WELCOME seen: every message is allowed
-    CLOSED = "closed"  # BYE, CLOSING or end of stream: nothing more is sent
+    CLOSING = "closing"  # BYE seen: only the controller's reply to it and CLOSING may follow
+    CLOSED = "closed"  # CLOSING seen or end of stream: nothing more is sent
 
 
 class _Sentinel(Enum):
@@ -99,6 +101,10 @@ class Connection:
         st = self.state
         if st is SessionState.CLOSED:
             raise LocalProtocolError(f"{msg.VERB} after the session closed")
+        if st is SessionState.CLOSING:
+            if self.our_role is Role.GATEWAY or not isinstance(msg, m.Ok | m.Err | m.Closing):
+                raise LocalProtocolError(f"{msg.VERB} after BYE")
+            return
         if self.our_role is Role.GATEWAY:
             if st is SessionState.IDLE and not isinstance(msg, m.Hello):
                 raise LocalProtocolError(f"{msg.VERB} before HELLO")
@@ -115,5 +121,7 @@ class Connection:
             self.state = SessionState.OPEN
         elif isinstance(msg, m.Err) and self.state is SessionState.HELLO_SENT:
             self.state = SessionState.IDLE  # HELLO refused: the gateway may try again
-        elif isinstance(msg, m.Bye | m.Closing):
+        elif isinstance(msg, m.Bye):
+            self.state = SessionState.CLOSING
+        elif isinstance(msg, m.Closing):
             self.state = SessionState.CLOSED

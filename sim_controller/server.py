@@ -31,6 +31,8 @@ log = structlog.get_logger("sim.controller")
 # or a stuck client cannot hold the controller's only session slot.
 PRE_HELLO_TIMEOUT = 10.0
 READ_CHUNK = 4096
+# How long close() lets a reset session finish before cancelling it.
+CLOSE_TIMEOUT = 2.0
 
 
 @dataclass(frozen=True)
@@ -85,12 +87,15 @@ class SimController:
     async def close(self) -> None:
         if self._server is not None:
             self._server.close()
+        # End the session by resetting its socket, not by cancelling its task: the task
+        # then finishes as on any lost link (and Python 3.11's start_server logs a
+        # spurious error for a cancelled client task).
+        self.set_silent(False)
         self.drop_connection()
-        for task in list(self._tasks):
-            task.cancel()
-        for task in list(self._tasks):
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+        if self._tasks:
+            _, stuck = await asyncio.wait(list(self._tasks), timeout=CLOSE_TIMEOUT)
+            for task in stuck:  # pragma: no cover - a session that ignores its reset
+                task.cancel()
         if self._server is not None:
             await self._server.wait_closed()
             self._server = None
@@ -226,7 +231,7 @@ class SimController:
                                    text=f"version {event.version} not supported"))  # fmt: skip
                         continue
                     timeout = event.timeout_ms / 1000.0
-                elif conn.state is not SessionState.OPEN:
+                elif conn.state in (SessionState.IDLE, SessionState.HELLO_SENT):
                     send(m.Err(seq=getattr(event, "seq", 0), code=int(ErrorCode.NO_SESSION),
                                text="HELLO first"))  # fmt: skip
                     continue

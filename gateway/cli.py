@@ -1,0 +1,139 @@
+"""The `cellsync` command.
+
+Exit codes, the same for every subcommand:
+  0  done
+  1  the operation failed (a controller refused, a link was lost, a fault)
+  2  bad input: usage, configuration, plan; nothing was sent to any controller
+  3  a controller or the daemon could not be reached
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import signal
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import structlog
+
+from gateway import config as config_mod
+from gateway import logs
+from gateway.errors import ConfigError
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_BAD_INPUT = 2
+EXIT_UNREACHABLE = 3
+
+log = structlog.get_logger("cli")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="cellsync",
+        description="Synchronized motion for two Cobra s600 robots (not a safety device).",
+    )
+    p.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    demo = sub.add_parser("demo", help="run the demo on an in-process simulated cell")
+    demo.add_argument("--config", help="cell file (default: the packaged simulated cell)")
+    demo.add_argument("--json", action="store_true", help="print one JSON object")
+
+    sim = sub.add_parser("sim", help="serve a simulated cell until stopped")
+    sim.add_argument("--config", help="cell file (default: the packaged simulated cell)")
+
+    cfg = sub.add_parser("config", help="configuration tools")
+    cfg_sub = cfg.add_subparsers(dest="config_command", required=True, metavar="ACTION")
+    check = cfg_sub.add_parser("check", help="validate a cell file completely")
+    check.add_argument("file")
+    check.add_argument("--json", action="store_true")
+    return p
+
+
+def _load(path: str | None) -> config_mod.CellConfig:
+    return config_mod.load(path) if path else config_mod.load_default_sim()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logs.configure(sys.stderr, args.log_level)
+    try:
+        if args.command == "demo":
+            return _demo(args)
+        if args.command == "sim":
+            return _sim(args)
+        if args.command == "config":
+            return _config_check(args)
+    except ConfigError as exc:
+        if getattr(args, "json", False):
+            _print_json({"ok": False, "source": exc.source, "problems": exc.problems})
+        else:
+            print(f"cellsync: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        return EXIT_FAILED
+    return EXIT_BAD_INPUT  # pragma: no cover - argparse rejects unknown commands
+
+
+def _print_json(obj: Any) -> None:
+    sys.stdout.write(json.dumps(obj, sort_keys=True) + "\n")
+    sys.stdout.flush()
+
+
+def _config_check(args: argparse.Namespace) -> int:
+    cfg = config_mod.load(args.file)
+    if args.json:
+        _print_json({"ok": True, "source": cfg.source, "cell": cfg.name,
+                     "robots": [r.name for r in cfg.robots]})  # fmt: skip
+    else:
+        print(f"{cfg.source}: ok ({cfg.name}, robots {', '.join(r.name for r in cfg.robots)})")
+    return EXIT_OK
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from gateway.demo import run_demo  # the demo wiring imports the simulator
+
+    cfg = _load(args.config)
+    reports = asyncio.run(run_demo(cfg))
+    ok = all(r.connected and r.moved for r in reports)
+    if args.json:
+        _print_json({"cell": cfg.name, "ok": ok, "robots": [r.as_json() for r in reports]})
+    else:
+        print(f"cellsync demo on the simulated cell {cfg.name!r}")
+        for r in reports:
+            state = "ok" if r.connected and r.moved else f"FAILED: {r.error}"
+            print(f"  {r.name}: connected={r.connected} moved={r.moved} "
+                  f"segments={r.segments_done} excursion={r.max_excursion_mm:.1f} mm  {state}")  # fmt: skip
+            print(f"      final joints {r.final_joints}")
+    if not ok:
+        return EXIT_UNREACHABLE if not all(r.connected for r in reports) else EXIT_FAILED
+    return EXIT_OK
+
+
+def _sim(args: argparse.Namespace) -> int:
+    from gateway import simwiring
+
+    cfg = _load(args.config)
+
+    async def serve() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        async with simwiring.sim_cell(cfg) as cell:
+            for ctl in cell.controllers:
+                print(f"{ctl.name} listening on {ctl.spec.host}:{ctl.port}", flush=True)
+            await stop.wait()
+
+    with contextlib.suppress(KeyboardInterrupt):
+        asyncio.run(serve())
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())
