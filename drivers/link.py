@@ -164,12 +164,16 @@ class ControllerLink:
 
     # ---------------------------------------------------------------- requests
 
-    async def request(self, cls: type[R], /, *, timeout: float | None = None, **fields: Any) -> Message:
+    async def request(
+        self, cls: type[R], /, *, timeout: float | None = None, **fields: Any
+    ) -> Message:
         """Send ``cls(seq=..., **fields)`` and return its reply (not ERR: that raises)."""
         if self.state is not LinkState.READY or self._conn is None:
             raise LinkDown(self.robot, f"{cls.VERB}: link is {self.state.value}")
         seq = self._next_seq()
-        msg = cls(seq=seq, **fields)
+        # Every request class has a seq field; the base class cannot say so to mypy.
+        build: Callable[..., Message] = cls
+        msg = build(seq=seq, **fields)
         fut: asyncio.Future[Message] = asyncio.get_running_loop().create_future()
         self._pending[seq] = (cls.VERB, fut)
         try:
@@ -178,7 +182,9 @@ class ControllerLink:
             try:
                 reply = await asyncio.wait_for(asyncio.shield(fut), deadline)
             except TimeoutError:
-                raise RequestTimeout(self.robot, f"{cls.VERB} {seq}: no reply in {deadline:g} s") from None
+                raise RequestTimeout(
+                    self.robot, f"{cls.VERB} {seq}: no reply in {deadline:g} s"
+                ) from None
         finally:
             self._pending.pop(seq, None)
         if isinstance(reply, m.Err):
@@ -285,7 +291,9 @@ class ControllerLink:
                 if isinstance(reply, m.Err):
                     raise HandshakeFailed(self.robot, f"HELLO refused: {reply.code} {reply.text}")
                 if isinstance(reply, m.Closing):
-                    raise HandshakeFailed(self.robot, f"controller closing: {reply.code} {reply.text}")
+                    raise HandshakeFailed(
+                        self.robot, f"controller closing: {reply.code} {reply.text}"
+                    )
         except HandshakeFailed:
             writer.transport.abort()
             raise

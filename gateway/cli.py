@@ -88,8 +88,14 @@ def _print_json(obj: Any) -> None:
 def _config_check(args: argparse.Namespace) -> int:
     cfg = config_mod.load(args.file)
     if args.json:
-        _print_json({"ok": True, "source": cfg.source, "cell": cfg.name,
-                     "robots": [r.name for r in cfg.robots]})  # fmt: skip
+        _print_json(
+            {
+                "ok": True,
+                "source": cfg.source,
+                "cell": cfg.name,
+                "robots": [r.name for r in cfg.robots],
+            }
+        )
     else:
         print(f"{cfg.source}: ok ({cfg.name}, robots {', '.join(r.name for r in cfg.robots)})")
     return EXIT_OK
@@ -107,8 +113,10 @@ def _demo(args: argparse.Namespace) -> int:
         print(f"cellsync demo on the simulated cell {cfg.name!r}")
         for r in reports:
             state = "ok" if r.connected and r.moved else f"FAILED: {r.error}"
-            print(f"  {r.name}: connected={r.connected} moved={r.moved} "
-                  f"segments={r.segments_done} excursion={r.max_excursion_mm:.1f} mm  {state}")  # fmt: skip
+            print(
+                f"  {r.name}: connected={r.connected} moved={r.moved} "
+                f"segments={r.segments_done} excursion={r.max_excursion_mm:.1f} mm  {state}"
+            )
             print(f"      final joints {r.final_joints}")
     if not ok:
         return EXIT_UNREACHABLE if not all(r.connected for r in reports) else EXIT_FAILED

@@ -121,14 +121,23 @@ def _cell(r: Reader, doc: dict[str, Any], source: str) -> CellConfig | None:
     top = r.table(doc, "", {"cell", "link", "robot"})
     cell = r.table(r.get(top, "cell", "cell", {}), "cell", {"name"})
     name = r.string(cell, "name", "cell.name")
-    lk = r.table(r.get(top, "link", "link", {}), "link",
-                 {"read_timeout_s", "connect_timeout_s", "request_timeout_s"})  # fmt: skip
+    lk = r.table(
+        r.get(top, "link", "link", {}),
+        "link",
+        {"read_timeout_s", "connect_timeout_s", "request_timeout_s"},
+    )
     d = LinkSettings()
     link = LinkSettings(
-        read_timeout_s=r.number(lk, "read_timeout_s", "link.read_timeout_s", d.read_timeout_s, 0.05, 600),
-        connect_timeout_s=r.number(lk, "connect_timeout_s", "link.connect_timeout_s", d.connect_timeout_s, 0.01, 600),
-        request_timeout_s=r.number(lk, "request_timeout_s", "link.request_timeout_s", d.request_timeout_s, 0.01, 600),
-    )  # fmt: skip
+        read_timeout_s=r.number(
+            lk, "read_timeout_s", "link.read_timeout_s", d.read_timeout_s, 0.05, 600
+        ),
+        connect_timeout_s=r.number(
+            lk, "connect_timeout_s", "link.connect_timeout_s", d.connect_timeout_s, 0.01, 600
+        ),
+        request_timeout_s=r.number(
+            lk, "request_timeout_s", "link.request_timeout_s", d.request_timeout_s, 0.01, 600
+        ),
+    )
     raw_robots = r.get(top, "robot", "robot")
     robots: list[RobotConfig] = []
     if raw_robots is not None:
@@ -143,10 +152,14 @@ def _cell(r: Reader, doc: dict[str, Any], source: str) -> CellConfig | None:
             r.fail(f"robot[{i}].name", f"{rb.name!r} is also robot[{seen[rb.name]}]'s name")
         seen.setdefault(rb.name, i)
         if (rb.host, rb.port) in ends:
-            r.fail(f"robot[{i}].port", f"{rb.host}:{rb.port} is also robot[{ends[rb.host, rb.port]}]'s")
+            r.fail(
+                f"robot[{i}].port", f"{rb.host}:{rb.port} is also robot[{ends[rb.host, rb.port]}]'s"
+            )
         ends.setdefault((rb.host, rb.port), i)
     if robots and robots[0].base != BasePose():
-        r.fail("robot[0].base", "the first robot's base defines the cell frame: it must be all zero")
+        r.fail(
+            "robot[0].base", "the first robot's base defines the cell frame: it must be all zero"
+        )
     if r.problems:
         return None
     return CellConfig(name=name, robots=tuple(robots), link=link, source=source)
@@ -173,8 +186,22 @@ def _robot(r: Reader, t: Any, key: str) -> RobotConfig:
 
 
 def _kinematics(r: Reader, t: Any, key: str) -> Kinematics:
-    t = r.table(t, key, {"a1", "a2", "z_top", "tool_x", "tool_y", "joint_min", "joint_max",
-                         "joint_speed", "joint_accel", "linear_accel"})  # fmt: skip
+    t = r.table(
+        t,
+        key,
+        {
+            "a1",
+            "a2",
+            "z_top",
+            "tool_x",
+            "tool_y",
+            "joint_min",
+            "joint_max",
+            "joint_speed",
+            "joint_accel",
+            "linear_accel",
+        },
+    )
     d = Kinematics()
     k = Kinematics(
         a1=r.number(t, "a1", f"{key}.a1", d.a1, positive=True),
@@ -184,10 +211,16 @@ def _kinematics(r: Reader, t: Any, key: str) -> Kinematics:
         tool_y=r.number(t, "tool_y", f"{key}.tool_y", d.tool_y),
         joint_min=_v4(r.vector(t, "joint_min", f"{key}.joint_min", 4, d.joint_min)),
         joint_max=_v4(r.vector(t, "joint_max", f"{key}.joint_max", 4, d.joint_max)),
-        joint_speed=_v4(r.vector(t, "joint_speed", f"{key}.joint_speed", 4, d.joint_speed, positive=True)),
-        joint_accel=_v4(r.vector(t, "joint_accel", f"{key}.joint_accel", 4, d.joint_accel, positive=True)),
-        linear_accel=r.number(t, "linear_accel", f"{key}.linear_accel", d.linear_accel, positive=True),
-    )  # fmt: skip
+        joint_speed=_v4(
+            r.vector(t, "joint_speed", f"{key}.joint_speed", 4, d.joint_speed, positive=True)
+        ),
+        joint_accel=_v4(
+            r.vector(t, "joint_accel", f"{key}.joint_accel", 4, d.joint_accel, positive=True)
+        ),
+        linear_accel=r.number(
+            t, "linear_accel", f"{key}.linear_accel", d.linear_accel, positive=True
+        ),
+    )
     for i, (lo, hi) in enumerate(zip(k.joint_min, k.joint_max, strict=True)):
         if lo >= hi:  # NaN compares false: a bad entry was reported already
             r.fail(f"{key}.joint_min[{i}]", f"{lo:g} must be below joint_max[{i}] {hi:g}")
@@ -205,8 +238,10 @@ def _sim(r: Reader, t: Any, key: str, kin: Kinematics) -> SimRobot:
         capacity=r.integer(t, "capacity", f"{key}.capacity", d.capacity, lo=2, hi=999_999),
         jog_mmps=r.number(t, "jog_mmps", f"{key}.jog_mmps", d.jog_mmps, positive=True),
         jog_degps=r.number(t, "jog_degps", f"{key}.jog_degps", d.jog_degps, positive=True),
-        scan_period_s=r.number(t, "scan_period_s", f"{key}.scan_period_s", d.scan_period_s, 0.0, 1.0),
-    )  # fmt: skip
+        scan_period_s=r.number(
+            t, "scan_period_s", f"{key}.scan_period_s", d.scan_period_s, 0.0, 1.0
+        ),
+    )
     for i, v in enumerate(s.home):
         if not kin.joint_min[i] <= v <= kin.joint_max[i] and math.isfinite(v):
             r.fail(f"{key}.home[{i}]", f"{v:g} is outside the joint's range")

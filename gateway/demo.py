@@ -9,6 +9,7 @@ after both robots reported the previous one done.
 from __future__ import annotations
 
 import asyncio
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -74,7 +75,7 @@ class DoneWatch:
         self._futures: dict[tuple[str, int], asyncio.Future[m.Done]] = {}
         self._fault: str | None = None
         self._unsubscribe = [
-            link.add_listener(lambda msg, n=name: self._on_message(n, msg))
+            link.add_listener(functools.partial(self._on_message, name))
             for name, link in links.items()
         ]
 

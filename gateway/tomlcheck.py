@@ -26,7 +26,13 @@ class Reader:
             self.fail(f"{key}.{extra}" if key else extra, "unknown key")
         return data
 
-    def get(self, t: dict[str, Any], key: str, path: str, default: Any = ..., ) -> Any:
+    def get(
+        self,
+        t: dict[str, Any],
+        key: str,
+        path: str,
+        default: Any = ...,
+    ) -> Any:
         if key in t:
             return t[key]
         if default is ...:

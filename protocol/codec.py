@@ -12,9 +12,9 @@ import typing
 from enum import Enum
 from typing import Any
 
+from protocol import messages as m
 from protocol.errors import ProtocolError
 from protocol.fields import FieldKind, Text, parse_token
-from protocol import messages as m
 from protocol.messages import MAX_LINE, Message, Role
 
 
@@ -35,7 +35,8 @@ def _spec(cls: type[Message]) -> _Spec:
         if isinstance(kind, Text):
             raise TypeError(f"{cls.__name__}: only the last field may be free text")
     enums = tuple(
-        hints[f.name] if isinstance(hints[f.name], type) and issubclass(hints[f.name], Enum)
+        hints[f.name]
+        if isinstance(hints[f.name], type) and issubclass(hints[f.name], Enum)
         else None
         for f in fields
     )

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from enum import Enum, IntEnum, IntFlag
+from enum import Enum, IntEnum, IntFlag, StrEnum
 from typing import Any, ClassVar
 
 from protocol.errors import ProtocolError
@@ -33,7 +33,7 @@ class Role(Enum):
     CONTROLLER = "controller"  # a SmartController: TCP server, answers and reports
 
 
-class Trigger(str, Enum):
+class Trigger(StrEnum):
     """What releases each segment of an armed run (the ARM message)."""
 
     IO = "IO"  # the go input changes to the parity of the segment index (lockstep over I/O)
@@ -41,14 +41,14 @@ class Trigger(str, Enum):
     FREE = "FREE"  # no handshake: segments run back to back once started
 
 
-class ArmConfig(str, Enum):
+class ArmConfig(StrEnum):
     """SCARA arm configuration (V+ LEFTY / RIGHTY)."""
 
     LEFTY = "LEFTY"
     RIGHTY = "RIGHTY"
 
 
-class JogFrame(str, Enum):
+class JogFrame(StrEnum):
     JOINT = "JOINT"
     WORLD = "WORLD"
 

@@ -10,6 +10,7 @@ duration is stretched until none is exceeded).
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -167,7 +168,7 @@ class SimArm:
             samples.append(q)
             prev = q
         need = 0.0  # the shortest cruise time that keeps every joint under its limit
-        for a, b in zip(samples, samples[1:], strict=False):
+        for a, b in itertools.pairwise(samples):
             for j in range(4):
                 rate = abs(b[j] - a[j]) * PATH_SAMPLES  # joint travel per unit s
                 need = max(need, rate / self.spec.joint_speed[j])
@@ -215,7 +216,9 @@ class SimArm:
         return motion
 
 
-def _lerp(a: tuple[float, ...], b: tuple[float, ...], s: float) -> tuple[float, float, float, float]:
+def _lerp(
+    a: tuple[float, ...], b: tuple[float, ...], s: float
+) -> tuple[float, float, float, float]:
     return (
         a[0] + (b[0] - a[0]) * s,
         a[1] + (b[1] - a[1]) * s,

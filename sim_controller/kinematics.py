@@ -35,7 +35,9 @@ class ArmGeometry:
     q_max: tuple[float, float, float, float] = (105.0, 150.0, 210.0, 360.0)
 
 
-def forward(g: ArmGeometry, q: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
+def forward(
+    g: ArmGeometry, q: tuple[float, float, float, float]
+) -> tuple[float, float, float, float]:
     q1, q2, q3, q4 = (math.radians(q[0]), math.radians(q[1]), q[2], q[3])
     ex, ey = g.a1 * math.cos(q1), g.a1 * math.sin(q1)
     wx, wy = ex + g.a2 * math.cos(q1 + q2), ey + g.a2 * math.sin(q1 + q2)

@@ -301,9 +301,12 @@ class ControllerProgram:
             return
         expected = run.done_segment + 1
         if run.active_segment or msg.segment != expected:
-            self._err(msg.seq, ErrorCode.SEQUENCE,
-                      f"segment {msg.segment}: expected {expected}"
-                      + (f" after {run.active_segment} ends" if run.active_segment else ""))
+            self._err(
+                msg.seq,
+                ErrorCode.SEQUENCE,
+                f"segment {msg.segment}: expected {expected}"
+                + (f" after {run.active_segment} ends" if run.active_segment else ""),
+            )
             return  # fmt: skip
         self._emit(m.Ok(seq=msg.seq))
         self._start_segment(msg.segment)
@@ -451,12 +454,8 @@ class ControllerProgram:
             g = self.arm.spec.geometry
             q = self.arm.joints()
             # A held jog stops at the soft limit, as a pendant jog does.
-            target = tuple(
-                min(max(q[i] + v[i] * ttl, g.q_min[i]), g.q_max[i]) for i in range(4)
-            )
-            scale = max(
-                (abs(v[i]) / self.arm.spec.joint_speed[i] for i in range(4)), default=0.0
-            )
+            target = tuple(min(max(q[i] + v[i] * ttl, g.q_min[i]), g.q_max[i]) for i in range(4))
+            scale = max((abs(v[i]) / self.arm.spec.joint_speed[i] for i in range(4)), default=0.0)
             tq = (target[0], target[1], target[2], target[3])
             self._jog(msg.seq, lambda: self.arm.move_joints(tq, max(scale, 1e-6)))
         else:

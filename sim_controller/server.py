@@ -157,7 +157,9 @@ class SimController:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         if self._writer is not None:
             conn = Connection(Role.CONTROLLER)
-            writer.write(conn.send(m.Closing(code=int(ErrorCode.BUSY), text="another session is open")))
+            writer.write(
+                conn.send(m.Closing(code=int(ErrorCode.BUSY), text="another session is open"))
+            )
             with contextlib.suppress(ConnectionError):
                 await writer.drain()
             writer.close()
