@@ -46,6 +46,9 @@ def _parser() -> argparse.ArgumentParser:
 
     sim = sub.add_parser("sim", help="serve a simulated cell until stopped")
     sim.add_argument("--config", help="cell file (default: the packaged simulated cell)")
+    sim.add_argument(
+        "--ephemeral", action="store_true", help="bind free ports instead of the configured ones"
+    )
 
     cfg = sub.add_parser("config", help="configuration tools")
     cfg_sub = cfg.add_subparsers(dest="config_command", required=True, metavar="ACTION")
@@ -133,7 +136,7 @@ def _sim(args: argparse.Namespace) -> int:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-        async with simwiring.sim_cell(cfg) as cell:
+        async with simwiring.sim_cell(cfg, ephemeral=args.ephemeral) as cell:
             for ctl in cell.controllers:
                 print(f"{ctl.name} listening on {ctl.spec.host}:{ctl.port}", flush=True)
             await stop.wait()

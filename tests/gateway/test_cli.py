@@ -1,0 +1,93 @@
+"""The `cellsync` command as a user runs it: real subprocesses, real sockets."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from drivers.link import ControllerLink, LinkConfig
+from protocol import messages as m
+
+CLI = [sys.executable, "-m", "gateway.cli"]
+ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+
+def run(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout, env=ENV)
+
+
+def test_demo_json_reports_both_robots_connected_and_moved() -> None:
+    proc = run("demo", "--json")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["ok"] is True
+    robots = {r["name"]: r for r in out["robots"]}
+    assert set(robots) == {"r1", "r2"}
+    for r in robots.values():
+        assert r["connected"] is True and r["moved"] is True
+        assert len(r["final_joints"]) == 4 and r["segments_done"] == 4
+        assert r["max_excursion_mm"] > 40.0
+        # the square closes: the robot ends where it started
+        assert r["final_pose"] == pytest.approx(r["start_pose"], abs=0.01)
+
+
+def test_demo_prints_a_readable_summary() -> None:
+    proc = run("demo")
+    assert proc.returncode == 0, proc.stderr
+    assert re.search(r"r1: connected=True moved=True segments=4", proc.stdout)
+    assert re.search(r"r2: connected=True moved=True segments=4", proc.stdout)
+
+
+def test_config_check_accepts_the_examples_and_names_problems(tmp_path: Path) -> None:
+    ok = run("config", "check", "gateway/examples/cell.toml", "--json")
+    assert ok.returncode == 0 and json.loads(ok.stdout)["robots"] == ["r1", "r2"]
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[cell]\nname = "x"\n[[robot]]\nname = "r1"\nhost = "h"\nport = 0\n')
+    proc = run("config", "check", str(bad))
+    assert proc.returncode == 2
+    assert "robot[0].port: must be within 1..65535, got 0" in proc.stderr
+    proc = run("config", "check", str(bad), "--json")
+    assert proc.returncode == 2 and json.loads(proc.stdout)["ok"] is False
+
+
+def test_a_bad_demo_config_exits_2_before_anything_starts(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[cell]\n")
+    proc = run("demo", "--config", str(bad), "--json")
+    assert proc.returncode == 2
+    assert json.loads(proc.stdout)["problems"] == ["cell.name: is required", "robot: is required"]
+
+
+async def test_sim_serves_a_cell_that_a_link_drives_and_stops_on_sigterm() -> None:
+    proc = await asyncio.create_subprocess_exec(
+        *CLI, "sim", "--ephemeral", stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE, env=ENV,
+    )  # fmt: skip
+    try:
+        assert proc.stdout is not None
+        ports = {}
+        for _ in range(2):
+            line = (await asyncio.wait_for(proc.stdout.readline(), 20)).decode()
+            found = re.fullmatch(r"(\w+) listening on 127\.0\.0\.1:(\d+)\n", line)
+            assert found is not None, line
+            ports[found[1]] = int(found[2])
+        assert set(ports) == {"r1", "r2"}
+        for name, port in ports.items():
+            async with ControllerLink(LinkConfig(robot=name, host="127.0.0.1", port=port)) as link:
+                assert link.welcome is not None
+                assert link.welcome.robot == name
+                await link.ok(m.JogJoint, axis=1, delta=2.0, speed=10.0)
+        proc.send_signal(signal.SIGTERM)
+        assert await asyncio.wait_for(proc.wait(), 10) == 0
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()

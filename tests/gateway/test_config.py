@@ -1,0 +1,108 @@
+"""The cell configuration: examples load, and every problem is named by its key."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from gateway import config
+from gateway.errors import ConfigError
+
+EXAMPLES = Path(config.__file__).parent / "examples"
+
+GOOD = """
+[cell]
+name = "t"
+[[robot]]
+name = "r1"
+host = "127.0.0.1"
+port = 5000
+[[robot]]
+name = "r2"
+host = "127.0.0.1"
+port = 5001
+base = { x = 900.0, alpha = 180.0 }
+"""
+
+
+@pytest.mark.parametrize("name", ["sim-cell.toml", "cell.toml"])
+def test_the_shipped_examples_are_valid(name: str) -> None:
+    cfg = config.load(EXAMPLES / name)
+    assert [r.name for r in cfg.robots] == ["r1", "r2"]
+    assert cfg.robots[1].base.alpha == 180.0
+
+
+def test_defaults_are_the_cobra_s600_figures() -> None:
+    r2 = config.loads(GOOD).robot("r2")
+    assert (r2.kinematics.a1, r2.kinematics.a2) == (325.0, 275.0)
+    assert r2.kinematics.joint_max == (105.0, 150.0, 210.0, 360.0)
+    assert (r2.base.x, r2.base.y, r2.base.alpha) == (900.0, 0.0, 180.0)
+
+
+def _problems(text: str) -> list[str]:
+    with pytest.raises(ConfigError) as info:
+        config.loads(text, "t.toml")
+    return info.value.problems
+
+
+@pytest.mark.parametrize(
+    ("edit", "expected"),
+    [
+        (("port = 5001", "port = 70000"), "robot[1].port: must be within 1..65535, got 70000"),
+        (("port = 5001", 'port = "x"'), "robot[1].port: must be an integer"),
+        (('name = "r2"', 'name = "r1"'), "robot[1].name: 'r1' is also robot[0]'s name"),
+        (('name = "r2"', 'name = "2nd"'), "robot[1].name: '2nd': a letter"),
+        (('name = "r2"', 'name = "averyveryverylongname"'), "robot[1].name"),
+        (("port = 5001", "port = 5000"), "robot[1].port: 127.0.0.1:5000 is also robot[0]'s"),
+        (("alpha = 180.0", "alpha = nan"), "robot[1].base.alpha: must be finite"),
+        (("alpha = 180.0", "alpha = 400.0"), "robot[1].base.alpha: must be within"),
+        (("alpha = 180.0", "alpah = 1.0"), "robot[1].base.alpah: unknown key"),
+        (("[cell]", "[cel]"), "cel: unknown key"),
+        (('host = "127.0.0.1"\nport = 5001', "port = 5001"), "robot[1].host: is required"),
+    ],
+)
+def test_each_problem_names_its_key(edit: tuple[str, str], expected: str) -> None:
+    text = GOOD[::-1].replace(edit[0][::-1], edit[1][::-1], 1)[::-1]  # edit the last match
+    assert any(expected in p for p in _problems(text)), _problems(text)
+
+
+def test_every_problem_is_reported_at_once() -> None:
+    text = (
+        GOOD
+        + """
+[robot.kinematics]
+a1 = -1
+joint_min = [0, 0, 0]
+joint_max = [1, 2, 3, inf]
+jont_speed = [1, 2, 3, 4]
+"""
+    )
+    got = _problems(text)
+    assert "robot[1].kinematics.a1: must be greater than 0, got -1" in got
+    assert any(p.startswith("robot[1].kinematics.joint_min: must be a list of 4") for p in got)
+    assert "robot[1].kinematics.joint_max[3]: must be finite, got inf" in got
+    assert "robot[1].kinematics.jont_speed: unknown key" in got
+
+
+def test_joint_ranges_must_be_ordered_and_the_first_base_is_the_cell_frame() -> None:
+    text = GOOD.replace(
+        "port = 5000",
+        "port = 5000\nbase = { x = 1.0 }\n"
+        "kinematics = { joint_min = [10, -150, 0, -360], joint_max = [5, 150, 210, 360] }",
+    )
+    got = _problems(text)
+    assert "robot[0].kinematics.joint_min[0]: 10 must be below joint_max[0] 5" in got
+    assert any(
+        p.startswith("robot[0].base: the first robot's base defines the cell frame") for p in got
+    )
+
+
+def test_no_robots_and_bad_toml_are_errors() -> None:
+    assert _problems('[cell]\nname = "x"\n') == ["robot: is required"]
+    assert _problems("[cell\n")[0].startswith("not valid TOML")
+
+
+def test_an_unreadable_file_is_a_config_error(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="cannot read"):
+        config.load(tmp_path / "missing.toml")

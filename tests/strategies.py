@@ -1,0 +1,52 @@
+"""Hypothesis strategies for every protocol message, generated from the field kinds."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from hypothesis import assume
+from hypothesis import strategies as st
+
+from protocol import codec
+from protocol import messages as m
+from protocol.errors import ProtocolError
+from protocol.fields import FieldKind, Int, Real, Text, Word
+
+
+def for_kind(kind: FieldKind) -> st.SearchStrategy[Any]:
+    if isinstance(kind, Int):
+        return st.integers(kind.lo, kind.hi)
+    if isinstance(kind, Real):
+        scale = 10**kind.decimals
+        lo, hi = round(kind.lo * scale), round(kind.hi * scale)
+        # Values on the wire's grid round-trip exactly: the text has all their digits.
+        return st.integers(lo, hi).map(lambda i: i / scale)
+    if isinstance(kind, Word):
+        if kind.choices:
+            return st.sampled_from(kind.choices)
+        return st.from_regex(rf"\A[A-Za-z][A-Za-z0-9._-]{{0,{kind.max_len - 1}}}\Z")
+    if isinstance(kind, Text):
+        body = st.text(st.characters(min_codepoint=32, max_codepoint=126), max_size=kind.max_len)
+        return body.map(lambda s: s.strip(" "))
+    raise TypeError(kind)
+
+
+@st.composite
+def message_of(draw: st.DrawFn, cls: type[m.Message]) -> m.Message:
+    kinds = codec.field_kinds(cls)
+    values = {name: draw(for_kind(kind)) for name, kind in kinds.items()}
+    try:
+        return cls(**values)
+    except ProtocolError:
+        assume(False)  # a cross-field rule (PT speed or duration, DONE times) not met
+        raise
+
+
+def any_message(sender: m.Role | None = None) -> st.SearchStrategy[m.Message]:
+    classes = [c for c in m.ALL_MESSAGES if sender is None or c.SENDER is sender]
+    return st.one_of([message_of(c) for c in classes])
+
+
+def fields_of(msg: m.Message) -> dict[str, Any]:
+    return {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)}  # type: ignore[arg-type]
