@@ -13,7 +13,7 @@ import asyncio
 import contextlib
 import itertools
 import socket
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from enum import Enum
 from typing import Any, TypeVar
@@ -306,7 +306,8 @@ class ControllerLink:
         self._set_state(LinkState.READY)
         return reader
 
-    def _first_reply(self, conn: Connection) -> Message | None:
+    def _events(self, conn: Connection) -> Iterator[Message | None]:
+        """The buffered events, a bad line counted and skipped; None: the stream ended."""
         while True:
             try:
                 event = conn.next_event()
@@ -315,11 +316,19 @@ class ControllerLink:
                 log.warning("bad line from controller", robot=self.robot, error=str(exc))
                 continue
             if event is NEED_DATA:
-                return None
+                return
             if event is CLOSED:
-                raise HandshakeFailed(self.robot, "connection closed during the handshake")
+                yield None
+                return
             assert isinstance(event, Message)
+            yield event
+
+    def _first_reply(self, conn: Connection) -> Message | None:
+        for event in self._events(conn):
+            if event is None:
+                raise HandshakeFailed(self.robot, "connection closed during the handshake")
             return event
+        return None
 
     async def _run_session(self, reader: asyncio.StreamReader) -> str:
         """Read until the session ends; returns why it ended."""
@@ -342,18 +351,9 @@ class ControllerLink:
                 return f"connection error: {exc!r}"
             self._last_rx = loop.time()
             conn.receive_data(data)
-            while True:
-                try:
-                    event = conn.next_event()
-                except ProtocolError as exc:
-                    self.bad_lines += 1
-                    log.warning("bad line from controller", robot=self.robot, error=str(exc))
-                    continue
-                if event is NEED_DATA:
-                    break
-                if event is CLOSED:
+            for event in self._events(conn):
+                if event is None:
                     return "connection closed by the controller"
-                assert isinstance(event, Message)
                 self._dispatch(event)
                 if isinstance(event, m.Closing):
                     return f"controller closed the session: {event.code} {event.text}"

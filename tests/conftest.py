@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator
+from typing import Any
 
 import pytest
 
@@ -18,25 +19,24 @@ async def sim() -> AsyncIterator[SimController]:
     await ctl.close()
 
 
-@pytest.fixture
-def make_sim() -> Callable[..., object]:
-    started: list[SimController] = []
+class SimFactory:
+    """Starts simulated controllers with ProgramSpec overrides; the fixture closes them."""
 
-    async def make(**program: object) -> SimController:
-        spec = SimControllerSpec(program=ProgramSpec(**{"robot": "r1", **program}))  # type: ignore[arg-type]
-        ctl = SimController(spec)
+    def __init__(self) -> None:
+        self.started: list[SimController] = []
+
+    async def __call__(self, **program: Any) -> SimController:
+        ctl = SimController(SimControllerSpec(program=ProgramSpec(**{"robot": "r1", **program})))
         await ctl.start()
-        started.append(ctl)
+        self.started.append(ctl)
         return ctl
 
-    make.started = started  # type: ignore[attr-defined]
-    return make
-
 
 @pytest.fixture
-async def sims_cleanup(make_sim: Callable[..., object]) -> AsyncIterator[None]:
-    yield
-    for ctl in make_sim.started:  # type: ignore[attr-defined]
+async def make_sim() -> AsyncIterator[SimFactory]:
+    factory = SimFactory()
+    yield factory
+    for ctl in factory.started:
         await ctl.close()
 
 

@@ -20,9 +20,7 @@ from drivers.link import ControllerLink, LinkConfig, LinkState
 from protocol import messages as m
 from protocol.messages import ArmConfig, ErrorCode, StateFlag, Trigger
 from sim_controller import SimController
-from tests.conftest import link_for
-
-pytestmark = pytest.mark.usefixtures("sims_cleanup")
+from tests.conftest import SimFactory, link_for
 
 
 class Inbox:
@@ -57,6 +55,15 @@ async def states(link: ControllerLink, want: LinkState, timeout: float = 5.0) ->
                 await changed.wait()
     finally:
         undo()
+
+
+async def started_run(
+    link: ControllerLink, run_id: int, path: list[PathPoint], trigger: Trigger = Trigger.NET
+) -> None:
+    """Download, arm and start a run (LEFTY, 0.1 mm start tolerance)."""
+    await PointDownload(link, run_id, path, ArmConfig.LEFTY).open()
+    await link.ok(m.Arm, run=run_id, trigger=trigger, tolerance=0.1)
+    await link.ok(m.Start, run=run_id)
 
 
 def square(start: tuple[float, float, float, float], n: int = 4) -> list[PathPoint]:
@@ -136,9 +143,9 @@ async def test_a_downloaded_run_executes_segment_by_segment_on_net_trigger(
 
 
 async def test_a_run_longer_than_the_buffer_is_streamed_and_confirmed(
-    make_sim: Callable[..., object],
+    make_sim: SimFactory,
 ) -> None:
-    sim: SimController = await make_sim(capacity=4)  # type: ignore[misc]
+    sim = await make_sim(capacity=4)
     async with link_for(sim) as link:
         inbox = Inbox(link)
         path = square((await link.get_state()).pose, n=12)
@@ -156,9 +163,9 @@ async def test_a_run_longer_than_the_buffer_is_streamed_and_confirmed(
 
 
 async def test_sending_past_the_buffer_is_refused_at_verify(
-    make_sim: Callable[..., object],
+    make_sim: SimFactory,
 ) -> None:
-    sim: SimController = await make_sim(capacity=4)  # type: ignore[misc]
+    sim = await make_sim(capacity=4)
     async with link_for(sim) as link:
         path = square((await link.get_state()).pose, n=8)
         dl = PointDownload(link, 3, path, ArmConfig.LEFTY, chunk=8)
@@ -252,17 +259,13 @@ async def test_the_read_timeout_stops_the_simulated_robot_and_drops_the_session(
 async def test_a_session_lost_during_a_run_latches_a_fault(sim: SimController) -> None:
     async with link_for(sim, read_timeout=0.3) as link:
         path = square((await link.get_state()).pose)
-        await PointDownload(link, 6, path, ArmConfig.LEFTY).open()
-        await link.ok(m.Arm, run=6, trigger=Trigger.NET, tolerance=0.1)
-        await link.ok(m.Start, run=6)
+        await started_run(link, 6, path, Trigger.NET)
         await link.ok(m.Go, run=6, segment=1)
     # close() said BYE: no fault. A lost session mid-run is different:
     assert sim.program.fault == ErrorCode.NONE
     async with link_for(sim, read_timeout=0.3) as link:
         path = square((await link.get_state()).pose)
-        await PointDownload(link, 8, path, ArmConfig.LEFTY).open()
-        await link.ok(m.Arm, run=8, trigger=Trigger.NET, tolerance=0.1)
-        await link.ok(m.Start, run=8)
+        await started_run(link, 8, path, Trigger.NET)
         await link.ok(m.Go, run=8, segment=1)
         sim.drop_connection()
         await sim.wait_until(lambda: sim.program.fault == ErrorCode.HEARTBEAT, timeout=2)
@@ -303,9 +306,7 @@ async def test_an_estop_mid_run_faults_and_reset_waits_for_the_circuit(
 ) -> None:
     inbox = Inbox(link)
     path = square((await link.get_state()).pose)
-    await PointDownload(link, 11, path, ArmConfig.LEFTY).open()
-    await link.ok(m.Arm, run=11, trigger=Trigger.FREE, tolerance=0.1)
-    await link.ok(m.Start, run=11)
+    await started_run(link, 11, path, Trigger.FREE)
     sim.set_estop(True)
     fault = await inbox.wait_for(lambda x: isinstance(x, m.Fault))
     assert isinstance(fault, m.Fault) and fault.code == ErrorCode.ESTOP
