@@ -45,3 +45,28 @@ class ControllerRefused(LinkError):
 
 class DownloadFailed(LinkError):
     """A point list was not confirmed (count or checksum differ, or a point was refused)."""
+
+
+class IoError(CellsyncError):
+    """A digital I/O backend could not do what was asked. ``backend`` names it."""
+
+    def __init__(self, backend: str, message: str) -> None:
+        self.backend = backend
+        super().__init__(f"{backend}: {message}")
+
+
+class IoUnavailable(IoError):
+    """The module is not connected (never was, or the link was lost) and did not come back."""
+
+
+class IoTimeout(IoError):
+    """No answer within the call's deadline. A write may or may not have been applied;
+    the backend drops its link so that a late answer can never be taken for a newer one."""
+
+
+class IoRefused(IoError):
+    """The module answered with an error (a Modbus exception, an unknown command)."""
+
+
+class UnknownBackend(IoError):
+    """No backend of that name, or its optional dependency is missing."""

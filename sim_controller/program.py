@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import random
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
@@ -36,7 +37,9 @@ class ProgramSpec:
     jog_degps: float = 60.0
     go_input: int = 1001  # XDIO input wired to the cell's go line
     done_output: int = 1  # XDIO output wired back as the done line
-    scan_period: float = 0.0  # input scan, s (CX 0.016, EX 0.001, 0 = react at once)
+    scan_period: float = 0.0  # I/O scan, s (CX 0.016, EX 0.001, 0 = react at once)
+    scan_jitter: float = 0.0  # s: each scan instant lands up to this much late
+    seed: int = 0  # for the jitter: a run is reproducible
 
 
 class RunPhase(Enum):
@@ -88,6 +91,7 @@ class ControllerProgram:
         self._jog_timer: asyncio.TimerHandle | None = None
         self._scan_timer: asyncio.TimerHandle | None = None
         self._segment_started = 0.0
+        self._rng = random.Random(spec.seed)
         self.on_change: Callable[[], None] = lambda: None  # tests wait on this
         signals.watch(self._on_signal)
 
@@ -269,7 +273,7 @@ class ControllerProgram:
             return
         run.trigger = Trigger(msg.trigger)
         run.phase = RunPhase.ARMED
-        self.signals.signal(self.spec.done_output, False)  # parity of segment 0
+        self._publish_done(False)  # parity of segment 0
         self._emit(m.Ok(seq=msg.seq))
 
     def _on_Start(self, msg: m.Start, raw: bytes) -> None:
@@ -362,7 +366,7 @@ class ControllerProgram:
         run.active_segment = 0
         run.done_segment = k
         run.points.pop(k - 1, None)  # free the slot of the point this segment left
-        self.signals.signal(self.spec.done_output, k % 2 == 1)
+        self._publish_done(k % 2 == 1)
         self._emit(m.Done(
             run=run.run_id, segment=k, started=round(self._segment_started, 4),
             ended=round(self.now(), 4), x=p[0], y=p[1], z=p[2], yaw=p[3],
@@ -379,17 +383,28 @@ class ControllerProgram:
         if n == self.spec.go_input:
             self._scan()
 
-    def _scan(self) -> None:
-        """Sample the go input at the next scan instant (PROTOCOL.md "I/O trigger")."""
-        if self._scan_timer is not None:
-            return
+    def _next_scan(self) -> float:
+        """Loop time of the next I/O scan instant (with its jitter)."""
         period = self.spec.scan_period
-        if period <= 0.0:
-            self._sample_go()
-            return
         now = self._loop.time()
         tick = (math.floor((now - self._boot) / period) + 1) * period + self._boot
-        self._scan_timer = self._loop.call_at(tick, self._sample_go)
+        return tick + self._rng.uniform(0.0, self.spec.scan_jitter)
+
+    def _publish_done(self, level: bool) -> None:
+        """SIGNAL the done output: it reaches the wire at the next I/O scan."""
+        if self.spec.scan_period <= 0.0:
+            self.signals.signal(self.spec.done_output, level)
+        else:
+            self._loop.call_at(self._next_scan(), self.signals.signal, self.spec.done_output, level)
+
+    def _scan(self) -> None:
+        """Sample the go input at the next scan instant (PROTOCOL.md 6.5)."""
+        if self._scan_timer is not None:
+            return
+        if self.spec.scan_period <= 0.0:
+            self._sample_go()
+            return
+        self._scan_timer = self._loop.call_at(self._next_scan(), self._sample_go)
 
     def _sample_go(self) -> None:
         self._scan_timer = None

@@ -1,0 +1,92 @@
+"""The in-memory backend: a real backend whose module lives in this process.
+
+A MemoryModule is a named image of outputs and inputs. Other code in the same process
+(a dry run's simulated cell, a test) attaches to the module by name and reads the outputs
+and drives the inputs; the backend reads and writes it like any other module, in one step
+per call. With nothing attached, inputs keep whatever was last driven.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import ClassVar
+
+from drivers.errors import IoRefused, IoUnavailable
+from drivers.io.base import IoBackend, IoState
+
+Watcher = Callable[[int, bool], None]
+
+
+class MemoryModule:
+    _modules: ClassVar[dict[str, MemoryModule]] = {}
+
+    def __init__(self, size: int = 32) -> None:
+        self.outputs = [False] * size
+        self.inputs = [False] * size
+        self._output_watchers: list[Watcher] = []
+
+    @classmethod
+    def named(cls, name: str, size: int = 32) -> MemoryModule:
+        """The module called ``name``, created on first use."""
+        if name not in cls._modules:
+            cls._modules[name] = cls(size)
+        return cls._modules[name]
+
+    @classmethod
+    def forget(cls, name: str) -> None:
+        cls._modules.pop(name, None)
+
+    def watch_outputs(self, watcher: Watcher) -> Callable[[], None]:
+        self._output_watchers.append(watcher)
+        return lambda: self._output_watchers.remove(watcher)
+
+    def set_outputs(self, first: int, values: Sequence[bool]) -> None:
+        for i, v in enumerate(values):
+            n = first + i
+            if self.outputs[n] != v:
+                self.outputs[n] = v
+                for w in list(self._output_watchers):
+                    w(n, v)
+
+    def drive_input(self, n: int, level: bool) -> None:
+        self.inputs[n] = level
+
+
+class MemoryIo(IoBackend):
+    name = "memory"
+
+    def __init__(self, module: str = "default", size: int = 32) -> None:
+        super().__init__()
+        self.module_name = module
+        self._size = size
+        self._module: MemoryModule | None = None
+
+    @property
+    def module(self) -> MemoryModule:
+        if self._module is None:
+            raise IoUnavailable(self.name, "not open")
+        return self._module
+
+    async def open(self) -> None:
+        self._module = MemoryModule.named(self.module_name, self._size)
+        self.state = IoState.READY
+
+    async def close(self) -> None:
+        self._module = None
+        self.state = IoState.CLOSED
+
+    def _check(self, first: int, count: int, kind: str) -> MemoryModule:
+        mod = self.module
+        if first < 0 or count < 1 or first + count > len(mod.inputs):
+            raise IoRefused(
+                self.name, f"{kind} {first}..{first + count - 1} outside 0..{len(mod.inputs) - 1}"
+            )
+        return mod
+
+    async def read_inputs(self, first: int, count: int, timeout: float) -> tuple[bool, ...]:
+        mod = self._check(first, count, "inputs")
+        return tuple(mod.inputs[first : first + count])
+
+    async def write_outputs(self, first: int, values: Sequence[bool], timeout: float) -> None:
+        mod = self._check(first, len(values), "outputs")
+        mod.set_outputs(first, values)

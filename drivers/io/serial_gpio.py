@@ -1,0 +1,171 @@
+"""The `serial-gpio` backend: USB/serial GPIO modules with the Numato-style ASCII commands.
+
+The module echoes each command, then answers and prompts with ``>``:
+
+    gpio set 3\\r        ->  gpio set 3\\n\\r>
+    gpio read 3\\r       ->  gpio read 3\\n\\r1\\n\\r>
+    gpio readall\\r      ->  gpio readall\\n\\r00ff\\n\\r>     (hex, pin 0 = bit 0)
+    gpio writeall 05\\r  ->  gpio writeall 05\\n\\r>
+
+A group of several pins is read with ``readall`` and written with ``writeall`` (one
+request each); a module without them (``has_all = False``) serves single pins only, so the
+I/O map's check refuses to put both go lines on it. At open, the output pins are set as
+outputs (``gpio iodir``, 1 = input) and as the only pins ``writeall`` touches
+(``gpio iomask``). The port is non-blocking and read by the event loop (add_reader).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import re
+from collections.abc import Sequence
+
+import serial
+
+from drivers.errors import IoRefused, IoTimeout, IoUnavailable
+from drivers.io.base import IoBackend, IoState
+
+PROMPT = b">"
+_HEX = re.compile(rb"\A[0-9a-fA-F]+\Z")
+
+
+class SerialGpioIo(IoBackend):
+    name = "serial-gpio"
+
+    def __init__(
+        self, device: str, baudrate: int = 19_200, pins: int = 8,
+        outputs: Sequence[int] = (), has_all: bool = True,
+    ) -> None:  # fmt: skip
+        super().__init__()
+        if pins not in (8, 16, 32, 64):
+            raise ValueError(f"pins {pins}: a module has 8, 16, 32 or 64")
+        bad = [p for p in outputs if not 0 <= p < pins]
+        if bad:
+            raise ValueError(f"output pins {bad} outside 0..{pins - 1}")
+        self.device, self.baudrate, self.pins = device, baudrate, pins
+        self.outputs = tuple(outputs)
+        self.has_all = has_all
+        self._port: serial.Serial | None = None
+        self._rx = bytearray()
+        self._waiter: asyncio.Future[bytes] | None = None
+        self._lock = asyncio.Lock()
+        self._image = 0  # last value written to the outputs, for writeall
+
+    async def open(self) -> None:
+        self.state = IoState.CONNECTING
+        try:
+            port = serial.Serial(self.device, self.baudrate, timeout=0, write_timeout=0)
+        except (serial.SerialException, OSError) as exc:
+            self.state = IoState.DOWN
+            raise IoUnavailable(self.name, f"cannot open {self.device}: {exc}") from None
+        self._port = port
+        self._rx.clear()
+        asyncio.get_running_loop().add_reader(port.fileno(), self._on_readable)
+        self.state = IoState.READY
+        if self.has_all:
+            mask = sum(1 << p for p in self.outputs)
+            inputs = ((1 << self.pins) - 1) & ~mask
+            await self._command(f"gpio iomask {self._hex(mask)}", 1.0)
+            await self._command(f"gpio iodir {self._hex(inputs)}", 1.0)
+
+    async def close(self) -> None:
+        self._drop()
+        self.state = IoState.CLOSED
+
+    def _drop(self) -> None:
+        port, self._port = self._port, None
+        if port is not None:
+            with contextlib.suppress(Exception):
+                asyncio.get_running_loop().remove_reader(port.fileno())
+            port.close()
+        if self._waiter is not None and not self._waiter.done():
+            self._waiter.set_exception(IoUnavailable(self.name, "port closed"))
+        self.state = IoState.DOWN
+
+    def _hex(self, value: int) -> str:
+        return f"{value:0{self.pins // 4}x}"
+
+    def _on_readable(self) -> None:
+        port = self._port
+        if port is None:
+            return
+        try:
+            data = port.read(4096)
+        except (serial.SerialException, OSError):
+            self._drop()
+            return
+        self._rx += data
+        waiter = self._waiter
+        if waiter is not None and not waiter.done() and PROMPT in self._rx:
+            idx = self._rx.index(PROMPT)
+            reply = bytes(self._rx[:idx])
+            del self._rx[: idx + 1]
+            waiter.set_result(reply)
+
+    async def _command(self, text: str, timeout: float) -> str:
+        """Send one command; return the answer between the echo and the prompt."""
+        async with self._lock:
+            if self._port is None:
+                if self.state is IoState.CLOSED:
+                    raise IoUnavailable(self.name, "not open")
+                await self.open()
+            port = self._port
+            assert port is not None
+            self._rx.clear()
+            self._waiter = asyncio.get_running_loop().create_future()
+            try:
+                port.write(text.encode("ascii") + b"\r")
+                async with asyncio.timeout(timeout):
+                    reply = await self._waiter
+            except TimeoutError:
+                self._drop()  # a late answer must not be read as the next one's
+                raise IoTimeout(
+                    self.name, f"{text!r}: no answer from {self.device} in {timeout * 1000:g} ms"
+                ) from None
+            except (serial.SerialException, OSError) as exc:
+                self._drop()
+                raise IoUnavailable(self.name, f"{text!r}: {exc}") from None
+            finally:
+                self._waiter = None
+        lines = [ln.strip() for ln in reply.replace(b"\r", b"\n").split(b"\n") if ln.strip()]
+        if not lines or lines[0].decode("ascii", "replace") != text:
+            raise IoRefused(self.name, f"{text!r}: unexpected answer {reply!r}")
+        return lines[1].decode("ascii", "replace") if len(lines) > 1 else ""
+
+    async def read_inputs(self, first: int, count: int, timeout: float) -> tuple[bool, ...]:
+        self._check(first, count)
+        if count == 1 and not self.has_all:
+            answer = await self._command(f"gpio read {first}", timeout)
+            if answer not in ("0", "1"):
+                raise IoRefused(self.name, f"gpio read {first}: answer {answer!r}")
+            return (answer == "1",)
+        self._need_all(count)
+        answer = await self._command("gpio readall", timeout)
+        if not _HEX.match(answer.encode()):
+            raise IoRefused(self.name, f"gpio readall: answer {answer!r}")
+        value = int(answer, 16)
+        return tuple(bool(value >> (first + i) & 1) for i in range(count))
+
+    async def write_outputs(self, first: int, values: Sequence[bool], timeout: float) -> None:
+        self._check(first, len(values))
+        if len(values) == 1 and not self.has_all:
+            await self._command(f"gpio {'set' if values[0] else 'clear'} {first}", timeout)
+            return
+        self._need_all(len(values))
+        image = self._image
+        for i, v in enumerate(values):
+            bit = 1 << (first + i)
+            image = image | bit if v else image & ~bit
+        await self._command(f"gpio writeall {self._hex(image)}", timeout)
+        self._image = image
+
+    def _check(self, first: int, count: int) -> None:
+        if first < 0 or count < 1 or first + count > self.pins:
+            raise IoRefused(
+                self.name, f"pins {first}..{first + count - 1} outside 0..{self.pins - 1}"
+            )
+
+    def _need_all(self, count: int) -> None:
+        if not self.has_all:
+            raise IoRefused(self.name, f"{count} pins in one request need readall/writeall")

@@ -1,0 +1,90 @@
+"""The simulated digital I/O module and its wiring to the simulated controllers.
+
+The cell PC owns the module; its outputs drive each controller's go input and each
+controller's done output comes back on one of its inputs, as on the real cell. The module
+itself is fast (it answers at once); the controllers sample and publish their I/O at their
+own scan instants (program.py), so skew and latency have the same causes as on hardware.
+
+Transports serve this one state: Modbus TCP and RTU (modbus_server.py) and a Numato-style
+serial GPIO module (gpio_server.py). Fault hooks act on every transport at once.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from sim_controller.server import SimController
+
+
+@dataclass(frozen=True)
+class Wire:
+    """One robot's two lines: module output -> controller go input, controller done output
+    -> module input."""
+
+    robot: str
+    go_output: int
+    done_input: int
+
+
+class SimIoModule:
+    def __init__(self, size: int = 16) -> None:
+        self.size = size
+        self.outputs = [False] * size
+        self.inputs = [False] * size
+        self._wires: list[tuple[Wire, SimController]] = []
+        self._answering = asyncio.Event()
+        self._answering.set()
+        self.delay = 0.0  # s before each answer (a slow module)
+        self.stuck: dict[int, bool] = {}  # input -> level it is stuck at
+        self.requests = 0
+        self._drop_hooks: list[object] = []
+
+    def attach(self, controller: SimController, go_output: int, done_input: int) -> None:
+        wire = Wire(controller.name, go_output, done_input)
+        self._wires.append((wire, controller))
+        spec = controller.spec.program
+
+        def done_changed(n: int, level: bool) -> None:
+            if n == spec.done_output:
+                self.inputs[done_input] = level
+
+        controller.signals.watch(done_changed)
+        self.inputs[done_input] = controller.signals.sig(spec.done_output)
+        controller.signals.signal(spec.go_input, self.outputs[go_output])
+
+    # ---------------------------------------------------------------- the module's I/O
+
+    async def gate(self) -> None:
+        """Every request passes here first: a silent module never gets past it."""
+        self.requests += 1
+        await self._answering.wait()
+        if self.delay > 0:
+            await asyncio.sleep(self.delay)  # the injected latency itself
+
+    def write_outputs(self, first: int, values: Sequence[bool]) -> None:
+        for i, v in enumerate(values):
+            self.outputs[first + i] = bool(v)
+        for wire, ctl in self._wires:
+            if first <= wire.go_output < first + len(values):
+                ctl.signals.signal(ctl.spec.program.go_input, self.outputs[wire.go_output])
+
+    def read_inputs(self, first: int, count: int) -> list[bool]:
+        return [self.stuck.get(n, self.inputs[n]) for n in range(first, first + count)]
+
+    # ---------------------------------------------------------------- fault hooks
+
+    def set_silent(self, on: bool) -> None:
+        """Accept connections and requests but never answer."""
+        if on:
+            self._answering.clear()
+        else:
+            self._answering.set()
+
+    def stick_input(self, n: int, level: bool | None) -> None:
+        """An input stuck at a level (a broken wire or relay); None frees it."""
+        if level is None:
+            self.stuck.pop(n, None)
+        else:
+            self.stuck[n] = level
