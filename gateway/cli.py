@@ -49,6 +49,7 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument(
         "--ephemeral", action="store_true", help="bind free ports instead of the configured ones"
     )
+    sim.add_argument("--scan-ms", type=float, help="every controller's I/O scan period (0: none)")
 
     cfg = sub.add_parser("config", help="configuration tools")
     cfg_sub = cfg.add_subparsers(dest="config_command", required=True, metavar="ACTION")
@@ -130,15 +131,16 @@ def _sim(args: argparse.Namespace) -> int:
     from gateway import simwiring
 
     cfg = _load(args.config)
+    scan = None if args.scan_ms is None else args.scan_ms / 1000.0
 
     async def serve() -> None:
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-        async with simwiring.sim_cell(cfg, ephemeral=args.ephemeral) as cell:
-            for ctl in cell.controllers:
-                print(f"{ctl.name} listening on {ctl.spec.host}:{ctl.port}", flush=True)
+        async with simwiring.SimulatedCell(cfg, ephemeral=args.ephemeral, scan_s=scan) as cell:
+            for line in cell.describe():
+                print(line, flush=True)
             await stop.wait()
 
     with contextlib.suppress(KeyboardInterrupt):

@@ -48,6 +48,39 @@ class Kinematics:
 
 
 @dataclass(frozen=True)
+class RobotIo:
+    """This robot's lines on the cell's I/O module (numbers from 0, the module's own)."""
+
+    go: int  # module output wired to the controller's go input
+    done: int  # module input wired from the controller's done output
+
+
+@dataclass(frozen=True)
+class IoConfig:
+    """The cell PC's digital I/O module."""
+
+    backend: str = "memory"
+    params: dict[str, Any] = field(default_factory=dict)  # the backend's own keywords
+    timeout_s: float = 0.05  # deadline of one request; a module answers in a few ms
+    poll_interval_s: float = 0.0  # pause between done polls (0: back to back)
+
+
+# Each backend's parameters: key -> (type, required). Checked before anything connects.
+IO_PARAMS: dict[str, dict[str, tuple[type, bool]]] = {
+    "memory": {"module": (str, False), "size": (int, False)},
+    "modbus-tcp": {"host": (str, True), "port": (int, False), "device_id": (int, False)},
+    "modbus-rtu": {
+        "device": (str, True), "baudrate": (int, False), "parity": (str, False),
+        "stopbits": (int, False), "device_id": (int, False),
+    },
+    "serial-gpio": {
+        "device": (str, True), "baudrate": (int, False), "pins": (int, False),
+        "has_all": (bool, False),
+    },
+}  # fmt: skip
+
+
+@dataclass(frozen=True)
 class SimRobot:
     """How the simulator starts this robot's controller (ignored on a real cell)."""
 
@@ -56,6 +89,7 @@ class SimRobot:
     jog_mmps: float = 250.0
     jog_degps: float = 60.0
     scan_period_s: float = 0.016
+    scan_jitter_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -67,6 +101,7 @@ class RobotConfig:
     arm: str = "lefty"  # the arm configuration runs use: lefty or righty
     kinematics: Kinematics = field(default_factory=Kinematics)
     sim: SimRobot = field(default_factory=SimRobot)
+    io: RobotIo | None = None  # None: this robot has no handshake lines
 
 
 @dataclass(frozen=True)
@@ -81,6 +116,7 @@ class CellConfig:
     name: str
     robots: tuple[RobotConfig, ...]
     link: LinkSettings = field(default_factory=LinkSettings)
+    io: IoConfig | None = None
     source: str = "<memory>"
 
     def robot(self, name: str) -> RobotConfig:
@@ -118,7 +154,7 @@ def loads(text: str, source: str = "<string>") -> CellConfig:
 
 
 def _cell(r: Reader, doc: dict[str, Any], source: str) -> CellConfig | None:
-    top = r.table(doc, "", {"cell", "link", "robot"})
+    top = r.table(doc, "", {"cell", "link", "robot", "io"})
     cell = r.table(r.get(top, "cell", "cell", {}), "cell", {"name"})
     name = r.string(cell, "name", "cell.name")
     lk = r.table(
@@ -160,13 +196,59 @@ def _cell(r: Reader, doc: dict[str, Any], source: str) -> CellConfig | None:
         r.fail(
             "robot[0].base", "the first robot's base defines the cell frame: it must be all zero"
         )
+    io = None
+    if "io" in top:
+        io = _io(r, top["io"], robots)
+    elif any(rb.io is not None for rb in robots):
+        r.fail("io", "robots name I/O lines but there is no [io] module")
     if r.problems:
         return None
-    return CellConfig(name=name, robots=tuple(robots), link=link, source=source)
+    return CellConfig(name=name, robots=tuple(robots), link=link, io=io, source=source)
+
+
+def _io(r: Reader, t: Any, robots: list[RobotConfig]) -> IoConfig:
+    raw = t if isinstance(t, dict) else {}
+    backend = r.choice(raw, "backend", "io.backend", tuple(IO_PARAMS), "memory")
+    spec = IO_PARAMS.get(backend, {})
+    t = r.table(t, "io", {"backend", "timeout_ms", "poll_interval_ms", *spec})
+    params: dict[str, Any] = {}
+    for key, (kind, required) in spec.items():
+        if key not in t:
+            if required:
+                r.fail(f"io.{key}", f"is required by the {backend} backend")
+            continue
+        v = t[key]
+        if kind is int and (isinstance(v, bool) or not isinstance(v, int)):
+            r.fail(f"io.{key}", f"must be an integer, got {v!r}")
+        elif not isinstance(v, kind):
+            r.fail(f"io.{key}", f"must be a {kind.__name__}, got {v!r}")
+        params[key] = v
+    if backend == "modbus-tcp" and not 1 <= params.get("port", 502) <= 65535:
+        r.fail("io.port", f"must be within 1..65535, got {params['port']}")
+    timeout = r.number(t, "timeout_ms", "io.timeout_ms", 50, 1, 10_000) / 1000.0
+    poll = r.number(t, "poll_interval_ms", "io.poll_interval_ms", 0, 0, 1000) / 1000.0
+    missing = [f"robot[{i}]" for i, rb in enumerate(robots) if rb.io is None]
+    if missing:
+        r.fail(
+            "io", f"every robot needs io = {{ go = N, done = N }}: missing on {', '.join(missing)}"
+        )
+    gos = sorted(rb.io.go for rb in robots if rb.io is not None)
+    dones = sorted(rb.io.done for rb in robots if rb.io is not None)
+    if len(set(gos)) != len(gos):
+        r.fail("robot.io.go", f"two robots share a go output: {gos}")
+    elif gos and gos != list(range(gos[0], gos[0] + len(gos))):
+        r.fail(
+            "robot.io.go", f"go outputs {gos} must be contiguous: they are written in one request"
+        )
+    if len(set(dones)) != len(dones):
+        r.fail("robot.io.done", f"two robots share a done input: {dones}")
+    if backend == "serial-gpio" and len(gos) > 1 and params.get("has_all") is False:
+        r.fail("io.has_all", "several go lines in one request need a module with writeall")
+    return IoConfig(backend=backend, params=params, timeout_s=timeout, poll_interval_s=poll)
 
 
 def _robot(r: Reader, t: Any, key: str) -> RobotConfig:
-    t = r.table(t, key, {"name", "host", "port", "base", "arm", "kinematics", "sim"})
+    t = r.table(t, key, {"name", "host", "port", "base", "arm", "kinematics", "sim", "io"})
     name = r.string(t, "name", f"{key}.name")
     if name and not _NAME_RE.match(name):
         r.fail(f"{key}.name", f"{name!r}: a letter, then up to 14 letters, digits, '.', '_' or '-'")
@@ -182,7 +264,16 @@ def _robot(r: Reader, t: Any, key: str) -> RobotConfig:
     arm = r.choice(t, "arm", f"{key}.arm", ("lefty", "righty"), "lefty")
     kin = _kinematics(r, r.get(t, "kinematics", f"{key}.kinematics", {}), f"{key}.kinematics")
     sim = _sim(r, r.get(t, "sim", f"{key}.sim", {}), f"{key}.sim", kin)
-    return RobotConfig(name=name, host=host, port=port, base=base, arm=arm, kinematics=kin, sim=sim)
+    io = None
+    if "io" in t:
+        it = r.table(t["io"], f"{key}.io", {"go", "done"})
+        io = RobotIo(
+            go=r.integer(it, "go", f"{key}.io.go", lo=0, hi=65535),
+            done=r.integer(it, "done", f"{key}.io.done", lo=0, hi=65535),
+        )
+    return RobotConfig(
+        name=name, host=host, port=port, base=base, arm=arm, kinematics=kin, sim=sim, io=io
+    )
 
 
 def _kinematics(r: Reader, t: Any, key: str) -> Kinematics:
@@ -231,7 +322,9 @@ def _kinematics(r: Reader, t: Any, key: str) -> Kinematics:
 
 
 def _sim(r: Reader, t: Any, key: str, kin: Kinematics) -> SimRobot:
-    t = r.table(t, key, {"home", "capacity", "jog_mmps", "jog_degps", "scan_period_s"})
+    t = r.table(
+        t, key, {"home", "capacity", "jog_mmps", "jog_degps", "scan_period_s", "scan_jitter_s"}
+    )
     d = SimRobot()
     s = SimRobot(
         home=_v4(r.vector(t, "home", f"{key}.home", 4, d.home)),

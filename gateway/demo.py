@@ -105,8 +105,8 @@ class DoneWatch:
 
 async def run_demo(cfg: CellConfig) -> list[RobotReport]:
     reports = {r.name: RobotReport(r.name) for r in cfg.robots}
-    async with simwiring.sim_cell(cfg, ephemeral=True) as sim:
-        cell = Cell(simwiring.pointed_at(cfg, sim))
+    async with simwiring.SimulatedCell(cfg, ephemeral=True) as sim:
+        cell = Cell(sim.config())
         try:
             await cell.connect()
             for name in cell.links:

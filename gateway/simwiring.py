@@ -1,19 +1,30 @@
 """Demo wiring: a simulated cell built from the cell configuration.
 
-The only gateway module (with the CLI's `sim` and `demo` commands) that imports
+The only gateway module (with the CLI's `sim`, `demo` and `bench`) that imports
 sim_controller: it turns the gateway's configuration into the simulator's own specs, so
-the simulator never imports the gateway.
+the simulator never imports the gateway. It also wires the simulated I/O module to the
+controllers as the real cell is wired (module output -> go input 1001, done output 1 ->
+module input) and serves it over the transport the configuration names.
 """
 
 from __future__ import annotations
 
 from dataclasses import replace
+from types import TracebackType
+from typing import Any
 
-from gateway.config import CellConfig, RobotConfig
+from drivers.io.memory import MemoryModule
+from gateway.config import CellConfig, IoConfig, RobotConfig
 from sim_controller import ArmGeometry, ArmSpec, ProgramSpec, SimCell, SimControllerSpec
+from sim_controller.gpio_server import GpioModuleServer
+from sim_controller.iomodule import SimIoModule
+from sim_controller.modbus_server import ModbusModuleServer
+from sim_controller.ptys import NullModem
 
 
-def controller_spec(robot: RobotConfig, *, ephemeral: bool = False) -> SimControllerSpec:
+def controller_spec(
+    robot: RobotConfig, *, ephemeral: bool = False, scan_s: float | None = None, seed: int = 0
+) -> SimControllerSpec:
     k = robot.kinematics
     geometry = ArmGeometry(
         a1=k.a1, a2=k.a2, z_top=k.z_top, tool_x=k.tool_x, tool_y=k.tool_y,
@@ -25,18 +36,123 @@ def controller_spec(robot: RobotConfig, *, ephemeral: bool = False) -> SimContro
     )  # fmt: skip
     program = ProgramSpec(
         robot=robot.name, capacity=robot.sim.capacity, jog_mmps=robot.sim.jog_mmps,
-        jog_degps=robot.sim.jog_degps, scan_period=robot.sim.scan_period_s,
+        jog_degps=robot.sim.jog_degps,
+        scan_period=robot.sim.scan_period_s if scan_s is None else scan_s,
+        scan_jitter=robot.sim.scan_jitter_s if scan_s is None else 0.0, seed=seed,
     )  # fmt: skip
     return SimControllerSpec(
         program=program, arm=arm, host=robot.host, port=0 if ephemeral else robot.port
     )
 
 
-def sim_cell(cfg: CellConfig, *, ephemeral: bool = False) -> SimCell:
-    return SimCell([controller_spec(r, ephemeral=ephemeral) for r in cfg.robots])
+class SimulatedCell:
+    """Both controllers, the I/O module and its server, started and stopped together."""
 
+    def __init__(
+        self, cfg: CellConfig, *, ephemeral: bool = False, scan_s: float | None = None
+    ) -> None:
+        self.source = cfg
+        self.ephemeral = ephemeral
+        self.controllers = SimCell([
+            controller_spec(r, ephemeral=ephemeral, scan_s=scan_s, seed=i)
+            for i, r in enumerate(cfg.robots)
+        ])  # fmt: skip
+        self.module: SimIoModule | None = None
+        self._server: ModbusModuleServer | GpioModuleServer | None = None
+        self._modem: NullModem | None = None
+        self._memory: str | None = None
+        self.io_params: dict[str, Any] = {}
 
-def pointed_at(cfg: CellConfig, cell: SimCell) -> CellConfig:
-    """The configuration with each robot's port replaced by its simulator's actual port."""
-    robots = tuple(replace(r, host="127.0.0.1", port=cell[r.name].port) for r in cfg.robots)
-    return replace(cfg, robots=robots)
+    async def start(self) -> SimulatedCell:
+        await self.controllers.start()
+        try:
+            if self.source.io is not None:
+                await self._start_io(self.source.io)
+        except BaseException:
+            await self.close()
+            raise
+        return self
+
+    async def _start_io(self, io: IoConfig) -> None:
+        lines = [n for r in self.source.robots if r.io for n in (r.io.go, r.io.done)]
+        self.module = module = SimIoModule(size=max(16, max(lines, default=0) + 1))
+        for r in self.source.robots:
+            if r.io is not None:
+                module.attach(self.controllers[r.name], r.io.go, r.io.done)
+        params = dict(io.params)
+        if io.backend == "modbus-tcp":
+            port = 0 if self.ephemeral else int(params.get("port", 502))
+            server = ModbusModuleServer(
+                module, host=params["host"], port=port, device_id=params.get("device_id", 1)
+            )
+            await server.start()
+            params["port"] = server.port
+            self._server = server
+        elif io.backend == "modbus-rtu":
+            self._modem = NullModem()
+            rtu = ModbusModuleServer(
+                module, serial_device=self._modem.a.path, device_id=params.get("device_id", 1)
+            )
+            await rtu.start()
+            params["device"] = self._modem.b.path
+            self._server = rtu
+        elif io.backend == "serial-gpio":
+            gpio = GpioModuleServer(
+                module, pins=params.get("pins", 8), has_all=params.get("has_all", True)
+            )
+            await gpio.start()
+            params["device"] = gpio.device
+            self._server = gpio
+        else:  # memory: the module is shared with a MemoryIo in this process
+            name = params.get("module", "default")
+            mem = MemoryModule.named(name, module.size)
+            mem.inputs = module.inputs  # the same list: controllers' done lines drive it
+            mem.watch_outputs(lambda n, v: module.write_outputs(n, [v]))
+            self._memory = name
+        self.io_params = params
+
+    def config(self) -> CellConfig:
+        """The cell configuration pointed at this simulated cell's live addresses."""
+        robots = tuple(
+            replace(r, host="127.0.0.1", port=self.controllers[r.name].port)
+            for r in self.source.robots
+        )
+        io = self.source.io
+        if io is not None:
+            io = replace(io, params=dict(self.io_params))
+        return replace(self.source, robots=robots, io=io)
+
+    def describe(self) -> list[str]:
+        lines = [
+            f"{c.name} listening on {c.spec.host}:{c.port}" for c in self.controllers.controllers
+        ]
+        io = self.source.io
+        if io is not None:
+            where = (
+                self.io_params.get("device")
+                or f"{self.io_params.get('host')}:{self.io_params.get('port')}"
+            )
+            if io.backend == "memory":
+                where = f"memory module {self._memory!r}"
+            lines.append(f"io {io.backend} listening on {where}")
+        return lines
+
+    async def close(self) -> None:
+        if self._server is not None:
+            await self._server.close()
+            self._server = None
+        if self._modem is not None:
+            self._modem.close()
+            self._modem = None
+        if self._memory is not None:
+            MemoryModule.forget(self._memory)
+            self._memory = None
+        await self.controllers.close()
+
+    async def __aenter__(self) -> SimulatedCell:
+        return await self.start()
+
+    async def __aexit__(
+        self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        await self.close()

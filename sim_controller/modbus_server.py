@@ -91,6 +91,6 @@ class ModbusModuleServer:
         if self._server is not None:
             self.module.set_silent(False)  # release held requests so their tasks end
             with contextlib.suppress(Exception):
-                await self._server.shutdown()
+                await self._server.shutdown()  # type: ignore[no-untyped-call]  # pymodbus 3.16: unannotated
             self._server = None
             await asyncio.sleep(0)  # let the transports' close callbacks run

@@ -1,0 +1,317 @@
+"""The lockstep segment handshake: every robot starts segment k together and no robot
+starts k+1 before every robot has finished k.
+
+Two-phase and level-based (PROTOCOL.md 6.5). Segment k is released by setting all go
+lines to the parity of k (on for odd k), in ONE write of a contiguous output range, so
+every controller sees the change in the same module update. Each controller, after its
+BREAK, sets its done line to the parity of k and reports DONE over TCP. No pulse can be
+missed, and a restarted gateway reads from the lines where each robot stands.
+
+A robot's done for segment k is taken from whichever comes first: its done line or its
+TCP DONE. Lines are read as transitions, never as bare levels: with two levels, a line
+that lags behind a TCP DONE for k still shows parity(k-1), which equals parity(k+1), and
+a bare level would "confirm" k+1 before it ran. So a line confirms segment j only by
+changing after it was seen confirming j-1. A change with no segment released is a fault
+(a wrong-parity or stuck line), and so is a line that does not follow its robot's TCP DONE
+within LINE_LAG_S.
+
+On any fault (a missed deadline, a module error, a FAULT or lost session on a link, a
+stale or out-of-order DONE) no robot is released again: the engine raises LockstepFault
+naming the robot (when one is to blame) and the segment, and refuses every later step. A
+robot that was moving finishes its segment and holds at the boundary, so the robots end
+at most one segment apart.
+
+This module computes nothing geometric; it orchestrates I/O and links.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import functools
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+
+import structlog
+
+from drivers.errors import IoError
+from drivers.io.base import IoBackend
+from drivers.link import ControllerLink, LinkState
+from gateway.config import CellConfig
+from protocol import messages as m
+from protocol.errors import CellsyncError
+
+log = structlog.get_logger("lockstep")
+
+# How long a done line may lag behind its robot's TCP DONE before it counts as stuck:
+# two CX scans (16 ms each) of the controller publishing its output, one module update,
+# and margin for a loaded PC.
+LINE_LAG_S = 0.25
+
+
+class LockstepFault(CellsyncError):
+    """The handshake stopped. ``robot`` is None when no single robot is to blame."""
+
+    def __init__(self, segment: int, reason: str, robot: str | None = None) -> None:
+        self.segment = segment
+        self.robot = robot
+        self.reason = reason
+        who = f"{robot}: " if robot else ""
+        super().__init__(f"segment {segment}: {who}{reason}; no robot will be released again")
+
+
+@dataclass(frozen=True)
+class IoMap:
+    """Which module lines are whose: go outputs form one contiguous range."""
+
+    robots: tuple[str, ...]
+    go_first: int
+    go_count: int
+    done_first: int
+    done_count: int
+    done_offset: Mapping[str, int]  # robot -> index in a read of the done range
+
+    @classmethod
+    def from_config(cls, cfg: CellConfig) -> IoMap:
+        wired = [(r.name, r.io) for r in cfg.robots if r.io is not None]
+        if not wired or len(wired) != len(cfg.robots):
+            raise CellsyncError(f"{cfg.source}: every robot needs io = {{ go, done }}")
+        gos = [io.go for _, io in wired]
+        dones = [io.done for _, io in wired]
+        first = min(dones)
+        return cls(
+            robots=tuple(name for name, _ in wired),
+            go_first=min(gos), go_count=len(gos),
+            done_first=first, done_count=max(dones) - first + 1,
+            done_offset={name: io.done - first for name, io in wired},
+        )  # fmt: skip
+
+
+def parity(k: int) -> bool:
+    return k % 2 == 1
+
+
+@dataclass
+class SegmentRecord:
+    """What happened in one segment; times in seconds of the engine's clock."""
+
+    segment: int
+    go_at: float = 0.0  # just before the go write was sent
+    go_acked_at: float = 0.0  # the module confirmed the write
+    done_at: dict[str, float] = field(default_factory=dict)  # first confirmation per robot
+    done_via: dict[str, str] = field(default_factory=dict)  # "io" or "tcp"
+    controller_times: dict[str, tuple[float, float]] = field(default_factory=dict)
+    reads: int = 0  # done-input reads made while waiting
+
+    @property
+    def handshake_s(self) -> float:
+        return max(self.done_at.values()) - self.go_at if self.done_at else float("nan")
+
+
+@dataclass
+class _Robot:
+    line_seen: int = 0  # last segment this robot's done line has confirmed
+    tcp_done: int = 0  # last segment this robot's TCP DONE has confirmed
+    tcp_at: float = 0.0  # when that TCP DONE arrived
+
+    @property
+    def done(self) -> int:
+        return max(self.line_seen, self.tcp_done)
+
+
+class Lockstep:
+    def __init__(
+        self,
+        io: IoBackend,
+        iomap: IoMap,
+        *,
+        run_id: int,
+        links: Mapping[str, ControllerLink] | None = None,
+        io_timeout_s: float = 0.05,
+        poll_interval_s: float = 0.0,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        self.io = io
+        self.map = iomap
+        self.run_id = run_id
+        self.links = dict(links or {})
+        self.io_timeout = io_timeout_s
+        self.poll_interval = poll_interval_s
+        self.clock = clock
+        self.released = 0  # last segment released
+        self.fault: LockstepFault | None = None
+        self.records: list[SegmentRecord] = []
+        self._robots = {name: _Robot() for name in iomap.robots}
+        self._wake = asyncio.Event()
+        self._link_problem: tuple[str, str] | None = None
+        self._current: SegmentRecord | None = None
+        self._undo: list[Callable[[], None]] = []
+        for name, link in self.links.items():
+            self._undo.append(link.add_listener(functools.partial(self._on_message, name)))
+            self._undo.append(link.add_state_listener(functools.partial(self._on_link, name)))
+
+    def close(self) -> None:
+        for undo in self._undo:
+            with contextlib.suppress(ValueError):
+                undo()
+        self._undo.clear()
+
+    # ---------------------------------------------------------------- set-up
+
+    async def prepare(self, first: int = 1) -> None:
+        """Before the controllers START: go lines to parity(first-1), and every done line
+        must show parity(first-1) too. A controller whose go input already showed
+        parity(first) would start at once, so this comes first."""
+        before = first - 1
+        self.released = before
+        for st in self._robots.values():
+            st.line_seen = st.tcp_done = before
+        try:
+            await self.io.write_outputs(
+                self.map.go_first, [parity(before)] * self.map.go_count, self.io_timeout
+            )
+            levels = await self._read()
+        except IoError as exc:
+            raise self._stop(first, f"I/O module: {exc}") from None
+        for name in self.map.robots:
+            if levels[self.map.done_offset[name]] != parity(before):
+                raise self._stop(
+                    first,
+                    f"done line shows segment {first}'s parity before it was released "
+                    "(stuck line, or a controller ahead of the gateway)",
+                    name,
+                )
+
+    # ---------------------------------------------------------------- one segment
+
+    async def step(self, k: int, deadline_s: float) -> SegmentRecord:
+        """Release segment k and return once every robot has finished it."""
+        if self.fault is not None:
+            raise self.fault
+        if k != self.released + 1:
+            raise self._stop(k, f"segment {k} out of order: {self.released} was the last released")
+        for name, st in self._robots.items():
+            if st.done < self.released:
+                raise self._stop(k, f"not done with segment {self.released}", name)
+        rec = SegmentRecord(segment=k)
+        self._current = rec
+        clock = self.clock
+        rec.go_at = clock()
+        deadline = rec.go_at + deadline_s
+        # Released from the moment the write leaves: a short segment's TCP DONE can
+        # arrive before the module's acknowledgement of the write does.
+        self.released = k
+        try:
+            await self.io.write_outputs(
+                self.map.go_first, [parity(k)] * self.map.go_count, self.io_timeout
+            )
+        except IoError as exc:
+            raise self._stop(k, f"I/O module: go write failed: {exc}") from None
+        rec.go_acked_at = clock()
+        for name, st in self._robots.items():  # TCP DONEs that beat the write's ack
+            if st.tcp_done >= k and name not in rec.done_at:
+                rec.done_at[name], rec.done_via[name] = st.tcp_at, "tcp"
+        while len(rec.done_at) < len(self._robots):
+            self._check_links(k)
+            now = clock()
+            if now >= deadline:
+                late = [n for n in self.map.robots if n not in rec.done_at]
+                raise self._stop(k, f"no done within {deadline_s * 1000:g} ms", late[0])
+            try:
+                levels = await self._read(min(self.io_timeout, deadline - now))
+            except IoError as exc:
+                raise self._stop(k, f"I/O module: {exc}") from None
+            rec.reads += 1
+            self._apply_levels(k, levels, rec)
+            if len(rec.done_at) < len(self._robots) and self.poll_interval > 0:
+                self._wake.clear()
+                with contextlib.suppress(TimeoutError):
+                    # pacing between polls; a TCP DONE ends the pause early
+                    await asyncio.wait_for(self._wake.wait(), self.poll_interval)
+        self._check_links(k)
+        self._current = None
+        self.records.append(rec)
+        return rec
+
+    async def run(
+        self, first: int, last: int, deadline_s: Callable[[int], float]
+    ) -> list[SegmentRecord]:
+        await self.prepare(first)
+        return [await self.step(k, deadline_s(k)) for k in range(first, last + 1)]
+
+    # ---------------------------------------------------------------- evidence
+
+    async def _read(self, timeout: float | None = None) -> tuple[bool, ...]:
+        return await self.io.read_inputs(
+            self.map.done_first, self.map.done_count, timeout or self.io_timeout
+        )
+
+    def _apply_levels(self, k: int, levels: tuple[bool, ...], rec: SegmentRecord) -> None:
+        now = self.clock()
+        for name in self.map.robots:
+            st = self._robots[name]
+            level = levels[self.map.done_offset[name]]
+            if level != parity(st.line_seen):  # the line changed: it confirms line_seen + 1
+                nxt = st.line_seen + 1
+                if nxt > self.released:
+                    raise self._stop(
+                        k,
+                        f"done line changed to segment {nxt}'s parity, which was not released",
+                        name,
+                    )
+                st.line_seen = nxt
+                if nxt == k and name not in rec.done_at:
+                    rec.done_at[name], rec.done_via[name] = now, "io"
+            elif st.tcp_done > st.line_seen and now - st.tcp_at > LINE_LAG_S:
+                raise self._stop(
+                    k,
+                    f"done line stuck: DONE {st.tcp_done} came over TCP "
+                    f"{1000 * (now - st.tcp_at):.0f} ms ago, the line still shows "
+                    f"segment {st.line_seen}",
+                    name,
+                )
+
+    def _on_message(self, robot: str, msg: m.Message) -> None:
+        if isinstance(msg, m.Done):
+            st = self._robots.get(robot)
+            if st is None:
+                return
+            expected = st.tcp_done + 1
+            if msg.run != self.run_id or msg.segment != expected or msg.segment > self.released:
+                self._link_problem = (
+                    robot,
+                    f"DONE run {msg.run} segment {msg.segment} out of order "
+                    f"(expected run {self.run_id} segment {expected}, released {self.released})",
+                )
+            else:
+                st.tcp_done, st.tcp_at = msg.segment, self.clock()
+                rec = self._current
+                if rec is not None:
+                    rec.controller_times[robot] = (msg.started, msg.ended)
+                    if msg.segment == rec.segment and robot not in rec.done_at:
+                        rec.done_at[robot], rec.done_via[robot] = st.tcp_at, "tcp"
+                elif self.records and self.records[-1].segment == msg.segment:
+                    self.records[-1].controller_times[robot] = (msg.started, msg.ended)
+        elif isinstance(msg, m.Fault):
+            self._link_problem = (robot, f"controller FAULT {msg.code}: {msg.text}")
+        elif isinstance(msg, m.Closing):
+            self._link_problem = (robot, f"controller closing the session: {msg.code} {msg.text}")
+        self._wake.set()
+
+    def _on_link(self, robot: str, state: LinkState) -> None:
+        if state is not LinkState.READY and self._link_problem is None:
+            self._link_problem = (robot, f"link {state.value}")
+        self._wake.set()
+
+    def _check_links(self, k: int) -> None:
+        if self._link_problem is not None:
+            robot, reason = self._link_problem
+            raise self._stop(k, reason, robot)
+
+    def _stop(self, k: int, reason: str, robot: str | None = None) -> LockstepFault:
+        if self.fault is None:
+            self.fault = LockstepFault(k, reason, robot)
+            log.error("lockstep stopped", segment=k, robot=robot, reason=reason)
+        self._current = None
+        return self.fault
