@@ -23,6 +23,7 @@ import structlog
 from gateway import config as config_mod
 from gateway import logs
 from gateway.errors import ConfigError
+from protocol.errors import CellsyncError
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -51,6 +52,16 @@ def _parser() -> argparse.ArgumentParser:
     )
     sim.add_argument("--scan-ms", type=float, help="every controller's I/O scan period (0: none)")
 
+    bench = sub.add_parser("bench", help="measurements, printed as JSON")
+    bench_sub = bench.add_subparsers(dest="bench_command", required=True, metavar="WHAT")
+    b_io = bench_sub.add_parser("io", help="raw round trips of the configured I/O backend")
+    b_io.add_argument("--samples", type=int, default=2000)
+    b_sync = bench_sub.add_parser("sync", help="short segments through the lockstep engine")
+    b_sync.add_argument("--segments", type=int, default=1000)
+    for b in (b_io, b_sync):
+        b.add_argument("--config", help="cell file (default: a simulated cell, scan period 0)")
+        b.add_argument("--json", action="store_true", help="JSON (the only output format)")
+
     cfg = sub.add_parser("config", help="configuration tools")
     cfg_sub = cfg.add_subparsers(dest="config_command", required=True, metavar="ACTION")
     check = cfg_sub.add_parser("check", help="validate a cell file completely")
@@ -73,6 +84,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _sim(args)
         if args.command == "config":
             return _config_check(args)
+        if args.command == "bench":
+            return _bench(args)
     except ConfigError as exc:
         if getattr(args, "json", False):
             _print_json({"ok": False, "source": exc.source, "problems": exc.problems})
@@ -124,6 +137,33 @@ def _demo(args: argparse.Namespace) -> int:
             print(f"      final joints {r.final_joints}")
     if not ok:
         return EXIT_UNREACHABLE if not all(r.connected for r in reports) else EXIT_FAILED
+    return EXIT_OK
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from gateway import bench
+
+    cfg = config_mod.load(args.config) if args.config else None
+    if cfg is not None and cfg.io is None:
+        raise ConfigError(cfg.source, ["io: the benchmarks need an [io] module"])
+
+    async def measure(c: config_mod.CellConfig) -> dict[str, Any]:
+        if args.bench_command == "io":
+            return await bench.bench_io(c, args.samples)
+        return await bench.bench_sync(c, args.segments)
+
+    async def go() -> dict[str, Any]:
+        if cfg is not None:
+            return await measure(cfg)
+        async with bench.simulated_cell_process(scan_ms=0.0) as sim_cfg:
+            return await measure(sim_cfg)
+
+    try:
+        result = asyncio.run(go())
+    except CellsyncError as exc:
+        _print_json({"ok": False, "error": str(exc)})
+        return EXIT_FAILED
+    _print_json(result)
     return EXIT_OK
 
 

@@ -154,6 +154,8 @@ class SimArm:
         turn = target[3] - p0[3]
         if speed <= 0.0 and min_duration <= 0.0:
             raise ValueError("a move needs a speed or a duration")
+        if dist == 0.0 and turn == 0.0 and min_duration <= 0.0:
+            return self._start(Motion(self._clock(), Profile(0.0, 0.0), lambda s: q0, q0))
         lin = trapezoid(dist, speed, self.spec.linear_accel) if speed > 0 else (0.0, 0.0)
         rot = trapezoid(abs(turn), self.spec.angular_speed, self.spec.angular_accel)
         total, ramp = max(lin, rot)

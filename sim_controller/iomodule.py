@@ -66,8 +66,14 @@ class SimIoModule:
     def write_outputs(self, first: int, values: Sequence[bool]) -> None:
         for i, v in enumerate(values):
             self.outputs[first + i] = bool(v)
+        # The module answers the write at once; the controllers see the new levels just
+        # after (at their next scan), never inside the module's request handling, as a
+        # real module's answer does not wait for the controllers.
+        asyncio.get_running_loop().call_soon(self._drive_controllers, first, len(values))
+
+    def _drive_controllers(self, first: int, count: int) -> None:
         for wire, ctl in self._wires:
-            if first <= wire.go_output < first + len(values):
+            if first <= wire.go_output < first + count:
                 ctl.signals.signal(ctl.spec.program.go_input, self.outputs[wire.go_output])
 
     def read_inputs(self, first: int, count: int) -> list[bool]:

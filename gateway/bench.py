@@ -1,0 +1,182 @@
+"""`cellsync bench io` and `cellsync bench sync`: measurements as commands, JSON out.
+
+With --config they run against that cell (a real one works unchanged); without, against
+a simulated cell in a child process (`cellsync sim --ephemeral --scan-ms 0`), so that the
+simulator and the gateway use separate cores as the controllers and the PC do.
+
+Neither moves a robot: `bench io` refuses while any controller has a run armed or
+running (a go line change would release a segment), and `bench sync` runs segments whose
+points are all the robot's current pose.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import re
+import sys
+import time
+from collections.abc import AsyncIterator, Sequence
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from drivers.download import PathPoint, PointDownload
+from drivers.io import make_backend
+from drivers.io.base import IoBackend
+from gateway import config as config_mod
+from gateway.cell import Cell
+from gateway.config import CellConfig
+from gateway.lockstep import IoMap, Lockstep, parity
+from protocol import messages as m
+from protocol.errors import CellsyncError
+from protocol.messages import ArmConfig, StateFlag, Trigger
+
+BENCH_RUN_ID = 900_001
+# A zero-length segment takes microseconds on the simulator and one cycle on a controller.
+SEGMENT_DEADLINE_S = 1.0
+SIM_START_TIMEOUT_S = 20.0
+
+
+def percentiles_us(samples: Sequence[float]) -> tuple[float, float]:
+    arr = np.asarray(samples, dtype=float) * 1e6
+    p50, p99 = np.percentile(arr, [50, 99])
+    return round(float(p50), 1), round(float(p99), 1)
+
+
+@contextlib.asynccontextmanager
+async def simulated_cell_process(scan_ms: float = 0.0) -> AsyncIterator[CellConfig]:
+    """`cellsync sim --ephemeral` as a child process; yields the config pointed at it."""
+    cfg = config_mod.load_default_sim()
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "gateway.cli", "sim", "--ephemeral", "--scan-ms", str(scan_ms),
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        assert proc.stdout is not None
+        ports: dict[str, int] = {}
+        io_port = 0
+        async with asyncio.timeout(SIM_START_TIMEOUT_S):
+            while len(ports) < len(cfg.robots) or (cfg.io is not None and not io_port):
+                line = (await proc.stdout.readline()).decode()
+                if not line:
+                    raise CellsyncError("the simulated cell exited before it was ready")
+                if found := re.match(r"(\S+) listening on [\d.]+:(\d+)$", line.strip()):
+                    ports[found[1]] = int(found[2])
+                elif found := re.match(r"io modbus-tcp listening on [\d.]+:(\d+)$", line.strip()):
+                    io_port = int(found[1])
+        robots = tuple(replace(r, host="127.0.0.1", port=ports[r.name]) for r in cfg.robots)
+        io = cfg.io
+        if io is not None:
+            io = replace(io, params={**io.params, "host": "127.0.0.1", "port": io_port})
+        yield replace(cfg, robots=robots, io=io)
+    finally:
+        if proc.returncode is None:
+            proc.terminate()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(proc.wait(), 5)
+            if proc.returncode is None:
+                proc.kill()
+                await proc.wait()
+
+
+def io_backend(cfg: CellConfig) -> IoBackend:
+    if cfg.io is None:
+        raise CellsyncError(f"{cfg.source}: no [io] module configured")
+    return make_backend(cfg.io.backend, **cfg.io.params)
+
+
+async def _refuse_if_armed(cell: Cell) -> None:
+    for name, link in cell.links.items():
+        st = await link.get_state()
+        if st.state_flags & (StateFlag.ARMED | StateFlag.RUNNING):
+            raise CellsyncError(f"{name} has run {st.run} armed or running: go lines would move it")
+
+
+async def bench_io(cfg: CellConfig, samples: int) -> dict[str, Any]:
+    assert cfg.io is not None
+    iomap = IoMap.from_config(cfg)
+    timeout = cfg.io.timeout_s
+    async with Cell(cfg) as cell:
+        await _refuse_if_armed(cell)
+        io = io_backend(cfg)
+        async with io:
+            writes, reads = [], []
+            for i in range(samples):
+                level = [parity(i)] * iomap.go_count
+                t0 = time.perf_counter()
+                await io.write_outputs(iomap.go_first, level, timeout)
+                t1 = time.perf_counter()
+                await io.read_inputs(iomap.done_first, iomap.done_count, timeout)
+                t2 = time.perf_counter()
+                writes.append(t1 - t0)
+                reads.append(t2 - t1)
+            await io.write_outputs(iomap.go_first, [False] * iomap.go_count, timeout)
+    w50, w99 = percentiles_us(writes)
+    r50, r99 = percentiles_us(reads)
+    return {
+        "backend": cfg.io.backend, "samples": samples,
+        "write_us_p50": w50, "write_us_p99": w99, "read_us_p50": r50, "read_us_p99": r99,
+    }  # fmt: skip
+
+
+async def bench_sync(cfg: CellConfig, segments: int) -> dict[str, Any]:
+    assert cfg.io is not None
+    iomap = IoMap.from_config(cfg)
+    timeout = cfg.io.timeout_s
+    async with Cell(cfg) as cell:
+        await _refuse_if_armed(cell)
+        io = io_backend(cfg)
+        async with io:
+            engine = Lockstep(
+                io, iomap, run_id=BENCH_RUN_ID, links=cell.links, io_timeout_s=timeout,
+                poll_interval_s=cfg.io.poll_interval_s,
+            )  # fmt: skip
+            try:
+                await engine.prepare(1)
+                # The raw cost of one handshake's I/O: a go write (same level: nothing is
+                # released) and a done read, measured here, in this run.
+                raw = []
+                for _ in range(min(segments, 2000)):
+                    t0 = time.perf_counter()
+                    await io.write_outputs(iomap.go_first, [False] * iomap.go_count, timeout)
+                    await io.read_inputs(iomap.done_first, iomap.done_count, timeout)
+                    raw.append(time.perf_counter() - t0)
+                for name, link in cell.links.items():
+                    st = await link.get_state()
+                    here = PathPoint(*st.pose)
+                    path = [here] + [replace(here, speed=10.0)] * segments
+                    arm = ArmConfig.LEFTY if st.state_flags & StateFlag.LEFTY else ArmConfig.RIGHTY
+                    dl = PointDownload(link, BENCH_RUN_ID, path, arm)
+                    await dl.open()
+                    if not dl.complete:
+                        raise CellsyncError(f"{name}: {segments} segments exceed its buffer")
+                    await link.ok(m.Arm, run=BENCH_RUN_ID, trigger=Trigger.IO, tolerance=0.5)
+                for link in cell.links.values():
+                    await link.ok(m.Start, run=BENCH_RUN_ID)
+                t0 = time.perf_counter()
+                for k in range(1, segments + 1):
+                    await engine.step(k, SEGMENT_DEADLINE_S)
+                elapsed = time.perf_counter() - t0
+            finally:
+                engine.close()
+                for link in cell.links.values():
+                    with contextlib.suppress(CellsyncError):
+                        await link.ok(m.Stop)
+    records = engine.records
+    h50, h99 = percentiles_us([r.handshake_s for r in records])
+    raw50, raw99 = percentiles_us(raw)
+    via: dict[str, int] = {}
+    for r in records:
+        for v in r.done_via.values():
+            via[v] = via.get(v, 0) + 1
+    return {
+        "segments": len(records),
+        "segments_per_s": round(len(records) / elapsed, 1),
+        "handshake_us_p50": h50, "handshake_us_p99": h99,
+        "raw_roundtrip_us_p50": raw50, "raw_roundtrip_us_p99": raw99,
+        "overhead_ratio": round(h50 / raw50, 3),
+        "reads_per_segment": round(sum(r.reads for r in records) / len(records), 3),
+        "done_via": via, "backend": cfg.io.backend,
+    }  # fmt: skip
