@@ -71,6 +71,8 @@ class GpioModuleServer:
     def _execute(self, command: str) -> str:
         words = command.split()
         mod = self.module
+        if words == ["ver"]:
+            return "00000008"
         if len(words) < 2 or words[0] != "gpio":
             return "Unknown command"
         verb, args = words[1], words[2:]
@@ -100,11 +102,13 @@ class GpioModuleServer:
                     self.iodir = value
                 elif verb == "iomask":
                     self.iomask = value
-                else:
+                else:  # one module update for every writable pin, as the hardware does
                     writable = self.iomask & ~self.iodir
-                    changed = [p for p in range(self.pins) if writable >> p & 1]
-                    for p in changed:
-                        mod.write_outputs(p, [bool(value >> p & 1)])
+                    levels = [
+                        bool(value >> p & 1) if writable >> p & 1 else mod.outputs[p]
+                        for p in range(self.pins)
+                    ]
+                    mod.write_outputs(0, levels)
                 return ""
         except ValueError:
             return "Invalid value"

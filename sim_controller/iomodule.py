@@ -38,8 +38,8 @@ class SimIoModule:
         self._answering.set()
         self.delay = 0.0  # s before each answer (a slow module)
         self.stuck: dict[int, bool] = {}  # input -> level it is stuck at
-        self.requests = 0
-        self._drop_hooks: list[object] = []
+        self.requests = 0  # requests that reached the module (answered or held)
+        self.writes = 0  # output writes applied
 
     def attach(self, controller: SimController, go_output: int, done_input: int) -> None:
         wire = Wire(controller.name, go_output, done_input)
@@ -64,6 +64,7 @@ class SimIoModule:
             await asyncio.sleep(self.delay)  # the injected latency itself
 
     def write_outputs(self, first: int, values: Sequence[bool]) -> None:
+        self.writes += 1
         for i, v in enumerate(values):
             self.outputs[first + i] = bool(v)
         # The module answers the write at once; the controllers see the new levels just

@@ -11,7 +11,14 @@ line: ``timeout=3`` with ``retries=3`` blocks 12 s on a dead module and resends 
   client's own timeout is only a backstop longer than any call's deadline;
 - after a timeout the link is dropped: the answer may still arrive, and pymodbus matches
   a response to whatever request is waiting (on RTU frames carry no transaction id), so
-  a late answer could be taken for a newer request. A fresh link cannot receive it.
+  a late answer could be taken for a newer request. A fresh TCP connection cannot
+  receive it. A serial line is the same wire after a reopen, so an RTU link first stays
+  quiet for RTU_QUIET_S (pymodbus drops frames that arrive with no request waiting), and
+  every answer must have the shape of its request (function, address, count). A later
+  stray answer of the same shape would carry older levels, never newer ones: for the
+  level-based handshake that delays a segment, it cannot release one early;
+- a link lost while a request is in flight fails that request at once (pymodbus would
+  leave it waiting until its deadline).
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ from typing import Any
 from pymodbus.client import AsyncModbusSerialClient, AsyncModbusTcpClient
 from pymodbus.exceptions import ModbusException
 from pymodbus.framer import FramerType
+from pymodbus.pdu.bit_message import ReadDiscreteInputsResponse, WriteMultipleCoilsResponse
 
 from drivers.errors import IoRefused, IoTimeout, IoUnavailable
 from drivers.io.base import IoBackend, IoState
@@ -36,6 +44,9 @@ logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
 BACKSTOP_TIMEOUT = 30.0
 BACKOFF_INITIAL = 0.05  # s after the first failure: a replugged module is found quickly
 BACKOFF_MAX = 2.0  # s: bounded, so a dead module costs one attempt per 2 s at most
+# After a timeout on a serial line: silence long enough for a late answer to arrive and
+# be dropped (a module answers within a few ms; RTU frames take < 3 ms at 115200 baud).
+RTU_QUIET_S = 0.05
 
 Client = AsyncModbusTcpClient | AsyncModbusSerialClient
 
@@ -52,7 +63,18 @@ class ModbusIo(IoBackend):
         self._backoff = BACKOFF_INITIAL
         self._next_attempt = 0.0
         self._opened = False
+        self._timed_out = False  # the last call timed out: a late answer may be on its way
+        self._inflight: asyncio.Task[Any] | None = None
+        self._lost = False
         self.reconnects = 0
+
+    quiet_after_timeout: float = 0.0  # s of silence before reusing the line after a timeout
+
+    def _on_trace_connect(self, up: bool) -> None:
+        """pymodbus reports the link going down: fail the request in flight now."""
+        if not up and self._inflight is not None and not self._inflight.done():
+            self._lost = True
+            self._inflight.cancel()
 
     @abc.abstractmethod
     def _make_client(self) -> Client: ...
@@ -107,14 +129,32 @@ class ModbusIo(IoBackend):
         if asyncio.get_running_loop().time() < self._next_attempt:
             raise IoUnavailable(self.name, f"{self.describe()} is down (backing off)")
         self.reconnects += 1
-        return await self._connect(timeout)
+        client = await self._connect(timeout)
+        if self._timed_out and self.quiet_after_timeout > 0:
+            await asyncio.sleep(self.quiet_after_timeout)  # the quiet period itself
+        self._timed_out = False
+        return client
 
     async def _call(self, what: str, timeout: float, method: str, *args: Any, **kw: Any) -> Any:
+        self._lost = False
         try:
             async with asyncio.timeout(timeout):
                 client = await self._ready_client(timeout)
-                reply = await getattr(client, method)(*args, device_id=self.device_id, **kw)
+                call = getattr(client, method)(*args, device_id=self.device_id, **kw)
+                self._inflight = asyncio.ensure_future(call)
+                try:
+                    reply = await self._inflight
+                except asyncio.CancelledError:
+                    if not self._lost:
+                        raise  # our caller is being cancelled
+                    self._drop()
+                    raise IoUnavailable(
+                        self.name, f"{what}: link to {self.describe()} lost"
+                    ) from None
+                finally:
+                    self._inflight = None
         except TimeoutError:
+            self._timed_out = True
             self._drop()
             raise IoTimeout(
                 self.name, f"{what}: no answer from {self.describe()} in {timeout * 1000:g} ms"
@@ -129,20 +169,28 @@ class ModbusIo(IoBackend):
         return reply
 
     async def read_inputs(self, first: int, count: int, timeout: float) -> tuple[bool, ...]:
-        reply = await self._call(
-            f"read inputs {first}..{first + count - 1}", timeout, "read_discrete_inputs",
-            first, count=count,
-        )  # fmt: skip
-        bits = tuple(bool(b) for b in reply.bits[:count])
-        if len(bits) != count:
-            raise IoRefused(self.name, f"asked {count} inputs, got {len(bits)}")
-        return bits
+        what = f"read inputs {first}..{first + count - 1}"
+        reply = await self._call(what, timeout, "read_discrete_inputs", first, count=count)
+        # The answer must be a discrete-inputs answer holding every bit asked for.
+        if not isinstance(reply, ReadDiscreteInputsResponse) or len(reply.bits) < count:
+            self._drop()
+            raise IoRefused(
+                self.name, f"{what}: answer of another request ({type(reply).__name__})"
+            )
+        return tuple(bool(b) for b in reply.bits[:count])
 
     async def write_outputs(self, first: int, values: Sequence[bool], timeout: float) -> None:
-        await self._call(
-            f"write outputs {first}..{first + len(values) - 1}", timeout, "write_coils",
-            first, list(values),
-        )  # fmt: skip
+        what = f"write outputs {first}..{first + len(values) - 1}"
+        reply = await self._call(what, timeout, "write_coils", first, list(values))
+        if (
+            not isinstance(reply, WriteMultipleCoilsResponse)
+            or reply.address != first
+            or reply.count != len(values)
+        ):
+            self._drop()
+            raise IoRefused(
+                self.name, f"{what}: answer of another request ({type(reply).__name__})"
+            )
 
 
 class ModbusTcpBase(ModbusIo):
@@ -159,11 +207,13 @@ class ModbusTcpBase(ModbusIo):
         return AsyncModbusTcpClient(
             self.host, port=self.port, framer=FramerType.SOCKET, timeout=BACKSTOP_TIMEOUT,
             retries=0, reconnect_delay=0, reconnect_delay_max=0,
+            trace_connect=self._on_trace_connect,
         )  # fmt: skip
 
 
 class ModbusRtuBase(ModbusIo):
     name = "modbus-rtu"
+    quiet_after_timeout = RTU_QUIET_S
 
     def __init__(
         self, device: str, baudrate: int = 115_200, parity: str = "N", stopbits: int = 1,
@@ -183,4 +233,5 @@ class ModbusRtuBase(ModbusIo):
             self.device, framer=FramerType.RTU, baudrate=self.baudrate, parity=self.parity,
             stopbits=self.stopbits, bytesize=self.bytesize, timeout=BACKSTOP_TIMEOUT,
             retries=0, reconnect_delay=0, reconnect_delay_max=0,
+            trace_connect=self._on_trace_connect,
         )  # fmt: skip

@@ -12,6 +12,11 @@ request each); a module without them (``has_all = False``) serves single pins on
 I/O map's check refuses to put both go lines on it. At open, the output pins are set as
 outputs (``gpio iodir``, 1 = input) and as the only pins ``writeall`` touches
 (``gpio iomask``). The port is non-blocking and read by the event loop (add_reader).
+
+The ASCII protocol carries no transaction ids. After a timeout the port is reopened and
+resynchronised before the next command: ``ver`` is sent and everything before its echo is
+discarded (the module answers commands in order, so a late answer to an old command comes
+before it). So a late answer is never taken for a newer command's.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ from drivers.errors import IoRefused, IoTimeout, IoUnavailable
 from drivers.io.base import IoBackend, IoState
 
 PROMPT = b">"
+OPEN_TIMEOUT = 1.0  # s for the set-up commands after opening the port
 _HEX = re.compile(rb"\A[0-9a-fA-F]+\Z")
 
 
@@ -63,11 +69,17 @@ class SerialGpioIo(IoBackend):
         self._rx.clear()
         asyncio.get_running_loop().add_reader(port.fileno(), self._on_readable)
         self.state = IoState.READY
+        async with self._lock:
+            await self._setup(OPEN_TIMEOUT)
+
+    async def _setup(self, timeout: float) -> None:
+        """Resynchronise, then set the pins' directions (the lock is held)."""
+        await self._exchange("ver", timeout, resync=True)
         if self.has_all:
             mask = sum(1 << p for p in self.outputs)
             inputs = ((1 << self.pins) - 1) & ~mask
-            await self._command(f"gpio iomask {self._hex(mask)}", 1.0)
-            await self._command(f"gpio iodir {self._hex(inputs)}", 1.0)
+            await self._exchange(f"gpio iomask {self._hex(mask)}", timeout)
+            await self._exchange(f"gpio iodir {self._hex(inputs)}", timeout)
 
     async def close(self) -> None:
         self._drop()
@@ -96,6 +108,9 @@ class SerialGpioIo(IoBackend):
             self._drop()
             return
         self._rx += data
+        self._deliver()
+
+    def _deliver(self) -> None:
         waiter = self._waiter
         if waiter is not None and not waiter.done() and PROMPT in self._rx:
             idx = self._rx.index(PROMPT)
@@ -106,32 +121,55 @@ class SerialGpioIo(IoBackend):
     async def _command(self, text: str, timeout: float) -> str:
         """Send one command; return the answer between the echo and the prompt."""
         async with self._lock:
-            if self._port is None:
-                if self.state is IoState.CLOSED:
-                    raise IoUnavailable(self.name, "not open")
-                await self.open()
-            port = self._port
-            assert port is not None
+            async with asyncio.timeout(timeout):
+                if self._port is None:
+                    if self.state is IoState.CLOSED:
+                        raise IoUnavailable(self.name, "not open")
+                    await self._reopen(timeout)
+            return await self._exchange(text, timeout)
+
+    async def _reopen(self, timeout: float) -> None:
+        try:
+            port = serial.Serial(self.device, self.baudrate, timeout=0, write_timeout=0)
+        except (serial.SerialException, OSError) as exc:
+            self.state = IoState.DOWN
+            raise IoUnavailable(self.name, f"cannot open {self.device}: {exc}") from None
+        self._port = port
+        self._rx.clear()
+        asyncio.get_running_loop().add_reader(port.fileno(), self._on_readable)
+        self.state = IoState.READY
+        await self._setup(timeout)
+
+    async def _exchange(self, text: str, timeout: float, resync: bool = False) -> str:
+        port = self._port
+        if port is None:
+            raise IoUnavailable(self.name, "port closed")
+        if not resync:
             self._rx.clear()
-            self._waiter = asyncio.get_running_loop().create_future()
-            try:
-                port.write(text.encode("ascii") + b"\r")
-                async with asyncio.timeout(timeout):
+        self._waiter = asyncio.get_running_loop().create_future()
+        try:
+            port.write(text.encode("ascii") + b"\r")
+            async with asyncio.timeout(timeout):
+                while True:
+                    self._deliver()
                     reply = await self._waiter
-            except TimeoutError:
-                self._drop()  # a late answer must not be read as the next one's
-                raise IoTimeout(
-                    self.name, f"{text!r}: no answer from {self.device} in {timeout * 1000:g} ms"
-                ) from None
-            except (serial.SerialException, OSError) as exc:
-                self._drop()
-                raise IoUnavailable(self.name, f"{text!r}: {exc}") from None
-            finally:
-                self._waiter = None
-        lines = [ln.strip() for ln in reply.replace(b"\r", b"\n").split(b"\n") if ln.strip()]
-        if not lines or lines[0].decode("ascii", "replace") != text:
-            raise IoRefused(self.name, f"{text!r}: unexpected answer {reply!r}")
-        return lines[1].decode("ascii", "replace") if len(lines) > 1 else ""
+                    lines = _lines(reply)
+                    if lines and lines[0] == text:
+                        break
+                    if not resync:
+                        raise IoRefused(self.name, f"{text!r}: unexpected answer {reply!r}")
+                    self._waiter = asyncio.get_running_loop().create_future()  # stale: skip
+        except TimeoutError:
+            self._drop()  # a late answer must not be read as the next one's
+            raise IoTimeout(
+                self.name, f"{text!r}: no answer from {self.device} in {timeout * 1000:g} ms"
+            ) from None
+        except (serial.SerialException, OSError) as exc:
+            self._drop()
+            raise IoUnavailable(self.name, f"{text!r}: {exc}") from None
+        finally:
+            self._waiter = None
+        return lines[1] if len(lines) > 1 else ""
 
     async def read_inputs(self, first: int, count: int, timeout: float) -> tuple[bool, ...]:
         self._check(first, count)
@@ -169,3 +207,8 @@ class SerialGpioIo(IoBackend):
     def _need_all(self, count: int) -> None:
         if not self.has_all:
             raise IoRefused(self.name, f"{count} pins in one request need readall/writeall")
+
+
+def _lines(reply: bytes) -> list[str]:
+    text = reply.replace(b"\r", b"\n").decode("ascii", "replace")
+    return [ln.strip() for ln in text.split("\n") if ln.strip()]

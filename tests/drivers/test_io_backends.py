@@ -1,0 +1,179 @@
+"""One behaviour suite over every I/O backend, each against a real peer: the simulated
+module as a Modbus TCP server, as a Modbus RTU server behind a pty null modem, as a
+Numato-style GPIO module on a pty, and the in-process memory module."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+
+import pytest
+
+from drivers.errors import IoRefused, IoTimeout, IoUnavailable, UnknownBackend
+from drivers.io import backend_class, make_backend
+from drivers.io.base import IoBackend, IoState
+from drivers.io.memory import MemoryModule
+from sim_controller.gpio_server import GpioModuleServer
+from sim_controller.iomodule import SimIoModule
+from sim_controller.modbus_server import ModbusModuleServer
+from sim_controller.ptys import NullModem
+
+KINDS = ["memory", "modbus-tcp", "modbus-rtu", "serial-gpio"]
+LINKED = ["modbus-tcp", "modbus-rtu", "serial-gpio"]  # backends with a link that can fail
+DEADLINE = 0.2
+
+
+@dataclass
+class Rig:
+    kind: str
+    module: SimIoModule
+    io: IoBackend
+    server: ModbusModuleServer | GpioModuleServer | None
+
+    def drop(self) -> None:
+        assert isinstance(self.server, ModbusModuleServer)
+        self.server.drop_connections()
+
+
+@pytest.fixture(params=KINDS)
+async def rig(request: pytest.FixtureRequest) -> AsyncIterator[Rig]:
+    kind: str = request.param
+    module = SimIoModule(size=16)
+    server: ModbusModuleServer | GpioModuleServer | None = None
+    modem = None
+    if kind == "modbus-tcp":
+        server = ModbusModuleServer(module)
+        await server.start()
+        io = make_backend(kind, host="127.0.0.1", port=server.port)
+    elif kind == "modbus-rtu":
+        modem = NullModem()
+        server = ModbusModuleServer(module, serial_device=modem.a.path)
+        await server.start()
+        io = make_backend(kind, device=modem.b.path)
+    elif kind == "serial-gpio":
+        server = GpioModuleServer(module, pins=8)
+        await server.start()
+        io = make_backend(kind, device=server.device, outputs=[0, 1, 2, 3])
+    else:
+        mem = MemoryModule.named("suite", 16)
+        mem.inputs = module.inputs
+        mem.watch_outputs(lambda n, v: module.write_outputs(n, [v]))
+        io = make_backend(kind, module="suite")
+    await io.open()
+    yield Rig(kind, module, io, server)
+    await io.close()
+    if server is not None:
+        await server.close()
+    if modem is not None:
+        modem.close()
+    MemoryModule.forget("suite")
+
+
+async def test_a_group_of_outputs_is_written_in_one_request(rig: Rig) -> None:
+    before = rig.module.writes
+    await rig.io.write_outputs(1, [True, False, True], DEADLINE)
+    await asyncio.sleep(0)  # the memory module's watcher runs per output: let it finish
+    assert rig.module.outputs[:5] == [False, True, False, True, False]
+    if rig.kind != "memory":  # the memory backend applies each output through a watcher
+        assert rig.module.writes == before + 1
+    await rig.io.write_outputs(1, [False, False, False], DEADLINE)
+    assert rig.module.outputs[:5] == [False] * 5
+
+
+async def test_inputs_are_read_as_the_module_sees_them(rig: Rig) -> None:
+    rig.module.inputs[5] = True
+    rig.module.inputs[6] = False
+    rig.module.inputs[7] = True
+    assert await rig.io.read_inputs(5, 3, DEADLINE) == (True, False, True)
+    rig.module.inputs[6] = True
+    assert await rig.io.read_inputs(6, 1, DEADLINE) == (True,)
+
+
+async def test_lines_outside_the_module_are_refused(rig: Rig) -> None:
+    with pytest.raises(IoRefused):
+        await rig.io.read_inputs(60, 2, DEADLINE)
+
+
+@pytest.mark.parametrize("rig", LINKED, indirect=True)
+async def test_a_silent_module_times_out_within_the_deadline(rig: Rig) -> None:
+    rig.module.set_silent(True)
+    t0 = time.perf_counter()
+    with pytest.raises(IoTimeout, match="no answer"):
+        await rig.io.read_inputs(0, 2, DEADLINE)
+    assert time.perf_counter() - t0 < DEADLINE + 0.15
+    assert rig.io.state is IoState.DOWN
+
+
+@pytest.mark.parametrize("rig", LINKED, indirect=True)
+async def test_a_late_answer_is_never_taken_for_a_newer_request(rig: Rig) -> None:
+    rig.module.inputs[0] = True
+    rig.module.set_silent(True)
+    with pytest.raises(IoTimeout):
+        await rig.io.read_inputs(0, 1, DEADLINE)
+    rig.module.inputs[0] = False
+    rig.module.set_silent(False)  # the held request is answered now, to a dropped link
+    assert await rig.io.read_inputs(0, 1, 1.0) == (False,)
+
+
+@pytest.mark.parametrize("rig", LINKED, indirect=True)
+async def test_a_write_that_timed_out_is_never_sent_again(rig: Rig) -> None:
+    rig.module.set_silent(True)
+    with pytest.raises(IoTimeout):
+        await rig.io.write_outputs(0, [True, True], DEADLINE)
+    rig.module.set_silent(False)
+    await rig.io.read_inputs(0, 1, 1.0)  # a later request: the link works again
+    assert rig.module.writes <= 1  # applied once, late, or not at all; never twice
+
+
+@pytest.mark.parametrize("rig", ["modbus-tcp"], indirect=True)
+async def test_after_the_module_drops_the_link_the_backend_reconnects(rig: Rig) -> None:
+    rig.module.inputs[3] = True
+    rig.drop()
+    t0 = time.perf_counter()
+    try:
+        got = await rig.io.read_inputs(3, 1, 1.0)
+    except IoUnavailable:  # the request was in flight when the link went: it fails at once
+        assert time.perf_counter() - t0 < 0.5
+        got = await rig.io.read_inputs(3, 1, 1.0)
+    assert got == (True,)
+
+
+async def test_a_dead_module_fails_fast_with_bounded_reconnect_attempts() -> None:
+    server = ModbusModuleServer(SimIoModule())
+    await server.start()
+    port = server.port
+    await server.close()  # nothing listens there now
+    io = make_backend("modbus-tcp", host="127.0.0.1", port=port)
+    with pytest.raises(IoUnavailable, match="cannot connect"):
+        await io.open()
+    t0 = time.perf_counter()
+    for _ in range(200):
+        with pytest.raises(IoUnavailable):
+            await io.read_inputs(0, 1, DEADLINE)
+    assert time.perf_counter() - t0 < 1.0  # no call waited: backoff answers at once
+    assert io.reconnects <= 2  # and nothing hammers the network meanwhile
+    await io.close()
+
+
+def test_the_registry_names_every_backend_and_refuses_unknown_ones() -> None:
+    assert {backend_class(k).name for k in KINDS} == set(KINDS)
+    with pytest.raises(UnknownBackend, match="no such I/O backend"):
+        backend_class("profibus")
+
+
+async def test_gpio_without_readall_serves_single_pins_only() -> None:
+    module = SimIoModule()
+    server = GpioModuleServer(module, pins=8, has_all=False)
+    await server.start()
+    io = make_backend("serial-gpio", device=server.device, has_all=False)
+    await io.open()
+    await io.write_outputs(2, [True], DEADLINE)
+    module.inputs[4] = True
+    assert await io.read_inputs(4, 1, DEADLINE) == (True,)
+    assert module.outputs[2] is True
+    with pytest.raises(IoRefused, match="readall/writeall"):
+        await io.write_outputs(0, [True, True], DEADLINE)
+    await io.close()
+    await server.close()
