@@ -64,7 +64,7 @@ class ModbusIo(IoBackend):
         self._next_attempt = 0.0
         self._opened = False
         self._timed_out = False  # the last call timed out: a late answer may be on its way
-        self._inflight: asyncio.Task[Any] | None = None
+        self._caller: asyncio.Task[Any] | None = None  # the task awaiting a request now
         self._lost = False
         self.reconnects = 0
 
@@ -72,9 +72,11 @@ class ModbusIo(IoBackend):
 
     def _on_trace_connect(self, up: bool) -> None:
         """pymodbus reports the link going down: fail the request in flight now."""
-        if not up and self._inflight is not None and not self._inflight.done():
+        if not up and self._caller is not None and not self._lost:
+            # Cancel the waiting task itself (as asyncio.timeout does): no extra task
+            # per request. _call turns this cancellation into IoUnavailable.
             self._lost = True
-            self._inflight.cancel()
+            self._caller.cancel()
 
     @abc.abstractmethod
     def _make_client(self) -> Client: ...
@@ -137,22 +139,21 @@ class ModbusIo(IoBackend):
 
     async def _call(self, what: str, timeout: float, method: str, *args: Any, **kw: Any) -> Any:
         self._lost = False
+        caller = asyncio.current_task()
         try:
             async with asyncio.timeout(timeout):
                 client = await self._ready_client(timeout)
-                call = getattr(client, method)(*args, device_id=self.device_id, **kw)
-                self._inflight = asyncio.ensure_future(call)
+                self._caller = caller
                 try:
-                    reply = await self._inflight
-                except asyncio.CancelledError:
-                    if not self._lost:
-                        raise  # our caller is being cancelled
-                    self._drop()
-                    raise IoUnavailable(
-                        self.name, f"{what}: link to {self.describe()} lost"
-                    ) from None
+                    reply = await getattr(client, method)(*args, device_id=self.device_id, **kw)
                 finally:
-                    self._inflight = None
+                    self._caller = None
+        except asyncio.CancelledError:
+            if not self._lost or caller is None:
+                raise  # our caller is being cancelled
+            caller.uncancel()
+            self._drop()
+            raise IoUnavailable(self.name, f"{what}: link to {self.describe()} lost") from None
         except TimeoutError:
             self._timed_out = True
             self._drop()
