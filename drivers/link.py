@@ -28,7 +28,7 @@ from drivers.errors import (
     RequestTimeout,
 )
 from protocol import messages as m
-from protocol.connection import CLOSED, NEED_DATA, Connection
+from protocol.connection import CLOSED, NEED_DATA, Connection, SessionState
 from protocol.errors import ProtocolError
 from protocol.messages import Message, Role
 
@@ -389,8 +389,8 @@ class ControllerLink:
                     self._writer.transport.abort()  # the read loop then ends the session
                 return
             conn = self._conn
-            if conn is None or self._writer is None:
-                return
+            if conn is None or self._writer is None or conn.state is not SessionState.OPEN:
+                return  # gone, or BYE sent: nothing more may go out
             seq = self._next_seq()
             # The PONG is matched by the read loop to no pending request on purpose: a
             # PING's only job is to keep both read timeouts fed, so it is not tracked.

@@ -23,12 +23,10 @@ from typing import Any
 import numpy as np
 
 from drivers.download import PathPoint, PointDownload
-from drivers.io import make_backend
-from drivers.io.base import IoBackend
 from gateway import config as config_mod
 from gateway.cell import Cell
 from gateway.config import CellConfig
-from gateway.lockstep import IoMap, Lockstep, parity
+from gateway.lockstep import IoMap, Lockstep, make_io, parity
 from protocol import messages as m
 from protocol.errors import CellsyncError
 from protocol.messages import ArmConfig, StateFlag, Trigger
@@ -81,12 +79,6 @@ async def simulated_cell_process(scan_ms: float = 0.0) -> AsyncIterator[CellConf
                 await proc.wait()
 
 
-def io_backend(cfg: CellConfig) -> IoBackend:
-    if cfg.io is None:
-        raise CellsyncError(f"{cfg.source}: no [io] module configured")
-    return make_backend(cfg.io.backend, **cfg.io.params)
-
-
 async def _refuse_if_armed(cell: Cell) -> None:
     for name, link in cell.links.items():
         st = await link.get_state()
@@ -100,7 +92,7 @@ async def bench_io(cfg: CellConfig, samples: int) -> dict[str, Any]:
     timeout = cfg.io.timeout_s
     async with Cell(cfg) as cell:
         await _refuse_if_armed(cell)
-        io = io_backend(cfg)
+        io = make_io(cfg)
         async with io:
             writes, reads = [], []
             for i in range(samples):
@@ -127,7 +119,7 @@ async def bench_sync(cfg: CellConfig, segments: int) -> dict[str, Any]:
     timeout = cfg.io.timeout_s
     async with Cell(cfg) as cell:
         await _refuse_if_armed(cell)
-        io = io_backend(cfg)
+        io = make_io(cfg)
         async with io:
             engine = Lockstep(
                 io, iomap, run_id=BENCH_RUN_ID, links=cell.links, io_timeout_s=timeout,

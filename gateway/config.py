@@ -242,6 +242,11 @@ def _io(r: Reader, t: Any, robots: list[RobotConfig]) -> IoConfig:
         )
     if len(set(dones)) != len(dones):
         r.fail("robot.io.done", f"two robots share a done input: {dones}")
+    if backend == "serial-gpio" and set(gos) & set(dones):
+        # A GPIO pin is one line: as an output it reads back its own level, which the
+        # engine would take for a robot's done.
+        shared = sorted(set(gos) & set(dones))
+        r.fail("robot.io", f"on a GPIO module go and done need distinct pins, both use {shared}")
     if backend == "serial-gpio" and len(gos) > 1 and params.get("has_all") is False:
         r.fail("io.has_all", "several go lines in one request need a module with writeall")
     return IoConfig(backend=backend, params=params, timeout_s=timeout, poll_interval_s=poll)

@@ -35,7 +35,8 @@ from dataclasses import dataclass, field
 
 import structlog
 
-from drivers.errors import IoError
+from drivers.errors import IoError, IoTimeout
+from drivers.io import make_backend
 from drivers.io.base import IoBackend
 from drivers.link import ControllerLink, LinkState
 from gateway.config import CellConfig
@@ -130,6 +131,7 @@ class Lockstep:
         links: Mapping[str, ControllerLink] | None = None,
         io_timeout_s: float = 0.05,
         poll_interval_s: float = 0.0,
+        line_lag_s: float = LINE_LAG_S,
         clock: Callable[[], float] = time.perf_counter,
     ) -> None:
         self.io = io
@@ -138,6 +140,7 @@ class Lockstep:
         self.links = dict(links or {})
         self.io_timeout = io_timeout_s
         self.poll_interval = poll_interval_s
+        self.line_lag = line_lag_s
         self.clock = clock
         self.released = 0  # last segment released
         self.fault: LockstepFault | None = None
@@ -146,6 +149,7 @@ class Lockstep:
         self._wake = asyncio.Event()
         self._link_problem: tuple[str, str] | None = None
         self._current: SegmentRecord | None = None
+        self._by_segment: dict[int, SegmentRecord] = {}
         self._undo: list[Callable[[], None]] = []
         for name, link in self.links.items():
             self._undo.append(link.add_listener(functools.partial(self._on_message, name)))
@@ -194,8 +198,10 @@ class Lockstep:
         for name, st in self._robots.items():
             if st.done < self.released:
                 raise self._stop(k, f"not done with segment {self.released}", name)
+        await self._tcp_within_one(k)
         rec = SegmentRecord(segment=k)
         self._current = rec
+        self._by_segment[k] = rec
         clock = self.clock
         rec.go_at = clock()
         deadline = rec.go_at + deadline_s
@@ -220,6 +226,10 @@ class Lockstep:
                 raise self._stop(k, f"no done within {deadline_s * 1000:g} ms", late[0])
             try:
                 levels = await self._read(min(self.io_timeout, deadline - now))
+            except IoTimeout as exc:
+                if clock() >= deadline:  # the read was cut short by the segment's deadline
+                    continue
+                raise self._stop(k, f"I/O module: {exc}") from None
             except IoError as exc:
                 raise self._stop(k, f"I/O module: {exc}") from None
             rec.reads += 1
@@ -233,6 +243,33 @@ class Lockstep:
         self._current = None
         self.records.append(rec)
         return rec
+
+    async def _tcp_within_one(self, k: int) -> None:
+        """A robot's TCP DONEs may trail its done line by one segment, not more: a line
+        ahead of its controller's reports is miswired (wrong input, a go output read
+        back) and must not release anything else. Wait up to the line lag for them."""
+        if not self.links:
+            return
+        limit = self.clock() + self.line_lag
+        while True:
+            behind = [
+                n for n in self.links if n in self._robots and self._robots[n].tcp_done < k - 2
+            ]
+            if not behind:
+                return
+            self._check_links(k)
+            left = limit - self.clock()
+            if left <= 0:
+                st = self._robots[behind[0]]
+                raise self._stop(
+                    k,
+                    f"done line ahead of the controller: the line shows segment {st.line_seen}, "
+                    f"the controller reported {st.tcp_done} (miswired done input?)",
+                    behind[0],
+                )
+            self._wake.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._wake.wait(), left)
 
     async def run(
         self, first: int, last: int, deadline_s: Callable[[int], float]
@@ -263,7 +300,7 @@ class Lockstep:
                 st.line_seen = nxt
                 if nxt == k and name not in rec.done_at:
                     rec.done_at[name], rec.done_via[name] = now, "io"
-            elif st.tcp_done > st.line_seen and now - st.tcp_at > LINE_LAG_S:
+            elif st.tcp_done > st.line_seen and now - st.tcp_at > self.line_lag:
                 raise self._stop(
                     k,
                     f"done line stuck: DONE {st.tcp_done} came over TCP "
@@ -286,13 +323,11 @@ class Lockstep:
                 )
             else:
                 st.tcp_done, st.tcp_at = msg.segment, self.clock()
-                rec = self._current
+                rec = self._by_segment.get(msg.segment)
                 if rec is not None:
                     rec.controller_times[robot] = (msg.started, msg.ended)
-                    if msg.segment == rec.segment and robot not in rec.done_at:
+                    if rec is self._current and robot not in rec.done_at:
                         rec.done_at[robot], rec.done_via[robot] = st.tcp_at, "tcp"
-                elif self.records and self.records[-1].segment == msg.segment:
-                    self.records[-1].controller_times[robot] = (msg.started, msg.ended)
         elif isinstance(msg, m.Fault):
             self._link_problem = (robot, f"controller FAULT {msg.code}: {msg.text}")
         elif isinstance(msg, m.Closing):
@@ -315,3 +350,14 @@ class Lockstep:
             log.error("lockstep stopped", segment=k, robot=robot, reason=reason)
         self._current = None
         return self.fault
+
+
+def make_io(cfg: CellConfig) -> IoBackend:
+    """The cell's I/O backend, configured from the cell file and its I/O map."""
+    if cfg.io is None:
+        raise CellsyncError(f"{cfg.source}: no [io] module configured")
+    params = dict(cfg.io.params)
+    if cfg.io.backend == "serial-gpio":
+        # A GPIO pin is an output only when told: the go lines are this module's outputs.
+        params.setdefault("outputs", [r.io.go for r in cfg.robots if r.io is not None])
+    return make_backend(cfg.io.backend, **params)

@@ -40,6 +40,7 @@ class SimIoModule:
         self.stuck: dict[int, bool] = {}  # input -> level it is stuck at
         self.requests = 0  # requests that reached the module (answered or held)
         self.writes = 0  # output writes applied
+        self._request_waiters: list[tuple[int, asyncio.Future[None]]] = []
 
     def attach(self, controller: SimController, go_output: int, done_input: int) -> None:
         wire = Wire(controller.name, go_output, done_input)
@@ -59,6 +60,9 @@ class SimIoModule:
     async def gate(self) -> None:
         """Every request passes here first: a silent module never gets past it."""
         self.requests += 1
+        for n, fut in list(self._request_waiters):
+            if self.requests >= n and not fut.done():
+                fut.set_result(None)
         await self._answering.wait()
         if self.delay > 0:
             await asyncio.sleep(self.delay)  # the injected latency itself
@@ -79,6 +83,17 @@ class SimIoModule:
 
     def read_inputs(self, first: int, count: int) -> list[bool]:
         return [self.stuck.get(n, self.inputs[n]) for n in range(first, first + count)]
+
+    async def wait_requests(self, n: int, timeout: float) -> None:
+        """Return once the module has received its n-th request (for tests)."""
+        if self.requests >= n:
+            return
+        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        self._request_waiters.append((n, fut))
+        try:
+            await asyncio.wait_for(fut, timeout)
+        finally:
+            self._request_waiters.remove((n, fut))
 
     # ---------------------------------------------------------------- fault hooks
 

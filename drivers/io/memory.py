@@ -8,6 +8,7 @@ per call. With nothing attached, inputs keep whatever was last driven.
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import Callable, Sequence
 from typing import ClassVar
 
@@ -85,8 +86,12 @@ class MemoryIo(IoBackend):
 
     async def read_inputs(self, first: int, count: int, timeout: float) -> tuple[bool, ...]:
         mod = self._check(first, count, "inputs")
+        # Yield once, as a round trip to a real module would: a caller polling in a loop
+        # must not starve the rest of the process (a dry run's simulated controllers).
+        await asyncio.sleep(0)
         return tuple(mod.inputs[first : first + count])
 
     async def write_outputs(self, first: int, values: Sequence[bool], timeout: float) -> None:
         mod = self._check(first, len(values), "outputs")
         mod.set_outputs(first, values)
+        await asyncio.sleep(0)
