@@ -223,8 +223,9 @@ def _io(r: Reader, t: Any, robots: list[RobotConfig]) -> IoConfig:
         elif not isinstance(v, kind):
             r.fail(f"io.{key}", f"must be a {kind.__name__}, got {v!r}")
         params[key] = v
-    if backend == "modbus-tcp" and not 1 <= params.get("port", 502) <= 65535:
-        r.fail("io.port", f"must be within 1..65535, got {params['port']}")
+    port = params.get("port", 502)
+    if backend == "modbus-tcp" and isinstance(port, int) and not 1 <= port <= 65535:
+        r.fail("io.port", f"must be within 1..65535, got {port}")
     timeout = r.number(t, "timeout_ms", "io.timeout_ms", 50, 1, 10_000) / 1000.0
     poll = r.number(t, "poll_interval_ms", "io.poll_interval_ms", 0, 0, 1000) / 1000.0
     missing = [f"robot[{i}]" for i, rb in enumerate(robots) if rb.io is None]

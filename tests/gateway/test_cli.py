@@ -91,3 +91,31 @@ async def test_sim_serves_a_cell_that_a_link_drives_and_stops_on_sigterm() -> No
         if proc.returncode is None:
             proc.kill()
             await proc.wait()
+
+
+def test_bench_io_prints_the_round_trip_figures_as_json() -> None:
+    proc = run("bench", "io", "--json", "--samples", "50")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["backend"] == "modbus-tcp" and out["samples"] == 50
+    for key in ("write_us_p50", "write_us_p99", "read_us_p50", "read_us_p99"):
+        assert out[key] > 0
+
+
+def test_bench_sync_runs_segments_through_the_engine_and_prints_json() -> None:
+    proc = run("bench", "sync", "--json", "--segments", "40")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["segments"] == 40
+    for key in ("segments_per_s", "handshake_us_p50", "handshake_us_p99",
+                "raw_roundtrip_us_p50", "overhead_ratio"):  # fmt: skip
+        assert out[key] > 0
+    assert sum(out["done_via"].values()) == 80  # both robots, every segment
+
+
+def test_bench_against_a_cell_without_io_is_bad_input(tmp_path: Path) -> None:
+    cfg = tmp_path / "noio.toml"
+    cfg.write_text('[cell]\nname = "x"\n[[robot]]\nname = "r1"\nhost = "127.0.0.1"\nport = 9\n')
+    proc = run("bench", "io", "--config", str(cfg), "--json")
+    assert proc.returncode == 2
+    assert "io: the benchmarks need an [io] module" in proc.stdout

@@ -106,3 +106,64 @@ def test_no_robots_and_bad_toml_are_errors() -> None:
 def test_an_unreadable_file_is_a_config_error(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="cannot read"):
         config.load(tmp_path / "missing.toml")
+
+
+IO_GOOD = (
+    GOOD.replace("port = 5000", "port = 5000\nio = { go = 0, done = 0 }").replace(
+        "port = 5001", "port = 5001\nio = { go = 1, done = 1 }"
+    )
+    + '\n[io]\nbackend = "modbus-tcp"\nhost = "127.0.0.1"\nport = 502\n'
+)
+
+
+def test_an_io_map_loads_with_its_backend_parameters() -> None:
+    cfg = config.loads(IO_GOOD)
+    assert cfg.io is not None
+    assert (cfg.io.backend, cfg.io.params) == ("modbus-tcp", {"host": "127.0.0.1", "port": 502})
+    assert cfg.io.timeout_s == 0.05
+    assert cfg.robot("r2").io == config.RobotIo(go=1, done=1)
+
+
+@pytest.mark.parametrize(
+    ("edit", "expected"),
+    [
+        (('backend = "modbus-tcp"', 'backend = "profibus"'), "io.backend: must be one of"),
+        (
+            ('host = "127.0.0.1"\nport = 502', "port = 502"),
+            "io.host: is required by the modbus-tcp backend",
+        ),
+        (("port = 502", 'port = "x"'), "io.port: must be an integer"),
+        (("port = 502", "port = 502\nbaud = 9600"), "io.baud: unknown key"),
+        (
+            ("io = { go = 1, done = 1 }", "io = { go = 2, done = 1 }"),
+            "go outputs [0, 2] must be contiguous",
+        ),
+        (
+            ("io = { go = 1, done = 1 }", "io = { go = 0, done = 1 }"),
+            "two robots share a go output",
+        ),
+        (
+            ("io = { go = 1, done = 1 }", "io = { go = 1, done = 0 }"),
+            "two robots share a done input",
+        ),
+        (
+            ("io = { go = 1, done = 1 }", ""),
+            "every robot needs io = { go = N, done = N }: missing on robot[1]",
+        ),
+        (("port = 502", "port = 502\ntimeout_ms = 0"), "io.timeout_ms: must be within 1..10000"),
+    ],
+)
+def test_each_io_problem_names_its_key(edit: tuple[str, str], expected: str) -> None:
+    text = IO_GOOD.replace(edit[0], edit[1], 1)
+    assert any(expected in p for p in _problems(text)), _problems(text)
+
+
+def test_gpio_pins_cannot_be_both_go_and_done() -> None:
+    text = IO_GOOD.replace('backend = "modbus-tcp"\nhost = "127.0.0.1"\nport = 502',
+                           'backend = "serial-gpio"\ndevice = "/dev/ttyACM0"')  # fmt: skip
+    assert any("go and done need distinct pins, both use [0, 1]" in p for p in _problems(text))
+
+
+def test_lines_without_a_module_are_an_error() -> None:
+    text = IO_GOOD[: IO_GOOD.index("[io]")]
+    assert "io: robots name I/O lines but there is no [io] module" in _problems(text)
