@@ -100,17 +100,17 @@ def inverse_unchecked(
     d1 = (np.degrees(q1) + 180.0) % 360.0 - 180.0
     d2 = np.degrees(q2)
     # Joint 4 turns more than once: of the equivalent angles within its range take the
-    # one nearest q4_near, so that a small yaw change is a small joint move.
+    # one nearest q4_near, so that a small yaw change is a small joint move. The nearest
+    # turn is a rounding; if it falls outside the range, one turn back is the nearest
+    # inside (the range spans more than a turn on a Cobra, +/-360 deg).
     base4 = p[..., 3] - d1 - d2
-    turns = base4[..., None] + 360.0 * np.arange(-3, 4)
-    inside = (turns >= model.q_min[3] - 1e-9) & (turns <= model.q_max[3] + 1e-9)
-    dist = np.abs(turns - np.asarray(q4_near, dtype=float)[..., None])
-    dist = np.where(inside, dist, np.inf)
-    pick = np.argmin(dist, axis=-1)
-    q4 = np.take_along_axis(turns, pick[..., None], -1)[..., 0]
+    near = np.asarray(q4_near, dtype=float)
+    q4 = base4 + 360.0 * np.round((near - base4) / 360.0)
+    q4 = np.where(q4 > model.q_max[3] + 1e-9, q4 - 360.0, q4)
+    q4 = np.where(q4 < model.q_min[3] - 1e-9, q4 + 360.0, q4)
     q = np.stack([d1, d2, model.z_top - p[..., 2], q4], axis=-1)
     lo, hi = np.asarray(model.q_min), np.asarray(model.q_max)
-    in_range = np.all((q >= lo - 1e-9) & (q <= hi + 1e-9), axis=-1) & np.any(inside, axis=-1)
+    in_range = np.all((q >= lo - 1e-9) & (q <= hi + 1e-9), axis=-1)
     return q, reachable, in_range & reachable
 
 
