@@ -172,3 +172,31 @@ async def bench_sync(cfg: CellConfig, segments: int) -> dict[str, Any]:
         "reads_per_segment": round(sum(r.reads for r in records) / len(records), 3),
         "done_via": via, "backend": cfg.io.backend,
     }  # fmt: skip
+
+
+def bench_plan(cell: CellConfig, segments: int, repeat: int) -> dict[str, Any]:
+    """Plan and fully validate one composed move (slide, lift and turn) of ``segments``
+    segments for the cell's two robots, ``repeat`` times; the example carry's grasps."""
+    from importlib import resources
+
+    from gateway import movefile, planner
+
+    text = resources.files("gateway").joinpath("examples").joinpath("carry.toml").read_text()
+    req = movefile.loads(text, "<packaged carry.toml>")
+    angle = 30.0
+    move = planner.Move("compose", by=(0.0, 40.0, 10.0), angle=angle,
+                        about=planner.About("fraction", fraction=0.5))  # fmt: skip
+    settings = replace(req.settings, max_segment_deg=angle / segments, max_segment_mm=1e6)
+    req = replace(req, moves=(move,), settings=settings)
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        result = planner.plan(cell, req)
+        times.append(time.perf_counter() - t0)
+    p50 = float(np.median(times))
+    return {
+        "segments": result.segments, "robots": len(result.robots), "repeat": repeat,
+        "plan_ms_p50": round(p50 * 1000, 2), "plan_ms_max": round(max(times) * 1000, 2),
+        "segments_per_s": round(result.segments / p50),
+        "linkage_error_mm_max": round(result.linkage_error_mm, 6),
+    }  # fmt: skip

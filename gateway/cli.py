@@ -58,9 +58,27 @@ def _parser() -> argparse.ArgumentParser:
     b_io.add_argument("--samples", type=int, default=2000)
     b_sync = bench_sub.add_parser("sync", help="short segments through the lockstep engine")
     b_sync.add_argument("--segments", type=int, default=1000)
-    for b in (b_io, b_sync):
+    b_plan = bench_sub.add_parser("plan", help="plan and validate a 10,000-segment carry")
+    b_plan.add_argument("--segments", type=int, default=10_000)
+    b_plan.add_argument("--repeat", type=int, default=11)
+    for b in (b_io, b_sync, b_plan):
         b.add_argument("--config", help="cell file (default: a simulated cell, scan period 0)")
         b.add_argument("--json", action="store_true", help="JSON (the only output format)")
+
+    pl = sub.add_parser("plan", help="plan and validate a cooperative carry (move file)")
+    pl.add_argument("file")
+    pl.add_argument("--config", help="cell file (default: the packaged simulated cell)")
+    pl.add_argument("--json", action="store_true")
+
+    pt = sub.add_parser("plot", help="draw a plan's top view (SVG or PNG)")
+    pt.add_argument("file")
+    pt.add_argument("-o", "--output", required=True, help="plan.svg or plan.png")
+    pt.add_argument("--config", help="cell file (default: the packaged simulated cell)")
+    pt.add_argument("--json", action="store_true")
+
+    cal = sub.add_parser("calibrate", help="robot 2's base from points touched by both robots")
+    cal.add_argument("file", help="points file: [[point]] r1 = [x, y, z], r2 = [x, y, z]")
+    cal.add_argument("--json", action="store_true")
 
     cfg = sub.add_parser("config", help="configuration tools")
     cfg_sub = cfg.add_subparsers(dest="config_command", required=True, metavar="ACTION")
@@ -86,6 +104,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _config_check(args)
         if args.command == "bench":
             return _bench(args)
+        if args.command in ("plan", "plot"):
+            return _plan(args)
+        if args.command == "calibrate":
+            return _calibrate(args)
     except ConfigError as exc:
         if getattr(args, "json", False):
             _print_json({"ok": False, "source": exc.source, "problems": exc.problems})
@@ -140,9 +162,67 @@ def _demo(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _plan(args: argparse.Namespace) -> int:
+    from gateway import movefile, planner
+
+    cell = _load(args.config)
+    req = movefile.load(args.file)
+    try:
+        result = planner.plan(cell, req)
+    except planner.PlanError as exc:
+        if args.json:
+            _print_json({"ok": False, "error": str(exc), "move": exc.move, "point": exc.point,
+                         "robot": exc.robot})  # fmt: skip
+        else:
+            print(f"cellsync: {args.file}: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    summary: dict[str, Any] = {"ok": True, "object": req.name, **result.summary()}
+    if args.command == "plot":
+        from gateway.plot import plot
+
+        summary["plot"] = str(
+            plot(cell, result, args.output, f"{req.name}: {result.segments} segments")
+        )
+    if args.json:
+        _print_json(summary)
+    else:
+        for key, value in summary.items():
+            print(f"{key}: {value}")
+    return EXIT_OK
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    from gateway import calibrate
+
+    p1, p2, tol = calibrate.load_points(args.file)
+    try:
+        result = calibrate.fit(p1, p2, tol)
+    except calibrate.CalibrationRefused as exc:
+        out: dict[str, Any] = {"ok": False, "error": str(exc)}
+        if exc.result is not None:
+            out.update(exc.result.as_json())
+        if args.json:
+            _print_json(out)
+        else:
+            print(f"cellsync: calibration refused: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if args.json:
+        _print_json({"ok": True, **result.as_json()})
+    else:
+        b = result.as_json()["base"]
+        print(
+            f"robot 2 base in robot 1's frame: x={b['x']} y={b['y']} z={b['z']} alpha={b['alpha']}"
+        )
+        print("residuals (mm): " + ", ".join(f"{r:.3f}" for r in result.residuals))
+    return EXIT_OK
+
+
 def _bench(args: argparse.Namespace) -> int:
     from gateway import bench
 
+    if args.bench_command == "plan":
+        _print_json(bench.bench_plan(_load(args.config), args.segments, args.repeat))
+        return EXIT_OK
     cfg = config_mod.load(args.config) if args.config else None
     if cfg is not None and cfg.io is None:
         raise ConfigError(cfg.source, ["io: the benchmarks need an [io] module"])
