@@ -119,3 +119,57 @@ def test_bench_against_a_cell_without_io_is_bad_input(tmp_path: Path) -> None:
     proc = run("bench", "io", "--config", str(cfg), "--json")
     assert proc.returncode == 2
     assert "io: the benchmarks need an [io] module" in proc.stdout
+
+
+def test_plan_prints_the_summary_and_bad_plans_exit_2_naming_the_move(tmp_path: Path) -> None:
+    proc = run("plan", "gateway/examples/carry.toml", "--json")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["segments"] == sum(out["segments_per_move"]) == out["segments_per_robot"]["r1"]
+    assert out["linkage_error_mm_max"] <= 0.05
+    assert out["closest_joint_limit"]["robot"] in ("r1", "r2")
+    bad = tmp_path / "far.toml"
+    text = Path("gateway/examples/carry.toml").read_text()
+    bad.write_text(text.replace("by = [0.0, 60.0, 0.0]", "by = [0.0, 600.0, 0.0]"))
+    proc = run("plan", str(bad), "--json")
+    assert proc.returncode == 2
+    out = json.loads(proc.stdout)
+    assert out["ok"] is False and out["move"] == 2 and out["robot"] in ("r1", "r2")
+    assert "outside" in out["error"]
+
+
+@pytest.mark.parametrize("suffix", ["svg", "png"])
+def test_plot_writes_the_top_view(tmp_path: Path, suffix: str) -> None:
+    out = tmp_path / f"plan.{suffix}"
+    proc = run("plot", "gateway/examples/carry.toml", "-o", str(out), "--json")
+    assert proc.returncode == 0, proc.stderr
+    data = out.read_bytes()
+    assert data.startswith(b"\x89PNG") if suffix == "png" else b"<svg" in data[:2000]
+
+
+def test_calibrate_finds_the_base_and_refuses_a_bad_point(tmp_path: Path) -> None:
+    good = tmp_path / "points.toml"
+    pts = [((400.0, 150.0, 300.0), (500.0, -150.0, 300.0)), ((300.0, -200.0, 250.0), (600.0, 200.0, 250.0)),
+           ((450.0, 300.0, 320.0), (450.0, -300.0, 320.0)), ((250.0, 100.0, 300.0), (650.0, -100.0, 300.0))]  # fmt: skip
+    good.write_text("".join(f"[[point]]\nr1 = {list(a)}\nr2 = {list(b)}\n" for a, b in pts))
+    proc = run("calibrate", str(good), "--json")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["base"]["x"] == pytest.approx(900.0) and abs(out["base"]["alpha"]) == pytest.approx(
+        180.0
+    )
+    assert len(out["residuals_mm"]) == 4
+    bad = tmp_path / "bad.toml"
+    pts[1] = ((303.0, -200.0, 250.0), pts[1][1])
+    bad.write_text("".join(f"[[point]]\nr1 = {list(a)}\nr2 = {list(b)}\n" for a, b in pts))
+    proc = run("calibrate", str(bad), "--json")
+    assert proc.returncode == 2
+    assert "mm off the fit" in json.loads(proc.stdout)["error"]
+
+
+def test_bench_plan_prints_json() -> None:
+    proc = run("bench", "plan", "--json", "--segments", "2000", "--repeat", "3")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["segments"] == 2000 and out["robots"] == 2
+    assert out["plan_ms_p50"] > 0 and out["segments_per_s"] > 0
