@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from drivers.download import PathPoint, PointDownload
+from drivers.io.base import IoBackend
 from gateway import config as config_mod
 from gateway.cell import Cell
 from gateway.config import CellConfig
@@ -86,25 +87,31 @@ async def _refuse_if_armed(cell: Cell) -> None:
             raise CellsyncError(f"{name} has run {st.run} armed or running: go lines would move it")
 
 
+@contextlib.asynccontextmanager
+async def _idle_cell(cfg: CellConfig) -> AsyncIterator[tuple[Cell, IoBackend]]:
+    """Both links and the I/O module, once no controller has a run armed or running."""
+    async with Cell(cfg) as cell:
+        await _refuse_if_armed(cell)
+        async with make_io(cfg) as io:
+            yield cell, io
+
+
 async def bench_io(cfg: CellConfig, samples: int) -> dict[str, Any]:
     assert cfg.io is not None
     iomap = IoMap.from_config(cfg)
     timeout = cfg.io.timeout_s
-    async with Cell(cfg) as cell:
-        await _refuse_if_armed(cell)
-        io = make_io(cfg)
-        async with io:
-            writes, reads = [], []
-            for i in range(samples):
-                level = [parity(i)] * iomap.go_count
-                t0 = time.perf_counter()
-                await io.write_outputs(iomap.go_first, level, timeout)
-                t1 = time.perf_counter()
-                await io.read_inputs(iomap.done_first, iomap.done_count, timeout)
-                t2 = time.perf_counter()
-                writes.append(t1 - t0)
-                reads.append(t2 - t1)
-            await io.write_outputs(iomap.go_first, [False] * iomap.go_count, timeout)
+    async with _idle_cell(cfg) as (_, io):
+        writes, reads = [], []
+        for i in range(samples):
+            level = [parity(i)] * iomap.go_count
+            t0 = time.perf_counter()
+            await io.write_outputs(iomap.go_first, level, timeout)
+            t1 = time.perf_counter()
+            await io.read_inputs(iomap.done_first, iomap.done_count, timeout)
+            t2 = time.perf_counter()
+            writes.append(t1 - t0)
+            reads.append(t2 - t1)
+        await io.write_outputs(iomap.go_first, [False] * iomap.go_count, timeout)
     w50, w99 = percentiles_us(writes)
     r50, r99 = percentiles_us(reads)
     return {
@@ -117,45 +124,42 @@ async def bench_sync(cfg: CellConfig, segments: int) -> dict[str, Any]:
     assert cfg.io is not None
     iomap = IoMap.from_config(cfg)
     timeout = cfg.io.timeout_s
-    async with Cell(cfg) as cell:
-        await _refuse_if_armed(cell)
-        io = make_io(cfg)
-        async with io:
-            engine = Lockstep(
-                io, iomap, run_id=BENCH_RUN_ID, links=cell.links, io_timeout_s=timeout,
-                poll_interval_s=cfg.io.poll_interval_s,
-            )  # fmt: skip
-            try:
-                await engine.prepare(1)
-                # The raw cost of one handshake's I/O: a go write (same level: nothing is
-                # released) and a done read, measured here, in this run.
-                raw = []
-                for _ in range(min(segments, 2000)):
-                    t0 = time.perf_counter()
-                    await io.write_outputs(iomap.go_first, [False] * iomap.go_count, timeout)
-                    await io.read_inputs(iomap.done_first, iomap.done_count, timeout)
-                    raw.append(time.perf_counter() - t0)
-                for name, link in cell.links.items():
-                    st = await link.get_state()
-                    here = PathPoint(*st.pose)
-                    path = [here] + [replace(here, speed=10.0)] * segments
-                    arm = ArmConfig.LEFTY if st.state_flags & StateFlag.LEFTY else ArmConfig.RIGHTY
-                    dl = PointDownload(link, BENCH_RUN_ID, path, arm)
-                    await dl.open()
-                    if not dl.complete:
-                        raise CellsyncError(f"{name}: {segments} segments exceed its buffer")
-                    await link.ok(m.Arm, run=BENCH_RUN_ID, trigger=Trigger.IO, tolerance=0.5)
-                for link in cell.links.values():
-                    await link.ok(m.Start, run=BENCH_RUN_ID)
+    async with _idle_cell(cfg) as (cell, io):
+        engine = Lockstep(
+            io, iomap, run_id=BENCH_RUN_ID, links=cell.links, io_timeout_s=timeout,
+            poll_interval_s=cfg.io.poll_interval_s,
+        )  # fmt: skip
+        try:
+            await engine.prepare(1)
+            # The raw cost of one handshake's I/O: a go write (same level: nothing is
+            # released) and a done read, measured here, in this run.
+            raw = []
+            for _ in range(min(segments, 2000)):
                 t0 = time.perf_counter()
-                for k in range(1, segments + 1):
-                    await engine.step(k, SEGMENT_DEADLINE_S)
-                elapsed = time.perf_counter() - t0
-            finally:
-                engine.close()
-                for link in cell.links.values():
-                    with contextlib.suppress(CellsyncError):
-                        await link.ok(m.Stop)
+                await io.write_outputs(iomap.go_first, [False] * iomap.go_count, timeout)
+                await io.read_inputs(iomap.done_first, iomap.done_count, timeout)
+                raw.append(time.perf_counter() - t0)
+            for name, link in cell.links.items():
+                st = await link.get_state()
+                here = PathPoint(*st.pose)
+                path = [here] + [replace(here, speed=10.0)] * segments
+                arm = ArmConfig.LEFTY if st.state_flags & StateFlag.LEFTY else ArmConfig.RIGHTY
+                dl = PointDownload(link, BENCH_RUN_ID, path, arm)
+                await dl.open()
+                if not dl.complete:
+                    raise CellsyncError(f"{name}: {segments} segments exceed its buffer")
+                await link.ok(m.Arm, run=BENCH_RUN_ID, trigger=Trigger.IO, tolerance=0.5)
+            for link in cell.links.values():
+                await link.ok(m.Start, run=BENCH_RUN_ID)
+            t0 = time.perf_counter()
+            for k in range(1, segments + 1):
+                await engine.step(k, SEGMENT_DEADLINE_S)
+            elapsed = time.perf_counter() - t0
+        finally:
+            engine.close()
+            for link in cell.links.values():
+                with contextlib.suppress(CellsyncError):
+                    await link.ok(m.Stop)
     records = engine.records
     h50, h99 = percentiles_us([r.handshake_s for r in records])
     raw50, raw99 = percentiles_us(raw)

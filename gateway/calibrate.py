@@ -12,7 +12,6 @@ since then the angle is poorly determined. Pure numpy, mm and degrees.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gateway.errors import ConfigError
-from gateway.tomlcheck import Reader
+from gateway.tomlcheck import Reader, read_toml
 from protocol.errors import CellsyncError
 
 Array = NDArray[np.float64]
@@ -101,13 +100,7 @@ def fit(p1: Array, p2: Array, tolerance_mm: float = DEFAULT_TOLERANCE_MM) -> Cal
 
 def load_points(path: str | Path) -> tuple[Array, Array, float]:
     """A points file: [[point]] r1 = [x, y, z], r2 = [x, y, z]; optional tolerance_mm."""
-    p = Path(path)
-    try:
-        doc = tomllib.loads(p.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ConfigError(str(p), [f"cannot read: {exc.strerror}"]) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(str(p), [f"not valid TOML: {exc}"]) from None
+    doc = read_toml(path)
     r = Reader()
     top = r.table(doc, "", {"point", "tolerance_mm"})
     tol = r.number(top, "tolerance_mm", "tolerance_mm", DEFAULT_TOLERANCE_MM, positive=True)
@@ -118,5 +111,5 @@ def load_points(path: str | Path) -> tuple[Array, Array, float]:
         rows1.append(r.vector(t, "r1", f"point[{i}].r1", 3))
         rows2.append(r.vector(t, "r2", f"point[{i}].r2", 3))
     if r.problems:
-        raise ConfigError(str(p), r.problems)
+        raise ConfigError(str(path), r.problems)
     return np.array(rows1), np.array(rows2), tol

@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import math
 import re
-import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from gateway.errors import ConfigError
-from gateway.tomlcheck import Reader
+from gateway.tomlcheck import Reader, parse_toml, read_toml
 
 # V+ keeps 15 significant characters of a name; the protocol carries robot names as words.
 _NAME_RE = re.compile(r"[A-Za-z][A-Za-z0-9._-]{0,14}\Z")
@@ -127,12 +126,7 @@ class CellConfig:
 
 
 def load(path: str | Path) -> CellConfig:
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(str(p), [f"cannot read: {exc.strerror}"]) from None
-    return loads(text, str(p))
+    return _build(read_toml(path), str(path))
 
 
 def load_default_sim() -> CellConfig:
@@ -141,10 +135,10 @@ def load_default_sim() -> CellConfig:
 
 
 def loads(text: str, source: str = "<string>") -> CellConfig:
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(source, [f"not valid TOML: {exc}"]) from None
+    return _build(parse_toml(text, source), source)
+
+
+def _build(doc: dict[str, Any], source: str) -> CellConfig:
     r = Reader()
     cfg = _cell(r, doc, source)
     if r.problems:

@@ -30,29 +30,23 @@ Every problem is reported at once, each naming its key.
 from __future__ import annotations
 
 import math
-import tomllib
 from pathlib import Path
 from typing import Any
 
 from gateway.errors import ConfigError
 from gateway.planner import About, CarryRequest, Grasp, Move, PlanSettings
-from gateway.tomlcheck import Reader
+from gateway.tomlcheck import Reader, parse_toml, read_toml
 
 
 def load(path: str | Path) -> CarryRequest:
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(str(p), [f"cannot read: {exc.strerror}"]) from None
-    return loads(text, str(p))
+    return _build(read_toml(path), str(path))
 
 
 def loads(text: str, source: str = "<string>") -> CarryRequest:
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(source, [f"not valid TOML: {exc}"]) from None
+    return _build(parse_toml(text, source), source)
+
+
+def _build(doc: dict[str, Any], source: str) -> CarryRequest:
     r = Reader()
     req = _request(r, doc)
     if r.problems:

@@ -8,7 +8,28 @@ leaves a default in force that nobody chose.
 from __future__ import annotations
 
 import math
+import tomllib
+from pathlib import Path
 from typing import Any
+
+from gateway.errors import ConfigError
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """A TOML file as a document; ConfigError (naming the file) if unreadable or invalid."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(str(p), [f"cannot read: {exc.strerror}"]) from None
+    return parse_toml(text, str(p))
+
+
+def parse_toml(text: str, source: str) -> dict[str, Any]:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(source, [f"not valid TOML: {exc}"]) from None
 
 
 class Reader:

@@ -59,6 +59,11 @@ class SerialGpioIo(IoBackend):
         self._image = 0  # last value written to the outputs, for writeall
 
     async def open(self) -> None:
+        async with self._lock:
+            await self._open_port(OPEN_TIMEOUT)
+
+    async def _open_port(self, timeout: float) -> None:
+        """Open the port, read it from the event loop, resynchronise (the lock is held)."""
         self.state = IoState.CONNECTING
         try:
             port = serial.Serial(self.device, self.baudrate, timeout=0, write_timeout=0)
@@ -69,8 +74,7 @@ class SerialGpioIo(IoBackend):
         self._rx.clear()
         asyncio.get_running_loop().add_reader(port.fileno(), self._on_readable)
         self.state = IoState.READY
-        async with self._lock:
-            await self._setup(OPEN_TIMEOUT)
+        await self._setup(timeout)
 
     async def _setup(self, timeout: float) -> None:
         """Resynchronise, then set the pins' directions (the lock is held)."""
@@ -125,20 +129,8 @@ class SerialGpioIo(IoBackend):
                 if self._port is None:
                     if self.state is IoState.CLOSED:
                         raise IoUnavailable(self.name, "not open")
-                    await self._reopen(timeout)
+                    await self._open_port(timeout)
             return await self._exchange(text, timeout)
-
-    async def _reopen(self, timeout: float) -> None:
-        try:
-            port = serial.Serial(self.device, self.baudrate, timeout=0, write_timeout=0)
-        except (serial.SerialException, OSError) as exc:
-            self.state = IoState.DOWN
-            raise IoUnavailable(self.name, f"cannot open {self.device}: {exc}") from None
-        self._port = port
-        self._rx.clear()
-        asyncio.get_running_loop().add_reader(port.fileno(), self._on_readable)
-        self.state = IoState.READY
-        await self._setup(timeout)
 
     async def _exchange(self, text: str, timeout: float, resync: bool = False) -> str:
         port = self._port

@@ -74,7 +74,6 @@ async def rig(request: pytest.FixtureRequest) -> AsyncIterator[Rig]:
 async def test_a_group_of_outputs_is_written_in_one_request(rig: Rig) -> None:
     before = rig.module.writes
     await rig.io.write_outputs(1, [True, False, True], DEADLINE)
-    await asyncio.sleep(0)  # the memory module's watcher runs per output: let it finish
     assert rig.module.outputs[:5] == [False, True, False, True, False]
     if rig.kind != "memory":  # the memory backend applies each output through a watcher
         assert rig.module.writes == before + 1
