@@ -4,7 +4,6 @@ Numato-style GPIO module on a pty, and the in-process memory module."""
 
 from __future__ import annotations
 
-import asyncio
 import time
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
