@@ -148,7 +148,7 @@ async def bench_sync(cfg: CellConfig, segments: int) -> dict[str, Any]:
                 await dl.open()
                 if not dl.complete:
                     raise CellsyncError(f"{name}: {segments} segments exceed its buffer")
-                await link.ok(m.Arm, run=BENCH_RUN_ID, trigger=Trigger.IO, tolerance=0.5)
+                await link.ok(m.Arm, run=BENCH_RUN_ID, trigger=Trigger.IO, tolerance=0.5, block=1)
             for link in cell.links.values():
                 await link.ok(m.Start, run=BENCH_RUN_ID)
             t0 = time.perf_counter()

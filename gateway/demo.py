@@ -138,7 +138,9 @@ async def _move_all(cell: Cell, reports: dict[str, RobotReport]) -> None:
         download = PointDownload(link, DEMO_RUN_ID, paths[name], config)
         await download.open()
         log.info("points confirmed", robot=name, points=download.count)
-        await link.ok(m.Arm, run=DEMO_RUN_ID, trigger=Trigger.NET, tolerance=ARM_TOLERANCE_MM)
+        await link.ok(
+            m.Arm, run=DEMO_RUN_ID, trigger=Trigger.NET, tolerance=ARM_TOLERANCE_MM, block=1
+        )
     for link in cell.links.values():
         await link.ok(m.Start, run=DEMO_RUN_ID)
     watch = DoneWatch(cell.links, DEMO_RUN_ID)

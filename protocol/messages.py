@@ -39,6 +39,7 @@ class Trigger(StrEnum):
     IO = "IO"  # the go input changes to the parity of the segment index (lockstep over I/O)
     NET = "NET"  # a GO line for that segment arrives on this session
     FREE = "FREE"  # no handshake: segments run back to back once started
+    TIMED = "TIMED"  # blocks of segments run back to back; the go input releases each block
 
 
 class ArmConfig(StrEnum):
@@ -215,14 +216,22 @@ class Verify(Message):
 
 @dataclass(frozen=True, slots=True)
 class Arm(Message):
-    """Check the run can start: loaded, at point 0 within ``tolerance`` mm, powered."""
+    """Check the run can start: loaded, at point 0 within ``tolerance`` mm, powered.
+
+    ``block``: segments per checkpoint with the TIMED trigger (1 for the others).
+    """
 
     VERB = "ARM"
     SENDER = Role.GATEWAY
     seq: int = _f(SEQ)
     run: int = _f(RUN)
-    trigger: Trigger = _f(Word(4, ("IO", "NET", "FREE")))
+    trigger: Trigger = _f(Word(5, ("IO", "NET", "FREE", "TIMED")))
     tolerance: float = _f(Real(0.001, 100.0, 3))
+    block: int = _f(Int(1, 999_999))
+
+    def check(self) -> None:
+        if self.trigger != Trigger.TIMED and self.block != 1:
+            raise ProtocolError(f"ARM block {self.block}: only the TIMED trigger has blocks")
 
 
 @dataclass(frozen=True, slots=True)

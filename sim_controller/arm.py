@@ -144,8 +144,14 @@ class SimArm:
         """Freeze at the current pose (a real arm decelerates in tens of ms)."""
         self._rest, self._motion = self.joints(), None
 
-    def move_linear(self, target: Pose, speed: float, min_duration: float = 0.0) -> Motion:
-        """Straight line in tool space (V+ MOVES) to ``target``; raises Unreachable."""
+    def move_linear(
+        self, target: Pose, speed: float, min_duration: float = 0.0, start_at: float | None = None
+    ) -> Motion:
+        """Straight line in tool space (V+ MOVES) to ``target``; raises Unreachable.
+
+        ``start_at``: the motion's start instant when it continues one that just ended
+        (blended segments), so that loop latency does not accumulate along a block.
+        """
         g = self.spec.geometry
         q0 = self.joints()
         lefty = is_lefty(q0)
@@ -154,8 +160,9 @@ class SimArm:
         turn = target[3] - p0[3]
         if speed <= 0.0 and min_duration <= 0.0:
             raise ValueError("a move needs a speed or a duration")
+        t0 = self._clock() if start_at is None else start_at
         if dist == 0.0 and turn == 0.0 and min_duration <= 0.0:
-            return self._start(Motion(self._clock(), Profile(0.0, 0.0), lambda s: q0, q0))
+            return self._start(Motion(t0, Profile(0.0, 0.0), lambda s: q0, q0))
         lin = trapezoid(dist, speed, self.spec.linear_accel) if speed > 0 else (0.0, 0.0)
         rot = trapezoid(abs(turn), self.spec.angular_speed, self.spec.angular_accel)
         total, ramp = max(lin, rot)
@@ -183,7 +190,7 @@ class SimArm:
         def at(s: float) -> Joints:
             return inverse(g, _lerp(p0, target, s), lefty, _lerp(q0, final, s)[3])
 
-        return self._start(Motion(self._clock(), profile, at, final))
+        return self._start(Motion(t0, profile, at, final))
 
     def move_joints(self, target: Joints, speed_scale: float = 1.0) -> Motion:
         """Joint-interpolated move (V+ MOVE); ``speed_scale`` of each joint's max speed."""

@@ -58,6 +58,7 @@ class Run:
     lefty: bool
     phase: RunPhase = RunPhase.LOADING
     trigger: Trigger = Trigger.NET
+    block: int = 1  # segments per checkpoint (TIMED)
     points: dict[int, m.Point] = field(default_factory=dict)
     next_index: int = 0  # the index the next PT line must carry
     sum_a: int = 1
@@ -91,6 +92,7 @@ class ControllerProgram:
         self._jog_timer: asyncio.TimerHandle | None = None
         self._scan_timer: asyncio.TimerHandle | None = None
         self._segment_started = 0.0
+        self._segment_end = 0.0  # loop time the current segment's motion ends
         self._rng = random.Random(spec.seed)
         self.on_change: Callable[[], None] = lambda: None  # tests wait on this
         signals.watch(self._on_signal)
@@ -272,6 +274,7 @@ class ControllerProgram:
                       f"{off:.3f} mm and {turn:.3f} deg from point 0")  # fmt: skip
             return
         run.trigger = Trigger(msg.trigger)
+        run.block = msg.block
         run.phase = RunPhase.ARMED
         self._publish_done(False)  # parity of segment 0
         self._emit(m.Ok(seq=msg.seq))
@@ -292,7 +295,7 @@ class ControllerProgram:
         self._emit(m.Ok(seq=msg.seq))
         if run.trigger is Trigger.FREE:
             self._start_segment(1)
-        elif run.trigger is Trigger.IO:
+        elif run.trigger in (Trigger.IO, Trigger.TIMED):
             self._scan()
 
     def _on_Go(self, msg: m.Go, raw: bytes) -> None:
@@ -336,8 +339,9 @@ class ControllerProgram:
 
     # ---------------------------------------------------------------- the segment loop
 
-    def _start_segment(self, k: int) -> None:
-        """MOVES to point k (PROTOCOL.md "Segment loop"); done after BREAK."""
+    def _start_segment(self, k: int, at: float | None = None) -> None:
+        """MOVES to point k (PROTOCOL.md 6.5); done after BREAK. ``at``: continue at that
+        instant (the end of the previous segment of a TIMED block)."""
         run = self.run
         assert run is not None
         target = run.points.get(k)
@@ -346,14 +350,15 @@ class ControllerProgram:
             return
         try:
             motion = self.arm.move_linear(
-                (target.x, target.y, target.z, target.yaw), target.speed, target.duration
+                (target.x, target.y, target.z, target.yaw), target.speed, target.duration, at
             )
         except Unreachable as exc:
             code = ErrorCode.JOINT_LIMIT if exc.joint_limit else ErrorCode.UNREACHABLE
             self._fault(code, f"segment {k}: {exc}")
             return
         run.active_segment = k
-        self._segment_started = self.now()
+        self._segment_started = motion.t0 - self._boot
+        self._segment_end = motion.t_end
         self._motion_timer = self._loop.call_at(motion.t_end, self._segment_done, k)
 
     def _segment_done(self, k: int) -> None:
@@ -366,16 +371,19 @@ class ControllerProgram:
         run.active_segment = 0
         run.done_segment = k
         run.points.pop(k - 1, None)  # free the slot of the point this segment left
-        self._publish_done(k % 2 == 1)
+        last = k >= run.count - 1
+        block_end = run.trigger is not Trigger.TIMED or k % run.block == 0 or last
+        if block_end:  # the done line: parity of the segment, or of the block (TIMED)
+            self._publish_done(_unit(run, k) % 2 == 1)
         self._emit(m.Done(
             run=run.run_id, segment=k, started=round(self._segment_started, 4),
-            ended=round(self.now(), 4), x=p[0], y=p[1], z=p[2], yaw=p[3],
+            ended=round(self._segment_end - self._boot, 4), x=p[0], y=p[1], z=p[2], yaw=p[3],
         ))  # fmt: skip
-        if k >= run.count - 1:
+        if last:
             run.phase = RunPhase.ENDED
-        elif run.trigger is Trigger.FREE:
-            self._start_segment(k + 1)
-        elif run.trigger is Trigger.IO:
+        elif run.trigger is Trigger.FREE or not block_end:
+            self._start_segment(k + 1, at=self._segment_end)  # back to back, no gap
+        elif run.trigger in (Trigger.IO, Trigger.TIMED):
             self._scan()
         self.on_change()
 
@@ -409,12 +417,12 @@ class ControllerProgram:
     def _sample_go(self) -> None:
         self._scan_timer = None
         run = self.run
-        if run is None or run.phase is not RunPhase.RUNNING or run.trigger is not Trigger.IO:
+        if run is None or run.phase is not RunPhase.RUNNING:
             return
-        if run.active_segment:
+        if run.trigger not in (Trigger.IO, Trigger.TIMED) or run.active_segment:
             return
         k = run.done_segment + 1
-        if self.signals.sig(self.spec.go_input) == (k % 2 == 1):
+        if self.signals.sig(self.spec.go_input) == (_unit(run, k) % 2 == 1):
             self._start_segment(k)
             self.on_change()
 
@@ -527,6 +535,11 @@ class ControllerProgram:
             self.power = False
             self._fault(ErrorCode.ESTOP, "e-stop opened")
         self.on_change()
+
+
+def _unit(run: Run, k: int) -> int:
+    """What the go and done lines count for segment k: the segment, or its TIMED block."""
+    return -(-k // run.block) if run.trigger is Trigger.TIMED else k
 
 
 def _seq(msg: Message) -> int:

@@ -62,7 +62,7 @@ async def started_run(
 ) -> None:
     """Download, arm and start a run (LEFTY, 0.1 mm start tolerance)."""
     await PointDownload(link, run_id, path, ArmConfig.LEFTY).open()
-    await link.ok(m.Arm, run=run_id, trigger=trigger, tolerance=0.1)
+    await link.ok(m.Arm, run=run_id, trigger=trigger, tolerance=0.1, block=1)
     await link.ok(m.Start, run=run_id)
 
 
@@ -124,7 +124,7 @@ async def test_a_downloaded_run_executes_segment_by_segment_on_net_trigger(
     dl = PointDownload(link, 7, path, ArmConfig.LEFTY)
     await dl.open()
     assert dl.complete
-    await link.ok(m.Arm, run=7, trigger=Trigger.NET, tolerance=0.1)
+    await link.ok(m.Arm, run=7, trigger=Trigger.NET, tolerance=0.1, block=1)
     await link.ok(m.Start, run=7)
     with pytest.raises(ControllerRefused) as info:  # out of order: moves nothing
         await link.ok(m.Go, run=7, segment=2)
@@ -152,7 +152,7 @@ async def test_a_run_longer_than_the_buffer_is_streamed_and_confirmed(
         dl = PointDownload(link, 9, path, ArmConfig.LEFTY, chunk=3)
         await dl.open()
         assert dl.sent == 4 and not dl.complete
-        await link.ok(m.Arm, run=9, trigger=Trigger.NET, tolerance=0.1)
+        await link.ok(m.Arm, run=9, trigger=Trigger.NET, tolerance=0.1, block=1)
         await link.ok(m.Start, run=9)
         for k in range(1, len(path)):
             await link.ok(m.Go, run=9, segment=k)
@@ -173,7 +173,7 @@ async def test_sending_past_the_buffer_is_refused_at_verify(
         with pytest.raises(DownloadFailed, match="FULL"):
             await dl.open()
         with pytest.raises(ControllerRefused) as info:
-            await link.ok(m.Arm, run=3, trigger=Trigger.NET, tolerance=0.1)
+            await link.ok(m.Arm, run=3, trigger=Trigger.NET, tolerance=0.1, block=1)
         assert info.value.code == ErrorCode.INCOMPLETE
 
 
@@ -184,11 +184,11 @@ async def test_arm_refuses_a_robot_away_from_point_zero_and_never_moves_it(
     path = [PathPoint(x + 5, y, z, yaw), PathPoint(x + 10, y, z, yaw, speed=50)]
     await PointDownload(link, 4, path, ArmConfig.LEFTY).open()
     with pytest.raises(ControllerRefused, match=r"5\.000 mm") as info:
-        await link.ok(m.Arm, run=4, trigger=Trigger.NET, tolerance=0.5)
+        await link.ok(m.Arm, run=4, trigger=Trigger.NET, tolerance=0.5, block=1)
     assert info.value.code == ErrorCode.NOT_AT_START
-    await link.ok(m.Arm, run=4, trigger=Trigger.NET, tolerance=10)  # 5 mm is within 10
+    await link.ok(m.Arm, run=4, trigger=Trigger.NET, tolerance=10, block=1)  # 5 mm is within 10
     with pytest.raises(ControllerRefused) as info:
-        await link.ok(m.Arm, run=4, trigger=Trigger.NET, tolerance=10)
+        await link.ok(m.Arm, run=4, trigger=Trigger.NET, tolerance=10, block=1)
     assert info.value.code == ErrorCode.BUSY
     assert not sim.arm.moving()
 
@@ -197,7 +197,7 @@ async def test_a_run_in_the_wrong_arm_configuration_is_refused(link: ControllerL
     pts = square((await link.get_state()).pose)
     await PointDownload(link, 5, pts, ArmConfig.RIGHTY).open()
     with pytest.raises(ControllerRefused) as info:
-        await link.ok(m.Arm, run=5, trigger=Trigger.NET, tolerance=0.1)
+        await link.ok(m.Arm, run=5, trigger=Trigger.NET, tolerance=0.1, block=1)
     assert info.value.code == ErrorCode.CONFIG
 
 

@@ -57,7 +57,7 @@ class Rig:
             ]  # fmt: skip
             cfg = ArmConfig.LEFTY if st.state_flags & StateFlag.LEFTY else ArmConfig.RIGHTY
             await PointDownload(link, RUN, path, cfg).open()
-            await link.ok(m.Arm, run=RUN, trigger=Trigger.IO, tolerance=0.1)
+            await link.ok(m.Arm, run=RUN, trigger=Trigger.IO, tolerance=0.1, block=1)
         for link in self.cell.links.values():
             await link.ok(m.Start, run=RUN)
 
