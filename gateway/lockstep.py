@@ -132,6 +132,7 @@ class Lockstep:
         io_timeout_s: float = 0.05,
         poll_interval_s: float = 0.0,
         line_lag_s: float = LINE_LAG_S,
+        block: int = 1,
         clock: Callable[[], float] = time.perf_counter,
     ) -> None:
         self.io = io
@@ -141,6 +142,12 @@ class Lockstep:
         self.io_timeout = io_timeout_s
         self.poll_interval = poll_interval_s
         self.line_lag = line_lag_s
+        # With the TIMED trigger the lines count blocks of ``block`` segments: every
+        # "segment" of this engine (step, released, records) is then a block, and a
+        # robot's TCP DONE confirms block j with the DONE of j's last segment.
+        self.block = block
+        self.last_segment: int | None = None  # the run's last segment (its last block may be short)
+        self.dones: dict[str, dict[int, m.Done]] = {name: {} for name in iomap.robots}
         self.clock = clock
         self.released = 0  # last segment released
         self.fault: LockstepFault | None = None
@@ -171,6 +178,8 @@ class Lockstep:
         self.released = before
         for st in self._robots.values():
             st.line_seen = st.tcp_done = before
+        for seen in self.dones.values():
+            seen.clear()
         try:
             await self.io.write_outputs(
                 self.map.go_first, [parity(before)] * self.map.go_count, self.io_timeout
@@ -309,25 +318,38 @@ class Lockstep:
                     name,
                 )
 
+    def _unit_end(self, unit: int) -> int:
+        """The last segment of a unit (a segment, or a TIMED block)."""
+        end = unit * self.block
+        return end if self.last_segment is None else min(end, self.last_segment)
+
     def _on_message(self, robot: str, msg: m.Message) -> None:
         if isinstance(msg, m.Done):
             st = self._robots.get(robot)
             if st is None:
                 return
-            expected = st.tcp_done + 1
-            if msg.run != self.run_id or msg.segment != expected or msg.segment > self.released:
+            seen = self.dones[robot]
+            expected = max(seen, default=self._unit_end(st.tcp_done)) + 1
+            if (
+                msg.run != self.run_id
+                or msg.segment != expected
+                or msg.segment > self._unit_end(self.released)
+            ):
                 self._link_problem = (
                     robot,
                     f"DONE run {msg.run} segment {msg.segment} out of order "
                     f"(expected run {self.run_id} segment {expected}, released {self.released})",
                 )
             else:
-                st.tcp_done, st.tcp_at = msg.segment, self.clock()
-                rec = self._by_segment.get(msg.segment)
-                if rec is not None:
-                    rec.controller_times[robot] = (msg.started, msg.ended)
-                    if rec is self._current and robot not in rec.done_at:
-                        rec.done_at[robot], rec.done_via[robot] = st.tcp_at, "tcp"
+                seen[msg.segment] = msg
+                unit = -(-msg.segment // self.block)
+                if msg.segment == self._unit_end(unit):  # the unit is complete
+                    st.tcp_done, st.tcp_at = unit, self.clock()
+                    rec = self._by_segment.get(unit)
+                    if rec is not None:
+                        rec.controller_times[robot] = (msg.started, msg.ended)
+                        if rec is self._current and robot not in rec.done_at:
+                            rec.done_at[robot], rec.done_via[robot] = st.tcp_at, "tcp"
         elif isinstance(msg, m.Fault):
             self._link_problem = (robot, f"controller FAULT {msg.code}: {msg.text}")
         elif isinstance(msg, m.Closing):
