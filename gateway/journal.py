@@ -159,6 +159,9 @@ class Journal:
         assert cur.lastrowid is not None
         return cur.lastrowid
 
+    def set_controller_run(self, run_id: int, controller_run: int) -> None:
+        self._tx("UPDATE runs SET controller_run = ? WHERE id = ?", (controller_run, run_id))
+
     def released(self, run_id: int, segment: int) -> None:
         self._tx(
             "INSERT INTO segments (run_id, segment, released_at) VALUES (?, ?, ?)",

@@ -33,19 +33,24 @@ def compute(
     pair_lengths: Mapping[tuple[str, str], float],
     min_total_s: float,
     pose_segments: set[int] | None = None,
+    checkpoints: set[int] | None = None,
 ) -> dict[str, Any]:
+    """``checkpoints``: segments after which the robots hold for a handshake (TIMED block
+    ends); the gaps after them are reported apart, as checkpoint gaps."""
     robots = list(dones)
     common = sorted(set.intersection(*(set(d) for d in dones.values()))) if robots else []
     skews = []
     for s in common:
         starts = [dones[r][s].started - offsets.get(r, 0.0) for r in robots]
         skews.append((max(starts) - min(starts)) * 1000.0)
-    gaps = []
+    gaps: list[float] = []
+    held: list[float] = []
     for r in robots:
         segs = sorted(dones[r])
         for prev, nxt in itertools.pairwise(segs):
             if nxt == prev + 1:
-                gaps.append((dones[r][nxt].started - dones[r][prev].ended) * 1000.0)
+                gap = (dones[r][nxt].started - dones[r][prev].ended) * 1000.0
+                (held if checkpoints and prev in checkpoints else gaps).append(gap)
     errors = []
     for s in common:
         if pose_segments is not None and s not in pose_segments:
@@ -55,8 +60,8 @@ def compute(
             for r in robots
         }
         for (ra, rb), length in pair_lengths.items():
-            gap = at[ra][:2] - at[rb][:2]
-            errors.append(abs(float(np.hypot(gap[0], gap[1])) - length))
+            apart = at[ra][:2] - at[rb][:2]
+            errors.append(abs(float(np.hypot(apart[0], apart[1])) - length))
     total = None
     if common:
         first = min(dones[r][common[0]].started - offsets.get(r, 0.0) for r in robots)
@@ -67,6 +72,7 @@ def compute(
         "skew_ms_p50": _pct(skews, 50), "skew_ms_p99": _pct(skews, 99),
         "skew_ms_max": round(max(skews), 3) if skews else None,
         "gap_ms_p50": _pct(gaps, 50), "gap_ms_p99": _pct(gaps, 99),
+        "checkpoint_gap_ms_p99": _pct(held, 99),
         "total_s": total, "min_total_s": round(min_total_s, 4),
         "grasp_error_mm_max": round(max(errors), 4) if errors else None,
     }  # fmt: skip

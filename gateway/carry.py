@@ -1,0 +1,360 @@
+"""Running a cooperative carry: plan, check, download, arm, execute in lockstep, journal.
+
+Everything is checked before the first segment is released, and nothing moves a robot
+to the start: the controllers must report no fault and no e-stop; the plan must validate
+(with each robot's live joint 4); every robot must stand at the plan's start within the
+tolerance, or the run is refused saying how far off each one is. The point lists are then
+downloaded and confirmed by count and checksum, the go lines prepared, both controllers
+armed and started, and the units (segments, or TIMED blocks) released one by one.
+
+On any fault the engine releases nothing more; the runner records in the journal what each
+robot is known to have completed, ends the run as a fault, and leaves the robots where they
+hold. Nothing resumes by itself: `resume()` continues a journalled run after the operator
+has cleared the fault, and only when every robot stands at the same plan point.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from drivers.download import PathPoint, PointDownload
+from drivers.errors import LinkError
+from drivers.io.base import IoBackend
+from gateway import clocks, metrics, movefile
+from gateway import config as config_mod
+from gateway.cell import Cell
+from gateway.config import CellConfig
+from gateway.frames import to_cell
+from gateway.journal import Journal
+from gateway.lockstep import IoMap, Lockstep, LockstepFault, make_io
+from gateway.planner import CarryRequest, Plan, PlanError, plan
+from protocol import messages as m
+from protocol.errors import CellsyncError
+from protocol.messages import ArmConfig, StateFlag, Trigger
+
+Event = dict[str, Any]
+Emit = Callable[[Event], None]
+
+# A unit may take this much longer than planned before it is a fault: the I/O scan of a
+# CX (16 ms, twice) and a loaded PC fit easily; a stalled robot does not.
+DEADLINE_FACTOR = 1.5
+DEADLINE_MARGIN_S = 0.5
+START_TOLERANCE_MM = 0.5  # and degrees of yaw: "at the start" means within this
+
+
+class CarryRefused(CellsyncError):
+    """Refused before anything moved (bad plan, robots not at the start, a fault)."""
+
+
+class CarryFault(CellsyncError):
+    """Stopped during the run: no robot released again; ``run_id`` names the journal run."""
+
+    def __init__(self, run_id: int, reason: str) -> None:
+        self.run_id = run_id
+        super().__init__(f"run {run_id}: {reason}")
+
+
+@dataclass(frozen=True)
+class CarryOptions:
+    mode: str = "lockstep"  # lockstep | timed
+    block: int = 20  # segments per checkpoint in timed mode
+    start_tolerance_mm: float = START_TOLERANCE_MM
+    line_lag_s: float = 0.25
+
+
+@dataclass(frozen=True)
+class CarryResult:
+    run_id: int
+    outcome: str
+    segments: int  # segments this run executed
+    metrics: dict[str, Any]
+
+
+class Carry:
+    def __init__(
+        self,
+        cfg: CellConfig,
+        journal: Journal,
+        *,
+        cell_text: str,
+        options: CarryOptions | None = None,
+        emit: Emit | None = None,
+    ) -> None:
+        if cfg.io is None:
+            raise CarryRefused(f"{cfg.source}: a carry needs the [io] module for the handshake")
+        self.cfg = cfg
+        self.journal = journal
+        self.cell_text = cell_text
+        self.options = options or CarryOptions()
+        self.emit = emit or (lambda event: None)
+        # test hooks: called with (unit, engine) before a unit is released
+        self.before_unit: Callable[[int, Lockstep], Any] | None = None
+
+    # ---------------------------------------------------------------- entry points
+
+    async def run(self, move_text: str) -> CarryResult:
+        req = movefile.loads(move_text, "<move file>")
+        async with Cell(self.cfg) as cell, make_io(self.cfg) as io:
+            states = await self._states(cell)
+            hints = {g.robot: states[g.robot].j4 for g in req.grasps}
+            the_plan = self._plan(req, hints)
+            self._at_point(the_plan, states, 0, "the plan's start")
+            jid = self.journal.start_run(
+                mode=self.options.mode, move_file=move_text, cell_file=self.cell_text,
+                segments=the_plan.segments, first_segment=1, controller_run=0,
+                min_total_s=the_plan.duration_s, hints=hints,
+            )  # fmt: skip
+            return await self._execute(cell, io, req, the_plan, jid, start=0)
+
+    async def resume(self, run_id: int) -> CarryResult:
+        row = self.journal.run(run_id)
+        if row.outcome in ("done",):
+            raise CarryRefused(f"run {run_id} is done: nothing to resume")
+        if row.cell_file != self.cell_text:
+            raise CarryRefused(f"the cell configuration changed since run {run_id}: plan it anew")
+        req = movefile.loads(row.move_file, f"<move file of run {run_id}>")
+        the_plan = self._plan(req, row.hints)
+        async with Cell(self.cfg) as cell, make_io(self.cfg) as io:
+            states = await self._states(cell)
+            # Where each robot stands: the controller's own count of completed segments
+            # in the run it was given, else the journal's record.
+            known = self.journal.last_completed(run_id)
+            at: dict[str, int] = {}
+            for name, st in states.items():
+                if st.run == row.controller_run and row.controller_run:
+                    at[name] = row.first_segment - 1 + st.segment
+                else:
+                    at[name] = known.get(name, row.first_segment - 1)
+            points = set(at.values())
+            if len(points) != 1:
+                where = ", ".join(f"{n} has completed segment {k}" for n, k in sorted(at.items()))
+                raise CarryRefused(
+                    f"run {run_id}: the robots are not at one plan point ({where}); "
+                    "they must stand at the same point before the carry can go on"
+                )
+            j = points.pop()
+            if j >= the_plan.segments:
+                raise CarryRefused(f"run {run_id}: every segment is done")
+            self._at_point(the_plan, states, j, f"point {j} of the plan")
+            jid = self.journal.start_run(
+                mode=self.options.mode, move_file=row.move_file, cell_file=self.cell_text,
+                segments=the_plan.segments, first_segment=j + 1, controller_run=0,
+                min_total_s=float(the_plan.durations[j:].sum()), hints=row.hints,
+                resumed_from=run_id,
+            )  # fmt: skip
+            return await self._execute(cell, io, req, the_plan, jid, start=j)
+
+    # ---------------------------------------------------------------- checks
+
+    async def _states(self, cell: Cell) -> dict[str, Any]:
+        states = {}
+        for name, link in cell.links.items():
+            st = await link.get_state()
+            flags = st.state_flags
+            if flags & StateFlag.ESTOP:
+                raise CarryRefused(f"{name}: the e-stop is open")
+            if flags & StateFlag.FAULT:
+                raise CarryRefused(f"{name}: latched fault {st.error}: clear it (RESET) first")
+            if not flags & StateFlag.POWER:
+                raise CarryRefused(f"{name}: high power is off")
+            if flags & (StateFlag.ARMED | StateFlag.RUNNING | StateFlag.MOVING):
+                raise CarryRefused(f"{name}: busy (a run is armed or running, or it is moving)")
+            states[name] = _State(st)
+        return states
+
+    def _plan(self, req: CarryRequest, hints: dict[str, float]) -> Plan:
+        grasps = tuple(replace(g, q4=hints.get(g.robot, g.q4)) for g in req.grasps)
+        try:
+            return plan(self.cfg, replace(req, grasps=grasps))
+        except PlanError as exc:
+            raise CarryRefused(f"the plan is not valid: {exc}") from exc
+
+    def _at_point(self, the_plan: Plan, states: dict[str, Any], j: int, what: str) -> None:
+        tol = self.options.start_tolerance_mm
+        off = []
+        for rp in the_plan.robots:
+            st = states[rp.robot]
+            want = rp.points[j]
+            dist = math.dist(st.pose[:3], want[:3])
+            turn = abs((st.pose[3] - want[3] + 180.0) % 360.0 - 180.0)
+            if dist > tol or turn > tol:
+                off.append(f"{rp.robot} is {dist:.3f} mm and {turn:.3f} deg from it")
+            if bool(st.flags & StateFlag.LEFTY) != rp.lefty:
+                off.append(f"{rp.robot} is in the other arm configuration")
+        if off:
+            raise CarryRefused(
+                f"not at {what} (tolerance {tol:g} mm / deg): "
+                + "; ".join(off)
+                + ". Nothing was moved: bring the robots there first."
+            )
+
+    # ---------------------------------------------------------------- execution
+
+    async def _execute(
+        self, cell: Cell, io: IoBackend, req: CarryRequest, the_plan: Plan, jid: int, start: int
+    ) -> CarryResult:
+        timed = self.options.mode == "timed"
+        block = self.options.block if timed else 1
+        ctl_run = jid % 999_999 + 1
+        n = the_plan.segments - start  # segments this run executes
+        durations = the_plan.durations[start:]
+        units = -(-n // block)
+        iomap = IoMap.from_config(self.cfg)
+        assert self.cfg.io is not None
+        engine = Lockstep(
+            io, iomap, run_id=ctl_run, links=cell.links, io_timeout_s=self.cfg.io.timeout_s,
+            poll_interval_s=self.cfg.io.poll_interval_s, line_lag_s=self.options.line_lag_s,
+            block=block,
+        )  # fmt: skip
+        engine.last_segment = n
+        self.journal.set_controller_run(jid, ctl_run)
+        downloads: dict[str, PointDownload] = {}
+        recorded: set[int] = set()
+        offsets: dict[str, float] = {}
+        outcome, fault_text = "done", None
+        try:
+            await engine.prepare(1)
+            for rp in the_plan.robots:
+                pts = rp.points[start:]
+                # Durations only: every controller runs each segment in exactly its
+                # duration with the same profile, so the grasps move in step.
+                path = [_point(pts[0], 0.0)] + [
+                    _point(pts[k + 1], float(durations[k])) for k in range(n)
+                ]
+                config = ArmConfig.LEFTY if rp.lefty else ArmConfig.RIGHTY
+                downloads[rp.robot] = PointDownload(cell.links[rp.robot], ctl_run, path, config)
+            for rp in the_plan.robots:
+                await downloads[rp.robot].open()
+            for name, link in cell.links.items():
+                offsets[name] = (await clocks.offset(link))[0]
+            trigger = Trigger.TIMED if timed else Trigger.IO
+            for link in cell.links.values():
+                await link.ok(m.Arm, run=ctl_run, trigger=trigger,
+                              tolerance=self.options.start_tolerance_mm, block=block)  # fmt: skip
+            for link in cell.links.values():
+                await link.ok(m.Start, run=ctl_run)
+            self.emit({"event": "start", "run": jid, "segments": n, "first": start + 1,
+                       "of": the_plan.segments, "mode": self.options.mode})  # fmt: skip
+            t_begin = time.perf_counter()
+            for j in range(1, units + 1):
+                segs = range((j - 1) * block + 1, min(j * block, n) + 1)
+                for s in segs:
+                    self.journal.released(jid, start + s)  # before the go line changes
+                if self.before_unit is not None:
+                    hook = self.before_unit(j, engine)
+                    if asyncio.iscoroutine(hook):
+                        await hook
+                deadline = float(durations[segs.start - 1 : segs.stop - 1].sum()) * DEADLINE_FACTOR
+                rec = await engine.step(j, deadline + DEADLINE_MARGIN_S)
+                for s in segs:
+                    self._record(jid, start, s, engine, rec, offsets)
+                    recorded.add(s)
+                for dl in downloads.values():
+                    if not dl.complete:
+                        await dl.top_up(segs.stop - 1)
+                done = segs.stop - 1
+                elapsed = time.perf_counter() - t_begin
+                self.emit({"event": "segment", "run": jid, "segment": start + done,
+                           "of": the_plan.segments, "done": done, "total": n,
+                           "rate": round(done / elapsed, 2) if elapsed > 0 else None,
+                           "eta_s": round(elapsed / done * (n - done), 2)})  # fmt: skip
+        except LockstepFault as exc:
+            outcome, fault_text = "fault", str(exc)
+        except (LinkError, CellsyncError) as exc:
+            outcome, fault_text = "fault", f"{type(exc).__name__}: {exc}"
+        except BaseException:
+            outcome, fault_text = "aborted", "the gateway stopped during the run"
+            raise
+        finally:
+            engine.close()
+            self._record_partial(jid, start, engine, recorded)
+            result = self._metrics(req, the_plan, engine, offsets, start, timed, block)
+            self.journal.end_run(jid, outcome, fault_text, result)
+        if outcome != "done":
+            self.emit({"event": "fault", "run": jid, "reason": fault_text})
+            raise CarryFault(jid, fault_text or outcome)
+        self.emit({"event": "done", "run": jid, **result})
+        return CarryResult(jid, outcome, n, result)
+
+    def _record(
+        self, jid: int, start: int, s: int, engine: Lockstep, rec: Any, offsets: dict[str, float]
+    ) -> None:
+        rows = []
+        starts = []
+        for name in engine.map.robots:
+            d = engine.dones[name].get(s)
+            ctl = (d.started, d.ended) if d else (None, None)
+            pose = (d.x, d.y, d.z, d.yaw) if d else None
+            rows.append((name, rec.done_at.get(name), rec.done_via.get(name), ctl[0], ctl[1], pose))
+            if d is not None:
+                starts.append(d.started - offsets.get(name, 0.0))
+        skew = (
+            (max(starts) - min(starts)) * 1000.0 if len(starts) == len(engine.map.robots) else None
+        )
+        self.journal.completed(jid, start + s, skew, rows)
+
+    def _record_partial(self, jid: int, start: int, engine: Lockstep, recorded: set[int]) -> None:
+        """After a fault: every segment a robot reported done that is not yet recorded."""
+        for name in engine.map.robots:
+            for s, d in sorted(engine.dones[name].items()):
+                if s not in recorded:
+                    self.journal.robot_done(
+                        jid, start + s, name, (d.started, d.ended), (d.x, d.y, d.z, d.yaw)
+                    )
+
+    def _metrics(
+        self, req: CarryRequest, the_plan: Plan, engine: Lockstep, offsets: dict[str, float],
+        start: int, timed: bool, block: int,
+    ) -> dict[str, Any]:  # fmt: skip
+        bases = {r.name: r.base for r in self.cfg.robots}
+        names = [g.robot for g in req.grasps]
+        first = {rp.robot: to_cell(bases[rp.robot], rp.points[start]) for rp in the_plan.robots}
+        pairs = {
+            (a, b): float(np.hypot(*(first[a][:2] - first[b][:2])))
+            for i, a in enumerate(names) for b in names[i + 1 :]
+        }  # fmt: skip
+        n = the_plan.segments - start
+        pose_segments = {min(k, n) for k in range(block, n + block, block)} if timed else None
+        checkpoints = set(range(block, n, block)) if timed else set()
+        return metrics.compute(engine.dones, offsets, bases, pairs,
+                               float(the_plan.durations[start:].sum()), pose_segments,
+                               checkpoints)  # fmt: skip
+
+
+def _point(p: Any, duration: float) -> PathPoint:
+    return PathPoint(float(p[0]), float(p[1]), float(p[2]), float(p[3]), 0.0, duration)
+
+
+class _State:
+    """The parts of STATE the runner uses."""
+
+    def __init__(self, st: m.State) -> None:
+        self.pose = st.pose
+        self.j4 = st.j4
+        self.flags = st.state_flags
+        self.run = st.run
+        self.segment = st.segment
+
+
+def load_cell(path: str | None) -> tuple[CellConfig, str]:
+    """The cell configuration and its text (journalled with every run)."""
+    if path:
+        with open(path, encoding="utf-8") as f:
+            text = f.read()
+        return config_mod.loads(text, path), text
+    from importlib import resources
+
+    text = (
+        resources.files("gateway")
+        .joinpath("examples")
+        .joinpath(config_mod.SIM_CONFIG)
+        .read_text("utf-8")
+    )
+    return config_mod.loads(text, f"<packaged {config_mod.SIM_CONFIG}>"), text
