@@ -96,6 +96,7 @@ class Carry:
         self.emit = emit or (lambda event: None)
         # test hooks: called with (unit, engine) before a unit is released
         self.before_unit: Callable[[int, Lockstep], Any] | None = None
+        self.last_skew_ms: float | None = None
 
     # ---------------------------------------------------------------- entry points
 
@@ -238,6 +239,7 @@ class Carry:
             for link in cell.links.values():
                 await link.ok(m.Arm, run=ctl_run, trigger=trigger,
                               tolerance=self.options.start_tolerance_mm, block=block)  # fmt: skip
+            await engine.confirm_ready()
             for link in cell.links.values():
                 await link.ok(m.Start, run=ctl_run)
             self.emit({"event": "start", "run": jid, "segments": n, "first": start + 1,
@@ -261,10 +263,12 @@ class Carry:
                         await dl.top_up(segs.stop - 1)
                 done = segs.stop - 1
                 elapsed = time.perf_counter() - t_begin
+                skew = None if self.last_skew_ms is None else round(self.last_skew_ms, 3)
                 self.emit({"event": "segment", "run": jid, "segment": start + done,
                            "of": the_plan.segments, "done": done, "total": n,
                            "rate": round(done / elapsed, 2) if elapsed > 0 else None,
-                           "eta_s": round(elapsed / done * (n - done), 2)})  # fmt: skip
+                           "eta_s": round(elapsed / done * (n - done), 2),
+                           "skew_ms": skew})  # fmt: skip
         except LockstepFault as exc:
             outcome, fault_text = "fault", str(exc)
         except (LinkError, CellsyncError) as exc:

@@ -20,6 +20,7 @@ from typing import Any
 
 import structlog
 
+from drivers.errors import LinkError
 from gateway import config as config_mod
 from gateway import logs
 from gateway.errors import ConfigError
@@ -80,6 +81,24 @@ def _parser() -> argparse.ArgumentParser:
     cal.add_argument("file", help="points file: [[point]] r1 = [x, y, z], r2 = [x, y, z]")
     cal.add_argument("--json", action="store_true")
 
+    run_p = sub.add_parser("run", help="run a cooperative carry, or resume one")
+    run_sub = run_p.add_subparsers(dest="run_command", required=True, metavar="WHAT")
+    carry_p = run_sub.add_parser("carry", help="plan, check and carry an object (move file)")
+    carry_p.add_argument("file")
+    carry_p.add_argument("--mode", choices=["lockstep", "timed"], default="lockstep")
+    carry_p.add_argument("--block", type=int, default=20, help="segments per checkpoint (timed)")
+    resume_p = run_sub.add_parser("resume", help="continue a run that stopped on a fault")
+    resume_p.add_argument("id", type=int)
+    resume_p.add_argument("--mode", choices=["lockstep", "timed"], default="lockstep")
+    resume_p.add_argument("--block", type=int, default=20)
+    runs_p = sub.add_parser("runs", help="the run journal")
+    runs_p.add_argument("action", nargs="?", choices=["list", "show"], default="list")
+    runs_p.add_argument("id", nargs="?", type=int)
+    for p_ in (carry_p, resume_p, runs_p):
+        p_.add_argument("--config", help="cell file (default: the packaged simulated cell)")
+        p_.add_argument("--state-dir", help="where the journal lives (default: $STATE_DIRECTORY)")
+        p_.add_argument("--json", action="store_true")
+
     cfg = sub.add_parser("config", help="configuration tools")
     cfg_sub = cfg.add_subparsers(dest="config_command", required=True, metavar="ACTION")
     check = cfg_sub.add_parser("check", help="validate a cell file completely")
@@ -108,6 +127,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _plan(args)
         if args.command == "calibrate":
             return _calibrate(args)
+        if args.command == "run":
+            return _run(args)
+        if args.command == "runs":
+            return _runs(args)
     except ConfigError as exc:
         if getattr(args, "json", False):
             _print_json({"ok": False, "source": exc.source, "problems": exc.problems})
@@ -188,6 +211,82 @@ def _plan(args: argparse.Namespace) -> int:
     else:
         for key, value in summary.items():
             print(f"{key}: {value}")
+    return EXIT_OK
+
+
+def _run(args: argparse.Namespace) -> int:
+    from gateway import carry
+    from gateway.journal import Journal
+    from gateway.progress import reporter
+
+    cfg, text = carry.load_cell(args.config)
+    journal = Journal.in_dir(args.state_dir)
+    options = carry.CarryOptions(mode=args.mode, block=args.block)
+    view = reporter(args.json)
+    runner = carry.Carry(cfg, journal, cell_text=text, options=options, emit=view)
+    try:
+        with view:
+            if args.run_command == "carry":
+                with open(args.file, encoding="utf-8") as f:
+                    move = f.read()
+                asyncio.run(runner.run(move))
+            else:
+                asyncio.run(runner.resume(args.id))
+    except carry.CarryRefused as exc:
+        _report_error(args, "refused", str(exc))
+        return EXIT_BAD_INPUT
+    except carry.CarryFault as exc:
+        _report_error(args, "fault", str(exc), run=exc.run_id)
+        return EXIT_FAILED
+    except LinkError as exc:
+        _report_error(args, "unreachable", str(exc))
+        return EXIT_UNREACHABLE
+    finally:
+        journal.close()
+    return EXIT_OK
+
+
+def _report_error(args: argparse.Namespace, kind: str, text: str, **extra: Any) -> None:
+    if args.json or not sys.stdout.isatty():
+        _print_json({"event": kind, "ok": False, "error": text, **extra})
+    else:
+        print(f"cellsync: {kind}: {text}", file=sys.stderr)
+
+
+def _runs(args: argparse.Namespace) -> int:
+    from gateway.journal import Journal, JournalError
+
+    journal = Journal.in_dir(args.state_dir)
+    try:
+        if args.action == "show":
+            if args.id is None:
+                raise JournalError("runs show needs a run id")
+            row = journal.run(args.id)
+            detail = {**row.as_json(), "segments_recorded": len(journal.segments(row.id)),
+                      "last_completed": journal.last_completed(row.id)}  # fmt: skip
+            if args.json:
+                _print_json(detail)
+            else:
+                for key, value in detail.items():
+                    print(f"{key}: {value}")
+            return EXIT_OK
+        rows = journal.runs()
+        if args.json:
+            _print_json([r.as_json() for r in rows])
+        else:
+            from rich.console import Console
+            from rich.table import Table
+
+            table = Table("id", "mode", "outcome", "segments", "from", "started by", "resumed from")
+            for r in rows:
+                table.add_row(str(r.id), r.mode, r.outcome, str(r.segments), str(r.first_segment),
+                              r.started_by, str(r.resumed_from or ""))  # fmt: skip
+            Console().print(table)
+    except JournalError as exc:
+        print(f"cellsync: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    finally:
+        journal.close()
     return EXIT_OK
 
 

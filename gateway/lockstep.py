@@ -171,9 +171,10 @@ class Lockstep:
     # ---------------------------------------------------------------- set-up
 
     async def prepare(self, first: int = 1) -> None:
-        """Before the controllers START: go lines to parity(first-1), and every done line
-        must show parity(first-1) too. A controller whose go input already showed
-        parity(first) would start at once, so this comes first."""
+        """Before the controllers are armed: go lines to parity(first-1). A controller whose
+        go input showed parity(first) when started would start at once, so this comes
+        first. The done lines may still show the previous run's last level here: ARM
+        resets them (see confirm_ready)."""
         before = first - 1
         self.released = before
         for st in self._robots.values():
@@ -184,17 +185,33 @@ class Lockstep:
             await self.io.write_outputs(
                 self.map.go_first, [parity(before)] * self.map.go_count, self.io_timeout
             )
-            levels = await self._read()
         except IoError as exc:
             raise self._stop(first, f"I/O module: {exc}") from None
-        for name in self.map.robots:
-            if levels[self.map.done_offset[name]] != parity(before):
+
+    async def confirm_ready(self) -> None:
+        """After ARM, before START: every done line must show parity(released), which ARM
+        set (reaching the module at the controller's next scan: waited for up to the line
+        lag). A line that does not is stuck, or wired to something else."""
+        first = self.released + 1
+        want = parity(self.released)
+        limit = self.clock() + self.line_lag
+        while True:
+            try:
+                levels = await self._read()
+            except IoError as exc:
+                raise self._stop(first, f"I/O module: {exc}") from None
+            wrong = [n for n in self.map.robots if levels[self.map.done_offset[n]] != want]
+            if not wrong:
+                return
+            if self.clock() >= limit:
                 raise self._stop(
                     first,
                     f"done line shows segment {first}'s parity before it was released "
                     "(stuck line, or a controller ahead of the gateway)",
-                    name,
+                    wrong[0],
                 )
+            if self.poll_interval > 0:
+                await asyncio.sleep(self.poll_interval)  # pacing between polls
 
     # ---------------------------------------------------------------- one segment
 
@@ -283,7 +300,7 @@ class Lockstep:
     async def run(
         self, first: int, last: int, deadline_s: Callable[[int], float]
     ) -> list[SegmentRecord]:
-        await self.prepare(first)
+        """Steps first..last, for controllers already armed and started."""
         return [await self.step(k, deadline_s(k)) for k in range(first, last + 1)]
 
     # ---------------------------------------------------------------- evidence

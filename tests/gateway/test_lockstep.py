@@ -56,10 +56,11 @@ class Rig:
                 for k in range(1, SEGMENTS + 1)
             ]  # fmt: skip
             cfg = ArmConfig.LEFTY if st.state_flags & StateFlag.LEFTY else ArmConfig.RIGHTY
-            await PointDownload(link, RUN, path, cfg).open()
-            await link.ok(m.Arm, run=RUN, trigger=Trigger.IO, tolerance=0.1, block=1)
+            await PointDownload(link, self.engine.run_id, path, cfg).open()
+            await link.ok(m.Arm, run=self.engine.run_id, trigger=Trigger.IO, tolerance=0.1, block=1)
+        await self.engine.confirm_ready()
         for link in self.cell.links.values():
-            await link.ok(m.Start, run=RUN)
+            await link.ok(m.Start, run=self.engine.run_id)
 
     async def held(self) -> list[int]:
         """Wait until both arms stand still; the last segment each completed."""
@@ -203,15 +204,33 @@ async def test_a_done_later_than_the_deadline_stops_the_run(rig: Rig) -> None:
     await expect_no_more_release(rig, 4)
 
 
-async def test_a_done_line_of_the_wrong_parity_before_release_stops_prepare(rig: Rig) -> None:
+async def test_a_done_line_of_the_wrong_parity_before_release_stops_the_start(rig: Rig) -> None:
     assert rig.sim.module is not None
     r1 = rig.cfg.robot("r1").io
     assert r1 is not None
     rig.sim.module.stick_input(r1.done, True)  # shows segment 1 done before any release
     with pytest.raises(LockstepFault, match="r1: done line shows segment 1's parity") as info:
-        await rig.engine.prepare(1)
+        await rig.arm()  # prepare, ARM, confirm_ready: refused before START
     assert info.value.robot == "r1"
+    for link in rig.cell.links.values():
+        assert not (await link.get_state()).state_flags & StateFlag.RUNNING
     await expect_no_more_release(rig, 1)
+
+
+async def test_a_run_after_an_odd_length_run_starts_cleanly(rig: Rig) -> None:
+    """The previous run left the done lines on (parity of its last segment): ARM resets
+    them, and the engine waits for that before starting."""
+    await rig.arm()
+    for k in range(1, SEGMENTS):  # 5 segments: an odd count
+        await rig.engine.step(k, DEADLINE)
+    await rig.held()
+    for link in rig.cell.links.values():
+        await link.ok(m.Stop)
+    rig.engine.close()
+    rig.engine = Lockstep(rig.io, IoMap.from_config(rig.cfg), run_id=RUN + 1,
+                          links=rig.cell.links, io_timeout_s=0.2, line_lag_s=0.1)  # fmt: skip
+    await rig.arm()
+    await rig.engine.step(1, DEADLINE)
 
 
 async def test_a_done_line_that_changes_with_nothing_released_is_a_fault(rig: Rig) -> None:

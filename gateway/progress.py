@@ -1,0 +1,77 @@
+"""How a run shows its progress: a live bar on a terminal, JSON events one a line off it."""
+
+from __future__ import annotations
+
+import json
+import sys
+from types import TracebackType
+from typing import Any, TextIO
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+
+class JsonEvents:
+    def __init__(self, out: TextIO | None = None) -> None:
+        self.out = out or sys.stdout
+
+    def __call__(self, event: dict[str, Any]) -> None:
+        self.out.write(json.dumps(event, sort_keys=True) + "\n")
+        self.out.flush()
+
+    def __enter__(self) -> JsonEvents:
+        return self
+
+    def __exit__(
+        self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        return None
+
+
+class ProgressBar:
+    """Segments done of total, rate, time left and the current start skew."""
+
+    def __init__(self) -> None:
+        self.console = Console(stderr=False)
+        self.progress = Progress(
+            TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+            TextColumn("{task.fields[rate]} seg/s"), TimeRemainingColumn(),
+            TextColumn("skew {task.fields[skew]} ms"), console=self.console,
+        )  # fmt: skip
+        self.task: Any = None
+
+    def __call__(self, event: dict[str, Any]) -> None:
+        kind = event.get("event")
+        if kind == "start":
+            self.task = self.progress.add_task(
+                f"run {event['run']} ({event['mode']})", total=event["segments"], rate="-", skew="-"
+            )
+        elif kind == "segment" and self.task is not None:
+            skew = event.get("skew_ms")
+            self.progress.update(
+                self.task, completed=event["done"], rate=event.get("rate") or "-",
+                skew="-" if skew is None else skew,
+            )  # fmt: skip
+        elif kind == "fault":
+            self.console.print(f"[bold red]FAULT[/] run {event['run']}: {event['reason']}")
+        elif kind == "done":
+            self.console.print(
+                f"run {event['run']} done: skew p99 {event.get('skew_ms_p99')} ms, gap p99 "
+                f"{event.get('gap_ms_p99')} ms, grasp error {event.get('grasp_error_mm_max')} mm, "
+                f"{event.get('total_s')} s of a minimum {event.get('min_total_s')} s"
+            )
+
+    def __enter__(self) -> ProgressBar:
+        self.progress.start()
+        return self
+
+    def __exit__(
+        self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.progress.stop()
+
+
+def reporter(json_out: bool) -> JsonEvents | ProgressBar:
+    if json_out or not sys.stdout.isatty():
+        return JsonEvents()
+    return ProgressBar()
