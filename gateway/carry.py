@@ -16,6 +16,7 @@ has cleared the fault, and only when every robot stands at the same plan point.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import time
 from collections.abc import Callable
@@ -23,6 +24,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
+import structlog
 
 from drivers.download import PathPoint, PointDownload
 from drivers.errors import LinkError
@@ -39,6 +41,8 @@ from protocol import messages as m
 from protocol.errors import CellsyncError
 from protocol.messages import ArmConfig, StateFlag, Trigger
 
+log = structlog.get_logger("carry")
+
 Event = dict[str, Any]
 Emit = Callable[[Event], None]
 
@@ -47,6 +51,10 @@ Emit = Callable[[Event], None]
 DEADLINE_FACTOR = 1.5
 DEADLINE_MARGIN_S = 0.5
 START_TOLERANCE_MM = 0.5  # and degrees of yaw: "at the start" means within this
+# Robots stopped inside one segment must be at the same fraction of it to resume there.
+FRACTION_TOLERANCE = 0.02
+HOLD_MARGIN_S = 1.0  # after a fault, how long beyond two segments a moving arm may take
+HOLD_POLL_S = 0.02  # state polls while waiting for an arm to finish its segment
 
 
 class CarryRefused(CellsyncError):
@@ -54,10 +62,12 @@ class CarryRefused(CellsyncError):
 
 
 class CarryFault(CellsyncError):
-    """Stopped during the run: no robot released again; ``run_id`` names the journal run."""
+    """Stopped during the run: no robot released again; ``run_id`` names the journal run,
+    ``segment`` the plan segment the fault was found at (None if not in a segment)."""
 
-    def __init__(self, run_id: int, reason: str) -> None:
+    def __init__(self, run_id: int, reason: str, segment: int | None = None) -> None:
         self.run_id = run_id
+        self.segment = segment
         super().__init__(f"run {run_id}: {reason}")
 
 
@@ -124,35 +134,79 @@ class Carry:
         the_plan = self._plan(req, row.hints)
         async with Cell(self.cfg) as cell, make_io(self.cfg) as io:
             states = await self._states(cell)
-            # Where each robot stands: the controller's own count of completed segments
-            # in the run it was given, else the journal's record.
+            # Where each robot stands: near the controller's own count of completed
+            # segments (or the journal's, if the controller has lost the run), confirmed
+            # by its pose: an operator may have brought a stopped robot to its segment's
+            # end, which no count records.
             known = self.journal.last_completed(run_id)
-            at: dict[str, int] = {}
-            for name, st in states.items():
+            at: dict[str, tuple[int, float]] = {}
+            counted: dict[str, int] = {}
+            for rp in the_plan.robots:
+                st = states[rp.robot]
                 if st.run == row.controller_run and row.controller_run:
-                    at[name] = row.first_segment - 1 + st.segment
+                    k0 = row.first_segment - 1 + st.segment
                 else:
-                    at[name] = known.get(name, row.first_segment - 1)
-            points = set(at.values())
-            if len(points) != 1:
-                where = ", ".join(f"{n} has completed segment {k}" for n, k in sorted(at.items()))
+                    k0 = known.get(rp.robot, row.first_segment - 1)
+                at[rp.robot] = self._locate(rp.points, st, k0)
+                counted[rp.robot] = k0
+            points = {k for k, _ in at.values()}
+            fractions = [f for _, f in at.values()]
+            if (
+                len(points) != 1
+                or -1 in points
+                or max(fractions) - min(fractions) > FRACTION_TOLERANCE
+            ):
+                where = ", ".join(
+                    f"{n} is at no plan point or segment" if k < 0
+                    else f"{n} stands at point {k}" if f == 0.0
+                    else f"{n} stands {f:.0%} into segment {k + 1}"
+                    for n, (k, f) in sorted(at.items())
+                )  # fmt: skip
                 raise CarryRefused(
-                    f"run {run_id}: the robots are not at one plan point ({where}); "
-                    "they must stand at the same point before the carry can go on"
+                    f"run {run_id}: the robots are not at one plan point ({where}); bring "
+                    "them to the same point (the end of the segment the first one finished) "
+                    "before the carry can go on"
                 )
             j = points.pop()
+            fraction = sum(fractions) / len(fractions)
             if j >= the_plan.segments:
                 raise CarryRefused(f"run {run_id}: every segment is done")
-            self._at_point(the_plan, states, j, f"point {j} of the plan")
+            if fraction == 0.0:
+                self._at_point(the_plan, states, j, f"point {j} of the plan")
             jid = self.journal.start_run(
                 mode=self.options.mode, move_file=row.move_file, cell_file=self.cell_text,
                 segments=the_plan.segments, first_segment=j + 1, controller_run=0,
                 min_total_s=float(the_plan.durations[j:].sum()), hints=row.hints,
                 resumed_from=run_id,
             )  # fmt: skip
-            return await self._execute(cell, io, req, the_plan, jid, start=j)
+            for rp in the_plan.robots:  # the journal says exactly how each got there
+                for k in range(counted[rp.robot] + 1, j + 1):
+                    pose = tuple(float(v) for v in rp.points[k])
+                    self.journal.robot_done(jid, k, rp.robot, None, pose, via="found at resume")  # type: ignore[arg-type]
+            here = {n: states[n].pose for n in states} if fraction > 0.0 else None
+            return await self._execute(cell, io, req, the_plan, jid, start=j, here=here,
+                                       remaining=1.0 - fraction)  # fmt: skip
 
     # ---------------------------------------------------------------- checks
+
+    def _locate(self, points: Any, st: Any, k0: int) -> tuple[int, float]:
+        """Where the robot stands near k0: (k, 0.0) at plan point k, (k, f) a fraction f
+        into segment k + 1 (both robots stopped together inside it, as when the gateway
+        died mid-segment), (-1, 0.0) at neither."""
+        tol = self.options.start_tolerance_mm
+        pose = np.asarray(st.pose, dtype=float)
+        for k in (k0, k0 + 1, k0 - 1):
+            if 0 <= k < len(points) and _near(pose, points[k], tol):
+                return (k, 0.0)
+        for k in (k0, k0 - 1):
+            if 0 <= k < len(points) - 1:
+                a, b = points[k], points[k + 1]
+                span = b[:3] - a[:3]
+                length2 = float(span @ span)
+                f = float((pose[:3] - a[:3]) @ span / length2) if length2 > 0 else 0.0
+                if 0.0 < f < 1.0 and _near(pose, a + f * (b - a), tol):
+                    return (k, f)
+        return (-1, 0.0)
 
     async def _states(self, cell: Cell) -> dict[str, Any]:
         states = {}
@@ -199,13 +253,18 @@ class Carry:
     # ---------------------------------------------------------------- execution
 
     async def _execute(
-        self, cell: Cell, io: IoBackend, req: CarryRequest, the_plan: Plan, jid: int, start: int
-    ) -> CarryResult:
+        self, cell: Cell, io: IoBackend, req: CarryRequest, the_plan: Plan, jid: int, start: int,
+        here: dict[str, Any] | None = None, remaining: float = 1.0,
+    ) -> CarryResult:  # fmt: skip
+        """Segments start+1 .. n. ``here``: the robots stand ``1 - remaining`` of the way
+        into segment start+1, at these poses: the first segment then starts there and
+        lasts the remaining part of its duration."""
         timed = self.options.mode == "timed"
         block = self.options.block if timed else 1
         ctl_run = jid % 999_999 + 1
         n = the_plan.segments - start  # segments this run executes
-        durations = the_plan.durations[start:]
+        durations = the_plan.durations[start:].copy()
+        durations[0] *= remaining
         units = -(-n // block)
         iomap = IoMap.from_config(self.cfg)
         assert self.cfg.io is not None
@@ -220,10 +279,13 @@ class Carry:
         recorded: set[int] = set()
         offsets: dict[str, float] = {}
         outcome, fault_text = "done", None
+        fault_segment: int | None = None
         try:
             await engine.prepare(1)
             for rp in the_plan.robots:
-                pts = rp.points[start:]
+                pts = rp.points[start:].copy()
+                if here is not None:
+                    pts[0] = np.asarray(here[rp.robot], dtype=float)
                 # Durations only: every controller runs each segment in exactly its
                 # duration with the same profile, so the grasps move in step.
                 path = [_point(pts[0], 0.0)] + [
@@ -271,21 +333,39 @@ class Carry:
                            "skew_ms": skew})  # fmt: skip
         except LockstepFault as exc:
             outcome, fault_text = "fault", str(exc)
+            fault_segment = start + min(exc.segment * block, n)
         except (LinkError, CellsyncError) as exc:
             outcome, fault_text = "fault", f"{type(exc).__name__}: {exc}"
         except BaseException:
             outcome, fault_text = "aborted", "the gateway stopped during the run"
             raise
         finally:
+            if outcome != "done":
+                await self._hold(cell, ctl_run, the_plan)
             engine.close()
             self._record_partial(jid, start, engine, recorded)
             result = self._metrics(req, the_plan, engine, offsets, start, timed, block)
             self.journal.end_run(jid, outcome, fault_text, result)
         if outcome != "done":
             self.emit({"event": "fault", "run": jid, "reason": fault_text})
-            raise CarryFault(jid, fault_text or outcome)
+            raise CarryFault(jid, fault_text or outcome, fault_segment)
         self.emit({"event": "done", "run": jid, **result})
         return CarryResult(jid, outcome, n, result)
+
+    async def _hold(self, cell: Cell, ctl_run: int, the_plan: Plan) -> None:
+        """After a fault: let a robot that is moving finish its segment (it stops at a
+        boundary), then end every controller's run, so that no later change of the go
+        line can move anything: nothing resumes by itself."""
+        limit = time.monotonic() + float(the_plan.durations.max()) * 2 + HOLD_MARGIN_S
+        for name, link in cell.links.items():
+            with contextlib.suppress(CellsyncError):
+                st = await link.get_state()
+                while st.state_flags & StateFlag.MOVING and time.monotonic() < limit:
+                    await asyncio.sleep(HOLD_POLL_S)  # polling a moving arm, bounded
+                    st = await link.get_state()
+                if st.run == ctl_run and st.state_flags & (StateFlag.ARMED | StateFlag.RUNNING):
+                    await link.ok(m.Abort, run=ctl_run)
+                    log.info("run ended on the controller after the fault", robot=name)
 
     def _record(
         self, jid: int, start: int, s: int, engine: Lockstep, rec: Any, offsets: dict[str, float]
@@ -330,6 +410,11 @@ class Carry:
         return metrics.compute(engine.dones, offsets, bases, pairs,
                                float(the_plan.durations[start:].sum()), pose_segments,
                                checkpoints)  # fmt: skip
+
+
+def _near(pose: Any, point: Any, tol: float) -> bool:
+    turn = abs((float(pose[3]) - float(point[3]) + 180.0) % 360.0 - 180.0)
+    return math.dist(pose[:3], point[:3]) <= tol and turn <= tol
 
 
 def _point(p: Any, duration: float) -> PathPoint:

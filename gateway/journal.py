@@ -189,14 +189,15 @@ class Journal:
 
     def robot_done(
         self, run_id: int, segment: int, robot: str, ctl: tuple[float, float] | None,
-        pose: tuple[float, float, float, float] | None,
+        pose: tuple[float, float, float, float] | None, via: str = "tcp",
     ) -> None:  # fmt: skip
-        """One robot finished a segment the others did not (recorded at a fault)."""
+        """One robot finished a segment the others did not (recorded at a fault), or was
+        found at a segment's end when a run resumed (via 'found at resume')."""
         t0, t1 = ctl if ctl else (None, None)
         self._tx(
             "INSERT OR IGNORE INTO robot_segments (run_id, segment, robot, via, ctl_started, "
-            "ctl_ended, x, y, z, yaw) VALUES (?, ?, ?, 'tcp', ?, ?, ?, ?, ?, ?)",
-            (run_id, segment, robot, t0, t1, *(pose or (None,) * 4)),
+            "ctl_ended, x, y, z, yaw) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (run_id, segment, robot, via, t0, t1, *(pose or (None,) * 4)),
         )
 
     def end_run(

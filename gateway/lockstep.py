@@ -115,6 +115,7 @@ class _Robot:
     line_seen: int = 0  # last segment this robot's done line has confirmed
     tcp_done: int = 0  # last segment this robot's TCP DONE has confirmed
     tcp_at: float = 0.0  # when that TCP DONE arrived
+    tcp_times: dict[int, float] = field(default_factory=dict)  # unit -> its TCP DONE's time
 
     @property
     def done(self) -> int:
@@ -179,6 +180,7 @@ class Lockstep:
         self.released = before
         for st in self._robots.values():
             st.line_seen = st.tcp_done = before
+            st.tcp_times.clear()
         for seen in self.dones.values():
             seen.clear()
         try:
@@ -224,6 +226,7 @@ class Lockstep:
         for name, st in self._robots.items():
             if st.done < self.released:
                 raise self._stop(k, f"not done with segment {self.released}", name)
+        self._check_links(k)  # a FAULT or a lost link already seen: release nothing
         await self._tcp_within_one(k)
         rec = SegmentRecord(segment=k)
         self._current = rec
@@ -326,12 +329,15 @@ class Lockstep:
                 st.line_seen = nxt
                 if nxt == k and name not in rec.done_at:
                     rec.done_at[name], rec.done_via[name] = now, "io"
-            elif st.tcp_done > st.line_seen and now - st.tcp_at > self.line_lag:
+            elif (
+                st.tcp_done > st.line_seen
+                and now - st.tcp_times.get(st.line_seen + 1, now) > self.line_lag
+            ):  # the line has not followed the first TCP DONE it should have
                 raise self._stop(
                     k,
-                    f"done line stuck: DONE {st.tcp_done} came over TCP "
-                    f"{1000 * (now - st.tcp_at):.0f} ms ago, the line still shows "
-                    f"segment {st.line_seen}",
+                    f"done line stuck: DONE {st.line_seen + 1} came over TCP "
+                    f"{1000 * (now - st.tcp_times[st.line_seen + 1]):.0f} ms ago, the line "
+                    f"still shows segment {st.line_seen}",
                     name,
                 )
 
@@ -362,6 +368,7 @@ class Lockstep:
                 unit = -(-msg.segment // self.block)
                 if msg.segment == self._unit_end(unit):  # the unit is complete
                     st.tcp_done, st.tcp_at = unit, self.clock()
+                    st.tcp_times[unit] = st.tcp_at
                     rec = self._by_segment.get(unit)
                     if rec is not None:
                         rec.controller_times[robot] = (msg.started, msg.ended)

@@ -111,6 +111,17 @@ class SimulatedCell:
             self._memory = name
         self.io_params = params
 
+    async def stop_io(self) -> None:
+        """The I/O module is switched off (fault injection)."""
+        if self._server is not None:
+            await self._server.close()
+
+    async def restart_io(self) -> None:
+        """Switched on again, at the same address."""
+        if isinstance(self._server, ModbusModuleServer):
+            self._server.rebind_to_same_port()
+            await self._server.start()
+
     def config(self) -> CellConfig:
         """The cell configuration pointed at this simulated cell's live addresses."""
         robots = tuple(

@@ -59,6 +59,7 @@ class ModbusModuleServer:
         self._serial, self._baud = serial_device, baudrate
         self._device_id = device_id
         self._server: ModbusTcpServer | ModbusSerialServer | None = None
+        self._last_port = 0
 
     @property
     def port(self) -> int:
@@ -66,6 +67,11 @@ class ModbusModuleServer:
         assert self._serial is None, "a serial server has no port"
         listener = self._server.transport  # an asyncio.Server while listening
         return int(listener.sockets[0].getsockname()[1])  # type: ignore[attr-defined]
+
+    def rebind_to_same_port(self) -> None:
+        """After close(): the next start() listens where this server listened."""
+        if self._serial is None and self._last_port:
+            self._port = self._last_port
 
     async def start(self) -> None:
         device = _device(self.module, self._device_id)
@@ -78,6 +84,8 @@ class ModbusModuleServer:
                 device, framer=FramerType.RTU, port=self._serial, baudrate=self._baud
             )
         await self._server.serve_forever(background=True)
+        if self._serial is None:
+            self._last_port = self.port
 
     def drop_connections(self) -> None:
         """Reset every client connection (the module reboots or a cable is pulled)."""

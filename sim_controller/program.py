@@ -88,6 +88,7 @@ class ControllerProgram:
         self.estop = False
         self.power = True
         self.manual = False
+        self.stall = 0.0  # fault hook: the next segment takes this much longer (obstructed)
         self._motion_timer: asyncio.TimerHandle | None = None
         self._jog_timer: asyncio.TimerHandle | None = None
         self._scan_timer: asyncio.TimerHandle | None = None
@@ -349,8 +350,12 @@ class ControllerProgram:
             self._fault(ErrorCode.UNDERRUN, f"segment {k}: point not loaded")
             return
         try:
+            stall, self.stall = self.stall, 0.0
             motion = self.arm.move_linear(
-                (target.x, target.y, target.z, target.yaw), target.speed, target.duration, at
+                (target.x, target.y, target.z, target.yaw),
+                target.speed,
+                target.duration + stall,
+                at,
             )
         except Unreachable as exc:
             code = ErrorCode.JOINT_LIMIT if exc.joint_limit else ErrorCode.UNREACHABLE

@@ -149,6 +149,10 @@ class SimController:
     def set_estop(self, on: bool) -> None:
         self.program.set_estop(on)
 
+    def stall_next_segment(self, seconds: float) -> None:
+        """The next segment takes ``seconds`` longer (an obstructed or overloaded arm)."""
+        self.program.stall = seconds
+
     # ---------------------------------------------------------------- the session
 
     async def _on_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:

@@ -1,0 +1,396 @@
+"""Cooperative carries end to end on the simulated cell over Modbus TCP: full runs in both
+modes, and the fault matrix, each fault at seeded segments, then a resume to the end."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import random
+import signal
+import sqlite3
+import sys
+from collections.abc import AsyncIterator, Awaitable, Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gateway import config as config_mod
+from gateway import movefile
+from gateway.carry import Carry, CarryFault, CarryOptions, CarryRefused, load_cell
+from gateway.cell import Cell
+from gateway.journal import Journal
+from gateway.lockstep import Lockstep
+from gateway.planner import plan
+from gateway.simwiring import SimulatedCell
+from protocol import messages as m
+from protocol.messages import StateFlag
+
+MOVE = (Path(config_mod.__file__).parent / "examples" / "demo-carry.toml").read_text()
+CFG, CELL_TEXT = load_cell(None)
+SEGMENTS = plan(CFG, movefile.loads(MOVE)).segments
+
+
+@dataclass
+class Rig:
+    sim: SimulatedCell
+    cfg: config_mod.CellConfig
+    journal: Journal
+    state_dir: Path
+
+    def carry(self, **options: object) -> Carry:
+        return Carry(self.cfg, self.journal, cell_text=CELL_TEXT,
+                     options=CarryOptions(line_lag_s=0.1, **options))  # type: ignore[arg-type]  # fmt: skip
+
+    async def states(self) -> dict[str, m.State]:
+        async with Cell(self.cfg) as cell:
+            return {n: await link.get_state() for n, link in cell.links.items()}
+
+    async def reset(self, *robots: str) -> None:
+        async with Cell(self.cfg) as cell:
+            for name in robots or tuple(cell.links):
+                await cell.links[name].ok(m.Reset)
+
+    def completed(self) -> dict[str, int]:
+        """Each simulated controller's count of completed segments, read directly."""
+        out = {}
+        for ctl in self.sim.controllers.controllers:
+            run = ctl.program.run
+            out[ctl.name] = 0 if run is None else run.done_segment
+        return out
+
+    async def held(self) -> None:
+        for ctl in self.sim.controllers.controllers:
+            await ctl.wait_until(lambda c=ctl: not c.arm.moving(), timeout=5)
+
+
+@pytest.fixture
+async def rig(tmp_path: Path, request: pytest.FixtureRequest) -> AsyncIterator[Rig]:
+    scan = getattr(request, "param", 0.0)
+    robots = tuple(replace(r, sim=replace(r.sim, scan_period_s=scan)) for r in CFG.robots)
+    async with SimulatedCell(replace(CFG, robots=robots), ephemeral=True) as sim:
+        journal = Journal(tmp_path / "journal.sqlite3")
+        try:
+            yield Rig(sim, sim.config(), journal, tmp_path)
+        finally:
+            journal.close()
+
+
+def assert_once_each(journal: Journal, run_id: int) -> None:
+    """Across the run and the runs it resumed: every (segment, robot) exactly once."""
+    done = journal.executions(run_id)
+    assert len(done) == len(set(done)), "a segment executed twice"
+    for robot in ("r1", "r2"):
+        assert sorted(s for s, r in done if r == robot) == list(range(1, SEGMENTS + 1))
+
+
+# ------------------------------------------------------------------ full runs
+
+
+@pytest.mark.parametrize("rig", [0.0, 0.016], indirect=True, ids=["scan-0", "cx-scan"])
+async def test_a_lockstep_carry_runs_to_the_end_and_is_journalled(rig: Rig) -> None:
+    events: list[dict[str, object]] = []
+    carry = rig.carry()
+    carry.emit = events.append
+    result = await carry.run(MOVE)
+    assert result.outcome == "done"
+    assert result.segments == SEGMENTS
+    row = rig.journal.run(result.run_id)
+    assert (row.outcome, row.mode, row.segments) == ("done", "lockstep", SEGMENTS)
+    assert rig.journal.last_completed(result.run_id) == {"r1": SEGMENTS, "r2": SEGMENTS}
+    assert_once_each(rig.journal, result.run_id)
+    metrics = result.metrics
+    assert metrics["segments"] == SEGMENTS
+    assert metrics["grasp_error_mm_max"] < 0.05
+    assert metrics["total_s"] >= metrics["min_total_s"]
+    assert events[0]["event"] == "start" and events[-1]["event"] == "done"
+    assert sum(e["event"] == "segment" for e in events) == SEGMENTS
+
+
+async def test_a_timed_carry_runs_blocks_without_gaps_inside_them(rig: Rig) -> None:
+    result = await rig.carry(mode="timed", block=10).run(MOVE)
+    assert result.outcome == "done"
+    assert rig.journal.last_completed(result.run_id) == {"r1": SEGMENTS, "r2": SEGMENTS}
+    assert result.metrics["gap_ms_p99"] < 1.0  # a property of blended blocks, not a benchmark
+    assert_once_each(rig.journal, result.run_id)
+
+
+async def test_robots_away_from_the_start_are_refused_and_not_moved(rig: Rig) -> None:
+    ctl = rig.sim.controllers["r2"]
+    async with Cell(rig.cfg) as cell:  # (BYE stops motion: wait inside the session)
+        await cell.links["r2"].ok(m.JogWorld, dx=3.0, dy=0.0, dz=0.0, dyaw=0.0, speed=50.0)
+        await rig.held()
+    before = ctl.arm.joints()
+    with pytest.raises(CarryRefused, match=r"not at the plan's start .* r2 is 3\.000 mm"):
+        await rig.carry().run(MOVE)
+    assert ctl.arm.joints() == before
+    assert rig.journal.runs() == []  # refused before anything was journalled
+
+
+async def test_an_invalid_plan_is_refused_before_anything_moves(rig: Rig) -> None:
+    bad = MOVE.replace("by = [0.0, 40.0, 10.0]", "by = [0.0, 400.0, 10.0]")
+    with pytest.raises(CarryRefused, match="the plan is not valid: move 1"):
+        await rig.carry().run(bad)
+    assert rig.journal.runs() == []
+
+
+# ------------------------------------------------------------------ the fault matrix
+
+Inject = Callable[[Rig], Awaitable[None]]
+Clear = Callable[[Rig], Awaitable[None]]
+
+
+async def _link_drop(rig: Rig) -> None:
+    rig.sim.controllers["r2"].drop_connection()
+
+
+async def _controller_silent(rig: Rig) -> None:
+    rig.sim.controllers["r2"].set_silent(True)
+
+
+async def _clear_silent(rig: Rig) -> None:
+    rig.sim.controllers["r2"].set_silent(False)
+    await rig.sim.controllers["r2"].wait_until(lambda: not rig.sim.controllers["r2"].connected, 5)
+
+
+async def _io_drop(rig: Rig) -> None:
+    await rig.sim.stop_io()
+
+
+async def _io_silent(rig: Rig) -> None:
+    assert rig.sim.module is not None
+    rig.sim.module.set_silent(True)
+
+
+async def _stuck_done(rig: Rig) -> None:
+    assert rig.sim.module is not None
+    line = rig.cfg.robot("r2").io
+    assert line is not None
+    rig.sim.module.stick_input(line.done, rig.sim.module.inputs[line.done])
+
+
+async def _late_done(rig: Rig) -> None:
+    rig.sim.controllers["r2"].stall_next_segment(2.5)
+
+
+async def _estop(rig: Rig) -> None:
+    rig.sim.controllers["r2"].set_estop(True)
+
+
+async def _nothing(rig: Rig) -> None:
+    return None
+
+
+async def _clear_io_silent(rig: Rig) -> None:
+    assert rig.sim.module is not None
+    rig.sim.module.set_silent(False)
+
+
+async def _clear_stuck(rig: Rig) -> None:
+    assert rig.sim.module is not None
+    line = rig.cfg.robot("r2").io
+    assert line is not None
+    rig.sim.module.stick_input(line.done, None)
+
+
+async def _clear_estop(rig: Rig) -> None:
+    rig.sim.controllers["r2"].set_estop(False)
+
+
+FAULTS: dict[str, tuple[Inject, Clear]] = {
+    "link-drop": (_link_drop, _nothing),
+    "controller-silent": (_controller_silent, _clear_silent),
+    "io-drop": (_io_drop, lambda rig: rig.sim.restart_io()),
+    "io-silent": (_io_silent, _clear_io_silent),
+    "stuck-done": (_stuck_done, _clear_stuck),
+    "late-done": (_late_done, _nothing),
+    "estop": (_estop, _clear_estop),
+}
+SEEDED = sorted(random.Random(20261214).sample(range(3, SEGMENTS - 3), 2))
+
+
+@pytest.mark.parametrize("segment", SEEDED)
+@pytest.mark.parametrize("fault", list(FAULTS))
+async def test_a_fault_holds_both_robots_and_a_resume_finishes_the_carry(
+    rig: Rig, fault: str, segment: int
+) -> None:
+    inject, clear = FAULTS[fault]
+    carry = rig.carry()
+
+    async def hook(unit: int, engine: Lockstep) -> None:
+        if unit == segment:
+            await inject(rig)
+
+    carry.before_unit = hook
+    with pytest.raises(CarryFault) as info:
+        await carry.run(MOVE)
+    jid, at = info.value.run_id, info.value.segment
+    assert at is not None and at >= segment  # found where injected, or where it showed
+    await rig.held()
+    row = rig.journal.run(jid)
+    assert row.outcome == "fault" and row.fault
+    before = rig.completed()  # from the simulator: a silent controller cannot be asked
+    await clear(rig)
+    await rig.held()
+    states = await rig.states()
+    done = {n: st.segment for n, st in states.items()}
+    # clearing the fault moved nothing: no run is armed or running anywhere
+    assert done == before == rig.completed()
+    for st in states.values():
+        assert not st.state_flags & (StateFlag.ARMED | StateFlag.RUNNING | StateFlag.MOVING)
+    # the robots end at most one segment apart, neither beyond the faulted segment
+    assert max(done.values()) - min(done.values()) <= 1, done
+    assert max(done.values()) <= at
+    # the journal knows the last segment each robot completed
+    assert rig.journal.last_completed(jid) == done
+    # the operator clears the fault; where one robot stopped inside a segment, they bring
+    # it to the end of the segment the other finished (the only consistent position)
+    faulted = [n for n, st in states.items() if st.state_flags & StateFlag.FAULT]
+    if faulted:
+        await rig.reset(*faulted)
+    if len(set(done.values())) != 1:
+        with pytest.raises(CarryRefused, match="not at one plan point"):
+            await rig.carry().resume(jid)
+        await _bring_to(rig, min(done, key=lambda n: done[n]), max(done.values()))
+    result = await rig.carry().resume(jid)
+    assert result.outcome == "done"
+    assert_once_each(rig.journal, result.run_id)
+
+
+async def _bring_to(rig: Rig, robot: str, j: int) -> None:
+    """The operator jogs ``robot`` to plan point j (resume finds it there by its pose)."""
+    the_plan = plan(rig.cfg, replace(movefile.loads(MOVE)))
+    target = next(r for r in the_plan.robots if r.robot == robot).points[j]
+    async with Cell(rig.cfg) as cell:
+        here = np.array((await cell.links[robot].get_state()).pose)
+        d = target - here
+        await cell.links[robot].ok(m.JogWorld, dx=float(d[0]), dy=float(d[1]), dz=float(d[2]),
+                                   dyaw=float(d[3]), speed=20.0)  # fmt: skip
+        await rig.held()
+
+
+async def test_resume_refuses_while_a_fault_is_latched(rig: Rig) -> None:
+    carry = rig.carry()
+
+    async def hook(unit: int, engine: Lockstep) -> None:
+        if unit == 4:
+            rig.sim.controllers["r1"].set_estop(True)
+
+    carry.before_unit = hook
+    with pytest.raises(CarryFault) as info:
+        await carry.run(MOVE)
+    with pytest.raises(CarryRefused, match="r1: the e-stop is open"):
+        await rig.carry().resume(info.value.run_id)
+    rig.sim.controllers["r1"].set_estop(False)
+    with pytest.raises(CarryRefused, match="r1: latched fault 50: clear it"):
+        await rig.carry().resume(info.value.run_id)
+
+
+# ------------------------------------------------------------------ the gateway killed
+
+
+async def test_the_gateway_killed_mid_run_leaves_a_consistent_journal_and_resumes(rig: Rig) -> None:
+    cell_file = rig.state_dir / "cell.toml"
+    cell_file.write_text(_cell_text_for(rig.cfg))
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    move = rig.state_dir / "carry.toml"
+    move.write_text(MOVE)
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "gateway.cli", "run", "carry", str(move), "--config", str(cell_file),
+        "--state-dir", str(rig.state_dir / "state"), "--json",
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, env=env,
+    )  # fmt: skip
+    kill_at = SEEDED[0]
+    assert proc.stdout is not None
+    async with asyncio.timeout(30):
+        while True:
+            event = json.loads(await proc.stdout.readline())
+            if event.get("event") == "segment" and event["done"] >= kill_at:
+                proc.send_signal(signal.SIGKILL)
+                break
+    assert await proc.wait() == -signal.SIGKILL
+    # the controllers' read timeouts stop them (and latch a fault): they hold
+    for ctl in rig.sim.controllers.controllers:
+        await ctl.wait_until(lambda c=ctl: not c.connected and not c.arm.moving(), timeout=5)
+    db = rig.state_dir / "state" / "journal.sqlite3"
+    with sqlite3.connect(db) as con:
+        assert con.execute("PRAGMA integrity_check").fetchone() == ("ok",)
+        completed = con.execute(
+            "SELECT COUNT(*) FROM segments WHERE completed_at IS NOT NULL"
+        ).fetchone()[0]
+        released = con.execute("SELECT COUNT(*) FROM segments").fetchone()[0]
+        rows = con.execute("SELECT COUNT(*) FROM robot_segments").fetchone()[0]
+    assert kill_at <= completed <= released <= completed + 1  # at most one released, unfinished
+    assert rows >= 2 * completed
+    journal = Journal(db)
+    try:
+        row = journal.runs()[0]
+        assert row.outcome == "running"  # it never ended: killed
+        await rig.reset()
+        states = await rig.states()
+        assert len({st.segment for st in states.values()}) == 1  # at a common boundary
+        carry = Carry(
+            rig.cfg, journal, cell_text=cell_file.read_text(), options=CarryOptions(line_lag_s=0.1)
+        )
+        result = await carry.resume(row.id)
+        assert result.outcome == "done"
+        done = journal.executions(result.run_id)
+        assert len(done) == len(set(done))
+        for robot in ("r1", "r2"):
+            assert sorted(s for s, r in done if r == robot) == list(range(1, SEGMENTS + 1))
+    finally:
+        journal.close()
+
+
+def _cell_text_for(cfg: config_mod.CellConfig) -> str:
+    """The packaged simulated cell's text with the live ports."""
+    text = CELL_TEXT
+    for r in CFG.robots:
+        text = text.replace(f"port = {r.port}", f"port = {cfg.robot(r.name).port}", 1)
+    assert CFG.io is not None and cfg.io is not None
+    return text.replace(f"port = {CFG.io.params['port']}", f"port = {cfg.io.params['port']}", 1)
+
+
+async def test_both_sessions_lost_inside_a_segment_resume_from_inside_it(rig: Rig) -> None:
+    """As when the gateway dies mid-segment: both controllers brake at once, the same
+    fraction into the same segment. Resume finishes that segment, then the carry."""
+    carry = rig.carry()
+    ctls = rig.sim.controllers.controllers
+
+    async def hook(unit: int, engine: Lockstep) -> None:
+        if unit == SEEDED[0]:
+            for ctl in ctls:
+                ctl.stall_next_segment(0.6)  # equally slow: they stay in step
+
+            starts = {c.name: np.array(c.arm.pose()[:3]) for c in ctls}
+
+            def far(c: object) -> bool:  # 1.5 mm into the segment: clearly inside it
+                return bool(np.linalg.norm(np.array(c.arm.pose()[:3]) - starts[c.name]) > 1.5)  # type: ignore[attr-defined]
+
+            async def drop_while_moving() -> None:
+                for ctl in ctls:
+                    await ctl.wait_until(lambda c=ctl: far(c), timeout=3)
+                for ctl in ctls:
+                    ctl.drop_connection()
+
+            asyncio.get_running_loop().create_task(drop_while_moving())
+
+    carry.before_unit = hook
+    with pytest.raises(CarryFault) as info:
+        await carry.run(MOVE)
+    await rig.held()
+    states = await rig.states()
+    assert {st.segment for st in states.values()} == {SEEDED[0] - 1}  # inside segment SEEDED[0]
+    the_plan = plan(rig.cfg, movefile.loads(MOVE))
+    for rp in the_plan.robots:  # at no plan point: inside the segment
+        here = np.array(states[rp.robot].pose[:3])
+        assert np.linalg.norm(here - rp.points[SEEDED[0] - 1][:3]) > 1.0
+        assert np.linalg.norm(here - rp.points[SEEDED[0]][:3]) > 0.5
+    await rig.reset()
+    result = await rig.carry().resume(info.value.run_id)
+    assert result.outcome == "done"
+    assert_once_each(rig.journal, result.run_id)
+    for rp, ctl in zip(the_plan.robots, ctls, strict=True):
+        assert np.allclose(ctl.arm.pose()[:3], rp.points[-1][:3], atol=1e-3)
