@@ -204,3 +204,47 @@ def bench_plan(cell: CellConfig, segments: int, repeat: int) -> dict[str, Any]:
         "segments_per_s": round(result.segments / p50),
         "linkage_error_mm_max": round(result.linkage_error_mm, 6),
     }  # fmt: skip
+
+
+async def bench_carry(cfg: CellConfig | None, cell_text: str, move: str | None) -> dict[str, Any]:
+    """The same carry in lockstep and in timed mode: metrics from the controllers' own
+    timestamps. Without a cell file: the packaged simulated cell (CX scan, 16 ms) and the
+    demo's bar, cut into 1.5 mm segments for the statistics."""
+    import tempfile
+    from importlib import resources
+
+    from gateway.carry import Carry, CarryOptions
+    from gateway.journal import Journal
+    from gateway.simwiring import SimulatedCell
+
+    if move is None:
+        text = (
+            resources.files("gateway").joinpath("examples").joinpath("demo-carry.toml").read_text()
+        )
+        move = text.replace("max_segment_mm = 5.0", "max_segment_mm = 1.5")
+    out: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory() as state:
+        journal = Journal.in_dir(state)
+        try:
+            for mode in ("lockstep", "timed"):
+                options = CarryOptions(mode=mode, block=20)
+                if cfg is not None:
+                    result = await Carry(cfg, journal, cell_text=cell_text, options=options).run(
+                        move
+                    )
+                    scan = None
+                else:
+                    base = config_mod.load_default_sim()
+                    async with SimulatedCell(base, ephemeral=True) as sim:
+                        carry = Carry(sim.config(), journal, cell_text=cell_text, options=options)
+                        result = await carry.run(move)
+                    scan = base.robots[0].sim.scan_period_s * 1000.0
+                keys = ("segments", "skew_ms_p50", "skew_ms_p99", "gap_ms_p50", "gap_ms_p99",
+                        "checkpoint_gap_ms_p99", "total_s", "min_total_s",
+                        "grasp_error_mm_max")  # fmt: skip
+                out[mode] = {"scan_ms": scan, **{k: result.metrics[k] for k in keys}}
+                if mode == "timed":
+                    out[mode]["block"] = options.block
+        finally:
+            journal.close()
+    return out

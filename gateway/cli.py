@@ -62,7 +62,9 @@ def _parser() -> argparse.ArgumentParser:
     b_plan = bench_sub.add_parser("plan", help="plan and validate a 10,000-segment carry")
     b_plan.add_argument("--segments", type=int, default=10_000)
     b_plan.add_argument("--repeat", type=int, default=11)
-    for b in (b_io, b_sync, b_plan):
+    b_carry = bench_sub.add_parser("carry", help="the same carry in lockstep and timed mode")
+    b_carry.add_argument("--move", help="move file (default: the demo's bar, finely cut)")
+    for b in (b_io, b_sync, b_plan, b_carry):
         b.add_argument("--config", help="cell file (default: a simulated cell, scan period 0)")
         b.add_argument("--json", action="store_true", help="JSON (the only output format)")
 
@@ -164,13 +166,16 @@ def _config_check(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
+    from gateway.carry import load_cell
     from gateway.demo import run_demo  # the demo wiring imports the simulator
 
-    cfg = _load(args.config)
-    reports = asyncio.run(run_demo(cfg))
-    ok = all(r.connected and r.moved for r in reports)
+    cfg, text = load_cell(args.config)
+    reports, carried = asyncio.run(run_demo(cfg, text))
+    ok = all(r.connected and r.moved for r in reports) and carried.get("ok", False)
     if args.json:
-        _print_json({"cell": cfg.name, "ok": ok, "robots": [r.as_json() for r in reports]})
+        out: dict[str, Any] = {"cell": cfg.name, "ok": ok, "robots": [r.as_json() for r in reports]}
+        out["carry"] = carried
+        _print_json(out)
     else:
         print(f"cellsync demo on the simulated cell {cfg.name!r}")
         for r in reports:
@@ -180,6 +185,14 @@ def _demo(args: argparse.Namespace) -> int:
                 f"segments={r.segments_done} excursion={r.max_excursion_mm:.1f} mm  {state}"
             )
             print(f"      final joints {r.final_joints}")
+        if carried.get("ok"):
+            print(f"  carry: {carried['segments']} segments in lockstep; start skew p50/p99 "
+                  f"{carried['skew_ms_p50']}/{carried['skew_ms_p99']} ms, idle gap p99 "
+                  f"{carried['gap_ms_p99']} ms, grasp-distance error max "
+                  f"{carried['grasp_error_mm_max']} mm, {carried['total_s']} s "
+                  f"(plan minimum {carried['min_total_s']} s)")  # fmt: skip
+        else:
+            print(f"  carry: FAILED: {carried.get('error', 'not run')}")
     if not ok:
         return EXIT_UNREACHABLE if not all(r.connected for r in reports) else EXIT_FAILED
     return EXIT_OK
@@ -321,6 +334,21 @@ def _bench(args: argparse.Namespace) -> int:
 
     if args.bench_command == "plan":
         _print_json(bench.bench_plan(_load(args.config), args.segments, args.repeat))
+        return EXIT_OK
+    if args.bench_command == "carry":
+        from gateway.carry import CarryFault, CarryRefused, load_cell
+
+        cell_cfg, text = load_cell(args.config)
+        move = None
+        if args.move:
+            with open(args.move, encoding="utf-8") as f:
+                move = f.read()
+        try:
+            result = asyncio.run(bench.bench_carry(cell_cfg if args.config else None, text, move))
+        except (CarryFault, CarryRefused) as exc:
+            _print_json({"ok": False, "error": str(exc)})
+            return EXIT_FAILED
+        _print_json(result)
         return EXIT_OK
     cfg = config_mod.load(args.config) if args.config else None
     if cfg is not None and cfg.io is None:

@@ -89,6 +89,7 @@ class SimRobot:
     jog_degps: float = 60.0
     scan_period_s: float = 0.016
     scan_jitter_s: float = 0.0
+    fast_go_latency_s: float = 0.002  # go on a fast input (INT.EVENT); 0: the scan applies
 
 
 @dataclass(frozen=True)
@@ -322,9 +323,9 @@ def _kinematics(r: Reader, t: Any, key: str) -> Kinematics:
 
 
 def _sim(r: Reader, t: Any, key: str, kin: Kinematics) -> SimRobot:
-    t = r.table(
-        t, key, {"home", "capacity", "jog_mmps", "jog_degps", "scan_period_s", "scan_jitter_s"}
-    )
+    allowed = {"home", "capacity", "jog_mmps", "jog_degps", "scan_period_s", "scan_jitter_s",
+               "fast_go_latency_s"}  # fmt: skip
+    t = r.table(t, key, allowed)
     d = SimRobot()
     s = SimRobot(
         home=_v4(r.vector(t, "home", f"{key}.home", 4, d.home)),
@@ -333,6 +334,12 @@ def _sim(r: Reader, t: Any, key: str, kin: Kinematics) -> SimRobot:
         jog_degps=r.number(t, "jog_degps", f"{key}.jog_degps", d.jog_degps, positive=True),
         scan_period_s=r.number(
             t, "scan_period_s", f"{key}.scan_period_s", d.scan_period_s, 0.0, 1.0
+        ),
+        scan_jitter_s=r.number(
+            t, "scan_jitter_s", f"{key}.scan_jitter_s", d.scan_jitter_s, 0.0, 1.0
+        ),
+        fast_go_latency_s=r.number(
+            t, "fast_go_latency_s", f"{key}.fast_go_latency_s", d.fast_go_latency_s, 0.0, 1.0
         ),
     )
     for i, v in enumerate(s.home):

@@ -1,4 +1,6 @@
-"""`cellsync demo`: a simulated cell in-process, both robots connected and moved.
+"""`cellsync demo`: a simulated cell in-process, both robots connected, moved, and then
+carrying a bar together (translation, rotation, a composed move) in lockstep over the
+simulated I/O module, with the CX's 16 ms scan.
 
 Each robot downloads a small closed path around where it stands (a 40 mm square with a
 twist of the tool), the controller confirms count and checksum, and the segments are
@@ -11,7 +13,9 @@ from __future__ import annotations
 import asyncio
 import functools
 import math
+import tempfile
 from dataclasses import dataclass, field
+from importlib import resources
 from typing import Any
 
 import structlog
@@ -22,6 +26,7 @@ from drivers.link import ControllerLink
 from gateway import simwiring
 from gateway.cell import Cell
 from gateway.config import CellConfig
+from gateway.journal import Journal
 from protocol import messages as m
 from protocol.messages import ArmConfig, Trigger
 
@@ -103,8 +108,12 @@ class DoneWatch:
             unsubscribe()
 
 
-async def run_demo(cfg: CellConfig) -> list[RobotReport]:
+async def run_demo(
+    cfg: CellConfig, cell_text: str = ""
+) -> tuple[list[RobotReport], dict[str, Any]]:
+    """Move each robot, then carry the bar of examples/demo-carry.toml in lockstep."""
     reports = {r.name: RobotReport(r.name) for r in cfg.robots}
+    carried: dict[str, Any] = {}
     async with simwiring.SimulatedCell(cfg, ephemeral=True) as sim:
         cell = Cell(sim.config())
         try:
@@ -125,7 +134,27 @@ async def run_demo(cfg: CellConfig) -> list[RobotReport]:
                 reports[name].final_joints = [round(v, 3) for v in st.joints]
                 reports[name].final_pose = [round(v, 3) for v in st.pose]
             await cell.close()
-    return list(reports.values())
+        if all(r.moved for r in reports.values()) and cfg.io is not None:
+            carried = await _carry(sim, cell_text)
+    return list(reports.values()), carried
+
+
+async def _carry(sim: simwiring.SimulatedCell, cell_text: str) -> dict[str, Any]:
+    from gateway.carry import Carry, CarryFault, CarryRefused
+
+    move = resources.files("gateway").joinpath("examples").joinpath("demo-carry.toml").read_text()
+    with tempfile.TemporaryDirectory() as state:
+        journal = Journal.in_dir(state)
+        try:
+            result = await Carry(sim.config(), journal, cell_text=cell_text).run(move)
+        except (CarryFault, CarryRefused, LinkError) as exc:
+            log.error("demo carry failed", error=str(exc))
+            return {"ok": False, "error": str(exc)}
+        finally:
+            journal.close()
+    keys = ("segments", "skew_ms_p50", "skew_ms_p99", "gap_ms_p50", "gap_ms_p99",
+            "grasp_error_mm_max", "total_s", "min_total_s")  # fmt: skip
+    return {"ok": True, **{k: result.metrics[k] for k in keys}}
 
 
 async def _move_all(cell: Cell, reports: dict[str, RobotReport]) -> None:

@@ -8,12 +8,16 @@ BREAK, sets its done line to the parity of k and reports DONE over TCP. No pulse
 missed, and a restarted gateway reads from the lines where each robot stands.
 
 A robot's done for segment k is taken from whichever comes first: its done line or its
-TCP DONE. Lines are read as transitions, never as bare levels: with two levels, a line
-that lags behind a TCP DONE for k still shows parity(k-1), which equals parity(k+1), and
-a bare level would "confirm" k+1 before it ran. So a line confirms segment j only by
-changing after it was seen confirming j-1. A change with no segment released is a fault
-(a wrong-parity or stuck line), and so is a line that does not follow its robot's TCP DONE
-within LINE_LAG_S.
+TCP DONE. TCP is the authority; the line is its cross-check, and one that carries a
+segment only when segments last longer than the controller's output scan: two segments
+done within one scan flip the line twice in one update (aliasing), which the engine
+accepts when TCP says so, so with segments that short a stuck line is found only once it
+has not changed at all for the lag. Lines are read as transitions, never as bare levels:
+with two levels, a line that lags behind a TCP DONE for k still shows parity(k-1), which
+equals parity(k+1), and a bare level would "confirm" k+1 before it ran. So a line
+confirms segment j only by changing after it was seen confirming j-1. A change with no
+segment released is a fault (a wrong-parity line), and so is a line that does not follow
+its robot's TCP DONE within LINE_LAG_S (a stuck line).
 
 On any fault (a missed deadline, a module error, a FAULT or lost session on a link, a
 stale or out-of-order DONE) no robot is released again: the engine raises LockstepFault
@@ -116,6 +120,9 @@ class _Robot:
     tcp_done: int = 0  # last segment this robot's TCP DONE has confirmed
     tcp_at: float = 0.0  # when that TCP DONE arrived
     tcp_times: dict[int, float] = field(default_factory=dict)  # unit -> its TCP DONE's time
+    line_level: bool | None = None  # the line's last level read
+    line_changed_at: float = 0.0  # when that level was first read
+    tcp_at_change: int = 0  # tcp_done when the line last changed
 
     @property
     def done(self) -> int:
@@ -181,6 +188,8 @@ class Lockstep:
         for st in self._robots.values():
             st.line_seen = st.tcp_done = before
             st.tcp_times.clear()
+            st.line_level, st.line_changed_at = None, self.clock()
+            st.tcp_at_change = before
         for seen in self.dones.values():
             seen.clear()
         try:
@@ -318,6 +327,9 @@ class Lockstep:
         for name in self.map.robots:
             st = self._robots[name]
             level = levels[self.map.done_offset[name]]
+            if level != st.line_level:
+                st.line_level, st.line_changed_at = level, now
+                st.tcp_at_change = st.tcp_done
             if level != parity(st.line_seen):  # the line changed: it confirms line_seen + 1
                 nxt = st.line_seen + 1
                 if nxt > self.released:
@@ -329,15 +341,22 @@ class Lockstep:
                 st.line_seen = nxt
                 if nxt == k and name not in rec.done_at:
                     rec.done_at[name], rec.done_via[name] = now, "io"
-            elif (
-                st.tcp_done > st.line_seen
-                and now - st.tcp_times.get(st.line_seen + 1, now) > self.line_lag
-            ):  # the line has not followed the first TCP DONE it should have
+            elif st.tcp_done >= st.line_seen + 2:
+                # Two segments done within one output scan flip the line twice in one
+                # update (aliasing): with TCP two or more ahead, a level equal to the
+                # parity of line_seen is consistent with TCP's count, so the line
+                # catches up. It never confirms more than TCP has.
+                st.line_seen = st.tcp_done - (st.tcp_done - st.line_seen) % 2
+            still = now - st.line_changed_at > self.line_lag
+            first = st.tcp_times.get(st.line_seen + 1, now)
+            behind = st.tcp_done > st.line_seen and now - first > self.line_lag
+            if still and (behind or st.tcp_done - st.tcp_at_change >= 2):
+                # not followed TCP, or not changed at all while TCP counted two or more
                 raise self._stop(
                     k,
-                    f"done line stuck: DONE {st.line_seen + 1} came over TCP "
-                    f"{1000 * (now - st.tcp_times[st.line_seen + 1]):.0f} ms ago, the line "
-                    f"still shows segment {st.line_seen}",
+                    f"done line stuck: unchanged for {1000 * (now - st.line_changed_at):.0f} ms "
+                    f"while the controller reported segment {st.tcp_done} done over TCP; the "
+                    f"line still shows segment {st.line_seen}",
                     name,
                 )
 

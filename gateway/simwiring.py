@@ -38,7 +38,8 @@ def controller_spec(
         robot=robot.name, capacity=robot.sim.capacity, jog_mmps=robot.sim.jog_mmps,
         jog_degps=robot.sim.jog_degps,
         scan_period=robot.sim.scan_period_s if scan_s is None else scan_s,
-        scan_jitter=robot.sim.scan_jitter_s if scan_s is None else 0.0, seed=seed,
+        scan_jitter=robot.sim.scan_jitter_s if scan_s is None else 0.0,
+        fast_latency=robot.sim.fast_go_latency_s, seed=seed,
     )  # fmt: skip
     return SimControllerSpec(
         program=program, arm=arm, host=robot.host, port=0 if ephemeral else robot.port

@@ -39,7 +39,11 @@ class ProgramSpec:
     done_output: int = 1  # XDIO output wired back as the done line
     scan_period: float = 0.0  # I/O scan, s (CX 0.016, EX 0.001, 0 = react at once)
     scan_jitter: float = 0.0  # s: each scan instant lands up to this much late
-    seed: int = 0  # for the jitter: a run is reproducible
+    # A CX's fast inputs (1001-1004) with INT.EVENT react within 2 ms, whatever the scan
+    # (SmartController User's Guide): the go line belongs on one of them.
+    fast_inputs: tuple[int, ...] = (1001, 1002, 1003, 1004)
+    fast_latency: float = 0.002  # s, the most an INT.EVENT on a fast input takes; 0: scan
+    seed: int = 0  # for the jitter and the scan phase: a run is reproducible
 
 
 class RunPhase(Enum):
@@ -95,6 +99,8 @@ class ControllerProgram:
         self._segment_started = 0.0
         self._segment_end = 0.0  # loop time the current segment's motion ends
         self._rng = random.Random(spec.seed)
+        # Separate controllers scan at unrelated instants: each its own phase.
+        self._phase = self._rng.uniform(0.0, spec.scan_period)
         self.on_change: Callable[[], None] = lambda: None  # tests wait on this
         signals.watch(self._on_signal)
 
@@ -399,8 +405,9 @@ class ControllerProgram:
     def _next_scan(self) -> float:
         """Loop time of the next I/O scan instant (with its jitter)."""
         period = self.spec.scan_period
+        origin = self._boot + self._phase
         now = self._loop.time()
-        tick = (math.floor((now - self._boot) / period) + 1) * period + self._boot
+        tick = (math.floor((now - origin) / period) + 1) * period + origin
         return tick + self._rng.uniform(0.0, self.spec.scan_jitter)
 
     def _publish_done(self, level: bool) -> None:
@@ -417,7 +424,12 @@ class ControllerProgram:
         if self.spec.scan_period <= 0.0:
             self._sample_go()
             return
-        self._scan_timer = self._loop.call_at(self._next_scan(), self._sample_go)
+        s = self.spec
+        if s.go_input in s.fast_inputs and s.fast_latency > 0.0:  # INT.EVENT on a fast input
+            at = self._loop.time() + self._rng.uniform(0.0, s.fast_latency)
+        else:
+            at = self._next_scan()
+        self._scan_timer = self._loop.call_at(at, self._sample_go)
 
     def _sample_go(self) -> None:
         self._scan_timer = None

@@ -167,3 +167,12 @@ def test_gpio_pins_cannot_be_both_go_and_done() -> None:
 def test_lines_without_a_module_are_an_error() -> None:
     text = IO_GOOD[: IO_GOOD.index("[io]")]
     assert "io: robots name I/O lines but there is no [io] module" in _problems(text)
+
+
+def test_the_simulators_timing_keys_are_read() -> None:
+    text = GOOD.replace(
+        "port = 5000",
+        "port = 5000\nsim = { scan_period_s = 0.001, scan_jitter_s = 0.0005, fast_go_latency_s = 0.0 }",
+    )
+    sim = config.loads(text).robot("r1").sim
+    assert (sim.scan_period_s, sim.scan_jitter_s, sim.fast_go_latency_s) == (0.001, 0.0005, 0.0)
