@@ -37,6 +37,10 @@ def test_demo_json_reports_both_robots_connected_and_moved() -> None:
         assert r["max_excursion_mm"] > 40.0
         # the square closes: the robot ends where it started
         assert r["final_pose"] == pytest.approx(r["start_pose"], abs=0.01)
+    carry = out["carry"]
+    assert carry["ok"] is True and carry["segments"] > 0
+    for key in ("skew_ms_p99", "gap_ms_p99", "grasp_error_mm_max"):
+        assert carry[key] >= 0
 
 
 def test_demo_prints_a_readable_summary() -> None:
@@ -173,3 +177,70 @@ def test_bench_plan_prints_json() -> None:
     out = json.loads(proc.stdout)
     assert out["segments"] == 2000 and out["robots"] == 2
     assert out["plan_ms_p50"] > 0 and out["segments_per_s"] > 0
+
+
+async def test_run_carry_runs_and_lists_refuses_and_shows(tmp_path: Path) -> None:
+    """Against `cellsync sim` (configured ports): a carry, the journal, a refusal."""
+    from gateway.carry import load_cell
+    from gateway.simwiring import SimulatedCell
+
+    cfg, text = load_cell(None)
+    async with SimulatedCell(cfg, ephemeral=True) as sim:
+        live = sim.config()
+        cell_file = tmp_path / "cell.toml"
+        body = text
+        for r in cfg.robots:
+            body = body.replace(f"port = {r.port}", f"port = {live.robot(r.name).port}", 1)
+        assert cfg.io is not None and live.io is not None
+        body = body.replace(
+            f"port = {cfg.io.params['port']}", f"port = {live.io.params['port']}", 1
+        )
+        cell_file.write_text(body)
+        common = ["--config", str(cell_file), "--state-dir", str(tmp_path / "state")]
+        proc = await asyncio.create_subprocess_exec(
+            *CLI, "run", "carry", "gateway/examples/demo-carry.toml", *common, "--json",
+            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, env=ENV,
+        )  # fmt: skip
+        out, _ = await proc.communicate()
+        assert proc.returncode == 0
+        events = [json.loads(line) for line in out.decode().splitlines()]
+        assert events[0]["event"] == "start" and events[-1]["event"] == "done"
+        # the robots now stand at the end (= the start: the carry is closed) ... move one away
+        bad = tmp_path / "far.toml"
+        shifted = (  # the whole object 5 mm along the cell's x: the same length, elsewhere
+            Path("gateway/examples/demo-carry.toml").read_text()
+            .replace("pose = [325.0, 275.0, 337.0, 90.0]", "pose = [330.0, 275.0, 337.0, 90.0]")
+            .replace("pose = [325.0, -275.0, 337.0, -90.0]", "pose = [320.0, -275.0, 337.0, -90.0]")
+        )  # fmt: skip
+        bad.write_text(shifted)
+        proc = await asyncio.create_subprocess_exec(
+            *CLI, "run", "carry", str(bad), *common, "--json",
+            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, env=ENV,
+        )  # fmt: skip
+        out, _ = await proc.communicate()
+        assert proc.returncode == 2
+        refusal = json.loads(out.decode().splitlines()[-1])
+        assert refusal["event"] == "refused" and "r1 is 5.000 mm" in refusal["error"]
+    listed = run("runs", "--state-dir", str(tmp_path / "state"), "--json")
+    rows = json.loads(listed.stdout)
+    assert [r["outcome"] for r in rows] == ["done"]
+    shown = json.loads(
+        run(
+            "runs", "show", str(rows[0]["id"]), "--state-dir", str(tmp_path / "state"), "--json"
+        ).stdout
+    )
+    assert shown["last_completed"] == {"r1": shown["segments"], "r2": shown["segments"]}
+    assert shown["metrics"]["segments"] == shown["segments"]
+    missing = run("runs", "show", "999", "--state-dir", str(tmp_path / "state"))
+    assert missing.returncode == 2 and "no run 999" in missing.stderr
+
+
+def test_bench_carry_prints_both_modes() -> None:
+    proc = run("bench", "carry", "--json", timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    for mode in ("lockstep", "timed"):
+        for key in ("scan_ms", "segments", "skew_ms_p50", "skew_ms_p99", "gap_ms_p50",
+                    "gap_ms_p99", "total_s", "min_total_s", "grasp_error_mm_max"):  # fmt: skip
+            assert key in out[mode]
+        assert out[mode]["segments"] > 0
