@@ -227,7 +227,8 @@ async def bench_carry(cfg: CellConfig | None, cell_text: str, move: str | None) 
         journal = Journal.in_dir(state)
         try:
             for mode in ("lockstep", "timed"):
-                options = CarryOptions(mode=mode, block=20)
+                # a measurement: timed mode runs even where the plan's skew budget is small
+                options = CarryOptions(mode=mode, block=20, check_timed=False)
                 if cfg is not None:
                     result = await Carry(cfg, journal, cell_text=cell_text, options=options).run(
                         move

@@ -77,6 +77,10 @@ class CarryOptions:
     block: int = 20  # segments per checkpoint in timed mode
     start_tolerance_mm: float = START_TOLERANCE_MM
     line_lag_s: float = 0.25
+    # The block-start skew timed mode must expect: a fast input with INT.EVENT on a CX
+    # reacts within 2 ms. check_timed=False only for measurements (bench carry).
+    expected_skew_ms: float = 2.0
+    check_timed: bool = True
 
 
 @dataclass(frozen=True)
@@ -227,9 +231,24 @@ class Carry:
     def _plan(self, req: CarryRequest, hints: dict[str, float]) -> Plan:
         grasps = tuple(replace(g, q4=hints.get(g.robot, g.q4)) for g in req.grasps)
         try:
-            return plan(self.cfg, replace(req, grasps=grasps))
+            result = plan(self.cfg, replace(req, grasps=grasps))
         except PlanError as exc:
             raise CarryRefused(f"the plan is not valid: {exc}") from exc
+        o = self.options
+        if (
+            o.mode == "timed"
+            and o.check_timed
+            and not result.timed_allowed(o.expected_skew_ms / 1000)
+        ):
+            shift = result.max_grasp_speed * o.expected_skew_ms / 1000
+            raise CarryRefused(
+                f"timed mode: at {result.max_grasp_speed:.1f} mm/s a start skew of "
+                f"{o.expected_skew_ms:g} ms moves the grasps {shift:.3f} mm apart, over the "
+                f"linkage tolerance of {result.linkage_tolerance_mm:g} mm (the skew budget is "
+                f"{result.skew_budget_s * 1000:.3f} ms): run it in lockstep, slow the move "
+                "down, or widen the tolerance"
+            )
+        return result
 
     def _at_point(self, the_plan: Plan, states: dict[str, Any], j: int, what: str) -> None:
         tol = self.options.start_tolerance_mm

@@ -91,7 +91,7 @@ def _parser() -> argparse.ArgumentParser:
     carry_p.add_argument("--block", type=int, default=20, help="segments per checkpoint (timed)")
     resume_p = run_sub.add_parser("resume", help="continue a run that stopped on a fault")
     resume_p.add_argument("id", type=int)
-    resume_p.add_argument("--mode", choices=["lockstep", "timed"], default="lockstep")
+    resume_p.add_argument("--mode", choices=["lockstep", "timed"], help="default: the run's own")
     resume_p.add_argument("--block", type=int, default=20)
     runs_p = sub.add_parser("runs", help="the run journal")
     runs_p.add_argument("action", nargs="?", choices=["list", "show"], default="list")
@@ -234,7 +234,14 @@ def _run(args: argparse.Namespace) -> int:
 
     cfg, text = carry.load_cell(args.config)
     journal = Journal.in_dir(args.state_dir)
-    options = carry.CarryOptions(mode=args.mode, block=args.block)
+    mode = args.mode
+    if mode is None:  # a resumed run goes on as it ran
+        try:
+            mode = journal.run(args.id).mode
+        except CellsyncError as exc:
+            _report_error(args, "refused", str(exc))
+            return EXIT_BAD_INPUT
+    options = carry.CarryOptions(mode=mode, block=args.block, expected_skew_ms=cfg.expected_skew_ms)
     view = reporter(args.json)
     runner = carry.Carry(cfg, journal, cell_text=text, options=options, emit=view)
     try:

@@ -117,6 +117,7 @@ class CellConfig:
     robots: tuple[RobotConfig, ...]
     link: LinkSettings = field(default_factory=LinkSettings)
     io: IoConfig | None = None
+    expected_skew_ms: float = 2.0  # start skew of the go line: a CX fast input, INT.EVENT
     source: str = "<memory>"
 
     def robot(self, name: str) -> RobotConfig:
@@ -150,8 +151,9 @@ def _build(doc: dict[str, Any], source: str) -> CellConfig:
 
 def _cell(r: Reader, doc: dict[str, Any], source: str) -> CellConfig | None:
     top = r.table(doc, "", {"cell", "link", "robot", "io"})
-    cell = r.table(r.get(top, "cell", "cell", {}), "cell", {"name"})
+    cell = r.table(r.get(top, "cell", "cell", {}), "cell", {"name", "expected_skew_ms"})
     name = r.string(cell, "name", "cell.name")
+    skew = r.number(cell, "expected_skew_ms", "cell.expected_skew_ms", 2.0, 0.0, 1000.0)
     lk = r.table(
         r.get(top, "link", "link", {}),
         "link",
@@ -198,7 +200,9 @@ def _cell(r: Reader, doc: dict[str, Any], source: str) -> CellConfig | None:
         r.fail("io", "robots name I/O lines but there is no [io] module")
     if r.problems:
         return None
-    return CellConfig(name=name, robots=tuple(robots), link=link, io=io, source=source)
+    return CellConfig(
+        name=name, robots=tuple(robots), link=link, io=io, expected_skew_ms=skew, source=source
+    )
 
 
 def _io(r: Reader, t: Any, robots: list[RobotConfig]) -> IoConfig:

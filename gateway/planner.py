@@ -136,6 +136,23 @@ class Plan:
     linkage_error_mm: float  # worst |distance - object distance| over points and mid-segments
     limit_margin: tuple[float, str, int]  # (margin, robot, joint 1-4) closest to a limit
     singularity_margin_deg: float  # smallest |q2| anywhere
+    linkage_tolerance_mm: float = 0.05
+
+    @property
+    def max_grasp_speed(self) -> float:
+        """The fastest any grasp moves in any segment, mm/s."""
+        return max(float(r.speeds.max()) for r in self.robots) if self.segments else 0.0
+
+    @property
+    def skew_budget_s(self) -> float:
+        """The start skew that displaces the grasps by the linkage tolerance at the plan's
+        top speed: in timed mode, a controller's clock running ahead of the other's by
+        this much moves the grasps apart by the tolerance inside a block."""
+        v = self.max_grasp_speed
+        return math.inf if v <= 0 else self.linkage_tolerance_mm / v
+
+    def timed_allowed(self, expected_skew_s: float) -> bool:
+        return expected_skew_s <= self.skew_budget_s
 
     @property
     def segments(self) -> int:
@@ -155,6 +172,8 @@ class Plan:
             "linkage_error_mm_max": round(self.linkage_error_mm, 6),
             "closest_joint_limit": {"robot": robot, "joint": joint, "margin": round(margin, 3)},
             "singularity_margin_deg": round(self.singularity_margin_deg, 3),
+            "max_grasp_speed_mmps": round(self.max_grasp_speed, 3),
+            "timed_skew_budget_ms": round(self.skew_budget_s * 1000.0, 3),
         }
 
 
@@ -345,7 +364,7 @@ def plan(cell: CellConfig, req: CarryRequest) -> Plan:
     return Plan(
         robots=tuple(plans), durations=durations, move_of_segment=move_of_segment,
         segments_per_move=tuple(counts), linkage_error_mm=worst, limit_margin=worst_limit,
-        singularity_margin_deg=worst_sing,
+        singularity_margin_deg=worst_sing, linkage_tolerance_mm=s.linkage_tolerance_mm,
     )  # fmt: skip
 
 

@@ -109,8 +109,21 @@ async def test_a_lockstep_carry_runs_to_the_end_and_is_journalled(rig: Rig) -> N
     assert sum(e["event"] == "segment" for e in events) == SEGMENTS
 
 
+SLOW = MOVE.replace("speed_mmps = 150.0", "speed_mmps = 20.0")  # skew budget 2.5 ms
+
+
+async def test_timed_mode_is_refused_where_the_skew_budget_is_too_small(rig: Rig) -> None:
+    with pytest.raises(
+        CarryRefused,
+        match=r"timed mode: at 150\.0 mm/s a start skew of 2 ms moves the grasps 0\.300 mm apart",
+    ):
+        await rig.carry(mode="timed").run(MOVE)
+    assert rig.journal.runs() == []
+
+
 async def test_a_timed_carry_runs_blocks_without_gaps_inside_them(rig: Rig) -> None:
-    result = await rig.carry(mode="timed", block=10).run(MOVE)
+    assert plan(CFG, movefile.loads(SLOW)).timed_allowed(0.002)
+    result = await rig.carry(mode="timed", block=10).run(SLOW)
     assert result.outcome == "done"
     assert rig.journal.last_completed(result.run_id) == {"r1": SEGMENTS, "r2": SEGMENTS}
     assert result.metrics["gap_ms_p99"] < 1.0  # a property of blended blocks, not a benchmark
@@ -291,7 +304,10 @@ async def test_resume_refuses_while_a_fault_is_latched(rig: Rig) -> None:
 # ------------------------------------------------------------------ the gateway killed
 
 
-async def test_the_gateway_killed_mid_run_leaves_a_consistent_journal_and_resumes(rig: Rig) -> None:
+@pytest.mark.parametrize("kill_at", SEEDED)
+async def test_the_gateway_killed_mid_run_leaves_a_consistent_journal_and_resumes(
+    rig: Rig, kill_at: int
+) -> None:
     cell_file = rig.state_dir / "cell.toml"
     cell_file.write_text(_cell_text_for(rig.cfg))
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -302,7 +318,6 @@ async def test_the_gateway_killed_mid_run_leaves_a_consistent_journal_and_resume
         "--state-dir", str(rig.state_dir / "state"), "--json",
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, env=env,
     )  # fmt: skip
-    kill_at = SEEDED[0]
     assert proc.stdout is not None
     async with asyncio.timeout(30):
         while True:
