@@ -8,11 +8,13 @@ BREAK, sets its done line to the parity of k and reports DONE over TCP. No pulse
 missed, and a restarted gateway reads from the lines where each robot stands.
 
 A robot's done for segment k is taken from whichever comes first: its done line or its
-TCP DONE. TCP is the authority; the line is its cross-check, and one that carries a
-segment only when segments last longer than the controller's output scan: two segments
-done within one scan flip the line twice in one update (aliasing), which the engine
-accepts when TCP says so, so with segments that short a stuck line is found only once it
-has not changed at all for the lag. Lines are read as transitions, never as bare levels:
+TCP DONE. TCP is the authority; the line is its cross-check. The engine counts the
+line's transitions, so its count can only ever be behind the real one: a line that lags
+(the controller publishes its output at its next scan) or aliases (two segments done
+within one scan flip it twice in one update) delays what the line confirms, and TCP
+confirms instead; it can never confirm a segment that did not run. A stuck line is one
+that has not changed at all for the lag while TCP counted on. Lines are read as
+transitions, never as bare levels:
 with two levels, a line that lags behind a TCP DONE for k still shows parity(k-1), which
 equals parity(k+1), and a bare level would "confirm" k+1 before it ran. So a line
 confirms segment j only by changing after it was seen confirming j-1. A change with no
@@ -341,12 +343,6 @@ class Lockstep:
                 st.line_seen = nxt
                 if nxt == k and name not in rec.done_at:
                     rec.done_at[name], rec.done_via[name] = now, "io"
-            elif st.tcp_done >= st.line_seen + 2:
-                # Two segments done within one output scan flip the line twice in one
-                # update (aliasing): with TCP two or more ahead, a level equal to the
-                # parity of line_seen is consistent with TCP's count, so the line
-                # catches up. It never confirms more than TCP has.
-                st.line_seen = st.tcp_done - (st.tcp_done - st.line_seen) % 2
             still = now - st.line_changed_at > self.line_lag
             first = st.tcp_times.get(st.line_seen + 1, now)
             behind = st.tcp_done > st.line_seen and now - first > self.line_lag
