@@ -51,8 +51,6 @@ Emit = Callable[[Event], None]
 DEADLINE_FACTOR = 1.5
 DEADLINE_MARGIN_S = 0.5
 START_TOLERANCE_MM = 0.5  # and degrees of yaw: "at the start" means within this
-# Robots stopped inside one segment must be at the same fraction of it to resume there.
-FRACTION_TOLERANCE = 0.02
 HOLD_MARGIN_S = 1.0  # after a fault, how long beyond two segments a moving arm may take
 HOLD_POLL_S = 0.02  # state polls while waiting for an arm to finish its segment
 
@@ -155,11 +153,12 @@ class Carry:
                 counted[rp.robot] = k0
             points = {k for k, _ in at.values()}
             fractions = [f for _, f in at.values()]
-            if (
-                len(points) != 1
-                or -1 in points
-                or max(fractions) - min(fractions) > FRACTION_TOLERANCE
-            ):
+            common = sum(fractions) / len(fractions)
+            # Stopped inside one segment: each robot's distance from the common fraction
+            # (start skew makes them differ a little) within the start tolerance, the
+            # mismatch lockstep tolerates at every segment start anyway.
+            spread = _spread(the_plan, at, common)
+            if len(points) != 1 or -1 in points or spread > self.options.start_tolerance_mm:
                 where = ", ".join(
                     f"{n} is at no plan point or segment" if k < 0
                     else f"{n} stands at point {k}" if f == 0.0
@@ -172,7 +171,7 @@ class Carry:
                     "before the carry can go on"
                 )
             j = points.pop()
-            fraction = sum(fractions) / len(fractions)
+            fraction = common
             if j >= the_plan.segments:
                 raise CarryRefused(f"run {run_id}: every segment is done")
             if fraction == 0.0:
@@ -429,6 +428,17 @@ class Carry:
         return metrics.compute(engine.dones, offsets, bases, pairs,
                                float(the_plan.durations[start:].sum()), pose_segments,
                                checkpoints)  # fmt: skip
+
+
+def _spread(the_plan: Plan, at: dict[str, tuple[int, float]], common: float) -> float:
+    """The farthest any robot stands from the common fraction of its segment, mm."""
+    worst = 0.0
+    for rp in the_plan.robots:
+        k, f = at[rp.robot]
+        if 0 <= k < the_plan.segments:
+            length = float(np.linalg.norm(rp.points[k + 1][:3] - rp.points[k][:3]))
+            worst = max(worst, abs(f - common) * length)
+    return worst
 
 
 def _near(pose: Any, point: Any, tol: float) -> bool:
