@@ -101,6 +101,17 @@ def _parser() -> argparse.ArgumentParser:
         p_.add_argument("--state-dir", help="where the journal lives (default: $STATE_DIRECTORY)")
         p_.add_argument("--json", action="store_true")
 
+    serve = sub.add_parser("serve", help="run the daemon (systemd Type=notify)")
+    serve.add_argument("--config", required=True, help="cell file, e.g. /etc/cellsync/cell.toml")
+    st_p = sub.add_parser("status", help="both robots, their links and the I/O module")
+    stop_p = sub.add_parser("stop", help="stop all motion now")
+    for p_ in (serve, st_p, stop_p):
+        p_.add_argument(
+            "--runtime-dir", help="the control socket's directory (default: $RUNTIME_DIRECTORY)"
+        )
+    for p_ in (st_p, stop_p):
+        p_.add_argument("--json", action="store_true")
+
     cfg = sub.add_parser("config", help="configuration tools")
     cfg_sub = cfg.add_subparsers(dest="config_command", required=True, metavar="ACTION")
     check = cfg_sub.add_parser("check", help="validate a cell file completely")
@@ -133,6 +144,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _run(args)
         if args.command == "runs":
             return _runs(args)
+        if args.command == "serve":
+            return _serve(args)
+        if args.command in ("status", "stop"):
+            return _client(args)
     except ConfigError as exc:
         if getattr(args, "json", False):
             _print_json({"ok": False, "source": exc.source, "problems": exc.problems})
@@ -378,6 +393,70 @@ def _bench(args: argparse.Namespace) -> int:
         _print_json({"ok": False, "error": str(exc)})
         return EXIT_FAILED
     _print_json(result)
+    return EXIT_OK
+
+
+def _runtime_dir(given: str | None) -> str:
+    import os
+
+    if given:
+        return given
+    if os.environ.get("RUNTIME_DIRECTORY"):
+        return os.environ["RUNTIME_DIRECTORY"].split(":")[0]
+    if os.getuid() == 0:
+        return "/run/cellsync"
+    base = os.environ.get("XDG_RUNTIME_DIR") or f"/tmp/cellsync-{os.getuid()}"  # per user, 0750
+    return f"{base}/cellsync"
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from gateway.daemon import Daemon
+
+    logs.configure(sys.stdout, args.log_level if args.log_level != "warning" else "info")
+    cfg = config_mod.load(args.config)  # every problem named; the daemon does not start on any
+
+    async def main() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        await Daemon(cfg, Path(_runtime_dir(args.runtime_dir))).run(stop)
+
+    asyncio.run(main())
+    return EXIT_OK
+
+
+def _client(args: argparse.Namespace) -> int:
+    from gateway.api import ApiError, call
+
+    try:
+        result = asyncio.run(call(_runtime_dir(args.runtime_dir), args.command))
+    except (OSError, TimeoutError) as exc:
+        msg = f"the daemon is not reachable: {exc}"
+        _print_json({"ok": False, "error": msg}) if args.json else print(
+            f"cellsync: {msg}", file=sys.stderr
+        )
+        return EXIT_UNREACHABLE
+    except ApiError as exc:
+        _print_json({"ok": False, "error": str(exc), "code": exc.code}) if args.json else print(
+            f"cellsync: {exc.code}: {exc}", file=sys.stderr
+        )
+        return EXIT_FAILED
+    if args.json:
+        _print_json(result)
+    elif args.command == "status":
+        print(f"cell {result['cell']}: {'ready' if result['ready'] else 'not ready'}")
+        for r in result["robots"]:
+            pose = ", ".join(f"{v:.3f}" for v in r.get("pose", []))
+            print(f"  {r['name']}: link {r['link']}  {' '.join(r.get('flags', []))}  pose ({pose})")
+        if result["io"]:
+            print(f"  io {result['io']['backend']}: {result['io']['state']}")
+    else:
+        stopped = ", ".join(result["stopped"]) or "none"
+        unreachable = ", ".join(result["unreachable"]) or "none"
+        print(f"stopped: {stopped}; unreachable: {unreachable}")
     return EXIT_OK
 
 

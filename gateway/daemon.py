@@ -1,0 +1,165 @@
+"""`cellsync serve`: the daemon. asyncio, never forks, logs JSON lines on stdout.
+
+systemd Type=notify: READY=1 once every controller link and the I/O module are up,
+STATUS= whenever a link changes, WATCHDOG=1 from a task that checks the daemon's health
+(only when the watchdog is ours), STOPPING=1 on SIGTERM. On stop, motion is stopped at
+once (STOP), then the links close with BYE.
+
+This module orchestrates; the control API's framing is in api.py.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import functools
+import time
+from pathlib import Path
+from typing import Any
+
+import structlog
+
+from drivers.errors import IoError
+from drivers.io.base import IoBackend, IoState
+from drivers.link import LinkState
+from gateway.api import ApiError, ControlServer
+from gateway.cell import Cell
+from gateway.config import CellConfig
+from gateway.lockstep import make_io
+from gateway.notify import Notifier
+from protocol import messages as m
+from protocol.errors import CellsyncError
+
+log = structlog.get_logger("daemon")
+
+IO_RETRY_S = 1.0  # between attempts to open the I/O module while it is down
+
+
+class Daemon:
+    def __init__(
+        self, cfg: CellConfig, runtime_dir: Path, notifier: Notifier | None = None
+    ) -> None:
+        self.cfg = cfg
+        self.cell = Cell(cfg)
+        self.io: IoBackend | None = make_io(cfg) if cfg.io is not None else None
+        self.api = ControlServer(runtime_dir)
+        self.notify = notifier or Notifier()
+        self.started = time.monotonic()
+        self.ready = asyncio.Event()
+        self._changed = asyncio.Event()  # a link or the module changed state
+        self.api.method("ping", self._ping)
+        self.api.method("status", self._status)
+        self.api.method("stop", self._stop)
+
+    async def run(self, stop: asyncio.Event) -> None:
+        await self.api.start()
+        for name, link in self.cell.links.items():
+            link.add_state_listener(functools.partial(self._link_changed, name))
+            link.start()
+        tasks = [asyncio.create_task(self._open_io(), name="io"),
+                 asyncio.create_task(self._await_ready(), name="ready")]  # fmt: skip
+        interval = self.notify.watchdog_interval()
+        if interval is not None:
+            tasks.append(asyncio.create_task(self._watchdog(interval), name="watchdog"))
+        log.info("serving", socket=str(self.api.path), robots=list(self.cell.links))
+        try:
+            await stop.wait()
+        finally:
+            self.notify.send(STOPPING=1)
+            log.info("stopping")
+            for task in tasks:
+                task.cancel()
+            for task in tasks:
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
+            await self._stop({})
+            await self.api.close()
+            await self.cell.close()
+            if self.io is not None:
+                await self.io.close()
+
+    # ---------------------------------------------------------------- background tasks
+
+    async def _open_io(self) -> None:
+        if self.io is None:
+            return
+        while True:
+            try:
+                await self.io.open()
+            except IoError as exc:
+                log.warning("I/O module not reachable", error=str(exc))
+                await asyncio.sleep(IO_RETRY_S)  # retry pacing while the module is down
+            else:
+                log.info("I/O module open", backend=self.io.name)
+                self._changed.set()
+                return
+
+    def _all_up(self) -> bool:
+        links = all(link.state is LinkState.READY for link in self.cell.links.values())
+        return links and (self.io is None or self.io.state is IoState.READY)
+
+    async def _await_ready(self) -> None:
+        while not self._all_up():
+            self._changed.clear()
+            await self._changed.wait()
+        self.ready.set()
+        self.notify.send(READY=1, STATUS=self._summary())
+        log.info("ready", seconds=round(time.monotonic() - self.started, 3))
+
+    async def _watchdog(self, interval: float) -> None:
+        while True:
+            await asyncio.sleep(interval)  # the watchdog period itself
+            # The loop is alive (this ran); report health only then.
+            self.notify.send(WATCHDOG=1)
+
+    def _link_changed(self, robot: str, state: LinkState) -> None:
+        log.info("link", robot=robot, state=state.value)
+        self._changed.set()
+        if self.ready.is_set():
+            self.notify.send(STATUS=self._summary())
+
+    def _summary(self) -> str:
+        parts = [f"{n} {link.state.value}" for n, link in self.cell.links.items()]
+        if self.io is not None:
+            parts.append(f"io {self.io.state.value}")
+        return ", ".join(parts)
+
+    # ---------------------------------------------------------------- API methods
+
+    async def _ping(self, params: dict[str, Any]) -> dict[str, Any]:
+        return {"ready": self.ready.is_set(), "uptime_s": round(time.monotonic() - self.started, 3)}
+
+    async def _status(self, params: dict[str, Any]) -> dict[str, Any]:
+        if params:
+            raise ApiError("bad_request", f"status takes no params, got {sorted(params)}")
+        robots = []
+        for name, link in self.cell.links.items():
+            entry: dict[str, Any] = {"name": name, "link": link.state.value}
+            if link.state is LinkState.READY:
+                try:
+                    st = await link.get_state()
+                except CellsyncError as exc:
+                    entry["error"] = str(exc)
+                else:
+                    entry.update(
+                        joints=list(st.joints), pose=list(st.pose), error=st.error, run=st.run,
+                        segment=st.segment,
+                        flags=[f.name for f in m.StateFlag if st.state_flags & f],
+                    )  # fmt: skip
+            robots.append(entry)
+        io = None if self.io is None else {"backend": self.io.name, "state": self.io.state.value}
+        return {"cell": self.cfg.name, "ready": self.ready.is_set(), "robots": robots, "io": io}
+
+    async def _stop(self, params: dict[str, Any]) -> dict[str, Any]:
+        """Stop all motion now, on every controller that can be reached."""
+        stopped, unreachable = [], []
+        for name, link in self.cell.links.items():
+            if link.state is not LinkState.READY:
+                unreachable.append(name)
+                continue
+            try:
+                await link.ok(m.Stop)
+                stopped.append(name)
+            except CellsyncError:
+                unreachable.append(name)
+        return {"stopped": stopped, "unreachable": unreachable}

@@ -1,0 +1,169 @@
+"""The daemon as a subprocess against the simulated cell: systemd's notify protocol on a
+real datagram socket, the control API on its unix socket, the ops CLI as a user runs it."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from gateway.carry import load_cell
+from gateway.simwiring import SimulatedCell
+
+CLI = [sys.executable, "-m", "gateway.cli"]
+
+
+@dataclass
+class Served:
+    sim: SimulatedCell
+    proc: asyncio.subprocess.Process
+    notify: socket.socket
+    runtime: Path
+
+    async def datagram(self, timeout: float = 15.0) -> bytes:
+        loop = asyncio.get_running_loop()
+        return await asyncio.wait_for(loop.sock_recv(self.notify, 4096), timeout)
+
+    def cli(self, *args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([*CLI, *args, "--runtime-dir", str(self.runtime)],
+                              capture_output=True, text=True, timeout=30)  # fmt: skip
+
+
+def cell_file(tmp: Path, sim: SimulatedCell) -> Path:
+    cfg, text = load_cell(None)
+    live = sim.config()
+    for r in cfg.robots:
+        text = text.replace(f"port = {r.port}", f"port = {live.robot(r.name).port}", 1)
+    assert cfg.io is not None and live.io is not None
+    text = text.replace(f"port = {cfg.io.params['port']}", f"port = {live.io.params['port']}", 1)
+    path = tmp / "cell.toml"
+    path.write_text(text)
+    return path
+
+
+@pytest.fixture
+async def served(tmp_path: Path) -> AsyncIterator[Served]:
+    cfg, _ = load_cell(None)
+    async with SimulatedCell(cfg, ephemeral=True) as sim:
+        notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        notify.bind(str(tmp_path / "notify"))
+        notify.setblocking(False)
+        # Under /tmp in a directory others may traverse (pytest's own are 0700), so that a
+        # client of another uid reaches the daemon's 0750 directory and its socket.
+        parent = Path(tempfile.mkdtemp(prefix="cellsync-run-", dir="/tmp"))
+        parent.chmod(0o755)
+        runtime = parent / "run"
+        env = {**os.environ, "NOTIFY_SOCKET": str(tmp_path / "notify"), "PYTHONUNBUFFERED": "1"}
+        proc = await asyncio.create_subprocess_exec(
+            *CLI, "serve", "--config", str(cell_file(tmp_path, sim)), "--runtime-dir", str(runtime),
+            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, env=env,
+        )  # fmt: skip
+        s = Served(sim, proc, notify, runtime)
+        try:
+            yield s
+        finally:
+            if proc.returncode is None:
+                proc.kill()
+                await proc.wait()
+            notify.close()
+            shutil.rmtree(parent, ignore_errors=True)
+
+
+async def test_ready_status_and_a_clean_stop_on_sigterm(served: Served) -> None:
+    ready = await served.datagram()
+    assert ready.startswith(b"READY=1\nSTATUS=") and b"r1 ready" in ready and b"r2 ready" in ready
+    status = await asyncio.to_thread(served.cli, "status", "--json")
+    assert status.returncode == 0, status.stderr
+    out = json.loads(status.stdout)
+    assert out["ready"] is True and out["io"]["state"] == "ready"
+    assert {r["name"]: r["link"] for r in out["robots"]} == {"r1": "ready", "r2": "ready"}
+    assert all("POWER" in r["flags"] and len(r["joints"]) == 4 for r in out["robots"])
+    served.proc.send_signal(signal.SIGTERM)
+    assert await served.datagram() == b"STOPPING=1"
+    assert await asyncio.wait_for(served.proc.wait(), 10) == 0
+    assert served.proc.stdout is not None
+    lines = (await served.proc.stdout.read()).decode().splitlines()
+    assert lines and all(json.loads(line)["event"] for line in lines)  # JSON logs on stdout
+
+
+async def test_stop_halts_motion_on_every_controller(served: Served) -> None:
+    await served.datagram()
+    arm = served.sim.controllers["r1"].arm
+    x, y, z, yaw = arm.pose()
+    arm.move_linear((x, y - 100.0, z, yaw), speed=20.0)  # a long, slow move in progress
+    assert arm.moving()
+    stop = await asyncio.to_thread(served.cli, "stop", "--json")
+    assert stop.returncode == 0, stop.stderr
+    assert json.loads(stop.stdout) == {"stopped": ["r1", "r2"], "unreachable": []}
+    assert not arm.moving()
+
+
+async def test_a_malformed_request_gets_an_error_and_the_daemon_goes_on(served: Served) -> None:
+    await served.datagram()
+    reader, writer = await asyncio.open_unix_connection(str(served.runtime / "control.sock"))
+    for line, code in ((b"garbage\n", "bad_request"), (b"[1, 2]\n", "bad_request"),
+                       (b'{"v": 9, "method": "status"}\n', "bad_version"),
+                       (b'{"v": 1, "id": 3, "method": "launch"}\n', "unknown_method"),
+                       (b'{"v": 1, "id": 4, "method": "status", "params": {"x": 1}}\n', "bad_request")):  # fmt: skip
+        writer.write(line)
+        reply = json.loads(await reader.readline())
+        assert reply["ok"] is False and reply["error"]["code"] == code, reply
+    writer.write(b'{"v": 1, "id": 5, "method": "ping"}\n')
+    reply = json.loads(await reader.readline())
+    assert reply == {
+        "v": 1,
+        "id": 5,
+        "ok": True,
+        "result": {"ready": True, "uptime_s": reply["result"]["uptime_s"]},
+    }
+    writer.close()
+
+
+@pytest.mark.skipif(os.getuid() != 0, reason="needs root to start a client of another uid")
+async def test_a_client_of_another_uid_is_refused(served: Served) -> None:
+    await served.datagram()
+    assert oct(served.runtime.stat().st_mode & 0o777) == "0o750"
+    assert oct((served.runtime / "control.sock").stat().st_mode & 0o777) == "0o660"
+    served.runtime.chmod(0o755)  # loosened by mistake: the peer check still refuses
+    (served.runtime / "control.sock").chmod(0o666)
+    code = (
+        "import os, socket, sys\n"
+        "os.setgid(65534); os.setuid(65534)\n"
+        "s = socket.socket(socket.AF_UNIX); s.connect(sys.argv[1])\n"
+        "print(s.recv(4096).decode())\n"
+    )
+    out = await asyncio.to_thread(
+        subprocess.run, [sys.executable, "-c", code, str(served.runtime / "control.sock")],
+        capture_output=True, text=True, timeout=10,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    reply = json.loads(out.stdout)
+    assert reply["error"]["code"] == "forbidden" and "uid 65534" in reply["error"]["message"]
+
+
+def test_the_cli_says_when_no_daemon_runs(tmp_path: Path) -> None:
+    out = subprocess.run([*CLI, "status", "--json", "--runtime-dir", str(tmp_path)],
+                         capture_output=True, text=True, timeout=30)  # fmt: skip
+    assert out.returncode == 3
+    assert "not reachable" in json.loads(out.stdout)["error"]
+
+
+def test_the_daemon_does_not_start_on_a_bad_config(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[cell]\nname = "x"\n[[robot]]\nname = "r1"\nhost = "h"\nport = 0\n')
+    out = subprocess.run([*CLI, "serve", "--config", str(bad), "--runtime-dir", str(tmp_path / "run")],
+                         capture_output=True, text=True, timeout=30)  # fmt: skip
+    assert out.returncode == 2
+    assert "robot[0].port: must be within 1..65535" in out.stderr
+    assert not (tmp_path / "run").exists()
