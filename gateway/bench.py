@@ -249,3 +249,75 @@ async def bench_carry(cfg: CellConfig | None, cell_text: str, move: str | None) 
         finally:
             journal.close()
     return out
+
+
+async def bench_daemon(seconds: float) -> dict[str, Any]:
+    """`cellsync serve` connected to a simulated cell (a child process each) for
+    ``seconds``: start-up to READY=1, then its resident memory and its CPU while idle."""
+    import os
+    import socket
+    import tempfile
+    from pathlib import Path
+
+    async with simulated_cell_process(scan_ms=16.0) as cfg:
+        with tempfile.TemporaryDirectory() as tmp:
+            cell = Path(tmp) / "cell.toml"
+            cell.write_text(_cell_toml(cfg))
+            notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            notify.bind(str(Path(tmp) / "notify"))
+            notify.setblocking(False)
+            env = {**os.environ, "NOTIFY_SOCKET": str(Path(tmp) / "notify")}
+            t0 = time.perf_counter()
+            proc = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "gateway.cli", "serve", "--config", str(cell),
+                "--runtime-dir", str(Path(tmp) / "run"),
+                stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL, env=env,
+            )  # fmt: skip
+            try:
+                loop = asyncio.get_running_loop()
+                while not (await asyncio.wait_for(loop.sock_recv(notify, 4096), 30)).startswith(
+                    b"READY=1"
+                ):
+                    pass
+                ready_s = time.perf_counter() - t0
+                cpu0, w0 = _cpu_s(proc.pid), time.perf_counter()
+                await asyncio.sleep(seconds)  # the idle period being measured
+                cpu1, w1 = _cpu_s(proc.pid), time.perf_counter()
+                rss_kb = _rss_kb(proc.pid)
+            finally:
+                proc.terminate()
+                await proc.wait()
+                notify.close()
+    return {
+        "ready_s": round(ready_s, 3), "rss_mb": round(rss_kb / 1024, 1),
+        "idle_cpu_percent": round(100.0 * (cpu1 - cpu0) / (w1 - w0), 2), "seconds": seconds,
+    }  # fmt: skip
+
+
+def _cpu_s(pid: int) -> float:
+    import os
+
+    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()  # noqa: SIM115 - one read
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _rss_kb(pid: int) -> int:
+    for line in open(f"/proc/{pid}/status"):  # noqa: SIM115 - one read
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return 0
+
+
+def _cell_toml(cfg: CellConfig) -> str:
+    """The packaged simulated cell's file with the live addresses."""
+    from importlib import resources
+
+    text = (
+        resources.files("gateway").joinpath("examples").joinpath(config_mod.SIM_CONFIG).read_text()
+    )
+    base = config_mod.load_default_sim()
+    for r in base.robots:
+        text = text.replace(f"port = {r.port}", f"port = {cfg.robot(r.name).port}", 1)
+    assert base.io is not None
+    assert cfg.io is not None
+    return text.replace(f"port = {base.io.params['port']}", f"port = {cfg.io.params['port']}", 1)

@@ -64,7 +64,9 @@ def _parser() -> argparse.ArgumentParser:
     b_plan.add_argument("--repeat", type=int, default=11)
     b_carry = bench_sub.add_parser("carry", help="the same carry in lockstep and timed mode")
     b_carry.add_argument("--move", help="move file (default: the demo's bar, finely cut)")
-    for b in (b_io, b_sync, b_plan, b_carry):
+    b_daemon = bench_sub.add_parser("daemon", help="the daemon's start-up, memory and idle CPU")
+    b_daemon.add_argument("--seconds", type=float, default=30.0)
+    for b in (b_io, b_sync, b_plan, b_carry, b_daemon):
         b.add_argument("--config", help="cell file (default: a simulated cell, scan period 0)")
         b.add_argument("--json", action="store_true", help="JSON (the only output format)")
 
@@ -356,6 +358,9 @@ def _bench(args: argparse.Namespace) -> int:
 
     if args.bench_command == "plan":
         _print_json(bench.bench_plan(_load(args.config), args.segments, args.repeat))
+        return EXIT_OK
+    if args.bench_command == "daemon":
+        _print_json(asyncio.run(bench.bench_daemon(args.seconds)))
         return EXIT_OK
     if args.bench_command == "carry":
         from gateway.carry import CarryFault, CarryRefused, load_cell

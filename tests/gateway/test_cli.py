@@ -244,3 +244,10 @@ def test_bench_carry_prints_both_modes() -> None:
                     "gap_ms_p99", "total_s", "min_total_s", "grasp_error_mm_max"):  # fmt: skip
             assert key in out[mode]
         assert out[mode]["segments"] > 0
+
+
+def test_bench_daemon_prints_its_figures() -> None:
+    proc = run("bench", "daemon", "--json", "--seconds", "1", timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["ready_s"] > 0 and out["rss_mb"] > 0 and out["idle_cpu_percent"] >= 0
