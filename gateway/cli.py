@@ -107,11 +107,19 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument("--config", required=True, help="cell file, e.g. /etc/cellsync/cell.toml")
     st_p = sub.add_parser("status", help="both robots, their links and the I/O module")
     stop_p = sub.add_parser("stop", help="stop all motion now")
-    for p_ in (serve, st_p, stop_p):
+    jog_p = sub.add_parser("jog", help="move one robot by a step (through the daemon)")
+    jog_p.add_argument("robot")
+    how = jog_p.add_mutually_exclusive_group(required=True)
+    how.add_argument("--joint", nargs=2, type=float, metavar=("AXIS", "DELTA"),
+                     help="joint AXIS (1-4) by DELTA deg (mm for joint 3)")  # fmt: skip
+    how.add_argument("--world", nargs=4, type=float, metavar=("DX", "DY", "DZ", "DYAW"),
+                     help="the tool in a straight line, mm and deg")  # fmt: skip
+    jog_p.add_argument("--speed", type=float, default=10.0, help="deg/s or mm/s (default 10)")
+    for p_ in (serve, st_p, stop_p, jog_p):
         p_.add_argument(
             "--runtime-dir", help="the control socket's directory (default: $RUNTIME_DIRECTORY)"
         )
-    for p_ in (st_p, stop_p):
+    for p_ in (st_p, stop_p, jog_p):
         p_.add_argument("--json", action="store_true")
 
     cfg = sub.add_parser("config", help="configuration tools")
@@ -148,7 +156,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _runs(args)
         if args.command == "serve":
             return _serve(args)
-        if args.command in ("status", "stop"):
+        if args.command in ("status", "stop", "jog"):
             return _client(args)
     except ConfigError as exc:
         if getattr(args, "json", False):
@@ -436,8 +444,15 @@ def _serve(args: argparse.Namespace) -> int:
 def _client(args: argparse.Namespace) -> int:
     from gateway.api import ApiError, call
 
+    params: dict[str, Any] = {}
+    if args.command == "jog":
+        params = {"robot": args.robot, "speed": args.speed}
+        if args.joint:
+            params.update(mode="joint", axis=int(args.joint[0]), delta=args.joint[1])
+        else:
+            params.update(mode="world", by=list(args.world))
     try:
-        result = asyncio.run(call(_runtime_dir(args.runtime_dir), args.command))
+        result = asyncio.run(call(_runtime_dir(args.runtime_dir), args.command, params))
     except (OSError, TimeoutError) as exc:
         msg = f"the daemon is not reachable: {exc}"
         _print_json({"ok": False, "error": msg}) if args.json else print(
@@ -448,7 +463,9 @@ def _client(args: argparse.Namespace) -> int:
         _print_json({"ok": False, "error": str(exc), "code": exc.code}) if args.json else print(
             f"cellsync: {exc.code}: {exc}", file=sys.stderr
         )
-        return EXIT_FAILED
+        # bad input was refused before anything was sent; anything else failed on the way
+        bad = exc.code in ("bad_request", "bad_version", "unknown_method", "speed_cap")
+        return EXIT_BAD_INPUT if bad else EXIT_FAILED
     if args.json:
         _print_json(result)
     elif args.command == "status":
@@ -458,6 +475,8 @@ def _client(args: argparse.Namespace) -> int:
             print(f"  {r['name']}: link {r['link']}  {' '.join(r.get('flags', []))}  pose ({pose})")
         if result["io"]:
             print(f"  io {result['io']['backend']}: {result['io']['state']}")
+    elif args.command == "jog":
+        print(f"{result['robot']}: jog started")
     else:
         stopped = ", ".join(result["stopped"]) or "none"
         unreachable = ", ".join(result["unreachable"]) or "none"

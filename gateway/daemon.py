@@ -50,6 +50,7 @@ class Daemon:
         self.api.method("ping", self._ping)
         self.api.method("status", self._status)
         self.api.method("stop", self._stop)
+        self.api.method("jog", self._jog)
 
     async def run(self, stop: asyncio.Event) -> None:
         await self.api.start()
@@ -150,6 +151,52 @@ class Daemon:
         io = None if self.io is None else {"backend": self.io.name, "state": self.io.state.value}
         return {"cell": self.cfg.name, "ready": self.ready.is_set(), "robots": robots, "io": io}
 
+    async def _jog(self, params: dict[str, Any]) -> dict[str, Any]:
+        """One jog step: {"robot", "mode": "joint", "axis", "delta", "speed"} or
+        {"robot", "mode": "world", "by": [dx, dy, dz, dyaw], "speed"}. Everything is
+        checked here first (the controller checks its caps again); nothing is clamped."""
+        robot = params.get("robot")
+        link = self.cell.links.get(robot) if isinstance(robot, str) else None
+        if link is None:
+            raise ApiError(
+                "bad_request", f"robot: one of {', '.join(self.cell.links)}, got {robot!r}"
+            )
+        if link.state is not LinkState.READY or link.welcome is None:
+            raise ApiError("unavailable", f"{robot}: link {link.state.value}")
+        mode, speed = params.get("mode"), _number(params, "speed")
+        if not speed > 0:
+            raise ApiError("bad_request", f"speed must be positive, got {speed}")
+        caps = link.welcome
+        try:
+            if mode == "joint":
+                axis = params.get("axis")
+                if axis not in (1, 2, 3, 4):
+                    raise ApiError("bad_request", f"axis: 1 to 4, got {axis!r}")
+                cap = caps.jog_mmps if axis == 3 else caps.jog_degps
+                if speed > cap:
+                    raise ApiError(
+                        "speed_cap", f"{robot} joint {axis}: {speed:g} is over the jog cap {cap:g}"
+                    )
+                await link.ok(m.JogJoint, axis=axis, delta=_number(params, "delta"), speed=speed)
+            elif mode == "world":
+                by = params.get("by")
+                if not (isinstance(by, list) and len(by) == 4):
+                    raise ApiError("bad_request", "by: [dx, dy, dz, dyaw]")
+                vals = [_number({"v": v}, "v") for v in by]
+                if speed > caps.jog_mmps:
+                    raise ApiError(
+                        "speed_cap",
+                        f"{robot}: {speed:g} mm/s is over the jog cap {caps.jog_mmps:g}",
+                    )
+                await link.ok(
+                    m.JogWorld, dx=vals[0], dy=vals[1], dz=vals[2], dyaw=vals[3], speed=speed
+                )
+            else:
+                raise ApiError("bad_request", f"mode: joint or world, got {mode!r}")
+        except CellsyncError as exc:
+            raise ApiError("refused", str(exc)) from None
+        return {"robot": robot, "started": True}
+
     async def _stop(self, params: dict[str, Any]) -> dict[str, Any]:
         """Stop all motion now, on every controller that can be reached."""
         stopped, unreachable = [], []
@@ -163,3 +210,15 @@ class Daemon:
             except CellsyncError:
                 unreachable.append(name)
         return {"stopped": stopped, "unreachable": unreachable}
+
+
+def _number(params: dict[str, Any], key: str) -> float:
+    v = params.get(key)
+    if (
+        isinstance(v, bool)
+        or not isinstance(v, int | float)
+        or v != v
+        or v in (float("inf"), float("-inf"))
+    ):
+        raise ApiError("bad_request", f"{key} must be a finite number, got {v!r}")
+    return float(v)

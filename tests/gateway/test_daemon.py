@@ -167,3 +167,28 @@ def test_the_daemon_does_not_start_on_a_bad_config(tmp_path: Path) -> None:
     assert out.returncode == 2
     assert "robot[0].port: must be within 1..65535" in out.stderr
     assert not (tmp_path / "run").exists()
+
+
+async def test_jog_steps_a_robot_through_the_daemon_and_bad_jogs_move_nothing(
+    served: Served,
+) -> None:
+    await served.datagram()
+    ctl = served.sim.controllers["r1"]
+    q0 = ctl.arm.joints()
+    ok = await asyncio.to_thread(
+        served.cli, "jog", "r1", "--joint", "1", "5", "--speed", "20", "--json"
+    )
+    assert ok.returncode == 0, ok.stderr
+    await ctl.wait_until(lambda: not ctl.arm.moving(), timeout=5)
+    assert ctl.arm.joints()[0] == pytest.approx(q0[0] + 5.0, abs=1e-6)
+    q1 = ctl.arm.joints()
+    for args, code, text in (
+        (("r1", "--joint", "1", "5", "--speed", "500"), 2, "over the jog cap"),
+        (("r9", "--joint", "1", "5"), 2, "robot: one of r1, r2"),
+        (("r1", "--joint", "2", "200"), 1, "JOINT_LIMIT"),
+        (("r1", "--world", "900", "0", "0", "0"), 1, "UNREACHABLE"),
+    ):
+        out = await asyncio.to_thread(served.cli, "jog", *args, "--json")
+        assert out.returncode == code, (args, out.stdout, out.stderr)
+        assert text in json.loads(out.stdout)["error"]
+    assert ctl.arm.joints() == q1 and not ctl.arm.moving()
