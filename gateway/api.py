@@ -6,6 +6,8 @@ user, and members of the configured group are served; others are told so and dro
 No TCP listener.
 
 Request:  {"v": 1, "id": 7, "method": "status", "params": {}}
+Events:   {"v": 1, "method": "subscribe"} answers ok, then the connection carries
+          {"v": 1, "event": "link", "robot": "r1", "state": "backoff"} and the like.
 Response: {"v": 1, "id": 7, "ok": true, "result": {...}}
           {"v": 1, "id": 7, "ok": false, "error": {"code": "bad_request", "message": "..."}}
 
@@ -58,10 +60,21 @@ class ControlServer:
         self.group = group
         self.methods: dict[str, Handler] = {}
         self._server: asyncio.AbstractServer | None = None
+        self._subscribers: set[asyncio.StreamWriter] = set()
         self.refused = 0
 
     def method(self, name: str, handler: Handler) -> None:
         self.methods[name] = handler
+
+    def publish(self, event: dict[str, Any]) -> None:
+        """Send an event to every subscriber (a slow or gone one is dropped)."""
+        line = json.dumps({"v": API_VERSION, **event}).encode() + b"\n"
+        for writer in list(self._subscribers):
+            if writer.is_closing() or writer.transport.get_write_buffer_size() > MAX_REQUEST:
+                self._subscribers.discard(writer)
+                writer.close()
+                continue
+            writer.write(line)
 
     def allowed(self, uid: int, gid: int) -> bool:
         if uid in (0, os.getuid()):
@@ -117,10 +130,14 @@ class ControlServer:
                     break
                 except asyncio.IncompleteReadError:
                     break
-                await _reply(writer, await self._handle(line))
+                reply = await self._handle(line)
+                await _reply(writer, reply)
+                if reply.get("ok") and reply.get("result") == {"subscribed": True}:
+                    self._subscribers.add(writer)
         except ConnectionError:
             pass
         finally:
+            self._subscribers.discard(writer)
             writer.close()
 
     async def _handle(self, line: bytes) -> dict[str, Any]:
@@ -135,6 +152,8 @@ class ControlServer:
             return _error(rid, "bad_version", f"this daemon speaks version {API_VERSION}")
         method = req.get("method")
         params = req.get("params", {})
+        if method == "subscribe":
+            return {"v": API_VERSION, "id": rid, "ok": True, "result": {"subscribed": True}}
         if not isinstance(method, str) or method not in self.methods:
             return _error(
                 rid,
@@ -161,6 +180,25 @@ async def _reply(writer: asyncio.StreamWriter, obj: dict[str, Any]) -> None:
     writer.write(json.dumps(obj).encode() + b"\n")
     with contextlib.suppress(ConnectionError):
         await writer.drain()
+
+
+async def events(runtime_dir: str | Path) -> Any:
+    """Subscribe; yields {"event": "subscribed"} once the daemon has registered the
+    subscription, then each event it sends (an async generator)."""
+    path = Path(runtime_dir) / "control.sock"
+    reader, writer = await asyncio.open_unix_connection(str(path))
+    try:
+        writer.write(
+            json.dumps({"v": API_VERSION, "id": 1, "method": "subscribe"}).encode() + b"\n"
+        )
+        reply = json.loads(await reader.readline())
+        if not reply.get("ok"):
+            raise ApiError(reply["error"]["code"], reply["error"]["message"])
+        yield {"v": API_VERSION, "event": "subscribed"}
+        while line := await reader.readline():
+            yield json.loads(line)
+    finally:
+        writer.close()
 
 
 async def call(runtime_dir: str | Path, method: str, params: dict[str, Any] | None = None,

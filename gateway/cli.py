@@ -30,6 +30,8 @@ EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_BAD_INPUT = 2
 EXIT_UNREACHABLE = 3
+# status --watch shows poses again this often even when no event came (they move)
+WATCH_REFRESH_S = 1.0
 
 log = structlog.get_logger("cli")
 
@@ -121,6 +123,7 @@ def _parser() -> argparse.ArgumentParser:
         )
     for p_ in (st_p, stop_p, jog_p):
         p_.add_argument("--json", action="store_true")
+    st_p.add_argument("--watch", action="store_true", help="keep showing it, as it changes")
 
     cfg = sub.add_parser("config", help="configuration tools")
     cfg_sub = cfg.add_subparsers(dest="config_command", required=True, metavar="ACTION")
@@ -444,6 +447,8 @@ def _serve(args: argparse.Namespace) -> int:
 def _client(args: argparse.Namespace) -> int:
     from gateway.api import ApiError, call
 
+    if args.command == "status" and args.watch:
+        return _watch(args)
     params: dict[str, Any] = {}
     if args.command == "jog":
         params = {"robot": args.robot, "speed": args.speed}
@@ -481,6 +486,58 @@ def _client(args: argparse.Namespace) -> int:
         stopped = ", ".join(result["stopped"]) or "none"
         unreachable = ", ".join(result["unreachable"]) or "none"
         print(f"stopped: {stopped}; unreachable: {unreachable}")
+    return EXIT_OK
+
+
+def _watch(args: argparse.Namespace) -> int:
+    """status, shown again at every event from the daemon (and every second for poses):
+    a live table on a terminal, one JSON line a change off it."""
+    from gateway.api import call, events
+
+    runtime = _runtime_dir(args.runtime_dir)
+
+    def table(st: dict[str, Any]) -> Any:
+        from rich.table import Table
+
+        t = Table("robot", "link", "flags", "pose", title=f"cell {st['cell']}")
+        for r in st["robots"]:
+            pose = ", ".join(f"{v:.2f}" for v in r.get("pose", []))
+            t.add_row(r["name"], r["link"], " ".join(r.get("flags", [])), pose)
+        return t
+
+    async def main() -> None:
+        stream = events(runtime)
+        await anext(stream)  # subscribed
+        pending = asyncio.ensure_future(anext(stream))
+        live = None
+        if not args.json and sys.stdout.isatty():
+            from rich.live import Live
+
+            live = Live(auto_refresh=False)
+            live.start()
+        try:
+            while True:
+                st = await call(runtime, "status")
+                if live is not None:
+                    live.update(table(st), refresh=True)
+                else:
+                    _print_json(st)
+                done, _ = await asyncio.wait({pending}, timeout=WATCH_REFRESH_S)
+                if done:
+                    pending.result()
+                    pending = asyncio.ensure_future(anext(stream))
+        finally:
+            pending.cancel()
+            if live is not None:
+                live.stop()
+
+    try:
+        asyncio.run(main())
+    except (OSError, TimeoutError) as exc:
+        print(f"cellsync: the daemon is not reachable: {exc}", file=sys.stderr)
+        return EXIT_UNREACHABLE
+    except (KeyboardInterrupt, StopAsyncIteration):
+        pass
     return EXIT_OK
 
 

@@ -105,6 +105,7 @@ class Daemon:
             await self._changed.wait()
         self.ready.set()
         self.notify.send(READY=1, STATUS=self._summary())
+        self.api.publish({"event": "ready"})
         log.info("ready", seconds=round(time.monotonic() - self.started, 3))
 
     async def _watchdog(self, interval: float) -> None:
@@ -116,6 +117,7 @@ class Daemon:
     def _link_changed(self, robot: str, state: LinkState) -> None:
         log.info("link", robot=robot, state=state.value)
         self._changed.set()
+        self.api.publish({"event": "link", "robot": robot, "state": state.value})
         if self.ready.is_set():
             self.notify.send(STATUS=self._summary())
 

@@ -192,3 +192,43 @@ async def test_jog_steps_a_robot_through_the_daemon_and_bad_jogs_move_nothing(
         assert out.returncode == code, (args, out.stdout, out.stderr)
         assert text in json.loads(out.stdout)["error"]
     assert ctl.arm.joints() == q1 and not ctl.arm.moving()
+
+
+async def test_subscribers_get_link_events_as_they_happen(served: Served) -> None:
+    from gateway.api import events
+
+    await served.datagram()
+    stream = events(served.runtime)
+    assert (await anext(stream))["event"] == "subscribed"
+    served.sim.controllers["r2"].drop_connection()  # the link goes down and comes back
+    states = []
+    async with asyncio.timeout(10):
+        async for event in stream:
+            if event.get("robot") == "r2":
+                states.append(event["state"])
+                if event["state"] == "ready":
+                    break
+    assert states[0] == "backoff" and states[-1] == "ready"
+    await stream.aclose()
+
+
+async def test_status_watch_prints_a_line_at_every_change(served: Served) -> None:
+    await served.datagram()
+    watch = await asyncio.create_subprocess_exec(
+        *CLI, "status", "--watch", "--json", "--runtime-dir", str(served.runtime),
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        assert watch.stdout is not None
+        first = json.loads(await asyncio.wait_for(watch.stdout.readline(), 10))
+        assert {r["link"] for r in first["robots"]} == {"ready"}
+        served.sim.controllers["r2"].drop_connection()
+        async with asyncio.timeout(10):  # a line with r2 down, then one with it back
+            seen = []
+            while "ready" not in seen[1:]:
+                st = json.loads(await watch.stdout.readline())
+                seen.append(next(r["link"] for r in st["robots"] if r["name"] == "r2"))
+        assert any(s != "ready" for s in seen)
+    finally:
+        watch.terminate()
+        await watch.wait()
