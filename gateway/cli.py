@@ -107,6 +107,9 @@ def _parser() -> argparse.ArgumentParser:
 
     serve = sub.add_parser("serve", help="run the daemon (systemd Type=notify)")
     serve.add_argument("--config", required=True, help="cell file, e.g. /etc/cellsync/cell.toml")
+    serve.add_argument(
+        "--state-dir", help="journal and taught positions (default: $STATE_DIRECTORY)"
+    )
     st_p = sub.add_parser("status", help="both robots, their links and the I/O module")
     stop_p = sub.add_parser("stop", help="stop all motion now")
     jog_p = sub.add_parser("jog", help="move one robot by a step (through the daemon)")
@@ -117,11 +120,15 @@ def _parser() -> argparse.ArgumentParser:
     how.add_argument("--world", nargs=4, type=float, metavar=("DX", "DY", "DZ", "DYAW"),
                      help="the tool in a straight line, mm and deg")  # fmt: skip
     jog_p.add_argument("--speed", type=float, default=10.0, help="deg/s or mm/s (default 10)")
-    for p_ in (serve, st_p, stop_p, jog_p):
+    teach_p = sub.add_parser("teach", help="record where the robots stand under a name")
+    teach_p.add_argument("name", nargs="?", help="omit to list what is taught")
+    teach_p.add_argument("--robot", action="append", help="only this robot (repeatable)")
+    teach_p.add_argument("--grasps", action="store_true", help="print as [[grasp]] tables")
+    for p_ in (serve, st_p, stop_p, jog_p, teach_p):
         p_.add_argument(
             "--runtime-dir", help="the control socket's directory (default: $RUNTIME_DIRECTORY)"
         )
-    for p_ in (st_p, stop_p, jog_p):
+    for p_ in (st_p, stop_p, jog_p, teach_p):
         p_.add_argument("--json", action="store_true")
     st_p.add_argument("--watch", action="store_true", help="keep showing it, as it changes")
 
@@ -159,7 +166,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _runs(args)
         if args.command == "serve":
             return _serve(args)
-        if args.command in ("status", "stop", "jog"):
+        if args.command in ("status", "stop", "jog", "teach"):
             return _client(args)
     except ConfigError as exc:
         if getattr(args, "json", False):
@@ -438,7 +445,8 @@ def _serve(args: argparse.Namespace) -> int:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-        await Daemon(cfg, Path(_runtime_dir(args.runtime_dir))).run(stop)
+        state = Path(args.state_dir) if args.state_dir else None
+        await Daemon(cfg, Path(_runtime_dir(args.runtime_dir)), state_dir=state).run(stop)
 
     asyncio.run(main())
     return EXIT_OK
@@ -450,6 +458,10 @@ def _client(args: argparse.Namespace) -> int:
     if args.command == "status" and args.watch:
         return _watch(args)
     params: dict[str, Any] = {}
+    method = args.command
+    if args.command == "teach":
+        method = "teach" if args.name else "taught"
+        params = {"name": args.name, "robots": args.robot} if args.name else {}
     if args.command == "jog":
         params = {"robot": args.robot, "speed": args.speed}
         if args.joint:
@@ -457,7 +469,7 @@ def _client(args: argparse.Namespace) -> int:
         else:
             params.update(mode="world", by=list(args.world))
     try:
-        result = asyncio.run(call(_runtime_dir(args.runtime_dir), args.command, params))
+        result = asyncio.run(call(_runtime_dir(args.runtime_dir), method, params))
     except (OSError, TimeoutError) as exc:
         msg = f"the daemon is not reachable: {exc}"
         _print_json({"ok": False, "error": msg}) if args.json else print(
@@ -482,6 +494,17 @@ def _client(args: argparse.Namespace) -> int:
             print(f"  io {result['io']['backend']}: {result['io']['state']}")
     elif args.command == "jog":
         print(f"{result['robot']}: jog started")
+    elif args.command == "teach":
+        records = result["robots"] if args.name else result
+        if args.grasps and args.name:  # ready to paste into a move file
+            for robot, rec in records.items():
+                pose = ", ".join(f"{v:.3f}" for v in rec["pose"])
+                print(
+                    f'[[grasp]]\nrobot = "{robot}"\npose = [{pose}]\nq4 = {rec["joints"][3]:.3f}\n'
+                )
+        else:
+            for key, value in records.items():
+                print(f"{key}: {value}")
     else:
         stopped = ", ".join(result["stopped"]) or "none"
         unreachable = ", ".join(result["unreachable"]) or "none"

@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import functools
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,7 @@ from drivers.link import LinkState
 from gateway.api import ApiError, ControlServer
 from gateway.cell import Cell
 from gateway.config import CellConfig
+from gateway.journal import default_state_dir
 from gateway.lockstep import make_io
 from gateway.notify import Notifier
 from protocol import messages as m
@@ -37,7 +39,11 @@ IO_RETRY_S = 1.0  # between attempts to open the I/O module while it is down
 
 class Daemon:
     def __init__(
-        self, cfg: CellConfig, runtime_dir: Path, notifier: Notifier | None = None
+        self,
+        cfg: CellConfig,
+        runtime_dir: Path,
+        notifier: Notifier | None = None,
+        state_dir: Path | None = None,
     ) -> None:
         self.cfg = cfg
         self.cell = Cell(cfg)
@@ -51,6 +57,9 @@ class Daemon:
         self.api.method("status", self._status)
         self.api.method("stop", self._stop)
         self.api.method("jog", self._jog)
+        self.api.method("teach", self._teach)
+        self.api.method("taught", self._taught)
+        self.taught_file = (state_dir or default_state_dir()) / "taught.json"
 
     async def run(self, stop: asyncio.Event) -> None:
         await self.api.start()
@@ -198,6 +207,40 @@ class Daemon:
         except CellsyncError as exc:
             raise ApiError("refused", str(exc)) from None
         return {"robot": robot, "started": True}
+
+    async def _teach(self, params: dict[str, Any]) -> dict[str, Any]:
+        """Record where the robots stand under a name: each robot's pose and joints."""
+        name = params.get("name")
+        if not (isinstance(name, str) and name.replace("-", "").replace("_", "").isalnum()):
+            raise ApiError("bad_request", f"name: letters, digits, '-' and '_', got {name!r}")
+        robots = params.get("robots") or list(self.cell.links)
+        if not isinstance(robots, list) or not set(robots) <= set(self.cell.links):
+            raise ApiError("bad_request", f"robots: some of {', '.join(self.cell.links)}")
+        record = {}
+        for robot in robots:
+            link = self.cell.links[robot]
+            try:
+                st = await link.get_state()
+            except CellsyncError as exc:
+                raise ApiError("unavailable", f"{robot}: {exc}") from None
+            record[robot] = {"pose": list(st.pose), "joints": list(st.joints), "at": time.time()}
+        taught = self._load_taught()
+        taught[name] = record
+        self.taught_file.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.taught_file.with_suffix(".tmp")
+        tmp.write_text(json.dumps(taught, indent=1, sort_keys=True))
+        tmp.replace(self.taught_file)  # atomic: a crash leaves the old file or the new
+        return {"name": name, "robots": record}
+
+    async def _taught(self, params: dict[str, Any]) -> dict[str, Any]:
+        return self._load_taught()
+
+    def _load_taught(self) -> dict[str, Any]:
+        try:
+            data: dict[str, Any] = json.loads(self.taught_file.read_text())
+        except FileNotFoundError:
+            return {}
+        return data
 
     async def _stop(self, params: dict[str, Any]) -> dict[str, Any]:
         """Stop all motion now, on every controller that can be reached."""

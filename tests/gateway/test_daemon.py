@@ -67,6 +67,7 @@ async def served(tmp_path: Path) -> AsyncIterator[Served]:
         env = {**os.environ, "NOTIFY_SOCKET": str(tmp_path / "notify"), "PYTHONUNBUFFERED": "1"}
         proc = await asyncio.create_subprocess_exec(
             *CLI, "serve", "--config", str(cell_file(tmp_path, sim)), "--runtime-dir", str(runtime),
+            "--state-dir", str(tmp_path / "state"),
             stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, env=env,
         )  # fmt: skip
         s = Served(sim, proc, notify, runtime)
@@ -232,3 +233,18 @@ async def test_status_watch_prints_a_line_at_every_change(served: Served) -> Non
     finally:
         watch.terminate()
         await watch.wait()
+
+
+async def test_teach_records_named_positions_and_prints_grasps(served: Served) -> None:
+    await served.datagram()
+    out = await asyncio.to_thread(served.cli, "teach", "pick-1", "--json")
+    assert out.returncode == 0, out.stderr
+    taught = json.loads(out.stdout)
+    pose = served.sim.controllers["r1"].arm.pose()
+    assert taught["robots"]["r1"]["pose"] == pytest.approx(list(pose), abs=1e-3)
+    listed = json.loads((await asyncio.to_thread(served.cli, "teach", "--json")).stdout)
+    assert set(listed) == {"pick-1"} and set(listed["pick-1"]) == {"r1", "r2"}
+    grasps = await asyncio.to_thread(served.cli, "teach", "pick-2", "--robot", "r2", "--grasps")
+    assert grasps.stdout.startswith('[[grasp]]\nrobot = "r2"\npose = [')
+    bad = await asyncio.to_thread(served.cli, "teach", "no good", "--json")
+    assert bad.returncode == 2 and "name:" in json.loads(bad.stdout)["error"]
