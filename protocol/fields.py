@@ -87,12 +87,8 @@ class Real(FieldKind):
             raise ValueError(f"{value!r} is outside {self.lo:g}..{self.hi:g}")
 
 
-@dataclass(frozen=True)
-class Word(FieldKind):
-    """A name or keyword: a letter, then letters, digits, '.', '_' or '-'."""
-
-    max_len: int
-    choices: tuple[str, ...] = ()
+class _StringKind(FieldKind):
+    """A field whose text is its value: parsing is checking."""
 
     def parse(self, token: str) -> str:
         self.check(token)
@@ -100,6 +96,14 @@ class Word(FieldKind):
 
     def render(self, value: str) -> str:
         return value
+
+
+@dataclass(frozen=True)
+class Word(_StringKind):
+    """A name or keyword: a letter, then letters, digits, '.', '_' or '-'."""
+
+    max_len: int
+    choices: tuple[str, ...] = ()
 
     def check(self, value: Any) -> None:
         if not isinstance(value, str) or not _WORD_RE.match(value):
@@ -111,17 +115,10 @@ class Word(FieldKind):
 
 
 @dataclass(frozen=True)
-class Text(FieldKind):
+class Text(_StringKind):
     """Free text to the end of the line: printable ASCII, no leading or trailing space."""
 
     max_len: int
-
-    def parse(self, token: str) -> str:
-        self.check(token)
-        return token
-
-    def render(self, value: str) -> str:
-        return value
 
     def check(self, value: Any) -> None:
         if not isinstance(value, str):

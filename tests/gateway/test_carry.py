@@ -177,11 +177,17 @@ async def _io_silent(rig: Rig) -> None:
     rig.sim.module.set_silent(True)
 
 
-async def _stuck_done(rig: Rig) -> None:
+def _r2_done_input(rig: Rig) -> int:
     assert rig.sim.module is not None
     line = rig.cfg.robot("r2").io
     assert line is not None
-    rig.sim.module.stick_input(line.done, rig.sim.module.inputs[line.done])
+    return line.done
+
+
+async def _stuck_done(rig: Rig) -> None:
+    assert rig.sim.module is not None
+    n = _r2_done_input(rig)
+    rig.sim.module.stick_input(n, rig.sim.module.inputs[n])
 
 
 async def _late_done(rig: Rig) -> None:
@@ -203,9 +209,7 @@ async def _clear_io_silent(rig: Rig) -> None:
 
 async def _clear_stuck(rig: Rig) -> None:
     assert rig.sim.module is not None
-    line = rig.cfg.robot("r2").io
-    assert line is not None
-    rig.sim.module.stick_input(line.done, None)
+    rig.sim.module.stick_input(_r2_done_input(rig), None)
 
 
 async def _clear_estop(rig: Rig) -> None:
