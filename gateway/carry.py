@@ -19,7 +19,7 @@ import asyncio
 import contextlib
 import math
 import time
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -112,9 +112,22 @@ class Carry:
 
     # ---------------------------------------------------------------- entry points
 
-    async def run(self, move_text: str) -> CarryResult:
+    @contextlib.asynccontextmanager
+    async def _connected(
+        self, cell: Cell | None, io: IoBackend | None
+    ) -> AsyncIterator[tuple[Cell, IoBackend]]:
+        """The daemon's own links and module, or fresh ones for a standalone run."""
+        if cell is not None and io is not None:
+            yield cell, io
+            return
+        async with Cell(self.cfg) as own_cell, make_io(self.cfg) as own_io:
+            yield own_cell, own_io
+
+    async def run(
+        self, move_text: str, cell: Cell | None = None, io: IoBackend | None = None
+    ) -> CarryResult:
         req = movefile.loads(move_text, "<move file>")
-        async with Cell(self.cfg) as cell, make_io(self.cfg) as io:
+        async with self._connected(cell, io) as (cell, io):
             states = await self._states(cell)
             hints = {g.robot: states[g.robot].j4 for g in req.grasps}
             the_plan = self._plan(req, hints)
@@ -126,7 +139,9 @@ class Carry:
             )  # fmt: skip
             return await self._execute(cell, io, req, the_plan, jid, start=0)
 
-    async def resume(self, run_id: int) -> CarryResult:
+    async def resume(
+        self, run_id: int, cell: Cell | None = None, io: IoBackend | None = None
+    ) -> CarryResult:
         row = self.journal.run(run_id)
         if row.outcome in ("done",):
             raise CarryRefused(f"run {run_id} is done: nothing to resume")
@@ -134,7 +149,7 @@ class Carry:
             raise CarryRefused(f"the cell configuration changed since run {run_id}: plan it anew")
         req = movefile.loads(row.move_file, f"<move file of run {run_id}>")
         the_plan = self._plan(req, row.hints)
-        async with Cell(self.cfg) as cell, make_io(self.cfg) as io:
+        async with self._connected(cell, io) as (cell, io):
             states = await self._states(cell)
             # Where each robot stands: near the controller's own count of completed
             # segments (or the journal's, if the controller has lost the run), confirmed

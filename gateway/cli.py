@@ -100,6 +100,8 @@ def _parser() -> argparse.ArgumentParser:
     runs_p = sub.add_parser("runs", help="the run journal")
     runs_p.add_argument("action", nargs="?", choices=["list", "show"], default="list")
     runs_p.add_argument("id", nargs="?", type=int)
+    for p_ in (carry_p, resume_p):
+        p_.add_argument("--runtime-dir", help="run through the daemon whose socket is here")
     for p_ in (carry_p, resume_p, runs_p):
         p_.add_argument("--config", help="cell file (default: the packaged simulated cell)")
         p_.add_argument("--state-dir", help="where the journal lives (default: $STATE_DIRECTORY)")
@@ -263,6 +265,62 @@ def _plan(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    """Through the daemon when it runs (it owns the links); standalone otherwise."""
+    if _daemon_running(args.runtime_dir):
+        return _run_via_daemon(args)
+    return _run_standalone(args)
+
+
+def _daemon_running(given: str | None) -> bool:
+    import os
+
+    return os.path.exists(os.path.join(_runtime_dir(given), "control.sock"))
+
+
+def _run_via_daemon(args: argparse.Namespace) -> int:
+    """The daemon owns the links: ask it to run, then show its run events."""
+    from gateway.api import ApiError, call, events
+    from gateway.progress import reporter
+
+    runtime = _runtime_dir(args.runtime_dir)
+    params: dict[str, Any] = {"block": args.block}
+    if args.mode:
+        params["mode"] = args.mode
+    if args.run_command == "carry":
+        with open(args.file, encoding="utf-8") as f:
+            params["move"] = f.read()
+        method = "run_carry"
+    else:
+        params["run"] = args.id
+        method = "run_resume"
+    view = reporter(args.json)
+
+    async def main() -> int:
+        stream = events(runtime)
+        await anext(stream)  # subscribed: no event of this run can be missed
+        try:
+            run_id = (await call(runtime, method, params, timeout=60))["run"]
+        except ApiError as exc:
+            _report_error(args, exc.code, str(exc))
+            return EXIT_BAD_INPUT if exc.code in ("refused", "bad_request", "busy") else EXIT_FAILED
+        with view:
+            async for event in stream:
+                kind = str(event.get("event", ""))
+                if not kind.startswith("run.") or event.get("run") != run_id:
+                    continue
+                view({**event, "event": kind[4:]})
+                if kind in ("run.done", "run.fault"):
+                    return EXIT_OK if kind == "run.done" else EXIT_FAILED
+        return EXIT_FAILED
+
+    try:
+        return asyncio.run(main())
+    except (OSError, TimeoutError) as exc:
+        _report_error(args, "unreachable", f"the daemon is not reachable: {exc}")
+        return EXIT_UNREACHABLE
+
+
+def _run_standalone(args: argparse.Namespace) -> int:
     from gateway import carry
     from gateway.journal import Journal
     from gateway.progress import reporter
@@ -439,6 +497,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     logs.configure(sys.stdout, args.log_level if args.log_level != "warning" else "info")
     cfg = config_mod.load(args.config)  # every problem named; the daemon does not start on any
+    text = Path(args.config).read_text(encoding="utf-8")
 
     async def main() -> None:
         stop = asyncio.Event()
@@ -446,7 +505,8 @@ def _serve(args: argparse.Namespace) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
         state = Path(args.state_dir) if args.state_dir else None
-        await Daemon(cfg, Path(_runtime_dir(args.runtime_dir)), state_dir=state).run(stop)
+        daemon = Daemon(cfg, Path(_runtime_dir(args.runtime_dir)), state_dir=state, cell_text=text)
+        await daemon.run(stop)
 
     asyncio.run(main())
     return EXIT_OK

@@ -15,6 +15,7 @@ import contextlib
 import functools
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +45,7 @@ class Daemon:
         runtime_dir: Path,
         notifier: Notifier | None = None,
         state_dir: Path | None = None,
+        cell_text: str = "",
     ) -> None:
         self.cfg = cfg
         self.cell = Cell(cfg)
@@ -60,6 +62,11 @@ class Daemon:
         self.api.method("teach", self._teach)
         self.api.method("taught", self._taught)
         self.taught_file = (state_dir or default_state_dir()) / "taught.json"
+        self.state_dir = state_dir or default_state_dir()
+        self.cell_text = cell_text
+        self._run_task: asyncio.Task[None] | None = None
+        self.api.method("run_carry", self._run_carry)
+        self.api.method("run_resume", self._run_resume)
 
     async def run(self, stop: asyncio.Event) -> None:
         await self.api.start()
@@ -77,6 +84,10 @@ class Daemon:
         finally:
             self.notify.send(STOPPING=1)
             log.info("stopping")
+            if self._run_task is not None and not self._run_task.done():
+                self._run_task.cancel()  # the run ends as aborted, robots held at a boundary
+                with contextlib.suppress(asyncio.CancelledError):
+                    await self._run_task
             for task in tasks:
                 task.cancel()
             for task in tasks:
@@ -241,6 +252,60 @@ class Daemon:
         except FileNotFoundError:
             return {}
         return data
+
+    async def _run_carry(self, params: dict[str, Any]) -> dict[str, Any]:
+        move = params.get("move")
+        if not isinstance(move, str) or not move:
+            raise ApiError("bad_request", "move: the move file's text")
+        return await self._start_run(params, lambda carry: carry.run(move, self.cell, self.io))
+
+    async def _run_resume(self, params: dict[str, Any]) -> dict[str, Any]:
+        run_id = params.get("run")
+        if isinstance(run_id, bool) or not isinstance(run_id, int):
+            raise ApiError("bad_request", f"run: a run id, got {run_id!r}")
+        return await self._start_run(params, lambda carry: carry.resume(run_id, self.cell, self.io))
+
+    async def _start_run(
+        self, params: dict[str, Any], start: Callable[[Any], Any]
+    ) -> dict[str, Any]:
+        """Start a carry in the background; answer once it runs, or with why it did not."""
+        from gateway.carry import Carry, CarryFault, CarryOptions, CarryRefused
+        from gateway.journal import Journal
+
+        if self._run_task is not None and not self._run_task.done():
+            raise ApiError("busy", "a run is in progress")
+        if not self._all_up():
+            raise ApiError("unavailable", f"not every link is up: {self._summary()}")
+        mode = params.get("mode", "lockstep")
+        block = params.get("block", 20)
+        if mode not in ("lockstep", "timed") or not isinstance(block, int) or block < 1:
+            raise ApiError("bad_request", "mode: lockstep or timed; block: a positive integer")
+        started: asyncio.Future[int] = asyncio.get_running_loop().create_future()
+
+        def emit(event: dict[str, Any]) -> None:
+            if event.get("event") == "start" and not started.done():
+                started.set_result(int(event["run"]))
+            self.api.publish({**event, "event": "run." + str(event.get("event"))})
+
+        journal = Journal.in_dir(self.state_dir)
+        options = CarryOptions(mode=mode, block=block, expected_skew_ms=self.cfg.expected_skew_ms)
+        carry = Carry(self.cfg, journal, cell_text=self.cell_text, options=options, emit=emit)
+
+        async def body() -> None:
+            try:
+                await start(carry)
+            except CarryRefused as exc:
+                if not started.done():
+                    started.set_exception(ApiError("refused", str(exc)))
+            except CarryFault as exc:
+                log.error("run stopped on a fault", error=str(exc))
+                if not started.done():
+                    started.set_exception(ApiError("fault", str(exc)))
+            finally:
+                journal.close()
+
+        self._run_task = asyncio.create_task(body(), name="run")
+        return {"run": await started}
 
     async def _stop(self, params: dict[str, Any]) -> dict[str, Any]:
         """Stop all motion now, on every controller that can be reached."""

@@ -30,6 +30,7 @@ class Served:
     proc: asyncio.subprocess.Process
     notify: socket.socket
     runtime: Path
+    state: Path  # the daemon's state directory (journal, taught positions)
 
     async def datagram(self, timeout: float = 15.0) -> bytes:
         loop = asyncio.get_running_loop()
@@ -70,7 +71,7 @@ async def served(tmp_path: Path) -> AsyncIterator[Served]:
             "--state-dir", str(tmp_path / "state"),
             stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, env=env,
         )  # fmt: skip
-        s = Served(sim, proc, notify, runtime)
+        s = Served(sim, proc, notify, runtime, tmp_path / "state")
         try:
             yield s
         finally:
@@ -248,3 +249,25 @@ async def test_teach_records_named_positions_and_prints_grasps(served: Served) -
     assert grasps.stdout.startswith('[[grasp]]\nrobot = "r2"\npose = [')
     bad = await asyncio.to_thread(served.cli, "teach", "no good", "--json")
     assert bad.returncode == 2 and "name:" in json.loads(bad.stdout)["error"]
+
+
+async def test_run_carry_goes_through_the_daemon_when_it_runs(served: Served) -> None:
+    await served.datagram()
+    out = await asyncio.to_thread(
+        served.cli, "run", "carry", "gateway/examples/demo-carry.toml", "--json"
+    )
+    assert out.returncode == 0, out.stdout + out.stderr
+    events = [json.loads(line) for line in out.stdout.splitlines()]
+    assert events[0]["event"] == "start" and events[-1]["event"] == "done"
+    run_id = events[-1]["run"]
+    # the daemon journals in its own state directory
+    shown = await asyncio.to_thread(
+        subprocess.run, [*CLI, "runs", "show", str(run_id), "--json", "--state-dir", str(served.state)],
+        capture_output=True, text=True, timeout=30,
+    )  # fmt: skip
+    assert json.loads(shown.stdout)["outcome"] == "done"
+    bad = await asyncio.to_thread(
+        served.cli, "run", "carry", "gateway/examples/carry.toml", "--json"
+    )
+    assert bad.returncode == 2
+    assert "not at the plan's start" in json.loads(bad.stdout.splitlines()[-1])["error"]
