@@ -122,15 +122,17 @@ def _parser() -> argparse.ArgumentParser:
     how.add_argument("--world", nargs=4, type=float, metavar=("DX", "DY", "DZ", "DYAW"),
                      help="the tool in a straight line, mm and deg")  # fmt: skip
     jog_p.add_argument("--speed", type=float, default=10.0, help="deg/s or mm/s (default 10)")
+    reset_p = sub.add_parser("reset", help="clear latched faults once their cause is cleared")
+    reset_p.add_argument("robots", nargs="*", help="default: every robot")
     teach_p = sub.add_parser("teach", help="record where the robots stand under a name")
     teach_p.add_argument("name", nargs="?", help="omit to list what is taught")
     teach_p.add_argument("--robot", action="append", help="only this robot (repeatable)")
     teach_p.add_argument("--grasps", action="store_true", help="print as [[grasp]] tables")
-    for p_ in (serve, st_p, stop_p, jog_p, teach_p):
+    for p_ in (serve, st_p, stop_p, jog_p, teach_p, reset_p):
         p_.add_argument(
             "--runtime-dir", help="the control socket's directory (default: $RUNTIME_DIRECTORY)"
         )
-    for p_ in (st_p, stop_p, jog_p, teach_p):
+    for p_ in (st_p, stop_p, jog_p, teach_p, reset_p):
         p_.add_argument("--json", action="store_true")
     st_p.add_argument("--watch", action="store_true", help="keep showing it, as it changes")
 
@@ -168,7 +170,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _runs(args)
         if args.command == "serve":
             return _serve(args)
-        if args.command in ("status", "stop", "jog", "teach"):
+        if args.command in ("status", "stop", "jog", "teach", "reset"):
             return _client(args)
     except ConfigError as exc:
         if getattr(args, "json", False):
@@ -522,6 +524,8 @@ def _client(args: argparse.Namespace) -> int:
     if args.command == "teach":
         method = "teach" if args.name else "taught"
         params = {"name": args.name, "robots": args.robot} if args.name else {}
+    if args.command == "reset":
+        params = {"robots": args.robots}
     if args.command == "jog":
         params = {"robot": args.robot, "speed": args.speed}
         if args.joint:
@@ -554,6 +558,10 @@ def _client(args: argparse.Namespace) -> int:
             print(f"  io {result['io']['backend']}: {result['io']['state']}")
     elif args.command == "jog":
         print(f"{result['robot']}: jog started")
+    elif args.command == "reset":
+        print(f"reset: {', '.join(result['reset']) or 'none'}")
+        for robot, why in result["refused"].items():
+            print(f"  {robot}: {why}")
     elif args.command == "teach":
         records = result["robots"] if args.name else result
         if args.grasps and args.name:  # ready to paste into a move file

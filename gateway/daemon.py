@@ -60,6 +60,7 @@ class Daemon:
         self.api.method("stop", self._stop)
         self.api.method("jog", self._jog)
         self.api.method("teach", self._teach)
+        self.api.method("reset", self._reset)
         self.api.method("taught", self._taught)
         self.taught_file = (state_dir or default_state_dir()) / "taught.json"
         self.state_dir = state_dir or default_state_dir()
@@ -306,6 +307,21 @@ class Daemon:
 
         self._run_task = asyncio.create_task(body(), name="run")
         return {"run": await started}
+
+    async def _reset(self, params: dict[str, Any]) -> dict[str, Any]:
+        """RESET latched faults (the operator has cleared the cause). Refused by a
+        controller whose e-stop is still open; nothing moves."""
+        robots = params.get("robots") or list(self.cell.links)
+        if not isinstance(robots, list) or not set(robots) <= set(self.cell.links):
+            raise ApiError("bad_request", f"robots: some of {', '.join(self.cell.links)}")
+        done, refused = [], {}
+        for name in robots:
+            try:
+                await self.cell.links[name].ok(m.Reset)
+                done.append(name)
+            except CellsyncError as exc:
+                refused[name] = str(exc)
+        return {"reset": done, "refused": refused}
 
     async def _stop(self, params: dict[str, Any]) -> dict[str, Any]:
         """Stop all motion now, on every controller that can be reached."""

@@ -271,3 +271,51 @@ async def test_run_carry_goes_through_the_daemon_when_it_runs(served: Served) ->
     )
     assert bad.returncode == 2
     assert "not at the plan's start" in json.loads(bad.stdout.splitlines()[-1])["error"]
+
+
+async def test_the_daemon_killed_mid_run_and_restarted_resumes_from_the_controllers(
+    served: Served, tmp_path: Path
+) -> None:
+    from gateway.api import events
+
+    await served.datagram()
+    stream = events(served.runtime)
+    await anext(stream)
+    run = await asyncio.create_subprocess_exec(
+        *CLI, "run", "carry", "gateway/examples/demo-carry.toml", "--json", "--runtime-dir",
+        str(served.runtime), stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL,
+    )  # fmt: skip
+    async with asyncio.timeout(20):
+        async for event in stream:
+            if event.get("event") == "run.segment" and event["done"] >= 10:
+                served.proc.send_signal(signal.SIGKILL)  # the daemon dies mid-run
+                run_id = event["run"]
+                break
+    await served.proc.wait()
+    await run.wait()
+    for ctl in served.sim.controllers.controllers:  # the controllers hold the robots
+        await ctl.wait_until(lambda c=ctl: not c.connected and not c.arm.moving(), timeout=5)
+    # a new daemon on the same state and runtime directories
+    env = {**os.environ, "NOTIFY_SOCKET": str(tmp_path / "notify"), "PYTHONUNBUFFERED": "1"}
+    served.proc = await asyncio.create_subprocess_exec(
+        *CLI, "serve", "--config", str(tmp_path / "cell.toml"), "--runtime-dir", str(served.runtime),
+        "--state-dir", str(served.state), stdout=asyncio.subprocess.DEVNULL,
+        stderr=asyncio.subprocess.DEVNULL, env=env,
+    )  # fmt: skip
+    assert (await served.datagram()).startswith(b"READY=1")
+    status = json.loads((await asyncio.to_thread(served.cli, "status", "--json")).stdout)
+    segments = {r["name"]: r["segment"] for r in status["robots"]}
+    assert (
+        len(set(segments.values())) == 1 and min(segments.values()) >= 10
+    )  # state from the controllers
+    assert all("FAULT" in r["flags"] for r in status["robots"])  # the session was lost mid-run
+    listed = await asyncio.to_thread(
+        subprocess.run, [*CLI, "runs", "--json", "--state-dir", str(served.state)],
+        capture_output=True, text=True, timeout=30,
+    )  # fmt: skip
+    assert json.loads(listed.stdout)[0]["outcome"] == "running"  # journal intact: it never ended
+    cleared = await asyncio.to_thread(served.cli, "reset", "--json")  # the operator clears them
+    assert json.loads(cleared.stdout) == {"reset": ["r1", "r2"], "refused": {}}
+    resumed = await asyncio.to_thread(served.cli, "run", "resume", str(run_id), "--json")
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert json.loads(resumed.stdout.splitlines()[-1])["event"] == "done"
