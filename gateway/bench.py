@@ -18,6 +18,7 @@ import sys
 import time
 from collections.abc import AsyncIterator, Sequence
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -262,7 +263,7 @@ async def bench_daemon(seconds: float) -> dict[str, Any]:
     async with simulated_cell_process(scan_ms=16.0) as cfg:
         with tempfile.TemporaryDirectory() as tmp:
             cell = Path(tmp) / "cell.toml"
-            cell.write_text(_cell_toml(cfg))
+            cell.write_text(config_mod.sim_text_with_ports(cfg))
             notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
             notify.bind(str(Path(tmp) / "notify"))
             notify.setblocking(False)
@@ -297,27 +298,12 @@ async def bench_daemon(seconds: float) -> dict[str, Any]:
 def _cpu_s(pid: int) -> float:
     import os
 
-    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()  # noqa: SIM115 - one read
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _rss_kb(pid: int) -> int:
-    for line in open(f"/proc/{pid}/status"):  # noqa: SIM115 - one read
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
             return int(line.split()[1])
     return 0
-
-
-def _cell_toml(cfg: CellConfig) -> str:
-    """The packaged simulated cell's file with the live addresses."""
-    from importlib import resources
-
-    text = (
-        resources.files("gateway").joinpath("examples").joinpath(config_mod.SIM_CONFIG).read_text()
-    )
-    base = config_mod.load_default_sim()
-    for r in base.robots:
-        text = text.replace(f"port = {r.port}", f"port = {cfg.robot(r.name).port}", 1)
-    assert base.io is not None
-    assert cfg.io is not None
-    return text.replace(f"port = {base.io.params['port']}", f"port = {cfg.io.params['port']}", 1)

@@ -131,9 +131,26 @@ def load(path: str | Path) -> CellConfig:
     return _build(read_toml(path), str(path))
 
 
+def default_sim_text() -> str:
+    """The packaged simulated cell's file, as text."""
+    return resources.files("gateway").joinpath("examples").joinpath(SIM_CONFIG).read_text("utf-8")
+
+
 def load_default_sim() -> CellConfig:
-    text = resources.files("gateway").joinpath("examples").joinpath(SIM_CONFIG).read_text("utf-8")
-    return loads(text, f"<packaged {SIM_CONFIG}>")
+    return loads(default_sim_text(), f"<packaged {SIM_CONFIG}>")
+
+
+def sim_text_with_ports(live: CellConfig) -> str:
+    """The packaged simulated cell's file with each port replaced by ``live``'s (a
+    simulated cell on ephemeral ports), for a process that reads a cell file."""
+    text, base = default_sim_text(), load_default_sim()
+    for r in base.robots:
+        text = text.replace(f"port = {r.port}", f"port = {live.robot(r.name).port}", 1)
+    if base.io is not None and live.io is not None:
+        text = text.replace(
+            f"port = {base.io.params['port']}", f"port = {live.io.params['port']}", 1
+        )
+    return text
 
 
 def loads(text: str, source: str = "<string>") -> CellConfig:

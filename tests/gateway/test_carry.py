@@ -313,7 +313,7 @@ async def test_the_gateway_killed_mid_run_leaves_a_consistent_journal_and_resume
     rig: Rig, kill_at: int
 ) -> None:
     cell_file = rig.state_dir / "cell.toml"
-    cell_file.write_text(_cell_text_for(rig.cfg))
+    cell_file.write_text(config_mod.sim_text_with_ports(rig.cfg))
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     move = rig.state_dir / "carry.toml"
     move.write_text(MOVE)
@@ -361,15 +361,6 @@ async def test_the_gateway_killed_mid_run_leaves_a_consistent_journal_and_resume
             assert sorted(s for s, r in done if r == robot) == list(range(1, SEGMENTS + 1))
     finally:
         journal.close()
-
-
-def _cell_text_for(cfg: config_mod.CellConfig) -> str:
-    """The packaged simulated cell's text with the live ports."""
-    text = CELL_TEXT
-    for r in CFG.robots:
-        text = text.replace(f"port = {r.port}", f"port = {cfg.robot(r.name).port}", 1)
-    assert CFG.io is not None and cfg.io is not None
-    return text.replace(f"port = {CFG.io.params['port']}", f"port = {cfg.io.params['port']}", 1)
 
 
 async def test_both_sessions_lost_inside_a_segment_resume_from_inside_it(rig: Rig) -> None:

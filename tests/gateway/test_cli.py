@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from drivers.link import ControllerLink, LinkConfig
+from gateway import config as config_mod
 from protocol import messages as m
 
 CLI = [sys.executable, "-m", "gateway.cli"]
@@ -184,18 +185,11 @@ async def test_run_carry_runs_and_lists_refuses_and_shows(tmp_path: Path) -> Non
     from gateway.carry import load_cell
     from gateway.simwiring import SimulatedCell
 
-    cfg, text = load_cell(None)
+    cfg, _ = load_cell(None)
     async with SimulatedCell(cfg, ephemeral=True) as sim:
         live = sim.config()
         cell_file = tmp_path / "cell.toml"
-        body = text
-        for r in cfg.robots:
-            body = body.replace(f"port = {r.port}", f"port = {live.robot(r.name).port}", 1)
-        assert cfg.io is not None and live.io is not None
-        body = body.replace(
-            f"port = {cfg.io.params['port']}", f"port = {live.io.params['port']}", 1
-        )
-        cell_file.write_text(body)
+        cell_file.write_text(config_mod.sim_text_with_ports(live))
         common = ["--config", str(cell_file), "--state-dir", str(tmp_path / "state")]
         proc = await asyncio.create_subprocess_exec(
             *CLI, "run", "carry", "gateway/examples/demo-carry.toml", *common, "--json",

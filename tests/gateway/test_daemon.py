@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 
 from gateway.carry import load_cell
+from gateway.config import sim_text_with_ports
 from gateway.simwiring import SimulatedCell
 
 CLI = [sys.executable, "-m", "gateway.cli"]
@@ -42,14 +43,8 @@ class Served:
 
 
 def cell_file(tmp: Path, sim: SimulatedCell) -> Path:
-    cfg, text = load_cell(None)
-    live = sim.config()
-    for r in cfg.robots:
-        text = text.replace(f"port = {r.port}", f"port = {live.robot(r.name).port}", 1)
-    assert cfg.io is not None and live.io is not None
-    text = text.replace(f"port = {cfg.io.params['port']}", f"port = {live.io.params['port']}", 1)
     path = tmp / "cell.toml"
-    path.write_text(text)
+    path.write_text(sim_text_with_ports(sim.config()))
     return path
 
 
