@@ -13,6 +13,11 @@ Response: {"v": 1, "id": 7, "ok": true, "result": {...}}
 
 A malformed request gets an error and the daemon goes on. Methods are registered by the
 daemon; each validates its own params.
+
+TCP (off unless the cell file's [daemon] listen is set; loopback only): the same lines,
+but a connection's first request must be {"v": 1, "id": 1, "method": "auth", "params":
+{"token": "..."}}; anything else, or a wrong token, is answered "unauthorized" and the
+connection closed. SO_PEERCRED means nothing over TCP: the token is the only check.
 """
 
 from __future__ import annotations
@@ -20,12 +25,14 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import grp
+import hmac
 import json
 import os
 import pwd
 import socket
 import struct
-from collections.abc import Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +42,8 @@ log = structlog.get_logger("api")
 
 API_VERSION = 1
 MAX_REQUEST = 64 * 1024  # bytes of one request line: requests are small
+MAX_REPLY = 16 * 1024 * 1024  # what a client accepts in one line: a long taught list
+AUTH_TIMEOUT_S = 2.0  # a TCP client that says nothing is dropped: it holds a slot for free
 
 
 class ApiError(Exception):
@@ -53,13 +62,62 @@ def peer_credentials(sock: socket.socket) -> tuple[int, int, int]:
     return pid, uid, gid
 
 
+@dataclass(frozen=True)
+class Endpoint:
+    """Where a client reaches the daemon: its unix socket, or its loopback TCP listener
+    with the token."""
+
+    path: Path | None = None
+    tcp: tuple[str, int] | None = None
+    token: str = ""
+
+    @classmethod
+    def unix(cls, runtime_dir: str | Path) -> Endpoint:
+        return cls(path=Path(runtime_dir) / "control.sock")
+
+    def __str__(self) -> str:
+        if self.path is not None:
+            return str(self.path)
+        assert self.tcp is not None
+        return f"{self.tcp[0]}:{self.tcp[1]}"
+
+    async def open(self) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
+        if self.path is not None:
+            return await asyncio.open_unix_connection(str(self.path), limit=MAX_REPLY)
+        assert self.tcp is not None
+        reader, writer = await asyncio.open_connection(*self.tcp, limit=MAX_REPLY)
+        writer.write(_line({"v": API_VERSION, "id": 0, "method": "auth",
+                            "params": {"token": self.token}}))  # fmt: skip
+        reply = json.loads(await reader.readline() or b"{}")
+        if not reply.get("ok"):
+            writer.close()
+            err = reply.get("error", {})
+            raise ApiError(err.get("code", "unauthorized"), err.get("message", "no answer"))
+        return reader, writer
+
+
+def _endpoint(where: str | Path | Endpoint) -> Endpoint:
+    return where if isinstance(where, Endpoint) else Endpoint.unix(where)
+
+
 class ControlServer:
-    def __init__(self, runtime_dir: str | Path, group: str | None = None) -> None:
+    def __init__(
+        self,
+        runtime_dir: str | Path,
+        group: str | None = None,
+        tcp: tuple[str, int] | None = None,
+        token: str = "",
+    ) -> None:
         self.dir = Path(runtime_dir)
         self.path = self.dir / "control.sock"
         self.group = group
+        self.tcp = tcp
+        self.token = token
+        if tcp is not None and not token:
+            raise ValueError("a TCP listener needs a token")
         self.methods: dict[str, Handler] = {}
         self._server: asyncio.AbstractServer | None = None
+        self._tcp_server: asyncio.Server | None = None
         self._subscribers: set[asyncio.StreamWriter] = set()
         self.refused = 0
 
@@ -94,25 +152,48 @@ class ControlServer:
         return name in g.gr_mem
 
     async def start(self) -> None:
+        gid = None
+        if self.group is not None:
+            gid = grp.getgrnam(self.group).gr_gid  # the daemon checked it exists at start-up
         self.dir.mkdir(mode=0o750, parents=True, exist_ok=True)
         os.chmod(self.dir, 0o750)  # the directory guards the socket: no window after bind
-        if self.group is not None:
-            with contextlib.suppress(KeyError, PermissionError):
-                os.chown(self.dir, -1, grp.getgrnam(self.group).gr_gid)
         with contextlib.suppress(FileNotFoundError):
             self.path.unlink()
-        self._server = await asyncio.start_unix_server(self._client, path=str(self.path))
+        self._server = await asyncio.start_unix_server(
+            self._unix_client, path=str(self.path), limit=MAX_REQUEST
+        )
         os.chmod(self.path, 0o660)  # the group connects (writes); the 0750 directory guarded it
+        if gid is not None:
+            for path in (self.dir, self.path):
+                try:
+                    os.chown(path, -1, gid)
+                except PermissionError:  # the daemon's user is not in the group
+                    log.warning("cannot give the control socket to its group",
+                                group=self.group, path=str(path))  # fmt: skip
+        if self.tcp is not None:
+            self._tcp_server = await asyncio.start_server(
+                self._tcp_client, *self.tcp, limit=MAX_REQUEST
+            )
+
+    @property
+    def tcp_port(self) -> int | None:
+        """The TCP listener's port (the configured one, or the one bound for port 0)."""
+        if self._tcp_server is None:
+            return None
+        return int(self._tcp_server.sockets[0].getsockname()[1])
 
     async def close(self) -> None:
-        if self._server is not None:
-            self._server.close()
-            await self._server.wait_closed()
-            self._server = None
+        for server in (self._server, self._tcp_server):
+            if server is not None:
+                server.close()
+                await server.wait_closed()
+        self._server = self._tcp_server = None
         with contextlib.suppress(FileNotFoundError):
             self.path.unlink()
 
-    async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+    async def _unix_client(
+        self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
+    ) -> None:
         sock = writer.get_extra_info("socket")
         _, uid, gid = peer_credentials(sock)
         if not self.allowed(uid, gid):
@@ -121,6 +202,31 @@ class ControlServer:
             await _reply(writer, _error(None, "forbidden", f"uid {uid} may not use this daemon"))
             writer.close()
             return
+        await self._serve(reader, writer)
+
+    async def _tcp_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        peer = writer.get_extra_info("peername")
+        try:
+            line = await asyncio.wait_for(reader.readuntil(b"\n"), AUTH_TIMEOUT_S)
+            req = json.loads(line)
+            token = req["params"]["token"] if req.get("method") == "auth" else None
+        except (OSError, ValueError, TypeError, KeyError, asyncio.IncompleteReadError,
+                asyncio.LimitOverrunError, TimeoutError):  # fmt: skip
+            token = None
+        if not isinstance(token, str) or not hmac.compare_digest(
+            token.encode(), self.token.encode()
+        ):
+            self.refused += 1
+            log.warning("TCP control client refused", peer=str(peer))
+            await _reply(writer, _error(None, "unauthorized", "the first request must be auth "
+                                        "with the daemon's token"))  # fmt: skip
+            writer.close()
+            return
+        await _reply(writer, {"v": API_VERSION, "id": req.get("id"), "ok": True,
+                              "result": {"authorized": True}})  # fmt: skip
+        await self._serve(reader, writer)
+
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         try:
             while True:
                 try:
@@ -182,15 +288,53 @@ async def _reply(writer: asyncio.StreamWriter, obj: dict[str, Any]) -> None:
         await writer.drain()
 
 
-async def events(runtime_dir: str | Path) -> Any:
+def _line(obj: dict[str, Any]) -> bytes:
+    return json.dumps(obj).encode() + b"\n"
+
+
+class Client:
+    """One connection to the daemon for many requests (a hold-to-run jog sends one at
+    every key repeat)."""
+
+    def __init__(self, where: str | Path | Endpoint) -> None:
+        self.endpoint = _endpoint(where)
+        self._rw: tuple[asyncio.StreamReader, asyncio.StreamWriter] | None = None
+        self._id = 0
+
+    async def __aenter__(self) -> Client:
+        self._rw = await self.endpoint.open()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        if self._rw is not None:
+            self._rw[1].close()
+            self._rw = None
+
+    async def call(self, method: str, params: dict[str, Any] | None = None,
+                   timeout: float = 5.0) -> Any:  # fmt: skip
+        """One request; raises ApiError with the daemon's error."""
+        assert self._rw is not None, "use the client as an async context manager"
+        reader, writer = self._rw
+        self._id += 1
+        async with asyncio.timeout(timeout):
+            writer.write(_line({"v": API_VERSION, "id": self._id, "method": method,
+                                "params": params or {}}))  # fmt: skip
+            line = await reader.readline()
+        if not line:
+            raise ConnectionResetError("the daemon closed the connection")
+        reply = json.loads(line)
+        if not reply.get("ok"):
+            err = reply.get("error", {})
+            raise ApiError(err.get("code", "failed"), err.get("message", "no reason given"))
+        return reply["result"]
+
+
+async def events(where: str | Path | Endpoint) -> AsyncIterator[dict[str, Any]]:
     """Subscribe; yields {"event": "subscribed"} once the daemon has registered the
     subscription, then each event it sends (an async generator)."""
-    path = Path(runtime_dir) / "control.sock"
-    reader, writer = await asyncio.open_unix_connection(str(path))
+    reader, writer = await _endpoint(where).open()
     try:
-        writer.write(
-            json.dumps({"v": API_VERSION, "id": 1, "method": "subscribe"}).encode() + b"\n"
-        )
+        writer.write(_line({"v": API_VERSION, "id": 1, "method": "subscribe"}))
         reply = json.loads(await reader.readline())
         if not reply.get("ok"):
             raise ApiError(reply["error"]["code"], reply["error"]["message"])
@@ -201,23 +345,9 @@ async def events(runtime_dir: str | Path) -> Any:
         writer.close()
 
 
-async def call(runtime_dir: str | Path, method: str, params: dict[str, Any] | None = None,
+async def call(where: str | Path | Endpoint, method: str, params: dict[str, Any] | None = None,
                timeout: float = 5.0) -> Any:  # fmt: skip
-    """One request to the daemon; raises ApiError with the daemon's error."""
-    path = Path(runtime_dir) / "control.sock"
+    """One request to the daemon on a connection of its own; raises ApiError."""
     async with asyncio.timeout(timeout):
-        reader, writer = await asyncio.open_unix_connection(str(path))
-        try:
-            writer.write(
-                json.dumps(
-                    {"v": API_VERSION, "id": 1, "method": method, "params": params or {}}
-                ).encode()
-                + b"\n"
-            )
-            reply = json.loads(await reader.readline())
-        finally:
-            writer.close()
-    if not reply.get("ok"):
-        err = reply.get("error", {})
-        raise ApiError(err.get("code", "failed"), err.get("message", "no reason given"))
-    return reply["result"]
+        async with Client(where) as client:
+            return await client.call(method, params, timeout)

@@ -106,9 +106,16 @@ class Carry:
         self.cell_text = cell_text
         self.options = options or CarryOptions()
         self.emit = emit or (lambda event: None)
+        # Set by stop(): release nothing more, end the run "stopped" at the next boundary.
+        self._stop_reason: str | None = None
         # test hooks: called with (unit, engine) before a unit is released
         self.before_unit: Callable[[int, Lockstep], Any] | None = None
         self.last_skew_ms: float | None = None
+
+    def stop(self, reason: str = "stopped by the operator") -> None:
+        """Stop at the next segment (or block) boundary: the unit in progress finishes on
+        every robot, nothing more is released, and the run ends "stopped" (resumable)."""
+        self._stop_reason = reason
 
     # ---------------------------------------------------------------- entry points
 
@@ -342,6 +349,10 @@ class Carry:
             t_begin = time.perf_counter()
             for j in range(1, units + 1):
                 segs = range((j - 1) * block + 1, min(j * block, n) + 1)
+                if self._stop_reason is not None:
+                    outcome, fault_text = "stopped", self._stop_reason
+                    fault_segment = start + segs.start - 1
+                    break
                 for s in segs:
                     self.journal.released(jid, start + s)  # before the go line changes
                 if self.before_unit is not None:
@@ -371,6 +382,7 @@ class Carry:
             outcome, fault_text = "fault", f"{type(exc).__name__}: {exc}"
         except BaseException:
             outcome, fault_text = "aborted", "the gateway stopped during the run"
+            self.emit({"event": "aborted", "run": jid, "reason": fault_text})
             raise
         finally:
             if outcome != "done":
@@ -380,7 +392,8 @@ class Carry:
             result = self._metrics(req, the_plan, engine, offsets, start, timed, block)
             self.journal.end_run(jid, outcome, fault_text, result)
         if outcome != "done":
-            self.emit({"event": "fault", "run": jid, "reason": fault_text})
+            event = "stopped" if outcome == "stopped" else "fault"
+            self.emit({"event": event, "run": jid, "reason": fault_text, "segment": fault_segment})
             raise CarryFault(jid, fault_text or outcome, fault_segment)
         self.emit({"event": "done", "run": jid, **result})
         return CarryResult(jid, outcome, n, result)

@@ -30,8 +30,6 @@ EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_BAD_INPUT = 2
 EXIT_UNREACHABLE = 3
-# status --watch shows poses again this often even when no event came (they move)
-WATCH_REFRESH_S = 1.0
 
 log = structlog.get_logger("cli")
 
@@ -93,6 +91,8 @@ def _parser() -> argparse.ArgumentParser:
     carry_p.add_argument("file")
     carry_p.add_argument("--mode", choices=["lockstep", "timed"], default="lockstep")
     carry_p.add_argument("--block", type=int, default=20, help="segments per checkpoint (timed)")
+    rstop_p = run_sub.add_parser("stop", help="stop the run at its next segment boundary")
+    rstop_p.add_argument("--json", action="store_true")
     resume_p = run_sub.add_parser("resume", help="continue a run that stopped on a fault")
     resume_p.add_argument("id", type=int)
     resume_p.add_argument("--mode", choices=["lockstep", "timed"], help="default: the run's own")
@@ -100,8 +100,8 @@ def _parser() -> argparse.ArgumentParser:
     runs_p = sub.add_parser("runs", help="the run journal")
     runs_p.add_argument("action", nargs="?", choices=["list", "show"], default="list")
     runs_p.add_argument("id", nargs="?", type=int)
-    for p_ in (carry_p, resume_p):
-        p_.add_argument("--runtime-dir", help="run through the daemon whose socket is here")
+    for p_ in (carry_p, resume_p, rstop_p):
+        _daemon_args(p_)
     for p_ in (carry_p, resume_p, runs_p):
         p_.add_argument("--config", help="cell file (default: the packaged simulated cell)")
         p_.add_argument("--state-dir", help="where the journal lives (default: $STATE_DIRECTORY)")
@@ -112,29 +112,90 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument(
         "--state-dir", help="journal and taught positions (default: $STATE_DIRECTORY)"
     )
-    st_p = sub.add_parser("status", help="both robots, their links and the I/O module")
-    stop_p = sub.add_parser("stop", help="stop all motion now")
-    jog_p = sub.add_parser("jog", help="move one robot by a step (through the daemon)")
-    jog_p.add_argument("robot")
+    st_p = sub.add_parser(
+        "status", help="both robots, their links and lines, the privilege, the run"
+    )
+    st_p.add_argument("--watch", action="store_true", help="keep showing it, as it changes")
+    stop_p = sub.add_parser("stop", help="stop all motion now (the arms brake, a run ends)")
+    stop_p.add_argument("robots", nargs="*", help="default: every robot")
+    jog_p = sub.add_parser(
+        "jog", help="move a robot (steps or hold-to-run), or the carried object (--linked)"
+    )
+    jog_p.add_argument("robot", nargs="?", help="the robot (none with --linked)")
     how = jog_p.add_mutually_exclusive_group(required=True)
-    how.add_argument("--joint", nargs=2, type=float, metavar=("AXIS", "DELTA"),
-                     help="joint AXIS (1-4) by DELTA deg (mm for joint 3)")  # fmt: skip
-    how.add_argument("--world", nargs=4, type=float, metavar=("DX", "DY", "DZ", "DYAW"),
-                     help="the tool in a straight line, mm and deg")  # fmt: skip
-    jog_p.add_argument("--speed", type=float, default=10.0, help="deg/s or mm/s (default 10)")
+    how.add_argument(
+        "--joint",
+        nargs=2,
+        type=float,
+        metavar=("AXIS", "DELTA"),
+        help="joint AXIS (1-4) by DELTA deg (mm for joint 3)",
+    )
+    how.add_argument(
+        "--world",
+        nargs=4,
+        type=float,
+        metavar=("DX", "DY", "DZ", "DYAW"),
+        help="the tool in a straight line in the robot's frame, mm and deg",
+    )
+    how.add_argument(
+        "--tool",
+        nargs=4,
+        type=float,
+        metavar=("DX", "DY", "DZ", "DYAW"),
+        help="the same along the tool's own x and y (z up)",
+    )
+    how.add_argument(
+        "--hold",
+        action="store_true",
+        help="hold-to-run on this terminal: moves only while a key is held",
+    )
+    how.add_argument(
+        "--linked",
+        action="store_true",
+        help="move the carried object: both robots together, through the planner",
+    )
+    jog_p.add_argument(
+        "--frame",
+        choices=["joint", "world", "tool"],
+        default="world",
+        help="--hold: the frame the keys move in (default world)",
+    )
+    jog_p.add_argument(
+        "--speed",
+        type=float,
+        default=10.0,
+        help="deg/s or mm/s (default 10); never clamped: over a cap is refused",
+    )
+    jog_p.add_argument("--yaw-speed", type=float, default=10.0, help="--hold: deg/s of yaw keys")
+    jog_p.add_argument(
+        "--by",
+        nargs=3,
+        type=float,
+        metavar=("DX", "DY", "DZ"),
+        help="--linked: move the object by this, mm, cell frame",
+    )
+    jog_p.add_argument(
+        "--angle",
+        type=float,
+        default=0.0,
+        help="--linked: turn it about its middle, deg (counter-clockwise)",
+    )
+    jog_p.add_argument("--object", help="--linked: its move file (default: the latest run's)")
     reset_p = sub.add_parser("reset", help="clear latched faults once their cause is cleared")
     reset_p.add_argument("robots", nargs="*", help="default: every robot")
     teach_p = sub.add_parser("teach", help="record where the robots stand under a name")
     teach_p.add_argument("name", nargs="?", help="omit to list what is taught")
     teach_p.add_argument("--robot", action="append", help="only this robot (repeatable)")
     teach_p.add_argument("--grasps", action="store_true", help="print as [[grasp]] tables")
-    for p_ in (serve, st_p, stop_p, jog_p, teach_p, reset_p):
-        p_.add_argument(
-            "--runtime-dir", help="the control socket's directory (default: $RUNTIME_DIRECTORY)"
-        )
+    serve.add_argument(
+        "--runtime-dir", help="the control socket's directory (default: $RUNTIME_DIRECTORY)"
+    )
     for p_ in (st_p, stop_p, jog_p, teach_p, reset_p):
+        _daemon_args(p_)
         p_.add_argument("--json", action="store_true")
-    st_p.add_argument("--watch", action="store_true", help="keep showing it, as it changes")
+
+    comp = sub.add_parser("completion", help="print a shell completion script")
+    comp.add_argument("shell", choices=["bash", "zsh", "tcsh"])
 
     cfg = sub.add_parser("config", help="configuration tools")
     cfg_sub = cfg.add_subparsers(dest="config_command", required=True, metavar="ACTION")
@@ -142,6 +203,14 @@ def _parser() -> argparse.ArgumentParser:
     check.add_argument("file")
     check.add_argument("--json", action="store_true")
     return p
+
+
+def _daemon_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--runtime-dir", help="the daemon's socket directory (default: $RUNTIME_DIRECTORY)"
+    )
+    p.add_argument("--connect", metavar="HOST:PORT", help="the daemon's loopback TCP listener")
+    p.add_argument("--token-file", help="with --connect: the token (default: $CELLSYNC_TOKEN)")
 
 
 def _load(path: str | None) -> config_mod.CellConfig:
@@ -171,7 +240,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "serve":
             return _serve(args)
         if args.command in ("status", "stop", "jog", "teach", "reset"):
-            return _client(args)
+            from gateway import ops
+
+            return ops.command(args)
+        if args.command == "completion":
+            return _completion(args)
     except ConfigError as exc:
         if getattr(args, "json", False):
             _print_json({"ok": False, "source": exc.source, "problems": exc.problems})
@@ -268,58 +341,20 @@ def _plan(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     """Through the daemon when it runs (it owns the links); standalone otherwise."""
-    if _daemon_running(args.runtime_dir):
-        return _run_via_daemon(args)
-    return _run_standalone(args)
-
-
-def _daemon_running(given: str | None) -> bool:
-    import os
-
-    return os.path.exists(os.path.join(_runtime_dir(given), "control.sock"))
-
-
-def _run_via_daemon(args: argparse.Namespace) -> int:
-    """The daemon owns the links: ask it to run, then show its run events."""
-    from gateway.api import ApiError, call, events
-    from gateway.progress import reporter
-
-    runtime = _runtime_dir(args.runtime_dir)
-    params: dict[str, Any] = {"block": args.block}
-    if args.mode:
-        params["mode"] = args.mode
-    if args.run_command == "carry":
-        with open(args.file, encoding="utf-8") as f:
-            params["move"] = f.read()
-        method = "run_carry"
-    else:
-        params["run"] = args.id
-        method = "run_resume"
-    view = reporter(args.json)
-
-    async def main() -> int:
-        stream = events(runtime)
-        await anext(stream)  # subscribed: no event of this run can be missed
-        try:
-            run_id = (await call(runtime, method, params, timeout=60))["run"]
-        except ApiError as exc:
-            _report_error(args, exc.code, str(exc))
-            return EXIT_BAD_INPUT if exc.code in ("refused", "bad_request", "busy") else EXIT_FAILED
-        with view:
-            async for event in stream:
-                kind = str(event.get("event", ""))
-                if not kind.startswith("run.") or event.get("run") != run_id:
-                    continue
-                view({**event, "event": kind[4:]})
-                if kind in ("run.done", "run.fault"):
-                    return EXIT_OK if kind == "run.done" else EXIT_FAILED
-        return EXIT_FAILED
+    from gateway import ops
 
     try:
-        return asyncio.run(main())
-    except (OSError, TimeoutError) as exc:
-        _report_error(args, "unreachable", f"the daemon is not reachable: {exc}")
+        via_daemon = ops.daemon_running(args)
+    except (OSError, ValueError) as exc:
+        ops.report_error(args, "bad_request", str(exc))
+        return EXIT_BAD_INPUT
+    if via_daemon:
+        return ops.run(args)
+    if args.run_command == "stop":
+        ops.report_error(args, "unreachable", "no daemon runs: a standalone run stops with "
+                         "Ctrl-C in its own terminal")  # fmt: skip
         return EXIT_UNREACHABLE
+    return _run_standalone(args)
 
 
 def _run_standalone(args: argparse.Namespace) -> int:
@@ -362,10 +397,9 @@ def _run_standalone(args: argparse.Namespace) -> int:
 
 
 def _report_error(args: argparse.Namespace, kind: str, text: str, **extra: Any) -> None:
-    if args.json or not sys.stdout.isatty():
-        _print_json({"event": kind, "ok": False, "error": text, **extra})
-    else:
-        print(f"cellsync: {kind}: {text}", file=sys.stderr)
+    from gateway.ops import report_error
+
+    report_error(args, kind, text, **extra)
 
 
 def _runs(args: argparse.Namespace) -> int:
@@ -479,26 +513,15 @@ def _bench(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _runtime_dir(given: str | None) -> str:
-    import os
-
-    if given:
-        return given
-    if os.environ.get("RUNTIME_DIRECTORY"):
-        return os.environ["RUNTIME_DIRECTORY"].split(":")[0]
-    if os.getuid() == 0:
-        return "/run/cellsync"
-    base = os.environ.get("XDG_RUNTIME_DIR") or f"/tmp/cellsync-{os.getuid()}"  # per user, 0750
-    return f"{base}/cellsync"
-
-
 def _serve(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from gateway.daemon import Daemon
+    from gateway.daemon import Daemon, check_daemon_config
+    from gateway.ops import runtime_dir
 
     logs.configure(sys.stdout, args.log_level if args.log_level != "warning" else "info")
     cfg = config_mod.load(args.config)  # every problem named; the daemon does not start on any
+    check_daemon_config(cfg)  # the group and the token file, before anything starts
     text = Path(args.config).read_text(encoding="utf-8")
 
     async def main() -> None:
@@ -507,128 +530,18 @@ def _serve(args: argparse.Namespace) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
         state = Path(args.state_dir) if args.state_dir else None
-        daemon = Daemon(cfg, Path(_runtime_dir(args.runtime_dir)), state_dir=state, cell_text=text)
+        runtime = Path(runtime_dir(args.runtime_dir))
+        daemon = Daemon(cfg, runtime, state_dir=state, cell_text=text)
         await daemon.run(stop)
 
     asyncio.run(main())
     return EXIT_OK
 
 
-def _client(args: argparse.Namespace) -> int:
-    from gateway.api import ApiError, call
+def _completion(args: argparse.Namespace) -> int:
+    import shtab
 
-    if args.command == "status" and args.watch:
-        return _watch(args)
-    params: dict[str, Any] = {}
-    method = args.command
-    if args.command == "teach":
-        method = "teach" if args.name else "taught"
-        params = {"name": args.name, "robots": args.robot} if args.name else {}
-    if args.command == "reset":
-        params = {"robots": args.robots}
-    if args.command == "jog":
-        params = {"robot": args.robot, "speed": args.speed}
-        if args.joint:
-            params.update(mode="joint", axis=int(args.joint[0]), delta=args.joint[1])
-        else:
-            params.update(mode="world", by=list(args.world))
-    try:
-        result = asyncio.run(call(_runtime_dir(args.runtime_dir), method, params))
-    except (OSError, TimeoutError) as exc:
-        msg = f"the daemon is not reachable: {exc}"
-        _print_json({"ok": False, "error": msg}) if args.json else print(
-            f"cellsync: {msg}", file=sys.stderr
-        )
-        return EXIT_UNREACHABLE
-    except ApiError as exc:
-        _print_json({"ok": False, "error": str(exc), "code": exc.code}) if args.json else print(
-            f"cellsync: {exc.code}: {exc}", file=sys.stderr
-        )
-        # bad input was refused before anything was sent; anything else failed on the way
-        bad = exc.code in ("bad_request", "bad_version", "unknown_method", "speed_cap")
-        return EXIT_BAD_INPUT if bad else EXIT_FAILED
-    if args.json:
-        _print_json(result)
-    elif args.command == "status":
-        print(f"cell {result['cell']}: {'ready' if result['ready'] else 'not ready'}")
-        for r in result["robots"]:
-            pose = ", ".join(f"{v:.3f}" for v in r.get("pose", []))
-            print(f"  {r['name']}: link {r['link']}  {' '.join(r.get('flags', []))}  pose ({pose})")
-        if result["io"]:
-            print(f"  io {result['io']['backend']}: {result['io']['state']}")
-    elif args.command == "jog":
-        print(f"{result['robot']}: jog started")
-    elif args.command == "reset":
-        print(f"reset: {', '.join(result['reset']) or 'none'}")
-        for robot, why in result["refused"].items():
-            print(f"  {robot}: {why}")
-    elif args.command == "teach":
-        records = result["robots"] if args.name else result
-        if args.grasps and args.name:  # ready to paste into a move file
-            for robot, rec in records.items():
-                pose = ", ".join(f"{v:.3f}" for v in rec["pose"])
-                print(
-                    f'[[grasp]]\nrobot = "{robot}"\npose = [{pose}]\nq4 = {rec["joints"][3]:.3f}\n'
-                )
-        else:
-            for key, value in records.items():
-                print(f"{key}: {value}")
-    else:
-        stopped = ", ".join(result["stopped"]) or "none"
-        unreachable = ", ".join(result["unreachable"]) or "none"
-        print(f"stopped: {stopped}; unreachable: {unreachable}")
-    return EXIT_OK
-
-
-def _watch(args: argparse.Namespace) -> int:
-    """status, shown again at every event from the daemon (and every second for poses):
-    a live table on a terminal, one JSON line a change off it."""
-    from gateway.api import call, events
-
-    runtime = _runtime_dir(args.runtime_dir)
-
-    def table(st: dict[str, Any]) -> Any:
-        from rich.table import Table
-
-        t = Table("robot", "link", "flags", "pose", title=f"cell {st['cell']}")
-        for r in st["robots"]:
-            pose = ", ".join(f"{v:.2f}" for v in r.get("pose", []))
-            t.add_row(r["name"], r["link"], " ".join(r.get("flags", [])), pose)
-        return t
-
-    async def main() -> None:
-        stream = events(runtime)
-        await anext(stream)  # subscribed
-        pending = asyncio.ensure_future(anext(stream))
-        live = None
-        if not args.json and sys.stdout.isatty():
-            from rich.live import Live
-
-            live = Live(auto_refresh=False)
-            live.start()
-        try:
-            while True:
-                st = await call(runtime, "status")
-                if live is not None:
-                    live.update(table(st), refresh=True)
-                else:
-                    _print_json(st)
-                done, _ = await asyncio.wait({pending}, timeout=WATCH_REFRESH_S)
-                if done:
-                    pending.result()
-                    pending = asyncio.ensure_future(anext(stream))
-        finally:
-            pending.cancel()
-            if live is not None:
-                live.stop()
-
-    try:
-        asyncio.run(main())
-    except (OSError, TimeoutError) as exc:
-        print(f"cellsync: the daemon is not reachable: {exc}", file=sys.stderr)
-        return EXIT_UNREACHABLE
-    except (KeyboardInterrupt, StopAsyncIteration):
-        pass
+    print(shtab.complete(_parser(), shell=args.shell))
     return EXIT_OK
 
 

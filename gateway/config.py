@@ -7,6 +7,7 @@ is its pose in that frame, so the second robot's base is the paper's (X', Y', Z'
 
 from __future__ import annotations
 
+import ipaddress
 import math
 import re
 from dataclasses import dataclass, field
@@ -112,11 +113,22 @@ class LinkSettings:
 
 
 @dataclass(frozen=True)
+class DaemonConfig:
+    """How `cellsync serve` is reached. The unix socket is always on; a TCP listener only
+    if configured, on loopback only, and every TCP client first presents the token."""
+
+    group: str | None = None  # its members may use the control socket (besides root)
+    listen: tuple[str, int] | None = None  # loopback (host, port) of the TCP listener
+    token_file: str | None = None  # the listener's token: one line, unreadable to others
+
+
+@dataclass(frozen=True)
 class CellConfig:
     name: str
     robots: tuple[RobotConfig, ...]
     link: LinkSettings = field(default_factory=LinkSettings)
     io: IoConfig | None = None
+    daemon: DaemonConfig = field(default_factory=DaemonConfig)
     expected_skew_ms: float = 2.0  # start skew of the go line: a CX fast input, INT.EVENT
     source: str = "<memory>"
 
@@ -167,7 +179,7 @@ def _build(doc: dict[str, Any], source: str) -> CellConfig:
 
 
 def _cell(r: Reader, doc: dict[str, Any], source: str) -> CellConfig | None:
-    top = r.table(doc, "", {"cell", "link", "robot", "io"})
+    top = r.table(doc, "", {"cell", "link", "robot", "io", "daemon"})
     cell = r.table(r.get(top, "cell", "cell", {}), "cell", {"name", "expected_skew_ms"})
     name = r.string(cell, "name", "cell.name")
     skew = r.number(cell, "expected_skew_ms", "cell.expected_skew_ms", 2.0, 0.0, 1000.0)
@@ -215,11 +227,50 @@ def _cell(r: Reader, doc: dict[str, Any], source: str) -> CellConfig | None:
         io = _io(r, top["io"], robots)
     elif any(rb.io is not None for rb in robots):
         r.fail("io", "robots name I/O lines but there is no [io] module")
+    daemon = _daemon(r, r.get(top, "daemon", "daemon", {}))
     if r.problems:
         return None
     return CellConfig(
-        name=name, robots=tuple(robots), link=link, io=io, expected_skew_ms=skew, source=source
-    )
+        name=name, robots=tuple(robots), link=link, io=io, daemon=daemon, expected_skew_ms=skew,
+        source=source,
+    )  # fmt: skip
+
+
+def _daemon(r: Reader, t: Any) -> DaemonConfig:
+    t = r.table(t, "daemon", {"group", "listen", "token_file"})
+    group = r.string(t, "group", "daemon.group", None) or None
+    listen = None
+    if "listen" in t:
+        listen = _loopback(r, r.string(t, "listen", "daemon.listen"))
+    token_file = r.string(t, "token_file", "daemon.token_file", None) or None
+    if listen is not None and token_file is None:
+        r.fail("daemon.token_file", "is required with daemon.listen: TCP clients need a token")
+    if token_file is not None and not Path(token_file).is_absolute():
+        r.fail("daemon.token_file", f"must be an absolute path, got {token_file!r}")
+    return DaemonConfig(group=group, listen=listen, token_file=token_file)
+
+
+def _loopback(r: Reader, text: str) -> tuple[str, int] | None:
+    """ "127.0.0.1:7420" or "[::1]:7420": a loopback address literal and a port. A name
+    such as localhost is refused: what it resolves to is not this file's to decide."""
+    if not text:
+        return None
+    host, sep, port_text = text.rpartition(":")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    try:
+        addr = ipaddress.ip_address(host)
+    except ValueError:
+        r.fail("daemon.listen", f"must be a loopback address and port such as "
+               f"127.0.0.1:7420, got {text!r}")  # fmt: skip
+        return None
+    if not addr.is_loopback:
+        r.fail("daemon.listen", f"{host} is not a loopback address: the API is never "
+               "offered on the network")  # fmt: skip
+        return None
+    if not (sep and port_text.isdigit() and 1 <= int(port_text) <= 65535):
+        r.fail("daemon.listen", f"needs a port within 1..65535, got {text!r}")
+        return None
+    return str(addr), int(port_text)
 
 
 def _io(r: Reader, t: Any, robots: list[RobotConfig]) -> IoConfig:

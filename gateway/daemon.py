@@ -13,7 +13,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import functools
+import grp
 import json
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -27,15 +29,52 @@ from drivers.link import LinkState
 from gateway.api import ApiError, ControlServer
 from gateway.cell import Cell
 from gateway.config import CellConfig
+from gateway.errors import ConfigError
+from gateway.jog import Jogger, number, vector
 from gateway.journal import default_state_dir
-from gateway.lockstep import make_io
+from gateway.lockstep import IoMap, make_io
 from gateway.notify import Notifier
+from gateway.privilege import Holder, Privilege, PrivilegeBusy
 from protocol import messages as m
 from protocol.errors import CellsyncError
 
 log = structlog.get_logger("daemon")
 
+# How long a stopping daemon waits for a run to reach its next boundary (the longest
+# segment of a carry is well under this) before it cancels it.
+RUN_STOP_S = 10.0
 IO_RETRY_S = 1.0  # between attempts to open the I/O module while it is down
+MIN_TOKEN_CHARS = 16  # a TCP token shorter than this is guessable: refused at start-up
+STATUS_IO_TIMEOUT_S = 0.2  # status reads the lines once; a slow module must not stall it
+
+
+def check_daemon_config(cfg: CellConfig) -> str:
+    """What only the daemon needs, checked before it starts: the [daemon] group exists,
+    the token file is readable, long enough and unreadable to others. Returns the token."""
+    problems: list[str] = []
+    d = cfg.daemon
+    if d.group is not None:
+        try:
+            grp.getgrnam(d.group)
+        except KeyError:
+            problems.append(f"daemon.group: no group {d.group!r} on this machine")
+    token = ""
+    if d.token_file is not None:
+        try:
+            st = os.stat(d.token_file)
+            token = Path(d.token_file).read_text(encoding="utf-8").strip()
+        except OSError as exc:
+            problems.append(f"daemon.token_file: cannot read {d.token_file}: {exc.strerror}")
+        else:
+            if st.st_mode & 0o007:
+                problems.append(f"daemon.token_file: {d.token_file} is readable by others "
+                                f"(mode {st.st_mode & 0o777:o}): chmod o-rwx it")  # fmt: skip
+            if len(token) < MIN_TOKEN_CHARS:
+                problems.append(f"daemon.token_file: the token must have at least "
+                                f"{MIN_TOKEN_CHARS} characters, it has {len(token)}")  # fmt: skip
+    if problems:
+        raise ConfigError(cfg.source, problems)
+    return token
 
 
 class Daemon:
@@ -47,10 +86,18 @@ class Daemon:
         state_dir: Path | None = None,
         cell_text: str = "",
     ) -> None:
+        token = check_daemon_config(cfg)
         self.cfg = cfg
         self.cell = Cell(cfg)
         self.io: IoBackend | None = make_io(cfg) if cfg.io is not None else None
-        self.api = ControlServer(runtime_dir)
+        self.iomap = IoMap.from_config(cfg) if cfg.io is not None else None
+        self.api = ControlServer(
+            runtime_dir, group=cfg.daemon.group, tcp=cfg.daemon.listen, token=token
+        )
+        self.privilege = Privilege()
+        self.jogger = Jogger(self.cell.links, self.privilege, self.api.publish)
+        self._run: dict[str, Any] | None = None  # the run in progress, as status shows it
+        self._carry: Any = None  # its Carry, for a stop at the next boundary
         self.notify = notifier or Notifier()
         self.started = time.monotonic()
         self.ready = asyncio.Event()
@@ -68,6 +115,9 @@ class Daemon:
         self._run_task: asyncio.Task[None] | None = None
         self.api.method("run_carry", self._run_carry)
         self.api.method("run_resume", self._run_resume)
+        self.api.method("run_stop", self._run_stop)
+        self.api.method("jog_hold", self.jogger.hold)
+        self.api.method("jog_linked", self._jog_linked)
 
     async def run(self, stop: asyncio.Event) -> None:
         await self.api.start()
@@ -79,16 +129,24 @@ class Daemon:
         interval = self.notify.watchdog_interval()
         if interval is not None:
             tasks.append(asyncio.create_task(self._watchdog(interval), name="watchdog"))
-        log.info("serving", socket=str(self.api.path), robots=list(self.cell.links))
+        log.info("serving", socket=str(self.api.path), tcp=self.api.tcp_port,
+                 robots=list(self.cell.links))  # fmt: skip
         try:
             await stop.wait()
         finally:
             self.notify.send(STOPPING=1)
             log.info("stopping")
             if self._run_task is not None and not self._run_task.done():
-                self._run_task.cancel()  # the run ends as aborted, robots held at a boundary
-                with contextlib.suppress(asyncio.CancelledError):
-                    await self._run_task
+                # Graceful: the segment in progress ends on both robots, then the run
+                # ends "stopped" (resumable). Cancelling is the fallback if it hangs.
+                self._carry.stop("the daemon was stopped")
+                try:
+                    await asyncio.wait_for(asyncio.shield(self._run_task), RUN_STOP_S)
+                except TimeoutError:
+                    self._run_task.cancel()
+                    with contextlib.suppress(asyncio.CancelledError):
+                        await self._run_task
+            await self.jogger.close()
             for task in tasks:
                 task.cancel()
             for task in tasks:
@@ -156,9 +214,13 @@ class Daemon:
     async def _status(self, params: dict[str, Any]) -> dict[str, Any]:
         if params:
             raise ApiError("bad_request", f"status takes no params, got {sorted(params)}")
+        lines = await self._lines()
         robots = []
         for name, link in self.cell.links.items():
             entry: dict[str, Any] = {"name": name, "link": link.state.value}
+            if link.welcome is not None:
+                entry["jog_caps"] = {"mmps": link.welcome.jog_mmps,
+                                     "degps": link.welcome.jog_degps}  # fmt: skip
             if link.state is LinkState.READY:
                 try:
                     st = await link.get_state()
@@ -170,55 +232,34 @@ class Daemon:
                         segment=st.segment,
                         flags=[f.name for f in m.StateFlag if st.state_flags & f],
                     )  # fmt: skip
+            if name in lines:
+                entry["lines"] = lines[name]
             robots.append(entry)
         io = None if self.io is None else {"backend": self.io.name, "state": self.io.state.value}
-        return {"cell": self.cfg.name, "ready": self.ready.is_set(), "robots": robots, "io": io}
+        grant = self.privilege.grant
+        privilege = None if grant is None else grant.as_json()
+        return {"cell": self.cfg.name, "ready": self.ready.is_set(), "robots": robots, "io": io,
+                "privilege": privilege, "run": self._run}  # fmt: skip
+
+    async def _lines(self) -> dict[str, dict[str, bool]]:
+        """Each robot's go output and done input as the module holds them now."""
+        if self.io is None or self.iomap is None or self.io.state is not IoState.READY:
+            return {}
+        mp = self.iomap
+        try:
+            go = await self.io.read_outputs(mp.go_first, mp.go_count, STATUS_IO_TIMEOUT_S)
+            done = await self.io.read_inputs(mp.done_first, mp.done_count, STATUS_IO_TIMEOUT_S)
+        except IoError:
+            return {}
+        out = {}
+        for r in self.cfg.robots:
+            if r.io is not None:
+                out[r.name] = {"go": go[r.io.go - mp.go_first],
+                               "done": done[mp.done_offset[r.name]]}  # fmt: skip
+        return out
 
     async def _jog(self, params: dict[str, Any]) -> dict[str, Any]:
-        """One jog step: {"robot", "mode": "joint", "axis", "delta", "speed"} or
-        {"robot", "mode": "world", "by": [dx, dy, dz, dyaw], "speed"}. Everything is
-        checked here first (the controller checks its caps again); nothing is clamped."""
-        robot = params.get("robot")
-        link = self.cell.links.get(robot) if isinstance(robot, str) else None
-        if link is None:
-            raise ApiError(
-                "bad_request", f"robot: one of {', '.join(self.cell.links)}, got {robot!r}"
-            )
-        if link.state is not LinkState.READY or link.welcome is None:
-            raise ApiError("unavailable", f"{robot}: link {link.state.value}")
-        mode, speed = params.get("mode"), _number(params, "speed")
-        if not speed > 0:
-            raise ApiError("bad_request", f"speed must be positive, got {speed}")
-        caps = link.welcome
-        try:
-            if mode == "joint":
-                axis = params.get("axis")
-                if axis not in (1, 2, 3, 4):
-                    raise ApiError("bad_request", f"axis: 1 to 4, got {axis!r}")
-                cap = caps.jog_mmps if axis == 3 else caps.jog_degps
-                if speed > cap:
-                    raise ApiError(
-                        "speed_cap", f"{robot} joint {axis}: {speed:g} is over the jog cap {cap:g}"
-                    )
-                await link.ok(m.JogJoint, axis=axis, delta=_number(params, "delta"), speed=speed)
-            elif mode == "world":
-                by = params.get("by")
-                if not (isinstance(by, list) and len(by) == 4):
-                    raise ApiError("bad_request", "by: [dx, dy, dz, dyaw]")
-                vals = [_number({"v": v}, "v") for v in by]
-                if speed > caps.jog_mmps:
-                    raise ApiError(
-                        "speed_cap",
-                        f"{robot}: {speed:g} mm/s is over the jog cap {caps.jog_mmps:g}",
-                    )
-                await link.ok(
-                    m.JogWorld, dx=vals[0], dy=vals[1], dz=vals[2], dyaw=vals[3], speed=speed
-                )
-            else:
-                raise ApiError("bad_request", f"mode: joint or world, got {mode!r}")
-        except CellsyncError as exc:
-            raise ApiError("refused", str(exc)) from None
-        return {"robot": robot, "started": True}
+        return await self.jogger.step(params)
 
     async def _teach(self, params: dict[str, Any]) -> dict[str, Any]:
         """Record where the robots stand under a name: each robot's pose and joints."""
@@ -266,31 +307,94 @@ class Daemon:
             raise ApiError("bad_request", f"run: a run id, got {run_id!r}")
         return await self._start_run(params, lambda carry: carry.resume(run_id, self.cell, self.io))
 
+    async def _run_stop(self, params: dict[str, Any]) -> dict[str, Any]:
+        """Stop the run at its next segment boundary (both robots finish the segment in
+        progress); it ends "stopped" and can be resumed. `stop` is the one that brakes."""
+        if self._run_task is None or self._run_task.done() or self._run is None:
+            raise ApiError("refused", "no run is in progress")
+        self._carry.stop(str(params.get("reason") or "stopped by the operator"))
+        return {"run": self._run["run"], "stopping": True}
+
+    async def _jog_linked(self, params: dict[str, Any]) -> dict[str, Any]:
+        """{"by": [dx, dy, dz], "angle": deg, "speed": mm/s, "object": move file text
+        (optional: default, the object of the latest run)}: move the carried object."""
+        from gateway.journal import Journal
+        from gateway.linkedjog import linked_move, object_of
+
+        by = vector(params, "by", 3) if "by" in params else (0.0, 0.0, 0.0)
+        angle = number(params, "angle") if "angle" in params else 0.0
+        speed = number(params, "speed")
+        if not speed > 0:
+            raise ApiError("bad_request", f"speed must be positive, got {speed}")
+        if not any(by) and angle == 0.0:
+            raise ApiError("bad_request", "a linked jog needs by or angle")
+        text = params.get("object")
+        source = "<object>"
+        if text is None:
+            with contextlib.closing(Journal.in_dir(self.state_dir)) as journal:
+                rows = journal.runs(limit=1)
+            if not rows:
+                raise ApiError("refused", "no run has carried an object yet: give the object "
+                               "(its move file)")  # fmt: skip
+            with contextlib.closing(Journal.in_dir(self.state_dir)) as journal:
+                text = journal.run(rows[0].id).move_file
+            source = f"<object of run {rows[0].id}>"
+        if not isinstance(text, str):
+            raise ApiError("bad_request", "object: a move file's text")
+        try:
+            obj = object_of(text, source)
+        except ConfigError as exc:
+            raise ApiError("bad_request", str(exc)) from None
+        states = {}
+        for g in obj.grasps:
+            link = self.cell.links.get(g.robot)
+            if link is None:
+                raise ApiError("refused", f"the object is held by {g.robot}, not in this cell")
+            try:
+                states[g.robot] = await link.get_state()
+            except CellsyncError as exc:
+                raise ApiError("unavailable", f"{g.robot}: {exc}") from None
+        poses = {n: st.pose for n, st in states.items()}
+        q4 = {n: st.joints[3] for n, st in states.items()}
+        move = linked_move(obj, poses, q4, by, angle, speed)
+        return await self._start_run(
+            {"mode": "lockstep"}, lambda carry: carry.run(move, self.cell, self.io),
+            started_by="linked jog",
+        )  # fmt: skip
+
     async def _start_run(
-        self, params: dict[str, Any], start: Callable[[Any], Any]
+        self, params: dict[str, Any], start: Callable[[Any], Any], started_by: str = "run"
     ) -> dict[str, Any]:
         """Start a carry in the background; answer once it runs, or with why it did not."""
         from gateway.carry import Carry, CarryFault, CarryOptions, CarryRefused
         from gateway.journal import Journal
 
-        if self._run_task is not None and not self._run_task.done():
-            raise ApiError("busy", "a run is in progress")
         if not self._all_up():
             raise ApiError("unavailable", f"not every link is up: {self._summary()}")
         mode = params.get("mode", "lockstep")
         block = params.get("block", 20)
         if mode not in ("lockstep", "timed") or not isinstance(block, int) or block < 1:
             raise ApiError("bad_request", "mode: lockstep or timed; block: a positive integer")
+        try:
+            grant = self.privilege.acquire(Holder.RUN, tuple(self.cell.links), f"a {started_by}")
+        except PrivilegeBusy as exc:
+            raise ApiError("busy", str(exc)) from None
         started: asyncio.Future[int] = asyncio.get_running_loop().create_future()
 
         def emit(event: dict[str, Any]) -> None:
-            if event.get("event") == "start" and not started.done():
+            kind = event.get("event")
+            if kind == "start" and not started.done():
                 started.set_result(int(event["run"]))
-            self.api.publish({**event, "event": "run." + str(event.get("event"))})
+                self._run = {"run": event["run"], "mode": event["mode"], "by": started_by,
+                             "segment": event["first"] - 1, "of": event["of"]}  # fmt: skip
+            elif kind == "segment" and self._run is not None:
+                self._run["segment"] = event["segment"]
+            self.api.publish({**event, "event": "run." + str(kind)})
 
         journal = Journal.in_dir(self.state_dir)
         options = CarryOptions(mode=mode, block=block, expected_skew_ms=self.cfg.expected_skew_ms)
         carry = Carry(self.cfg, journal, cell_text=self.cell_text, options=options, emit=emit)
+        self._carry = carry
 
         async def body() -> None:
             try:
@@ -299,11 +403,18 @@ class Daemon:
                 if not started.done():
                     started.set_exception(ApiError("refused", str(exc)))
             except CarryFault as exc:
-                log.error("run stopped on a fault", error=str(exc))
+                log.error("run ended early", error=str(exc))
                 if not started.done():
                     started.set_exception(ApiError("fault", str(exc)))
+            except CellsyncError as exc:  # a link lost before the run started
+                if not started.done():
+                    started.set_exception(ApiError("unavailable", str(exc)))
             finally:
                 journal.close()
+                self._run = None
+                self.privilege.release(grant)
+                if not started.done():
+                    started.set_exception(ApiError("failed", "the run did not start"))
 
         self._run_task = asyncio.create_task(body(), name="run")
         return {"run": await started}
@@ -324,9 +435,15 @@ class Daemon:
         return {"reset": done, "refused": refused}
 
     async def _stop(self, params: dict[str, Any]) -> dict[str, Any]:
-        """Stop all motion now, on every controller that can be reached."""
+        """Stop all motion now (STOP: the arm brakes, a run ends), on every controller that
+        can be reached, or on the ones named."""
+        robots = params.get("robots") or list(self.cell.links)
+        if not isinstance(robots, list) or not set(robots) <= set(self.cell.links):
+            raise ApiError("bad_request", f"robots: some of {', '.join(self.cell.links)}")
         stopped, unreachable = [], []
         for name, link in self.cell.links.items():
+            if name not in robots:
+                continue
             if link.state is not LinkState.READY:
                 unreachable.append(name)
                 continue
@@ -336,15 +453,3 @@ class Daemon:
             except CellsyncError:
                 unreachable.append(name)
         return {"stopped": stopped, "unreachable": unreachable}
-
-
-def _number(params: dict[str, Any], key: str) -> float:
-    v = params.get(key)
-    if (
-        isinstance(v, bool)
-        or not isinstance(v, int | float)
-        or v != v
-        or v in (float("inf"), float("-inf"))
-    ):
-        raise ApiError("bad_request", f"{key} must be a finite number, got {v!r}")
-    return float(v)

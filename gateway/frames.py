@@ -14,7 +14,7 @@ this for d = (dx, 0); its equation 2 as printed has the sign of dx' wrong (it is
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from gateway.config import BasePose
 
@@ -61,3 +61,18 @@ def points_to_cell(base: BasePose, xy: Array) -> Array:
     xy = np.asarray(xy, dtype=float)
     out: Array = xy @ rot(base.alpha).T + np.array([base.x, base.y])
     return out
+
+
+def tool_to_base(yaw: ArrayLike, d: ArrayLike) -> Array:
+    """Displacements or velocities (..., 4) in the tool frame into the robot's base frame.
+
+    The tool frame's x and y turn with the tool's yaw (x at ``yaw`` from the base x axis,
+    as the tool offset in gateway.kinematics); its z is the base z, upwards, so that +dz
+    lifts in every jog frame (V+'s own tool z points down the quill: this frame does not
+    follow it, on purpose). (dx, dy, dz, dyaw) -> (R(yaw) (dx, dy), dz, dyaw).
+    """
+    v = np.asarray(d, dtype=float)
+    r = rot(np.asarray(yaw, dtype=float))
+    x = r[..., 0, 0] * v[..., 0] + r[..., 0, 1] * v[..., 1]
+    y = r[..., 1, 0] * v[..., 0] + r[..., 1, 1] * v[..., 1]
+    return np.concatenate([np.stack([x, y], axis=-1), v[..., 2:]], axis=-1)

@@ -54,6 +54,11 @@ class ProgressBar:
             )  # fmt: skip
         elif kind == "fault":
             self.console.print(f"[bold red]FAULT[/] run {event['run']}: {event['reason']}")
+        elif kind in ("stopped", "aborted"):
+            self.console.print(
+                f"[bold yellow]{kind.upper()}[/] run {event['run']}: {event['reason']}; "
+                f"`cellsync run resume {event['run']}` goes on from there"
+            )
         elif kind == "done":
             self.console.print(
                 f"run {event['run']} done: skew p99 {event.get('skew_ms_p99')} ms, gap p99 "

@@ -48,6 +48,10 @@ class IoBackend(abc.ABC):
         """Inputs first..first+count-1, in one request."""
 
     @abc.abstractmethod
+    async def read_outputs(self, first: int, count: int, timeout: float) -> tuple[bool, ...]:
+        """Outputs first..first+count-1 as the module holds them (for status), one request."""
+
+    @abc.abstractmethod
     async def write_outputs(self, first: int, values: Sequence[bool], timeout: float) -> None:
         """Outputs first..first+len(values)-1, in one request (never split, never repeated)."""
 

@@ -91,6 +91,11 @@ class MemoryIo(IoBackend):
         await asyncio.sleep(0)
         return tuple(mod.inputs[first : first + count])
 
+    async def read_outputs(self, first: int, count: int, timeout: float) -> tuple[bool, ...]:
+        mod = self._check(first, count, "outputs")
+        await asyncio.sleep(0)
+        return tuple(mod.outputs[first : first + count])
+
     async def write_outputs(self, first: int, values: Sequence[bool], timeout: float) -> None:
         mod = self._check(first, len(values), "outputs")
         mod.set_outputs(first, values)

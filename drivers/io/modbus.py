@@ -32,7 +32,11 @@ from typing import Any
 from pymodbus.client import AsyncModbusSerialClient, AsyncModbusTcpClient
 from pymodbus.exceptions import ModbusException
 from pymodbus.framer import FramerType
-from pymodbus.pdu.bit_message import ReadDiscreteInputsResponse, WriteMultipleCoilsResponse
+from pymodbus.pdu.bit_message import (
+    ReadCoilsResponse,
+    ReadDiscreteInputsResponse,
+    WriteMultipleCoilsResponse,
+)
 
 from drivers.errors import IoRefused, IoTimeout, IoUnavailable
 from drivers.io.base import IoBackend, IoState
@@ -174,6 +178,16 @@ class ModbusIo(IoBackend):
         reply = await self._call(what, timeout, "read_discrete_inputs", first, count=count)
         # The answer must be a discrete-inputs answer holding every bit asked for.
         if not isinstance(reply, ReadDiscreteInputsResponse) or len(reply.bits) < count:
+            self._drop()
+            raise IoRefused(
+                self.name, f"{what}: answer of another request ({type(reply).__name__})"
+            )
+        return tuple(bool(b) for b in reply.bits[:count])
+
+    async def read_outputs(self, first: int, count: int, timeout: float) -> tuple[bool, ...]:
+        what = f"read outputs {first}..{first + count - 1}"
+        reply = await self._call(what, timeout, "read_coils", first, count=count)
+        if not isinstance(reply, ReadCoilsResponse) or len(reply.bits) < count:
             self._drop()
             raise IoRefused(
                 self.name, f"{what}: answer of another request ({type(reply).__name__})"

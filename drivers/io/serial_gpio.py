@@ -177,6 +177,11 @@ class SerialGpioIo(IoBackend):
         value = int(answer, 16)
         return tuple(bool(value >> (first + i) & 1) for i in range(count))
 
+    async def read_outputs(self, first: int, count: int, timeout: float) -> tuple[bool, ...]:
+        # A pin set as an output reads back its own level (the reason go and done need
+        # distinct pins): the same commands as for inputs.
+        return await self.read_inputs(first, count, timeout)
+
     async def write_outputs(self, first: int, values: Sequence[bool], timeout: float) -> None:
         self._check(first, len(values))
         if len(values) == 1 and not self.has_all:

@@ -80,6 +80,13 @@ async def test_a_group_of_outputs_is_written_in_one_request(rig: Rig) -> None:
     assert rig.module.outputs[:5] == [False] * 5
 
 
+async def test_outputs_read_back_as_the_module_holds_them(rig: Rig) -> None:
+    await rig.io.write_outputs(1, [True, False, True], DEADLINE)
+    assert await rig.io.read_outputs(0, 4, DEADLINE) == (False, True, False, True)
+    await rig.io.write_outputs(2, [True], DEADLINE)
+    assert await rig.io.read_outputs(2, 2, DEADLINE) == (True, True)
+
+
 async def test_inputs_are_read_as_the_module_sees_them(rig: Rig) -> None:
     rig.module.inputs[5] = True
     rig.module.inputs[6] = False

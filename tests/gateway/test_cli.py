@@ -214,7 +214,7 @@ async def test_run_carry_runs_and_lists_refuses_and_shows(tmp_path: Path) -> Non
         out, _ = await proc.communicate()
         assert proc.returncode == 2
         refusal = json.loads(out.decode().splitlines()[-1])
-        assert refusal["event"] == "refused" and "r1 is 5.000 mm" in refusal["error"]
+        assert refusal["code"] == "refused" and "r1 is 5.000 mm" in refusal["error"]
     listed = run("runs", "--state-dir", str(tmp_path / "state"), "--json")
     rows = json.loads(listed.stdout)
     assert [r["outcome"] for r in rows] == ["done"]

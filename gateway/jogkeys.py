@@ -1,0 +1,142 @@
+"""`cellsync jog ROBOT --hold`: hold-to-run jogging from a terminal.
+
+A terminal reports key presses, never releases. So each key event (the first press and
+every auto-repeat) sends one hold-to-run jog that lasts gateway.jog.HOLD_TTL_MS: the arm
+moves while the key is held and its controller stops it that long after the last event.
+Expect a nudge at the first press, a pause for the terminal's repeat delay, then steady
+motion. Space stops at once; x, Esc or Ctrl-C stop and quit.
+
+Keys (the same places in every frame):
+    a / d   -/+ x   (joint frame: joint 1)      left / right arrows too
+    s / w   -/+ y   (joint 2)                   down / up arrows too
+    f / r   -/+ z   (joint 3, mm)
+    q / e   -/+ yaw (joint 4)
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import signal
+import sys
+import termios
+import tty
+from typing import Any
+
+from gateway.api import ApiError, Client, Endpoint
+from gateway.ops import EXIT_BAD_INPUT, EXIT_OK, report_error
+
+# key -> (axis index, direction). Arrow keys arrive as escape sequences.
+KEYS = {"a": (0, -1), "d": (0, 1), "s": (1, -1), "w": (1, 1), "f": (2, -1), "r": (2, 1),
+        "q": (3, -1), "e": (3, 1)}  # fmt: skip
+ARROWS = {"\x1b[D": "a", "\x1b[C": "d", "\x1b[B": "s", "\x1b[A": "w",
+          "\x1bOD": "a", "\x1bOC": "d", "\x1bOB": "s", "\x1bOA": "w"}  # fmt: skip
+QUIT = ("x", "\x1b", "\x03", "\x04")
+AXES = {"joint": ("j1", "j2", "j3", "j4"), "world": ("x", "y", "z", "yaw"),
+        "tool": ("tool x", "tool y", "z", "yaw")}  # fmt: skip
+
+
+def keys_in(data: str) -> list[str]:
+    """The keys of one read from the terminal, arrow sequences as their letters."""
+    for seq, key in ARROWS.items():
+        data = data.replace(seq, key)
+    return list(data)
+
+
+def velocity(frame: str, key: str, speed: float, yaw_speed: float) -> list[float]:
+    axis, sign = KEYS[key]
+    v = [0.0, 0.0, 0.0, 0.0]
+    v[axis] = sign * (yaw_speed if axis == 3 and frame != "joint" else speed)
+    return v
+
+
+def check_speed(frame: str, speed: float, yaw_speed: float, caps: dict[str, float]) -> str | None:
+    """Why these speeds cannot be used on this robot, or None."""
+    if frame == "joint":
+        over = speed > caps["degps"] or speed > caps["mmps"]
+        return f"--speed {speed:g} is over the joint jog caps ({caps['degps']:g} deg/s, " \
+            f"{caps['mmps']:g} mm/s)" if over else None  # fmt: skip
+    if speed > caps["mmps"]:
+        return f"--speed {speed:g} mm/s is over the jog cap {caps['mmps']:g}"
+    if yaw_speed > caps["degps"]:
+        return f"--yaw-speed {yaw_speed:g} deg/s is over the jog cap {caps['degps']:g}"
+    return None
+
+
+async def hold(args: argparse.Namespace, ep: Endpoint) -> int:
+    robot, frame, speed = args.robot, args.frame, args.speed
+    yaw_speed = args.yaw_speed
+    if not robot:
+        report_error(args, "bad_request", "jog --hold: name the robot")
+        return EXIT_BAD_INPUT
+    if not (sys.stdin.isatty() and sys.stdout.isatty()):
+        report_error(args, "bad_request", "--hold needs a terminal: the arm moves only while "
+                     "a key is held (use --joint, --world or --tool steps otherwise)")  # fmt: skip
+        return EXIT_BAD_INPUT
+    async with Client(ep) as client:
+        st = await client.call("status")
+        entry = next((r for r in st["robots"] if r["name"] == robot), None)
+        if entry is None or "jog_caps" not in entry:
+            names = ", ".join(r["name"] for r in st["robots"])
+            why = f"robot: one of {names}, got {robot!r}" if entry is None else "not connected"
+            report_error(args, "bad_request", why)
+            return EXIT_BAD_INPUT
+        problem = check_speed(frame, speed, yaw_speed, entry["jog_caps"])
+        if problem is not None:
+            report_error(args, "speed_cap", f"{robot}: {problem}")
+            return EXIT_BAD_INPUT
+        return await _keys(client, robot, frame, speed, yaw_speed)
+
+
+async def _keys(client: Client, robot: str, frame: str, speed: float, yaw_speed: float) -> int:
+    loop = asyncio.get_running_loop()
+    fd = sys.stdin.fileno()
+    saved = termios.tcgetattr(fd)
+    reads: asyncio.Queue[str] = asyncio.Queue()
+    names = AXES[frame]
+    print(f"{robot}, {frame} frame, {speed:g} {'deg/s' if frame == 'joint' else 'mm/s'}: "
+          f"hold a/d {names[0]}, s/w {names[1]}, f/r {names[2]}, q/e {names[3]}; "
+          "space stops, x quits", flush=True)  # fmt: skip
+    tty.setcbreak(fd)  # keys one by one, no echo; Ctrl-C still signals
+    loop.add_reader(fd, lambda: reads.put_nowait(os.read(fd, 64).decode("ascii", "replace")))
+    loop.add_signal_handler(signal.SIGINT, lambda: reads.put_nowait("\x03"))
+    showing = ""
+    try:
+        while True:
+            data = await reads.get()
+            while not reads.empty():  # keys that piled up: only the latest counts
+                data += reads.get_nowait()
+            keys = keys_in(data)
+            if any(k in QUIT for k in keys):
+                await client.call("stop", {"robots": [robot]})
+                print("\r\x1b[Kstopped", flush=True)
+                return EXIT_OK
+            if " " in keys:
+                await client.call("stop", {"robots": [robot]})
+                showing = _show("stopped", showing)
+                continue
+            moves = [k for k in keys if k in KEYS]
+            if not moves:
+                continue
+            key = moves[-1]
+            params: dict[str, Any] = {"robot": robot, "frame": frame,
+                                      "v": velocity(frame, key, speed, yaw_speed)}  # fmt: skip
+            axis, sign = KEYS[key]
+            try:
+                await client.call("jog_hold", params)
+            except ApiError as exc:  # a limit reached, an e-stop: say so, keep listening
+                showing = _show(f"{exc.code}: {exc}", showing)
+                continue
+            showing = _show(f"moving {'+' if sign > 0 else '-'}{names[axis]}", showing)
+    finally:
+        loop.remove_reader(fd)
+        loop.remove_signal_handler(signal.SIGINT)
+        termios.tcsetattr(fd, termios.TCSADRAIN, saved)
+
+
+def _show(text: str, showing: str) -> str:
+    if text != showing:
+        sys.stdout.write(f"\r\x1b[K{text}")
+        sys.stdout.flush()
+    return text
