@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import contextvars
 import grp
 import hmac
 import json
@@ -31,7 +32,7 @@ import os
 import pwd
 import socket
 import struct
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncGenerator, Awaitable, Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -44,6 +45,18 @@ API_VERSION = 1
 MAX_REQUEST = 64 * 1024  # bytes of one request line: requests are small
 MAX_REPLY = 16 * 1024 * 1024  # what a client accepts in one line: a long taught list
 AUTH_TIMEOUT_S = 2.0  # a TCP client that says nothing is dropped: it holds a slot for free
+
+
+# Who sent the request being handled ("alice (uid 1000)", "tcp 127.0.0.1:51234"): set
+# per connection, so that what a handler starts (a run in the journal) names its operator.
+PEER: contextvars.ContextVar[str] = contextvars.ContextVar("peer", default="")
+
+
+def _user(uid: int) -> str:
+    try:
+        return f"{pwd.getpwuid(uid).pw_name} (uid {uid})"
+    except KeyError:
+        return f"uid {uid}"
 
 
 class ApiError(Exception):
@@ -202,6 +215,7 @@ class ControlServer:
             await _reply(writer, _error(None, "forbidden", f"uid {uid} may not use this daemon"))
             writer.close()
             return
+        PEER.set(_user(uid))
         await self._serve(reader, writer)
 
     async def _tcp_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
@@ -224,6 +238,7 @@ class ControlServer:
             return
         await _reply(writer, {"v": API_VERSION, "id": req.get("id"), "ok": True,
                               "result": {"authorized": True}})  # fmt: skip
+        PEER.set(f"tcp {peer[0]}:{peer[1]}" if isinstance(peer, tuple) else "tcp")
         await self._serve(reader, writer)
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
@@ -329,7 +344,7 @@ class Client:
         return reply["result"]
 
 
-async def events(where: str | Path | Endpoint) -> AsyncIterator[dict[str, Any]]:
+async def events(where: str | Path | Endpoint) -> AsyncGenerator[dict[str, Any], None]:
     """Subscribe; yields {"event": "subscribed"} once the daemon has registered the
     subscription, then each event it sends (an async generator)."""
     reader, writer = await _endpoint(where).open()

@@ -98,6 +98,7 @@ class Carry:
         cell_text: str,
         options: CarryOptions | None = None,
         emit: Emit | None = None,
+        started_by: str | None = None,
     ) -> None:
         if cfg.io is None:
             raise CarryRefused(f"{cfg.source}: a carry needs the [io] module for the handshake")
@@ -106,6 +107,7 @@ class Carry:
         self.cell_text = cell_text
         self.options = options or CarryOptions()
         self.emit = emit or (lambda event: None)
+        self.started_by = started_by  # the journal's "started by" (None: this process' user)
         # Set by stop(): release nothing more, end the run "stopped" at the next boundary.
         self._stop_reason: str | None = None
         # test hooks: called with (unit, engine) before a unit is released
@@ -142,7 +144,7 @@ class Carry:
             jid = self.journal.start_run(
                 mode=self.options.mode, move_file=move_text, cell_file=self.cell_text,
                 segments=the_plan.segments, first_segment=1, controller_run=0,
-                min_total_s=the_plan.duration_s, hints=hints,
+                min_total_s=the_plan.duration_s, hints=hints, started_by=self.started_by,
             )  # fmt: skip
             return await self._execute(cell, io, req, the_plan, jid, start=0)
 
@@ -202,7 +204,7 @@ class Carry:
                 mode=self.options.mode, move_file=row.move_file, cell_file=self.cell_text,
                 segments=the_plan.segments, first_segment=j + 1, controller_run=0,
                 min_total_s=float(the_plan.durations[j:].sum()), hints=row.hints,
-                resumed_from=run_id,
+                resumed_from=run_id, started_by=self.started_by,
             )  # fmt: skip
             for rp in the_plan.robots:  # the journal says exactly how each got there
                 for k in range(counted[rp.robot] + 1, j + 1):

@@ -52,6 +52,7 @@ def _parser() -> argparse.ArgumentParser:
         "--ephemeral", action="store_true", help="bind free ports instead of the configured ones"
     )
     sim.add_argument("--scan-ms", type=float, help="every controller's I/O scan period (0: none)")
+    sim.add_argument("--json", action="store_true", help="say where it listens as one JSON line")
 
     bench = sub.add_parser("bench", help="measurements, printed as JSON")
     bench_sub = bench.add_subparsers(dest="bench_command", required=True, metavar="WHAT")
@@ -538,10 +539,25 @@ def _serve(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+FILE_ARGS = {"file", "config", "move", "object", "token_file", "output"}
+DIR_ARGS = {"state_dir", "runtime_dir"}
+
+
 def _completion(args: argparse.Namespace) -> int:
+    """The script for `source <(cellsync completion bash)` (or a completions directory)."""
     import shtab
 
-    print(shtab.complete(_parser(), shell=args.shell))
+    parser = _parser()
+    parsers = [parser]
+    while parsers:  # mark the arguments that name files and directories, at every level
+        for action in parsers.pop()._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                parsers.extend(action.choices.values())
+            elif action.dest in FILE_ARGS:
+                action.complete = shtab.FILE  # type: ignore[attr-defined]
+            elif action.dest in DIR_ARGS:
+                action.complete = shtab.DIRECTORY  # type: ignore[attr-defined]
+    print(shtab.complete(parser, shell=args.shell))
     return EXIT_OK
 
 
@@ -557,8 +573,15 @@ def _sim(args: argparse.Namespace) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
         async with simwiring.SimulatedCell(cfg, ephemeral=args.ephemeral, scan_s=scan) as cell:
-            for line in cell.describe():
-                print(line, flush=True)
+            if args.json:
+                live = cell.config()
+                _print_json({"cell": live.name, "io": None if live.io is None else
+                             {"backend": live.io.backend, **live.io.params},
+                             "robots": {r.name: {"host": r.host, "port": r.port}
+                                        for r in live.robots}})  # fmt: skip
+            else:
+                for line in cell.describe():
+                    print(line, flush=True)
             await stop.wait()
 
     with contextlib.suppress(KeyboardInterrupt):

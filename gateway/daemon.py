@@ -26,7 +26,7 @@ import structlog
 from drivers.errors import IoError
 from drivers.io.base import IoBackend, IoState
 from drivers.link import LinkState
-from gateway.api import ApiError, ControlServer
+from gateway.api import PEER, ApiError, ControlServer
 from gateway.cell import Cell
 from gateway.config import CellConfig
 from gateway.errors import ConfigError
@@ -393,7 +393,10 @@ class Daemon:
 
         journal = Journal.in_dir(self.state_dir)
         options = CarryOptions(mode=mode, block=block, expected_skew_ms=self.cfg.expected_skew_ms)
-        carry = Carry(self.cfg, journal, cell_text=self.cell_text, options=options, emit=emit)
+        who = PEER.get() or "the daemon"
+        who = who if started_by == "run" else f"{who}, {started_by}"
+        carry = Carry(self.cfg, journal, cell_text=self.cell_text, options=options, emit=emit,
+                      started_by=who)  # fmt: skip
         self._carry = carry
 
         async def body() -> None:

@@ -266,6 +266,8 @@ async def watch(args: argparse.Namespace, ep: Endpoint) -> int:
 def run(args: argparse.Namespace) -> int:
     """run carry / run resume through the daemon."""
     ep = endpoint(args)
+    if args.run_command == "stop":
+        return _stop_run(args, ep)
     params: dict[str, Any] = {"block": args.block}
     if args.mode:
         params["mode"] = args.mode
@@ -273,8 +275,6 @@ def run(args: argparse.Namespace) -> int:
         with open(args.file, encoding="utf-8") as f:
             params["move"] = f.read()
         return follow(args, ep, "run_carry", params)
-    if args.run_command == "stop":
-        return _stop_run(args, ep)
     params["run"] = args.id
     return follow(args, ep, "run_resume", params)
 

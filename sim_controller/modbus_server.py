@@ -4,7 +4,7 @@ server side (3.16, SimData/SimDevice: the datastore classes go away in pymodbus 
 Coils are the module's outputs, discrete inputs its inputs, addressed bit by bit from 0
 (non-shared blocks). The device's action hook runs before each request is served: it
 holds a request while the module is silent, applies coil writes to the module (and so to
-the controllers' go inputs), and refreshes the discrete inputs from the module's inputs.
+the controllers' go inputs), and refreshes coils and discrete inputs from the module.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from sim_controller.iomodule import SimIoModule
 
 logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
 
+FC_READ_COILS = 1
 FC_READ_DISCRETE = 2
 FC_WRITE_COIL = 5
 FC_WRITE_COILS = 15
@@ -36,8 +37,11 @@ def _device(module: SimIoModule, device_id: int) -> SimDevice:
         await module.gate()
         if fc in (FC_WRITE_COIL, FC_WRITE_COILS) and values is not None:
             module.write_outputs(address, [bool(v) for v in values])
-        elif fc == FC_READ_DISCRETE:
-            bits = module.read_inputs(0, module.size) + [False] * (size - module.size)
+        elif fc in (FC_READ_DISCRETE, FC_READ_COILS):
+            # Both from the module: its outputs may change other than by a Modbus write
+            # (a test, a fault), and a read answers what the module holds.
+            held = module.read_inputs(0, module.size) if fc == FC_READ_DISCRETE else module.outputs
+            bits = list(held) + [False] * (size - module.size)
             for r in range(size // 16):
                 registers[r] = sum(1 << i for i in range(16) if bits[16 * r + i])
         return None

@@ -245,3 +245,25 @@ def test_bench_daemon_prints_its_figures() -> None:
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     assert out["ready_s"] > 0 and out["rss_mb"] > 0 and out["idle_cpu_percent"] >= 0
+
+
+def test_bash_completion_completes_commands_and_options() -> None:
+    script = run("completion", "bash")
+    assert script.returncode == 0, script.stderr
+
+    def complete(*words: str) -> list[str]:
+        # bash itself runs the generated function, as it would at a Tab
+        line = (
+            f"source /dev/stdin; COMP_WORDS=(cellsync {' '.join(words)}); "
+            f"COMP_CWORD={len(words)}; _shtab_cellsync; echo ${{COMPREPLY[@]}}"
+        )
+        out = subprocess.run(["bash", "-c", line], input=script.stdout, capture_output=True,
+                             text=True, timeout=30)  # fmt: skip
+        assert out.returncode == 0, out.stderr
+        return out.stdout.split()
+
+    assert complete("st") == ["status", "stop"]
+    assert complete("jog", "r1", "--fr") == ["--frame"]
+    assert set(complete("run", "")) == {"carry", "resume", "stop"}
+    zsh = run("completion", "zsh")
+    assert zsh.returncode == 0 and zsh.stdout.startswith("#compdef cellsync")

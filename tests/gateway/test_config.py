@@ -176,3 +176,44 @@ def test_the_simulators_timing_keys_are_read() -> None:
     )
     sim = config.loads(text).robot("r1").sim
     assert (sim.scan_period_s, sim.scan_jitter_s, sim.fast_go_latency_s) == (0.001, 0.0005, 0.0)
+
+
+def test_the_daemon_section_reads_a_loopback_listener_and_its_token_file() -> None:
+    cfg = config.loads(
+        GOOD + '\n[daemon]\ngroup = "cellsync"\nlisten = "127.0.0.1:7420"\n'
+        'token_file = "/etc/cellsync/api-token"\n'
+    )
+    assert cfg.daemon == config.DaemonConfig(
+        "cellsync", ("127.0.0.1", 7420), "/etc/cellsync/api-token"
+    )
+    v6 = config.loads(GOOD + '\n[daemon]\nlisten = "[::1]:7420"\ntoken_file = "/t"\n')
+    assert v6.daemon.listen == ("::1", 7420)
+    assert config.loads(GOOD).daemon == config.DaemonConfig()  # no TCP listener by default
+
+
+@pytest.mark.parametrize(
+    ("section", "expected"),
+    [
+        ('listen = "0.0.0.0:7420"\ntoken_file = "/t"', "daemon.listen: 0.0.0.0 is not a loopback"),
+        (
+            'listen = "10.0.0.5:7420"\ntoken_file = "/t"',
+            "daemon.listen: 10.0.0.5 is not a loopback",
+        ),
+        (
+            'listen = "localhost:7420"\ntoken_file = "/t"',
+            "daemon.listen: must be a loopback address",
+        ),
+        ('listen = "127.0.0.1"\ntoken_file = "/t"', "daemon.listen: must be a loopback address"),
+        (
+            'listen = "127.0.0.1:0"\ntoken_file = "/t"',
+            "daemon.listen: needs a port within 1..65535",
+        ),
+        ('listen = "127.0.0.1:7420"', "daemon.token_file: is required with daemon.listen"),
+        ('token_file = "api-token"', "daemon.token_file: must be an absolute path"),
+        ("group = 5", "daemon.group: must be a non-empty string"),
+        ("port = 1", "daemon.port: unknown key"),
+    ],
+)
+def test_each_daemon_problem_names_its_key(section: str, expected: str) -> None:
+    problems = _problems(GOOD + "\n[daemon]\n" + section + "\n")
+    assert any(expected in p for p in problems), problems

@@ -6,75 +6,14 @@ from __future__ import annotations
 import asyncio
 import json
 import os
-import shutil
 import signal
-import socket
 import subprocess
 import sys
-import tempfile
-from collections.abc import AsyncIterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
-from gateway.carry import load_cell
-from gateway.config import sim_text_with_ports
-from gateway.simwiring import SimulatedCell
-
-CLI = [sys.executable, "-m", "gateway.cli"]
-
-
-@dataclass
-class Served:
-    sim: SimulatedCell
-    proc: asyncio.subprocess.Process
-    notify: socket.socket
-    runtime: Path
-    state: Path  # the daemon's state directory (journal, taught positions)
-
-    async def datagram(self, timeout: float = 15.0) -> bytes:
-        loop = asyncio.get_running_loop()
-        return await asyncio.wait_for(loop.sock_recv(self.notify, 4096), timeout)
-
-    def cli(self, *args: str) -> subprocess.CompletedProcess[str]:
-        return subprocess.run([*CLI, *args, "--runtime-dir", str(self.runtime)],
-                              capture_output=True, text=True, timeout=30)  # fmt: skip
-
-
-def cell_file(tmp: Path, sim: SimulatedCell) -> Path:
-    path = tmp / "cell.toml"
-    path.write_text(sim_text_with_ports(sim.config()))
-    return path
-
-
-@pytest.fixture
-async def served(tmp_path: Path) -> AsyncIterator[Served]:
-    cfg, _ = load_cell(None)
-    async with SimulatedCell(cfg, ephemeral=True) as sim:
-        notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        notify.bind(str(tmp_path / "notify"))
-        notify.setblocking(False)
-        # Under /tmp in a directory others may traverse (pytest's own are 0700), so that a
-        # client of another uid reaches the daemon's 0750 directory and its socket.
-        parent = Path(tempfile.mkdtemp(prefix="cellsync-run-", dir="/tmp"))
-        parent.chmod(0o755)
-        runtime = parent / "run"
-        env = {**os.environ, "NOTIFY_SOCKET": str(tmp_path / "notify"), "PYTHONUNBUFFERED": "1"}
-        proc = await asyncio.create_subprocess_exec(
-            *CLI, "serve", "--config", str(cell_file(tmp_path, sim)), "--runtime-dir", str(runtime),
-            "--state-dir", str(tmp_path / "state"),
-            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, env=env,
-        )  # fmt: skip
-        s = Served(sim, proc, notify, runtime, tmp_path / "state")
-        try:
-            yield s
-        finally:
-            if proc.returncode is None:
-                proc.kill()
-                await proc.wait()
-            notify.close()
-            shutil.rmtree(parent, ignore_errors=True)
+from tests.gateway.conftest import CLI, Served
 
 
 async def test_ready_status_and_a_clean_stop_on_sigterm(served: Served) -> None:
@@ -89,8 +28,7 @@ async def test_ready_status_and_a_clean_stop_on_sigterm(served: Served) -> None:
     served.proc.send_signal(signal.SIGTERM)
     assert await served.datagram() == b"STOPPING=1"
     assert await asyncio.wait_for(served.proc.wait(), 10) == 0
-    assert served.proc.stdout is not None
-    lines = (await served.proc.stdout.read()).decode().splitlines()
+    lines = served.log.read_text().splitlines()
     assert lines and all(json.loads(line)["event"] for line in lines)  # JSON logs on stdout
 
 

@@ -1,0 +1,86 @@
+"""The daemon rig: `cellsync serve` as a subprocess against a simulated cell, with a real
+datagram socket as NOTIFY_SOCKET and the CLI run as a user runs it."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from gateway.carry import load_cell
+from gateway.config import sim_text_with_ports
+from gateway.simwiring import SimulatedCell
+
+CLI = [sys.executable, "-m", "gateway.cli"]
+
+
+@dataclass
+class Served:
+    sim: SimulatedCell
+    proc: asyncio.subprocess.Process
+    notify: socket.socket
+    runtime: Path
+    state: Path  # the daemon's state directory (journal, taught positions)
+    log: Path  # the daemon's stdout: its JSON log lines (a file: a pipe nobody reads fills)
+
+    async def datagram(self, timeout: float = 15.0) -> bytes:
+        loop = asyncio.get_running_loop()
+        return await asyncio.wait_for(loop.sock_recv(self.notify, 4096), timeout)
+
+    def cli(self, *args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([*CLI, *args, "--runtime-dir", str(self.runtime)],
+                              capture_output=True, text=True, timeout=30)  # fmt: skip
+
+
+def cell_file(tmp: Path, sim: SimulatedCell, extra: str = "") -> Path:
+    path = tmp / "cell.toml"
+    path.write_text(sim_text_with_ports(sim.config()) + extra)
+    return path
+
+
+@pytest.fixture
+async def served(tmp_path: Path) -> AsyncIterator[Served]:
+    async with serving(tmp_path) as s:
+        yield s
+
+
+@contextlib.asynccontextmanager
+async def serving(tmp_path: Path, extra: str = "") -> AsyncIterator[Served]:
+    """The daemon on the simulated cell; ``extra`` is appended to its cell file."""
+    cfg, _ = load_cell(None)
+    async with SimulatedCell(cfg, ephemeral=True) as sim:
+        notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        notify.bind(str(tmp_path / "notify"))
+        notify.setblocking(False)
+        # Under /tmp in a directory others may traverse (pytest's own are 0700), so that a
+        # client of another uid reaches the daemon's 0750 directory and its socket.
+        parent = Path(tempfile.mkdtemp(prefix="cellsync-run-", dir="/tmp"))
+        parent.chmod(0o755)
+        runtime = parent / "run"
+        env = {**os.environ, "NOTIFY_SOCKET": str(tmp_path / "notify"), "PYTHONUNBUFFERED": "1"}
+        log = tmp_path / "daemon.log"
+        with log.open("wb") as out:
+            proc = await asyncio.create_subprocess_exec(
+                *CLI, "serve", "--config", str(cell_file(tmp_path, sim, extra)),
+                "--runtime-dir", str(runtime), "--state-dir", str(tmp_path / "state"),
+                stdout=out, stderr=asyncio.subprocess.DEVNULL, env=env,
+            )  # fmt: skip
+        s = Served(sim, proc, notify, runtime, tmp_path / "state", log)
+        try:
+            yield s
+        finally:
+            if proc.returncode is None:
+                proc.kill()
+                await proc.wait()
+            notify.close()
+            shutil.rmtree(parent, ignore_errors=True)

@@ -1,0 +1,304 @@
+"""The ops CLI against the daemon on the simulated cell, as an operator runs it: status,
+jogs in every frame (steps, hold-to-run on a real pseudo-terminal, the linked jog of the
+carried object), the motion privilege, stopping a run at a boundary, the TCP listener."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import os
+import pty
+import select
+import signal
+import socket
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gateway.frames import to_cell, tool_to_base
+from gateway.jog import HOLD_TTL_MS
+from tests.gateway.conftest import CLI, Served, serving
+
+DEMO = "gateway/examples/demo-carry.toml"
+
+
+async def cli(served: Served, *args: str) -> subprocess.CompletedProcess[str]:
+    return await asyncio.to_thread(served.cli, *args)
+
+
+def cell_pose(served: Served, robot: str) -> np.ndarray:
+    base = served.sim.config().robot(robot).base
+    return to_cell(base, np.array(served.sim.controllers[robot].arm.pose()))
+
+
+async def next_event(served: Served, pred: object, timeout: float = 20.0) -> dict[str, object]:
+    from gateway.api import events
+
+    stream = events(served.runtime)
+    await anext(stream)
+    try:
+        async with asyncio.timeout(timeout):
+            async for event in stream:
+                if pred(event):  # type: ignore[operator]
+                    return event
+    finally:
+        await stream.aclose()
+    raise AssertionError("the stream ended")
+
+
+def test_the_tool_frame_turns_with_the_tools_yaw() -> None:
+    assert tool_to_base(0.0, [3.0, 4.0, 5.0, 6.0]) == pytest.approx([3.0, 4.0, 5.0, 6.0])
+    assert tool_to_base(90.0, [10.0, 0.0, 0.0, 0.0]) == pytest.approx([0.0, 10.0, 0.0, 0.0])
+    assert tool_to_base(-90.0, [0.0, 10.0, 2.0, 0.0]) == pytest.approx([10.0, 0.0, 2.0, 0.0])
+    many = tool_to_base(np.array([30.0, 200.0]), np.array([[1.0, 2.0, 0, 0], [1.0, 2.0, 0, 0]]))
+    assert np.linalg.norm(many[:, :2], axis=1) == pytest.approx([math.sqrt(5)] * 2)
+
+
+async def test_status_shows_lines_caps_privilege_and_the_run(served: Served) -> None:
+    await served.datagram()
+    out = await cli(served, "status", "--json")
+    st = json.loads(out.stdout)
+    assert st["privilege"] is None and st["run"] is None
+    for r in st["robots"]:
+        assert r["lines"] == {"go": False, "done": False}
+        assert r["jog_caps"] == {"mmps": 250.0, "degps": 60.0}
+    # the go line as the module holds it, whoever wrote it
+    served.sim.module.write_outputs(1, [True])
+    st = json.loads((await cli(served, "status", "--json")).stdout)
+    assert {r["name"]: r["lines"]["go"] for r in st["robots"]} == {"r1": False, "r2": True}
+    served.sim.module.write_outputs(1, [False])
+    text = await cli(served, "status")
+    assert text.returncode == 0 and "privilege: free" in text.stdout and "r2" in text.stdout
+
+
+async def test_a_tool_jog_moves_along_the_tools_own_axes(served: Served) -> None:
+    await served.datagram()
+    ctl = served.sim.controllers["r1"]
+    x, y, z, yaw = ctl.arm.pose()
+    assert yaw == pytest.approx(90.0)  # home: the tool's x points along the robot's y
+    out = await cli(served, "jog", "r1", "--tool", "10", "0", "5", "0", "--speed", "50", "--json")
+    assert out.returncode == 0, out.stdout + out.stderr
+    await ctl.wait_until(lambda: not ctl.arm.moving(), timeout=5)
+    assert ctl.arm.pose() == pytest.approx((x, y + 10.0, z + 5.0, yaw), abs=1e-3)
+
+
+async def test_one_holder_of_the_motion_privilege_at_a_time(served: Served) -> None:
+    await served.datagram()
+    r1 = served.sim.controllers["r1"]
+    long = await cli(served, "jog", "r1", "--world", "0", "-60", "0", "0", "--speed", "5", "--json")
+    assert long.returncode == 0, long.stdout
+    st = json.loads((await cli(served, "status", "--json")).stdout)
+    assert st["privilege"]["holder"] == "jog" and st["privilege"]["robots"] == ["r1"]
+    other = await cli(served, "jog", "r2", "--joint", "1", "1", "--json")
+    assert other.returncode == 1 and "held by jog r1" in json.loads(other.stdout)["error"]
+    q2 = served.sim.controllers["r2"].arm.joints()
+    run = await cli(served, "run", "carry", DEMO, "--json")
+    assert run.returncode == 1 and "held by jog r1" in json.loads(run.stdout)["error"]
+    assert served.sim.controllers["r2"].arm.joints() == q2  # nothing else moved
+    released = asyncio.ensure_future(
+        next_event(served, lambda e: e.get("event") == "jog" and e.get("state") == "stopped")
+    )
+    await asyncio.sleep(0)
+    stop = await cli(served, "stop", "r1", "--json")
+    assert json.loads(stop.stdout) == {"stopped": ["r1"], "unreachable": []}
+    assert not r1.arm.moving()
+    assert (await released)["robot"] == "r1"
+    again = await cli(served, "jog", "r2", "--joint", "1", "1", "--json")
+    assert again.returncode == 0, again.stdout
+
+
+def _read_until(fd: int, text: str, timeout: float = 15.0) -> str:
+    seen = ""
+    end = time.monotonic() + timeout
+    while text not in seen:
+        ready, _, _ = select.select([fd], [], [], max(0.0, end - time.monotonic()))
+        if not ready:
+            raise AssertionError(f"no {text!r} on the terminal; got {seen!r}")
+        seen += os.read(fd, 4096).decode(errors="replace")
+    return seen
+
+
+async def test_hold_to_run_moves_only_while_a_key_is_held(served: Served) -> None:
+    await served.datagram()
+    ctl = served.sim.controllers["r1"]
+    x0 = ctl.arm.pose()[0]
+    master, slave = pty.openpty()
+    proc = await asyncio.create_subprocess_exec(
+        *CLI, "jog", "r1", "--hold", "--frame", "world", "--speed", "20",
+        "--runtime-dir", str(served.runtime), stdin=slave, stdout=slave, stderr=slave,
+    )  # fmt: skip
+    os.close(slave)
+    try:
+        await asyncio.to_thread(_read_until, master, "x quits")
+        held = 0.6
+        t_end = time.monotonic() + held
+        while time.monotonic() < t_end:  # the key held: the terminal repeats it
+            os.write(master, b"d")
+            await asyncio.sleep(0.03)  # a 33 Hz key repeat
+        last_key = time.monotonic()
+        assert ctl.arm.moving()
+        await ctl.wait_until(lambda: not ctl.arm.moving(), timeout=5)  # released: it stops
+        stopped_after = time.monotonic() - last_key
+        moved = ctl.arm.pose()[0] - x0
+        # +x at 20 mm/s for about the time held, plus at most one hold TTL
+        assert 0.5 * 20 * held < moved < 20 * (held + HOLD_TTL_MS / 1000) + 1.0
+        assert stopped_after < HOLD_TTL_MS / 1000 + 0.5
+        os.write(master, b"x")
+        assert await asyncio.wait_for(proc.wait(), 10) == 0
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+        os.close(master)
+    nottty = await cli(served, "jog", "r1", "--hold", "--json")
+    assert nottty.returncode == 2 and "needs a terminal" in json.loads(nottty.stdout)["error"]
+
+
+async def test_a_linked_jog_moves_the_carried_object_and_both_robots_with_it(
+    served: Served,
+) -> None:
+    await served.datagram()
+    p1, p2 = cell_pose(served, "r1"), cell_pose(served, "r2")
+    none = await cli(served, "jog", "--linked", "--by", "0", "10", "0", "--json")
+    assert none.returncode == 2 and "no run has carried" in json.loads(none.stdout)["error"]
+    out = await cli(served, "jog", "--linked", "--by", "0", "10", "0", "--object", DEMO,
+                    "--speed", "20", "--json")  # fmt: skip
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert json.loads(out.stdout.splitlines()[-1])["event"] == "done"
+    q1, q2 = cell_pose(served, "r1"), cell_pose(served, "r2")
+    assert q1[:3] - p1[:3] == pytest.approx([0.0, 10.0, 0.0], abs=1e-3)
+    assert q2[:3] - p2[:3] == pytest.approx([0.0, 10.0, 0.0], abs=1e-3)
+    # then a turn about its middle, with the object of the latest run (the jog above)
+    turn = await cli(served, "jog", "--linked", "--angle", "5", "--json")
+    assert turn.returncode == 0, turn.stdout + turn.stderr
+    t1, t2 = cell_pose(served, "r1"), cell_pose(served, "r2")
+    assert math.dist(t1[:2], t2[:2]) == pytest.approx(250.0, abs=0.05)  # the grasp length
+    middle = (q1[:2] + q2[:2]) / 2
+    assert (t1[:2] + t2[:2]) / 2 == pytest.approx(middle, abs=1e-3)
+    assert t1[3] - q1[3] == pytest.approx(5.0, abs=1e-3)
+    runs = await asyncio.to_thread(
+        subprocess.run, [*CLI, "runs", "--json", "--state-dir", str(served.state)],
+        capture_output=True, text=True, timeout=30,
+    )  # fmt: skip
+    rows = json.loads(runs.stdout)
+    assert all(r["started_by"].endswith("), linked jog") for r in rows[:2])
+    far = await cli(served, "jog", "--linked", "--by", "0", "900", "0", "--json")
+    assert far.returncode == 2 and "the plan is not valid" in json.loads(far.stdout)["error"]
+    assert cell_pose(served, "r1") == pytest.approx(t1, abs=1e-6)  # nothing moved
+
+
+async def test_run_stop_ends_a_run_at_a_boundary_and_it_resumes(served: Served) -> None:
+    await served.datagram()
+    run = await asyncio.create_subprocess_exec(
+        *CLI, "run", "carry", DEMO, "--json", "--runtime-dir", str(served.runtime),
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
+    )  # fmt: skip
+    await next_event(served, lambda e: e.get("event") == "run.segment" and e["done"] >= 5)
+    stop = await cli(served, "run", "stop", "--json")
+    assert stop.returncode == 0, stop.stdout + stop.stderr
+    out, _ = await run.communicate()
+    assert run.returncode == 1
+    last = json.loads(out.decode().splitlines()[-1])
+    assert last["event"] == "stopped" and last["reason"] == "stopped by the operator"
+    status = json.loads((await cli(served, "status", "--json")).stdout)
+    segments = {r["name"]: r["segment"] for r in status["robots"]}
+    assert len(set(segments.values())) == 1  # both at the same boundary
+    assert not any(c.arm.moving() for c in served.sim.controllers.controllers)
+    assert status["privilege"] is None and status["run"] is None
+    resumed = await cli(served, "run", "resume", str(last["run"]), "--json")
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert json.loads(resumed.stdout.splitlines()[-1])["event"] == "done"
+    nothing = await cli(served, "run", "stop", "--json")
+    assert (
+        nothing.returncode == 2 and "no run is in progress" in json.loads(nothing.stdout)["error"]
+    )
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+async def test_the_tcp_listener_serves_only_clients_with_the_token(tmp_path: Path) -> None:
+    token = tmp_path / "token"
+    token.write_text("s3cret-token-of-the-cell\n")
+    token.chmod(0o600)
+    port = _free_port()
+    extra = f'\n[daemon]\nlisten = "127.0.0.1:{port}"\ntoken_file = "{token}"\n'
+    async with serving(tmp_path, extra) as served:
+        await served.datagram()
+        connect = ["--connect", f"127.0.0.1:{port}"]
+
+        def tcp(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+            return subprocess.run([*CLI, *args, *connect], capture_output=True, text=True,
+                                  timeout=30, env={**os.environ, **(env or {})})  # fmt: skip
+
+        ok = await asyncio.to_thread(tcp, "status", "--json", "--token-file", str(token))
+        assert ok.returncode == 0, ok.stdout + ok.stderr
+        assert json.loads(ok.stdout)["ready"] is True
+        via_env = await asyncio.to_thread(
+            tcp, "status", "--json", env={"CELLSYNC_TOKEN": "s3cret-token-of-the-cell"}
+        )
+        assert via_env.returncode == 0
+        wrong = await asyncio.to_thread(tcp, "stop", "--json", env={"CELLSYNC_TOKEN": "guess" * 4})
+        assert wrong.returncode == 3 and "refused the token" in json.loads(wrong.stdout)["error"]
+        none = await asyncio.to_thread(tcp, "status", "--json")
+        assert (
+            none.returncode == 2 and "needs the daemon's token" in json.loads(none.stdout)["error"]
+        )
+        # a client that skips auth gets an error and the connection closes
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        writer.write(b'{"v": 1, "id": 1, "method": "stop"}\n')
+        reply = json.loads(await reader.readline())
+        assert reply["error"]["code"] == "unauthorized" and await reader.read() == b""
+        writer.close()
+
+
+async def test_the_daemon_refuses_to_start_with_a_token_others_can_read(tmp_path: Path) -> None:
+    token = tmp_path / "token"
+    token.write_text("s3cret-token-of-the-cell\n")
+    token.chmod(0o644)
+    extra = (
+        f'\n[daemon]\nlisten = "127.0.0.1:{_free_port()}"\ntoken_file = "{token}"\n'
+        'group = "no-such-group-here"\n'
+    )
+    async with serving(tmp_path, extra) as served:
+        assert await asyncio.wait_for(served.proc.wait(), 20) == 2
+        assert not (served.runtime / "control.sock").exists()
+    err = await asyncio.to_thread(
+        subprocess.run, [*CLI, "serve", "--config", str(tmp_path / "cell.toml")],
+        capture_output=True, text=True, timeout=30,
+    )  # fmt: skip
+    assert err.returncode == 2
+    assert "daemon.token_file: " in err.stderr and "is readable by others" in err.stderr
+    assert "daemon.group: no group 'no-such-group-here'" in err.stderr
+
+
+async def test_sigterm_mid_run_stops_both_robots_at_a_boundary(served: Served) -> None:
+    await served.datagram()
+    run = await asyncio.create_subprocess_exec(
+        *CLI, "run", "carry", DEMO, "--json", "--runtime-dir", str(served.runtime),
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
+    )  # fmt: skip
+    event = await next_event(served, lambda e: e.get("event") == "run.segment" and e["done"] >= 5)
+    served.proc.send_signal(signal.SIGTERM)
+    assert await asyncio.wait_for(served.proc.wait(), 20) == 0
+    out, _ = await run.communicate()
+    last = json.loads(out.decode().splitlines()[-1])
+    assert last["event"] == "stopped" and last["reason"] == "the daemon was stopped"
+    ctls = served.sim.controllers.controllers
+    assert not any(c.arm.moving() for c in ctls)
+    assert len({c.program.run.done_segment for c in ctls if c.program.run}) <= 1
+    shown = await asyncio.to_thread(
+        subprocess.run, [*CLI, "runs", "show", str(event["run"]), "--json", "--state-dir",
+                         str(served.state)], capture_output=True, text=True, timeout=30,
+    )  # fmt: skip
+    row = json.loads(shown.stdout)
+    assert row["outcome"] == "stopped"
+    done = row["last_completed"]
+    assert len(set(done.values())) == 1 and min(done.values()) >= 5  # one boundary, journalled
