@@ -112,6 +112,11 @@ class ControllerLink:
         self._state_listeners.append(listener)
         return lambda: self._state_listeners.remove(listener)
 
+    @property
+    def supervised(self) -> bool:
+        """The supervisor task runs (it connects and reconnects): the daemon's health."""
+        return self._supervisor is not None and not self._supervisor.done()
+
     def start(self) -> None:
         """Begin connecting in the background; reconnects until close()."""
         if self._supervisor is None and self.state is not LinkState.CLOSED:

@@ -189,6 +189,11 @@ class ControlServer:
             )
 
     @property
+    def serving(self) -> bool:
+        servers = [self._server] + ([self._tcp_server] if self.tcp is not None else [])
+        return all(srv is not None and srv.is_serving() for srv in servers)
+
+    @property
     def tcp_port(self) -> int | None:
         """The TCP listener's port (the configured one, or the one bound for port 0)."""
         if self._tcp_server is None:

@@ -110,6 +110,7 @@ def _parser() -> argparse.ArgumentParser:
 
     serve = sub.add_parser("serve", help="run the daemon (systemd Type=notify)")
     serve.add_argument("--config", required=True, help="cell file, e.g. /etc/cellsync/cell.toml")
+    serve.add_argument("--json", action="store_true", help="JSON log lines even on a terminal")
     serve.add_argument(
         "--state-dir", help="journal and taught positions (default: $STATE_DIRECTORY)"
     )
@@ -520,7 +521,8 @@ def _serve(args: argparse.Namespace) -> int:
     from gateway.daemon import Daemon, check_daemon_config
     from gateway.ops import runtime_dir
 
-    logs.configure(sys.stdout, args.log_level if args.log_level != "warning" else "info")
+    level = args.log_level if args.log_level != "warning" else "info"
+    logs.configure(sys.stdout, level, json=True if args.json else None)
     cfg = config_mod.load(args.config)  # every problem named; the daemon does not start on any
     check_daemon_config(cfg)  # the group and the token file, before anything starts
     text = Path(args.config).read_text(encoding="utf-8")

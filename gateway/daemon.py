@@ -48,6 +48,18 @@ MIN_TOKEN_CHARS = 16  # a TCP token shorter than this is guessable: refused at s
 STATUS_IO_TIMEOUT_S = 0.2  # status reads the lines once; a slow module must not stall it
 
 
+def robot_mode(flags: int) -> str:
+    """One word for what a controller is doing, most important first."""
+    f = m.StateFlag(flags)
+    for flag, word in ((m.StateFlag.ESTOP, "estop"), (m.StateFlag.FAULT, "fault"),
+                       (m.StateFlag.RUNNING, "running"), (m.StateFlag.ARMED, "armed")):  # fmt: skip
+        if f & flag:
+            return word
+    if not f & m.StateFlag.POWER:
+        return "power off"
+    return "moving" if f & m.StateFlag.MOVING else "idle"
+
+
 def check_daemon_config(cfg: CellConfig) -> str:
     """What only the daemon needs, checked before it starts: the [daemon] group exists,
     the token file is readable, long enough and unreadable to others. Returns the token."""
@@ -190,8 +202,22 @@ class Daemon:
     async def _watchdog(self, interval: float) -> None:
         while True:
             await asyncio.sleep(interval)  # the watchdog period itself
-            # The loop is alive (this ran); report health only then.
-            self.notify.send(WATCHDOG=1)
+            problem = self.health()
+            if problem is None:
+                self.notify.send(WATCHDOG=1)
+            else:  # no ping: systemd restarts the daemon (Restart=on-failure)
+                log.error("unhealthy: no watchdog ping", problem=problem)
+
+    def health(self) -> str | None:
+        """What is broken inside the daemon, or None. The loop is alive (this runs); the
+        API must be serving and every link supervised. A controller that is unreachable
+        is not a daemon fault: its link keeps trying, and status says so."""
+        if not self.api.serving:
+            return "the control API is not serving"
+        dead = [name for name, link in self.cell.links.items() if not link.supervised]
+        if dead:
+            return f"the link supervisor of {', '.join(dead)} ended"
+        return None
 
     def _link_changed(self, robot: str, state: LinkState) -> None:
         log.info("link", robot=robot, state=state.value)
@@ -228,8 +254,8 @@ class Daemon:
                     entry["error"] = str(exc)
                 else:
                     entry.update(
-                        joints=list(st.joints), pose=list(st.pose), error=st.error, run=st.run,
-                        segment=st.segment,
+                        mode=robot_mode(st.state_flags), joints=list(st.joints),
+                        pose=list(st.pose), error=st.error, run=st.run, segment=st.segment,
                         flags=[f.name for f in m.StateFlag if st.state_flags & f],
                     )  # fmt: skip
             if name in lines:
@@ -382,9 +408,11 @@ class Daemon:
         started: asyncio.Future[int] = asyncio.get_running_loop().create_future()
 
         def emit(event: dict[str, Any]) -> None:
+            nonlocal grant
             kind = event.get("event")
             if kind == "start" and not started.done():
                 started.set_result(int(event["run"]))
+                grant = self.privilege.relabel(grant, f"run {event['run']} ({started_by})")
                 self._run = {"run": event["run"], "mode": event["mode"], "by": started_by,
                              "segment": event["first"] - 1, "of": event["of"]}  # fmt: skip
             elif kind == "segment" and self._run is not None:

@@ -212,13 +212,14 @@ def status_view(st: dict[str, Any]) -> Any:
     if st.get("io"):
         caption.append(f"io {st['io']['backend']}: {st['io']['state']}")
     ready = "ready" if st["ready"] else "not ready"
-    t = Table("robot", "link", "flags", "pose (x y z yaw)", "joints", "go", "done",
+    t = Table("robot", "link", "mode", "flags", "pose (x y z yaw)", "joints", "go", "done",
               title=f"cell {st['cell']}: {ready}", caption="; ".join(caption))  # fmt: skip
     for r in st["robots"]:
         pose = " ".join(f"{v:.2f}" for v in r.get("pose", []))
         joints = " ".join(f"{v:.2f}" for v in r.get("joints", []))
         lines = r.get("lines", {})
-        t.add_row(r["name"], r["link"], " ".join(r.get("flags", [])), pose, joints,
+        flags = " ".join(r.get("flags", []))
+        t.add_row(r["name"], r["link"], r.get("mode", "-"), flags, pose, joints,
                   _level(lines.get("go")), _level(lines.get("done")))  # fmt: skip
     return t
 

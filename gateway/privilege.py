@@ -57,6 +57,13 @@ class Privilege:
         self.grant = Grant(holder, robots, detail)
         return self.grant
 
+    def relabel(self, grant: Grant, detail: str) -> Grant:
+        """The same grant under a new detail (a run learns its id once it starts)."""
+        if self.grant is not grant:
+            return grant
+        self.grant = Grant(grant.holder, grant.robots, detail, grant.since)
+        return self.grant
+
     def release(self, grant: Grant) -> None:
         """Give a grant back; a grant already replaced is left alone."""
         if self.grant is grant:

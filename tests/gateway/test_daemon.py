@@ -252,3 +252,48 @@ async def test_the_daemon_killed_mid_run_and_restarted_resumes_from_the_controll
     resumed = await asyncio.to_thread(served.cli, "run", "resume", str(run_id), "--json")
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
     assert json.loads(resumed.stdout.splitlines()[-1])["event"] == "done"
+
+
+async def test_the_watchdog_pings_only_while_the_daemon_is_healthy(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import socket as socketmod
+
+    from gateway.carry import load_cell
+    from gateway.daemon import Daemon
+    from gateway.notify import Notifier
+    from gateway.simwiring import SimulatedCell
+
+    cfg, _ = load_cell(None)
+    async with SimulatedCell(cfg, ephemeral=True) as sim:
+        sock = socketmod.socket(socketmod.AF_UNIX, socketmod.SOCK_DGRAM)
+        sock.bind(str(tmp_path / "notify"))
+        sock.setblocking(False)
+        monkeypatch.setenv("WATCHDOG_USEC", "100000")  # a ping every 50 ms
+        monkeypatch.setenv("WATCHDOG_PID", str(os.getpid()))
+        daemon = Daemon(sim.config(), tmp_path / "run", notifier=Notifier(str(tmp_path / "notify")),
+                        state_dir=tmp_path / "state")  # fmt: skip
+        stop = asyncio.Event()
+        task = asyncio.create_task(daemon.run(stop))
+        loop = asyncio.get_running_loop()
+
+        async def datagram() -> bytes:
+            return await asyncio.wait_for(loop.sock_recv(sock, 4096), 10)
+
+        try:
+            seen = [await datagram() for _ in range(4)]
+            assert any(d.startswith(b"READY=1") for d in seen) and b"WATCHDOG=1" in seen
+            assert daemon.health() is None
+            await daemon.api.close()  # the control API stops serving: unhealthy
+            assert daemon.health() == "the control API is not serving"
+            while True:  # drain what was sent before
+                try:
+                    sock.recv(4096)
+                except BlockingIOError:
+                    break
+            with pytest.raises(TimeoutError):  # three periods and no ping
+                await asyncio.wait_for(loop.sock_recv(sock, 4096), 0.3)
+        finally:
+            stop.set()
+            await task
+            sock.close()
