@@ -330,7 +330,8 @@ def follow(args: argparse.Namespace, ep: Endpoint, method: str, params: dict[str
                 kind = str(event.get("event", ""))
                 if not kind.startswith("run.") or event.get("run") != run_id:
                     continue
-                view({**event, "event": kind[4:]})
+                shown = {k: v for k, v in event.items() if k != "v"}  # the API's envelope
+                view({**shown, "event": kind[4:]})
                 if kind in RUN_END_EVENTS:
                     return EXIT_OK if kind == "run.done" else EXIT_FAILED
         return EXIT_FAILED  # the daemon went away during the run
