@@ -63,9 +63,12 @@ class CarryFault(CellsyncError):
     """Stopped during the run: no robot released again; ``run_id`` names the journal run,
     ``segment`` the plan segment the fault was found at (None if not in a segment)."""
 
-    def __init__(self, run_id: int, reason: str, segment: int | None = None) -> None:
+    def __init__(
+        self, run_id: int, reason: str, segment: int | None = None, outcome: str = "fault"
+    ) -> None:
         self.run_id = run_id
         self.segment = segment
+        self.outcome = outcome  # fault | stopped (by stop(): at a boundary, on purpose)
         super().__init__(f"run {run_id}: {reason}")
 
 
@@ -396,7 +399,7 @@ class Carry:
         if outcome != "done":
             event = "stopped" if outcome == "stopped" else "fault"
             self.emit({"event": event, "run": jid, "reason": fault_text, "segment": fault_segment})
-            raise CarryFault(jid, fault_text or outcome, fault_segment)
+            raise CarryFault(jid, fault_text or outcome, fault_segment, outcome)
         self.emit({"event": "done", "run": jid, **result})
         return CarryResult(jid, outcome, n, result)
 

@@ -124,7 +124,7 @@ def _parser() -> argparse.ArgumentParser:
         "jog", help="move a robot (steps or hold-to-run), or the carried object (--linked)"
     )
     jog_p.add_argument("robot", nargs="?", help="the robot (none with --linked)")
-    how = jog_p.add_mutually_exclusive_group(required=True)
+    how = jog_p.add_mutually_exclusive_group()
     how.add_argument(
         "--joint",
         nargs=2,
@@ -151,10 +151,11 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="hold-to-run on this terminal: moves only while a key is held",
     )
-    how.add_argument(
+    jog_p.add_argument(
         "--linked",
         action="store_true",
-        help="move the carried object: both robots together, through the planner",
+        help="move the carried object: both robots together, through the planner "
+        "(with --by/--angle: a step; with --hold: hold-to-run in the cell frame)",
     )
     jog_p.add_argument(
         "--frame",

@@ -27,10 +27,11 @@ from drivers.errors import IoError
 from drivers.io.base import IoBackend, IoState
 from drivers.link import LinkState
 from gateway.api import PEER, ApiError, ControlServer
+from gateway.carryjog import ObjectJogger
 from gateway.cell import Cell
 from gateway.config import CellConfig
 from gateway.errors import ConfigError
-from gateway.jog import Jogger, number, vector
+from gateway.jog import Jogger
 from gateway.journal import default_state_dir
 from gateway.lockstep import IoMap, make_io
 from gateway.notify import Notifier
@@ -129,7 +130,9 @@ class Daemon:
         self.api.method("run_resume", self._run_resume)
         self.api.method("run_stop", self._run_stop)
         self.api.method("jog_hold", self.jogger.hold)
-        self.api.method("jog_linked", self._jog_linked)
+        self.objects = ObjectJogger(cfg, self.cell.links, self.state_dir, self._start_linked, self)
+        self.api.method("jog_linked", self.objects.step)
+        self.api.method("jog_linked_hold", self.objects.hold)
 
     async def run(self, stop: asyncio.Event) -> None:
         await self.api.start()
@@ -159,6 +162,7 @@ class Daemon:
                     with contextlib.suppress(asyncio.CancelledError):
                         await self._run_task
             await self.jogger.close()
+            await self.objects.close()
             for task in tasks:
                 task.cancel()
             for task in tasks:
@@ -338,55 +342,23 @@ class Daemon:
         progress); it ends "stopped" and can be resumed. `stop` is the one that brakes."""
         if self._run_task is None or self._run_task.done() or self._run is None:
             raise ApiError("refused", "no run is in progress")
-        self._carry.stop(str(params.get("reason") or "stopped by the operator"))
+        self.stop_run(str(params.get("reason") or "stopped by the operator"))
         return {"run": self._run["run"], "stopping": True}
 
-    async def _jog_linked(self, params: dict[str, Any]) -> dict[str, Any]:
-        """{"by": [dx, dy, dz], "angle": deg, "speed": mm/s, "object": move file text
-        (optional: default, the object of the latest run)}: move the carried object."""
-        from gateway.journal import Journal
-        from gateway.linkedjog import linked_move, object_of
+    # RunControl, for the object jogger
+    def run_in_progress(self) -> int | None:
+        return None if self._run is None else int(self._run["run"])
 
-        by = vector(params, "by", 3) if "by" in params else (0.0, 0.0, 0.0)
-        angle = number(params, "angle") if "angle" in params else 0.0
-        speed = number(params, "speed")
-        if not speed > 0:
-            raise ApiError("bad_request", f"speed must be positive, got {speed}")
-        if not any(by) and angle == 0.0:
-            raise ApiError("bad_request", "a linked jog needs by or angle")
-        text = params.get("object")
-        source = "<object>"
-        if text is None:
-            with contextlib.closing(Journal.in_dir(self.state_dir)) as journal:
-                rows = journal.runs(limit=1)
-            if not rows:
-                raise ApiError("refused", "no run has carried an object yet: give the object "
-                               "(its move file)")  # fmt: skip
-            with contextlib.closing(Journal.in_dir(self.state_dir)) as journal:
-                text = journal.run(rows[0].id).move_file
-            source = f"<object of run {rows[0].id}>"
-        if not isinstance(text, str):
-            raise ApiError("bad_request", "object: a move file's text")
-        try:
-            obj = object_of(text, source)
-        except ConfigError as exc:
-            raise ApiError("bad_request", str(exc)) from None
-        states = {}
-        for g in obj.grasps:
-            link = self.cell.links.get(g.robot)
-            if link is None:
-                raise ApiError("refused", f"the object is held by {g.robot}, not in this cell")
-            try:
-                states[g.robot] = await link.get_state()
-            except CellsyncError as exc:
-                raise ApiError("unavailable", f"{g.robot}: {exc}") from None
-        poses = {n: st.pose for n, st in states.items()}
-        q4 = {n: st.joints[3] for n, st in states.items()}
-        move = linked_move(obj, poses, q4, by, angle, speed)
+    def stop_run(self, reason: str) -> bool:
+        if self._run_task is None or self._run_task.done() or self._carry is None:
+            return False
+        self._carry.stop(reason)
+        return True
+
+    async def _start_linked(self, move: str, started_by: str) -> dict[str, Any]:
         return await self._start_run(
-            {"mode": "lockstep"}, lambda carry: carry.run(move, self.cell, self.io),
-            started_by="linked jog",
-        )  # fmt: skip
+            {"mode": "lockstep"}, lambda carry: carry.run(move, self.cell, self.io), started_by
+        )
 
     async def _start_run(
         self, params: dict[str, Any], start: Callable[[Any], Any], started_by: str = "run"
@@ -434,7 +406,8 @@ class Daemon:
                 if not started.done():
                     started.set_exception(ApiError("refused", str(exc)))
             except CarryFault as exc:
-                log.error("run ended early", error=str(exc))
+                report = log.info if exc.outcome == "stopped" else log.error
+                report("run ended early", outcome=exc.outcome, error=str(exc))
                 if not started.done():
                     started.set_exception(ApiError("fault", str(exc)))
             except CellsyncError as exc:  # a link lost before the run started

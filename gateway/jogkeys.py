@@ -6,6 +6,10 @@ moves while the key is held and its controller stops it that long after the last
 Expect a nudge at the first press, a pause for the terminal's repeat delay, then steady
 motion. Space stops at once; x, Esc or Ctrl-C stop and quit.
 
+With --linked the keys move the carried object in the cell frame (yaw: a turn about its
+middle), both robots together through the planner; letting go stops the move at its next
+segment boundary (gateway.carryjog).
+
 Keys (the same places in every frame):
     a / d   -/+ x   (joint frame: joint 1)      left / right arrows too
     s / w   -/+ y   (joint 2)                   down / up arrows too
@@ -34,7 +38,7 @@ ARROWS = {"\x1b[D": "a", "\x1b[C": "d", "\x1b[B": "s", "\x1b[A": "w",
           "\x1bOD": "a", "\x1bOC": "d", "\x1bOB": "s", "\x1bOA": "w"}  # fmt: skip
 QUIT = ("x", "\x1b", "\x03", "\x04")
 AXES = {"joint": ("j1", "j2", "j3", "j4"), "world": ("x", "y", "z", "yaw"),
-        "tool": ("tool x", "tool y", "z", "yaw")}  # fmt: skip
+        "tool": ("tool x", "tool y", "z", "yaw"), "cell": ("x", "y", "z", "turn")}  # fmt: skip
 
 
 def keys_in(data: str) -> list[str]:
@@ -67,29 +71,69 @@ def check_speed(frame: str, speed: float, yaw_speed: float, caps: dict[str, floa
 async def hold(args: argparse.Namespace, ep: Endpoint) -> int:
     robot, frame, speed = args.robot, args.frame, args.speed
     yaw_speed = args.yaw_speed
-    if not robot:
-        report_error(args, "bad_request", "jog --hold: name the robot")
-        return EXIT_BAD_INPUT
+    if args.linked:
+        robot, frame = "", "cell"
     if not (sys.stdin.isatty() and sys.stdout.isatty()):
         report_error(args, "bad_request", "--hold needs a terminal: the arm moves only while "
                      "a key is held (use --joint, --world or --tool steps otherwise)")  # fmt: skip
         return EXIT_BAD_INPUT
     async with Client(ep) as client:
         st = await client.call("status")
-        entry = next((r for r in st["robots"] if r["name"] == robot), None)
-        if entry is None or "jog_caps" not in entry:
-            names = ", ".join(r["name"] for r in st["robots"])
-            why = f"robot: one of {names}, got {robot!r}" if entry is None else "not connected"
-            report_error(args, "bad_request", why)
+        names = [r["name"] for r in st["robots"]]
+        # a linked jog moves every robot: each one's caps apply
+        entries = [r for r in st["robots"] if r["name"] == robot or args.linked]
+        if not entries:
+            report_error(args, "bad_request", f"robot: one of {', '.join(names)}, got {robot!r}")
             return EXIT_BAD_INPUT
-        problem = check_speed(frame, speed, yaw_speed, entry["jog_caps"])
-        if problem is not None:
-            report_error(args, "speed_cap", f"{robot}: {problem}")
-            return EXIT_BAD_INPUT
-        return await _keys(client, robot, frame, speed, yaw_speed)
+        for entry in entries:
+            if "jog_caps" not in entry:
+                report_error(args, "unavailable", f"{entry['name']}: not connected")
+                return EXIT_BAD_INPUT
+            problem = check_speed(frame, speed, yaw_speed, entry["jog_caps"])
+            if problem is not None:
+                report_error(args, "speed_cap", f"{entry['name']}: {problem}")
+                return EXIT_BAD_INPUT
+        sender = _Linked(client, args.object) if args.linked else _Robot(client, robot, frame)
+        return await _keys(sender, robot or "the carried object", frame, speed, yaw_speed)
 
 
-async def _keys(client: Client, robot: str, frame: str, speed: float, yaw_speed: float) -> int:
+class _Robot:
+    """Key events to one robot's hold-to-run jog (JOGV with a TTL, via the daemon)."""
+
+    def __init__(self, client: Client, robot: str, frame: str) -> None:
+        self.client, self.robot, self.frame = client, robot, frame
+
+    async def move(self, v: list[float]) -> None:
+        await self.client.call("jog_hold", {"robot": self.robot, "frame": self.frame, "v": v})
+
+    async def stop(self) -> None:
+        await self.client.call("stop", {"robots": [self.robot]})
+
+
+class _Linked:
+    """Key events to the carried object's hold-to-run move (a run with a lease)."""
+
+    def __init__(self, client: Client, object_file: str | None) -> None:
+        self.client = client
+        self.params: dict[str, Any] = {}
+        if object_file:
+            with open(object_file, encoding="utf-8") as f:
+                self.params["object"] = f.read()
+
+    async def move(self, v: list[float]) -> None:
+        await self.client.call("jog_linked_hold", {**self.params, "v": v}, timeout=30)
+        self.params.pop("object", None)  # the run now in the journal carries it
+
+    async def stop(self) -> None:
+        try:  # at the next segment boundary, both robots together
+            await self.client.call("run_stop", {"reason": "stopped from the keyboard"})
+        except ApiError as exc:
+            if exc.code != "refused":  # refused: no run, nothing moving
+                raise
+
+
+async def _keys(sender: _Robot | _Linked, robot: str, frame: str, speed: float,
+                yaw_speed: float) -> int:  # fmt: skip
     loop = asyncio.get_running_loop()
     fd = sys.stdin.fileno()
     saved = termios.tcgetattr(fd)
@@ -109,22 +153,20 @@ async def _keys(client: Client, robot: str, frame: str, speed: float, yaw_speed:
                 data += reads.get_nowait()
             keys = keys_in(data)
             if any(k in QUIT for k in keys):
-                await client.call("stop", {"robots": [robot]})
+                await sender.stop()
                 print("\r\x1b[Kstopped", flush=True)
                 return EXIT_OK
             if " " in keys:
-                await client.call("stop", {"robots": [robot]})
+                await sender.stop()
                 showing = _show("stopped", showing)
                 continue
             moves = [k for k in keys if k in KEYS]
             if not moves:
                 continue
             key = moves[-1]
-            params: dict[str, Any] = {"robot": robot, "frame": frame,
-                                      "v": velocity(frame, key, speed, yaw_speed)}  # fmt: skip
             axis, sign = KEYS[key]
             try:
-                await client.call("jog_hold", params)
+                await sender.move(velocity(frame, key, speed, yaw_speed))
             except ApiError as exc:  # a limit reached, an e-stop: say so, keep listening
                 showing = _show(f"{exc.code}: {exc}", showing)
                 continue

@@ -25,6 +25,9 @@ from gateway.planner import CarryRequest
 
 # A step jog is short: cut it finer than a carry so that a stop lands close by.
 LINKED_SEGMENT_MM = 2.0
+# Hold-to-run plans this many seconds of motion ahead, and less where that would leave
+# the workspace: the run is stopped at a boundary when the key is let go.
+HOLD_AHEAD_S = (5.0, 2.5, 1.25, 0.6, 0.3)
 
 
 def object_of(move_text: str, source: str) -> CarryRequest:
@@ -39,8 +42,10 @@ def linked_move(
     by: Sequence[float],
     angle: float,
     speed_mmps: float,
+    angular_degps: float | None = None,
 ) -> str:
-    """The move file of one linked jog, ready for Carry.run (and the journal)."""
+    """The move file of one linked jog, ready for Carry.run (and the journal).
+    ``angular_degps``: the tools' yaw rate cap (default: the object's own)."""
     if not any(by) and angle == 0.0:
         raise ValueError("a linked jog needs a translation or a turn")
     if not (math.isfinite(speed_mmps) and speed_mmps > 0):
@@ -50,6 +55,8 @@ def linked_move(
         raise ValueError(f"no live pose of {', '.join(missing)}")
     settings = asdict(obj.settings)
     settings["speed_mmps"] = speed_mmps
+    if angular_degps is not None:
+        settings["angular_degps"] = angular_degps
     settings["max_segment_mm"] = min(settings["max_segment_mm"], LINKED_SEGMENT_MM)
     move: dict[str, Any]
     d = [float(v) for v in by]

@@ -99,6 +99,11 @@ def command(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     if args.command == "status" and args.watch:
         return _guard(args, watch(args, ep))
+    if args.command == "jog":
+        problem = _jog_usage(args)
+        if problem is not None:
+            report_error(args, "bad_request", problem)
+            return EXIT_BAD_INPUT
     if args.command == "jog" and args.hold:
         from gateway.jogkeys import hold
 
@@ -129,6 +134,26 @@ def command(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _jog_usage(args: argparse.Namespace) -> str | None:
+    """What is wrong with a jog's arguments (argparse cannot say it all), or None."""
+    steps = [name for name in ("joint", "world", "tool") if getattr(args, name)]
+    if args.linked:
+        if args.robot:
+            return "--linked moves the carried object: name no robot"
+        if steps:
+            return f"--linked moves the object in the cell frame: not with --{steps[0]}"
+        if not args.hold and not (args.by or args.angle):
+            return "--linked needs --by and/or --angle (a step), or --hold"
+        return None
+    if not args.robot:
+        return "jog: name the robot (or --linked for the carried object)"
+    if not steps and not args.hold:
+        return "jog: one of --joint, --world, --tool, --hold (or --linked)"
+    if args.by or args.angle or args.object:
+        return "--by, --angle and --object go with --linked"
+    return None
+
+
 def _guard(args: argparse.Namespace, coro: Any) -> int:
     try:
         return int(asyncio.run(coro))
@@ -152,8 +177,6 @@ def _request(args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
     if args.command == "stop":
         return "stop", {"robots": args.robots}
     if args.command == "jog":
-        if not args.robot:
-            raise ValueError("jog: name the robot (or --linked for the carried object)")
         params: dict[str, Any] = {"robot": args.robot, "speed": args.speed}
         if args.joint:
             axis = args.joint[0]
@@ -297,9 +320,6 @@ def _stop_run(args: argparse.Namespace, ep: Endpoint) -> int:
 
 
 def _linked(args: argparse.Namespace, ep: Endpoint) -> int:
-    if args.robot:
-        report_error(args, "bad_request", "--linked moves the carried object: name no robot")
-        return EXIT_BAD_INPUT
     params: dict[str, Any] = {"speed": args.speed}
     if args.by:
         params["by"] = list(args.by)

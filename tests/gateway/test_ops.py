@@ -21,6 +21,8 @@ import pytest
 
 from gateway.frames import to_cell, tool_to_base
 from gateway.jog import HOLD_TTL_MS
+from sim_controller import SimController
+from sim_controller.program import RunPhase
 from tests.gateway.conftest import CLI, Served, serving
 
 DEMO = "gateway/examples/demo-carry.toml"
@@ -218,6 +220,11 @@ async def test_run_stop_ends_a_run_at_a_boundary_and_it_resumes(served: Served) 
     )
 
 
+def _run_over(ctl: SimController) -> bool:
+    run = ctl.program.run
+    return not ctl.arm.moving() and (run is None or run.phase is RunPhase.ENDED)
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -302,3 +309,46 @@ async def test_sigterm_mid_run_stops_both_robots_at_a_boundary(served: Served) -
     assert row["outcome"] == "stopped"
     done = row["last_completed"]
     assert len(set(done.values())) == 1 and min(done.values()) >= 5  # one boundary, journalled
+
+
+async def test_a_linked_hold_moves_the_object_while_the_key_is_held(served: Served) -> None:
+    await served.datagram()
+    p1, p2 = cell_pose(served, "r1"), cell_pose(served, "r2")
+    ctls = served.sim.controllers.controllers
+    master, slave = pty.openpty()
+    proc = await asyncio.create_subprocess_exec(
+        *CLI, "jog", "--linked", "--hold", "--object", DEMO, "--speed", "20",
+        "--runtime-dir", str(served.runtime), stdin=slave, stdout=slave, stderr=slave,
+    )  # fmt: skip
+    os.close(slave)
+    try:
+        await asyncio.to_thread(_read_until, master, "x quits")
+        t_end = time.monotonic() + 0.8
+        while time.monotonic() < t_end:  # +y held
+            os.write(master, b"w")
+            await asyncio.sleep(0.03)
+        last_key = time.monotonic()
+        assert any(c.arm.moving() for c in ctls)
+        for c in ctls:
+            await c.wait_until(lambda c=c: _run_over(c), timeout=5)
+        stopped_after = time.monotonic() - last_key
+        os.write(master, b"x")
+        assert await asyncio.wait_for(proc.wait(), 10) == 0
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+        os.close(master)
+    q1, q2 = cell_pose(served, "r1"), cell_pose(served, "r2")
+    d1, d2 = q1[:3] - p1[:3], q2[:3] - p2[:3]
+    assert d1 == pytest.approx(d2, abs=1e-3)  # together: the object moved, not one arm
+    assert d1[0] == pytest.approx(0.0, abs=1e-3) and d1[2] == pytest.approx(0.0, abs=1e-3)
+    assert 4.0 < d1[1] < 20 * (0.8 + HOLD_TTL_MS / 1000) + 2.0  # +y, about as long as held
+    assert stopped_after < HOLD_TTL_MS / 1000 + 1.0  # the lease, one 2 mm segment, a margin
+    assert math.dist(q1[:2], q2[:2]) == pytest.approx(250.0, abs=0.05)
+    listed = await asyncio.to_thread(
+        subprocess.run, [*CLI, "runs", "--json", "--state-dir", str(served.state)],
+        capture_output=True, text=True, timeout=30,
+    )  # fmt: skip
+    rows = json.loads(listed.stdout)
+    assert rows[0]["outcome"] == "stopped" and rows[0]["started_by"].endswith("(hold)")
