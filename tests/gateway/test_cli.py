@@ -267,3 +267,27 @@ def test_bash_completion_completes_commands_and_options() -> None:
     assert set(complete("run", "")) == {"carry", "resume", "stop"}
     zsh = run("completion", "zsh")
     assert zsh.returncode == 0 and zsh.stdout.startswith("#compdef cellsync")
+
+
+@pytest.mark.parametrize(
+    ("args", "text"),
+    [
+        (("jog", "r1", "--linked", "--by", "0", "1", "0"), "name no robot"),
+        (("jog", "--linked", "--world", "1", "0", "0", "0"), "not with --world"),
+        (("jog", "--linked"), "needs --by and/or --angle"),
+        (("jog", "--joint", "1", "5"), "name the robot"),
+        (("jog", "r1"), "one of --joint, --world, --tool, --hold"),
+        (("jog", "r1", "--joint", "1", "5", "--by", "1", "0", "0"), "go with --linked"),
+        (("jog", "r1", "--joint", "1.5", "5"), "AXIS is 1 to 4"),
+        (("status", "--connect", "127.0.0.1:1"), "needs the daemon's token"),
+        (("status", "--connect", "nowhere"), "--connect: HOST:PORT"),
+    ],
+)
+def test_bad_ops_arguments_are_refused_before_any_daemon_is_asked(
+    args: tuple[str, ...], text: str, tmp_path: Path
+) -> None:
+    env = {k: v for k, v in ENV.items() if k != "CELLSYNC_TOKEN"}
+    proc = subprocess.run([*CLI, *args, "--json", "--runtime-dir", str(tmp_path / "none")],
+                          capture_output=True, text=True, timeout=30, env=env)  # fmt: skip
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert text in json.loads(proc.stdout)["error"]
