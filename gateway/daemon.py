@@ -329,6 +329,12 @@ class Daemon:
         move = params.get("move")
         if not isinstance(move, str) or not move:
             raise ApiError("bad_request", "move: the move file's text")
+        from gateway import movefile
+
+        try:
+            movefile.loads(move, "<move file>")  # every problem named, before anything else
+        except ConfigError as exc:
+            raise ApiError("bad_request", str(exc)) from None
         return await self._start_run(params, lambda carry: carry.run(move, self.cell, self.io))
 
     async def _run_resume(self, params: dict[str, Any]) -> dict[str, Any]:
@@ -410,9 +416,16 @@ class Daemon:
                 report("run ended early", outcome=exc.outcome, error=str(exc))
                 if not started.done():
                     started.set_exception(ApiError("fault", str(exc)))
+            except ConfigError as exc:
+                if not started.done():
+                    started.set_exception(ApiError("bad_request", str(exc)))
             except CellsyncError as exc:  # a link lost before the run started
                 if not started.done():
                     started.set_exception(ApiError("unavailable", str(exc)))
+            except Exception as exc:  # a bug must not take the daemon down: log, answer
+                log.exception("run failed")
+                if not started.done():
+                    started.set_exception(ApiError("failed", f"{type(exc).__name__}: {exc}"))
             finally:
                 journal.close()
                 self._run = None

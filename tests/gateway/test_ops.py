@@ -352,3 +352,17 @@ async def test_a_linked_hold_moves_the_object_while_the_key_is_held(served: Serv
     )  # fmt: skip
     rows = json.loads(listed.stdout)
     assert rows[0]["outcome"] == "stopped" and rows[0]["started_by"].endswith("(hold)")
+
+
+async def test_a_bad_move_file_is_refused_by_the_daemon_naming_its_key(
+    served: Served, tmp_path: Path
+) -> None:
+    await served.datagram()
+    bad = tmp_path / "bad-move.toml"
+    bad.write_text(Path(DEMO).read_text().replace("angle = 15.0", 'angle = "steep"'))
+    q = served.sim.controllers["r1"].arm.joints()
+    out = await cli(served, "run", "carry", str(bad), "--json")
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert "move[1].angle: must be a number" in json.loads(out.stdout)["error"]
+    assert served.sim.controllers["r1"].arm.joints() == q
+    assert json.loads((await cli(served, "status", "--json")).stdout)["privilege"] is None
