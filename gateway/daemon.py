@@ -347,7 +347,7 @@ class Daemon:
         """Stop the run at its next segment boundary (both robots finish the segment in
         progress); it ends "stopped" and can be resumed. `stop` is the one that brakes."""
         if self._run_task is None or self._run_task.done() or self._run is None:
-            raise ApiError("refused", "no run is in progress")
+            raise ApiError("no_run", "no run is in progress")
         self.stop_run(str(params.get("reason") or "stopped by the operator"))
         return {"run": self._run["run"], "stopping": True}
 

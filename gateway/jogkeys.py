@@ -128,7 +128,7 @@ class _Linked:
         try:  # at the next segment boundary, both robots together
             await self.client.call("run_stop", {"reason": "stopped from the keyboard"})
         except ApiError as exc:
-            if exc.code != "refused":  # refused: no run, nothing moving
+            if exc.code != "no_run":  # nothing is moving
                 raise
 
 

@@ -84,7 +84,27 @@ def report_error(args: argparse.Namespace, code: str, text: str, **extra: Any) -
 
 
 def api_exit(exc: ApiError) -> int:
-    return EXIT_BAD_INPUT if exc.code in (*BAD_INPUT_CODES, "refused") else EXIT_FAILED
+    """The exit code of a daemon's error: nothing was sent (bad input), the daemon would
+    not serve us, or the operation failed."""
+    if exc.code == "unauthorized":
+        return EXIT_UNREACHABLE
+    return EXIT_BAD_INPUT if exc.code in BAD_INPUT_CODES else EXIT_FAILED
+
+
+def ask(args: argparse.Namespace, ep: Endpoint, method: str, params: dict[str, Any]
+        ) -> tuple[int, Any]:  # fmt: skip
+    """One request: (EXIT_OK, result), or (exit code, None) with the error reported."""
+    try:
+        return EXIT_OK, asyncio.run(call(ep, method, params))
+    except ApiError as exc:
+        if exc.code == "unauthorized":
+            report_error(args, "unreachable", f"the daemon refused the token: {exc}")
+        else:
+            report_error(args, exc.code, str(exc))
+        return api_exit(exc), None
+    except (OSError, TimeoutError) as exc:
+        report_error(args, "unreachable", f"the daemon is not reachable at {ep}: {exc}")
+        return EXIT_UNREACHABLE, None
 
 
 # ---------------------------------------------------------------- one request, one answer
@@ -115,18 +135,9 @@ def command(args: argparse.Namespace) -> int:
     except ValueError as exc:
         report_error(args, "bad_request", str(exc))
         return EXIT_BAD_INPUT
-    try:
-        result = asyncio.run(call(ep, method, params))
-    except ApiError as exc:
-        if exc.code == "unauthorized":
-            report_error(args, "unreachable", f"the daemon refused the token: {exc}")
-            return EXIT_UNREACHABLE
-        report_error(args, exc.code, str(exc))
-        # bad input was refused before anything was sent; anything else failed on the way
-        return EXIT_BAD_INPUT if exc.code in BAD_INPUT_CODES else EXIT_FAILED
-    except (OSError, TimeoutError) as exc:
-        report_error(args, "unreachable", f"the daemon is not reachable at {ep}: {exc}")
-        return EXIT_UNREACHABLE
+    code, result = ask(args, ep, method, params)
+    if code != EXIT_OK:
+        return code
     if args.json:
         print_json(result)
     else:
@@ -304,14 +315,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _stop_run(args: argparse.Namespace, ep: Endpoint) -> int:
-    try:
-        result = asyncio.run(call(ep, "run_stop", {}))
-    except ApiError as exc:
-        report_error(args, exc.code, str(exc))
-        return api_exit(exc)
-    except (OSError, TimeoutError) as exc:
-        report_error(args, "unreachable", f"the daemon is not reachable at {ep}: {exc}")
-        return EXIT_UNREACHABLE
+    code, result = ask(args, ep, "run_stop", {})
+    if code != EXIT_OK:
+        return code
     if args.json:
         print_json(result)
     else:
@@ -344,7 +350,8 @@ def follow(args: argparse.Namespace, ep: Endpoint, method: str, params: dict[str
             run_id = (await call(ep, method, params, timeout=60))["run"]
         except ApiError as exc:
             report_error(args, exc.code, str(exc))
-            return api_exit(exc)
+            # refused: the plan or the robots' start positions; nothing moved
+            return EXIT_BAD_INPUT if exc.code == "refused" else api_exit(exc)
         with view:
             async for event in stream:
                 kind = str(event.get("event", ""))

@@ -175,19 +175,21 @@ class ModbusIo(IoBackend):
 
     async def read_inputs(self, first: int, count: int, timeout: float) -> tuple[bool, ...]:
         what = f"read inputs {first}..{first + count - 1}"
-        reply = await self._call(what, timeout, "read_discrete_inputs", first, count=count)
-        # The answer must be a discrete-inputs answer holding every bit asked for.
-        if not isinstance(reply, ReadDiscreteInputsResponse) or len(reply.bits) < count:
-            self._drop()
-            raise IoRefused(
-                self.name, f"{what}: answer of another request ({type(reply).__name__})"
-            )
-        return tuple(bool(b) for b in reply.bits[:count])
+        return await self._read_bits(what, "read_discrete_inputs", ReadDiscreteInputsResponse,
+                                     first, count, timeout)  # fmt: skip
 
     async def read_outputs(self, first: int, count: int, timeout: float) -> tuple[bool, ...]:
         what = f"read outputs {first}..{first + count - 1}"
-        reply = await self._call(what, timeout, "read_coils", first, count=count)
-        if not isinstance(reply, ReadCoilsResponse) or len(reply.bits) < count:
+        return await self._read_bits(what, "read_coils", ReadCoilsResponse, first, count, timeout)
+
+    async def _read_bits(
+        self, what: str, method: str,
+        answer: type[ReadCoilsResponse] | type[ReadDiscreteInputsResponse],
+        first: int, count: int, timeout: float,
+    ) -> tuple[bool, ...]:  # fmt: skip
+        reply = await self._call(what, timeout, method, first, count=count)
+        # The answer must be an answer to this kind of request, holding every bit asked for.
+        if not isinstance(reply, answer) or len(reply.bits) < count:
             self._drop()
             raise IoRefused(
                 self.name, f"{what}: answer of another request ({type(reply).__name__})"

@@ -5,6 +5,7 @@ carried object), the motion privilege, stopping a run at a boundary, the TCP lis
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import math
 import os
@@ -14,6 +15,7 @@ import signal
 import socket
 import subprocess
 import time
+from collections.abc import AsyncIterator
 from pathlib import Path
 
 import numpy as np
@@ -124,38 +126,59 @@ def _read_until(fd: int, text: str, timeout: float = 15.0) -> str:
     return seen
 
 
-async def test_hold_to_run_moves_only_while_a_key_is_held(served: Served) -> None:
-    await served.datagram()
-    ctl = served.sim.controllers["r1"]
-    x0 = ctl.arm.pose()[0]
+class Terminal:
+    """The CLI on a pseudo-terminal, as at an operator's keyboard."""
+
+    def __init__(self, proc: asyncio.subprocess.Process, master: int) -> None:
+        self.proc, self.master = proc, master
+
+    async def hold(self, key: bytes, seconds: float) -> float:
+        """Hold a key: the terminal repeats it at 33 Hz. Returns when it was let go."""
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            os.write(self.master, key)
+            await asyncio.sleep(0.03)  # the key repeat's period, not a synchronisation
+        return time.monotonic()
+
+    async def quit(self) -> int:
+        os.write(self.master, b"x")
+        return await asyncio.wait_for(self.proc.wait(), 10)
+
+
+@contextlib.asynccontextmanager
+async def on_terminal(served: Served, *args: str) -> AsyncIterator[Terminal]:
+    """Start the CLI on a pseudo-terminal; yields once it shows its keys."""
     master, slave = pty.openpty()
     proc = await asyncio.create_subprocess_exec(
-        *CLI, "jog", "r1", "--hold", "--frame", "world", "--speed", "20",
-        "--runtime-dir", str(served.runtime), stdin=slave, stdout=slave, stderr=slave,
+        *CLI, *args, "--runtime-dir", str(served.runtime), stdin=slave, stdout=slave,
+        stderr=slave,
     )  # fmt: skip
     os.close(slave)
     try:
         await asyncio.to_thread(_read_until, master, "x quits")
-        held = 0.6
-        t_end = time.monotonic() + held
-        while time.monotonic() < t_end:  # the key held: the terminal repeats it
-            os.write(master, b"d")
-            await asyncio.sleep(0.03)  # a 33 Hz key repeat
-        last_key = time.monotonic()
-        assert ctl.arm.moving()
-        await ctl.wait_until(lambda: not ctl.arm.moving(), timeout=5)  # released: it stops
-        stopped_after = time.monotonic() - last_key
-        moved = ctl.arm.pose()[0] - x0
-        # +x at 20 mm/s for about the time held, plus at most one hold TTL
-        assert 0.5 * 20 * held < moved < 20 * (held + HOLD_TTL_MS / 1000) + 1.0
-        assert stopped_after < HOLD_TTL_MS / 1000 + 0.5
-        os.write(master, b"x")
-        assert await asyncio.wait_for(proc.wait(), 10) == 0
+        yield Terminal(proc, master)
     finally:
         if proc.returncode is None:
             proc.kill()
             await proc.wait()
         os.close(master)
+
+
+async def test_hold_to_run_moves_only_while_a_key_is_held(served: Served) -> None:
+    await served.datagram()
+    ctl = served.sim.controllers["r1"]
+    x0 = ctl.arm.pose()[0]
+    held = 0.6
+    async with on_terminal(served, "jog", "r1", "--hold", "--speed", "20") as term:
+        last_key = await term.hold(b"d", held)
+        assert ctl.arm.moving()
+        await ctl.wait_until(lambda: not ctl.arm.moving(), timeout=5)  # let go: it stops
+        stopped_after = time.monotonic() - last_key
+        assert await term.quit() == 0
+    moved = ctl.arm.pose()[0] - x0
+    # +x at 20 mm/s for about the time held, plus at most one hold TTL
+    assert 0.5 * 20 * held < moved < 20 * (held + HOLD_TTL_MS / 1000) + 1.0
+    assert stopped_after < HOLD_TTL_MS / 1000 + 0.5
     nottty = await cli(served, "jog", "r1", "--hold", "--json")
     assert nottty.returncode == 2 and "needs a terminal" in json.loads(nottty.stdout)["error"]
 
@@ -216,7 +239,7 @@ async def test_run_stop_ends_a_run_at_a_boundary_and_it_resumes(served: Served) 
     assert json.loads(resumed.stdout.splitlines()[-1])["event"] == "done"
     nothing = await cli(served, "run", "stop", "--json")
     assert (
-        nothing.returncode == 2 and "no run is in progress" in json.loads(nothing.stdout)["error"]
+        nothing.returncode == 1 and "no run is in progress" in json.loads(nothing.stdout)["error"]
     )
 
 
@@ -315,30 +338,14 @@ async def test_a_linked_hold_moves_the_object_while_the_key_is_held(served: Serv
     await served.datagram()
     p1, p2 = cell_pose(served, "r1"), cell_pose(served, "r2")
     ctls = served.sim.controllers.controllers
-    master, slave = pty.openpty()
-    proc = await asyncio.create_subprocess_exec(
-        *CLI, "jog", "--linked", "--hold", "--object", DEMO, "--speed", "20",
-        "--runtime-dir", str(served.runtime), stdin=slave, stdout=slave, stderr=slave,
-    )  # fmt: skip
-    os.close(slave)
-    try:
-        await asyncio.to_thread(_read_until, master, "x quits")
-        t_end = time.monotonic() + 0.8
-        while time.monotonic() < t_end:  # +y held
-            os.write(master, b"w")
-            await asyncio.sleep(0.03)
-        last_key = time.monotonic()
+    args = ("jog", "--linked", "--hold", "--object", DEMO, "--speed", "20")
+    async with on_terminal(served, *args) as term:
+        last_key = await term.hold(b"w", 0.8)  # +y
         assert any(c.arm.moving() for c in ctls)
         for c in ctls:
             await c.wait_until(lambda c=c: _run_over(c), timeout=5)
         stopped_after = time.monotonic() - last_key
-        os.write(master, b"x")
-        assert await asyncio.wait_for(proc.wait(), 10) == 0
-    finally:
-        if proc.returncode is None:
-            proc.kill()
-            await proc.wait()
-        os.close(master)
+        assert await term.quit() == 0
     q1, q2 = cell_pose(served, "r1"), cell_pose(served, "r2")
     d1, d2 = q1[:3] - p1[:3], q2[:3] - p2[:3]
     assert d1 == pytest.approx(d2, abs=1e-3)  # together: the object moved, not one arm
