@@ -14,6 +14,7 @@ import select
 import signal
 import socket
 import subprocess
+import sys
 import time
 from collections.abc import AsyncIterator
 from pathlib import Path
@@ -373,3 +374,30 @@ async def test_a_bad_move_file_is_refused_by_the_daemon_naming_its_key(
     assert "move[1].angle: must be a number" in json.loads(out.stdout)["error"]
     assert served.sim.controllers["r1"].arm.joints() == q
     assert json.loads((await cli(served, "status", "--json")).stdout)["privilege"] is None
+
+
+@pytest.mark.skipif(os.getuid() != 0, reason="needs root to start a client of another uid")
+async def test_members_of_the_daemon_group_are_served_through_its_0750_directory(
+    tmp_path: Path,
+) -> None:
+    import grp
+
+    gid = grp.getgrnam("nogroup").gr_gid
+    async with serving(tmp_path, '\n[daemon]\ngroup = "nogroup"\n') as served:
+        await served.datagram()
+        for path in (served.runtime, served.runtime / "control.sock"):
+            assert path.stat().st_gid == gid  # handed to the group, modes unchanged
+        assert oct(served.runtime.stat().st_mode & 0o777) == "0o750"
+        code = (
+            "import json, os, socket, sys\n"
+            f"os.setgid({gid}); os.setgroups([]); os.setuid(65534)\n"
+            "s = socket.socket(socket.AF_UNIX); s.connect(sys.argv[1])\n"
+            's.sendall(b\'{"v": 1, "id": 1, "method": "ping"}\\n\')\n'
+            "print(s.makefile().readline())\n"
+        )
+        out = await asyncio.to_thread(
+            subprocess.run, [sys.executable, "-c", code, str(served.runtime / "control.sock")],
+            capture_output=True, text=True, timeout=10,
+        )  # fmt: skip
+        assert out.returncode == 0, out.stderr
+        assert json.loads(out.stdout)["ok"] is True
