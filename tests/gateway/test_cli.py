@@ -265,8 +265,8 @@ def test_bash_completion_completes_commands_and_options() -> None:
     assert complete("st") == ["status", "stop"]
     assert complete("jog", "r1", "--fr") == ["--frame"]
     assert set(complete("run", "")) == {"carry", "resume", "stop"}
-    zsh = run("completion", "zsh")
-    assert zsh.returncode == 0 and zsh.stdout.startswith("#compdef cellsync")
+    zsh = run("completion", "zsh", "--json")
+    assert zsh.returncode == 0 and json.loads(zsh.stdout)["script"].startswith("#compdef cellsync")
 
 
 @pytest.mark.parametrize(
