@@ -291,3 +291,20 @@ def test_bad_ops_arguments_are_refused_before_any_daemon_is_asked(
                           capture_output=True, text=True, timeout=30, env=env)  # fmt: skip
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert text in json.loads(proc.stdout)["error"]
+
+
+def test_every_command_takes_json() -> None:
+    import argparse
+
+    from gateway.cli import _parser
+
+    missing = []
+    todo: list[tuple[str, argparse.ArgumentParser]] = [("cellsync", _parser())]
+    while todo:
+        name, parser = todo.pop()
+        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        if subs:
+            todo.extend((f"{name} {n}", p) for n, p in subs[0].choices.items())
+        elif "--json" not in parser._option_string_actions:
+            missing.append(name)
+    assert missing == []
