@@ -3,7 +3,8 @@
 The socket is bound inside a directory created with mode 0750 first (a chmod after bind
 would leave a window), and every peer is checked with SO_PEERCRED: root, the daemon's own
 user, and members of the configured group are served; others are told so and dropped.
-No TCP listener.
+The socket and its directory are handed to that group. A TCP listener only if configured
+(below).
 
 Request:  {"v": 1, "id": 7, "method": "status", "params": {}}
 Events:   {"v": 1, "method": "subscribe"} answers ok, then the connection carries
