@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import os
 import shutil
 import socket
@@ -84,3 +85,22 @@ async def serving(tmp_path: Path, extra: str = "") -> AsyncIterator[Served]:
                 await proc.wait()
             notify.close()
             shutil.rmtree(parent, ignore_errors=True)
+
+
+async def ask_as_nobody(socket_path: Path, request: bytes | None = None) -> dict[str, object]:
+    """Connect to the control socket from a child that dropped to uid and gid 65534 (the
+    tests run as root), send ``request`` if given, and return the first line it gets."""
+    send = f"s.sendall({request!r})\n" if request is not None else ""
+    code = (
+        "import os, socket, sys\n"
+        "os.setgid(65534); os.setgroups([]); os.setuid(65534)\n"
+        f"s = socket.socket(socket.AF_UNIX); s.connect(sys.argv[1])\n{send}"
+        "print(s.makefile().readline())\n"
+    )
+    out = await asyncio.to_thread(
+        subprocess.run, [sys.executable, "-c", code, str(socket_path)],
+        capture_output=True, text=True, timeout=10,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    reply: dict[str, object] = json.loads(out.stdout)
+    return reply

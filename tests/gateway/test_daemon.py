@@ -8,12 +8,11 @@ import json
 import os
 import signal
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-from tests.gateway.conftest import CLI, Served
+from tests.gateway.conftest import CLI, Served, ask_as_nobody
 
 
 async def test_ready_status_and_a_clean_stop_on_sigterm(served: Served) -> None:
@@ -72,18 +71,7 @@ async def test_a_client_of_another_uid_is_refused(served: Served) -> None:
     assert oct((served.runtime / "control.sock").stat().st_mode & 0o777) == "0o660"
     served.runtime.chmod(0o755)  # loosened by mistake: the peer check still refuses
     (served.runtime / "control.sock").chmod(0o666)
-    code = (
-        "import os, socket, sys\n"
-        "os.setgid(65534); os.setuid(65534)\n"
-        "s = socket.socket(socket.AF_UNIX); s.connect(sys.argv[1])\n"
-        "print(s.recv(4096).decode())\n"
-    )
-    out = await asyncio.to_thread(
-        subprocess.run, [sys.executable, "-c", code, str(served.runtime / "control.sock")],
-        capture_output=True, text=True, timeout=10,
-    )  # fmt: skip
-    assert out.returncode == 0, out.stderr
-    reply = json.loads(out.stdout)
+    reply = await ask_as_nobody(served.runtime / "control.sock")
     assert reply["error"]["code"] == "forbidden" and "uid 65534" in reply["error"]["message"]
 
 

@@ -14,7 +14,6 @@ import select
 import signal
 import socket
 import subprocess
-import sys
 import time
 from collections.abc import AsyncIterator
 from pathlib import Path
@@ -26,7 +25,7 @@ from gateway.frames import to_cell, tool_to_base
 from gateway.jog import HOLD_TTL_MS
 from sim_controller import SimController
 from sim_controller.program import RunPhase
-from tests.gateway.conftest import CLI, Served, serving
+from tests.gateway.conftest import CLI, Served, ask_as_nobody, serving
 
 DEMO = "gateway/examples/demo-carry.toml"
 
@@ -382,22 +381,11 @@ async def test_members_of_the_daemon_group_are_served_through_its_0750_directory
 ) -> None:
     import grp
 
-    gid = grp.getgrnam("nogroup").gr_gid
+    gid = grp.getgrnam("nogroup").gr_gid  # 65534, the child's
     async with serving(tmp_path, '\n[daemon]\ngroup = "nogroup"\n') as served:
         await served.datagram()
         for path in (served.runtime, served.runtime / "control.sock"):
             assert path.stat().st_gid == gid  # handed to the group, modes unchanged
         assert oct(served.runtime.stat().st_mode & 0o777) == "0o750"
-        code = (
-            "import json, os, socket, sys\n"
-            f"os.setgid({gid}); os.setgroups([]); os.setuid(65534)\n"
-            "s = socket.socket(socket.AF_UNIX); s.connect(sys.argv[1])\n"
-            's.sendall(b\'{"v": 1, "id": 1, "method": "ping"}\\n\')\n'
-            "print(s.makefile().readline())\n"
-        )
-        out = await asyncio.to_thread(
-            subprocess.run, [sys.executable, "-c", code, str(served.runtime / "control.sock")],
-            capture_output=True, text=True, timeout=10,
-        )  # fmt: skip
-        assert out.returncode == 0, out.stderr
-        assert json.loads(out.stdout)["ok"] is True
+        ping = b'{"v": 1, "id": 1, "method": "ping"}\n'
+        assert (await ask_as_nobody(served.runtime / "control.sock", ping))["ok"] is True
