@@ -28,7 +28,7 @@ from drivers.link import ControllerLink
 from gateway.api import ApiError
 from gateway.config import CellConfig
 from gateway.errors import ConfigError
-from gateway.jog import HOLD_TTL_MS, JOG_WATCH_S, number, vector
+from gateway.jog import HOLD_TTL_MS, JOG_WATCH_S, check_cartesian, number, vector
 from gateway.linkedjog import HOLD_AHEAD_S, linked_move, object_of
 from gateway.planner import CarryRequest, PlanError, plan
 from protocol.errors import CellsyncError
@@ -94,7 +94,6 @@ class ObjectJogger:
             raise ApiError("busy", "changing direction: the last move stops at its boundary")
         obj, poses, q4 = await self._here(params)
         move = self._plan_ahead(obj, poses, q4, v)
-        self._lease = time.monotonic() + HOLD_TTL_MS / 1000.0
         result = await self.start_run(move, "linked jog (hold)")
         self._lease = time.monotonic() + HOLD_TTL_MS / 1000.0  # from the start, not the ask
         self._hold = (v, int(result["run"]))
@@ -113,15 +112,9 @@ class ObjectJogger:
     def _check_caps(self, mmps: float, degps: float) -> None:
         """A jog of the object is a jog of every robot: each one's jog caps apply."""
         for name, link in self.links.items():
-            caps = link.welcome
-            if caps is None:
+            if link.welcome is None:
                 raise ApiError("unavailable", f"{name}: not connected")
-            if mmps > caps.jog_mmps:
-                raise ApiError("speed_cap", f"{name}: {mmps:g} mm/s is over the jog cap "
-                               f"{caps.jog_mmps:g}")  # fmt: skip
-            if degps > caps.jog_degps:
-                raise ApiError("speed_cap", f"{name}: {degps:g} deg/s is over the jog cap "
-                               f"{caps.jog_degps:g}")  # fmt: skip
+            check_cartesian(name, link.welcome, mmps, degps)
 
     async def _watch(self) -> None:
         """Stop the held move at its next boundary once the lease runs out."""

@@ -348,12 +348,12 @@ def _run(args: argparse.Namespace) -> int:
     from gateway import ops
 
     try:
-        via_daemon = ops.daemon_running(args)
+        ep = ops.endpoint(args)
     except (OSError, ValueError) as exc:
         ops.report_error(args, "bad_request", str(exc))
         return EXIT_BAD_INPUT
-    if via_daemon:
-        return ops.run(args)
+    if ops.daemon_running(ep):
+        return ops.run(args, ep)
     if args.run_command == "stop":
         ops.report_error(args, "unreachable", "no daemon runs: a standalone run stops with "
                          "Ctrl-C in its own terminal")  # fmt: skip

@@ -19,7 +19,7 @@ import os
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import structlog
 
@@ -38,6 +38,9 @@ from gateway.notify import Notifier
 from gateway.privilege import Holder, Privilege, PrivilegeBusy
 from protocol import messages as m
 from protocol.errors import CellsyncError
+
+if TYPE_CHECKING:
+    from gateway.carry import Carry
 
 log = structlog.get_logger("daemon")
 
@@ -110,7 +113,7 @@ class Daemon:
         self.privilege = Privilege()
         self.jogger = Jogger(self.cell.links, self.privilege, self.api.publish)
         self._run: dict[str, Any] | None = None  # the run in progress, as status shows it
-        self._carry: Any = None  # its Carry, for a stop at the next boundary
+        self._carry: Carry | None = None  # its Carry, for a stop at the next boundary
         self.notify = notifier or Notifier()
         self.started = time.monotonic()
         self.ready = asyncio.Event()
@@ -154,7 +157,7 @@ class Daemon:
             if self._run_task is not None and not self._run_task.done():
                 # Graceful: the segment in progress ends on both robots, then the run
                 # ends "stopped" (resumable). Cancelling is the fallback if it hangs.
-                self._carry.stop("the daemon was stopped")
+                self.stop_run("the daemon was stopped")
                 try:
                     await asyncio.wait_for(asyncio.shield(self._run_task), RUN_STOP_S)
                 except TimeoutError:
@@ -296,9 +299,7 @@ class Daemon:
         name = params.get("name")
         if not (isinstance(name, str) and name.replace("-", "").replace("_", "").isalnum()):
             raise ApiError("bad_request", f"name: letters, digits, '-' and '_', got {name!r}")
-        robots = params.get("robots") or list(self.cell.links)
-        if not isinstance(robots, list) or not set(robots) <= set(self.cell.links):
-            raise ApiError("bad_request", f"robots: some of {', '.join(self.cell.links)}")
+        robots = self._robots(params)
         record = {}
         for robot in robots:
             link = self.cell.links[robot]
@@ -346,10 +347,10 @@ class Daemon:
     async def _run_stop(self, params: dict[str, Any]) -> dict[str, Any]:
         """Stop the run at its next segment boundary (both robots finish the segment in
         progress); it ends "stopped" and can be resumed. `stop` is the one that brakes."""
-        if self._run_task is None or self._run_task.done() or self._run is None:
+        run = self.run_in_progress()
+        if run is None or not self.stop_run(str(params.get("reason") or "stopped by the operator")):
             raise ApiError("no_run", "no run is in progress")
-        self.stop_run(str(params.get("reason") or "stopped by the operator"))
-        return {"run": self._run["run"], "stopping": True}
+        return {"run": run, "stopping": True}
 
     # RunControl, for the object jogger
     def run_in_progress(self) -> int | None:
@@ -439,9 +440,7 @@ class Daemon:
     async def _reset(self, params: dict[str, Any]) -> dict[str, Any]:
         """RESET latched faults (the operator has cleared the cause). Refused by a
         controller whose e-stop is still open; nothing moves."""
-        robots = params.get("robots") or list(self.cell.links)
-        if not isinstance(robots, list) or not set(robots) <= set(self.cell.links):
-            raise ApiError("bad_request", f"robots: some of {', '.join(self.cell.links)}")
+        robots = self._robots(params)
         done, refused = [], {}
         for name in robots:
             try:
@@ -451,12 +450,19 @@ class Daemon:
                 refused[name] = str(exc)
         return {"reset": done, "refused": refused}
 
+    def _robots(self, params: dict[str, Any]) -> list[str]:
+        """The "robots" a request names (none: every robot), each one of this cell."""
+        robots = params.get("robots") or list(self.cell.links)
+        if not isinstance(robots, list) or not all(
+            isinstance(r, str) and r in self.cell.links for r in robots
+        ):
+            raise ApiError("bad_request", f"robots: some of {', '.join(self.cell.links)}")
+        return robots
+
     async def _stop(self, params: dict[str, Any]) -> dict[str, Any]:
         """Stop all motion now (STOP: the arm brakes, a run ends), on every controller that
         can be reached, or on the ones named."""
-        robots = params.get("robots") or list(self.cell.links)
-        if not isinstance(robots, list) or not set(robots) <= set(self.cell.links):
-            raise ApiError("bad_request", f"robots: some of {', '.join(self.cell.links)}")
+        robots = self._robots(params)
         stopped, unreachable = [], []
         for name, link in self.cell.links.items():
             if name not in robots:

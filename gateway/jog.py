@@ -68,22 +68,13 @@ class Jogger:
             axis = params.get("axis")
             if isinstance(axis, bool) or axis not in (1, 2, 3, 4):
                 raise ApiError("bad_request", f"axis: 1 to 4, got {axis!r}")
-            cap = caps.jog_mmps if axis == 3 else caps.jog_degps
-            unit = "mm/s" if axis == 3 else "deg/s"
-            if speed > cap:
-                raise ApiError(
-                    "speed_cap",
-                    f"{robot} joint {axis}: {speed:g} {unit} is over the jog cap {cap:g}",
-                )
+            check_joint(robot, caps, axis, speed)
             msg: tuple[type[m.Message], dict[str, Any]] = (
                 m.JogJoint, {"axis": axis, "delta": number(params, "delta"), "speed": speed}
             )  # fmt: skip
         elif mode in ("world", "tool"):
             by = vector(params, "by", 4)
-            if speed > caps.jog_mmps:
-                raise ApiError(
-                    "speed_cap", f"{robot}: {speed:g} mm/s is over the jog cap {caps.jog_mmps:g}"
-                )
+            check_cartesian(robot, caps, speed, 0.0)  # the yaw turns at most jog_degps
             if mode == "tool":
                 by = tuple(float(v) for v in tool_to_base(await self._yaw(robot, link), by))
             msg = (m.JogWorld, {"dx": by[0], "dy": by[1], "dz": by[2], "dyaw": by[3],
@@ -102,19 +93,10 @@ class Jogger:
             raise ApiError("bad_request", f"frame: one of {', '.join(FRAMES)}, got {frame!r}")
         v = vector(params, "v", 4)
         if frame == "joint":
-            for i, vi in enumerate(v):
-                cap, unit = (caps.jog_mmps, "mm/s") if i == 2 else (caps.jog_degps, "deg/s")
-                if abs(vi) > cap:
-                    raise ApiError("speed_cap", f"{robot} joint {i + 1}: {abs(vi):g} {unit} "
-                                   f"is over the jog cap {cap:g}")  # fmt: skip
+            for axis, vi in enumerate(v, start=1):
+                check_joint(robot, caps, axis, abs(vi))
         else:
-            linear = math.hypot(v[0], v[1], v[2])
-            if linear > caps.jog_mmps:
-                raise ApiError("speed_cap", f"{robot}: {linear:g} mm/s is over the jog cap "
-                               f"{caps.jog_mmps:g}")  # fmt: skip
-            if abs(v[3]) > caps.jog_degps:
-                raise ApiError("speed_cap", f"{robot}: yaw {abs(v[3]):g} deg/s is over the "
-                               f"jog cap {caps.jog_degps:g}")  # fmt: skip
+            check_cartesian(robot, caps, math.hypot(v[0], v[1], v[2]), abs(v[3]))
             if frame == "tool":
                 v = tuple(float(x) for x in tool_to_base(await self._yaw(robot, link), v))
         jf = m.JogFrame.JOINT if frame == "joint" else m.JogFrame.WORLD
@@ -186,6 +168,24 @@ class Jogger:
         if grant is not None and grant.holder is Holder.JOG and grant.robots == (robot,):
             self.privilege.release(grant)
         self.publish({"event": "jog", "robot": robot, "state": "stopped"})
+
+
+def check_joint(robot: str, caps: m.Welcome, axis: int, speed: float) -> None:
+    """A joint jog's speed against the controller's cap (mm/s for joint 3, else deg/s)."""
+    cap, unit = (caps.jog_mmps, "mm/s") if axis == 3 else (caps.jog_degps, "deg/s")
+    if speed > cap:
+        raise ApiError("speed_cap", f"{robot} joint {axis}: {speed:g} {unit} is over the jog "
+                       f"cap {cap:g}")  # fmt: skip
+
+
+def check_cartesian(robot: str, caps: m.Welcome, mmps: float, degps: float) -> None:
+    """A straight-line jog's speed and yaw rate against the controller's caps."""
+    if mmps > caps.jog_mmps:
+        raise ApiError("speed_cap", f"{robot}: {mmps:g} mm/s is over the jog cap "
+                       f"{caps.jog_mmps:g}")  # fmt: skip
+    if degps > caps.jog_degps:
+        raise ApiError("speed_cap", f"{robot}: yaw {degps:g} deg/s is over the jog cap "
+                       f"{caps.jog_degps:g}")  # fmt: skip
 
 
 def number(params: dict[str, Any], key: str) -> float:

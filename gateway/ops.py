@@ -65,9 +65,8 @@ def endpoint(args: argparse.Namespace) -> Endpoint:
     return Endpoint(tcp=(host, int(port)), token=token)
 
 
-def daemon_running(args: argparse.Namespace) -> bool:
+def daemon_running(ep: Endpoint) -> bool:
     """A run goes through the daemon when one is there (it owns the links)."""
-    ep = endpoint(args)
     return ep.tcp is not None or (ep.path is not None and ep.path.exists())
 
 
@@ -298,9 +297,8 @@ async def watch(args: argparse.Namespace, ep: Endpoint) -> int:
 # ---------------------------------------------------------------- runs through the daemon
 
 
-def run(args: argparse.Namespace) -> int:
-    """run carry / run resume through the daemon."""
-    ep = endpoint(args)
+def run(args: argparse.Namespace, ep: Endpoint) -> int:
+    """run carry / run resume / run stop through the daemon at ``ep``."""
     if args.run_command == "stop":
         return _stop_run(args, ep)
     params: dict[str, Any] = {"block": args.block}

@@ -15,8 +15,9 @@ import signal
 import socket
 import subprocess
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncGenerator, AsyncIterator, Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -39,19 +40,36 @@ def cell_pose(served: Served, robot: str) -> np.ndarray:
     return to_cell(base, np.array(served.sim.controllers[robot].arm.pose()))
 
 
-async def next_event(served: Served, pred: object, timeout: float = 20.0) -> dict[str, object]:
+@contextlib.asynccontextmanager
+async def subscribed(served: Served) -> AsyncIterator[AsyncGenerator[dict[str, Any], None]]:
+    """The daemon's event stream, once the daemon has registered the subscription."""
     from gateway.api import events
 
     stream = events(served.runtime)
     await anext(stream)
     try:
-        async with asyncio.timeout(timeout):
-            async for event in stream:
-                if pred(event):  # type: ignore[operator]
-                    return event
+        yield stream
     finally:
         await stream.aclose()
+
+
+async def first(
+    stream: AsyncGenerator[dict[str, Any], None], pred: Callable[[dict[str, Any]], bool],
+    timeout: float = 20.0,
+) -> dict[str, Any]:  # fmt: skip
+    async with asyncio.timeout(timeout):
+        async for event in stream:
+            if pred(event):
+                return event
     raise AssertionError("the stream ended")
+
+
+async def start_run(served: Served) -> asyncio.subprocess.Process:
+    """`cellsync run carry` of the demo's bar through the daemon, its events on stdout."""
+    return await asyncio.create_subprocess_exec(
+        *CLI, "run", "carry", DEMO, "--json", "--runtime-dir", str(served.runtime),
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
+    )  # fmt: skip
 
 
 def test_the_tool_frame_turns_with_the_tools_yaw() -> None:
@@ -103,14 +121,14 @@ async def test_one_holder_of_the_motion_privilege_at_a_time(served: Served) -> N
     run = await cli(served, "run", "carry", DEMO, "--json")
     assert run.returncode == 1 and "held by jog r1" in json.loads(run.stdout)["error"]
     assert served.sim.controllers["r2"].arm.joints() == q2  # nothing else moved
-    released = asyncio.ensure_future(
-        next_event(served, lambda e: e.get("event") == "jog" and e.get("state") == "stopped")
-    )
-    await asyncio.sleep(0)
-    stop = await cli(served, "stop", "r1", "--json")
-    assert json.loads(stop.stdout) == {"stopped": ["r1"], "unreachable": []}
-    assert not r1.arm.moving()
-    assert (await released)["robot"] == "r1"
+    async with subscribed(served) as stream:
+        stop = await cli(served, "stop", "r1", "--json")
+        assert json.loads(stop.stdout) == {"stopped": ["r1"], "unreachable": []}
+        assert not r1.arm.moving()
+        released = await first(
+            stream, lambda e: e.get("event") == "jog" and e["state"] == "stopped"
+        )
+        assert released["robot"] == "r1"
     again = await cli(served, "jog", "r2", "--joint", "1", "1", "--json")
     assert again.returncode == 0, again.stdout
 
@@ -218,11 +236,9 @@ async def test_a_linked_jog_moves_the_carried_object_and_both_robots_with_it(
 
 async def test_run_stop_ends_a_run_at_a_boundary_and_it_resumes(served: Served) -> None:
     await served.datagram()
-    run = await asyncio.create_subprocess_exec(
-        *CLI, "run", "carry", DEMO, "--json", "--runtime-dir", str(served.runtime),
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
-    )  # fmt: skip
-    await next_event(served, lambda e: e.get("event") == "run.segment" and e["done"] >= 5)
+    async with subscribed(served) as stream:
+        run = await start_run(served)
+        await first(stream, lambda e: e.get("event") == "run.segment" and e["done"] >= 5)
     stop = await cli(served, "run", "stop", "--json")
     assert stop.returncode == 0, stop.stdout + stop.stderr
     out, _ = await run.communicate()
@@ -311,11 +327,9 @@ async def test_the_daemon_refuses_to_start_with_a_token_others_can_read(tmp_path
 
 async def test_sigterm_mid_run_stops_both_robots_at_a_boundary(served: Served) -> None:
     await served.datagram()
-    run = await asyncio.create_subprocess_exec(
-        *CLI, "run", "carry", DEMO, "--json", "--runtime-dir", str(served.runtime),
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
-    )  # fmt: skip
-    event = await next_event(served, lambda e: e.get("event") == "run.segment" and e["done"] >= 5)
+    async with subscribed(served) as stream:
+        run = await start_run(served)
+        event = await first(stream, lambda e: e.get("event") == "run.segment" and e["done"] >= 5)
     served.proc.send_signal(signal.SIGTERM)
     assert await asyncio.wait_for(served.proc.wait(), 20) == 0
     out, _ = await run.communicate()
