@@ -8,13 +8,12 @@ before ARM, and top_up() loads more as segments complete, each chunk confirmed t
 
 from __future__ import annotations
 
-import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 from drivers.errors import ControllerRefused, DownloadFailed, LinkDown
 from drivers.link import ControllerLink
-from protocol import codec
+from protocol import checksum, codec
 from protocol import messages as m
 from protocol.messages import ArmConfig
 
@@ -57,7 +56,7 @@ class PointDownload:
         self.config = config
         self.chunk = chunk
         self.sent = 0  # points sent and confirmed
-        self._adler = 1
+        self._adler = checksum.ADLER_START
 
     @property
     def count(self) -> int:
@@ -87,15 +86,13 @@ class PointDownload:
         while self.sent < limit:
             end = min(self.sent + self.chunk, limit)
             batch = self._msgs[self.sent : end]
-            adler = self._adler
-            for msg in batch:
-                adler = zlib.adler32(codec.encode(msg), adler)
+            adler = checksum.extend(self._adler, (codec.encode(msg) for msg in batch))
             self.link.send_lines(batch)
             try:
                 got = await self.link.expect(m.Loaded, m.Verify, run=self.run_id)
             except (ControllerRefused, LinkDown) as exc:
                 raise DownloadFailed(self.link.robot, f"run {self.run_id}: {exc}") from exc
-            want_a, want_b = adler & 0xFFFF, adler >> 16
+            want_a, want_b = checksum.halves(adler)
             if got.count != end or (got.sum_a, got.sum_b) != (want_a, want_b):
                 raise DownloadFailed(
                     self.link.robot,

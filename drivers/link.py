@@ -28,7 +28,7 @@ from drivers.errors import (
     RequestTimeout,
 )
 from protocol import messages as m
-from protocol.connection import CLOSED, NEED_DATA, Connection, SessionState
+from protocol.connection import Connection, SessionState
 from protocol.errors import ProtocolError
 from protocol.messages import Message, Role
 
@@ -95,6 +95,7 @@ class ControllerLink:
         self.sessions = 0  # sessions opened so far
         self.bad_lines = 0  # lines from the controller that did not parse
         self.late_replies = 0  # replies whose request had already timed out
+        self.unanswered = False  # the last request of this session timed out unanswered
         self.last_error: str | None = None
 
     @property
@@ -137,7 +138,10 @@ class ControllerLink:
     async def close(self) -> None:
         """Say BYE if the session is open, then stop for good."""
         self._closing = True
-        if self.state is LinkState.READY:
+        # BYE is a courtesy: closing the connection ends the session (and stops the arm) on
+        # the controller anyway. A controller that left the last request unanswered would
+        # only make close() wait out another deadline.
+        if self.state is LinkState.READY and not self.unanswered:
             with contextlib.suppress(Exception):
                 await self.request(m.Bye, timeout=0.5)
         self._set_state(LinkState.CLOSED)
@@ -187,11 +191,13 @@ class ControllerLink:
             try:
                 reply = await asyncio.wait_for(asyncio.shield(fut), deadline)
             except TimeoutError:
+                self.unanswered = True
                 raise RequestTimeout(
                     self.robot, f"{cls.VERB} {seq}: no reply in {deadline:g} s"
                 ) from None
         finally:
             self._pending.pop(seq, None)
+        self.unanswered = False
         if isinstance(reply, m.Err):
             raise ControllerRefused(self.robot, cls.VERB, reply.code, reply.text)
         return reply
@@ -306,6 +312,7 @@ class ControllerLink:
         self._conn, self._writer = conn, writer
         self._last_rx = loop.time()
         self.sessions += 1
+        self.unanswered = False
         log.info("session open", robot=self.robot, controller=reply.robot, model=reply.model,
                  capacity=reply.capacity)  # fmt: skip
         self._set_state(LinkState.READY)
@@ -313,20 +320,14 @@ class ControllerLink:
 
     def _events(self, conn: Connection) -> Iterator[Message | None]:
         """The buffered events, a bad line counted and skipped; None: the stream ended."""
-        while True:
-            try:
-                event = conn.next_event()
-            except ProtocolError as exc:
+        for event in conn.events():
+            if isinstance(event, Message):
+                yield event
+            elif isinstance(event, ProtocolError):
                 self.bad_lines += 1
-                log.warning("bad line from controller", robot=self.robot, error=str(exc))
-                continue
-            if event is NEED_DATA:
-                return
-            if event is CLOSED:
+                log.warning("bad line from controller", robot=self.robot, error=str(event))
+            else:  # CLOSED
                 yield None
-                return
-            assert isinstance(event, Message)
-            yield event
 
     def _first_reply(self, conn: Connection) -> Message | None:
         for event in self._events(conn):

@@ -14,20 +14,24 @@ import zlib
 from collections.abc import Iterable
 
 ADLER_MOD = 65_521
+ADLER_START = 1  # Adler-32 of no bytes
 
 
-def adler32_halves(data: bytes, start: int = 1) -> tuple[int, int]:
-    """(A, B) of Adler-32, continuing from a previous value ``start``."""
-    value = zlib.adler32(data, start)
+def extend(value: int, lines: Iterable[bytes]) -> int:
+    """The Adler-32 ``value`` continued over more LF-terminated canonical PT lines."""
+    for line in lines:
+        value = zlib.adler32(line, value)
+    return value
+
+
+def halves(value: int) -> tuple[int, int]:
+    """(A, B) of an Adler-32 value, as LOADED carries them (sum_a, sum_b)."""
     return value & 0xFFFF, value >> 16
 
 
 def point_lines_checksum(lines: Iterable[bytes]) -> tuple[int, int]:
     """(A, B) over LF-terminated canonical PT lines, in order."""
-    value = 1
-    for line in lines:
-        value = zlib.adler32(line, value)
-    return value & 0xFFFF, value >> 16
+    return halves(extend(ADLER_START, lines))
 
 
 def normalise_line(line: bytes) -> bytes:

@@ -22,7 +22,9 @@ reported as events, and deciding how to answer a peer's breach is the endpoint's
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from enum import Enum
+from typing import Literal
 
 from protocol import codec
 from protocol import messages as m
@@ -86,6 +88,24 @@ class Connection:
         msg = codec.decode(line, self.their_role)
         self._track(msg)
         return msg
+
+    def events(self) -> Iterator[Message | ProtocolError | Literal[_Sentinel.CLOSED]]:
+        """Every event buffered now, in order: each message, a ProtocolError for each line
+        that broke the protocol (that line is consumed and reading goes on), and CLOSED
+        last once the peer has ended the stream. Stops where more data is needed. The one
+        read loop of both ends (the gateway's link and the simulated controller)."""
+        while True:
+            try:
+                event = self.next_event()
+            except ProtocolError as exc:
+                yield exc
+                continue
+            if isinstance(event, Message):
+                yield event
+                continue
+            if event is CLOSED:
+                yield _Sentinel.CLOSED
+            return  # CLOSED was the last event, or NEED_DATA
 
     # -- sending
 

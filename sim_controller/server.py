@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import structlog
 
 from protocol import messages as m
-from protocol.connection import CLOSED, NEED_DATA, Connection, SessionState
+from protocol.connection import Connection, SessionState
 from protocol.errors import ProtocolError
 from protocol.messages import ErrorCode, Message, Role
 from sim_controller.arm import ArmSpec, SimArm
@@ -215,21 +215,16 @@ class SimController:
                 await self._speaking.wait()  # bytes read while hung are lost with the task
                 continue
             conn.receive_data(data)
-            while True:
-                try:
-                    event = conn.next_event()
-                except ProtocolError as exc:
+            for event in conn.events():
+                if isinstance(event, ProtocolError):
                     self.lines_received += 1
-                    log.warning("bad line", robot=self.name, error=str(exc))
-                    program.bad_line(exc)
+                    log.warning("bad line", robot=self.name, error=str(event))
+                    program.bad_line(event)
                     continue
-                if event is NEED_DATA:
-                    break
-                if event is CLOSED:
+                if not isinstance(event, Message):  # CLOSED
                     log.info("session closed by the peer", robot=self.name)
                     program.session_lost(ErrorCode.HEARTBEAT)
                     return
-                assert isinstance(event, Message)
                 self.lines_received += 1
                 if isinstance(event, m.Hello):
                     if event.version != m.PROTOCOL_VERSION:

@@ -7,6 +7,9 @@ registry maps each name to a module and class, imported on first use, as python-
 from __future__ import annotations
 
 import importlib
+import inspect
+import typing
+from dataclasses import dataclass
 from typing import Any
 
 from drivers.errors import UnknownBackend
@@ -33,9 +36,38 @@ def backend_class(name: str) -> type[IoBackend]:
     return cls
 
 
+@dataclass(frozen=True)
+class Param:
+    """One keyword a backend's constructor takes from a cell file."""
+
+    name: str
+    kind: type  # str, int, float or bool
+    required: bool  # no default in the constructor
+
+
+# What a cell file may set: plain values. A parameter of another type (serial-gpio's
+# ``outputs``) is not the integrator's to set: the gateway derives it from the wiring.
+_PLAIN = (str, int, float, bool)
+
+
+def backend_params(name: str) -> dict[str, Param]:
+    """The parameters a cell file may give backend ``name``: read from its constructor,
+    the one list there is (imports the backend, as opening it would)."""
+    cls = backend_class(name)
+    hints = typing.get_type_hints(cls.__init__)
+    out = {}
+    for p in list(inspect.signature(cls.__init__).parameters.values())[1:]:
+        kind = hints.get(p.name)
+        if kind in _PLAIN:
+            out[p.name] = Param(p.name, kind, p.default is inspect.Parameter.empty)
+    return out
+
+
 def make_backend(name: str, **params: Any) -> IoBackend:
     """A backend by name, configured with its own keyword parameters."""
     return backend_class(name)(**params)
 
 
-__all__ = ["BACKENDS", "IoBackend", "IoState", "backend_class", "make_backend"]
+__all__ = [
+    "BACKENDS", "IoBackend", "IoState", "Param", "backend_class", "backend_params", "make_backend",
+]  # fmt: skip

@@ -18,9 +18,8 @@ from pathlib import Path
 
 import pytest
 
-from gateway.carry import load_cell
-from gateway.config import sim_text_with_ports
-from gateway.simwiring import SimulatedCell
+from gateway.config import load_cell, sim_text_with_ports
+from gateway.simcell.wiring import SimulatedCell
 
 CLI = [sys.executable, "-m", "gateway.cli"]
 

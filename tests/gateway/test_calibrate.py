@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from gateway.calibrate import CalibrationRefused, fit
+from gateway.geometry.calibrate import CalibrationRefused, fit
 
 
 def touched(alpha: float, t: tuple[float, float, float], n: int = 5, noise: float = 0.0,

@@ -18,17 +18,20 @@ import numpy as np
 import pytest
 
 from gateway import config as config_mod
-from gateway import movefile
-from gateway.carry import Carry, CarryFault, CarryOptions, CarryRefused, load_cell
-from gateway.cell import Cell
-from gateway.journal import Journal
-from gateway.lockstep import Lockstep
-from gateway.planner import plan
-from gateway.simwiring import SimulatedCell
+from gateway.config import load_cell
+from gateway.config.packaged import DEMO_CARRY, example_text
+from gateway.geometry import movefile
+from gateway.geometry.planner import plan
+from gateway.run.carry import Carry, CarryOptions
+from gateway.run.cell import Cell
+from gateway.run.errors import CarryFault, CarryRefused
+from gateway.run.journal import Journal
+from gateway.run.lockstep import Lockstep
+from gateway.simcell.wiring import SimulatedCell
 from protocol import messages as m
 from protocol.messages import StateFlag
 
-MOVE = (Path(config_mod.__file__).parent / "examples" / "demo-carry.toml").read_text()
+MOVE = example_text(DEMO_CARRY)
 CFG, CELL_TEXT = load_cell(None)
 SEGMENTS = plan(CFG, movefile.loads(MOVE)).segments
 

@@ -52,7 +52,7 @@ def test_demo_prints_a_readable_summary() -> None:
 
 
 def test_config_check_accepts_the_examples_and_names_problems(tmp_path: Path) -> None:
-    ok = run("config", "check", "gateway/examples/cell.toml", "--json")
+    ok = run("config", "check", "gateway/config/examples/cell.toml", "--json")
     assert ok.returncode == 0 and json.loads(ok.stdout)["robots"] == ["r1", "r2"]
     bad = tmp_path / "bad.toml"
     bad.write_text('[cell]\nname = "x"\n[[robot]]\nname = "r1"\nhost = "h"\nport = 0\n')
@@ -127,14 +127,14 @@ def test_bench_against_a_cell_without_io_is_bad_input(tmp_path: Path) -> None:
 
 
 def test_plan_prints_the_summary_and_bad_plans_exit_2_naming_the_move(tmp_path: Path) -> None:
-    proc = run("plan", "gateway/examples/carry.toml", "--json")
+    proc = run("plan", "gateway/config/examples/carry.toml", "--json")
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     assert out["segments"] == sum(out["segments_per_move"]) == out["segments_per_robot"]["r1"]
     assert out["linkage_error_mm_max"] <= 0.05
     assert out["closest_joint_limit"]["robot"] in ("r1", "r2")
     bad = tmp_path / "far.toml"
-    text = Path("gateway/examples/carry.toml").read_text()
+    text = Path("gateway/config/examples/carry.toml").read_text()
     bad.write_text(text.replace("by = [0.0, 60.0, 0.0]", "by = [0.0, 600.0, 0.0]"))
     proc = run("plan", str(bad), "--json")
     assert proc.returncode == 2
@@ -146,7 +146,7 @@ def test_plan_prints_the_summary_and_bad_plans_exit_2_naming_the_move(tmp_path: 
 @pytest.mark.parametrize("suffix", ["svg", "png"])
 def test_plot_writes_the_top_view(tmp_path: Path, suffix: str) -> None:
     out = tmp_path / f"plan.{suffix}"
-    proc = run("plot", "gateway/examples/carry.toml", "-o", str(out), "--json")
+    proc = run("plot", "gateway/config/examples/carry.toml", "-o", str(out), "--json")
     assert proc.returncode == 0, proc.stderr
     data = out.read_bytes()
     assert data.startswith(b"\x89PNG") if suffix == "png" else b"<svg" in data[:2000]
@@ -182,8 +182,8 @@ def test_bench_plan_prints_json() -> None:
 
 async def test_run_carry_runs_and_lists_refuses_and_shows(tmp_path: Path) -> None:
     """Against `cellsync sim` (configured ports): a carry, the journal, a refusal."""
-    from gateway.carry import load_cell
-    from gateway.simwiring import SimulatedCell
+    from gateway.config import load_cell
+    from gateway.simcell.wiring import SimulatedCell
 
     cfg, _ = load_cell(None)
     async with SimulatedCell(cfg, ephemeral=True) as sim:
@@ -192,7 +192,7 @@ async def test_run_carry_runs_and_lists_refuses_and_shows(tmp_path: Path) -> Non
         cell_file.write_text(config_mod.sim_text_with_ports(live))
         common = ["--config", str(cell_file), "--state-dir", str(tmp_path / "state")]
         proc = await asyncio.create_subprocess_exec(
-            *CLI, "run", "carry", "gateway/examples/demo-carry.toml", *common, "--json",
+            *CLI, "run", "carry", "gateway/config/examples/demo-carry.toml", *common, "--json",
             stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, env=ENV,
         )  # fmt: skip
         out, _ = await proc.communicate()
@@ -202,7 +202,7 @@ async def test_run_carry_runs_and_lists_refuses_and_shows(tmp_path: Path) -> Non
         # the robots now stand at the end (= the start: the carry is closed) ... move one away
         bad = tmp_path / "far.toml"
         shifted = (  # the whole object 5 mm along the cell's x: the same length, elsewhere
-            Path("gateway/examples/demo-carry.toml").read_text()
+            Path("gateway/config/examples/demo-carry.toml").read_text()
             .replace("pose = [325.0, 275.0, 337.0, 90.0]", "pose = [330.0, 275.0, 337.0, 90.0]")
             .replace("pose = [325.0, -275.0, 337.0, -90.0]", "pose = [320.0, -275.0, 337.0, -90.0]")
         )  # fmt: skip
@@ -293,18 +293,13 @@ def test_bad_ops_arguments_are_refused_before_any_daemon_is_asked(
     assert text in json.loads(proc.stdout)["error"]
 
 
-def test_every_command_takes_json() -> None:
-    import argparse
+def test_every_command_takes_json_and_has_a_handler() -> None:
+    from gateway.cli.main import build
 
-    from gateway.cli import _parser
-
-    missing = []
-    todo: list[tuple[str, argparse.ArgumentParser]] = [("cellsync", _parser())]
-    while todo:
-        name, parser = todo.pop()
-        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
-        if subs:
-            todo.extend((f"{name} {n}", p) for n, p in subs[0].choices.items())
-        elif "--json" not in parser._option_string_actions:
-            missing.append(name)
-    assert missing == []
+    _, commands = build()
+    assert len(commands.leaves) >= 20  # every leaf command, nested ones included
+    no_json = [name for name, p in commands.leaves.items() if "--json" not in p.format_usage()]
+    no_handler = [
+        name for name, p in commands.leaves.items() if not callable(p.get_default("handler"))
+    ]
+    assert no_json == [] and no_handler == []

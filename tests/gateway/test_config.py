@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from gateway import config
+from gateway import config as config
 from gateway.errors import ConfigError
 
 EXAMPLES = Path(config.__file__).parent / "examples"

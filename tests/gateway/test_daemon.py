@@ -118,7 +118,7 @@ async def test_jog_steps_a_robot_through_the_daemon_and_bad_jogs_move_nothing(
 
 
 async def test_subscribers_get_link_events_as_they_happen(served: Served) -> None:
-    from gateway.api import events
+    from gateway.daemon.client import events
 
     await served.datagram()
     stream = events(served.runtime)
@@ -175,7 +175,7 @@ async def test_teach_records_named_positions_and_prints_grasps(served: Served) -
 async def test_run_carry_goes_through_the_daemon_when_it_runs(served: Served) -> None:
     await served.datagram()
     out = await asyncio.to_thread(
-        served.cli, "run", "carry", "gateway/examples/demo-carry.toml", "--json"
+        served.cli, "run", "carry", "gateway/config/examples/demo-carry.toml", "--json"
     )
     assert out.returncode == 0, out.stdout + out.stderr
     events = [json.loads(line) for line in out.stdout.splitlines()]
@@ -188,7 +188,7 @@ async def test_run_carry_goes_through_the_daemon_when_it_runs(served: Served) ->
     )  # fmt: skip
     assert json.loads(shown.stdout)["outcome"] == "done"
     bad = await asyncio.to_thread(
-        served.cli, "run", "carry", "gateway/examples/carry.toml", "--json"
+        served.cli, "run", "carry", "gateway/config/examples/carry.toml", "--json"
     )
     assert bad.returncode == 2
     assert "not at the plan's start" in json.loads(bad.stdout.splitlines()[-1])["error"]
@@ -197,13 +197,13 @@ async def test_run_carry_goes_through_the_daemon_when_it_runs(served: Served) ->
 async def test_the_daemon_killed_mid_run_and_restarted_resumes_from_the_controllers(
     served: Served, tmp_path: Path
 ) -> None:
-    from gateway.api import events
+    from gateway.daemon.client import events
 
     await served.datagram()
     stream = events(served.runtime)
     await anext(stream)
     run = await asyncio.create_subprocess_exec(
-        *CLI, "run", "carry", "gateway/examples/demo-carry.toml", "--json", "--runtime-dir",
+        *CLI, "run", "carry", "gateway/config/examples/demo-carry.toml", "--json", "--runtime-dir",
         str(served.runtime), stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL,
     )  # fmt: skip
     async with asyncio.timeout(20):
@@ -247,10 +247,10 @@ async def test_the_watchdog_pings_only_while_the_daemon_is_healthy(
 ) -> None:
     import socket as socketmod
 
-    from gateway.carry import load_cell
-    from gateway.daemon import Daemon
-    from gateway.notify import Notifier
-    from gateway.simwiring import SimulatedCell
+    from gateway.config import load_cell
+    from gateway.daemon.notify import Notifier
+    from gateway.daemon.service import Daemon
+    from gateway.simcell.wiring import SimulatedCell
 
     cfg, _ = load_cell(None)
     async with SimulatedCell(cfg, ephemeral=True) as sim:

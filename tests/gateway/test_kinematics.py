@@ -10,7 +10,14 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from gateway.config import Kinematics
-from gateway.kinematics import ScaraModel, Unreachable, forward, inverse, limit_margin, link_points
+from gateway.geometry.kinematics import (
+    ScaraModel,
+    Unreachable,
+    forward,
+    inverse,
+    limit_margin,
+    link_points,
+)
 from sim_controller import kinematics as simk
 
 MODEL = ScaraModel.from_config(Kinematics(tool_x=30.0, tool_y=-12.0))

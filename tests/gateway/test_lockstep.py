@@ -12,10 +12,11 @@ import pytest
 from drivers.download import PathPoint, PointDownload
 from drivers.io.base import IoBackend
 from gateway import config as config_mod
-from gateway.cell import Cell
 from gateway.config import CellConfig, IoConfig
-from gateway.lockstep import IoMap, Lockstep, LockstepFault, make_io
-from gateway.simwiring import SimulatedCell
+from gateway.run.cell import Cell
+from gateway.run.iomap import IoMap, make_io
+from gateway.run.lockstep import Lockstep, LockstepFault
+from gateway.simcell.wiring import SimulatedCell
 from protocol import messages as m
 from protocol.messages import ArmConfig, StateFlag, Trigger
 from sim_controller import SimController

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from gateway.notify import Notifier
+from gateway.daemon.notify import Notifier
 
 
 def test_datagrams_reach_the_notify_socket(tmp_path: Path) -> None:

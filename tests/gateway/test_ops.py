@@ -22,13 +22,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from gateway.frames import to_cell, tool_to_base
-from gateway.jog import HOLD_TTL_MS
+from gateway.daemon.jog import HOLD_TTL_MS
+from gateway.geometry.frames import to_cell, tool_to_base
 from sim_controller import SimController
 from sim_controller.program import RunPhase
 from tests.gateway.conftest import CLI, Served, ask_as_nobody, serving
 
-DEMO = "gateway/examples/demo-carry.toml"
+DEMO = "gateway/config/examples/demo-carry.toml"
 
 
 async def cli(served: Served, *args: str) -> subprocess.CompletedProcess[str]:
@@ -43,7 +43,7 @@ def cell_pose(served: Served, robot: str) -> np.ndarray:
 @contextlib.asynccontextmanager
 async def subscribed(served: Served) -> AsyncIterator[AsyncGenerator[dict[str, Any], None]]:
     """The daemon's event stream, once the daemon has registered the subscription."""
-    from gateway.api import events
+    from gateway.daemon.client import events
 
     stream = events(served.runtime)
     await anext(stream)

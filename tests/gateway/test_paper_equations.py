@@ -29,9 +29,9 @@ import math
 import numpy as np
 import pytest
 
-from gateway import config
-from gateway.frames import to_robot
-from gateway.planner import About, CarryRequest, Grasp, Move, PlanSettings, plan
+from gateway import config as config
+from gateway.geometry.frames import to_robot
+from gateway.geometry.planner import About, CarryRequest, Grasp, Move, PlanSettings, plan
 
 L = 150.0
 

@@ -10,11 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gateway import config, movefile
+from gateway import config as config
 from gateway.errors import ConfigError
-from gateway.frames import to_cell
-from gateway.kinematics import ScaraModel
-from gateway.planner import PEAK_FACTOR, About, CarryRequest, Move, PlanError, plan
+from gateway.geometry import movefile
+from gateway.geometry.frames import to_cell
+from gateway.geometry.kinematics import ScaraModel
+from gateway.geometry.planner import PEAK_FACTOR, About, CarryRequest, Move, PlanError, plan
 
 CELL = config.load_default_sim()
 EXAMPLE = Path(config.__file__).parent / "examples" / "carry.toml"
@@ -102,7 +103,7 @@ def test_three_robots_hold_one_object_rigidly() -> None:
     three = config.loads(text + '\n[[robot]]\nname = "r3"\nhost = "127.0.0.1"\nport = 47103\n'
                          'arm = "lefty"\nbase = { x = 450.0, y = 700.0, alpha = -90.0 }\n'
                          'io = { go = 2, done = 2 }\n')  # fmt: skip
-    from gateway.frames import to_robot
+    from gateway.geometry.frames import to_robot
 
     g3 = to_robot(three.robot("r3").base, np.array([475.0, 300.0, 300.0, 0.0]))
     req = replace(REQ, grasps=(*REQ.grasps, replace(REQ.grasps[0], robot="r3", pose=tuple(g3))))
@@ -154,8 +155,8 @@ def test_bad_input_is_refused_with_the_move_and_point_named(
 def test_a_straight_segment_that_leaves_the_workspace_between_its_ends_is_found() -> None:
     # A long straight translation with one segment: its ends are reachable for r1, but
     # the line passes near r1's base, inside the inner reach radius (50 mm).
-    from gateway.frames import to_robot
-    from gateway.planner import Grasp
+    from gateway.geometry.frames import to_robot
+    from gateway.geometry.planner import Grasp
 
     g1 = to_robot(CELL.robot("r1").base, np.array([200.0, 60.0, 300.0, 0.0]))
     g2 = to_robot(CELL.robot("r2").base, np.array([350.0, 60.0, 300.0, 0.0]))

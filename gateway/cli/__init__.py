@@ -1,0 +1,1 @@
+"""The command-line layer: the `cellsync` command and its views (gateway.cli.main)."""

@@ -1,0 +1,104 @@
+"""Commands that need no cell: `config check`, `plan`, `plot`, `calibrate`. Each reads
+files, computes, prints; nothing is sent to any controller."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from gateway import config as config_mod
+from gateway.cli.args import Commands, config_arg, file_arg
+from gateway.cli.output import ExitCode, print_json
+
+
+def register(cmds: Commands) -> None:
+    cfg = cmds.group("config", "configuration tools", metavar="ACTION")
+    check = cfg.command("check", _config_check, "validate a cell file completely")
+    file_arg(check, "file")
+    plan = cmds.command("plan", _plan, "plan and validate a cooperative carry (move file)")
+    file_arg(plan, "file")
+    config_arg(plan)
+    plot = cmds.command("plot", _plot, "draw a plan's top view (SVG or PNG)")
+    file_arg(plot, "file")
+    file_arg(plot, "-o", "--output", required=True, help="plan.svg or plan.png")
+    config_arg(plot)
+    cal = cmds.command("calibrate", _calibrate, "robot 2's base from points touched by both "
+                       "robots")  # fmt: skip
+    file_arg(cal, "file", help="points file: [[point]] r1 = [x, y, z], r2 = [x, y, z]")
+
+
+def _config_check(args: argparse.Namespace) -> int:
+    cfg = config_mod.load(args.file)
+    if args.json:
+        print_json({"ok": True, "source": cfg.source, "cell": cfg.name,
+                    "robots": [r.name for r in cfg.robots]})  # fmt: skip
+    else:
+        print(f"{cfg.source}: ok ({cfg.name}, robots {', '.join(r.name for r in cfg.robots)})")
+    return ExitCode.OK
+
+
+def _plan(args: argparse.Namespace) -> int:
+    return _planned(args, plot_to=None)
+
+
+def _plot(args: argparse.Namespace) -> int:
+    return _planned(args, plot_to=args.output)
+
+
+def _planned(args: argparse.Namespace, plot_to: str | None) -> int:
+    import sys
+
+    from gateway.geometry import movefile, planner
+
+    cell = config_mod.load_cell(args.config)[0]
+    req = movefile.load(args.file)
+    try:
+        result = planner.plan(cell, req)
+    except planner.PlanError as exc:
+        if args.json:
+            print_json({"ok": False, "error": str(exc), "move": exc.move, "point": exc.point,
+                        "robot": exc.robot})  # fmt: skip
+        else:
+            print(f"cellsync: {args.file}: {exc}", file=sys.stderr)
+        return ExitCode.BAD_INPUT
+    summary: dict[str, Any] = {"ok": True, "object": req.name, **result.summary()}
+    if plot_to is not None:
+        from gateway.geometry.plot import plot
+
+        summary["plot"] = str(
+            plot(cell, result, plot_to, f"{req.name}: {result.segments} segments")
+        )
+    if args.json:
+        print_json(summary)
+    else:
+        for key, value in summary.items():
+            print(f"{key}: {value}")
+    return ExitCode.OK
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    import sys
+
+    from gateway.geometry import calibrate
+
+    p1, p2, tol = calibrate.load_points(args.file)
+    try:
+        result = calibrate.fit(p1, p2, tol)
+    except calibrate.CalibrationRefused as exc:
+        out: dict[str, Any] = {"ok": False, "error": str(exc)}
+        if exc.result is not None:
+            out.update(exc.result.as_json())
+        if args.json:
+            print_json(out)
+        else:
+            print(f"cellsync: calibration refused: {exc}", file=sys.stderr)
+        return ExitCode.BAD_INPUT
+    if args.json:
+        print_json({"ok": True, **result.as_json()})
+    else:
+        b = result.as_json()["base"]
+        print(
+            f"robot 2 base in robot 1's frame: x={b['x']} y={b['y']} z={b['z']} alpha={b['alpha']}"
+        )
+        print("residuals (mm): " + ", ".join(f"{r:.3f}" for r in result.residuals))
+    return ExitCode.OK

@@ -1,0 +1,283 @@
+"""The ops commands: status, stop, reset, teach and jog, clients of the daemon's control
+API. Each prints a readable view on a terminal and JSON with --json."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+from typing import Any
+
+from gateway.cli.args import Commands, daemon_args, file_arg
+from gateway.cli.connect import ask, endpoint_or_fail, follow, guard
+from gateway.cli.output import ExitCode, fail, print_json
+from gateway.daemon.client import Client, Endpoint, events
+from gateway.errors import ApiCode
+
+# status --watch shows poses again this often even when no event came (they move)
+WATCH_REFRESH_S = 1.0
+
+
+def register(cmds: Commands) -> None:
+    st = cmds.command("status", _status, "both robots, their links and lines, the privilege, "
+                      "the run")  # fmt: skip
+    st.add_argument("--watch", action="store_true", help="keep showing it, as it changes")
+    stop = cmds.command("stop", _stop, "stop all motion now (the arms brake, a run ends)")
+    stop.add_argument("robots", nargs="*", help="default: every robot")
+    jog = cmds.command("jog", _jog, "move a robot (steps or hold-to-run), or the carried "
+                       "object (--linked)")  # fmt: skip
+    _jog_args(jog)
+    reset = cmds.command("reset", _reset, "clear latched faults once their cause is cleared")
+    reset.add_argument("robots", nargs="*", help="default: every robot")
+    teach = cmds.command("teach", _teach, "record where the robots stand under a name")
+    teach.add_argument("name", nargs="?", help="omit to list what is taught")
+    teach.add_argument("--robot", action="append", help="only this robot (repeatable)")
+    teach.add_argument("--grasps", action="store_true", help="print as [[grasp]] tables")
+    for p in (st, stop, jog, reset, teach):
+        daemon_args(p)
+
+
+def _jog_args(jog: argparse.ArgumentParser) -> None:
+    jog.add_argument("robot", nargs="?", help="the robot (none with --linked)")
+    how = jog.add_mutually_exclusive_group()
+    how.add_argument("--joint", nargs=2, type=float, metavar=("AXIS", "DELTA"),
+                     help="joint AXIS (1-4) by DELTA deg (mm for joint 3)")  # fmt: skip
+    how.add_argument(
+        "--world",
+        nargs=4,
+        type=float,
+        metavar=("DX", "DY", "DZ", "DYAW"),
+        help="the tool in a straight line in the robot's frame, mm and deg",
+    )
+    how.add_argument("--tool", nargs=4, type=float, metavar=("DX", "DY", "DZ", "DYAW"),
+                     help="the same along the tool's own x and y (z up)")  # fmt: skip
+    how.add_argument(
+        "--hold",
+        action="store_true",
+        help="hold-to-run on this terminal: moves only while a key is held",
+    )
+    jog.add_argument(
+        "--linked",
+        action="store_true",
+        help="move the carried object: both robots together, through the planner "
+        "(with --by/--angle: a step; with --hold: hold-to-run in the cell frame)",
+    )
+    jog.add_argument("--frame", choices=["joint", "world", "tool"], default="world",
+                     help="--hold: the frame the keys move in (default world)")  # fmt: skip
+    jog.add_argument(
+        "--speed",
+        type=float,
+        default=10.0,
+        help="deg/s or mm/s (default 10); never clamped: over a cap is refused",
+    )
+    jog.add_argument("--yaw-speed", type=float, default=10.0, help="--hold: deg/s of yaw keys")
+    jog.add_argument("--by", nargs=3, type=float, metavar=("DX", "DY", "DZ"),
+                     help="--linked: move the object by this, mm, cell frame")  # fmt: skip
+    jog.add_argument(
+        "--angle",
+        type=float,
+        default=0.0,
+        help="--linked: turn it about its middle, deg (counter-clockwise)",
+    )
+    file_arg(jog, "--object", help="--linked: its move file (default: the latest run's)")
+
+
+# ---------------------------------------------------------------- the commands
+
+
+def _status(args: argparse.Namespace) -> int:
+    ep = endpoint_or_fail(args)
+    if isinstance(ep, ExitCode):
+        return ep
+    if args.watch:
+        return guard(args, watch(args, ep))
+    return _one(args, ep, "status", {}, lambda st: _print_rich(status_view(st)))
+
+
+def _stop(args: argparse.Namespace) -> int:
+    def show(result: Any) -> None:
+        stopped = ", ".join(result["stopped"]) or "none"
+        unreachable = ", ".join(result["unreachable"]) or "none"
+        print(f"stopped: {stopped}; unreachable: {unreachable}")
+
+    return _request(args, "stop", {"robots": args.robots}, show)
+
+
+def _reset(args: argparse.Namespace) -> int:
+    def show(result: Any) -> None:
+        print(f"reset: {', '.join(result['reset']) or 'none'}")
+        for robot, why in result["refused"].items():
+            print(f"  {robot}: {why}")
+
+    return _request(args, "reset", {"robots": args.robots}, show)
+
+
+def _teach(args: argparse.Namespace) -> int:
+    def show(result: Any) -> None:
+        records = result["robots"] if args.name else result
+        if args.grasps and args.name:  # ready to paste into a move file
+            import tomli_w
+
+            grasps = [
+                {"robot": robot, "pose": [round(v, 3) for v in rec["pose"]],
+                 "q4": round(rec["joints"][3], 3)}
+                for robot, rec in records.items()
+            ]  # fmt: skip
+            print(tomli_w.dumps({"grasp": grasps}), end="")
+        else:
+            for key, value in records.items():
+                print(f"{key}: {value}")
+
+    if args.name:
+        return _request(args, "teach", {"name": args.name, "robots": args.robot}, show)
+    return _request(args, "taught", {}, show)
+
+
+def _jog(args: argparse.Namespace) -> int:
+    problem = _jog_usage(args)
+    if problem is not None:
+        return fail(args, ApiCode.BAD_REQUEST, problem)
+    ep = endpoint_or_fail(args)
+    if isinstance(ep, ExitCode):
+        return ep
+    if args.hold:
+        from gateway.cli.keyhold import hold
+
+        return guard(args, hold(args, ep))
+    if args.linked:
+        return _linked(args, ep)
+    params: dict[str, Any] = {"robot": args.robot, "speed": args.speed}
+    if args.joint:
+        axis = args.joint[0]
+        if axis != int(axis):
+            return fail(args, ApiCode.BAD_REQUEST, f"--joint: AXIS is 1 to 4, got {axis:g}")
+        params.update(mode="joint", axis=int(axis), delta=args.joint[1])
+    elif args.world:
+        params.update(mode="world", by=list(args.world))
+    else:
+        params.update(mode="tool", by=list(args.tool))
+    return _one(args, ep, "jog", params, lambda result: print(f"{result['robot']}: jog started"))
+
+
+def _jog_usage(args: argparse.Namespace) -> str | None:
+    """What is wrong with a jog's arguments (argparse cannot say it all), or None."""
+    steps = [name for name in ("joint", "world", "tool") if getattr(args, name)]
+    if args.linked:
+        if args.robot:
+            return "--linked moves the carried object: name no robot"
+        if steps:
+            return f"--linked moves the object in the cell frame: not with --{steps[0]}"
+        if not args.hold and not (args.by or args.angle):
+            return "--linked needs --by and/or --angle (a step), or --hold"
+        return None
+    if not args.robot:
+        return "jog: name the robot (or --linked for the carried object)"
+    if not steps and not args.hold:
+        return "jog: one of --joint, --world, --tool, --hold (or --linked)"
+    if args.by or args.angle or args.object:
+        return "--by, --angle and --object go with --linked"
+    return None
+
+
+def _linked(args: argparse.Namespace, ep: Endpoint) -> int:
+    params: dict[str, Any] = {"speed": args.speed}
+    if args.by:
+        params["by"] = list(args.by)
+    if args.angle:
+        params["angle"] = args.angle
+    if args.object:
+        with open(args.object, encoding="utf-8") as f:
+            params["object"] = f.read()
+    return follow(args, ep, "jog_linked", params)
+
+
+# ---------------------------------------------------------------- helpers
+
+
+def _request(args: argparse.Namespace, method: str, params: dict[str, Any],
+             show: Any) -> int:  # fmt: skip
+    ep = endpoint_or_fail(args)
+    if isinstance(ep, ExitCode):
+        return ep
+    return _one(args, ep, method, params, show)
+
+
+def _one(args: argparse.Namespace, ep: Endpoint, method: str, params: dict[str, Any],
+         show: Any) -> int:  # fmt: skip
+    """One request; its result as JSON (--json) or through ``show``."""
+    code, result = ask(args, ep, method, params)
+    if code is not ExitCode.OK:
+        return code
+    if args.json:
+        print_json(result)
+    else:
+        show(result)
+    return ExitCode.OK
+
+
+def _print_rich(view: Any) -> None:
+    from rich.console import Console
+
+    Console().print(view)
+
+
+def status_view(st: dict[str, Any]) -> Any:
+    """The status as a rich table (colour only where rich finds a terminal)."""
+    from rich.table import Table
+
+    grant = st.get("privilege")
+    run = st.get("run")
+    caption = [f"privilege: {grant['detail']}" if grant else "privilege: free"]
+    if run:
+        caption.append(f"run {run['run']} ({run['mode']}, {run['by']}): segment "
+                       f"{run['segment']} of {run['of']}")  # fmt: skip
+    if st.get("io"):
+        caption.append(f"io {st['io']['backend']}: {st['io']['state']}")
+    ready = "ready" if st["ready"] else "not ready"
+    t = Table("robot", "link", "mode", "flags", "pose (x y z yaw)", "joints", "go", "done",
+              title=f"cell {st['cell']}: {ready}", caption="; ".join(caption))  # fmt: skip
+    for r in st["robots"]:
+        pose = " ".join(f"{v:.2f}" for v in r.get("pose") or [])
+        joints = " ".join(f"{v:.2f}" for v in r.get("joints") or [])
+        lines = r.get("lines") or {}
+        flags = " ".join(r.get("flags") or [])
+        t.add_row(r["name"], r["link"], r.get("mode") or "-", flags, pose, joints,
+                  _level(lines.get("go")), _level(lines.get("done")))  # fmt: skip
+    return t
+
+
+def _level(v: bool | None) -> str:
+    return "-" if v is None else "on" if v else "off"
+
+
+async def watch(args: argparse.Namespace, ep: Endpoint) -> int:
+    """status, shown again at every event from the daemon (and every second for poses):
+    a live table on a terminal, one JSON line a change off it."""
+    stream = events(ep)
+    await anext(stream)  # subscribed
+    pending = asyncio.ensure_future(anext(stream))
+    live = None
+    if not args.json and sys.stdout.isatty():
+        from rich.live import Live
+
+        live = Live(auto_refresh=False)
+        live.start()
+    try:
+        async with Client(ep) as client:
+            while True:
+                st = await client.call("status")
+                if live is not None:
+                    live.update(status_view(st), refresh=True)
+                else:
+                    print_json(st)
+                done, _ = await asyncio.wait({pending}, timeout=WATCH_REFRESH_S)
+                if done:
+                    try:
+                        pending.result()
+                    except StopAsyncIteration:
+                        return ExitCode.UNREACHABLE  # the daemon went away
+                    pending = asyncio.ensure_future(anext(stream))
+    finally:
+        pending.cancel()
+        if live is not None:
+            live.stop()

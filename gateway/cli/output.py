@@ -1,0 +1,76 @@
+"""What every command prints and returns: the exit codes, JSON, and errors.
+
+Exit codes, the same for every command:
+  0  done
+  1  the operation failed (a controller refused, a link was lost, a fault)
+  2  bad input: usage, configuration, plan; nothing was sent to any controller
+  3  a controller or the daemon could not be reached
+
+JSON (``--json``, and run progress off a terminal) is one object a line on stdout; an
+error is {"ok": false, "code": ..., "error": ...}. On a terminal errors go to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from enum import IntEnum
+
+from gateway.errors import ApiCode, ConfigError
+
+
+class ExitCode(IntEnum):
+    OK = 0  # done
+    FAILED = 1  # the operation failed: a controller refused, a link was lost, a fault
+    BAD_INPUT = 2  # usage, configuration, a plan or a start refused: nothing was sent
+    UNREACHABLE = 3  # a controller or the daemon could not be reached
+
+
+# The daemon answers these before anything was sent to a controller: bad input.
+_BAD_INPUT = {ApiCode.BAD_REQUEST, ApiCode.BAD_VERSION, ApiCode.UNKNOWN_METHOD,
+              ApiCode.SPEED_CAP}  # fmt: skip
+_UNREACHABLE = {ApiCode.UNAUTHORIZED, ApiCode.UNREACHABLE}
+
+
+def exit_code(code: ApiCode, *, run_start: bool = False) -> ExitCode:
+    """The exit code of an error. ``run_start``: a run's start was refused (its plan or
+    the robots' start positions): nothing moved, so that is bad input too."""
+    if code in _UNREACHABLE:
+        return ExitCode.UNREACHABLE
+    if code in _BAD_INPUT or (run_start and code is ApiCode.REFUSED):
+        return ExitCode.BAD_INPUT
+    return ExitCode.FAILED
+
+
+def wants_json(args: argparse.Namespace) -> bool:
+    return bool(getattr(args, "json", False))
+
+
+def print_json(obj: object) -> None:
+    sys.stdout.write(json.dumps(obj, sort_keys=True) + "\n")
+    sys.stdout.flush()
+
+
+def report_error(args: argparse.Namespace, code: ApiCode, text: str, **extra: object) -> None:
+    """An error as JSON (with --json, or off a terminal) or a line on stderr."""
+    if wants_json(args) or not sys.stdout.isatty():
+        print_json({"ok": False, "code": code, "error": text, **extra})
+    else:
+        print(f"cellsync: {code}: {text}", file=sys.stderr)
+
+
+def fail(args: argparse.Namespace, code: ApiCode, text: str, *, run_start: bool = False,
+         **extra: object) -> ExitCode:  # fmt: skip
+    """Report an error; its exit code."""
+    report_error(args, code, text, **extra)
+    return exit_code(code, run_start=run_start)
+
+
+def report_config_error(args: argparse.Namespace, exc: ConfigError) -> ExitCode:
+    """A file that is not valid: every problem, each naming its key."""
+    if wants_json(args):
+        print_json({"ok": False, "source": exc.source, "problems": exc.problems})
+    else:
+        print(f"cellsync: {exc}", file=sys.stderr)
+    return ExitCode.BAD_INPUT

@@ -1,0 +1,151 @@
+"""`cellsync run carry|resume|stop` and `cellsync runs`: runs, through the daemon when one
+runs (it owns the links; progress comes on its event stream), standalone otherwise."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+from typing import Any
+
+from drivers.errors import LinkError
+from gateway.cli.args import Commands, config_arg, daemon_args, file_arg, state_arg
+from gateway.cli.connect import ask, daemon_running, endpoint_or_fail, follow
+from gateway.cli.output import ExitCode, fail, print_json
+from gateway.errors import ApiCode
+from gateway.run.vocabulary import CarryMode
+from protocol.errors import CellsyncError
+
+MODES = [str(mode) for mode in CarryMode]
+
+
+def register(cmds: Commands) -> None:
+    run = cmds.group("run", "run a cooperative carry, or resume one")
+    carry = run.command("carry", _carry, "plan, check and carry an object (move file)")
+    file_arg(carry, "file")
+    carry.add_argument("--mode", choices=MODES, default=CarryMode.LOCKSTEP.value)
+    carry.add_argument("--block", type=int, default=20, help="segments per checkpoint (timed)")
+    stop = run.command("stop", _stop, "stop the run at its next segment boundary")
+    resume = run.command("resume", _resume, "continue a run that stopped on a fault")
+    resume.add_argument("id", type=int)
+    resume.add_argument("--mode", choices=MODES, help="default: the run's own")
+    resume.add_argument("--block", type=int, default=20)
+    runs = cmds.command("runs", _runs, "the run journal")
+    runs.add_argument("action", nargs="?", choices=["list", "show"], default="list")
+    runs.add_argument("id", nargs="?", type=int)
+    for p in (carry, resume, stop):
+        daemon_args(p)
+    for p in (carry, resume, runs):
+        config_arg(p)
+        state_arg(p)
+
+
+def _carry(args: argparse.Namespace) -> int:
+    with open(args.file, encoding="utf-8") as f:
+        move = f.read()
+    return _start(args, "run_carry", {"move": move})
+
+
+def _resume(args: argparse.Namespace) -> int:
+    return _start(args, "run_resume", {"run": args.id})
+
+
+def _start(args: argparse.Namespace, method: str, params: dict[str, Any]) -> int:
+    """Through the daemon when it runs (it owns the links); standalone otherwise."""
+    ep = endpoint_or_fail(args)
+    if isinstance(ep, ExitCode):
+        return ep
+    if daemon_running(ep):
+        params = {**params, "block": args.block}
+        if args.mode:
+            params["mode"] = args.mode
+        return follow(args, ep, method, params)
+    return _standalone(args, params)
+
+
+def _stop(args: argparse.Namespace) -> int:
+    ep = endpoint_or_fail(args)
+    if isinstance(ep, ExitCode):
+        return ep
+    if not daemon_running(ep):
+        return fail(args, ApiCode.UNREACHABLE, "no daemon runs: a standalone run stops with "
+                    "Ctrl-C in its own terminal")  # fmt: skip
+    code, result = ask(args, ep, "run_stop", {})
+    if code is not ExitCode.OK:
+        return code
+    if args.json:
+        print_json(result)
+    else:
+        print(f"run {result['run']}: stopping at the next segment boundary")
+    return ExitCode.OK
+
+
+def _standalone(args: argparse.Namespace, params: dict[str, Any]) -> int:
+    from gateway.cli.progress import reporter
+    from gateway.config import load_cell
+    from gateway.run.carry import Carry, CarryOptions
+    from gateway.run.errors import CarryFault, CarryRefused
+    from gateway.run.journal import Journal
+
+    cfg, text = load_cell(args.config)
+    journal = Journal.in_dir(args.state_dir)
+    try:
+        mode = CarryMode(args.mode) if args.mode else journal.run(args.id).mode  # a resumed
+    except CellsyncError as exc:  # run goes on as it ran
+        journal.close()
+        return fail(args, ApiCode.REFUSED, str(exc), run_start=True)
+    options = CarryOptions(mode=mode, block=args.block, expected_skew_ms=cfg.expected_skew_ms)
+    view = reporter(args.json)
+    runner = Carry(cfg, journal, cell_text=text, options=options, emit=view)
+    try:
+        with view:
+            if "move" in params:
+                asyncio.run(runner.run(params["move"]))
+            else:
+                asyncio.run(runner.resume(params["run"]))
+    except CarryRefused as exc:
+        return fail(args, ApiCode.REFUSED, str(exc), run_start=True)
+    except CarryFault as exc:
+        return fail(args, ApiCode.FAULT, str(exc), run=exc.run_id)
+    except LinkError as exc:
+        return fail(args, ApiCode.UNREACHABLE, str(exc))
+    finally:
+        journal.close()
+    return ExitCode.OK
+
+
+def _runs(args: argparse.Namespace) -> int:
+    from gateway.run.journal import Journal, JournalError
+
+    journal = Journal.in_dir(args.state_dir)
+    try:
+        if args.action == "show":
+            if args.id is None:
+                raise JournalError("runs show needs a run id")
+            row = journal.run(args.id)
+            detail = {**row.as_json(), "segments_recorded": len(journal.segments(row.id)),
+                      "last_completed": journal.last_completed(row.id)}  # fmt: skip
+            if args.json:
+                print_json(detail)
+            else:
+                for key, value in detail.items():
+                    print(f"{key}: {value}")
+            return ExitCode.OK
+        rows = journal.runs()
+        if args.json:
+            print_json([r.as_json() for r in rows])
+        else:
+            from rich.console import Console
+            from rich.table import Table
+
+            table = Table("id", "mode", "outcome", "segments", "from", "started by", "resumed from")
+            for r in rows:
+                table.add_row(str(r.id), r.mode, r.outcome, str(r.segments), str(r.first_segment),
+                              r.started_by, str(r.resumed_from or ""))  # fmt: skip
+            Console().print(table)
+    except JournalError as exc:
+        print(f"cellsync: {exc}", file=sys.stderr)
+        return ExitCode.BAD_INPUT
+    finally:
+        journal.close()
+    return ExitCode.OK

@@ -1,0 +1,180 @@
+"""Commands on a simulated cell, and the measurements: `demo`, `sim`, `bench ...`.
+
+Only these (through gateway.simcell) start the simulator; it is imported when one runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import signal
+from typing import Any
+
+from gateway import config as config_mod
+from gateway.cli.args import Commands, config_arg, file_arg
+from gateway.cli.output import ExitCode, print_json
+from gateway.errors import ConfigError
+from protocol.errors import CellsyncError
+
+BENCH_CONFIG_HELP = "cell file (default: a simulated cell, scan period 0)"
+
+
+def register(cmds: Commands) -> None:
+    demo = cmds.command("demo", _demo, "run the demo on an in-process simulated cell")
+    config_arg(demo)
+    sim = cmds.command("sim", _sim, "serve a simulated cell until stopped",
+                       json_help="say where it listens as one JSON line")  # fmt: skip
+    config_arg(sim)
+    sim.add_argument("--ephemeral", action="store_true",
+                     help="bind free ports instead of the configured ones")  # fmt: skip
+    sim.add_argument("--scan-ms", type=float, help="every controller's I/O scan period (0: none)")
+    bench = cmds.group("bench", "measurements, printed as JSON")
+    json_help = "JSON (the only output format)"
+    b_io = bench.command("io", _bench_io, "raw round trips of the configured I/O backend",
+                         json_help)  # fmt: skip
+    b_io.add_argument("--samples", type=int, default=2000)
+    b_sync = bench.command("sync", _bench_sync, "short segments through the lockstep engine",
+                           json_help)  # fmt: skip
+    b_sync.add_argument("--segments", type=int, default=1000)
+    b_plan = bench.command("plan", _bench_plan, "plan and validate a 10,000-segment carry",
+                           json_help)  # fmt: skip
+    b_plan.add_argument("--segments", type=int, default=10_000)
+    b_plan.add_argument("--repeat", type=int, default=11)
+    b_carry = bench.command("carry", _bench_carry, "the same carry in lockstep and timed mode",
+                            json_help)  # fmt: skip
+    file_arg(b_carry, "--move", help="move file (default: the demo's bar, finely cut)")
+    b_daemon = bench.command("daemon", _bench_daemon, "the daemon's start-up, memory, idle CPU "
+                             "and stop time", json_help)  # fmt: skip
+    b_daemon.add_argument("--seconds", type=float, default=30.0)
+    for b in (b_io, b_sync, b_plan, b_carry, b_daemon):
+        config_arg(b, BENCH_CONFIG_HELP)
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from gateway.simcell.demo import run_demo
+
+    cfg, text = config_mod.load_cell(args.config)
+    reports, carried = asyncio.run(run_demo(cfg, text))
+    ok = all(r.connected and r.moved for r in reports) and carried.get("ok", False)
+    if args.json:
+        out: dict[str, Any] = {"cell": cfg.name, "ok": ok, "robots": [r.as_json() for r in reports]}
+        out["carry"] = carried
+        print_json(out)
+    else:
+        print(f"cellsync demo on the simulated cell {cfg.name!r}")
+        for r in reports:
+            state = "ok" if r.connected and r.moved else f"FAILED: {r.error}"
+            print(
+                f"  {r.name}: connected={r.connected} moved={r.moved} "
+                f"segments={r.segments_done} excursion={r.max_excursion_mm:.1f} mm  {state}"
+            )
+            print(f"      final joints {r.final_joints}")
+        if carried.get("ok"):
+            print(f"  carry: {carried['segments']} segments in lockstep; start skew p50/p99 "
+                  f"{carried['skew_ms_p50']}/{carried['skew_ms_p99']} ms, idle gap p99 "
+                  f"{carried['gap_ms_p99']} ms, grasp-distance error max "
+                  f"{carried['grasp_error_mm_max']} mm, {carried['total_s']} s "
+                  f"(plan minimum {carried['min_total_s']} s)")  # fmt: skip
+        else:
+            print(f"  carry: FAILED: {carried.get('error', 'not run')}")
+    if not ok:
+        return ExitCode.UNREACHABLE if not all(r.connected for r in reports) else ExitCode.FAILED
+    return ExitCode.OK
+
+
+def _sim(args: argparse.Namespace) -> int:
+    from gateway.simcell.wiring import SimulatedCell
+
+    cfg = config_mod.load_cell(args.config)[0]
+    scan = None if args.scan_ms is None else args.scan_ms / 1000.0
+
+    async def serve() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        async with SimulatedCell(cfg, ephemeral=args.ephemeral, scan_s=scan) as cell:
+            if args.json:
+                live = cell.config()
+                print_json({"cell": live.name, "io": None if live.io is None else
+                            {"backend": live.io.backend, **live.io.params},
+                            "robots": {r.name: {"host": r.host, "port": r.port}
+                                       for r in live.robots}})  # fmt: skip
+            else:
+                for line in cell.describe():
+                    print(line, flush=True)
+            await stop.wait()
+
+    with contextlib.suppress(KeyboardInterrupt):
+        asyncio.run(serve())
+    return ExitCode.OK
+
+
+def _bench_plan(args: argparse.Namespace) -> int:
+    from gateway.simcell import bench
+
+    print_json(bench.bench_plan(config_mod.load_cell(args.config)[0], args.segments, args.repeat))
+    return ExitCode.OK
+
+
+def _bench_daemon(args: argparse.Namespace) -> int:
+    from gateway.simcell import bench
+
+    print_json(asyncio.run(bench.bench_daemon(args.seconds)))
+    return ExitCode.OK
+
+
+def _bench_carry(args: argparse.Namespace) -> int:
+    from gateway.run.errors import CarryFault, CarryRefused
+    from gateway.simcell import bench
+
+    cell_cfg, text = config_mod.load_cell(args.config)
+    move = None
+    if args.move:
+        with open(args.move, encoding="utf-8") as f:
+            move = f.read()
+    try:
+        result = asyncio.run(bench.bench_carry(cell_cfg if args.config else None, text, move))
+    except (CarryFault, CarryRefused) as exc:
+        print_json({"ok": False, "error": str(exc)})
+        return ExitCode.FAILED
+    print_json(result)
+    return ExitCode.OK
+
+
+def _bench_io(args: argparse.Namespace) -> int:
+    from gateway.simcell import bench
+
+    return _bench_cell(args, lambda cfg: bench.bench_io(cfg, args.samples))
+
+
+def _bench_sync(args: argparse.Namespace) -> int:
+    from gateway.simcell import bench
+
+    return _bench_cell(args, lambda cfg: bench.bench_sync(cfg, args.segments))
+
+
+def _bench_cell(args: argparse.Namespace, measure: Any) -> int:
+    """A measurement against the cell in --config, or a simulated cell in a child process."""
+    from gateway.simcell import bench
+
+    cfg = config_mod.load(args.config) if args.config else None
+    if cfg is not None and cfg.io is None:
+        raise ConfigError(cfg.source, ["io: the benchmarks need an [io] module"])
+
+    async def go() -> dict[str, Any]:
+        if cfg is not None:
+            result: dict[str, Any] = await measure(cfg)
+            return result
+        async with bench.simulated_cell_process(scan_ms=0.0) as sim_cfg:
+            result = await measure(sim_cfg)
+            return result
+
+    try:
+        result = asyncio.run(go())
+    except CellsyncError as exc:
+        print_json({"ok": False, "error": str(exc)})
+        return ExitCode.FAILED
+    print_json(result)
+    return ExitCode.OK

@@ -1,0 +1,24 @@
+"""The configuration layer: the cell file's model and reader, and the packaged examples.
+
+The bottom of the gateway's layers (with gateway.errors): it imports no other layer.
+"""
+
+from gateway.config.cellfile import load, loads
+from gateway.config.model import (
+    BasePose,
+    CellConfig,
+    DaemonConfig,
+    IoConfig,
+    Kinematics,
+    LinkSettings,
+    RobotConfig,
+    RobotIo,
+    SimRobot,
+)  # fmt: skip
+from gateway.config.packaged import load_cell, load_default_sim, sim_text_with_ports
+
+__all__ = [
+    "BasePose", "CellConfig", "DaemonConfig", "IoConfig", "Kinematics", "LinkSettings",
+    "RobotConfig", "RobotIo", "SimRobot", "load", "load_cell", "load_default_sim", "loads",
+    "sim_text_with_ports",
+]  # fmt: skip

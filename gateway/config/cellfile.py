@@ -1,0 +1,309 @@
+"""The cell file: one TOML file, read and validated completely, every problem naming its key.
+
+Unknown keys are problems; all problems are reported at once (gateway.config.tomlreader).
+The model it builds is gateway.config.model.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import math
+import re
+from pathlib import Path
+from typing import Any
+
+from drivers.errors import UnknownBackend
+from drivers.io import BACKENDS, backend_params
+from gateway.config.model import (
+    BasePose,
+    CellConfig,
+    DaemonConfig,
+    IoConfig,
+    Kinematics,
+    LinkSettings,
+    RobotConfig,
+    RobotIo,
+    SimRobot,
+)  # fmt: skip
+from gateway.config.tomlreader import Reader, parse_toml, read_toml
+from gateway.errors import ConfigError
+
+# V+ keeps 15 significant characters of a name; the protocol carries robot names as words.
+_NAME_RE = re.compile(r"[A-Za-z][A-Za-z0-9._-]{0,14}\Z")
+
+
+def load(path: str | Path) -> CellConfig:
+    return _build(read_toml(path), str(path))
+
+
+def loads(text: str, source: str = "<string>") -> CellConfig:
+    return _build(parse_toml(text, source), source)
+
+
+def _build(doc: dict[str, Any], source: str) -> CellConfig:
+    r = Reader()
+    cfg = _cell(r, doc, source)
+    if r.problems:
+        raise ConfigError(source, r.problems)
+    assert cfg is not None
+    return cfg
+
+
+def _cell(r: Reader, doc: dict[str, Any], source: str) -> CellConfig | None:
+    top = r.table(doc, "", {"cell", "link", "robot", "io", "daemon"})
+    cell = r.table(r.get(top, "cell", "cell", {}), "cell", {"name", "expected_skew_ms"})
+    name = r.string(cell, "name", "cell.name")
+    skew = r.number(cell, "expected_skew_ms", "cell.expected_skew_ms", 2.0, 0.0, 1000.0)
+    lk = r.table(
+        r.get(top, "link", "link", {}),
+        "link",
+        {"read_timeout_s", "connect_timeout_s", "request_timeout_s"},
+    )
+    d = LinkSettings()
+    link = LinkSettings(
+        read_timeout_s=r.number(
+            lk, "read_timeout_s", "link.read_timeout_s", d.read_timeout_s, 0.05, 600
+        ),
+        connect_timeout_s=r.number(
+            lk, "connect_timeout_s", "link.connect_timeout_s", d.connect_timeout_s, 0.01, 600
+        ),
+        request_timeout_s=r.number(
+            lk, "request_timeout_s", "link.request_timeout_s", d.request_timeout_s, 0.01, 600
+        ),
+    )
+    raw_robots = r.get(top, "robot", "robot")
+    robots: list[RobotConfig] = []
+    if raw_robots is not None:
+        if not isinstance(raw_robots, list) or not raw_robots:
+            r.fail("robot", "must be one or more [[robot]] tables")
+        else:
+            robots = [_robot(r, t, f"robot[{i}]") for i, t in enumerate(raw_robots)]
+    seen: dict[str, int] = {}
+    ends: dict[tuple[str, int], int] = {}
+    for i, rb in enumerate(robots):
+        if rb.name in seen:
+            r.fail(f"robot[{i}].name", f"{rb.name!r} is also robot[{seen[rb.name]}]'s name")
+        seen.setdefault(rb.name, i)
+        if (rb.host, rb.port) in ends:
+            r.fail(
+                f"robot[{i}].port", f"{rb.host}:{rb.port} is also robot[{ends[rb.host, rb.port]}]'s"
+            )
+        ends.setdefault((rb.host, rb.port), i)
+    if robots and robots[0].base != BasePose():
+        r.fail(
+            "robot[0].base", "the first robot's base defines the cell frame: it must be all zero"
+        )
+    io = None
+    if "io" in top:
+        io = _io(r, top["io"], robots)
+    elif any(rb.io is not None for rb in robots):
+        r.fail("io", "robots name I/O lines but there is no [io] module")
+    daemon = _daemon(r, r.get(top, "daemon", "daemon", {}))
+    if r.problems:
+        return None
+    return CellConfig(
+        name=name, robots=tuple(robots), link=link, io=io, daemon=daemon, expected_skew_ms=skew,
+        source=source,
+    )  # fmt: skip
+
+
+def _daemon(r: Reader, t: Any) -> DaemonConfig:
+    t = r.table(t, "daemon", {"group", "listen", "token_file"})
+    group = r.string(t, "group", "daemon.group", None) or None
+    listen = None
+    if "listen" in t:
+        listen = _loopback(r, r.string(t, "listen", "daemon.listen"))
+    token_file = r.string(t, "token_file", "daemon.token_file", None) or None
+    if listen is not None and token_file is None:
+        r.fail("daemon.token_file", "is required with daemon.listen: TCP clients need a token")
+    if token_file is not None and not Path(token_file).is_absolute():
+        r.fail("daemon.token_file", f"must be an absolute path, got {token_file!r}")
+    return DaemonConfig(group=group, listen=listen, token_file=token_file)
+
+
+def _loopback(r: Reader, text: str) -> tuple[str, int] | None:
+    """ "127.0.0.1:7420" or "[::1]:7420": a loopback address literal and a port. A name
+    such as localhost is refused: what it resolves to is not this file's to decide."""
+    if not text:
+        return None
+    host, sep, port_text = text.rpartition(":")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    try:
+        addr = ipaddress.ip_address(host)
+    except ValueError:
+        r.fail("daemon.listen", f"must be a loopback address and port such as "
+               f"127.0.0.1:7420, got {text!r}")  # fmt: skip
+        return None
+    if not addr.is_loopback:
+        r.fail("daemon.listen", f"{host} is not a loopback address: the API is never "
+               "offered on the network")  # fmt: skip
+        return None
+    if not (sep and port_text.isdigit() and 1 <= int(port_text) <= 65535):
+        r.fail("daemon.listen", f"needs a port within 1..65535, got {text!r}")
+        return None
+    return str(addr), int(port_text)
+
+
+def _io(r: Reader, t: Any, robots: list[RobotConfig]) -> IoConfig:
+    raw = t if isinstance(t, dict) else {}
+    backend = r.choice(raw, "backend", "io.backend", tuple(BACKENDS), "memory")
+    try:  # the backend's constructor is the one list of its parameters
+        spec = backend_params(backend) if backend in BACKENDS else {}
+    except UnknownBackend as exc:
+        r.fail("io.backend", str(exc))
+        spec = {}
+    t = r.table(t, "io", {"backend", "timeout_ms", "poll_interval_ms", *spec})
+    params: dict[str, Any] = {}
+    for key, param in spec.items():
+        if key not in t:
+            if param.required:
+                r.fail(f"io.{key}", f"is required by the {backend} backend")
+            continue
+        v = t[key]
+        if not _is_kind(v, param.kind):
+            r.fail(f"io.{key}", f"must be {_KIND_NAMES[param.kind]}, got {v!r}")
+        params[key] = v
+    port = params.get("port", 502)
+    if backend == "modbus-tcp" and isinstance(port, int) and not 1 <= port <= 65535:
+        r.fail("io.port", f"must be within 1..65535, got {port}")
+    timeout = r.number(t, "timeout_ms", "io.timeout_ms", 50, 1, 10_000) / 1000.0
+    poll = r.number(t, "poll_interval_ms", "io.poll_interval_ms", 0, 0, 1000) / 1000.0
+    missing = [f"robot[{i}]" for i, rb in enumerate(robots) if rb.io is None]
+    if missing:
+        r.fail(
+            "io", f"every robot needs io = {{ go = N, done = N }}: missing on {', '.join(missing)}"
+        )
+    gos = sorted(rb.io.go for rb in robots if rb.io is not None)
+    dones = sorted(rb.io.done for rb in robots if rb.io is not None)
+    if len(set(gos)) != len(gos):
+        r.fail("robot.io.go", f"two robots share a go output: {gos}")
+    elif gos and gos != list(range(gos[0], gos[0] + len(gos))):
+        r.fail(
+            "robot.io.go", f"go outputs {gos} must be contiguous: they are written in one request"
+        )
+    if len(set(dones)) != len(dones):
+        r.fail("robot.io.done", f"two robots share a done input: {dones}")
+    if backend == "serial-gpio" and set(gos) & set(dones):
+        # A GPIO pin is one line: as an output it reads back its own level, which the
+        # engine would take for a robot's done.
+        shared = sorted(set(gos) & set(dones))
+        r.fail("robot.io", f"on a GPIO module go and done need distinct pins, both use {shared}")
+    if backend == "serial-gpio" and len(gos) > 1 and params.get("has_all") is False:
+        r.fail("io.has_all", "several go lines in one request need a module with writeall")
+    return IoConfig(backend=backend, params=params, timeout_s=timeout, poll_interval_s=poll)
+
+
+_KIND_NAMES = {str: "a str", int: "an integer", float: "a number", bool: "a bool"}
+
+
+def _is_kind(v: Any, kind: type) -> bool:
+    """TOML's bool is not an integer here, and an integer is a number."""
+    if isinstance(v, bool):
+        return kind is bool
+    if kind is float:
+        return isinstance(v, int | float)
+    return isinstance(v, kind)
+
+
+def _robot(r: Reader, t: Any, key: str) -> RobotConfig:
+    t = r.table(t, key, {"name", "host", "port", "base", "arm", "kinematics", "sim", "io"})
+    name = r.string(t, "name", f"{key}.name")
+    if name and not _NAME_RE.match(name):
+        r.fail(f"{key}.name", f"{name!r}: a letter, then up to 14 letters, digits, '.', '_' or '-'")
+    host = r.string(t, "host", f"{key}.host")
+    port = r.integer(t, "port", f"{key}.port", lo=1, hi=65535)
+    b = r.table(r.get(t, "base", f"{key}.base", {}), f"{key}.base", {"x", "y", "z", "alpha"})
+    base = BasePose(
+        x=r.number(b, "x", f"{key}.base.x", 0.0),
+        y=r.number(b, "y", f"{key}.base.y", 0.0),
+        z=r.number(b, "z", f"{key}.base.z", 0.0),
+        alpha=r.number(b, "alpha", f"{key}.base.alpha", 0.0, -360.0, 360.0),
+    )
+    arm = r.choice(t, "arm", f"{key}.arm", ("lefty", "righty"), "lefty")
+    kin = _kinematics(r, r.get(t, "kinematics", f"{key}.kinematics", {}), f"{key}.kinematics")
+    sim = _sim(r, r.get(t, "sim", f"{key}.sim", {}), f"{key}.sim", kin)
+    io = None
+    if "io" in t:
+        it = r.table(t["io"], f"{key}.io", {"go", "done"})
+        io = RobotIo(
+            go=r.integer(it, "go", f"{key}.io.go", lo=0, hi=65535),
+            done=r.integer(it, "done", f"{key}.io.done", lo=0, hi=65535),
+        )
+    return RobotConfig(
+        name=name, host=host, port=port, base=base, arm=arm, kinematics=kin, sim=sim, io=io
+    )
+
+
+def _kinematics(r: Reader, t: Any, key: str) -> Kinematics:
+    t = r.table(
+        t,
+        key,
+        {
+            "a1",
+            "a2",
+            "z_top",
+            "tool_x",
+            "tool_y",
+            "joint_min",
+            "joint_max",
+            "joint_speed",
+            "joint_accel",
+            "linear_accel",
+        },
+    )
+    d = Kinematics()
+    k = Kinematics(
+        a1=r.number(t, "a1", f"{key}.a1", d.a1, positive=True),
+        a2=r.number(t, "a2", f"{key}.a2", d.a2, positive=True),
+        z_top=r.number(t, "z_top", f"{key}.z_top", d.z_top),
+        tool_x=r.number(t, "tool_x", f"{key}.tool_x", d.tool_x),
+        tool_y=r.number(t, "tool_y", f"{key}.tool_y", d.tool_y),
+        joint_min=_v4(r.vector(t, "joint_min", f"{key}.joint_min", 4, d.joint_min)),
+        joint_max=_v4(r.vector(t, "joint_max", f"{key}.joint_max", 4, d.joint_max)),
+        joint_speed=_v4(
+            r.vector(t, "joint_speed", f"{key}.joint_speed", 4, d.joint_speed, positive=True)
+        ),
+        joint_accel=_v4(
+            r.vector(t, "joint_accel", f"{key}.joint_accel", 4, d.joint_accel, positive=True)
+        ),
+        linear_accel=r.number(
+            t, "linear_accel", f"{key}.linear_accel", d.linear_accel, positive=True
+        ),
+    )
+    for i, (lo, hi) in enumerate(zip(k.joint_min, k.joint_max, strict=True)):
+        if lo >= hi:  # NaN compares false: a bad entry was reported already
+            r.fail(f"{key}.joint_min[{i}]", f"{lo:g} must be below joint_max[{i}] {hi:g}")
+    for i in (0, 1, 3):
+        if abs(k.joint_min[i]) > 720 or abs(k.joint_max[i]) > 720:
+            r.fail(f"{key}.joint_max[{i}]", "a revolute joint's range must lie within +/-720 deg")
+    return k
+
+
+def _sim(r: Reader, t: Any, key: str, kin: Kinematics) -> SimRobot:
+    allowed = {"home", "capacity", "jog_mmps", "jog_degps", "scan_period_s", "scan_jitter_s",
+               "fast_go_latency_s"}  # fmt: skip
+    t = r.table(t, key, allowed)
+    d = SimRobot()
+    s = SimRobot(
+        home=_v4(r.vector(t, "home", f"{key}.home", 4, d.home)),
+        capacity=r.integer(t, "capacity", f"{key}.capacity", d.capacity, lo=2, hi=999_999),
+        jog_mmps=r.number(t, "jog_mmps", f"{key}.jog_mmps", d.jog_mmps, positive=True),
+        jog_degps=r.number(t, "jog_degps", f"{key}.jog_degps", d.jog_degps, positive=True),
+        scan_period_s=r.number(
+            t, "scan_period_s", f"{key}.scan_period_s", d.scan_period_s, 0.0, 1.0
+        ),
+        scan_jitter_s=r.number(
+            t, "scan_jitter_s", f"{key}.scan_jitter_s", d.scan_jitter_s, 0.0, 1.0
+        ),
+        fast_go_latency_s=r.number(
+            t, "fast_go_latency_s", f"{key}.fast_go_latency_s", d.fast_go_latency_s, 0.0, 1.0
+        ),
+    )
+    for i, v in enumerate(s.home):
+        if not kin.joint_min[i] <= v <= kin.joint_max[i] and math.isfinite(v):
+            r.fail(f"{key}.home[{i}]", f"{v:g} is outside the joint's range")
+    return s
+
+
+def _v4(v: tuple[float, ...]) -> tuple[float, float, float, float]:
+    return (v[0], v[1], v[2], v[3])

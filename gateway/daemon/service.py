@@ -1,0 +1,485 @@
+"""`cellsync serve`: the daemon. asyncio, never forks, logs JSON lines on stdout.
+
+systemd Type=notify: READY=1 once every controller link and the I/O module are up,
+STATUS= whenever a link changes, WATCHDOG=1 from a task that checks the daemon's health
+(only when the watchdog is ours), STOPPING=1 on SIGTERM. On stop, motion is stopped at
+once (STOP), then the links close with BYE.
+
+This module orchestrates; the control API's framing is in api.py.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import functools
+import grp
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import structlog
+
+from drivers.errors import IoError
+from drivers.io.base import IoBackend, IoState
+from drivers.link import ControllerLink, LinkState
+from gateway.config import CellConfig
+from gateway.daemon import params as req
+from gateway.daemon.api import PEER, ControlServer
+from gateway.daemon.jog import Jogger
+from gateway.daemon.jogcaps import JogCaps
+from gateway.daemon.linkedjog import LinkedJogger
+from gateway.daemon.notify import Notifier
+from gateway.daemon.privilege import Holder, Privilege, PrivilegeBusy
+from gateway.daemon.taught import TaughtPositions
+from gateway.errors import ApiCode, ApiError, ConfigError
+from gateway.run.cell import Cell
+from gateway.run.iomap import IoMap, make_io
+from gateway.run.journal import default_state_dir
+from gateway.run.vocabulary import CarryMode, Outcome
+from protocol import messages as m
+from protocol.errors import CellsyncError
+
+if TYPE_CHECKING:
+    from gateway.run.carry import Carry
+
+log = structlog.get_logger("daemon")
+
+# How long a stopping daemon waits for a run to reach its next boundary (the longest
+# segment of a carry is well under this) before it cancels it.
+RUN_STOP_S = 10.0
+IO_RETRY_S = 1.0  # between attempts to open the I/O module while it is down
+MIN_TOKEN_CHARS = 16  # a TCP token shorter than this is guessable: refused at start-up
+STATUS_IO_TIMEOUT_S = 0.2  # status reads the lines once; a slow module must not stall it
+# STOP on the way out: a controller on the cell's LAN answers in milliseconds, and one that
+# does not still stops its arm when the session closes right after, so exit never waits
+# longer than this for a silent controller.
+EXIT_STOP_S = 0.25
+# The fields of a robot in `status`, always all present (None where unknown), so that a
+# script never sees a key vanish while a link reconnects.
+ROBOT_STATUS_KEYS = ("mode", "joints", "pose", "error", "run", "segment", "flags", "jog_caps",
+                     "lines", "state_error")  # fmt: skip
+
+
+def robot_mode(flags: int) -> str:
+    """One word for what a controller is doing, most important first."""
+    f = m.StateFlag(flags)
+    for flag, word in ((m.StateFlag.ESTOP, "estop"), (m.StateFlag.FAULT, "fault"),
+                       (m.StateFlag.RUNNING, "running"), (m.StateFlag.ARMED, "armed")):  # fmt: skip
+        if f & flag:
+            return word
+    if not f & m.StateFlag.POWER:
+        return "power off"
+    return "moving" if f & m.StateFlag.MOVING else "idle"
+
+
+def check_daemon_config(cfg: CellConfig) -> str:
+    """What only the daemon needs, checked before it starts: the [daemon] group exists,
+    the token file is readable, long enough and unreadable to others. Returns the token."""
+    problems: list[str] = []
+    d = cfg.daemon
+    if d.group is not None:
+        try:
+            grp.getgrnam(d.group)
+        except KeyError:
+            problems.append(f"daemon.group: no group {d.group!r} on this machine")
+    token = ""
+    if d.token_file is not None:
+        try:
+            st = os.stat(d.token_file)
+            token = Path(d.token_file).read_text(encoding="utf-8").strip()
+        except OSError as exc:
+            problems.append(f"daemon.token_file: cannot read {d.token_file}: {exc.strerror}")
+        else:
+            if st.st_mode & 0o007:
+                problems.append(f"daemon.token_file: {d.token_file} is readable by others "
+                                f"(mode {st.st_mode & 0o777:o}): chmod o-rwx it")  # fmt: skip
+            if len(token) < MIN_TOKEN_CHARS:
+                problems.append(f"daemon.token_file: the token must have at least "
+                                f"{MIN_TOKEN_CHARS} characters, it has {len(token)}")  # fmt: skip
+    if problems:
+        raise ConfigError(cfg.source, problems)
+    return token
+
+
+class Daemon:
+    def __init__(
+        self,
+        cfg: CellConfig,
+        runtime_dir: Path,
+        notifier: Notifier | None = None,
+        state_dir: Path | None = None,
+        cell_text: str = "",
+    ) -> None:
+        token = check_daemon_config(cfg)
+        self.cfg = cfg
+        self.cell = Cell(cfg)
+        self.io: IoBackend | None = make_io(cfg) if cfg.io is not None else None
+        self.iomap = IoMap.from_config(cfg) if cfg.io is not None else None
+        self.api = ControlServer(
+            runtime_dir, group=cfg.daemon.group, tcp=cfg.daemon.listen, token=token
+        )
+        self.privilege = Privilege()
+        self.jogger = Jogger(self.cell.links, self.privilege, self.api.publish)
+        self._run: dict[str, Any] | None = None  # the run in progress, as status shows it
+        self._carry: Carry | None = None  # its Carry, for a stop at the next boundary
+        self.notify = notifier or Notifier()
+        self.started = time.monotonic()
+        self.ready = asyncio.Event()
+        self._changed = asyncio.Event()  # a link or the module changed state
+        self.api.method("ping", self._ping)
+        self.api.method("status", self._status)
+        self.api.method("stop", self._stop)
+        self.api.method("jog", self._jog)
+        self.api.method("teach", self._teach)
+        self.api.method("reset", self._reset)
+        self.api.method("taught", self._taught)
+        self.state_dir = state_dir or default_state_dir()
+        self.taught = TaughtPositions(self.state_dir / "taught.json")
+        self.cell_text = cell_text
+        self._run_task: asyncio.Task[None] | None = None
+        self.api.method("run_carry", self._run_carry)
+        self.api.method("run_resume", self._run_resume)
+        self.api.method("run_stop", self._run_stop)
+        self.api.method("jog_hold", self.jogger.hold)
+        self.linked = LinkedJogger(cfg, self.cell.links, self.state_dir, self._start_linked, self)
+        self.api.method("jog_linked", self.linked.step)
+        self.api.method("jog_linked_hold", self.linked.hold)
+
+    async def run(self, stop: asyncio.Event) -> None:
+        await self.api.start()
+        for name, link in self.cell.links.items():
+            link.add_state_listener(functools.partial(self._link_changed, name))
+            link.start()
+        tasks = [asyncio.create_task(self._open_io(), name="io"),
+                 asyncio.create_task(self._await_ready(), name="ready")]  # fmt: skip
+        interval = self.notify.watchdog_interval()
+        if interval is not None:
+            tasks.append(asyncio.create_task(self._watchdog(interval), name="watchdog"))
+        log.info("serving", socket=str(self.api.path), tcp=self.api.tcp_port,
+                 robots=list(self.cell.links))  # fmt: skip
+        try:
+            await stop.wait()
+        finally:
+            self.notify.send(STOPPING=1)
+            log.info("stopping")
+            if self._run_task is not None and not self._run_task.done():
+                # Graceful: the segment in progress ends on both robots, then the run
+                # ends "stopped" (resumable). Cancelling is the fallback if it hangs.
+                self.stop_run("the daemon was stopped")
+                try:
+                    await asyncio.wait_for(asyncio.shield(self._run_task), RUN_STOP_S)
+                except TimeoutError:
+                    self._run_task.cancel()
+                    with contextlib.suppress(asyncio.CancelledError):
+                        await self._run_task
+            await self.jogger.close()
+            await self.linked.close()
+            for task in tasks:
+                task.cancel()
+            for task in tasks:
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
+            await self._stop_all(self.cell.links, EXIT_STOP_S)
+            await self.api.close()
+            await self.cell.close()
+            if self.io is not None:
+                await self.io.close()
+
+    # ---------------------------------------------------------------- background tasks
+
+    async def _open_io(self) -> None:
+        if self.io is None:
+            return
+        while True:
+            try:
+                await self.io.open()
+            except IoError as exc:
+                log.warning("I/O module not reachable", error=str(exc))
+                await asyncio.sleep(IO_RETRY_S)  # retry pacing while the module is down
+            else:
+                log.info("I/O module open", backend=self.io.name)
+                self._changed.set()
+                return
+
+    def _all_up(self) -> bool:
+        links = all(link.state is LinkState.READY for link in self.cell.links.values())
+        return links and (self.io is None or self.io.state is IoState.READY)
+
+    async def _await_ready(self) -> None:
+        while not self._all_up():
+            self._changed.clear()
+            await self._changed.wait()
+        self.ready.set()
+        self.notify.send(READY=1, STATUS=self._summary())
+        self.api.publish({"event": "ready"})
+        log.info("ready", seconds=round(time.monotonic() - self.started, 3))
+
+    async def _watchdog(self, interval: float) -> None:
+        while True:
+            await asyncio.sleep(interval)  # the watchdog period itself
+            problem = self.health()
+            if problem is None:
+                self.notify.send(WATCHDOG=1)
+            else:  # no ping: systemd restarts the daemon (Restart=on-failure)
+                log.error("unhealthy: no watchdog ping", problem=problem)
+
+    def health(self) -> str | None:
+        """What is broken inside the daemon, or None. The loop is alive (this runs); the
+        API must be serving and every link supervised. A controller that is unreachable
+        is not a daemon fault: its link keeps trying, and status says so."""
+        if not self.api.serving:
+            return "the control API is not serving"
+        dead = [name for name, link in self.cell.links.items() if not link.supervised]
+        if dead:
+            return f"the link supervisor of {', '.join(dead)} ended"
+        return None
+
+    def _link_changed(self, robot: str, state: LinkState) -> None:
+        log.info("link", robot=robot, state=state.value)
+        self._changed.set()
+        self.api.publish({"event": "link", "robot": robot, "state": state.value})
+        if self.ready.is_set():
+            self.notify.send(STATUS=self._summary())
+
+    def _summary(self) -> str:
+        parts = [f"{n} {link.state.value}" for n, link in self.cell.links.items()]
+        if self.io is not None:
+            parts.append(f"io {self.io.state.value}")
+        return ", ".join(parts)
+
+    # ---------------------------------------------------------------- API methods
+
+    async def _ping(self, params: dict[str, Any]) -> dict[str, Any]:
+        return {"ready": self.ready.is_set(), "uptime_s": round(time.monotonic() - self.started, 3)}
+
+    async def _status(self, params: dict[str, Any]) -> dict[str, Any]:
+        if params:
+            raise ApiError(ApiCode.BAD_REQUEST, f"status takes no params, got {sorted(params)}")
+        lines = await self._lines()
+        robots = []
+        for name, link in self.cell.links.items():
+            entry: dict[str, Any] = {"name": name, "link": link.state.value,
+                                     **dict.fromkeys(ROBOT_STATUS_KEYS)}  # fmt: skip
+            if link.welcome is not None:
+                entry["jog_caps"] = JogCaps.of(link.welcome).as_json()
+            if link.state is LinkState.READY:
+                try:
+                    st = await link.get_state()
+                except CellsyncError as exc:
+                    entry["state_error"] = str(exc)
+                else:
+                    entry.update(
+                        mode=robot_mode(st.state_flags), joints=list(st.joints),
+                        pose=list(st.pose), error=st.error, run=st.run, segment=st.segment,
+                        flags=[f.name for f in m.StateFlag if st.state_flags & f],
+                    )  # fmt: skip
+            if name in lines:
+                entry["lines"] = lines[name]
+            robots.append(entry)
+        io = None if self.io is None else {"backend": self.io.name, "state": self.io.state.value}
+        grant = self.privilege.grant
+        privilege = None if grant is None else grant.as_json()
+        return {"cell": self.cfg.name, "ready": self.ready.is_set(), "robots": robots, "io": io,
+                "privilege": privilege, "run": self._run}  # fmt: skip
+
+    async def _lines(self) -> dict[str, dict[str, bool]]:
+        """Each robot's go output and done input as the module holds them now."""
+        if self.io is None or self.iomap is None or self.io.state is not IoState.READY:
+            return {}
+        mp = self.iomap
+        try:
+            go = await self.io.read_outputs(mp.go_first, mp.go_count, STATUS_IO_TIMEOUT_S)
+            done = await self.io.read_inputs(mp.done_first, mp.done_count, STATUS_IO_TIMEOUT_S)
+        except IoError:
+            return {}
+        out = {}
+        for r in self.cfg.robots:
+            if r.io is not None:
+                out[r.name] = {"go": go[r.io.go - mp.go_first],
+                               "done": done[mp.done_offset[r.name]]}  # fmt: skip
+        return out
+
+    async def _jog(self, params: dict[str, Any]) -> dict[str, Any]:
+        return await self.jogger.step(params)
+
+    async def _teach(self, params: dict[str, Any]) -> dict[str, Any]:
+        """Record where the robots stand under a name: each robot's pose and joints."""
+        name = TaughtPositions.check_name(params.get("name"))
+        robots = req.robots(params, self.cell.links)
+        record = {}
+        for robot in robots:
+            link = self.cell.links[robot]
+            try:
+                st = await link.get_state()
+            except CellsyncError as exc:
+                raise ApiError(ApiCode.UNAVAILABLE, f"{robot}: {exc}") from None
+            record[robot] = {"pose": list(st.pose), "joints": list(st.joints), "at": time.time()}
+        self.taught.record(name, record)
+        return {"name": name, "robots": record}
+
+    async def _taught(self, params: dict[str, Any]) -> dict[str, Any]:
+        return self.taught.all()
+
+    async def _run_carry(self, params: dict[str, Any]) -> dict[str, Any]:
+        move = params.get("move")
+        if not isinstance(move, str) or not move:
+            raise ApiError(ApiCode.BAD_REQUEST, "move: the move file's text")
+        from gateway.geometry import movefile
+
+        try:
+            movefile.loads(move, "<move file>")  # every problem named, before anything else
+        except ConfigError as exc:
+            raise ApiError(ApiCode.BAD_REQUEST, str(exc)) from None
+        return await self._start_run(params, lambda carry: carry.run(move, self.cell, self.io))
+
+    async def _run_resume(self, params: dict[str, Any]) -> dict[str, Any]:
+        run_id = params.get("run")
+        if isinstance(run_id, bool) or not isinstance(run_id, int):
+            raise ApiError(ApiCode.BAD_REQUEST, f"run: a run id, got {run_id!r}")
+        return await self._start_run(params, lambda carry: carry.resume(run_id, self.cell, self.io))
+
+    async def _run_stop(self, params: dict[str, Any]) -> dict[str, Any]:
+        """Stop the run at its next segment boundary (both robots finish the segment in
+        progress); it ends "stopped" and can be resumed. `stop` is the one that brakes."""
+        run = self.run_in_progress()
+        if run is None or not self.stop_run(str(params.get("reason") or "stopped by the operator")):
+            raise ApiError(ApiCode.NO_RUN, "no run is in progress")
+        return {"run": run, "stopping": True}
+
+    # RunControl, for the object jogger
+    def run_in_progress(self) -> int | None:
+        return None if self._run is None else int(self._run["run"])
+
+    def stop_run(self, reason: str) -> bool:
+        if self._run_task is None or self._run_task.done() or self._carry is None:
+            return False
+        self._carry.stop(reason)
+        return True
+
+    async def _start_linked(self, move: str, started_by: str) -> dict[str, Any]:
+        return await self._start_run(
+            {"mode": CarryMode.LOCKSTEP},
+            lambda carry: carry.run(move, self.cell, self.io),
+            started_by,
+        )
+
+    async def _start_run(
+        self, params: dict[str, Any], start: Callable[[Any], Any], started_by: str = "run"
+    ) -> dict[str, Any]:
+        """Start a carry in the background; answer once it runs, or with why it did not."""
+        from gateway.run.carry import Carry, CarryOptions
+        from gateway.run.errors import CarryFault, CarryRefused
+        from gateway.run.journal import Journal
+
+        if not self._all_up():
+            raise ApiError(ApiCode.UNAVAILABLE, f"not every link is up: {self._summary()}")
+        mode = params.get("mode", CarryMode.LOCKSTEP)
+        block = params.get("block", 20)
+        if (
+            mode not in tuple(CarryMode)
+            or isinstance(block, bool)
+            or not isinstance(block, int)
+            or block < 1
+        ):
+            raise ApiError(
+                ApiCode.BAD_REQUEST, "mode: lockstep or timed; block: a positive integer"
+            )
+        try:
+            grant = self.privilege.acquire(Holder.RUN, tuple(self.cell.links), f"a {started_by}")
+        except PrivilegeBusy as exc:
+            raise ApiError(ApiCode.BUSY, str(exc)) from None
+        started: asyncio.Future[int] = asyncio.get_running_loop().create_future()
+
+        def emit(event: dict[str, Any]) -> None:
+            nonlocal grant
+            kind = event.get("event")
+            if kind == "start" and not started.done():
+                started.set_result(int(event["run"]))
+                grant = self.privilege.relabel(grant, f"run {event['run']} ({started_by})")
+                self._run = {"run": event["run"], "mode": event["mode"], "by": started_by,
+                             "segment": event["first"] - 1, "of": event["of"]}  # fmt: skip
+            elif kind == "segment" and self._run is not None:
+                self._run["segment"] = event["segment"]
+            self.api.publish({**event, "event": "run." + str(kind)})
+
+        journal = Journal.in_dir(self.state_dir)
+        options = CarryOptions(mode=CarryMode(mode), block=block,
+                               expected_skew_ms=self.cfg.expected_skew_ms)  # fmt: skip
+        who = PEER.get() or "the daemon"
+        who = who if started_by == "run" else f"{who}, {started_by}"
+        carry = Carry(self.cfg, journal, cell_text=self.cell_text, options=options, emit=emit,
+                      started_by=who)  # fmt: skip
+        self._carry = carry
+
+        async def body() -> None:
+            try:
+                await start(carry)
+            except CarryRefused as exc:
+                if not started.done():
+                    started.set_exception(ApiError(ApiCode.REFUSED, str(exc)))
+            except CarryFault as exc:
+                report = log.info if exc.outcome is Outcome.STOPPED else log.error
+                report("run ended early", outcome=exc.outcome, error=str(exc))
+                if not started.done():
+                    started.set_exception(ApiError(ApiCode.FAULT, str(exc)))
+            except ConfigError as exc:
+                if not started.done():
+                    started.set_exception(ApiError(ApiCode.BAD_REQUEST, str(exc)))
+            except CellsyncError as exc:  # a link lost before the run started
+                if not started.done():
+                    started.set_exception(ApiError(ApiCode.UNAVAILABLE, str(exc)))
+            except Exception as exc:  # a bug must not take the daemon down: log, answer
+                log.exception("run failed")
+                if not started.done():
+                    started.set_exception(ApiError(ApiCode.FAILED, f"{type(exc).__name__}: {exc}"))
+            finally:
+                journal.close()
+                self._run = None
+                self.privilege.release(grant)
+                if not started.done():
+                    started.set_exception(ApiError(ApiCode.FAILED, "the run did not start"))
+
+        self._run_task = asyncio.create_task(body(), name="run")
+        return {"run": await started}
+
+    async def _reset(self, params: dict[str, Any]) -> dict[str, Any]:
+        """RESET latched faults (the operator has cleared the cause). Refused by a
+        controller whose e-stop is still open; nothing moves."""
+        robots = req.robots(params, self.cell.links)
+        done, refused = [], {}
+        for name in robots:
+            try:
+                await self.cell.links[name].ok(m.Reset)
+                done.append(name)
+            except CellsyncError as exc:
+                refused[name] = str(exc)
+        return {"reset": done, "refused": refused}
+
+    async def _stop(self, params: dict[str, Any]) -> dict[str, Any]:
+        """Stop all motion now (STOP: the arm brakes, a run ends), on every controller that
+        can be reached, or on the ones named."""
+        robots = req.robots(params, self.cell.links)
+        links = {name: link for name, link in self.cell.links.items() if name in robots}
+        stopped = await self._stop_all(links, None)
+        return {"stopped": [n for n in links if n in stopped],
+                "unreachable": [n for n in links if n not in stopped]}  # fmt: skip
+
+    @staticmethod
+    async def _stop_all(links: dict[str, ControllerLink], timeout: float | None) -> set[str]:
+        """STOP to every link at once (one silent controller delays no other); the names
+        of those that confirmed it."""
+
+        async def one(name: str, link: ControllerLink) -> str | None:
+            if link.state is not LinkState.READY:
+                return None
+            try:
+                await link.ok(m.Stop, timeout=timeout)
+            except CellsyncError:
+                return None
+            return name
+
+        answers = await asyncio.gather(*(one(n, lk) for n, lk in links.items()))
+        return {name for name in answers if name is not None}

@@ -1,0 +1,425 @@
+"""Running a cooperative carry: plan, check, download, arm, execute in lockstep, journal.
+
+Everything is checked before the first segment is released, and nothing moves a robot
+to the start: the controllers must report no fault and no e-stop; the plan must validate
+(with each robot's live joint 4); every robot must stand at the plan's start within the
+tolerance, or the run is refused saying how far off each one is. The point lists are then
+downloaded and confirmed by count and checksum, the go lines prepared, both controllers
+armed and started, and the units (segments, or TIMED blocks) released one by one.
+
+On any fault the engine releases nothing more; the runner records in the journal what each
+robot is known to have completed, ends the run as a fault, and leaves the robots where they
+hold. Nothing resumes by itself: `resume()` continues a journalled run after the operator
+has cleared the fault, and only when every robot stands at the same plan point.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable, Mapping, Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+import structlog
+
+from drivers.download import PathPoint, PointDownload
+from drivers.errors import LinkError
+from drivers.io.base import IoBackend
+from gateway.config import CellConfig
+from gateway.geometry import movefile
+from gateway.geometry.frames import to_cell
+from gateway.geometry.planner import CarryRequest, Plan, PlanError, plan
+from gateway.run import clocks, metrics
+from gateway.run.cell import Cell
+from gateway.run.errors import CarryFault, CarryRefused
+from gateway.run.iomap import IoMap, make_io
+from gateway.run.journal import Journal, RobotDone
+from gateway.run.lockstep import Lockstep, LockstepFault, SegmentRecord
+from gateway.run.resume import Pose, resume_point, yaw_error
+from gateway.run.vocabulary import CarryMode, DoneVia, EventData, Metrics, Outcome, RunEvent
+from protocol import messages as m
+from protocol.errors import CellsyncError
+from protocol.messages import ArmConfig, StateFlag, Trigger
+
+log = structlog.get_logger("carry")
+
+Emit = Callable[[EventData], None]
+# A test hook, called with (unit, engine) before a unit is released.
+BeforeUnit = Callable[[int, Lockstep], Awaitable[None] | None]
+
+# A unit may take this much longer than planned before it is a fault: the I/O scan of a
+# CX (16 ms, twice) and a loaded PC fit easily; a stalled robot does not.
+DEADLINE_FACTOR = 1.5
+DEADLINE_MARGIN_S = 0.5
+START_TOLERANCE_MM = 0.5  # and degrees of yaw: "at the start" means within this
+HOLD_MARGIN_S = 1.0  # after a fault, how long beyond two segments a moving arm may take
+HOLD_POLL_S = 0.02  # state polls while waiting for an arm to finish its segment
+
+
+@dataclass(frozen=True)
+class CarryOptions:
+    mode: CarryMode = CarryMode.LOCKSTEP
+    block: int = 20  # segments per checkpoint in timed mode
+    start_tolerance_mm: float = START_TOLERANCE_MM
+    line_lag_s: float = 0.25
+    # The block-start skew timed mode must expect: a fast input with INT.EVENT on a CX
+    # reacts within 2 ms. check_timed=False only for measurements (bench carry).
+    expected_skew_ms: float = 2.0
+    check_timed: bool = True
+
+    def __post_init__(self) -> None:  # a mode given by its name is the member (or refused)
+        object.__setattr__(self, "mode", CarryMode(self.mode))
+
+
+@dataclass(frozen=True)
+class CarryResult:
+    run_id: int
+    outcome: Outcome
+    segments: int  # segments this run executed
+    metrics: Metrics
+
+
+class Carry:
+    def __init__(
+        self,
+        cfg: CellConfig,
+        journal: Journal,
+        *,
+        cell_text: str,
+        options: CarryOptions | None = None,
+        emit: Emit | None = None,
+        started_by: str | None = None,
+    ) -> None:
+        if cfg.io is None:
+            raise CarryRefused(f"{cfg.source}: a carry needs the [io] module for the handshake")
+        self.cfg = cfg
+        self.journal = journal
+        self.cell_text = cell_text
+        self.options = options or CarryOptions()
+        self.emit = emit or (lambda event: None)
+        self.started_by = started_by  # the journal's "started by" (None: this process' user)
+        # Set by stop(): release nothing more, end the run "stopped" at the next boundary.
+        self._stop_reason: str | None = None
+        # test hooks: called with (unit, engine) before a unit is released
+        self.before_unit: BeforeUnit | None = None
+        self.last_skew_ms: float | None = None
+
+    def stop(self, reason: str = "stopped by the operator") -> None:
+        """Stop at the next segment (or block) boundary: the unit in progress finishes on
+        every robot, nothing more is released, and the run ends "stopped" (resumable)."""
+        self._stop_reason = reason
+
+    # ---------------------------------------------------------------- entry points
+
+    @contextlib.asynccontextmanager
+    async def _connected(
+        self, cell: Cell | None, io: IoBackend | None
+    ) -> AsyncIterator[tuple[Cell, IoBackend]]:
+        """The daemon's own links and module, or fresh ones for a standalone run."""
+        if cell is not None and io is not None:
+            yield cell, io
+            return
+        async with Cell(self.cfg) as own_cell, make_io(self.cfg) as own_io:
+            yield own_cell, own_io
+
+    async def run(
+        self, move_text: str, cell: Cell | None = None, io: IoBackend | None = None
+    ) -> CarryResult:
+        req = movefile.loads(move_text, "<move file>")
+        async with self._connected(cell, io) as (cell, io):
+            states = await self._states(cell)
+            hints = {g.robot: states[g.robot].j4 for g in req.grasps}
+            the_plan = self._plan(req, hints)
+            self._at_point(the_plan, states, 0, "the plan's start")
+            jid = self.journal.start_run(
+                mode=self.options.mode, move_file=move_text, cell_file=self.cell_text,
+                segments=the_plan.segments, first_segment=1, controller_run=0,
+                min_total_s=the_plan.duration_s, hints=hints, started_by=self.started_by,
+            )  # fmt: skip
+            return await self._execute(cell, io, req, the_plan, jid, start=0)
+
+    async def resume(
+        self, run_id: int, cell: Cell | None = None, io: IoBackend | None = None
+    ) -> CarryResult:
+        row = self.journal.run(run_id)
+        if row.outcome is Outcome.DONE:
+            raise CarryRefused(f"run {run_id} is done: nothing to resume")
+        if row.cell_file != self.cell_text:
+            raise CarryRefused(f"the cell configuration changed since run {run_id}: plan it anew")
+        req = movefile.loads(row.move_file, f"<move file of run {run_id}>")
+        the_plan = self._plan(req, row.hints)
+        async with self._connected(cell, io) as (cell, io):
+            states = await self._states(cell)
+            # Where each robot stands: near the controller's own count of completed
+            # segments (or the journal's, if the controller has lost the run), confirmed
+            # by its pose: an operator may have brought a stopped robot to its segment's
+            # end, which no count records.
+            known = self.journal.last_completed(run_id)
+            counted = {
+                rp.robot: row.first_segment - 1 + states[rp.robot].segment
+                if row.controller_run and states[rp.robot].run == row.controller_run
+                else known.get(rp.robot, row.first_segment - 1)
+                for rp in the_plan.robots
+            }  # fmt: skip
+            at = resume_point(the_plan, states, counted, self.options.start_tolerance_mm, run_id)
+            j = at.point
+            if at.fraction == 0.0:
+                self._at_point(the_plan, states, j, f"point {j} of the plan")
+            jid = self.journal.start_run(
+                mode=self.options.mode, move_file=row.move_file, cell_file=self.cell_text,
+                segments=the_plan.segments, first_segment=j + 1, controller_run=0,
+                min_total_s=float(the_plan.durations[j:].sum()), hints=row.hints,
+                resumed_from=run_id, started_by=self.started_by,
+            )  # fmt: skip
+            for rp in the_plan.robots:  # the journal says exactly how each got there
+                for k in range(counted[rp.robot] + 1, j + 1):
+                    self.journal.robot_done(jid, k, rp.robot, None, _pose(rp.points[k]),
+                                            via=DoneVia.FOUND)  # fmt: skip
+            return await self._execute(cell, io, req, the_plan, jid, start=j, here=at.here,
+                                       remaining=1.0 - at.fraction)  # fmt: skip
+
+    # ---------------------------------------------------------------- checks
+
+    async def _states(self, cell: Cell) -> dict[str, m.State]:
+        states = {}
+        for name, link in cell.links.items():
+            st = await link.get_state()
+            flags = st.state_flags
+            if flags & StateFlag.ESTOP:
+                raise CarryRefused(f"{name}: the e-stop is open")
+            if flags & StateFlag.FAULT:
+                raise CarryRefused(f"{name}: latched fault {st.error}: clear it (RESET) first")
+            if not flags & StateFlag.POWER:
+                raise CarryRefused(f"{name}: high power is off")
+            if flags & (StateFlag.ARMED | StateFlag.RUNNING | StateFlag.MOVING):
+                raise CarryRefused(f"{name}: busy (a run is armed or running, or it is moving)")
+            states[name] = st
+        return states
+
+    def _plan(self, req: CarryRequest, hints: dict[str, float]) -> Plan:
+        grasps = tuple(replace(g, q4=hints.get(g.robot, g.q4)) for g in req.grasps)
+        try:
+            result = plan(self.cfg, replace(req, grasps=grasps))
+        except PlanError as exc:
+            raise CarryRefused(f"the plan is not valid: {exc}") from exc
+        o = self.options
+        if (
+            o.mode is CarryMode.TIMED
+            and o.check_timed
+            and not result.timed_allowed(o.expected_skew_ms / 1000)
+        ):
+            shift = result.max_grasp_speed * o.expected_skew_ms / 1000
+            raise CarryRefused(
+                f"timed mode: at {result.max_grasp_speed:.1f} mm/s a start skew of "
+                f"{o.expected_skew_ms:g} ms moves the grasps {shift:.3f} mm apart, over the "
+                f"linkage tolerance of {result.linkage_tolerance_mm:g} mm (the skew budget is "
+                f"{result.skew_budget_s * 1000:.3f} ms): run it in lockstep, slow the move "
+                "down, or widen the tolerance"
+            )
+        return result
+
+    def _at_point(self, the_plan: Plan, states: dict[str, m.State], j: int, what: str) -> None:
+        tol = self.options.start_tolerance_mm
+        off = []
+        for rp in the_plan.robots:
+            st = states[rp.robot]
+            want = rp.points[j]
+            dist = math.dist(st.pose[:3], want[:3])
+            turn = yaw_error(st.pose[3], want[3])
+            if dist > tol or turn > tol:
+                off.append(f"{rp.robot} is {dist:.3f} mm and {turn:.3f} deg from it")
+            if bool(st.state_flags & StateFlag.LEFTY) != rp.lefty:
+                off.append(f"{rp.robot} is in the other arm configuration")
+        if off:
+            raise CarryRefused(
+                f"not at {what} (tolerance {tol:g} mm / deg): "
+                + "; ".join(off)
+                + ". Nothing was moved: bring the robots there first."
+            )
+
+    # ---------------------------------------------------------------- execution
+
+    async def _execute(
+        self, cell: Cell, io: IoBackend, req: CarryRequest, the_plan: Plan, jid: int, start: int,
+        here: Mapping[str, Pose] | None = None, remaining: float = 1.0,
+    ) -> CarryResult:  # fmt: skip
+        """Segments start+1 .. n. ``here``: the robots stand ``1 - remaining`` of the way
+        into segment start+1, at these poses: the first segment then starts there and
+        lasts the remaining part of its duration."""
+        timed = self.options.mode is CarryMode.TIMED
+        block = self.options.block if timed else 1
+        ctl_run = jid % 999_999 + 1
+        n = the_plan.segments - start  # segments this run executes
+        durations = the_plan.durations[start:].copy()
+        durations[0] *= remaining
+        units = -(-n // block)
+        iomap = IoMap.from_config(self.cfg)
+        assert self.cfg.io is not None
+        engine = Lockstep(
+            io, iomap, run_id=ctl_run, links=cell.links, io_timeout_s=self.cfg.io.timeout_s,
+            poll_interval_s=self.cfg.io.poll_interval_s, line_lag_s=self.options.line_lag_s,
+            block=block,
+        )  # fmt: skip
+        engine.last_segment = n
+        self.journal.set_controller_run(jid, ctl_run)
+        downloads: dict[str, PointDownload] = {}
+        recorded: set[int] = set()
+        offsets: dict[str, float] = {}
+        outcome: Outcome = Outcome.DONE
+        fault_text: str | None = None
+        fault_segment: int | None = None
+        try:
+            await engine.prepare(1)
+            for rp in the_plan.robots:
+                pts = rp.points[start:].copy()
+                if here is not None:
+                    pts[0] = np.asarray(here[rp.robot], dtype=float)
+                # Durations only: every controller runs each segment in exactly its
+                # duration with the same profile, so the grasps move in step.
+                path = [_point(pts[0], 0.0)] + [
+                    _point(pts[k + 1], float(durations[k])) for k in range(n)
+                ]
+                config = ArmConfig.LEFTY if rp.lefty else ArmConfig.RIGHTY
+                downloads[rp.robot] = PointDownload(cell.links[rp.robot], ctl_run, path, config)
+            for rp in the_plan.robots:
+                await downloads[rp.robot].open()
+            for name, link in cell.links.items():
+                offsets[name] = (await clocks.offset(link))[0]
+            trigger = Trigger.TIMED if timed else Trigger.IO
+            for link in cell.links.values():
+                await link.ok(m.Arm, run=ctl_run, trigger=trigger,
+                              tolerance=self.options.start_tolerance_mm, block=block)  # fmt: skip
+            await engine.confirm_ready()
+            for link in cell.links.values():
+                await link.ok(m.Start, run=ctl_run)
+            self.emit({"event": RunEvent.START, "run": jid, "segments": n, "first": start + 1,
+                       "of": the_plan.segments, "mode": self.options.mode})  # fmt: skip
+            t_begin = time.perf_counter()
+            for j in range(1, units + 1):
+                segs = range((j - 1) * block + 1, min(j * block, n) + 1)
+                if self._stop_reason is not None:
+                    outcome, fault_text = Outcome.STOPPED, self._stop_reason
+                    fault_segment = start + segs.start - 1
+                    break
+                for s in segs:
+                    self.journal.released(jid, start + s)  # before the go line changes
+                if self.before_unit is not None:
+                    hook = self.before_unit(j, engine)
+                    if hook is not None:
+                        await hook
+                deadline = float(durations[segs.start - 1 : segs.stop - 1].sum()) * DEADLINE_FACTOR
+                rec = await engine.step(j, deadline + DEADLINE_MARGIN_S)
+                for s in segs:
+                    self._record(jid, start, s, engine, rec, offsets)
+                    recorded.add(s)
+                for dl in downloads.values():
+                    if not dl.complete:
+                        await dl.top_up(segs.stop - 1)
+                done = segs.stop - 1
+                elapsed = time.perf_counter() - t_begin
+                skew = None if self.last_skew_ms is None else round(self.last_skew_ms, 3)
+                self.emit({"event": RunEvent.SEGMENT, "run": jid, "segment": start + done,
+                           "of": the_plan.segments, "done": done, "total": n,
+                           "rate": round(done / elapsed, 2) if elapsed > 0 else None,
+                           "eta_s": round(elapsed / done * (n - done), 2),
+                           "skew_ms": skew})  # fmt: skip
+        except LockstepFault as exc:
+            outcome, fault_text = Outcome.FAULT, str(exc)
+            fault_segment = start + min(exc.segment * block, n)
+        except (LinkError, CellsyncError) as exc:
+            outcome, fault_text = Outcome.FAULT, f"{type(exc).__name__}: {exc}"
+        except BaseException:
+            outcome, fault_text = Outcome.ABORTED, "the gateway stopped during the run"
+            self.emit({"event": RunEvent.ABORTED, "run": jid, "reason": fault_text})
+            raise
+        finally:
+            if outcome is not Outcome.DONE:
+                await self._hold(cell, ctl_run, the_plan)
+            engine.close()
+            self._record_partial(jid, start, engine, recorded)
+            result = self._metrics(req, the_plan, engine, offsets, start, timed, block)
+            self.journal.end_run(jid, outcome, fault_text, result)
+        if outcome is not Outcome.DONE:
+            event = RunEvent.STOPPED if outcome is Outcome.STOPPED else RunEvent.FAULT
+            self.emit({"event": event, "run": jid, "reason": fault_text, "segment": fault_segment})
+            raise CarryFault(jid, fault_text or outcome, fault_segment, outcome)
+        self.emit({"event": RunEvent.DONE, "run": jid, **result})
+        return CarryResult(jid, outcome, n, result)
+
+    async def _hold(self, cell: Cell, ctl_run: int, the_plan: Plan) -> None:
+        """After a fault: let a robot that is moving finish its segment (it stops at a
+        boundary), then end every controller's run, so that no later change of the go
+        line can move anything: nothing resumes by itself."""
+        limit = time.monotonic() + float(the_plan.durations.max()) * 2 + HOLD_MARGIN_S
+        for name, link in cell.links.items():
+            with contextlib.suppress(CellsyncError):
+                st = await link.get_state()
+                while st.state_flags & StateFlag.MOVING and time.monotonic() < limit:
+                    await asyncio.sleep(HOLD_POLL_S)  # polling a moving arm, bounded
+                    st = await link.get_state()
+                if st.run == ctl_run and st.state_flags & (StateFlag.ARMED | StateFlag.RUNNING):
+                    await link.ok(m.Abort, run=ctl_run)
+                    log.info("run ended on the controller after the fault", robot=name)
+
+    def _record(
+        self,
+        jid: int,
+        start: int,
+        s: int,
+        engine: Lockstep,
+        rec: SegmentRecord,
+        offsets: dict[str, float],
+    ) -> None:
+        rows = []
+        starts = []
+        for name in engine.map.robots:
+            d = engine.dones[name].get(s)
+            ctl = (d.started, d.ended) if d else (None, None)
+            pose = (d.x, d.y, d.z, d.yaw) if d else None
+            rows.append(
+                RobotDone(name, rec.done_at.get(name), rec.done_via.get(name), ctl[0], ctl[1], pose)
+            )
+            if d is not None:
+                starts.append(d.started - offsets.get(name, 0.0))
+        skew = (
+            (max(starts) - min(starts)) * 1000.0 if len(starts) == len(engine.map.robots) else None
+        )
+        self.journal.completed(jid, start + s, skew, rows)
+
+    def _record_partial(self, jid: int, start: int, engine: Lockstep, recorded: set[int]) -> None:
+        """After a fault: every segment a robot reported done that is not yet recorded."""
+        for name in engine.map.robots:
+            for s, d in sorted(engine.dones[name].items()):
+                if s not in recorded:
+                    self.journal.robot_done(
+                        jid, start + s, name, (d.started, d.ended), (d.x, d.y, d.z, d.yaw)
+                    )
+
+    def _metrics(
+        self, req: CarryRequest, the_plan: Plan, engine: Lockstep, offsets: dict[str, float],
+        start: int, timed: bool, block: int,
+    ) -> Metrics:  # fmt: skip
+        bases = {r.name: r.base for r in self.cfg.robots}
+        names = [g.robot for g in req.grasps]
+        first = {rp.robot: to_cell(bases[rp.robot], rp.points[start]) for rp in the_plan.robots}
+        pairs = {
+            (a, b): float(np.hypot(*(first[a][:2] - first[b][:2])))
+            for i, a in enumerate(names) for b in names[i + 1 :]
+        }  # fmt: skip
+        n = the_plan.segments - start
+        pose_segments = {min(k, n) for k in range(block, n + block, block)} if timed else None
+        checkpoints = set(range(block, n, block)) if timed else set()
+        return metrics.compute(engine.dones, offsets, bases, pairs,
+                               float(the_plan.durations[start:].sum()), pose_segments,
+                               checkpoints)  # fmt: skip
+
+
+def _pose(p: Sequence[float]) -> Pose:
+    return (float(p[0]), float(p[1]), float(p[2]), float(p[3]))
+
+
+def _point(p: Sequence[float], duration: float) -> PathPoint:
+    return PathPoint(*_pose(p), 0.0, duration)

@@ -1,0 +1,284 @@
+"""The run journal: SQLite (standard library) in WAL mode, in the state directory.
+
+What it records, and when (each step is one transaction, so a kill -9 at any instant
+leaves the journal as it was after the last completed step):
+
+- a run, before anything moves: the move file and cell file as they were (their hashes
+  too), who started it, the mode, the plan's segment count and minimum duration;
+- each segment *before* its go line is written (released_at), then, once every robot has
+  finished it, when each robot's done was seen, how, the controller's own start and end
+  times and reported pose: so after a crash the journal says which segments may have run
+  (released) and which each robot is known to have completed;
+- the run's end: outcome (done, fault, aborted), the fault, the metrics.
+
+Segment numbers are the plan's (a resumed run continues the numbering of the run it
+resumes), so "no segment executed twice" is a property of the table.
+"""
+
+from __future__ import annotations
+
+import getpass
+import hashlib
+import json
+import os
+import sqlite3
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NamedTuple
+
+from gateway.run.vocabulary import CarryMode, DoneVia, Metrics, Outcome
+from protocol.errors import CellsyncError
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS runs (
+    id INTEGER PRIMARY KEY,
+    kind TEXT NOT NULL,              -- carry
+    mode TEXT NOT NULL,              -- lockstep | timed
+    plan_hash TEXT NOT NULL,
+    config_hash TEXT NOT NULL,
+    move_file TEXT NOT NULL,         -- the text, as planned
+    cell_file TEXT NOT NULL,
+    started_by TEXT NOT NULL,
+    started_at REAL NOT NULL,
+    ended_at REAL,
+    outcome TEXT NOT NULL DEFAULT 'running',   -- running | done | fault | aborted
+    fault TEXT,
+    segments INTEGER NOT NULL,       -- segments of the whole plan
+    first_segment INTEGER NOT NULL,  -- 1, or where a resumed run starts
+    resumed_from INTEGER REFERENCES runs(id),
+    controller_run INTEGER NOT NULL, -- the run id the controllers were given
+    min_total_s REAL NOT NULL,
+    hints TEXT NOT NULL DEFAULT '{}', -- each robot's joint 4 at the start: replans exactly
+    metrics TEXT
+);
+CREATE TABLE IF NOT EXISTS segments (
+    run_id INTEGER NOT NULL REFERENCES runs(id),
+    segment INTEGER NOT NULL,
+    released_at REAL NOT NULL,
+    completed_at REAL,
+    skew_ms REAL,
+    PRIMARY KEY (run_id, segment)
+);
+CREATE TABLE IF NOT EXISTS robot_segments (
+    run_id INTEGER NOT NULL REFERENCES runs(id),
+    segment INTEGER NOT NULL,
+    robot TEXT NOT NULL,
+    done_at REAL,
+    via TEXT,
+    ctl_started REAL,
+    ctl_ended REAL,
+    x REAL, y REAL, z REAL, yaw REAL,
+    PRIMARY KEY (run_id, segment, robot)
+);
+"""
+
+
+class JournalError(CellsyncError):
+    pass
+
+
+def default_state_dir() -> Path:
+    """$STATE_DIRECTORY (systemd's StateDirectory), $CELLSYNC_STATE_DIR, or ~/.local/state."""
+    for var in ("CELLSYNC_STATE_DIR", "STATE_DIRECTORY"):
+        if os.environ.get(var):
+            return Path(os.environ[var].split(":")[0])
+    return Path.home() / ".local" / "state" / "cellsync"
+
+
+def digest(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class RunRow:
+    id: int
+    kind: str
+    mode: CarryMode
+    plan_hash: str
+    config_hash: str
+    move_file: str
+    cell_file: str
+    started_by: str
+    started_at: float
+    ended_at: float | None
+    outcome: Outcome
+    fault: str | None
+    segments: int
+    first_segment: int
+    resumed_from: int | None
+    controller_run: int
+    min_total_s: float
+    hints: dict[str, float]
+    metrics: Metrics | None
+
+    def as_json(self, full: bool = False) -> dict[str, Any]:
+        out = {k: v for k, v in vars(self).items() if full or k not in ("move_file", "cell_file")}
+        return out
+
+
+class RobotDone(NamedTuple):
+    """One robot's completion of a segment, as the engine saw it."""
+
+    robot: str
+    done_at: float | None  # the gateway's clock when the done was first seen
+    via: DoneVia | None
+    ctl_started: float | None  # the controller's own clock
+    ctl_ended: float | None
+    pose: tuple[float, float, float, float] | None  # as the controller reported it
+
+
+class Journal:
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        # One connection, used from the event loop's thread only.
+        self._db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=True)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        # NORMAL in WAL mode: a committed transaction survives a crash of the process
+        # (kill -9); only a power loss can lose the last ones, never consistency.
+        self._db.execute("PRAGMA synchronous=NORMAL")
+        self._db.execute("PRAGMA foreign_keys=ON")
+        self._db.executescript(SCHEMA)
+
+    @classmethod
+    def in_dir(cls, state_dir: str | Path | None = None) -> Journal:
+        return cls(Path(state_dir or default_state_dir()) / "journal.sqlite3")
+
+    def close(self) -> None:
+        self._db.close()
+
+    def _tx(self, sql: str, args: tuple[Any, ...]) -> sqlite3.Cursor:
+        with self._db:  # one transaction
+            return self._db.execute(sql, args)
+
+    # ---------------------------------------------------------------- writing
+
+    def start_run(
+        self, *, mode: CarryMode, move_file: str, cell_file: str, segments: int, first_segment: int,
+        controller_run: int, min_total_s: float, hints: dict[str, float],
+        resumed_from: int | None = None, started_by: str | None = None,
+    ) -> int:  # fmt: skip
+        cur = self._tx(
+            "INSERT INTO runs (kind, mode, plan_hash, config_hash, move_file, cell_file, "
+            "started_by, started_at, segments, first_segment, resumed_from, controller_run, "
+            "min_total_s, hints) VALUES ('carry', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (mode, digest(move_file), digest(cell_file), move_file, cell_file,
+             started_by or _who(), time.time(), segments, first_segment, resumed_from,
+             controller_run, min_total_s, json.dumps(hints)),
+        )  # fmt: skip
+        assert cur.lastrowid is not None
+        return cur.lastrowid
+
+    def set_controller_run(self, run_id: int, controller_run: int) -> None:
+        self._tx("UPDATE runs SET controller_run = ? WHERE id = ?", (controller_run, run_id))
+
+    def released(self, run_id: int, segment: int) -> None:
+        self._tx(
+            "INSERT INTO segments (run_id, segment, released_at) VALUES (?, ?, ?)",
+            (run_id, segment, time.time()),
+        )
+
+    def completed(
+        self, run_id: int, segment: int, skew_ms: float | None,
+        robots: list[RobotDone],
+    ) -> None:  # fmt: skip
+        """Segment done on every robot."""
+        with self._db:
+            self._db.execute(
+                "UPDATE segments SET completed_at = ?, skew_ms = ? "
+                "WHERE run_id = ? AND segment = ?",
+                (time.time(), skew_ms, run_id, segment),
+            )
+            self._db.executemany(
+                "INSERT INTO robot_segments (run_id, segment, robot, done_at, via, ctl_started, "
+                "ctl_ended, x, y, z, yaw) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                [(run_id, segment, r, at, via, t0, t1, *(pose or (None,) * 4))
+                 for r, at, via, t0, t1, pose in robots],
+            )  # fmt: skip
+
+    def robot_done(
+        self, run_id: int, segment: int, robot: str, ctl: tuple[float, float] | None,
+        pose: tuple[float, float, float, float] | None, via: DoneVia = DoneVia.TCP,
+    ) -> None:  # fmt: skip
+        """One robot finished a segment the others did not (recorded at a fault), or was
+        found at a segment's end when a run resumed (via 'found at resume')."""
+        t0, t1 = ctl if ctl else (None, None)
+        self._tx(
+            "INSERT OR IGNORE INTO robot_segments (run_id, segment, robot, via, ctl_started, "
+            "ctl_ended, x, y, z, yaw) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (run_id, segment, robot, via, t0, t1, *(pose or (None,) * 4)),
+        )
+
+    def end_run(
+        self, run_id: int, outcome: Outcome, fault: str | None, metrics: Metrics | None
+    ) -> None:
+        self._tx(
+            "UPDATE runs SET ended_at = ?, outcome = ?, fault = ?, metrics = ? WHERE id = ?",
+            (time.time(), outcome, fault, json.dumps(metrics) if metrics else None, run_id),
+        )
+
+    # ---------------------------------------------------------------- reading
+
+    def runs(self, limit: int = 50) -> list[RunRow]:
+        cur = self._db.execute("SELECT * FROM runs ORDER BY id DESC LIMIT ?", (limit,))
+        return [self._row(r, cur) for r in cur.fetchall()]
+
+    def run(self, run_id: int) -> RunRow:
+        cur = self._db.execute("SELECT * FROM runs WHERE id = ?", (run_id,))
+        row = cur.fetchone()
+        if row is None:
+            raise JournalError(f"no run {run_id} in {self.path}")
+        return self._row(row, cur)
+
+    def segments(self, run_id: int) -> list[dict[str, Any]]:
+        cur = self._db.execute(
+            "SELECT segment, released_at, completed_at, skew_ms FROM segments WHERE run_id = ? "
+            "ORDER BY segment", (run_id,),
+        )  # fmt: skip
+        return [
+            dict(zip(("segment", "released_at", "completed_at", "skew_ms"), r, strict=True))
+            for r in cur
+        ]
+
+    def last_completed(self, run_id: int) -> dict[str, int]:
+        """Per robot, the last segment the journal knows it completed (0: none)."""
+        cur = self._db.execute(
+            "SELECT robot, MAX(segment) FROM robot_segments WHERE run_id = ? GROUP BY robot",
+            (run_id,),
+        )
+        return {robot: int(seg) for robot, seg in cur}
+
+    def chain(self, run_id: int) -> Iterator[RunRow]:
+        """The run and the runs it resumed, newest first."""
+        row: RunRow | None = self.run(run_id)
+        while row is not None:
+            yield row
+            row = self.run(row.resumed_from) if row.resumed_from else None
+
+    def executions(self, run_id: int) -> list[tuple[int, str]]:
+        """(segment, robot) for every recorded completion of the run's whole chain."""
+        ids = [r.id for r in self.chain(run_id)]
+        marks = ",".join("?" * len(ids))
+        cur = self._db.execute(
+            f"SELECT segment, robot FROM robot_segments WHERE run_id IN ({marks}) ORDER BY segment",
+            ids,
+        )
+        return [(int(s), str(r)) for s, r in cur]
+
+    @staticmethod
+    def _row(row: tuple[Any, ...], cur: sqlite3.Cursor) -> RunRow:
+        names = [d[0] for d in cur.description]
+        data = dict(zip(names, row, strict=True))
+        data["metrics"] = json.loads(data["metrics"]) if data["metrics"] else None
+        data["hints"] = json.loads(data["hints"])
+        data["mode"], data["outcome"] = CarryMode(data["mode"]), Outcome(data["outcome"])
+        return RunRow(**data)
+
+
+def _who() -> str:
+    try:
+        return getpass.getuser()
+    except (KeyError, OSError):
+        return f"uid {os.getuid()}"

@@ -1,0 +1,51 @@
+"""The run layer's words: how a carry runs, how it ended, how a robot's done was seen.
+
+Each is a StrEnum: its values are what the journal stores, the API sends and `--json`
+prints, so they compare equal to those strings, and each one is spelt in one place.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+
+class CarryMode(StrEnum):
+    LOCKSTEP = "lockstep"  # every segment released by the go lines; the robots stop at each point
+    TIMED = "timed"  # blocks of equal-duration segments back to back, a handshake per block
+
+
+class Outcome(StrEnum):
+    RUNNING = "running"  # journalled, not ended (or the gateway died during it)
+    DONE = "done"  # every segment completed and checked
+    FAULT = "fault"  # stopped on a fault: no robot released again
+    STOPPED = "stopped"  # stopped on purpose at a segment boundary (resumable)
+    ABORTED = "aborted"  # the gateway itself was stopped during the run
+
+
+class DoneVia(StrEnum):
+    """How the engine first learnt that a robot finished a segment."""
+
+    LINE = "io"  # its done line changed
+    TCP = "tcp"  # its DONE report arrived first
+    FOUND = "found at resume"  # a resume found it standing at the segment's end
+
+
+class RunEvent(StrEnum):
+    """The events a carry emits (the daemon publishes each as ``run.<event>``)."""
+
+    START = "start"
+    SEGMENT = "segment"
+    DONE = "done"
+    FAULT = "fault"
+    STOPPED = "stopped"
+    ABORTED = "aborted"
+
+    @property
+    def ends_run(self) -> bool:
+        return self not in (RunEvent.START, RunEvent.SEGMENT)
+
+
+# What run events, metrics and journal rows carry: plain JSON values, no nesting.
+Scalar = str | int | float | bool | None
+EventData = dict[str, Scalar]  # one run event: {"event": RunEvent, "run": id, ...}
+Metrics = dict[str, float | int | None]  # a run's figures (gateway.run.metrics.compute)

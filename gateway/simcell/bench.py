@@ -1,0 +1,305 @@
+"""`cellsync bench io` and `cellsync bench sync`: measurements as commands, JSON out.
+
+With --config they run against that cell (a real one works unchanged); without, against
+a simulated cell in a child process (`cellsync sim --ephemeral --scan-ms 0`), so that the
+simulator and the gateway use separate cores as the controllers and the PC do.
+
+Neither moves a robot: `bench io` refuses while any controller has a run armed or
+running (a go line change would release a segment), and `bench sync` runs segments whose
+points are all the robot's current pose.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import re
+import sys
+import time
+from collections.abc import AsyncIterator, Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.download import PathPoint, PointDownload
+from drivers.io.base import IoBackend
+from gateway import config as config_mod
+from gateway.config import CellConfig
+from gateway.config.packaged import CARRY, DEMO_CARRY, example_text, with_settings
+from gateway.run.cell import Cell
+from gateway.run.iomap import IoMap, make_io
+from gateway.run.lockstep import Lockstep, parity
+from gateway.run.vocabulary import CarryMode
+from protocol import messages as m
+from protocol.errors import CellsyncError
+from protocol.messages import ArmConfig, StateFlag, Trigger
+
+BENCH_RUN_ID = 900_001
+# A zero-length segment takes microseconds on the simulator and one cycle on a controller.
+SEGMENT_DEADLINE_S = 1.0
+SIM_START_TIMEOUT_S = 20.0
+
+
+def percentiles_us(samples: Sequence[float]) -> tuple[float, float]:
+    arr = np.asarray(samples, dtype=float) * 1e6
+    p50, p99 = np.percentile(arr, [50, 99])
+    return round(float(p50), 1), round(float(p99), 1)
+
+
+@contextlib.asynccontextmanager
+async def simulated_cell_process(scan_ms: float = 0.0) -> AsyncIterator[CellConfig]:
+    """`cellsync sim --ephemeral` as a child process; yields the config pointed at it."""
+    cfg = config_mod.load_default_sim()
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "gateway.cli", "sim", "--ephemeral", "--scan-ms", str(scan_ms),
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        assert proc.stdout is not None
+        ports: dict[str, int] = {}
+        io_port = 0
+        async with asyncio.timeout(SIM_START_TIMEOUT_S):
+            while len(ports) < len(cfg.robots) or (cfg.io is not None and not io_port):
+                line = (await proc.stdout.readline()).decode()
+                if not line:
+                    raise CellsyncError("the simulated cell exited before it was ready")
+                if found := re.match(r"(\S+) listening on [\d.]+:(\d+)$", line.strip()):
+                    ports[found[1]] = int(found[2])
+                elif found := re.match(r"io modbus-tcp listening on [\d.]+:(\d+)$", line.strip()):
+                    io_port = int(found[1])
+        robots = tuple(replace(r, host="127.0.0.1", port=ports[r.name]) for r in cfg.robots)
+        io = cfg.io
+        if io is not None:
+            io = replace(io, params={**io.params, "host": "127.0.0.1", "port": io_port})
+        yield replace(cfg, robots=robots, io=io)
+    finally:
+        if proc.returncode is None:
+            proc.terminate()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(proc.wait(), 5)
+            if proc.returncode is None:
+                proc.kill()
+                await proc.wait()
+
+
+async def _refuse_if_armed(cell: Cell) -> None:
+    for name, link in cell.links.items():
+        st = await link.get_state()
+        if st.state_flags & (StateFlag.ARMED | StateFlag.RUNNING):
+            raise CellsyncError(f"{name} has run {st.run} armed or running: go lines would move it")
+
+
+@contextlib.asynccontextmanager
+async def _idle_cell(cfg: CellConfig) -> AsyncIterator[tuple[Cell, IoBackend]]:
+    """Both links and the I/O module, once no controller has a run armed or running."""
+    async with Cell(cfg) as cell:
+        await _refuse_if_armed(cell)
+        async with make_io(cfg) as io:
+            yield cell, io
+
+
+async def bench_io(cfg: CellConfig, samples: int) -> dict[str, Any]:
+    assert cfg.io is not None
+    iomap = IoMap.from_config(cfg)
+    timeout = cfg.io.timeout_s
+    async with _idle_cell(cfg) as (_, io):
+        writes, reads = [], []
+        for i in range(samples):
+            level = [parity(i)] * iomap.go_count
+            t0 = time.perf_counter()
+            await io.write_outputs(iomap.go_first, level, timeout)
+            t1 = time.perf_counter()
+            await io.read_inputs(iomap.done_first, iomap.done_count, timeout)
+            t2 = time.perf_counter()
+            writes.append(t1 - t0)
+            reads.append(t2 - t1)
+        await io.write_outputs(iomap.go_first, [False] * iomap.go_count, timeout)
+    w50, w99 = percentiles_us(writes)
+    r50, r99 = percentiles_us(reads)
+    return {
+        "backend": cfg.io.backend, "samples": samples,
+        "write_us_p50": w50, "write_us_p99": w99, "read_us_p50": r50, "read_us_p99": r99,
+    }  # fmt: skip
+
+
+async def bench_sync(cfg: CellConfig, segments: int) -> dict[str, Any]:
+    assert cfg.io is not None
+    iomap = IoMap.from_config(cfg)
+    timeout = cfg.io.timeout_s
+    async with _idle_cell(cfg) as (cell, io):
+        engine = Lockstep(
+            io, iomap, run_id=BENCH_RUN_ID, links=cell.links, io_timeout_s=timeout,
+            poll_interval_s=cfg.io.poll_interval_s,
+        )  # fmt: skip
+        try:
+            await engine.prepare(1)
+            # The raw cost of one handshake's I/O: a go write (same level: nothing is
+            # released) and a done read, measured here, in this run.
+            raw = []
+            for _ in range(min(segments, 2000)):
+                t0 = time.perf_counter()
+                await io.write_outputs(iomap.go_first, [False] * iomap.go_count, timeout)
+                await io.read_inputs(iomap.done_first, iomap.done_count, timeout)
+                raw.append(time.perf_counter() - t0)
+            for name, link in cell.links.items():
+                st = await link.get_state()
+                here = PathPoint(*st.pose)
+                path = [here] + [replace(here, speed=10.0)] * segments
+                arm = ArmConfig.LEFTY if st.state_flags & StateFlag.LEFTY else ArmConfig.RIGHTY
+                dl = PointDownload(link, BENCH_RUN_ID, path, arm)
+                await dl.open()
+                if not dl.complete:
+                    raise CellsyncError(f"{name}: {segments} segments exceed its buffer")
+                await link.ok(m.Arm, run=BENCH_RUN_ID, trigger=Trigger.IO, tolerance=0.5, block=1)
+            for link in cell.links.values():
+                await link.ok(m.Start, run=BENCH_RUN_ID)
+            t0 = time.perf_counter()
+            for k in range(1, segments + 1):
+                await engine.step(k, SEGMENT_DEADLINE_S)
+            elapsed = time.perf_counter() - t0
+        finally:
+            engine.close()
+            for link in cell.links.values():
+                with contextlib.suppress(CellsyncError):
+                    await link.ok(m.Stop)
+    records = engine.records
+    h50, h99 = percentiles_us([r.handshake_s for r in records])
+    raw50, raw99 = percentiles_us(raw)
+    via: dict[str, int] = {}
+    for r in records:
+        for v in r.done_via.values():
+            via[v] = via.get(v, 0) + 1
+    return {
+        "segments": len(records),
+        "segments_per_s": round(len(records) / elapsed, 1),
+        "handshake_us_p50": h50, "handshake_us_p99": h99,
+        "raw_roundtrip_us_p50": raw50, "raw_roundtrip_us_p99": raw99,
+        "overhead_ratio": round(h50 / raw50, 3),
+        "reads_per_segment": round(sum(r.reads for r in records) / len(records), 3),
+        "done_via": via, "backend": cfg.io.backend,
+    }  # fmt: skip
+
+
+def bench_plan(cell: CellConfig, segments: int, repeat: int) -> dict[str, Any]:
+    """Plan and fully validate one composed move (slide, lift and turn) of ``segments``
+    segments for the cell's two robots, ``repeat`` times; the example carry's grasps."""
+    from gateway.geometry import movefile, planner
+
+    req = movefile.loads(example_text(CARRY), f"<packaged {CARRY}>")
+    angle = 30.0
+    move = planner.Move(planner.MoveKind.COMPOSE, by=(0.0, 40.0, 10.0), angle=angle,
+                        about=planner.About(planner.PivotKind.FRACTION, fraction=0.5))  # fmt: skip
+    settings = replace(req.settings, max_segment_deg=angle / segments, max_segment_mm=1e6)
+    req = replace(req, moves=(move,), settings=settings)
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        result = planner.plan(cell, req)
+        times.append(time.perf_counter() - t0)
+    p50 = float(np.median(times))
+    return {
+        "segments": result.segments, "robots": len(result.robots), "repeat": repeat,
+        "plan_ms_p50": round(p50 * 1000, 2), "plan_ms_max": round(max(times) * 1000, 2),
+        "segments_per_s": round(result.segments / p50),
+        "linkage_error_mm_max": round(result.linkage_error_mm, 6),
+    }  # fmt: skip
+
+
+async def bench_carry(cfg: CellConfig | None, cell_text: str, move: str | None) -> dict[str, Any]:
+    """The same carry in lockstep and in timed mode: metrics from the controllers' own
+    timestamps. Without a cell file: the packaged simulated cell (CX scan, 16 ms) and the
+    demo's bar, cut into 1.5 mm segments for the statistics."""
+    import tempfile
+
+    from gateway.run.carry import Carry, CarryOptions
+    from gateway.run.journal import Journal
+    from gateway.simcell.wiring import SimulatedCell
+
+    if move is None:
+        move = with_settings(example_text(DEMO_CARRY), max_segment_mm=1.5)
+    out: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory() as state:
+        journal = Journal.in_dir(state)
+        try:
+            for mode in CarryMode:
+                # a measurement: timed mode runs even where the plan's skew budget is small
+                options = CarryOptions(mode=mode, block=20, check_timed=False)
+                if cfg is not None:
+                    result = await Carry(cfg, journal, cell_text=cell_text, options=options).run(
+                        move
+                    )
+                    scan = None
+                else:
+                    base = config_mod.load_default_sim()
+                    async with SimulatedCell(base, ephemeral=True) as sim:
+                        carry = Carry(sim.config(), journal, cell_text=cell_text, options=options)
+                        result = await carry.run(move)
+                    scan = base.robots[0].sim.scan_period_s * 1000.0
+                keys = ("segments", "skew_ms_p50", "skew_ms_p99", "gap_ms_p50", "gap_ms_p99",
+                        "checkpoint_gap_ms_p99", "total_s", "min_total_s",
+                        "grasp_error_mm_max")  # fmt: skip
+                out[mode] = {"scan_ms": scan, **{k: result.metrics[k] for k in keys}}
+                if mode == "timed":
+                    out[mode]["block"] = options.block
+        finally:
+            journal.close()
+    return out
+
+
+async def bench_daemon(seconds: float) -> dict[str, Any]:
+    """`cellsync serve` connected to a simulated cell (a child process each) for
+    ``seconds``: start-up to READY=1, then its resident memory and its CPU while idle."""
+    import os
+    import socket
+    import tempfile
+    from pathlib import Path
+
+    async with simulated_cell_process(scan_ms=16.0) as cfg:
+        with tempfile.TemporaryDirectory() as tmp:
+            cell = Path(tmp) / "cell.toml"
+            cell.write_text(config_mod.sim_text_with_ports(cfg))
+            notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            notify.bind(str(Path(tmp) / "notify"))
+            notify.setblocking(False)
+            env = {**os.environ, "NOTIFY_SOCKET": str(Path(tmp) / "notify")}
+            t0 = time.perf_counter()
+            proc = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "gateway.cli", "serve", "--config", str(cell),
+                "--runtime-dir", str(Path(tmp) / "run"),
+                stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL, env=env,
+            )  # fmt: skip
+            try:
+                loop = asyncio.get_running_loop()
+                while not (await asyncio.wait_for(loop.sock_recv(notify, 4096), 30)).startswith(
+                    b"READY=1"
+                ):
+                    pass
+                ready_s = time.perf_counter() - t0
+                cpu0, w0 = _cpu_s(proc.pid), time.perf_counter()
+                await asyncio.sleep(seconds)  # the idle period being measured
+                cpu1, w1 = _cpu_s(proc.pid), time.perf_counter()
+                rss_kb = _rss_kb(proc.pid)
+            finally:
+                proc.terminate()
+                await proc.wait()
+                notify.close()
+    return {
+        "ready_s": round(ready_s, 3), "rss_mb": round(rss_kb / 1024, 1),
+        "idle_cpu_percent": round(100.0 * (cpu1 - cpu0) / (w1 - w0), 2), "seconds": seconds,
+    }  # fmt: skip
+
+
+def _cpu_s(pid: int) -> float:
+    import os
+
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _rss_kb(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return 0
