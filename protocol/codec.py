@@ -115,7 +115,3 @@ def field_kinds(cls: type[Message]) -> dict[str, FieldKind]:
     spec = _BY_CLASS[cls]
     return dict(zip(spec.names, spec.kinds, strict=True))
 
-
-def verb_class(verb: str, sender: Role) -> type[Message] | None:
-    spec = _BY_SENDER[sender].get(verb)
-    return None if spec is None else spec.cls

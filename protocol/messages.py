@@ -101,7 +101,6 @@ SEQ = Int(0, 99_999)  # request sequence number; 0 = "no request" (ERR to an unp
 RUN = Int(1, 999_999)
 INDEX = Int(0, 999_999)
 SEGMENT = Int(1, 999_999)
-COUNT = Int(1, 999_999)
 MM = Real(-9_999.999, 9_999.999, 3)  # a Cartesian coordinate or a joint value
 DEG = Real(-9_999.999, 9_999.999, 3)
 SPEED = Real(0.0, 9_999.999, 3)  # mm/s (or deg/s for angular jogs)

@@ -134,10 +134,6 @@ class SimArm:
     def lefty(self) -> bool:
         return is_lefty(self.joints())
 
-    @property
-    def motion_end(self) -> float | None:
-        return None if self._motion is None else self._motion.t_end
-
     # -- commanding
 
     def stop(self) -> None:

@@ -94,7 +94,6 @@ class ControllerProgram:
         self.manual = False
         self.stall = 0.0  # fault hook: the next segment takes this much longer (obstructed)
         self._motion_timer: asyncio.TimerHandle | None = None
-        self._jog_timer: asyncio.TimerHandle | None = None
         self._scan_timer: asyncio.TimerHandle | None = None
         self._segment_started = 0.0
         self._segment_end = 0.0  # loop time the current segment's motion ends

@@ -54,7 +54,6 @@ class SimController:
         self.program.on_change = self._changed
         self._server: asyncio.Server | None = None
         self._writer: asyncio.StreamWriter | None = None
-        self._session_task: asyncio.Task[None] | None = None
         self._tasks: set[asyncio.Task[None]] = set()
         self._silent = asyncio.Event()
         self._speaking = asyncio.Event()

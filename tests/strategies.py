@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 from hypothesis import assume
@@ -47,6 +46,3 @@ def any_message(sender: m.Role | None = None) -> st.SearchStrategy[m.Message]:
     classes = [c for c in m.ALL_MESSAGES if sender is None or c.SENDER is sender]
     return st.one_of([message_of(c) for c in classes])
 
-
-def fields_of(msg: m.Message) -> dict[str, Any]:
-    return {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)}  # type: ignore[arg-type]

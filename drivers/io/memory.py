@@ -49,9 +49,6 @@ class MemoryModule:
                 for w in list(self._output_watchers):
                     w(n, v)
 
-    def drive_input(self, n: int, level: bool) -> None:
-        self.inputs[n] = level
-
 
 class MemoryIo(IoBackend):
     name = "memory"

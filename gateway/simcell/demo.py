@@ -26,7 +26,7 @@ from gateway.config import CellConfig
 from gateway.config.packaged import DEMO_CARRY, example_text
 from gateway.run.cell import Cell
 from gateway.run.journal import Journal
-from gateway.simcell import wiring as simwiring
+from gateway.simcell.wiring import SimulatedCell
 from protocol import messages as m
 from protocol.messages import ArmConfig, Trigger
 
@@ -111,10 +111,10 @@ class DoneWatch:
 async def run_demo(
     cfg: CellConfig, cell_text: str = ""
 ) -> tuple[list[RobotReport], dict[str, Any]]:
-    """Move each robot, then carry the bar of examples/demo-carry.toml in lockstep."""
+    """Move each robot, then carry the demo bar (config/examples/demo-carry.toml) in lockstep."""
     reports = {r.name: RobotReport(r.name) for r in cfg.robots}
     carried: dict[str, Any] = {}
-    async with simwiring.SimulatedCell(cfg, ephemeral=True) as sim:
+    async with SimulatedCell(cfg, ephemeral=True) as sim:
         cell = Cell(sim.config())
         try:
             await cell.connect()
@@ -139,7 +139,7 @@ async def run_demo(
     return list(reports.values()), carried
 
 
-async def _carry(sim: simwiring.SimulatedCell, cell_text: str) -> dict[str, Any]:
+async def _carry(sim: SimulatedCell, cell_text: str) -> dict[str, Any]:
     from gateway.run.carry import Carry
     from gateway.run.errors import CarryFault, CarryRefused
 

@@ -1,0 +1,124 @@
+"""The layer rule, checked on the source: imports flow one way.
+
+protocol <- drivers <- gateway; sim_controller uses protocol only; inside gateway:
+cli -> (simcell | daemon) -> run -> geometry -> config -> errors, and no import cycles
+(a module-level or a lazy import counts the same). Only gateway.simcell imports the
+simulator. protocol is sans-I/O and geometry pure computation: neither imports asyncio.
+"""
+
+from __future__ import annotations
+
+import ast
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGES = ("protocol", "drivers", "gateway", "sim_controller")
+# What each gateway layer may import of the gateway (besides itself).
+GATEWAY_LAYERS = {
+    "errors": set(),
+    "config": {"errors"},
+    "geometry": {"errors", "config"},
+    "run": {"errors", "config", "geometry"},
+    "daemon": {"errors", "config", "geometry", "run"},
+    "simcell": {"errors", "config", "geometry", "run"},
+    "cli": {"errors", "config", "geometry", "run", "daemon", "simcell"},
+}
+TOP_LEVEL = {"protocol": set(), "drivers": {"protocol"}, "sim_controller": {"protocol"},
+             "gateway": {"protocol", "drivers", "sim_controller"}}  # fmt: skip
+
+
+def modules() -> dict[str, Path]:
+    out = {}
+    for pkg in PACKAGES:
+        for path in (ROOT / pkg).rglob("*.py"):
+            name = ".".join(path.relative_to(ROOT).with_suffix("").parts)
+            out[name.removesuffix(".__init__")] = path
+    return out
+
+
+MODULES = modules()
+
+
+def imports(name: str, path: Path) -> set[str]:
+    """Every module this one imports, anywhere in it (lazy imports too), made absolute."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    found: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parts = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join([*parts, base] if base else parts)
+            subs = {f"{base}.{a.name}" for a in node.names} & MODULES.keys()
+            # "from pkg import mod" imports the module; anything else is the package's own
+            found.update(subs or {base})
+    return found
+
+
+GRAPH = {name: imports(name, path) for name, path in MODULES.items()}
+
+
+def layer(module: str) -> str:
+    parts = module.split(".")
+    return parts[1] if parts[0] == "gateway" and len(parts) > 1 else parts[0]
+
+
+@pytest.mark.parametrize("name", sorted(MODULES))
+def test_imports_flow_one_way(name: str) -> None:
+    top = name.split(".")[0]
+    ours = {m for m in GRAPH[name] if m.split(".")[0] in PACKAGES}
+    foreign = {m.split(".")[0] for m in ours} - {top} - TOP_LEVEL[top]
+    assert not foreign, f"{name} imports {sorted(foreign)}"
+    if top == "gateway" and "sim_controller" in {m.split(".")[0] for m in ours}:
+        assert layer(name) == "simcell", f"{name} imports the simulator"
+    if top == "gateway" and layer(name) in GATEWAY_LAYERS:
+        used = {layer(m) for m in ours if m.startswith("gateway.")} - {layer(name), "gateway"}
+        above = used - GATEWAY_LAYERS[layer(name)]
+        assert not above, f"{name} ({layer(name)}) imports the {sorted(above)} layer"
+
+
+def test_every_gateway_module_is_in_a_layer() -> None:
+    flat = [n for n in MODULES if n.startswith("gateway.") and layer(n) not in GATEWAY_LAYERS]
+    assert flat == []
+
+
+@pytest.mark.parametrize("name", sorted(n for n in MODULES if layer(n) in ("protocol", "geometry")))
+def test_protocol_and_geometry_do_no_io_loop(name: str) -> None:
+    assert not {"asyncio", "socket", "selectors"} & GRAPH[name], f"{name} imports an I/O loop"
+
+
+def test_no_import_cycles() -> None:
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    cycles: list[list[str]] = []
+
+    def visit(v: str) -> None:  # Tarjan's strongly connected components
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in sorted(GRAPH[v] & MODULES.keys()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                cycles.append(sorted(comp))
+
+    sys.setrecursionlimit(max(sys.getrecursionlimit(), 10_000))
+    for v in sorted(MODULES):
+        if v not in index:
+            visit(v)
+    assert cycles == []
