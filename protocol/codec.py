@@ -114,4 +114,3 @@ def field_kinds(cls: type[Message]) -> dict[str, FieldKind]:
     """The wire kind of each field of a message class (for generators and docs)."""
     spec = _BY_CLASS[cls]
     return dict(zip(spec.names, spec.kinds, strict=True))
-

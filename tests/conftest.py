@@ -1,14 +1,51 @@
-"""Shared fixtures: simulated controllers on ephemeral loopback ports."""
+"""Shared fixtures: simulated controllers on ephemeral loopback ports; and the check that
+no process a test started outlives the suite."""
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator
+import os
+import uuid
+from collections.abc import AsyncIterator, Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
 
 from drivers.link import ControllerLink, LinkConfig
 from sim_controller import ProgramSpec, SimController, SimControllerSpec
+
+# Every process the suite starts inherits this mark in its environment, so the check below
+# finds the ones still alive at the end, even those whose parent died (reparented to init).
+SESSION_MARK = "CELLSYNC_TEST_SESSION"
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    os.environ.setdefault(SESSION_MARK, uuid.uuid4().hex)
+
+
+def marked_processes(mark: str) -> list[tuple[int, str]]:
+    """(pid, command line) of every live process other than this one carrying the mark."""
+    needle = f"{SESSION_MARK}={mark}".encode()
+    found = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit() or int(proc.name) == os.getpid():
+            continue
+        try:
+            environ = (proc / "environ").read_bytes()
+            cmdline = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:  # gone meanwhile, or a zombie: not alive
+            continue
+        if needle in environ.split(b"\0"):
+            found.append((int(proc.name), cmdline.strip()))
+    return found
+
+
+@pytest.fixture(scope="session", autouse=True)
+def no_process_outlives_the_suite() -> Iterator[None]:
+    """Fails the suite if a daemon, simulator or CLI a test started is still running."""
+    yield
+    leaked = marked_processes(os.environ[SESSION_MARK])
+    assert leaked == [], f"processes started by the tests are still running: {leaked}"
 
 
 @pytest.fixture

@@ -45,4 +45,3 @@ def message_of(draw: st.DrawFn, cls: type[m.Message]) -> m.Message:
 def any_message(sender: m.Role | None = None) -> st.SearchStrategy[m.Message]:
     classes = [c for c in m.ALL_MESSAGES if sender is None or c.SENDER is sender]
     return st.one_of([message_of(c) for c in classes])
-

@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import Any
 
 from gateway.cli.output import ExitCode, fail
-from gateway.cli.progress import reporter
 from gateway.daemon.client import Endpoint, call, events, runtime_dir
 from gateway.errors import ApiCode, ApiError
 from gateway.run.vocabulary import RunEvent
@@ -76,6 +75,8 @@ def guard(args: argparse.Namespace, coro: Coroutine[Any, Any, int]) -> int:
 
 def follow(args: argparse.Namespace, ep: Endpoint, method: str, params: dict[str, Any]) -> int:
     """Ask the daemon to start a run, then show its run events until it ends."""
+    from gateway.cli.progress import reporter  # rich: only for the commands that show runs
+
     view = reporter(args.json)
 
     async def main() -> int:

@@ -13,8 +13,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
 import re
+import socket
 import sys
+import tempfile
 import time
 from collections.abc import AsyncIterator, Sequence
 from dataclasses import replace
@@ -32,6 +35,7 @@ from gateway.run.cell import Cell
 from gateway.run.iomap import IoMap, make_io
 from gateway.run.lockstep import Lockstep, parity
 from gateway.run.vocabulary import CarryMode
+from gateway.simcell.wiring import SimulatedCell
 from protocol import messages as m
 from protocol.errors import CellsyncError
 from protocol.messages import ArmConfig, StateFlag, Trigger
@@ -40,6 +44,7 @@ BENCH_RUN_ID = 900_001
 # A zero-length segment takes microseconds on the simulator and one cycle on a controller.
 SEGMENT_DEADLINE_S = 1.0
 SIM_START_TIMEOUT_S = 20.0
+DAEMON_READY_TIMEOUT_S = 30.0  # both links and the I/O module up, on a loaded machine
 
 
 def percentiles_us(samples: Sequence[float]) -> tuple[float, float]:
@@ -211,11 +216,8 @@ async def bench_carry(cfg: CellConfig | None, cell_text: str, move: str | None) 
     """The same carry in lockstep and in timed mode: metrics from the controllers' own
     timestamps. Without a cell file: the packaged simulated cell (CX scan, 16 ms) and the
     demo's bar, cut into 1.5 mm segments for the statistics."""
-    import tempfile
-
     from gateway.run.carry import Carry, CarryOptions
     from gateway.run.journal import Journal
-    from gateway.simcell.wiring import SimulatedCell
 
     if move is None:
         move = with_settings(example_text(DEMO_CARRY), max_segment_mm=1.5)
@@ -250,50 +252,66 @@ async def bench_carry(cfg: CellConfig | None, cell_text: str, move: str | None) 
 
 async def bench_daemon(seconds: float) -> dict[str, Any]:
     """`cellsync serve` connected to a simulated cell (a child process each) for
-    ``seconds``: start-up to READY=1, then its resident memory and its CPU while idle."""
-    import os
-    import socket
-    import tempfile
-    from pathlib import Path
-
-    async with simulated_cell_process(scan_ms=16.0) as cfg:
-        with tempfile.TemporaryDirectory() as tmp:
-            cell = Path(tmp) / "cell.toml"
-            cell.write_text(config_mod.sim_text_with_ports(cfg))
-            notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-            notify.bind(str(Path(tmp) / "notify"))
-            notify.setblocking(False)
-            env = {**os.environ, "NOTIFY_SOCKET": str(Path(tmp) / "notify")}
-            t0 = time.perf_counter()
-            proc = await asyncio.create_subprocess_exec(
-                sys.executable, "-m", "gateway.cli", "serve", "--config", str(cell),
-                "--runtime-dir", str(Path(tmp) / "run"),
-                stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL, env=env,
-            )  # fmt: skip
-            try:
-                loop = asyncio.get_running_loop()
-                while not (await asyncio.wait_for(loop.sock_recv(notify, 4096), 30)).startswith(
-                    b"READY=1"
-                ):
-                    pass
-                ready_s = time.perf_counter() - t0
-                cpu0, w0 = _cpu_s(proc.pid), time.perf_counter()
-                await asyncio.sleep(seconds)  # the idle period being measured
-                cpu1, w1 = _cpu_s(proc.pid), time.perf_counter()
-                rss_kb = _rss_kb(proc.pid)
-            finally:
-                proc.terminate()
-                await proc.wait()
-                notify.close()
+    ``seconds``: start-up to READY=1, then its resident memory and its CPU while idle.
+    Then SIGTERM to exit, with every controller answering and with one that is connected
+    but answers nothing (``stop_s``)."""
+    async with simulated_cell_process(scan_ms=16.0) as cfg, _daemon(cfg) as (proc, ready_s):
+        cpu0, w0 = _cpu_s(proc.pid), time.perf_counter()
+        await asyncio.sleep(seconds)  # the idle period being measured
+        cpu1, w1 = _cpu_s(proc.pid), time.perf_counter()
+        rss_kb = _rss_kb(proc.pid)
     return {
         "ready_s": round(ready_s, 3), "rss_mb": round(rss_kb / 1024, 1),
         "idle_cpu_percent": round(100.0 * (cpu1 - cpu0) / (w1 - w0), 2), "seconds": seconds,
+        "stop_s_all_answering": round(await _stop_time(silent=None), 3),
+        "stop_s": round(await _stop_time(silent="r2"), 3),
     }  # fmt: skip
 
 
-def _cpu_s(pid: int) -> float:
-    import os
+async def _stop_time(silent: str | None) -> float:
+    """SIGTERM to exit of a ready daemon; ``silent``: that controller (in this process, so
+    that it can be silenced) keeps its session open and stops answering just before."""
+    base = config_mod.load_default_sim()
+    async with SimulatedCell(base, ephemeral=True) as sim, _daemon(sim.config()) as (proc, _):
+        if silent is not None:
+            sim.controllers[silent].set_silent(True)
+        t0 = time.perf_counter()
+        proc.terminate()
+        await proc.wait()
+        return time.perf_counter() - t0
 
+
+@contextlib.asynccontextmanager
+async def _daemon(cfg: CellConfig) -> AsyncIterator[tuple[asyncio.subprocess.Process, float]]:
+    """`cellsync serve` on the cell ``cfg`` points at, once it has sent READY=1: the
+    process and its start-up time. Ended (and waited for) on the way out."""
+    with tempfile.TemporaryDirectory() as tmp:
+        cell = Path(tmp) / "cell.toml"
+        cell.write_text(config_mod.sim_text_with_ports(cfg))
+        notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        notify.bind(str(Path(tmp) / "notify"))
+        notify.setblocking(False)
+        env = {**os.environ, "NOTIFY_SOCKET": str(Path(tmp) / "notify")}
+        t0 = time.perf_counter()
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "gateway.cli", "serve", "--config", str(cell),
+            "--runtime-dir", str(Path(tmp) / "run"), "--state-dir", str(Path(tmp) / "state"),
+            stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL, env=env,
+        )  # fmt: skip
+        try:
+            loop = asyncio.get_running_loop()
+            async with asyncio.timeout(DAEMON_READY_TIMEOUT_S):
+                while not (await loop.sock_recv(notify, 4096)).startswith(b"READY=1"):
+                    pass
+            yield proc, time.perf_counter() - t0
+        finally:
+            if proc.returncode is None:
+                proc.terminate()
+                await proc.wait()
+            notify.close()
+
+
+def _cpu_s(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 

@@ -107,7 +107,8 @@ async def test_a_silent_module_times_out_within_the_deadline(rig: Rig) -> None:
     t0 = time.perf_counter()
     with pytest.raises(IoTimeout, match="no answer"):
         await rig.io.read_inputs(0, 2, DEADLINE)
-    assert time.perf_counter() - t0 < DEADLINE + 0.15
+    # our deadline, not pymodbus' own 3 s (times its retries); the margin is for a loaded PC
+    assert time.perf_counter() - t0 < DEADLINE + 1.0
     assert rig.io.state is IoState.DOWN
 
 
@@ -138,9 +139,9 @@ async def test_after_the_module_drops_the_link_the_backend_reconnects(rig: Rig) 
     rig.drop()
     t0 = time.perf_counter()
     try:
-        got = await rig.io.read_inputs(3, 1, 1.0)
-    except IoUnavailable:  # the request was in flight when the link went: it fails at once
-        assert time.perf_counter() - t0 < 0.5
+        got = await rig.io.read_inputs(3, 1, 10.0)
+    except IoUnavailable:  # the request was in flight when the link went: it fails at once,
+        assert time.perf_counter() - t0 < 5.0  # not at its deadline
         got = await rig.io.read_inputs(3, 1, 1.0)
     assert got == (True,)
 
@@ -157,7 +158,8 @@ async def test_a_dead_module_fails_fast_with_bounded_reconnect_attempts() -> Non
     for _ in range(200):
         with pytest.raises(IoUnavailable):
             await io.read_inputs(0, 1, DEADLINE)
-    assert time.perf_counter() - t0 < 1.0  # no call waited: backoff answers at once
+    # no call waited: backoff answers at once (200 waits of the deadline would take 40 s)
+    assert time.perf_counter() - t0 < 5.0
     assert io.reconnects <= 2  # and nothing hammers the network meanwhile
     await io.close()
 

@@ -21,6 +21,7 @@ from protocol import messages as m
 from protocol.messages import ArmConfig, ErrorCode, StateFlag, Trigger
 from sim_controller import SimController
 from tests.conftest import SimFactory, link_for
+from tests.support import download_and_arm
 
 
 class Inbox:
@@ -61,8 +62,7 @@ async def started_run(
     link: ControllerLink, run_id: int, path: list[PathPoint], trigger: Trigger = Trigger.NET
 ) -> None:
     """Download, arm and start a run (LEFTY, 0.1 mm start tolerance)."""
-    await PointDownload(link, run_id, path, ArmConfig.LEFTY).open()
-    await link.ok(m.Arm, run=run_id, trigger=trigger, tolerance=0.1, block=1)
+    await download_and_arm(link, run_id, path, trigger)
     await link.ok(m.Start, run=run_id)
 
 

@@ -6,7 +6,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
-import os
 import shutil
 import socket
 import subprocess
@@ -20,8 +19,7 @@ import pytest
 
 from gateway.config import load_cell, sim_text_with_ports
 from gateway.simcell.wiring import SimulatedCell
-
-CLI = [sys.executable, "-m", "gateway.cli"]
+from tests.support import cellsync, spawn_cellsync
 
 
 @dataclass
@@ -38,8 +36,8 @@ class Served:
         return await asyncio.wait_for(loop.sock_recv(self.notify, 4096), timeout)
 
     def cli(self, *args: str) -> subprocess.CompletedProcess[str]:
-        return subprocess.run([*CLI, *args, "--runtime-dir", str(self.runtime)],
-                              capture_output=True, text=True, timeout=30)  # fmt: skip
+        """`cellsync ARGS...` against this daemon."""
+        return cellsync(*args, "--runtime-dir", str(self.runtime), timeout=30)
 
 
 def cell_file(tmp: Path, sim: SimulatedCell, extra: str = "") -> Path:
@@ -67,21 +65,21 @@ async def serving(tmp_path: Path, extra: str = "") -> AsyncIterator[Served]:
         parent = Path(tempfile.mkdtemp(prefix="cellsync-run-", dir="/tmp"))
         parent.chmod(0o755)
         runtime = parent / "run"
-        env = {**os.environ, "NOTIFY_SOCKET": str(tmp_path / "notify"), "PYTHONUNBUFFERED": "1"}
         log = tmp_path / "daemon.log"
         with log.open("wb") as out:
-            proc = await asyncio.create_subprocess_exec(
-                *CLI, "serve", "--config", str(cell_file(tmp_path, sim, extra)),
+            proc = await spawn_cellsync(
+                "serve", "--config", str(cell_file(tmp_path, sim, extra)),
                 "--runtime-dir", str(runtime), "--state-dir", str(tmp_path / "state"),
-                stdout=out, stderr=asyncio.subprocess.DEVNULL, env=env,
+                stdout=out.fileno(), extra_env={"NOTIFY_SOCKET": str(tmp_path / "notify")},
             )  # fmt: skip
         s = Served(sim, proc, notify, runtime, tmp_path / "state", log)
         try:
             yield s
         finally:
-            if proc.returncode is None:
-                proc.kill()
-                await proc.wait()
+            # s.proc, not proc: a test may have replaced the daemon (a restart)
+            if s.proc.returncode is None:
+                s.proc.kill()
+                await s.proc.wait()
             notify.close()
             shutil.rmtree(parent, ignore_errors=True)
 

@@ -5,11 +5,9 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 import random
 import signal
 import sqlite3
-import sys
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -30,6 +28,7 @@ from gateway.run.lockstep import Lockstep
 from gateway.simcell.wiring import SimulatedCell
 from protocol import messages as m
 from protocol.messages import StateFlag
+from tests.support import sim_config, spawn_cellsync
 
 MOVE = example_text(DEMO_CARRY)
 CFG, CELL_TEXT = load_cell(None)
@@ -72,8 +71,7 @@ class Rig:
 @pytest.fixture
 async def rig(tmp_path: Path, request: pytest.FixtureRequest) -> AsyncIterator[Rig]:
     scan = getattr(request, "param", 0.0)
-    robots = tuple(replace(r, sim=replace(r.sim, scan_period_s=scan)) for r in CFG.robots)
-    async with SimulatedCell(replace(CFG, robots=robots), ephemeral=True) as sim:
+    async with SimulatedCell(sim_config(scan_s=scan), ephemeral=True) as sim:
         journal = Journal(tmp_path / "journal.sqlite3")
         try:
             yield Rig(sim, sim.config(), journal, tmp_path)
@@ -317,13 +315,12 @@ async def test_the_gateway_killed_mid_run_leaves_a_consistent_journal_and_resume
 ) -> None:
     cell_file = rig.state_dir / "cell.toml"
     cell_file.write_text(config_mod.sim_text_with_ports(rig.cfg))
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     move = rig.state_dir / "carry.toml"
     move.write_text(MOVE)
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "gateway.cli", "run", "carry", str(move), "--config", str(cell_file),
+    proc = await spawn_cellsync(
+        "run", "carry", str(move), "--config", str(cell_file),
         "--state-dir", str(rig.state_dir / "state"), "--json",
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, env=env,
+        stdout=asyncio.subprocess.PIPE,
     )  # fmt: skip
     assert proc.stdout is not None
     async with asyncio.timeout(30):

@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 import re
 import signal
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -16,13 +14,10 @@ import pytest
 from drivers.link import ControllerLink, LinkConfig
 from gateway import config as config_mod
 from protocol import messages as m
+from tests.support import CLI, cellsync, spawn_cellsync
+from tests.support import env as child_env
 
-CLI = [sys.executable, "-m", "gateway.cli"]
-ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
-
-
-def run(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout, env=ENV)
+run = cellsync  # `cellsync ARGS...` to its end
 
 
 def test_demo_json_reports_both_robots_connected_and_moved() -> None:
@@ -72,10 +67,9 @@ def test_a_bad_demo_config_exits_2_before_anything_starts(tmp_path: Path) -> Non
 
 
 async def test_sim_serves_a_cell_that_a_link_drives_and_stops_on_sigterm() -> None:
-    proc = await asyncio.create_subprocess_exec(
-        *CLI, "sim", "--ephemeral", stdout=asyncio.subprocess.PIPE,
-        stderr=asyncio.subprocess.PIPE, env=ENV,
-    )  # fmt: skip
+    proc = await spawn_cellsync(
+        "sim", "--ephemeral", stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE
+    )
     try:
         assert proc.stdout is not None
         ports = {}
@@ -191,10 +185,14 @@ async def test_run_carry_runs_and_lists_refuses_and_shows(tmp_path: Path) -> Non
         cell_file = tmp_path / "cell.toml"
         cell_file.write_text(config_mod.sim_text_with_ports(live))
         common = ["--config", str(cell_file), "--state-dir", str(tmp_path / "state")]
-        proc = await asyncio.create_subprocess_exec(
-            *CLI, "run", "carry", "gateway/config/examples/demo-carry.toml", *common, "--json",
-            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, env=ENV,
-        )  # fmt: skip
+        proc = await spawn_cellsync(
+            "run",
+            "carry",
+            "gateway/config/examples/demo-carry.toml",
+            *common,
+            "--json",
+            stdout=asyncio.subprocess.PIPE,
+        )
         out, _ = await proc.communicate()
         assert proc.returncode == 0
         events = [json.loads(line) for line in out.decode().splitlines()]
@@ -207,10 +205,9 @@ async def test_run_carry_runs_and_lists_refuses_and_shows(tmp_path: Path) -> Non
             .replace("pose = [325.0, -275.0, 337.0, -90.0]", "pose = [320.0, -275.0, 337.0, -90.0]")
         )  # fmt: skip
         bad.write_text(shifted)
-        proc = await asyncio.create_subprocess_exec(
-            *CLI, "run", "carry", str(bad), *common, "--json",
-            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, env=ENV,
-        )  # fmt: skip
+        proc = await spawn_cellsync(
+            "run", "carry", str(bad), *common, "--json", stdout=asyncio.subprocess.PIPE
+        )
         out, _ = await proc.communicate()
         assert proc.returncode == 2
         refusal = json.loads(out.decode().splitlines()[-1])
@@ -286,9 +283,9 @@ def test_bash_completion_completes_commands_and_options() -> None:
 def test_bad_ops_arguments_are_refused_before_any_daemon_is_asked(
     args: tuple[str, ...], text: str, tmp_path: Path
 ) -> None:
-    env = {k: v for k, v in ENV.items() if k != "CELLSYNC_TOKEN"}
+    no_token = {k: v for k, v in child_env().items() if k != "CELLSYNC_TOKEN"}
     proc = subprocess.run([*CLI, *args, "--json", "--runtime-dir", str(tmp_path / "none")],
-                          capture_output=True, text=True, timeout=30, env=env)  # fmt: skip
+                          capture_output=True, text=True, timeout=30, env=no_token)  # fmt: skip
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert text in json.loads(proc.stdout)["error"]
 

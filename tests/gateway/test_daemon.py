@@ -7,12 +7,12 @@ import asyncio
 import json
 import os
 import signal
-import subprocess
 from pathlib import Path
 
 import pytest
 
-from tests.gateway.conftest import CLI, Served, ask_as_nobody
+from tests.gateway.conftest import Served, ask_as_nobody
+from tests.support import cellsync, cellsync_async, spawn_cellsync
 
 
 async def test_ready_status_and_a_clean_stop_on_sigterm(served: Served) -> None:
@@ -76,8 +76,7 @@ async def test_a_client_of_another_uid_is_refused(served: Served) -> None:
 
 
 def test_the_cli_says_when_no_daemon_runs(tmp_path: Path) -> None:
-    out = subprocess.run([*CLI, "status", "--json", "--runtime-dir", str(tmp_path)],
-                         capture_output=True, text=True, timeout=30)  # fmt: skip
+    out = cellsync("status", "--json", "--runtime-dir", str(tmp_path), timeout=30)
     assert out.returncode == 3
     assert "not reachable" in json.loads(out.stdout)["error"]
 
@@ -85,8 +84,9 @@ def test_the_cli_says_when_no_daemon_runs(tmp_path: Path) -> None:
 def test_the_daemon_does_not_start_on_a_bad_config(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text('[cell]\nname = "x"\n[[robot]]\nname = "r1"\nhost = "h"\nport = 0\n')
-    out = subprocess.run([*CLI, "serve", "--config", str(bad), "--runtime-dir", str(tmp_path / "run")],
-                         capture_output=True, text=True, timeout=30)  # fmt: skip
+    out = cellsync(
+        "serve", "--config", str(bad), "--runtime-dir", str(tmp_path / "run"), timeout=30
+    )
     assert out.returncode == 2
     assert "robot[0].port: must be within 1..65535" in out.stderr
     assert not (tmp_path / "run").exists()
@@ -137,21 +137,33 @@ async def test_subscribers_get_link_events_as_they_happen(served: Served) -> Non
 
 async def test_status_watch_prints_a_line_at_every_change(served: Served) -> None:
     await served.datagram()
-    watch = await asyncio.create_subprocess_exec(
-        *CLI, "status", "--watch", "--json", "--runtime-dir", str(served.runtime),
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
-    )  # fmt: skip
+    watch = await spawn_cellsync(
+        "status",
+        "--watch",
+        "--json",
+        "--runtime-dir",
+        str(served.runtime),
+        stdout=asyncio.subprocess.PIPE,
+    )
     try:
         assert watch.stdout is not None
         first = json.loads(await asyncio.wait_for(watch.stdout.readline(), 10))
         assert {r["link"] for r in first["robots"]} == {"ready"}
-        served.sim.controllers["r2"].drop_connection()
-        async with asyncio.timeout(10):  # a line with r2 down, then one with it back
-            seen = []
-            while "ready" not in seen[1:]:
-                st = json.loads(await watch.stdout.readline())
-                seen.append(next(r["link"] for r in st["robots"] if r["name"] == "r2"))
-        assert any(s != "ready" for s in seen)
+        r2 = served.sim.controllers["r2"]
+        r2.set_silent(True)  # it answers no HELLO: r2 stays down until the watch has shown it
+        r2.drop_connection()
+
+        async def r2_link() -> str:
+            st = json.loads(await watch.stdout.readline())
+            return str(next(r["link"] for r in st["robots"] if r["name"] == "r2"))
+
+        async with asyncio.timeout(30):  # a line with r2 down, then one with it back
+            while (down := await r2_link()) == "ready":
+                pass
+            r2.set_silent(False)
+            while await r2_link() != "ready":
+                pass
+        assert down in ("backoff", "connecting", "handshaking")
     finally:
         watch.terminate()
         await watch.wait()
@@ -182,10 +194,9 @@ async def test_run_carry_goes_through_the_daemon_when_it_runs(served: Served) ->
     assert events[0]["event"] == "start" and events[-1]["event"] == "done"
     run_id = events[-1]["run"]
     # the daemon journals in its own state directory
-    shown = await asyncio.to_thread(
-        subprocess.run, [*CLI, "runs", "show", str(run_id), "--json", "--state-dir", str(served.state)],
-        capture_output=True, text=True, timeout=30,
-    )  # fmt: skip
+    shown = await cellsync_async(
+        "runs", "show", str(run_id), "--json", "--state-dir", str(served.state), timeout=30
+    )
     assert json.loads(shown.stdout)["outcome"] == "done"
     bad = await asyncio.to_thread(
         served.cli, "run", "carry", "gateway/config/examples/carry.toml", "--json"
@@ -202,10 +213,14 @@ async def test_the_daemon_killed_mid_run_and_restarted_resumes_from_the_controll
     await served.datagram()
     stream = events(served.runtime)
     await anext(stream)
-    run = await asyncio.create_subprocess_exec(
-        *CLI, "run", "carry", "gateway/config/examples/demo-carry.toml", "--json", "--runtime-dir",
-        str(served.runtime), stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL,
-    )  # fmt: skip
+    run = await spawn_cellsync(
+        "run",
+        "carry",
+        "gateway/config/examples/demo-carry.toml",
+        "--json",
+        "--runtime-dir",
+        str(served.runtime),
+    )
     async with asyncio.timeout(20):
         async for event in stream:
             if event.get("event") == "run.segment" and event["done"] >= 10:
@@ -217,12 +232,16 @@ async def test_the_daemon_killed_mid_run_and_restarted_resumes_from_the_controll
     for ctl in served.sim.controllers.controllers:  # the controllers hold the robots
         await ctl.wait_until(lambda c=ctl: not c.connected and not c.arm.moving(), timeout=5)
     # a new daemon on the same state and runtime directories
-    env = {**os.environ, "NOTIFY_SOCKET": str(tmp_path / "notify"), "PYTHONUNBUFFERED": "1"}
-    served.proc = await asyncio.create_subprocess_exec(
-        *CLI, "serve", "--config", str(tmp_path / "cell.toml"), "--runtime-dir", str(served.runtime),
-        "--state-dir", str(served.state), stdout=asyncio.subprocess.DEVNULL,
-        stderr=asyncio.subprocess.DEVNULL, env=env,
-    )  # fmt: skip
+    served.proc = await spawn_cellsync(
+        "serve",
+        "--config",
+        str(tmp_path / "cell.toml"),
+        "--runtime-dir",
+        str(served.runtime),
+        "--state-dir",
+        str(served.state),
+        extra_env={"NOTIFY_SOCKET": str(tmp_path / "notify")},
+    )
     assert (await served.datagram()).startswith(b"READY=1")
     status = json.loads((await asyncio.to_thread(served.cli, "status", "--json")).stdout)
     segments = {r["name"]: r["segment"] for r in status["robots"]}
@@ -230,10 +249,7 @@ async def test_the_daemon_killed_mid_run_and_restarted_resumes_from_the_controll
         len(set(segments.values())) == 1 and min(segments.values()) >= 10
     )  # state from the controllers
     assert all("FAULT" in r["flags"] for r in status["robots"])  # the session was lost mid-run
-    listed = await asyncio.to_thread(
-        subprocess.run, [*CLI, "runs", "--json", "--state-dir", str(served.state)],
-        capture_output=True, text=True, timeout=30,
-    )  # fmt: skip
+    listed = await cellsync_async("runs", "--json", "--state-dir", str(served.state), timeout=30)
     assert json.loads(listed.stdout)[0]["outcome"] == "running"  # journal intact: it never ended
     cleared = await asyncio.to_thread(served.cli, "reset", "--json")  # the operator clears them
     assert json.loads(cleared.stdout) == {"reset": ["r1", "r2"], "refused": {}}
@@ -285,3 +301,31 @@ async def test_the_watchdog_pings_only_while_the_daemon_is_healthy(
             stop.set()
             await task
             sock.close()
+
+
+async def test_status_keeps_every_field_while_a_link_reconnects(served: Served) -> None:
+    from gateway.daemon.client import events
+
+    await served.datagram()
+    stream = events(served.runtime)
+    await anext(stream)
+    r2 = served.sim.controllers["r2"]
+    r2.set_silent(True)  # it answers no HELLO: r2 stays down while we look
+    r2.drop_connection()
+    async with asyncio.timeout(30):
+        async for event in stream:
+            if (
+                event.get("event") == "link"
+                and event["robot"] == "r2"
+                and event["state"] != "ready"
+            ):
+                break
+    await stream.aclose()
+    out = await asyncio.to_thread(served.cli, "status", "--json")
+    st = json.loads(out.stdout)
+    up, down = (next(r for r in st["robots"] if r["name"] == n) for n in ("r1", "r2"))
+    r2.set_silent(False)
+    assert up["link"] == "ready" and down["link"] != "ready"
+    assert set(down) == set(up)  # no key vanishes: unknown values are null
+    assert all(down[k] is None for k in ("mode", "joints", "pose", "flags", "run", "segment"))
+    assert up["pose"] is not None and up["jog_caps"] == {"mmps": 250.0, "degps": 60.0}

@@ -9,9 +9,8 @@ from dataclasses import dataclass, replace
 
 import pytest
 
-from drivers.download import PathPoint, PointDownload
+from drivers.download import PathPoint
 from drivers.io.base import IoBackend
-from gateway import config as config_mod
 from gateway.config import CellConfig, IoConfig
 from gateway.run.cell import Cell
 from gateway.run.iomap import IoMap, make_io
@@ -20,6 +19,7 @@ from gateway.simcell.wiring import SimulatedCell
 from protocol import messages as m
 from protocol.messages import ArmConfig, StateFlag, Trigger
 from sim_controller import SimController
+from tests.support import download_and_arm, sim_config
 
 RUN = 77
 SEGMENTS = 6
@@ -57,8 +57,7 @@ class Rig:
                 for k in range(1, SEGMENTS + 1)
             ]  # fmt: skip
             cfg = ArmConfig.LEFTY if st.state_flags & StateFlag.LEFTY else ArmConfig.RIGHTY
-            await PointDownload(link, self.engine.run_id, path, cfg).open()
-            await link.ok(m.Arm, run=self.engine.run_id, trigger=Trigger.IO, tolerance=0.1, block=1)
+            await download_and_arm(link, self.engine.run_id, path, Trigger.IO, cfg)
         await self.engine.confirm_ready()
         for link in self.cell.links.values():
             await link.ok(m.Start, run=self.engine.run_id)
@@ -77,14 +76,12 @@ class Rig:
 @pytest.fixture
 async def rig(request: pytest.FixtureRequest) -> AsyncIterator[Rig]:
     backend, scan = getattr(request, "param", ("modbus-tcp", 0.0))
-    base = config_mod.load_default_sim()
-    robots = tuple(
-        replace(r, sim=replace(r.sim, scan_period_s=scan, scan_jitter_s=scan / 8))
-        for r in base.robots
+    cfg = sim_config(
+        scan_s=scan, jitter_s=scan / 8, io=replace(IO_BACKENDS[backend], timeout_s=0.2)
     )
     if backend == "serial-gpio":  # one pin is one line: go on 0-1, done on 2-3
-        robots = tuple(replace(r, io=replace(r.io, done=r.io.done + 2)) for r in robots if r.io)
-    cfg = replace(base, robots=robots, io=replace(IO_BACKENDS[backend], timeout_s=0.2))
+        robots = tuple(replace(r, io=replace(r.io, done=r.io.done + 2)) for r in cfg.robots if r.io)
+        cfg = replace(cfg, robots=robots)
     async with SimulatedCell(cfg, ephemeral=True) as sim:
         live = sim.config()
         assert live.io is not None

@@ -26,7 +26,8 @@ from gateway.daemon.jog import HOLD_TTL_MS
 from gateway.geometry.frames import to_cell, tool_to_base
 from sim_controller import SimController
 from sim_controller.program import RunPhase
-from tests.gateway.conftest import CLI, Served, ask_as_nobody, serving
+from tests.gateway.conftest import Served, ask_as_nobody, serving
+from tests.support import cellsync, cellsync_async, spawn_cellsync
 
 DEMO = "gateway/config/examples/demo-carry.toml"
 
@@ -66,10 +67,15 @@ async def first(
 
 async def start_run(served: Served) -> asyncio.subprocess.Process:
     """`cellsync run carry` of the demo's bar through the daemon, its events on stdout."""
-    return await asyncio.create_subprocess_exec(
-        *CLI, "run", "carry", DEMO, "--json", "--runtime-dir", str(served.runtime),
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
-    )  # fmt: skip
+    return await spawn_cellsync(
+        "run",
+        "carry",
+        DEMO,
+        "--json",
+        "--runtime-dir",
+        str(served.runtime),
+        stdout=asyncio.subprocess.PIPE,
+    )
 
 
 def test_the_tool_frame_turns_with_the_tools_yaw() -> None:
@@ -167,10 +173,9 @@ class Terminal:
 async def on_terminal(served: Served, *args: str) -> AsyncIterator[Terminal]:
     """Start the CLI on a pseudo-terminal; yields once it shows its keys."""
     master, slave = pty.openpty()
-    proc = await asyncio.create_subprocess_exec(
-        *CLI, *args, "--runtime-dir", str(served.runtime), stdin=slave, stdout=slave,
-        stderr=slave,
-    )  # fmt: skip
+    proc = await spawn_cellsync(
+        *args, "--runtime-dir", str(served.runtime), stdin=slave, stdout=slave, stderr=slave
+    )
     os.close(slave)
     try:
         await asyncio.to_thread(_read_until, master, "x quits")
@@ -223,10 +228,7 @@ async def test_a_linked_jog_moves_the_carried_object_and_both_robots_with_it(
     middle = (q1[:2] + q2[:2]) / 2
     assert (t1[:2] + t2[:2]) / 2 == pytest.approx(middle, abs=1e-3)
     assert t1[3] - q1[3] == pytest.approx(5.0, abs=1e-3)
-    runs = await asyncio.to_thread(
-        subprocess.run, [*CLI, "runs", "--json", "--state-dir", str(served.state)],
-        capture_output=True, text=True, timeout=30,
-    )  # fmt: skip
+    runs = await cellsync_async("runs", "--json", "--state-dir", str(served.state), timeout=30)
     rows = json.loads(runs.stdout)
     assert all(r["started_by"].endswith("), linked jog") for r in rows[:2])
     far = await cli(served, "jog", "--linked", "--by", "0", "900", "0", "--json")
@@ -281,8 +283,7 @@ async def test_the_tcp_listener_serves_only_clients_with_the_token(tmp_path: Pat
         connect = ["--connect", f"127.0.0.1:{port}"]
 
         def tcp(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
-            return subprocess.run([*CLI, *args, *connect], capture_output=True, text=True,
-                                  timeout=30, env={**os.environ, **(env or {})})  # fmt: skip
+            return cellsync(*args, *connect, timeout=30, extra_env=env)
 
         ok = await asyncio.to_thread(tcp, "status", "--json", "--token-file", str(token))
         assert ok.returncode == 0, ok.stdout + ok.stderr
@@ -316,10 +317,7 @@ async def test_the_daemon_refuses_to_start_with_a_token_others_can_read(tmp_path
     async with serving(tmp_path, extra) as served:
         assert await asyncio.wait_for(served.proc.wait(), 20) == 2
         assert not (served.runtime / "control.sock").exists()
-    err = await asyncio.to_thread(
-        subprocess.run, [*CLI, "serve", "--config", str(tmp_path / "cell.toml")],
-        capture_output=True, text=True, timeout=30,
-    )  # fmt: skip
+    err = await cellsync_async("serve", "--config", str(tmp_path / "cell.toml"), timeout=30)
     assert err.returncode == 2
     assert "daemon.token_file: " in err.stderr and "is readable by others" in err.stderr
     assert "daemon.group: no group 'no-such-group-here'" in err.stderr
@@ -339,9 +337,8 @@ async def test_sigterm_mid_run_stops_both_robots_at_a_boundary(served: Served) -
     assert not any(c.arm.moving() for c in ctls)
     assert len({c.program.run.done_segment for c in ctls if c.program.run}) <= 1
     shown = await asyncio.to_thread(
-        subprocess.run, [*CLI, "runs", "show", str(event["run"]), "--json", "--state-dir",
-                         str(served.state)], capture_output=True, text=True, timeout=30,
-    )  # fmt: skip
+        cellsync, "runs", "show", str(event["run"]), "--json", "--state-dir", str(served.state)
+    )
     row = json.loads(shown.stdout)
     assert row["outcome"] == "stopped"
     done = row["last_completed"]
@@ -367,10 +364,7 @@ async def test_a_linked_hold_moves_the_object_while_the_key_is_held(served: Serv
     assert 4.0 < d1[1] < 20 * (0.8 + HOLD_TTL_MS / 1000) + 2.0  # +y, about as long as held
     assert stopped_after < HOLD_TTL_MS / 1000 + 1.0  # the lease, one 2 mm segment, a margin
     assert math.dist(q1[:2], q2[:2]) == pytest.approx(250.0, abs=0.05)
-    listed = await asyncio.to_thread(
-        subprocess.run, [*CLI, "runs", "--json", "--state-dir", str(served.state)],
-        capture_output=True, text=True, timeout=30,
-    )  # fmt: skip
+    listed = await cellsync_async("runs", "--json", "--state-dir", str(served.state), timeout=30)
     rows = json.loads(listed.stdout)
     assert rows[0]["outcome"] == "stopped" and rows[0]["started_by"].endswith("(hold)")
 

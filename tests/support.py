@@ -1,0 +1,74 @@
+"""What the test files share: the `cellsync` command run as a user runs it, the packaged
+simulated cell with a test's overrides, and the download / ARM sequence of a run.
+
+Every process a test starts carries $CELLSYNC_TEST_SESSION (set in tests/conftest.py),
+which is how the suite finds any that outlive it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import subprocess
+import sys
+from dataclasses import replace
+
+from drivers.download import PathPoint, PointDownload
+from drivers.link import ControllerLink
+from gateway.config import CellConfig, IoConfig, load_default_sim
+from protocol import messages as m
+from protocol.messages import ArmConfig, Trigger
+
+CLI = [sys.executable, "-m", "gateway.cli"]
+
+
+def env(extra: dict[str, str] | None = None) -> dict[str, str]:
+    """The environment of a child: this one's (the session mark too), unbuffered."""
+    return {**os.environ, "PYTHONUNBUFFERED": "1", **(extra or {})}
+
+
+def cellsync(*args: str, timeout: float = 60, extra_env: dict[str, str] | None = None,
+             input: str | None = None) -> subprocess.CompletedProcess[str]:  # fmt: skip
+    """`cellsync ARGS...` to its end: exit code, stdout and stderr."""
+    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout,
+                          env=env(extra_env), input=input)  # fmt: skip
+
+
+async def cellsync_async(*args: str, **kw: object) -> subprocess.CompletedProcess[str]:
+    """cellsync() from async code: the event loop (and the simulated cell) keeps running."""
+    return await asyncio.to_thread(cellsync, *args, **kw)  # type: ignore[arg-type]
+
+
+async def spawn_cellsync(*args: str, extra_env: dict[str, str] | None = None,
+                         stdin: int | None = None,
+                         stdout: int | None = asyncio.subprocess.DEVNULL,
+                         stderr: int | None = asyncio.subprocess.DEVNULL,
+                         ) -> asyncio.subprocess.Process:  # fmt: skip
+    """`cellsync ARGS...` started in the background; the caller waits for (or kills) it."""
+    return await asyncio.create_subprocess_exec(*CLI, *args, stdin=stdin, stdout=stdout,
+                                                stderr=stderr, env=env(extra_env))  # fmt: skip
+
+
+def sim_config(scan_s: float | None = None, jitter_s: float | None = None,
+               io: IoConfig | None = None) -> CellConfig:  # fmt: skip
+    """The packaged simulated cell, with every robot's I/O scan (and jitter) and the I/O
+    module replaced where given."""
+    base = load_default_sim()
+    robots = tuple(
+        replace(r, sim=replace(
+            r.sim,
+            scan_period_s=r.sim.scan_period_s if scan_s is None else scan_s,
+            scan_jitter_s=r.sim.scan_jitter_s if jitter_s is None else jitter_s,
+        ))
+        for r in base.robots
+    )  # fmt: skip
+    return replace(base, robots=robots, io=base.io if io is None else io)
+
+
+async def download_and_arm(link: ControllerLink, run_id: int, path: list[PathPoint],
+                           trigger: Trigger, config: ArmConfig = ArmConfig.LEFTY,
+                           tolerance: float = 0.1) -> None:  # fmt: skip
+    """A run's point list downloaded (count and checksum confirmed) and ARMed; START is
+    the caller's, once every controller is armed."""
+    await PointDownload(link, run_id, path, config).open()
+    await link.ok(m.Arm, run=run_id, trigger=trigger, tolerance=tolerance, block=1)
