@@ -11,7 +11,12 @@ import asyncio
 import os
 import subprocess
 import sys
+import tomllib
+from collections.abc import Callable
 from dataclasses import replace
+from typing import Any
+
+import tomli_w
 
 from drivers.download import PathPoint, PointDownload
 from drivers.link import ControllerLink
@@ -47,6 +52,13 @@ async def spawn_cellsync(*args: str, extra_env: dict[str, str] | None = None,
     """`cellsync ARGS...` started in the background; the caller waits for (or kills) it."""
     return await asyncio.create_subprocess_exec(*CLI, *args, stdin=stdin, stdout=stdout,
                                                 stderr=stderr, env=env(extra_env))  # fmt: skip
+
+
+def edited(toml_text: str, change: Callable[[dict[str, Any]], object]) -> str:
+    """A TOML file's text after ``change`` edited its parsed document."""
+    doc = tomllib.loads(toml_text)
+    change(doc)
+    return tomli_w.dumps(doc)
 
 
 def sim_config(scan_s: float | None = None, jitter_s: float | None = None,

@@ -17,7 +17,7 @@ import pytest
 
 from gateway import config as config_mod
 from gateway.config import load_cell
-from gateway.config.packaged import DEMO_CARRY, example_text
+from gateway.config.packaged import DEMO_CARRY, example_text, with_settings
 from gateway.geometry import movefile
 from gateway.geometry.planner import plan
 from gateway.run.carry import Carry, CarryOptions
@@ -28,7 +28,7 @@ from gateway.run.lockstep import Lockstep
 from gateway.simcell.wiring import SimulatedCell
 from protocol import messages as m
 from protocol.messages import StateFlag
-from tests.support import sim_config, spawn_cellsync
+from tests.support import edited, sim_config, spawn_cellsync
 
 MOVE = example_text(DEMO_CARRY)
 CFG, CELL_TEXT = load_cell(None)
@@ -110,7 +110,7 @@ async def test_a_lockstep_carry_runs_to_the_end_and_is_journalled(rig: Rig) -> N
     assert sum(e["event"] == "segment" for e in events) == SEGMENTS
 
 
-SLOW = MOVE.replace("speed_mmps = 150.0", "speed_mmps = 20.0")  # skew budget 2.5 ms
+SLOW = with_settings(MOVE, speed_mmps=20.0)  # skew budget 2.5 ms
 
 
 async def test_timed_mode_is_refused_where_the_skew_budget_is_too_small(rig: Rig) -> None:
@@ -144,7 +144,7 @@ async def test_robots_away_from_the_start_are_refused_and_not_moved(rig: Rig) ->
 
 
 async def test_an_invalid_plan_is_refused_before_anything_moves(rig: Rig) -> None:
-    bad = MOVE.replace("by = [0.0, 40.0, 10.0]", "by = [0.0, 400.0, 10.0]")
+    bad = edited(MOVE, lambda doc: doc["move"][0].update(by=[0.0, 400.0, 10.0]))
     with pytest.raises(CarryRefused, match="the plan is not valid: move 1"):
         await rig.carry().run(bad)
     assert rig.journal.runs() == []

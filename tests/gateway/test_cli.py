@@ -8,13 +8,14 @@ import re
 import signal
 import subprocess
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 from drivers.link import ControllerLink, LinkConfig
 from gateway import config as config_mod
 from protocol import messages as m
-from tests.support import CLI, cellsync, spawn_cellsync
+from tests.support import CLI, cellsync, edited, spawn_cellsync
 from tests.support import env as child_env
 
 run = cellsync  # `cellsync ARGS...` to its end
@@ -129,7 +130,7 @@ def test_plan_prints_the_summary_and_bad_plans_exit_2_naming_the_move(tmp_path: 
     assert out["closest_joint_limit"]["robot"] in ("r1", "r2")
     bad = tmp_path / "far.toml"
     text = Path("gateway/config/examples/carry.toml").read_text()
-    bad.write_text(text.replace("by = [0.0, 60.0, 0.0]", "by = [0.0, 600.0, 0.0]"))
+    bad.write_text(edited(text, lambda doc: doc["move"][1].update(by=[0.0, 600.0, 0.0])))
     proc = run("plan", str(bad), "--json")
     assert proc.returncode == 2
     out = json.loads(proc.stdout)
@@ -199,11 +200,13 @@ async def test_run_carry_runs_and_lists_refuses_and_shows(tmp_path: Path) -> Non
         assert events[0]["event"] == "start" and events[-1]["event"] == "done"
         # the robots now stand at the end (= the start: the carry is closed) ... move one away
         bad = tmp_path / "far.toml"
-        shifted = (  # the whole object 5 mm along the cell's x: the same length, elsewhere
-            Path("gateway/config/examples/demo-carry.toml").read_text()
-            .replace("pose = [325.0, 275.0, 337.0, 90.0]", "pose = [330.0, 275.0, 337.0, 90.0]")
-            .replace("pose = [325.0, -275.0, 337.0, -90.0]", "pose = [320.0, -275.0, 337.0, -90.0]")
-        )  # fmt: skip
+
+        def shift(doc: dict[str, Any]) -> None:  # the object 5 mm along the cell's x
+            r1, r2 = doc["grasp"]  # r2's frame is turned by 180 deg: its -x is the cell's +x
+            r1["pose"][0] += 5.0
+            r2["pose"][0] -= 5.0
+
+        shifted = edited(Path("gateway/config/examples/demo-carry.toml").read_text(), shift)
         bad.write_text(shifted)
         proc = await spawn_cellsync(
             "run", "carry", str(bad), *common, "--json", stdout=asyncio.subprocess.PIPE

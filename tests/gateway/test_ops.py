@@ -27,7 +27,7 @@ from gateway.geometry.frames import to_cell, tool_to_base
 from sim_controller import SimController
 from sim_controller.program import RunPhase
 from tests.gateway.conftest import Served, ask_as_nobody, serving
-from tests.support import cellsync, cellsync_async, spawn_cellsync
+from tests.support import cellsync, cellsync_async, edited, spawn_cellsync
 
 DEMO = "gateway/config/examples/demo-carry.toml"
 
@@ -374,7 +374,7 @@ async def test_a_bad_move_file_is_refused_by_the_daemon_naming_its_key(
 ) -> None:
     await served.datagram()
     bad = tmp_path / "bad-move.toml"
-    bad.write_text(Path(DEMO).read_text().replace("angle = 15.0", 'angle = "steep"'))
+    bad.write_text(edited(Path(DEMO).read_text(), lambda doc: doc["move"][1].update(angle="steep")))
     q = served.sim.controllers["r1"].arm.joints()
     out = await cli(served, "run", "carry", str(bad), "--json")
     assert out.returncode == 2, out.stdout + out.stderr
