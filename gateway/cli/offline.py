@@ -8,7 +8,7 @@ from typing import Any
 
 from gateway import config as config_mod
 from gateway.cli.args import Commands, config_arg, file_arg
-from gateway.cli.output import ExitCode, print_json
+from gateway.cli.output import ExitCode, print_json, print_record
 
 
 def register(cmds: Commands) -> None:
@@ -68,11 +68,7 @@ def _planned(args: argparse.Namespace, plot_to: str | None) -> int:
         summary["plot"] = str(
             plot(cell, result, plot_to, f"{req.name}: {result.segments} segments")
         )
-    if args.json:
-        print_json(summary)
-    else:
-        for key, value in summary.items():
-            print(f"{key}: {value}")
+    print_record(args, summary)
     return ExitCode.OK
 
 

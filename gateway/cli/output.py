@@ -52,6 +52,15 @@ def print_json(obj: object) -> None:
     sys.stdout.flush()
 
 
+def print_record(args: argparse.Namespace, record: dict[str, object]) -> None:
+    """A result: one JSON object with --json, else one ``key: value`` line per field."""
+    if wants_json(args):
+        print_json(record)
+    else:
+        for key, value in record.items():
+            print(f"{key}: {value}")
+
+
 def report_error(args: argparse.Namespace, code: ApiCode, text: str, **extra: object) -> None:
     """An error as JSON (with --json, or off a terminal) or a line on stderr."""
     if wants_json(args) or not sys.stdout.isatty():

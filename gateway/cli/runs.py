@@ -11,7 +11,7 @@ from typing import Any
 from drivers.errors import LinkError
 from gateway.cli.args import Commands, config_arg, daemon_args, file_arg, state_arg
 from gateway.cli.connect import ask, daemon_running, endpoint_or_fail, follow
-from gateway.cli.output import ExitCode, fail, print_json
+from gateway.cli.output import ExitCode, fail, print_json, print_record
 from gateway.errors import ApiCode
 from gateway.run.vocabulary import CarryMode
 from protocol.errors import CellsyncError
@@ -125,11 +125,7 @@ def _runs(args: argparse.Namespace) -> int:
             row = journal.run(args.id)
             detail = {**row.as_json(), "segments_recorded": len(journal.segments(row.id)),
                       "last_completed": journal.last_completed(row.id)}  # fmt: skip
-            if args.json:
-                print_json(detail)
-            else:
-                for key, value in detail.items():
-                    print(f"{key}: {value}")
+            print_record(args, detail)
             return ExitCode.OK
         rows = journal.runs()
         if args.json:

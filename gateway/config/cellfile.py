@@ -25,28 +25,18 @@ from gateway.config.model import (
     RobotIo,
     SimRobot,
 )  # fmt: skip
-from gateway.config.tomlreader import Reader, parse_toml, read_toml
-from gateway.errors import ConfigError
+from gateway.config.tomlreader import Reader, read
 
 # V+ keeps 15 significant characters of a name; the protocol carries robot names as words.
 _NAME_RE = re.compile(r"[A-Za-z][A-Za-z0-9._-]{0,14}\Z")
 
 
 def load(path: str | Path) -> CellConfig:
-    return _build(read_toml(path), str(path))
+    return read(path, lambda r, doc: _cell(r, doc, str(path)))
 
 
 def loads(text: str, source: str = "<string>") -> CellConfig:
-    return _build(parse_toml(text, source), source)
-
-
-def _build(doc: dict[str, Any], source: str) -> CellConfig:
-    r = Reader()
-    cfg = _cell(r, doc, source)
-    if r.problems:
-        raise ConfigError(source, r.problems)
-    assert cfg is not None
-    return cfg
+    return read(source, lambda r, doc: _cell(r, doc, source), text)
 
 
 def _cell(r: Reader, doc: dict[str, Any], source: str) -> CellConfig | None:

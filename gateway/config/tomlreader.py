@@ -9,10 +9,26 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from gateway.errors import ConfigError
+
+T = TypeVar("T")
+
+
+def read(source: str | Path, read_doc: Callable[[Reader, dict[str, Any]], T | None],
+         text: str | None = None) -> T:  # fmt: skip
+    """A TOML file (or ``text`` under the name ``source``) read by ``read_doc``; ConfigError
+    with every problem it found, each naming its key."""
+    doc = read_toml(source) if text is None else parse_toml(text, str(source))
+    r = Reader()
+    built = read_doc(r, doc)
+    if r.problems:
+        raise ConfigError(str(source), r.problems)
+    assert built is not None  # a reader returns None only with a problem recorded
+    return built
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:

@@ -19,8 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gateway.config.tomlreader import Reader, read_toml
-from gateway.errors import ConfigError
+from gateway.config.tomlreader import Reader, read
 from protocol.errors import CellsyncError
 
 Array = NDArray[np.float64]
@@ -100,16 +99,16 @@ def fit(p1: Array, p2: Array, tolerance_mm: float = DEFAULT_TOLERANCE_MM) -> Cal
 
 def load_points(path: str | Path) -> tuple[Array, Array, float]:
     """A points file: [[point]] r1 = [x, y, z], r2 = [x, y, z]; optional tolerance_mm."""
-    doc = read_toml(path)
-    r = Reader()
-    top = r.table(doc, "", {"point", "tolerance_mm"})
-    tol = r.number(top, "tolerance_mm", "tolerance_mm", DEFAULT_TOLERANCE_MM, positive=True)
-    rows1, rows2 = [], []
-    points = r.get(top, "point", "point")
-    for i, t in enumerate(points if isinstance(points, list) else []):
-        t = r.table(t, f"point[{i}]", {"r1", "r2"})
-        rows1.append(r.vector(t, "r1", f"point[{i}].r1", 3))
-        rows2.append(r.vector(t, "r2", f"point[{i}].r2", 3))
-    if r.problems:
-        raise ConfigError(str(path), r.problems)
-    return np.array(rows1), np.array(rows2), tol
+
+    def points_of(r: Reader, doc: dict[str, Any]) -> tuple[Array, Array, float]:
+        top = r.table(doc, "", {"point", "tolerance_mm"})
+        tol = r.number(top, "tolerance_mm", "tolerance_mm", DEFAULT_TOLERANCE_MM, positive=True)
+        rows1, rows2 = [], []
+        points = r.get(top, "point", "point")
+        for i, t in enumerate(points if isinstance(points, list) else []):
+            t = r.table(t, f"point[{i}]", {"r1", "r2"})
+            rows1.append(r.vector(t, "r1", f"point[{i}].r1", 3))
+            rows2.append(r.vector(t, "r2", f"point[{i}].r2", 3))
+        return np.array(rows1), np.array(rows2), tol
+
+    return read(path, points_of)

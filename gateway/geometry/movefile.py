@@ -33,8 +33,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from gateway.config.tomlreader import Reader, parse_toml, read_toml
-from gateway.errors import ConfigError
+from gateway.config.tomlreader import Reader, read
 from gateway.geometry.planner import (
     About,
     CarryRequest,
@@ -47,19 +46,11 @@ from gateway.geometry.planner import (
 
 
 def load(path: str | Path) -> CarryRequest:
-    return _build(read_toml(path), str(path))
+    return read(path, _request)
 
 
 def loads(text: str, source: str = "<string>") -> CarryRequest:
-    return _build(parse_toml(text, source), source)
-
-
-def _build(doc: dict[str, Any], source: str) -> CarryRequest:
-    r = Reader()
-    req = _request(r, doc)
-    if r.problems:
-        raise ConfigError(source, r.problems)
-    return req
+    return read(source, _request, text)
 
 
 def _request(r: Reader, doc: dict[str, Any]) -> CarryRequest:

@@ -113,7 +113,7 @@ class RunRow:
     hints: dict[str, float]
     metrics: Metrics | None
 
-    def as_json(self, full: bool = False) -> dict[str, Any]:
+    def as_json(self, full: bool = False) -> dict[str, object]:
         out = {k: v for k, v in vars(self).items() if full or k not in ("move_file", "cell_file")}
         return out
 
@@ -149,7 +149,7 @@ class Journal:
     def close(self) -> None:
         self._db.close()
 
-    def _tx(self, sql: str, args: tuple[Any, ...]) -> sqlite3.Cursor:
+    def _tx(self, sql: str, args: tuple[object, ...]) -> sqlite3.Cursor:
         with self._db:  # one transaction
             return self._db.execute(sql, args)
 
@@ -232,7 +232,7 @@ class Journal:
             raise JournalError(f"no run {run_id} in {self.path}")
         return self._row(row, cur)
 
-    def segments(self, run_id: int) -> list[dict[str, Any]]:
+    def segments(self, run_id: int) -> list[dict[str, float | None]]:
         cur = self._db.execute(
             "SELECT segment, released_at, completed_at, skew_ms FROM segments WHERE run_id = ? "
             "ORDER BY segment", (run_id,),
@@ -268,7 +268,7 @@ class Journal:
         return [(int(s), str(r)) for s, r in cur]
 
     @staticmethod
-    def _row(row: tuple[Any, ...], cur: sqlite3.Cursor) -> RunRow:
+    def _row(row: tuple[Any, ...], cur: sqlite3.Cursor) -> RunRow:  # SQLite's values: typed here
         names = [d[0] for d in cur.description]
         data = dict(zip(names, row, strict=True))
         data["metrics"] = json.loads(data["metrics"]) if data["metrics"] else None

@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Mapping, Sequence
-from typing import Any
 
 import numpy as np
 
 from gateway.config import BasePose
 from gateway.geometry.frames import to_cell
+from gateway.run.vocabulary import Metrics
 from protocol import messages as m
 
 
@@ -34,7 +34,7 @@ def compute(
     min_total_s: float,
     pose_segments: set[int] | None = None,
     checkpoints: set[int] | None = None,
-) -> dict[str, Any]:
+) -> Metrics:
     """``checkpoints``: segments after which the robots hold for a handshake (TIMED block
     ends); the gaps after them are reported apart, as checkpoint gaps."""
     robots = list(dones)
