@@ -6,16 +6,27 @@ from __future__ import annotations
 import argparse
 import asyncio
 import sys
+from collections.abc import Awaitable, Callable, Mapping, Sequence
 from typing import Any
 
-from gateway.cli.args import Commands, daemon_args, file_arg
-from gateway.cli.connect import ask, endpoint_or_fail, follow, guard
+from drivers.link import ControllerLink
+from gateway.cli.args import Commands, config_arg, daemon_args, file_arg
+from gateway.cli.connect import ask, daemon_running, endpoint_or_fail, follow, guard
 from gateway.cli.output import ExitCode, fail, print_json
 from gateway.daemon.client import Client, Endpoint, events
 from gateway.errors import ApiCode
+from gateway.run import recovery
 
 # status --watch shows poses again this often even when no event came (they move)
 WATCH_REFRESH_S = 1.0
+STANDALONE_CONFIG = (
+    "with no daemon running: the cell file to act on directly (default: the "
+    "packaged simulated cell)"
+)
+
+Show = Callable[[Any], None]  # a result on a terminal
+# What a recovery command does to the cell's links itself when no daemon runs.
+Standalone = Callable[[Mapping[str, ControllerLink], Sequence[str]], Awaitable[Mapping[str, Any]]]
 
 
 def register(cmds: Commands) -> None:
@@ -24,11 +35,13 @@ def register(cmds: Commands) -> None:
     st.add_argument("--watch", action="store_true", help="keep showing it, as it changes")
     stop = cmds.command("stop", _stop, "stop all motion now (the arms brake, a run ends)")
     stop.add_argument("robots", nargs="*", help="default: every robot")
+    config_arg(stop, STANDALONE_CONFIG)
     jog = cmds.command("jog", _jog, "move a robot (steps or hold-to-run), or the carried "
                        "object (--linked)")  # fmt: skip
     _jog_args(jog)
     reset = cmds.command("reset", _reset, "clear latched faults once their cause is cleared")
     reset.add_argument("robots", nargs="*", help="default: every robot")
+    config_arg(reset, STANDALONE_CONFIG)
     teach = cmds.command("teach", _teach, "record where the robots stand under a name")
     teach.add_argument("name", nargs="?", help="omit to list what is taught")
     teach.add_argument("--robot", action="append", help="only this robot (repeatable)")
@@ -100,7 +113,7 @@ def _stop(args: argparse.Namespace) -> int:
         unreachable = ", ".join(result["unreachable"]) or "none"
         print(f"stopped: {stopped}; unreachable: {unreachable}")
 
-    return _request(args, "stop", {"robots": args.robots}, show)
+    return _request(args, "stop", {"robots": args.robots}, show, standalone=recovery.stop)
 
 
 def _reset(args: argparse.Namespace) -> int:
@@ -109,7 +122,7 @@ def _reset(args: argparse.Namespace) -> int:
         for robot, why in result["refused"].items():
             print(f"  {robot}: {why}")
 
-    return _request(args, "reset", {"robots": args.robots}, show)
+    return _request(args, "reset", {"robots": args.robots}, show, standalone=recovery.reset)
 
 
 def _teach(args: argparse.Namespace) -> int:
@@ -194,16 +207,48 @@ def _linked(args: argparse.Namespace, ep: Endpoint) -> int:
 # ---------------------------------------------------------------- helpers
 
 
-def _request(args: argparse.Namespace, method: str, params: dict[str, Any],
-             show: Any) -> int:  # fmt: skip
+def _request(args: argparse.Namespace, method: str, params: dict[str, Any], show: Show,
+             standalone: Standalone | None = None) -> int:  # fmt: skip
+    """One request to the daemon; with no daemon running, ``standalone`` (if the command
+    has one) acts on the cell in --config directly: recovery must not need the daemon."""
     ep = endpoint_or_fail(args)
     if isinstance(ep, ExitCode):
         return ep
+    if standalone is not None and not daemon_running(ep):
+        return _on_the_cell(args, standalone, show)
     return _one(args, ep, method, params, show)
 
 
+def _on_the_cell(args: argparse.Namespace, action: Standalone, show: Show) -> int:
+    """``action`` on the cell's own links: every controller that can be reached."""
+    from gateway.config import load_cell
+    from gateway.run.cell import Cell
+
+    cfg = load_cell(args.config)[0]
+    names = [r.name for r in cfg.robots]
+    unknown = [r for r in args.robots if r not in names]
+    if unknown:
+        return fail(args, ApiCode.BAD_REQUEST, f"robots: some of {', '.join(names)}, "
+                    f"got {', '.join(unknown)}")  # fmt: skip
+
+    async def act() -> dict[str, Any]:
+        cell = Cell(cfg)
+        try:
+            await recovery.connect_each(cell.links, cfg.link.connect_timeout_s)
+            return dict(await action(cell.links, args.robots or names))
+        finally:
+            await cell.close()
+
+    result = asyncio.run(act())
+    if args.json:
+        print_json(result)
+    else:
+        show(result)
+    return ExitCode.OK
+
+
 def _one(args: argparse.Namespace, ep: Endpoint, method: str, params: dict[str, Any],
-         show: Any) -> int:  # fmt: skip
+         show: Show) -> int:  # fmt: skip
     """One request; its result as JSON (--json) or through ``show``."""
     code, result = ask(args, ep, method, params)
     if code is not ExitCode.OK:

@@ -24,7 +24,7 @@ import structlog
 
 from drivers.errors import IoError
 from drivers.io.base import IoBackend, IoState
-from drivers.link import ControllerLink, LinkState
+from drivers.link import LinkState
 from gateway.config import CellConfig
 from gateway.daemon import params as req
 from gateway.daemon.api import PEER, ControlServer
@@ -35,6 +35,7 @@ from gateway.daemon.notify import Notifier
 from gateway.daemon.privilege import Holder, Privilege, PrivilegeBusy
 from gateway.daemon.taught import TaughtPositions
 from gateway.errors import ApiCode, ApiError, ConfigError
+from gateway.run import recovery
 from gateway.run.cell import Cell
 from gateway.run.iomap import IoMap, make_io
 from gateway.run.journal import default_state_dir
@@ -182,7 +183,7 @@ class Daemon:
             for task in tasks:
                 with contextlib.suppress(asyncio.CancelledError):
                     await task
-            await self._stop_all(self.cell.links, EXIT_STOP_S)
+            await recovery.stop_all(self.cell.links, EXIT_STOP_S)
             await self.api.close()
             await self.cell.close()
             if self.io is not None:
@@ -448,38 +449,9 @@ class Daemon:
     async def _reset(self, params: dict[str, Any]) -> dict[str, Any]:
         """RESET latched faults (the operator has cleared the cause). Refused by a
         controller whose e-stop is still open; nothing moves."""
-        robots = req.robots(params, self.cell.links)
-        done, refused = [], {}
-        for name in robots:
-            try:
-                await self.cell.links[name].ok(m.Reset)
-                done.append(name)
-            except CellsyncError as exc:
-                refused[name] = str(exc)
-        return {"reset": done, "refused": refused}
+        return dict(await recovery.reset(self.cell.links, req.robots(params, self.cell.links)))
 
     async def _stop(self, params: dict[str, Any]) -> dict[str, Any]:
         """Stop all motion now (STOP: the arm brakes, a run ends), on every controller that
         can be reached, or on the ones named."""
-        robots = req.robots(params, self.cell.links)
-        links = {name: link for name, link in self.cell.links.items() if name in robots}
-        stopped = await self._stop_all(links, None)
-        return {"stopped": [n for n in links if n in stopped],
-                "unreachable": [n for n in links if n not in stopped]}  # fmt: skip
-
-    @staticmethod
-    async def _stop_all(links: dict[str, ControllerLink], timeout: float | None) -> set[str]:
-        """STOP to every link at once (one silent controller delays no other); the names
-        of those that confirmed it."""
-
-        async def one(name: str, link: ControllerLink) -> str | None:
-            if link.state is not LinkState.READY:
-                return None
-            try:
-                await link.ok(m.Stop, timeout=timeout)
-            except CellsyncError:
-                return None
-            return name
-
-        answers = await asyncio.gather(*(one(n, lk) for n, lk in links.items()))
-        return {name for name in answers if name is not None}
+        return dict(await recovery.stop(self.cell.links, req.robots(params, self.cell.links)))
