@@ -298,6 +298,9 @@ class ControllerLink:
                 if reply is None:
                     continue
                 if isinstance(reply, m.Welcome):
+                    problem = _welcome_problem(reply, seq, cfg)
+                    if problem is not None:
+                        raise HandshakeFailed(self.robot, problem)
                     break
                 if isinstance(reply, m.Err):
                     raise HandshakeFailed(self.robot, f"HELLO refused: {reply.code} {reply.text}")
@@ -420,3 +423,17 @@ class ControllerLink:
                 fut.set_exception(LinkDown(self.robot, f"{verb}: session lost ({reason})"))
                 fut.exception()  # retrieved here: a heartbeat's future has no awaiter
         self._pending.clear()
+
+
+def _welcome_problem(welcome: m.Welcome, seq: int, cfg: LinkConfig) -> str | None:
+    """Why this WELCOME does not open the session the cell file describes, or None: a link
+    accepts only the robot named at that address, speaking this gateway's protocol."""
+    if welcome.seq != seq:
+        return f"WELCOME answers request {welcome.seq}, not the HELLO ({seq})"
+    if welcome.version != m.PROTOCOL_VERSION:
+        return (f"the controller speaks protocol version {welcome.version}, this gateway "
+                f"version {m.PROTOCOL_VERSION}")  # fmt: skip
+    if welcome.robot != cfg.robot:
+        return (f"the controller at {cfg.host}:{cfg.port} is robot {welcome.robot!r}; the cell "
+                f"file names {cfg.robot!r} there")  # fmt: skip
+    return None

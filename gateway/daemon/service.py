@@ -61,7 +61,7 @@ EXIT_STOP_S = 0.25
 # The fields of a robot in `status`, always all present (None where unknown), so that a
 # script never sees a key vanish while a link reconnects.
 ROBOT_STATUS_KEYS = ("mode", "joints", "pose", "error", "run", "segment", "flags", "jog_caps",
-                     "lines", "state_error")  # fmt: skip
+                     "lines", "state_error", "link_error")  # fmt: skip
 
 
 def robot_mode(flags: int) -> str:
@@ -266,6 +266,8 @@ class Daemon:
                                      **dict.fromkeys(ROBOT_STATUS_KEYS)}  # fmt: skip
             if link.welcome is not None:
                 entry["jog_caps"] = JogCaps.of(link.welcome).as_json()
+            if link.state is not LinkState.READY:
+                entry["link_error"] = link.last_error  # why it is not up, as the link saw it
             if link.state is LinkState.READY:
                 try:
                     st = await link.get_state()

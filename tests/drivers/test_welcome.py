@@ -1,0 +1,83 @@
+"""A link opens a session only with the controller the cell file names at that address,
+speaking this protocol version, answering this HELLO: anything else is refused, saying
+what it found, and the link never becomes ready."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator, Callable
+
+import pytest
+
+from drivers.errors import ConnectFailed
+from drivers.link import ControllerLink, LinkConfig, LinkState
+from protocol import codec
+from protocol import messages as m
+from protocol.connection import Connection
+from protocol.messages import Role
+from tests.conftest import SimFactory
+
+Answer = Callable[[m.Hello], m.Welcome]
+
+
+@pytest.fixture
+async def controller(request: pytest.FixtureRequest) -> AsyncIterator[int]:
+    """A controller that answers each HELLO with the WELCOME the test's function builds."""
+    answer: Answer = request.param
+
+    async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        conn = Connection(Role.CONTROLLER)
+        conn.receive_data(await reader.readline())
+        hello = next(iter(conn.events()))
+        assert isinstance(hello, m.Hello)
+        writer.write(codec.encode(answer(hello)))
+        await writer.drain()
+        await reader.read()  # hold the connection until the link drops it
+        writer.close()
+
+    server = await asyncio.start_server(serve, "127.0.0.1", 0)
+    yield server.sockets[0].getsockname()[1]
+    server.close()
+    await server.wait_closed()
+
+
+def welcome(hello: m.Hello, **change: object) -> m.Welcome:
+    fields: dict[str, object] = dict(seq=hello.seq, version=m.PROTOCOL_VERSION, robot="r1",
+                                     model="Cobra-s600", capacity=100, jog_mmps=250.0,
+                                     jog_degps=60.0)  # fmt: skip
+    return m.Welcome(**{**fields, **change})  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    ("controller", "reason"),
+    [
+        (lambda h: welcome(h, version=999), "speaks protocol version 999, this gateway version"),
+        (lambda h: welcome(h, seq=h.seq + 1), "not the HELLO"),
+        (lambda h: welcome(h, robot="r2"), "is robot 'r2'; the cell file names 'r1' there"),
+    ],
+    indirect=["controller"],
+    ids=["version", "seq", "robot"],
+)
+async def test_a_welcome_that_does_not_fit_is_refused_saying_what_it_found(
+    controller: int, reason: str
+) -> None:
+    link = ControllerLink(LinkConfig(robot="r1", host="127.0.0.1", port=controller,
+                                     connect_timeout=1.0, backoff_max=0.05))  # fmt: skip
+    try:
+        with pytest.raises(ConnectFailed, match=reason):
+            await link.connect(1.5)
+        assert link.state is not LinkState.READY and link.welcome is None
+        assert link.last_error is not None and reason in link.last_error
+    finally:
+        await link.close()
+
+
+async def test_swapped_controllers_are_never_taken_for_each_other(make_sim: SimFactory) -> None:
+    r2 = await make_sim(robot="r2")  # what answers at the address the cell file gives r1
+    link = ControllerLink(LinkConfig(robot="r1", host="127.0.0.1", port=r2.port,
+                                     connect_timeout=1.0, backoff_max=0.05))  # fmt: skip
+    try:
+        with pytest.raises(ConnectFailed, match="is robot 'r2'; the cell file names 'r1'"):
+            await link.connect(1.5)
+    finally:
+        await link.close()
