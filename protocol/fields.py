@@ -77,6 +77,11 @@ class Real(FieldKind):
             text = text.rstrip("0").rstrip(".")
         return "0" if text in ("-0", "") else text
 
+    def on_grid(self, value: float) -> float:
+        """The value the wire carries: rounded to the field's decimals (and -0 as 0), so
+        that a message decodes back equal to the one that was built."""
+        return float(round(value, self.decimals)) + 0.0
+
     def check(self, value: Any) -> None:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ValueError(f"{value!r} is not a number")

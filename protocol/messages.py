@@ -133,6 +133,8 @@ class Message:
                 kind.check(value)
             except ValueError as exc:
                 raise ProtocolError(f"{self.VERB} field {f.name}: {exc}") from None
+            if isinstance(kind, Real):  # held as the wire carries it: what is built is sent
+                object.__setattr__(self, f.name, kind.on_grid(value))
         self.check()
 
     def check(self) -> None:

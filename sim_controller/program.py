@@ -93,6 +93,7 @@ class ControllerProgram:
         self.power = True
         self.manual = False
         self.stall = 0.0  # fault hook: the next segment takes this much longer (obstructed)
+        self.misreport_mm = 0.0  # fault hook: DONE reports x this far from where the arm is
         self._motion_timer: asyncio.TimerHandle | None = None
         self._scan_timer: asyncio.TimerHandle | None = None
         self._segment_started = 0.0
@@ -387,7 +388,8 @@ class ControllerProgram:
             self._publish_done(_unit(run, k) % 2 == 1)
         self._emit(m.Done(
             run=run.run_id, segment=k, started=round(self._segment_started, 4),
-            ended=round(self._segment_end - self._boot, 4), x=p[0], y=p[1], z=p[2], yaw=p[3],
+            ended=round(self._segment_end - self._boot, 4), x=p[0] + self.misreport_mm, y=p[1],
+            z=p[2], yaw=p[3],
         ))  # fmt: skip
         if last:
             run.phase = RunPhase.ENDED

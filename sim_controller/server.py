@@ -4,7 +4,8 @@ One client at a time (V+ ``/CLIENTS 1``): a second connection is told CLOSING an
 so a half-open old session keeps the robot until its read timeout stops it. The read
 timeout comes from HELLO; before HELLO a connection gets PRE_HELLO_TIMEOUT.
 
-Fault hooks for tests: drop_connection, set_silent, set_reply_delay, inject_raw, set_estop.
+Fault hooks for tests: drop_connection, set_silent, set_reply_delay, inject_raw, set_estop,
+stall_next_segment, misreport_pose.
 """
 
 from __future__ import annotations
@@ -147,6 +148,10 @@ class SimController:
 
     def set_estop(self, on: bool) -> None:
         self.program.set_estop(on)
+
+    def misreport_pose(self, mm: float) -> None:
+        """Every DONE from now on reports x ``mm`` away from where the arm stands."""
+        self.program.misreport_mm = mm
 
     def stall_next_segment(self, seconds: float) -> None:
         """The next segment takes ``seconds`` longer (an obstructed or overloaded arm)."""

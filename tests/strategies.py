@@ -13,9 +13,13 @@ from protocol.errors import ProtocolError
 from protocol.fields import FieldKind, Int, Real, Text, Word
 
 
-def for_kind(kind: FieldKind) -> st.SearchStrategy[Any]:
+def for_kind(kind: FieldKind, off_grid: bool = False) -> st.SearchStrategy[Any]:
+    """Valid values of a field. ``off_grid``: reals anywhere in the range, with more
+    digits than the wire carries (a caller's values, not a decoder's)."""
     if isinstance(kind, Int):
         return st.integers(kind.lo, kind.hi)
+    if isinstance(kind, Real) and off_grid:
+        return st.floats(kind.lo, kind.hi, allow_nan=False, allow_infinity=False)
     if isinstance(kind, Real):
         scale = 10**kind.decimals
         lo, hi = round(kind.lo * scale), round(kind.hi * scale)
@@ -32,9 +36,9 @@ def for_kind(kind: FieldKind) -> st.SearchStrategy[Any]:
 
 
 @st.composite
-def message_of(draw: st.DrawFn, cls: type[m.Message]) -> m.Message:
+def message_of(draw: st.DrawFn, cls: type[m.Message], off_grid: bool = False) -> m.Message:
     kinds = codec.field_kinds(cls)
-    values = {name: draw(for_kind(kind)) for name, kind in kinds.items()}
+    values = {name: draw(for_kind(kind, off_grid)) for name, kind in kinds.items()}
     try:
         return cls(**values)
     except ProtocolError:

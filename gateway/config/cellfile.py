@@ -41,9 +41,12 @@ def loads(text: str, source: str = "<string>") -> CellConfig:
 
 def _cell(r: Reader, doc: dict[str, Any], source: str) -> CellConfig | None:
     top = r.table(doc, "", {"cell", "link", "robot", "io", "daemon"})
-    cell = r.table(r.get(top, "cell", "cell", {}), "cell", {"name", "expected_skew_ms"})
+    cell = r.table(
+        r.get(top, "cell", "cell", {}), "cell", {"name", "expected_skew_ms", "pose_tolerance_mm"}
+    )
     name = r.string(cell, "name", "cell.name")
     skew = r.number(cell, "expected_skew_ms", "cell.expected_skew_ms", 2.0, 0.0, 1000.0)
+    pose_tol = r.number(cell, "pose_tolerance_mm", "cell.pose_tolerance_mm", 0.5, 0.001, 100.0)
     lk = r.table(
         r.get(top, "link", "link", {}),
         "link",
@@ -93,6 +96,7 @@ def _cell(r: Reader, doc: dict[str, Any], source: str) -> CellConfig | None:
         return None
     return CellConfig(
         name=name, robots=tuple(robots), link=link, io=io, daemon=daemon, expected_skew_ms=skew,
+        pose_tolerance_mm=pose_tol,
         source=source,
     )  # fmt: skip
 

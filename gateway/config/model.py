@@ -103,6 +103,9 @@ class CellConfig:
     io: IoConfig | None = None
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
     expected_skew_ms: float = 2.0  # start skew of the go line: a CX fast input, INT.EVENT
+    # How far a controller's reported pose at a segment's end may be from the planned
+    # point (mm, and degrees of yaw) before the run faults there.
+    pose_tolerance_mm: float = 0.5
     source: str = "<memory>"
 
     def robot(self, name: str) -> RobotConfig:

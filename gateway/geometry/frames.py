@@ -76,3 +76,10 @@ def tool_to_base(yaw: ArrayLike, d: ArrayLike) -> Array:
     x = r[..., 0, 0] * v[..., 0] + r[..., 0, 1] * v[..., 1]
     y = r[..., 1, 0] * v[..., 0] + r[..., 1, 1] * v[..., 1]
     return np.concatenate([np.stack([x, y], axis=-1), v[..., 2:]], axis=-1)
+
+
+def pose_error(a: ArrayLike, b: ArrayLike) -> tuple[float, float]:
+    """How far pose a (x, y, z, yaw) is from pose b: (mm, degrees of yaw the short way)."""
+    pa, pb = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    turn = abs((float(pa[3]) - float(pb[3]) + 180.0) % 360.0 - 180.0)
+    return float(np.linalg.norm(pa[:3] - pb[:3])), turn

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import math
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
@@ -30,7 +29,7 @@ from drivers.errors import LinkError
 from drivers.io.base import IoBackend
 from gateway.config import CellConfig
 from gateway.geometry import movefile
-from gateway.geometry.frames import to_cell
+from gateway.geometry.frames import pose_error, to_cell
 from gateway.geometry.planner import CarryRequest, Plan, PlanError, plan
 from gateway.run import clocks, metrics
 from gateway.run.cell import Cell
@@ -38,7 +37,7 @@ from gateway.run.errors import CarryFault, CarryRefused
 from gateway.run.iomap import IoMap, make_io
 from gateway.run.journal import Journal, RobotDone
 from gateway.run.lockstep import Lockstep, LockstepFault, SegmentRecord
-from gateway.run.resume import Pose, resume_point, yaw_error
+from gateway.run.resume import Pose, resume_point
 from gateway.run.vocabulary import CarryMode, DoneVia, EventData, Metrics, Outcome, RunEvent
 from protocol import messages as m
 from protocol.errors import CellsyncError
@@ -227,8 +226,7 @@ class Carry:
         for rp in the_plan.robots:
             st = states[rp.robot]
             want = rp.points[j]
-            dist = math.dist(st.pose[:3], want[:3])
-            turn = yaw_error(st.pose[3], want[3])
+            dist, turn = pose_error(st.pose, want)
             if dist > tol or turn > tol:
                 off.append(f"{rp.robot} is {dist:.3f} mm and {turn:.3f} deg from it")
             if bool(st.state_flags & StateFlag.LEFTY) != rp.lefty:
@@ -258,15 +256,20 @@ class Carry:
         units = -(-n // block)
         iomap = IoMap.from_config(self.cfg)
         assert self.cfg.io is not None
+        planned = {rp.robot: rp.points[start:].copy() for rp in the_plan.robots}
+        for name, pts in planned.items():
+            if here is not None:  # the first segment starts where the robots stand
+                pts[0] = np.asarray(here[name], dtype=float)
         engine = Lockstep(
             io, iomap, run_id=ctl_run, links=cell.links, io_timeout_s=self.cfg.io.timeout_s,
             poll_interval_s=self.cfg.io.poll_interval_s, line_lag_s=self.options.line_lag_s,
-            block=block,
+            block=block, planned=planned, pose_tolerance_mm=self.cfg.pose_tolerance_mm,
         )  # fmt: skip
         engine.last_segment = n
         self.journal.set_controller_run(jid, ctl_run)
         downloads: dict[str, PointDownload] = {}
         recorded: set[int] = set()
+        confirmed: list[tuple[int, SegmentRecord]] = []  # done on every robot, not journalled yet
         offsets: dict[str, float] = {}
         outcome: Outcome = Outcome.DONE
         fault_text: str | None = None
@@ -274,9 +277,7 @@ class Carry:
         try:
             await engine.prepare(1)
             for rp in the_plan.robots:
-                pts = rp.points[start:].copy()
-                if here is not None:
-                    pts[0] = np.asarray(here[rp.robot], dtype=float)
+                pts = planned[rp.robot]
                 # Durations only: every controller runs each segment in exactly its
                 # duration with the same profile, so the grasps move in step.
                 path = [_point(pts[0], 0.0)] + [
@@ -312,9 +313,17 @@ class Carry:
                         await hook
                 deadline = float(durations[segs.start - 1 : segs.stop - 1].sum()) * DEADLINE_FACTOR
                 rec = await engine.step(j, deadline + DEADLINE_MARGIN_S)
-                for s in segs:
-                    self._record(jid, start, s, engine, rec, offsets)
+                confirmed.extend((s, rec) for s in segs)
+                # Journalled once every robot's DONE (its own times and pose) is in: a line
+                # often confirms a segment before its DONE arrives, during the next one.
+                while confirmed and all(
+                    confirmed[0][0] in engine.dones[r] for r in engine.map.robots
+                ):
+                    s, srec = confirmed.pop(0)
+                    skew = self._record(jid, start, s, engine, srec, offsets)
                     recorded.add(s)
+                    if skew is not None:
+                        self.last_skew_ms = skew
                 for dl in downloads.values():
                     if not dl.complete:
                         await dl.top_up(segs.stop - 1)
@@ -326,6 +335,8 @@ class Carry:
                            "rate": round(done / elapsed, 2) if elapsed > 0 else None,
                            "eta_s": round(elapsed / done * (n - done), 2),
                            "skew_ms": skew})  # fmt: skip
+            # the last unit's reports (its line may have come first): every pose checked
+            await engine.settle(self.options.line_lag_s)
         except LockstepFault as exc:
             outcome, fault_text = Outcome.FAULT, str(exc)
             fault_segment = start + min(exc.segment * block, n)
@@ -339,6 +350,9 @@ class Carry:
             if outcome is not Outcome.DONE:
                 await self._hold(cell, ctl_run, the_plan)
             engine.close()
+            for s, srec in confirmed:  # confirmed by the engine, whatever their DONEs say
+                self._record(jid, start, s, engine, srec, offsets)
+                recorded.add(s)
             self._record_partial(jid, start, engine, recorded)
             result = self._metrics(req, the_plan, engine, offsets, start, timed, block)
             self.journal.end_run(jid, outcome, fault_text, result)
@@ -372,7 +386,9 @@ class Carry:
         engine: Lockstep,
         rec: SegmentRecord,
         offsets: dict[str, float],
-    ) -> None:
+    ) -> float | None:
+        """Journal segment s as done on every robot; its start skew (ms), if every robot's
+        DONE is in."""
         rows = []
         starts = []
         for name in engine.map.robots:
@@ -388,6 +404,7 @@ class Carry:
             (max(starts) - min(starts)) * 1000.0 if len(starts) == len(engine.map.robots) else None
         )
         self.journal.completed(jid, start + s, skew, rows)
+        return skew
 
     def _record_partial(self, jid: int, start: int, engine: Lockstep, recorded: set[int]) -> None:
         """After a fault: every segment a robot reported done that is not yet recorded."""

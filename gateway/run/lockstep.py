@@ -39,11 +39,14 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
+import numpy as np
 import structlog
+from numpy.typing import NDArray
 
 from drivers.errors import IoError, IoTimeout
 from drivers.io.base import IoBackend
 from drivers.link import ControllerLink, LinkState
+from gateway.geometry.frames import pose_error
 from gateway.run.iomap import IoMap
 from gateway.run.vocabulary import DoneVia
 from protocol import messages as m
@@ -117,6 +120,8 @@ class Lockstep:
         line_lag_s: float = LINE_LAG_S,
         block: int = 1,
         clock: Callable[[], float] = time.perf_counter,
+        planned: Mapping[str, NDArray[np.float64]] | None = None,
+        pose_tolerance_mm: float = 0.5,
     ) -> None:
         self.io = io
         self.map = iomap
@@ -129,6 +134,11 @@ class Lockstep:
         # "segment" of this engine (step, released, records) is then a block, and a
         # robot's TCP DONE confirms block j with the DONE of j's last segment.
         self.block = block
+        # Each robot's planned pose at the end of each segment (row k: after segment k, in
+        # its own frame): every DONE that ends a unit is checked against it, so a run that
+        # ends done went where it was planned to (None: no check, a measurement's run).
+        self.planned = dict(planned) if planned is not None else None
+        self.pose_tolerance = pose_tolerance_mm
         self.last_segment: int | None = None  # the run's last segment (its last block may be short)
         self.dones: dict[str, dict[int, m.Done]] = {name: {} for name in iomap.robots}
         self.clock = clock
@@ -258,16 +268,15 @@ class Lockstep:
         return rec
 
     async def _tcp_within_one(self, k: int) -> None:
-        """A robot's TCP DONEs may trail its done line by one segment, not more: a line
-        ahead of its controller's reports is miswired (wrong input, a go output read
-        back) and must not release anything else. Wait up to the line lag for them."""
+        """Nothing is released before every robot's TCP DONE of the previous segment is in:
+        its report (pose, times) is checked before the robots go on, and a line ahead of
+        its controller's reports is miswired (wrong input, a go output read back) and must
+        not release anything else. Wait up to the line lag for them."""
         if not self.links:
             return
         limit = self.clock() + self.line_lag
         while True:
-            behind = [
-                n for n in self.links if n in self._robots and self._robots[n].tcp_done < k - 2
-            ]
+            behind = self._reports_behind(k - 1)
             if not behind:
                 return
             self._check_links(k)
@@ -355,6 +364,7 @@ class Lockstep:
                 seen[msg.segment] = msg
                 unit = -(-msg.segment // self.block)
                 if msg.segment == self._unit_end(unit):  # the unit is complete
+                    self._check_pose(robot, msg)
                     st.tcp_done, st.tcp_at = unit, self.clock()
                     st.tcp_times[unit] = st.tcp_at
                     rec = self._by_segment.get(unit)
@@ -367,6 +377,41 @@ class Lockstep:
         elif isinstance(msg, m.Closing):
             self._link_problem = (robot, f"controller closing the session: {msg.code} {msg.text}")
         self._wake.set()
+
+    def _reports_behind(self, unit: int) -> list[str]:
+        """The robots whose TCP DONE of ``unit`` has not arrived."""
+        return [n for n in self.links if n in self._robots and self._robots[n].tcp_done < unit]
+
+    def _check_pose(self, robot: str, msg: m.Done) -> None:
+        """A unit's last DONE against the plan (inside a TIMED block the arm does not stop
+        at segment ends, so only block ends are points it stands at)."""
+        if self.planned is None or self._link_problem is not None:
+            return
+        mm, deg = pose_error((msg.x, msg.y, msg.z, msg.yaw), self.planned[robot][msg.segment])
+        if mm > self.pose_tolerance or deg > self.pose_tolerance:
+            self._link_problem = (
+                robot,
+                f"reported pose at the end of segment {msg.segment} is {mm:.3f} mm and "
+                f"{deg:.3f} deg from the planned point (tolerance {self.pose_tolerance:g})",
+            )
+
+    async def settle(self, timeout_s: float) -> None:
+        """After the last unit: wait for every robot's DONE of it (its line may have
+        confirmed it first), so that every segment's report has been checked."""
+        limit = self.clock() + timeout_s
+        last = self.released
+        while True:
+            self._check_links(last)
+            behind = self._reports_behind(last)
+            if not behind:
+                return
+            left = limit - self.clock()
+            if left <= 0:
+                why = f"no DONE report of segment {last} within {timeout_s * 1000:g} ms"
+                raise self._stop(last, why, behind[0])
+            self._wake.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._wake.wait(), left)
 
     def _on_link(self, robot: str, state: LinkState) -> None:
         if state is not LinkState.READY and self._link_problem is None:

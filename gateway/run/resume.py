@@ -9,13 +9,13 @@ segment start anyway). Pure: poses and plans in, a resume point or a refusal out
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
+from gateway.geometry.frames import pose_error
 from gateway.geometry.planner import Plan
 from gateway.run.errors import CarryRefused
 from protocol import messages as m
@@ -35,12 +35,8 @@ class ResumePoint:
 def near(pose: Sequence[float] | NDArray[np.float64], point: Sequence[float] | NDArray[np.float64],
          tol: float) -> bool:  # fmt: skip
     """Within ``tol`` mm of the point and ``tol`` degrees of its yaw."""
-    return math.dist(pose[:3], point[:3]) <= tol and yaw_error(pose[3], point[3]) <= tol
-
-
-def yaw_error(a: float, b: float) -> float:
-    """|a - b| in degrees, the short way round."""
-    return abs((float(a) - float(b) + 180.0) % 360.0 - 180.0)
+    mm, deg = pose_error(pose, point)
+    return mm <= tol and deg <= tol
 
 
 def locate(points: NDArray[np.float64], pose: Sequence[float], k0: int, tol: float

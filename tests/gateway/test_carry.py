@@ -404,3 +404,26 @@ async def test_both_sessions_lost_inside_a_segment_resume_from_inside_it(rig: Ri
     assert_once_each(rig.journal, result.run_id)
     for rp, ctl in zip(the_plan.robots, ctls, strict=True):
         assert np.allclose(ctl.arm.pose()[:3], rp.points[-1][:3], atol=1e-3)
+
+
+async def test_a_controller_reporting_poses_off_the_plan_faults_the_run_there(rig: Rig) -> None:
+    rig.sim.controllers["r2"].misreport_pose(50.0)  # 1,000 times the linkage tolerance
+    with pytest.raises(
+        CarryFault, match=r"r2: reported pose at the end of segment 1 is 50\.000 mm"
+    ) as exc:
+        await rig.carry().run(MOVE)
+    assert exc.value.segment == 1 and exc.value.outcome == "fault"
+    row = rig.journal.run(exc.value.run_id)
+    assert row.outcome == "fault" and "tolerance 0.5" in (row.fault or "")
+    assert [s["segment"] for s in rig.journal.segments(row.id)] == [1]  # nothing released after
+    await rig.held()
+
+
+async def test_the_pose_tolerance_is_the_cell_files(rig: Rig) -> None:
+    rig.sim.controllers["r2"].misreport_pose(0.3)  # under the default 0.5 mm
+    result = await rig.carry().run(MOVE)
+    assert result.outcome == "done" and result.segments == SEGMENTS
+    # the demo carry is closed: the robots stand at its start again
+    strict = Carry(replace(rig.cfg, pose_tolerance_mm=0.2), rig.journal, cell_text=CELL_TEXT)
+    with pytest.raises(CarryFault, match=r"0\.300 mm .*\(tolerance 0\.2\)"):
+        await strict.run(MOVE)

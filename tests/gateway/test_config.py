@@ -40,6 +40,12 @@ def test_defaults_are_the_cobra_s600_figures() -> None:
     assert (r2.base.x, r2.base.y, r2.base.alpha) == (900.0, 0.0, 180.0)
 
 
+def test_the_pose_tolerance_is_read_from_the_cell_section() -> None:
+    assert config.loads(GOOD).pose_tolerance_mm == 0.5  # the default
+    text = GOOD.replace('name = "t"', 'name = "t"\npose_tolerance_mm = 0.05', 1)
+    assert config.loads(text).pose_tolerance_mm == 0.05
+
+
 def _problems(text: str) -> list[str]:
     with pytest.raises(ConfigError) as info:
         config.loads(text, "t.toml")
@@ -59,6 +65,7 @@ def _problems(text: str) -> list[str]:
         (("alpha = 180.0", "alpha = 400.0"), "robot[1].base.alpha: must be within"),
         (("alpha = 180.0", "alpah = 1.0"), "robot[1].base.alpah: unknown key"),
         (("[cell]", "[cel]"), "cel: unknown key"),
+        (('name = "t"', 'name = "t"\npose_tolerance_mm = 0'), "cell.pose_tolerance_mm: must be"),
         (('host = "127.0.0.1"\nport = 5001', "port = 5001"), "robot[1].host: is required"),
     ],
 )

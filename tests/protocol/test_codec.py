@@ -30,6 +30,26 @@ def test_every_message_round_trips(cls: type[m.Message], data: st.DataObject) ->
     assert codec.decode(line[:-1], cls.SENDER) == msg
 
 
+@pytest.mark.parametrize("cls", m.ALL_MESSAGES, ids=lambda c: c.VERB)
+@given(data=st.data())
+@settings(max_examples=60)
+def test_whatever_can_be_built_can_be_sent_and_decodes_equal(
+    cls: type[m.Message], data: st.DataObject
+) -> None:
+    """Values a caller gives (any float in range, more digits than the wire carries):
+    a message that can be constructed encodes to a line that decodes back equal."""
+    msg = data.draw(message_of(cls, off_grid=True))
+    assert codec.decode(codec.encode(msg)[:-1], cls.SENDER) == msg
+
+
+def test_a_point_slower_than_the_wire_can_say_is_refused_when_built() -> None:
+    # 0.0001 mm/s is 0 on the wire (3 decimals): a PT that would decode as refused
+    with pytest.raises(ProtocolError):
+        m.Point(run=1, index=1, x=1.0, y=2.0, z=3.0, yaw=0.0, speed=0.0001, duration=0.0)
+    assert m.Point(run=1, index=1, x=1.00049, y=2.0, z=3.0, yaw=0.0, speed=10.0,
+                   duration=0.0).x == 1.0  # held as it is sent  # fmt: skip
+
+
 def _widest(cls: type[m.Message]) -> m.Message:
     """Each field at its longest text: the negative end of ranges, the longest words."""
     values: dict[str, object] = {}
