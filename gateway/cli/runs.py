@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import sys
 from typing import Any
 
@@ -85,15 +86,19 @@ def _standalone(args: argparse.Namespace, params: dict[str, Any]) -> int:
     from gateway.config import load_cell
     from gateway.run.carry import Carry, CarryOptions
     from gateway.run.errors import CarryFault, CarryRefused
-    from gateway.run.journal import Journal
+    from gateway.run.journal import Journal, JournalFailed
 
     cfg, text = load_cell(args.config)
-    journal = Journal.in_dir(args.state_dir)
+    try:
+        journal = Journal.in_dir(args.state_dir)
+    except JournalFailed as exc:
+        return fail(args, ApiCode.FAILED, f"no run can start: {exc}")
     try:
         mode = CarryMode(args.mode) if args.mode else journal.run(args.id).mode  # a resumed
     except CellsyncError as exc:  # run goes on as it ran
         journal.close()
-        return fail(args, ApiCode.REFUSED, str(exc), run_start=True)
+        code = ApiCode.FAILED if isinstance(exc, JournalFailed) else ApiCode.REFUSED
+        return fail(args, code, str(exc), run_start=True)
     options = CarryOptions(mode=mode, block=args.block, expected_skew_ms=cfg.expected_skew_ms)
     view = reporter(args.json)
     runner = Carry(cfg, journal, cell_text=text, options=options, emit=view)
@@ -109,15 +114,22 @@ def _standalone(args: argparse.Namespace, params: dict[str, Any]) -> int:
         return fail(args, ApiCode.FAULT, str(exc), run=exc.run_id)
     except LinkError as exc:
         return fail(args, ApiCode.UNREACHABLE, str(exc))
+    except JournalFailed as exc:  # before anything moved: the run could not be journalled
+        return fail(args, ApiCode.FAILED, str(exc))
     finally:
-        journal.close()
+        with contextlib.suppress(JournalFailed):
+            journal.close()
     return ExitCode.OK
 
 
 def _runs(args: argparse.Namespace) -> int:
-    from gateway.run.journal import Journal, JournalError
+    from gateway.run.journal import Journal, JournalError, JournalFailed
 
-    journal = Journal.in_dir(args.state_dir)
+    try:
+        journal = Journal.in_dir(args.state_dir)
+    except JournalFailed as exc:
+        print(f"cellsync: {exc}", file=sys.stderr)
+        return ExitCode.FAILED
     try:
         if args.action == "show":
             if args.id is None:
@@ -139,9 +151,10 @@ def _runs(args: argparse.Namespace) -> int:
                 table.add_row(str(r.id), r.mode, r.outcome, str(r.segments), str(r.first_segment),
                               r.started_by, str(r.resumed_from or ""))  # fmt: skip
             Console().print(table)
-    except JournalError as exc:
+    except JournalError as exc:  # no such run: bad input; a damaged journal: a failure
         print(f"cellsync: {exc}", file=sys.stderr)
-        return ExitCode.BAD_INPUT
+        return ExitCode.FAILED if isinstance(exc, JournalFailed) else ExitCode.BAD_INPUT
     finally:
-        journal.close()
+        with contextlib.suppress(JournalFailed):
+            journal.close()
     return ExitCode.OK

@@ -182,9 +182,13 @@ class LinkedJogger:
         return obj, poses, q4
 
     def _latest_object(self) -> tuple[str, str]:
-        from gateway.run.journal import Journal
+        from gateway.run.journal import Journal, JournalFailed
 
-        with contextlib.closing(Journal.in_dir(self.state_dir)) as journal:
+        try:
+            journal = Journal.in_dir(self.state_dir)
+        except JournalFailed as exc:
+            raise ApiError(ApiCode.UNAVAILABLE, str(exc)) from None
+        with contextlib.closing(journal):
             rows = journal.runs(limit=1)
             if not rows:
                 raise ApiError(ApiCode.REFUSED, "no run has carried an object yet: give the object "

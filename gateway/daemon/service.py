@@ -38,7 +38,7 @@ from gateway.errors import ApiCode, ApiError, ConfigError
 from gateway.run import recovery
 from gateway.run.cell import Cell
 from gateway.run.iomap import IoMap, make_io
-from gateway.run.journal import default_state_dir
+from gateway.run.journal import Journal, JournalFailed, default_state_dir
 from gateway.run.vocabulary import CarryMode, Outcome
 from protocol import messages as m
 from protocol.errors import CellsyncError
@@ -74,6 +74,26 @@ def robot_mode(flags: int) -> str:
     if not f & m.StateFlag.POWER:
         return "power off"
     return "moving" if f & m.StateFlag.MOVING else "idle"
+
+
+def check_state_dir(state_dir: Path) -> None:
+    """The state directory can be written and its journal opens: checked before READY=1,
+    so that a daemon never announces a cell it cannot journal a run of."""
+    problems = []
+    try:
+        state_dir.mkdir(parents=True, exist_ok=True)
+        probe = state_dir / ".cellsync-write-probe"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        problems.append(f"state directory {state_dir}: cannot be written: {exc.strerror or exc}")
+    else:
+        try:
+            Journal.in_dir(state_dir).close()
+        except JournalFailed as exc:
+            problems.append(str(exc))
+    if problems:
+        raise ConfigError(str(state_dir), problems)
 
 
 def check_daemon_config(cfg: CellConfig) -> str:
@@ -115,6 +135,7 @@ class Daemon:
         cell_text: str = "",
     ) -> None:
         token = check_daemon_config(cfg)
+        check_state_dir(state_dir or default_state_dir())
         self.cfg = cfg
         self.cell = Cell(cfg)
         self.io: IoBackend | None = make_io(cfg) if cfg.io is not None else None
@@ -375,7 +396,6 @@ class Daemon:
         """Start a carry in the background; answer once it runs, or with why it did not."""
         from gateway.run.carry import Carry, CarryOptions
         from gateway.run.errors import CarryFault, CarryRefused
-        from gateway.run.journal import Journal
 
         if not self._all_up():
             raise ApiError(ApiCode.UNAVAILABLE, f"not every link is up: {self._summary()}")
@@ -408,13 +428,22 @@ class Daemon:
                 self._run["segment"] = event["segment"]
             self.api.publish({**event, "event": "run." + str(kind)})
 
-        journal = Journal.in_dir(self.state_dir)
-        options = CarryOptions(mode=CarryMode(mode), block=block,
-                               expected_skew_ms=self.cfg.expected_skew_ms)  # fmt: skip
-        who = PEER.get() or "the daemon"
-        who = who if started_by == "run" else f"{who}, {started_by}"
-        carry = Carry(self.cfg, journal, cell_text=self.cell_text, options=options, emit=emit,
-                      started_by=who)  # fmt: skip
+        try:  # the grant is the body's from here; until it runs, it is given back on failure
+            journal = Journal.in_dir(self.state_dir)
+        except JournalFailed as exc:
+            self.privilege.release(grant)
+            raise ApiError(ApiCode.UNAVAILABLE, f"no run can start: {exc}") from None
+        try:
+            options = CarryOptions(mode=CarryMode(mode), block=block,
+                                   expected_skew_ms=self.cfg.expected_skew_ms)  # fmt: skip
+            who = PEER.get() or "the daemon"
+            who = who if started_by == "run" else f"{who}, {started_by}"
+            carry = Carry(self.cfg, journal, cell_text=self.cell_text, options=options,
+                          emit=emit, started_by=who)  # fmt: skip
+        except BaseException:
+            journal.close()
+            self.privilege.release(grant)
+            raise
         self._carry = carry
 
         async def body() -> None:

@@ -35,7 +35,7 @@ from gateway.run import clocks, metrics
 from gateway.run.cell import Cell
 from gateway.run.errors import CarryFault, CarryRefused
 from gateway.run.iomap import IoMap, make_io
-from gateway.run.journal import Journal, RobotDone
+from gateway.run.journal import Journal, JournalFailed, RobotDone
 from gateway.run.lockstep import Lockstep, LockstepFault, SegmentRecord
 from gateway.run.resume import Pose, resume_point
 from gateway.run.vocabulary import CarryMode, DoneVia, EventData, Metrics, Outcome, RunEvent
@@ -340,6 +340,8 @@ class Carry:
         except LockstepFault as exc:
             outcome, fault_text = Outcome.FAULT, str(exc)
             fault_segment = start + min(exc.segment * block, n)
+        except JournalFailed as exc:  # nothing is released that the journal cannot record
+            outcome, fault_text = Outcome.FAULT, f"{exc}: no robot is released again"
         except (LinkError, CellsyncError) as exc:
             outcome, fault_text = Outcome.FAULT, f"{type(exc).__name__}: {exc}"
         except BaseException:
@@ -350,12 +352,19 @@ class Carry:
             if outcome is not Outcome.DONE:
                 await self._hold(cell, ctl_run, the_plan)
             engine.close()
-            for s, srec in confirmed:  # confirmed by the engine, whatever their DONEs say
-                self._record(jid, start, s, engine, srec, offsets)
-                recorded.add(s)
-            self._record_partial(jid, start, engine, recorded)
             result = self._metrics(req, the_plan, engine, offsets, start, timed, block)
-            self.journal.end_run(jid, outcome, fault_text, result)
+            try:
+                for s, srec in confirmed:  # confirmed by the engine, whatever their DONEs say
+                    self._record(jid, start, s, engine, srec, offsets)
+                    recorded.add(s)
+                self._record_partial(jid, start, engine, recorded)
+                self.journal.end_run(jid, outcome, fault_text, result)
+            except JournalFailed as exc:  # the robots hold; say so, and what was not kept
+                log.error("the journal could not record the run's end", run=jid, error=str(exc))
+                if outcome is Outcome.DONE:
+                    outcome, fault_text = Outcome.FAULT, f"{exc}: the run's end is not journalled"
+                elif str(exc) not in (fault_text or ""):
+                    fault_text = f"{fault_text}; and {exc}"
         if outcome is not Outcome.DONE:
             event = RunEvent.STOPPED if outcome is Outcome.STOPPED else RunEvent.FAULT
             self.emit({"event": event, "run": jid, "reason": fault_text, "segment": fault_segment})

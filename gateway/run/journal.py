@@ -17,16 +17,17 @@ resumes), so "no segment executed twice" is a property of the table.
 
 from __future__ import annotations
 
+import functools
 import getpass
 import hashlib
 import json
 import os
 import sqlite3
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypeVar
 
 from gateway.run.vocabulary import CarryMode, DoneVia, Metrics, Outcome
 from protocol.errors import CellsyncError
@@ -76,7 +77,29 @@ CREATE TABLE IF NOT EXISTS robot_segments (
 
 
 class JournalError(CellsyncError):
-    pass
+    """The journal does not hold what was asked for (no such run)."""
+
+
+class JournalFailed(JournalError):
+    """The journal could not be opened, read or written (a damaged file, a full disk, a
+    directory that cannot be written): the text names the journal and SQLite's reason."""
+
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def _reports_failures(method: F) -> F:
+    """SQLite's and the file system's errors as JournalFailed, naming the journal."""
+
+    @functools.wraps(method)
+    def wrapper(self: Journal, *args: Any, **kw: Any) -> Any:
+        try:
+            return method(self, *args, **kw)
+        except (sqlite3.Error, OSError) as exc:
+            what = method.__name__.strip("_") or "use"
+            raise JournalFailed(f"the journal {self.path} failed ({what}): {exc}") from exc
+
+    return wrapper  # type: ignore[return-value]
 
 
 def default_state_dir() -> Path:
@@ -132,6 +155,10 @@ class RobotDone(NamedTuple):
 class Journal:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
+        self._open()
+
+    @_reports_failures
+    def _open(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         # One connection, used from the event loop's thread only.
         self._db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=True)
@@ -146,6 +173,7 @@ class Journal:
     def in_dir(cls, state_dir: str | Path | None = None) -> Journal:
         return cls(Path(state_dir or default_state_dir()) / "journal.sqlite3")
 
+    @_reports_failures
     def close(self) -> None:
         self._db.close()
 
@@ -155,6 +183,7 @@ class Journal:
 
     # ---------------------------------------------------------------- writing
 
+    @_reports_failures
     def start_run(
         self, *, mode: CarryMode, move_file: str, cell_file: str, segments: int, first_segment: int,
         controller_run: int, min_total_s: float, hints: dict[str, float],
@@ -171,15 +200,18 @@ class Journal:
         assert cur.lastrowid is not None
         return cur.lastrowid
 
+    @_reports_failures
     def set_controller_run(self, run_id: int, controller_run: int) -> None:
         self._tx("UPDATE runs SET controller_run = ? WHERE id = ?", (controller_run, run_id))
 
+    @_reports_failures
     def released(self, run_id: int, segment: int) -> None:
         self._tx(
             "INSERT INTO segments (run_id, segment, released_at) VALUES (?, ?, ?)",
             (run_id, segment, time.time()),
         )
 
+    @_reports_failures
     def completed(
         self, run_id: int, segment: int, skew_ms: float | None,
         robots: list[RobotDone],
@@ -198,6 +230,7 @@ class Journal:
                  for r, at, via, t0, t1, pose in robots],
             )  # fmt: skip
 
+    @_reports_failures
     def robot_done(
         self, run_id: int, segment: int, robot: str, ctl: tuple[float, float] | None,
         pose: tuple[float, float, float, float] | None, via: DoneVia = DoneVia.TCP,
@@ -211,6 +244,7 @@ class Journal:
             (run_id, segment, robot, via, t0, t1, *(pose or (None,) * 4)),
         )
 
+    @_reports_failures
     def end_run(
         self, run_id: int, outcome: Outcome, fault: str | None, metrics: Metrics | None
     ) -> None:
@@ -221,10 +255,12 @@ class Journal:
 
     # ---------------------------------------------------------------- reading
 
+    @_reports_failures
     def runs(self, limit: int = 50) -> list[RunRow]:
         cur = self._db.execute("SELECT * FROM runs ORDER BY id DESC LIMIT ?", (limit,))
         return [self._row(r, cur) for r in cur.fetchall()]
 
+    @_reports_failures
     def run(self, run_id: int) -> RunRow:
         cur = self._db.execute("SELECT * FROM runs WHERE id = ?", (run_id,))
         row = cur.fetchone()
@@ -232,6 +268,7 @@ class Journal:
             raise JournalError(f"no run {run_id} in {self.path}")
         return self._row(row, cur)
 
+    @_reports_failures
     def segments(self, run_id: int) -> list[dict[str, float | None]]:
         cur = self._db.execute(
             "SELECT segment, released_at, completed_at, skew_ms FROM segments WHERE run_id = ? "
@@ -242,6 +279,7 @@ class Journal:
             for r in cur
         ]
 
+    @_reports_failures
     def last_completed(self, run_id: int) -> dict[str, int]:
         """Per robot, the last segment the journal knows it completed (0: none)."""
         cur = self._db.execute(
@@ -257,6 +295,7 @@ class Journal:
             yield row
             row = self.run(row.resumed_from) if row.resumed_from else None
 
+    @_reports_failures
     def executions(self, run_id: int) -> list[tuple[int, str]]:
         """(segment, robot) for every recorded completion of the run's whole chain."""
         ids = [r.id for r in self.chain(run_id)]

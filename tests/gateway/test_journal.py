@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from gateway.run.journal import Journal, JournalError, RobotDone, digest
+from gateway.run.journal import Journal, JournalError, JournalFailed, RobotDone, digest
 from gateway.run.vocabulary import CarryMode, DoneVia, Outcome
 
 POSE = (400.0, 10.0, 150.0, 5.0)
@@ -77,7 +77,7 @@ def test_segments_record_release_then_each_robots_completion(journal: Journal) -
 def test_a_segment_is_released_once_and_a_completion_never_overwritten(journal: Journal) -> None:
     rid = start(journal)
     journal.released(rid, 1)
-    with pytest.raises(sqlite3.IntegrityError):  # the same segment released twice
+    with pytest.raises(JournalFailed, match="UNIQUE constraint"):  # released twice
         journal.released(rid, 1)
     journal.robot_done(rid, 1, "r1", (1.0, 2.0), POSE)
     journal.robot_done(rid, 1, "r1", None, None, via=DoneVia.FOUND)  # ignored: already there
@@ -99,7 +99,7 @@ def test_a_resumed_run_chains_to_the_run_it_resumed(journal: Journal) -> None:
 def test_the_journal_runs_in_wal_mode_with_foreign_keys(journal: Journal) -> None:
     assert journal._db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     assert journal._db.execute("PRAGMA foreign_keys").fetchone()[0] == 1
-    with pytest.raises(sqlite3.IntegrityError):  # a segment of no run
+    with pytest.raises(JournalFailed, match="FOREIGN KEY constraint"):  # a segment of no run
         journal.released(999, 1)
 
 
