@@ -88,16 +88,22 @@ def follow(args: argparse.Namespace, ep: Endpoint, method: str, params: dict[str
             # refused: the plan or the robots' start positions; nothing moved
             return fail(args, exc.code, str(exc), run_start=True)
         with view:
-            async for event in stream:
-                kind = str(event.get("event", ""))
-                if not kind.startswith("run.") or event.get("run") != run_id:
-                    continue
-                shown = {k: v for k, v in event.items() if k != "v"}  # the API's envelope
-                view({**shown, "event": kind[4:]})
-                what = RunEvent(kind[4:]) if kind[4:] in tuple(RunEvent) else None
-                if what is not None and what.ends_run:
-                    return ExitCode.OK if what is RunEvent.DONE else ExitCode.FAILED
-        return ExitCode.FAILED  # the daemon went away during the run
+            try:
+                async for event in stream:
+                    kind = str(event.get("event", ""))
+                    if not kind.startswith("run.") or event.get("run") != run_id:
+                        continue
+                    shown = {k: v for k, v in event.items() if k != "v"}  # the API's envelope
+                    view({**shown, "event": kind[4:]})
+                    what = RunEvent(kind[4:]) if kind[4:] in tuple(RunEvent) else None
+                    if what is not None and what.ends_run:
+                        return ExitCode.OK if what is RunEvent.DONE else ExitCode.FAILED
+            except OSError:  # the connection broke: the same as its end
+                pass
+        return fail(args, ApiCode.FAILED, f"the daemon went away during run {run_id}: no "
+                    "segment is released after the one in progress, and the robots hold at "
+                    f"its end; once the daemon is back, `cellsync runs show {run_id}` says "
+                    f"where they stopped and `cellsync run resume {run_id}` goes on", run=run_id)  # fmt: skip
 
     try:
         return asyncio.run(main())

@@ -234,10 +234,27 @@ class Daemon:
         while not self._all_up():
             self._changed.clear()
             await self._changed.wait()
+        await self._reconcile()
         self.ready.set()
         self.notify.send(READY=1, STATUS=self._summary())
         self.api.publish({"event": "ready"})
         log.info("ready", seconds=round(time.monotonic() - self.started, 3))
+
+    async def _reconcile(self) -> None:
+        """Runs left running by a gateway that died get their end, from the controllers'
+        own counts, before the daemon says it is ready (gateway.run.recovery.reconcile)."""
+        try:
+            journal = Journal.in_dir(self.state_dir)
+        except JournalFailed as exc:
+            log.error("journal not reconciled", error=str(exc))
+            return
+        try:
+            for line in await recovery.reconcile(journal, self.cell.links):
+                log.warning("interrupted run ended", detail=line)
+        except JournalFailed as exc:
+            log.error("journal not reconciled", error=str(exc))
+        finally:
+            journal.close()
 
     async def _watchdog(self, interval: float) -> None:
         while True:

@@ -256,6 +256,13 @@ class Journal:
     # ---------------------------------------------------------------- reading
 
     @_reports_failures
+    def unfinished(self) -> list[RunRow]:
+        """Runs that never ended (the gateway died during them), oldest first."""
+        cur = self._db.execute("SELECT * FROM runs WHERE outcome = ? ORDER BY id",
+                               (Outcome.RUNNING,))  # fmt: skip
+        return [self._row(r, cur) for r in cur.fetchall()]
+
+    @_reports_failures
     def runs(self, limit: int = 50) -> list[RunRow]:
         cur = self._db.execute("SELECT * FROM runs ORDER BY id DESC LIMIT ?", (limit,))
         return [self._row(r, cur) for r in cur.fetchall()]

@@ -20,6 +20,7 @@ class Outcome(StrEnum):
     FAULT = "fault"  # stopped on a fault: no robot released again
     STOPPED = "stopped"  # stopped on purpose at a segment boundary (resumable)
     ABORTED = "aborted"  # the gateway itself was stopped during the run
+    INTERRUPTED = "interrupted"  # the gateway died during it: ended when it came back
 
 
 class DoneVia(StrEnum):
@@ -28,6 +29,7 @@ class DoneVia(StrEnum):
     LINE = "io"  # its done line changed
     TCP = "tcp"  # its DONE report arrived first
     FOUND = "found at resume"  # a resume found it standing at the segment's end
+    RECONCILED = "reported at restart"  # its controller's count, read when the gateway came back
 
 
 class RunEvent(StrEnum):

@@ -220,6 +220,7 @@ async def test_the_daemon_killed_mid_run_and_restarted_resumes_from_the_controll
         "--json",
         "--runtime-dir",
         str(served.runtime),
+        stdout=asyncio.subprocess.PIPE,
     )
     async with asyncio.timeout(20):
         async for event in stream:
@@ -228,7 +229,10 @@ async def test_the_daemon_killed_mid_run_and_restarted_resumes_from_the_controll
                 run_id = event["run"]
                 break
     await served.proc.wait()
-    await run.wait()
+    out, _ = await run.communicate()
+    assert run.returncode == 1  # and the CLI says what happened
+    said = json.loads(out.decode().splitlines()[-1])
+    assert said["run"] == run_id and "the daemon went away during run" in said["error"]
     for ctl in served.sim.controllers.controllers:  # the controllers hold the robots
         await ctl.wait_until(lambda c=ctl: not c.connected and not c.arm.moving(), timeout=5)
     # a new daemon on the same state and runtime directories
@@ -249,8 +253,12 @@ async def test_the_daemon_killed_mid_run_and_restarted_resumes_from_the_controll
         len(set(segments.values())) == 1 and min(segments.values()) >= 10
     )  # state from the controllers
     assert all("FAULT" in r["flags"] for r in status["robots"])  # the session was lost mid-run
-    listed = await cellsync_async("runs", "--json", "--state-dir", str(served.state), timeout=30)
-    assert json.loads(listed.stdout)[0]["outcome"] == "running"  # journal intact: it never ended
+    shown = await cellsync_async("runs", "show", str(run_id), "--json", "--state-dir",
+                                 str(served.state), timeout=30)  # fmt: skip
+    row = json.loads(shown.stdout)  # reconciled at restart: ended, and the in-flight segment
+    assert row["outcome"] == "interrupted"  # the controllers finished is journalled
+    assert row["last_completed"] == segments
+    assert f"r1 had completed segment {segments['r1']}" in row["fault"]
     cleared = await asyncio.to_thread(served.cli, "reset", "--json")  # the operator clears them
     assert json.loads(cleared.stdout) == {"reset": ["r1", "r2"], "refused": {}}
     resumed = await asyncio.to_thread(served.cli, "run", "resume", str(run_id), "--json")
