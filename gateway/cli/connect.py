@@ -100,10 +100,11 @@ def follow(args: argparse.Namespace, ep: Endpoint, method: str, params: dict[str
                         return ExitCode.OK if what is RunEvent.DONE else ExitCode.FAILED
             except OSError:  # the connection broke: the same as its end
                 pass
-        return fail(args, ApiCode.FAILED, f"the daemon went away during run {run_id}: no "
-                    "segment is released after the one in progress, and the robots hold at "
-                    f"its end; once the daemon is back, `cellsync runs show {run_id}` says "
-                    f"where they stopped and `cellsync run resume {run_id}` goes on", run=run_id)  # fmt: skip
+        gone = (f"the daemon went away during run {run_id}: no segment is released after the "
+                "one in progress, and the robots hold at its end; once the daemon is back, "
+                f"`cellsync runs show {run_id}` says where they stopped and `cellsync run "
+                f"resume {run_id}` goes on")  # fmt: skip
+        return fail(args, ApiCode.FAILED, gone, run=run_id)
 
     try:
         return asyncio.run(main())

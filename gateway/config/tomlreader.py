@@ -42,6 +42,8 @@ def read_text(path: str | Path) -> str:
         return Path(path).read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(str(path), [f"cannot read: {exc.strerror}"]) from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(str(path), [f"not UTF-8 text: byte {exc.start}: {exc.reason}"]) from None
 
 
 def parse_toml(text: str, source: str) -> dict[str, Any]:
@@ -49,6 +51,8 @@ def parse_toml(text: str, source: str) -> dict[str, Any]:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(source, [f"not valid TOML: {exc}"]) from None
+    except RecursionError:  # arrays or tables nested thousands deep: no cell file is
+        raise ConfigError(source, ["not a cell or move file: nested too deeply"]) from None
 
 
 class Reader:

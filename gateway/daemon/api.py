@@ -185,12 +185,13 @@ class ControlServer:
     async def _tcp_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         peer = writer.get_extra_info("peername")
         try:
-            line = await asyncio.wait_for(reader.readuntil(b"\n"), AUTH_TIMEOUT_S)
-            req = json.loads(line)
-            token = req["params"]["token"] if req.get("method") == "auth" else None
-        except (OSError, ValueError, TypeError, KeyError, asyncio.IncompleteReadError,
-                asyncio.LimitOverrunError, TimeoutError):  # fmt: skip
-            token = None
+            req = decode(await asyncio.wait_for(reader.readuntil(b"\n"), AUTH_TIMEOUT_S))
+            params = req.get("params")
+            auth = req.get("method") == "auth" and isinstance(params, dict)
+            token = params.get("token") if auth and isinstance(params, dict) else None
+        except (OSError, ValueError, asyncio.IncompleteReadError, asyncio.LimitOverrunError,
+                TimeoutError):  # fmt: skip
+            req, token = {}, None
         if not isinstance(token, str) or not hmac.compare_digest(
             token.encode(), self.token.encode()
         ):
@@ -233,11 +234,9 @@ class ControlServer:
 
     async def _handle(self, line: bytes) -> dict[str, Any]:
         try:
-            req = json.loads(line)
+            req = decode(line)
         except ValueError as exc:
-            return _error(None, ApiCode.BAD_REQUEST, f"not JSON: {exc}")
-        if not isinstance(req, dict):
-            return _error(None, ApiCode.BAD_REQUEST, "a request is a JSON object")
+            return _error(None, ApiCode.BAD_REQUEST, str(exc))
         rid = req.get("id")
         if req.get("v") != API_VERSION:
             return _error(rid, ApiCode.BAD_VERSION, f"this daemon speaks version {API_VERSION}")
@@ -268,11 +267,38 @@ def _error(rid: Any, code: str, message: str) -> dict[str, Any]:
 
 
 async def _reply(writer: asyncio.StreamWriter, obj: dict[str, Any]) -> None:
-    writer.write(line(obj))
+    try:
+        data = line(obj)
+    except ValueError as exc:  # a result that is not JSON (NaN): an error, never a bad line
+        data = line(_error(obj.get("id"), ApiCode.FAILED, f"the answer is not JSON: {exc}"))
+    writer.write(data)
     with contextlib.suppress(ConnectionError):
         await writer.drain()
 
 
 def line(obj: dict[str, Any]) -> bytes:
-    """One message of the API: a JSON object on one line."""
-    return json.dumps(obj).encode() + b"\n"
+    """One message of the API: a JSON object on one line (strictly JSON: no NaN)."""
+    return json.dumps(obj, allow_nan=False).encode() + b"\n"
+
+
+def _no_constant(name: str) -> None:
+    raise ValueError(f"{name} is not JSON")
+
+
+def decode(data: bytes) -> dict[str, Any]:
+    """A request line as an object; ValueError saying what is wrong with it (not JSON,
+    NaN or Infinity, nested deeper than a request can be, a lone surrogate in a string,
+    not an object)."""
+    try:
+        req = json.loads(data, parse_constant=_no_constant)
+    except RecursionError:
+        raise ValueError("not JSON this daemon reads: nested too deeply") from None
+    except ValueError as exc:
+        raise ValueError(f"not JSON: {exc}") from None
+    if not isinstance(req, dict):
+        raise ValueError("a request is a JSON object")
+    try:
+        json.dumps(req, ensure_ascii=False).encode("utf-8")
+    except UnicodeEncodeError:
+        raise ValueError("a string holds a lone surrogate: not Unicode text") from None
+    return req

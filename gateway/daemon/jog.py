@@ -19,9 +19,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
+import numpy as np
 import structlog
 
 from drivers.link import ControllerLink, LinkState
@@ -35,8 +36,9 @@ from gateway.daemon.params import number, positive, vector
 from gateway.daemon.privilege import Grant, Holder, Privilege, PrivilegeBusy
 from gateway.errors import ApiCode, ApiError
 from gateway.geometry.frames import tool_to_base
+from gateway.geometry.kinematics import ScaraModel, joint_step_problem, pose_step_problem
 from protocol import messages as m
-from protocol.errors import CellsyncError
+from protocol.errors import CellsyncError, ProtocolError
 
 log = structlog.get_logger("jog")
 
@@ -56,10 +58,12 @@ class Jogger:
         links: dict[str, ControllerLink],
         privilege: Privilege,
         publish: Callable[[dict[str, Any]], None],
+        models: Mapping[str, ScaraModel],
     ) -> None:
         self.links = links
         self.privilege = privilege
         self.publish = publish
+        self.models = dict(models)  # each robot's kinematics: a step's end is checked
         self._watchers: dict[str, asyncio.Task[None]] = {}
         self._last_command: dict[str, float] = {}
 
@@ -68,23 +72,31 @@ class Jogger:
         "world" | "tool", "by": [dx, dy, dz, dyaw], "speed"}."""
         robot, link, caps = self._robot(params)
         mode, speed = params.get("mode"), positive(params, "speed")
+        if mode not in FRAMES:
+            raise ApiError(ApiCode.BAD_REQUEST, f"mode: one of {', '.join(FRAMES)}, got {mode!r}")
+        model = self.models[robot]
         if mode == "joint":
             axis = params.get("axis")
             if isinstance(axis, bool) or axis not in (1, 2, 3, 4):
                 raise ApiError(ApiCode.BAD_REQUEST, f"axis: 1 to 4, got {axis!r}")
+            delta = number(params, "delta")
             _check(robot, joint_problem(caps, axis, speed))
+            st = await self._state(robot, link)
+            _out_of_range(robot, joint_step_problem(model, np.array(st.joints), axis, delta))
             msg: tuple[type[m.Message], dict[str, Any]] = (
-                m.JogJoint, {"axis": axis, "delta": number(params, "delta"), "speed": speed}
+                m.JogJoint, {"axis": axis, "delta": delta, "speed": speed}
             )  # fmt: skip
-        elif mode in ("world", "tool"):
+        else:
             by = vector(params, "by", 4)
             _check(robot, cartesian_problem(caps, speed, 0.0))  # the yaw turns at most degps
+            st = await self._state(robot, link)
             if mode == "tool":
-                by = tuple(float(v) for v in tool_to_base(await self._yaw(robot, link), by))
+                by = tuple(float(v) for v in tool_to_base(st.pose[3], by))
+            lefty = bool(st.state_flags & m.StateFlag.LEFTY)
+            _out_of_range(robot, pose_step_problem(model, np.array(st.pose), np.array(by), lefty,
+                                                   st.j4))  # fmt: skip
             msg = (m.JogWorld, {"dx": by[0], "dy": by[1], "dz": by[2], "dyaw": by[3],
                                 "speed": speed})  # fmt: skip
-        else:
-            raise ApiError(ApiCode.BAD_REQUEST, f"mode: one of {', '.join(FRAMES)}, got {mode!r}")
         await self._send(robot, link, f"jog {robot} {mode} step", *msg)
         return {"robot": robot, "started": True}
 
@@ -98,7 +110,8 @@ class Jogger:
         v = vector(params, "v", 4)
         _check(robot, velocity_problem(caps, frame == "joint", v))
         if frame == "tool":
-            v = tuple(float(x) for x in tool_to_base(await self._yaw(robot, link), v))
+            yaw = (await self._state(robot, link)).pose[3]
+            v = tuple(float(x) for x in tool_to_base(yaw, v))
         jf = m.JogFrame.JOINT if frame == "joint" else m.JogFrame.WORLD
         fields = {"frame": jf, "v1": v[0], "v2": v[1], "v3": v[2], "v4": v[3],
                   "ttl_ms": HOLD_TTL_MS}  # fmt: skip
@@ -125,9 +138,9 @@ class Jogger:
             raise ApiError(ApiCode.UNAVAILABLE, f"{robot}: link {link.state.value}")
         return robot, link, JogCaps.of(link.welcome)
 
-    async def _yaw(self, robot: str, link: ControllerLink) -> float:
+    async def _state(self, robot: str, link: ControllerLink) -> m.State:
         try:
-            return float((await link.get_state()).pose[3])
+            return await link.get_state()
         except CellsyncError as exc:
             raise ApiError(ApiCode.REFUSED, f"{robot}: {exc}") from None
 
@@ -135,6 +148,11 @@ class Jogger:
         self, robot: str, link: ControllerLink, detail: str, cls: type[m.Message],
         fields: dict[str, Any],
     ) -> None:  # fmt: skip
+        try:  # built here first: a value the wire cannot carry is bad input, nothing sent
+            build: Callable[..., m.Message] = cls  # every request class takes a seq
+            build(seq=0, **fields)
+        except ProtocolError as exc:
+            raise ApiError(ApiCode.BAD_REQUEST, f"{robot}: {exc}") from None
         try:
             grant = self.privilege.acquire(Holder.JOG, (robot,), detail)
         except PrivilegeBusy as exc:
@@ -170,6 +188,12 @@ class Jogger:
         if grant is not None and grant.holder is Holder.JOG and grant.robots == (robot,):
             self.privilege.release(grant)
         self.publish({"event": "jog", "robot": robot, "state": "stopped"})
+
+
+def _out_of_range(robot: str, problem: str | None) -> None:
+    """A step whose end the robot cannot reach: bad input, refused before anything moves."""
+    if problem is not None:
+        raise ApiError(ApiCode.BAD_REQUEST, f"{robot}: {problem}")
 
 
 def _check(robot: str, problem: str | None) -> None:

@@ -35,11 +35,13 @@ from gateway.daemon.notify import Notifier
 from gateway.daemon.privilege import Holder, Privilege, PrivilegeBusy
 from gateway.daemon.taught import TaughtPositions
 from gateway.errors import ApiCode, ApiError, ConfigError
+from gateway.geometry.kinematics import ScaraModel
 from gateway.run import recovery
 from gateway.run.cell import Cell
 from gateway.run.iomap import IoMap, make_io
 from gateway.run.journal import Journal, JournalFailed, default_state_dir
 from gateway.run.vocabulary import CarryMode, Outcome
+from protocol import codec
 from protocol import messages as m
 from protocol.errors import CellsyncError
 
@@ -144,7 +146,8 @@ class Daemon:
             runtime_dir, group=cfg.daemon.group, tcp=cfg.daemon.listen, token=token
         )
         self.privilege = Privilege()
-        self.jogger = Jogger(self.cell.links, self.privilege, self.api.publish)
+        models = {r.name: ScaraModel.from_config(r.kinematics) for r in cfg.robots}
+        self.jogger = Jogger(self.cell.links, self.privilege, self.api.publish, models)
         self._run: dict[str, Any] | None = None  # the run in progress, as status shows it
         self._carry: Carry | None = None  # its Carry, for a stop at the next boundary
         self.notify = notifier or Notifier()
@@ -377,9 +380,7 @@ class Daemon:
         return await self._start_run(params, lambda carry: carry.run(move, self.cell, self.io))
 
     async def _run_resume(self, params: dict[str, Any]) -> dict[str, Any]:
-        run_id = params.get("run")
-        if isinstance(run_id, bool) or not isinstance(run_id, int):
-            raise ApiError(ApiCode.BAD_REQUEST, f"run: a run id, got {run_id!r}")
+        run_id = req.identifier(params, "run")
         return await self._start_run(params, lambda carry: carry.resume(run_id, self.cell, self.io))
 
     async def _run_stop(self, params: dict[str, Any]) -> dict[str, Any]:
@@ -418,14 +419,15 @@ class Daemon:
             raise ApiError(ApiCode.UNAVAILABLE, f"not every link is up: {self._summary()}")
         mode = params.get("mode", CarryMode.LOCKSTEP)
         block = params.get("block", 20)
+        most = codec.field_kinds(m.Arm)["block"].hi  # type: ignore[attr-defined]
         if (
             mode not in tuple(CarryMode)
             or isinstance(block, bool)
             or not isinstance(block, int)
-            or block < 1
+            or not 1 <= block <= most
         ):
             raise ApiError(
-                ApiCode.BAD_REQUEST, "mode: lockstep or timed; block: a positive integer"
+                ApiCode.BAD_REQUEST, f"mode: lockstep or timed; block: an integer 1..{most}"
             )
         try:
             grant = self.privilege.acquire(Holder.RUN, tuple(self.cell.links), f"a {started_by}")

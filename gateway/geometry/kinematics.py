@@ -156,3 +156,26 @@ def limit_margin(model: ScaraModel, q: Array) -> tuple[float, int, int]:
     flat = int(np.argmin(margins))
     row, joint = divmod(flat, 4)
     return float(margins[row, joint]), row, joint
+
+
+def joint_step_problem(model: ScaraModel, q: Array, axis: int, delta: float) -> str | None:
+    """Why joint ``axis`` (1-4) cannot move by ``delta`` from q, or None."""
+    j = axis - 1
+    moved = np.asarray(q, dtype=float).copy()
+    moved[j] += delta
+    if within_limits(model, moved)[j]:
+        return None
+    lo, hi = model.q_min[j], model.q_max[j]
+    return f"joint {axis} would be at {moved[j]:.3f}, outside {lo:g}..{hi:g}"
+
+
+def pose_step_problem(model: ScaraModel, pose: Array, by: Array, lefty: bool, q4: float
+                      ) -> str | None:  # fmt: skip
+    """Why the tool cannot move from ``pose`` by ``by`` (dx, dy, dz, dyaw, in the robot's
+    frame) in this arm configuration, or None: the end of the move must be reachable."""
+    target = np.asarray(pose, dtype=float) + np.asarray(by, dtype=float)
+    try:
+        inverse(model, target, lefty, q4 + float(by[3]))
+    except Unreachable as exc:
+        return f"the move would end {exc}"
+    return None

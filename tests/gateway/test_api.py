@@ -5,11 +5,14 @@ from __future__ import annotations
 
 import asyncio
 import json
+import tempfile
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gateway.daemon.api import API_VERSION, MAX_REQUEST, ControlServer
 from gateway.daemon.client import Client, Endpoint, call, events
@@ -122,3 +125,125 @@ async def test_subscribers_get_each_published_event_in_order(server: ControlServ
 async def test_an_unknown_code_from_the_daemon_is_kept_as_failed() -> None:
     exc = ApiError("from_a_newer_daemon", "words")
     assert exc.code is ApiCode.FAILED and str(exc) == "words"
+
+
+# ------------------------------------------------------------------ hostile requests
+
+DEEP = b'{"v": 1, "id": 1, "method": "echo", "params": ' + b"[" * 30_000 + b"]" * 30_000 + b"}\n"
+
+
+@pytest.mark.parametrize(
+    ("line", "text"),
+    [
+        (DEEP, "nested too deeply"),
+        (b'{"v": 1, "id": NaN, "method": "echo"}\n', "NaN is not JSON"),
+        (
+            b'{"v": 1, "id": 1, "method": "echo", "params": {"x": Infinity}}\n',
+            "Infinity is not JSON",
+        ),
+        (b'{"v": 1, "id": 1, "method": "echo", "params": {"s": "\\ud800"}}\n', "lone surrogate"),
+        (b'"just a string"\n', "a request is a JSON object"),
+        (b"\xff\xfe not utf-8\n", "not JSON"),
+    ],
+    ids=["deep", "nan-id", "infinity", "surrogate", "string", "bytes"],
+)
+async def test_hostile_json_gets_a_clear_error_and_the_daemon_goes_on(
+    server: ControlServer, line: bytes, text: str
+) -> None:
+    bad, good = await raw(server, line, req("echo", {}, rid=2))
+    assert bad["ok"] is False and bad["error"]["code"] == ApiCode.BAD_REQUEST
+    assert text in bad["error"]["message"]
+    assert good["ok"] is True
+
+
+async def test_an_answer_that_is_not_json_becomes_an_error(server: ControlServer) -> None:
+    async def nan(params: dict[str, Any]) -> dict[str, float]:
+        return {"x": float("nan")}
+
+    server.method("nan", nan)
+    [reply] = await raw(server, req("nan", {}, rid=5))
+    assert reply["id"] == 5 and reply["error"]["code"] == ApiCode.FAILED
+
+
+TOKEN = "a-token-of-sixteen-or-more"
+
+
+@pytest.fixture
+async def tcp_server(tmp_path: Path) -> AsyncIterator[ControlServer]:
+    srv = ControlServer(tmp_path / "run", tcp=("127.0.0.1", 0), token=TOKEN)
+
+    async def echo(params: dict[str, Any]) -> dict[str, Any]:
+        return {"echo": params}
+
+    srv.method("echo", echo)
+    await srv.start()
+    yield srv
+    await srv.close()
+
+
+@pytest.mark.parametrize(
+    "first",
+    [b"[1, 2]\n", b'"auth"\n', b'{"method": "auth", "params": [1]}\n', DEEP,
+     b'{"method": "auth", "params": {"token": 7}}\n'],
+    ids=["array", "string", "params-array", "deep", "token-number"],
+)  # fmt: skip
+async def test_a_tcp_client_whose_first_line_is_not_auth_is_refused_and_others_served(
+    tcp_server: ControlServer, first: bytes
+) -> None:
+    assert tcp_server.tcp_port is not None
+    reader, writer = await asyncio.open_connection("127.0.0.1", tcp_server.tcp_port)
+    try:
+        writer.write(first)
+        await writer.drain()
+        reply = json.loads(await asyncio.wait_for(reader.readline(), 5))
+        assert reply["error"]["code"] == ApiCode.UNAUTHORIZED
+        assert await asyncio.wait_for(reader.read(), 5) == b""  # and the connection closed
+    finally:
+        writer.close()
+    ep = Endpoint(tcp=("127.0.0.1", tcp_server.tcp_port), token=TOKEN)
+    assert await call(ep, "echo", {"n": 1}) == {"echo": {"n": 1}}  # the listener goes on
+    assert tcp_server.refused == 1
+
+
+JSON_VALUE = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=8),
+    lambda inner: (
+        st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=6), inner, max_size=3)
+    ),
+    max_leaves=8,
+)
+REQUEST = st.fixed_dictionaries(
+    {},
+    optional={"v": st.sampled_from([1, 2, "1", None]) | JSON_VALUE,
+              "id": JSON_VALUE,
+              "method": st.sampled_from(["echo", "refuse", "crash", "subscribe", "nope"]) | JSON_VALUE,
+              "params": JSON_VALUE},
+) | JSON_VALUE  # fmt: skip
+
+
+@given(requests=st.lists(REQUEST, min_size=1, max_size=4))
+@settings(max_examples=60, deadline=None)
+def test_any_request_shape_gets_one_json_answer_and_the_connection_goes_on(
+    requests: list[Any],
+) -> None:
+    async def exchange() -> None:
+        with tempfile.TemporaryDirectory() as tmp:
+            srv = ControlServer(Path(tmp) / "run")
+
+            async def echo(params: dict[str, Any]) -> dict[str, Any]:
+                return {"echo": params}
+
+            srv.method("echo", echo)
+            await srv.start()
+            try:
+                lines = [json.dumps(r).encode() + b"\n" for r in requests]
+                replies = await raw(srv, *lines, req("echo", {"last": True}, rid=99))
+            finally:
+                await srv.close()
+        assert len(replies) == len(requests) + 1  # one answer a line, and the last served
+        for reply in replies:
+            assert isinstance(reply["ok"], bool)
+            assert reply["ok"] or reply["error"]["code"] in tuple(ApiCode)
+        assert replies[-1]["result"] == {"echo": {"last": True}}
+
+    asyncio.run(exchange())

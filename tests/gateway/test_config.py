@@ -2,14 +2,25 @@
 
 from __future__ import annotations
 
+import json
+import tomllib
 from pathlib import Path
+from typing import Any
 
 import pytest
+import tomli_w
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gateway import config as config
 from gateway.errors import ConfigError
 
 EXAMPLES = Path(config.__file__).parent / "examples"
+# Keys the cell file knows, so that fuzzed edits reach the checks and not only "unknown key"
+KEYS = ["name", "expected_skew_ms", "pose_tolerance_mm", "read_timeout_s", "backend", "host",
+        "port", "timeout_ms", "device_id", "base", "arm", "io", "go", "done", "home",
+        "capacity", "scan_period_s", "a1", "joint_min", "joint_max", "group", "listen",
+        "token_file"]  # fmt: skip
 
 GOOD = """
 [cell]
@@ -224,3 +235,58 @@ def test_the_daemon_section_reads_a_loopback_listener_and_its_token_file() -> No
 def test_each_daemon_problem_names_its_key(section: str, expected: str) -> None:
     problems = _problems(GOOD + "\n[daemon]\n" + section + "\n")
     assert any(expected in p for p in problems), problems
+
+
+def test_a_cell_file_that_is_not_utf8_or_nests_too_deep_is_a_config_error(tmp_path: Path) -> None:
+    from tests.support import cellsync
+
+    latin = tmp_path / "latin.toml"
+    latin.write_bytes(b'[cell]\nname = "Zelle \xe4"\n')
+    deep = tmp_path / "deep.toml"
+    deep.write_text("a = " + "[" * 30_000 + "]" * 30_000 + "\n")
+    for path, text in ((latin, "not UTF-8 text"), (deep, "nested too deeply")):
+        out = cellsync("config", "check", str(path), "--json")
+        assert out.returncode == 2 and "Traceback" not in out.stderr
+        assert any(text in p for p in json.loads(out.stdout)["problems"])
+
+
+TOML_VALUE = st.recursive(
+    st.booleans()
+    | st.integers(-(2**63), 2**63 - 1)
+    | st.floats(allow_nan=False)
+    | st.text(max_size=8),
+    lambda inner: (
+        st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=6), inner, max_size=3)
+    ),
+    max_leaves=6,
+)
+
+
+@given(changes=st.lists(st.tuples(st.sampled_from(["cell", "link", "io", "robot0", "robot1", "robot0.sim",
+                                                   "robot1.kinematics", "daemon", ""]),
+                                  st.text(max_size=12) | st.sampled_from(KEYS), TOML_VALUE),
+                        min_size=1, max_size=4))  # fmt: skip
+@settings(max_examples=150, deadline=None)
+def test_any_edit_of_a_cell_file_loads_or_names_its_problems(
+    changes: list[tuple[str, str, Any]],
+) -> None:
+    doc = tomllib.loads((EXAMPLES / "sim-cell.toml").read_text())
+    for where, key, value in changes:
+        table: Any = doc
+        for part in where.split(".") if where else []:
+            table = (
+                table["robot"][int(part[-1])]
+                if part.startswith("robot")
+                else table.setdefault(part, {})
+            )
+        if isinstance(table, dict):
+            table[key] = value
+    problems: list[str] | None = None
+    try:
+        cfg = config.loads(tomli_w.dumps(doc), "fuzzed.toml")
+    except ConfigError as exc:  # the only way a bad file may fail
+        problems = exc.problems
+    if problems is None:
+        assert len(cfg.robots) == 2
+    else:
+        assert problems and all(isinstance(p, str) and ": " in p for p in problems)

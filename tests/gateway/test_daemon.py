@@ -108,8 +108,10 @@ async def test_jog_steps_a_robot_through_the_daemon_and_bad_jogs_move_nothing(
     for args, code, text in (
         (("r1", "--joint", "1", "5", "--speed", "500"), 2, "over the jog cap"),
         (("r9", "--joint", "1", "5"), 2, "robot: one of r1, r2"),
-        (("r1", "--joint", "2", "200"), 1, "JOINT_LIMIT"),
-        (("r1", "--world", "900", "0", "0", "0"), 1, "UNREACHABLE"),
+        # a step whose end is out of range is bad input: refused before anything is sent
+        (("r1", "--joint", "2", "200"), 2, "joint 2 would be at 290.000, outside -150..150"),
+        (("r1", "--world", "900", "0", "0", "0"), 2, "the move would end pose 0"),
+        (("r1", "--joint", "1", "1e9"), 2, "joint 1 would be at 1000000005.000"),
     ):
         out = await asyncio.to_thread(served.cli, "jog", *args, "--json")
         assert out.returncode == code, (args, out.stdout, out.stderr)
