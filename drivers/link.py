@@ -96,6 +96,7 @@ class ControllerLink:
         self.bad_lines = 0  # lines from the controller that did not parse
         self.late_replies = 0  # replies whose request had already timed out
         self.unanswered = False  # the last request of this session timed out unanswered
+        self._silenced: str | None = None  # why the heartbeat ended the session, if it did
         self.last_error: str | None = None
 
     @property
@@ -342,8 +343,10 @@ class ControllerLink:
     async def _run_session(self, reader: asyncio.StreamReader) -> str:
         """Read until the session ends; returns why it ended."""
         hb = asyncio.create_task(self._heartbeat(), name=f"heartbeat-{self.robot}")
+        self._silenced = None
         try:
-            return await self._read_loop(reader)
+            reason = await self._read_loop(reader)
+            return self._silenced or reason  # the heartbeat's reason, when it ended it
         finally:
             hb.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -358,31 +361,37 @@ class ControllerLink:
                 data = await reader.read(READ_CHUNK)
             except OSError as exc:
                 return f"connection error: {exc!r}"
-            self._last_rx = loop.time()
             conn.receive_data(data)
             for event in self._events(conn):
                 if event is None:
                     return "connection closed by the controller"
-                self._dispatch(event)
+                if self._dispatch(event):  # only a valid line is proof of life
+                    self._last_rx = loop.time()
                 if isinstance(event, m.Closing):
                     return f"controller closed the session: {event.code} {event.text}"
+                # Between lines, the other links and the daemon run: a controller that
+                # floods lines cannot starve them (a read of buffered data never yields).
+                await asyncio.sleep(0)
 
-    def _dispatch(self, msg: Message) -> None:
+    def _dispatch(self, msg: Message) -> bool:
+        """Hand a message to its request or the listeners; whether it was a valid line of
+        this session (a reply to no pending request is not)."""
         seq = getattr(msg, "seq", None) if isinstance(msg, m.REPLIES) else None
         if seq is not None:
             entry = self._pending.get(seq)
             if entry is not None and not entry[1].done():
                 entry[1].set_result(msg)
-                return
+                return True
             if seq == 0 and isinstance(msg, m.Err):
                 log.error("controller could not parse a line", robot=self.robot,
                           code=msg.code, text=msg.text)  # fmt: skip
-                return
+                return True
             self.late_replies += 1
             log.warning("reply to no pending request", robot=self.robot, verb=msg.VERB, seq=seq)
-            return
+            return False
         for listener in list(self._listeners):
             listener(msg)
+        return True
 
     async def _heartbeat(self) -> None:
         """PING at a quarter of the read timeout; silence for a whole timeout drops the
@@ -393,7 +402,12 @@ class ControllerLink:
         while True:
             await asyncio.sleep(interval)  # the heartbeat period itself
             if loop.time() - self._last_rx > cfg.read_timeout:
-                log.warning("controller silent", robot=self.robot, timeout=cfg.read_timeout)
+                # silent, or sending nothing valid (garbage, replies to nothing): the same
+                self._silenced = (
+                    f"no valid line from the controller for {cfg.read_timeout:g} s "
+                    f"({self.bad_lines} bad lines, {self.late_replies} replies to nothing so far)"
+                )
+                log.warning("controller silent", robot=self.robot, reason=self._silenced)
                 if self._writer is not None:
                     self._writer.transport.abort()  # the read loop then ends the session
                 return
