@@ -11,10 +11,15 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
+from numpy.typing import ArrayLike
+
 from drivers.errors import ControllerRefused, DownloadFailed, LinkDown
 from drivers.link import ControllerLink
 from protocol import checksum, codec
 from protocol import messages as m
+from protocol.errors import ProtocolError
+from protocol.fields import Int, Real
 from protocol.messages import ArmConfig
 
 # Points per VERIFY: 64 lines are about 3.5 kB, a few TCP segments. Larger chunks save
@@ -34,23 +39,67 @@ class PathPoint:
     duration: float = 0.0
 
 
+class PointPath:
+    """A run's point list as arrays, one row a point (index 0 the start): no object per
+    point, so a list of hundreds of thousands is checked at once and each PT line built
+    only when it is sent."""
+
+    def __init__(self, poses: ArrayLike, speeds: ArrayLike, durations: ArrayLike) -> None:
+        self.poses = np.asarray(poses, dtype=float).reshape(-1, 4)  # x, y, z mm; yaw deg
+        self.speeds = np.asarray(speeds, dtype=float).reshape(-1)  # mm/s (0: none)
+        self.durations = np.asarray(durations, dtype=float).reshape(-1)  # s (0: none)
+        if not len(self.poses) == len(self.speeds) == len(self.durations):
+            raise ValueError("poses, speeds and durations of different lengths")
+
+    @classmethod
+    def of(cls, points: Sequence[PathPoint]) -> PointPath:
+        return cls([(p.x, p.y, p.z, p.yaw) for p in points], [p.speed for p in points],
+                   [p.duration for p in points])  # fmt: skip
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+    def message(self, run: int, i: int) -> m.Point:
+        x, y, z, yaw = (float(v) for v in self.poses[i])
+        return m.Point(run=run, index=i, x=x, y=y, z=z, yaw=yaw, speed=float(self.speeds[i]),
+                       duration=float(self.durations[i]))  # fmt: skip
+
+    def check(self, run: int) -> None:
+        """Every point as its PT line would be checked when built; ProtocolError for the
+        first that fails. Rows that might fail are found on the arrays (a field outside its
+        range or not finite: the ranges lie on the wire's grid, so a value inside one
+        stays inside once rounded; or neither a speed nor a duration), then each is built,
+        so the verdict is the message's own."""
+        columns = dict(zip(("x", "y", "z", "yaw"), self.poses.T, strict=True))
+        columns.update(speed=self.speeds, duration=self.durations)
+        suspect = np.zeros(len(self), dtype=bool)
+        for name, kind in codec.field_kinds(m.Point).items():
+            if name in columns and isinstance(kind, Real):
+                v = columns[name]
+                suspect |= ~np.isfinite(v) | (v < kind.lo) | (v > kind.hi)
+        grid = 0.5 * 10.0**-3  # below half a step of PT's grid, a speed or duration is 0
+        suspect[1:] |= (self.speeds[1:] < grid) & (self.durations[1:] < grid)
+        index_hi = codec.field_kinds(m.Point)["index"]
+        if isinstance(index_hi, Int) and len(self) - 1 > index_hi.hi:
+            raise ProtocolError(f"PT: {len(self)} points, more than a run may have")
+        for i in np.flatnonzero(suspect):
+            self.message(run, int(i))  # raises ProtocolError naming the point and the field
+
+
 class PointDownload:
     def __init__(
         self,
         link: ControllerLink,
         run_id: int,
-        points: Sequence[PathPoint],
+        points: Sequence[PathPoint] | PointPath,
         config: ArmConfig,
         chunk: int = CHUNK,
     ) -> None:
-        if len(points) < 2:
+        path = points if isinstance(points, PointPath) else PointPath.of(points)
+        if len(path) < 2:
             raise ValueError("a run needs a start point and at least one more")
-        # Every message is built (and so validated) before the first byte is sent.
-        self._msgs = [
-            m.Point(run=run_id, index=i, x=p.x, y=p.y, z=p.z, yaw=p.yaw,
-                    speed=p.speed, duration=p.duration)
-            for i, p in enumerate(points)
-        ]  # fmt: skip
+        path.check(run_id)  # every point, before the first byte is sent
+        self._path = path
         self.link = link
         self.run_id = run_id
         self.config = config
@@ -60,7 +109,7 @@ class PointDownload:
 
     @property
     def count(self) -> int:
-        return len(self._msgs)
+        return len(self._path)
 
     @property
     def complete(self) -> bool:
@@ -85,7 +134,7 @@ class PointDownload:
         limit = min(self.count, done_segment + self.capacity())
         while self.sent < limit:
             end = min(self.sent + self.chunk, limit)
-            batch = self._msgs[self.sent : end]
+            batch = [self._path.message(self.run_id, i) for i in range(self.sent, end)]
             adler = checksum.extend(self._adler, (codec.encode(msg) for msg in batch))
             self.link.send_lines(batch)
             try:

@@ -1,7 +1,7 @@
 """The layer rule, checked on the source: imports flow one way.
 
 protocol <- drivers <- gateway; sim_controller uses protocol only; inside gateway:
-cli -> (simcell | daemon) -> run -> geometry -> config -> errors, and no import cycles
+cli -> simcell -> daemon -> run -> geometry -> config -> errors, and no import cycles
 (a module-level or a lazy import counts the same). Only gateway.simcell imports the
 simulator. protocol is sans-I/O and geometry pure computation: neither imports asyncio.
 """
@@ -23,7 +23,7 @@ GATEWAY_LAYERS = {
     "geometry": {"errors", "config"},
     "run": {"errors", "config", "geometry"},
     "daemon": {"errors", "config", "geometry", "run"},
-    "simcell": {"errors", "config", "geometry", "run"},
+    "simcell": {"errors", "config", "geometry", "run", "daemon"},  # the bench is a client
     "cli": {"errors", "config", "geometry", "run", "daemon", "simcell"},
 }
 TOP_LEVEL = {"protocol": set(), "drivers": {"protocol"}, "sim_controller": {"protocol"},

@@ -62,8 +62,23 @@ STATUS_IO_TIMEOUT_S = 0.2  # status reads the lines once; a slow module must not
 EXIT_STOP_S = 0.25
 # The fields of a robot in `status`, always all present (None where unknown), so that a
 # script never sees a key vanish while a link reconnects.
-ROBOT_STATUS_KEYS = ("mode", "joints", "pose", "error", "run", "segment", "flags", "jog_caps",
-                     "lines", "state_error", "link_error")  # fmt: skip
+ROBOT_STATUS_KEYS = (
+    "mode",
+    "joints",
+    "pose",
+    "error",
+    "run",
+    "segment",
+    "flags",
+    "jog_caps",
+    "lines",
+    "state_error",
+    "link_error",
+    "sessions",
+)
+# The loop's lag is probed this often: a sleep that wakes late by more than this is work
+# that held the loop (planning on it would show as seconds; a healthy loop, under a ms).
+LAG_PROBE_S = 0.01  # fmt: skip
 
 
 def robot_mode(flags: int) -> str:
@@ -153,6 +168,7 @@ class Daemon:
         self.notify = notifier or Notifier()
         self.started = time.monotonic()
         self.ready = asyncio.Event()
+        self._lag_max = 0.0  # the loop's longest lag since the last ping
         self._changed = asyncio.Event()  # a link or the module changed state
         self.api.method("ping", self._ping)
         self.api.method("status", self._status)
@@ -179,7 +195,8 @@ class Daemon:
             link.add_state_listener(functools.partial(self._link_changed, name))
             link.start()
         tasks = [asyncio.create_task(self._open_io(), name="io"),
-                 asyncio.create_task(self._await_ready(), name="ready")]  # fmt: skip
+                 asyncio.create_task(self._await_ready(), name="ready"),
+                 asyncio.create_task(self._lag_probe(), name="lag")]  # fmt: skip
         interval = self.notify.watchdog_interval()
         if interval is not None:
             tasks.append(asyncio.create_task(self._watchdog(interval), name="watchdog"))
@@ -295,7 +312,18 @@ class Daemon:
     # ---------------------------------------------------------------- API methods
 
     async def _ping(self, params: dict[str, Any]) -> dict[str, Any]:
-        return {"ready": self.ready.is_set(), "uptime_s": round(time.monotonic() - self.started, 3)}
+        """Alive; and the longest the event loop was held since the previous ping."""
+        lag, self._lag_max = self._lag_max, 0.0
+        return {"ready": self.ready.is_set(), "uptime_s": round(time.monotonic() - self.started, 3),
+                "loop_lag_ms_max": round(lag * 1000.0, 3)}  # fmt: skip
+
+    async def _lag_probe(self) -> None:
+        """How late a short sleep wakes: the longest stretch anything held the loop."""
+        loop = asyncio.get_running_loop()
+        while True:
+            t0 = loop.time()
+            await asyncio.sleep(LAG_PROBE_S)  # the probe's period: its overshoot is the lag
+            self._lag_max = max(self._lag_max, loop.time() - t0 - LAG_PROBE_S)
 
     async def _status(self, params: dict[str, Any]) -> dict[str, Any]:
         if params:
@@ -305,6 +333,7 @@ class Daemon:
         for name, link in self.cell.links.items():
             entry: dict[str, Any] = {"name": name, "link": link.state.value,
                                      **dict.fromkeys(ROBOT_STATUS_KEYS)}  # fmt: skip
+            entry["sessions"] = link.sessions  # sessions opened: one more is a drop
             if link.welcome is not None:
                 entry["jog_caps"] = JogCaps.of(link.welcome).as_json()
             if link.state is not LinkState.READY:

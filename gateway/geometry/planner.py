@@ -57,6 +57,16 @@ Array = NDArray[np.float64]
 # A trapezoidal profile peaks above its average speed: 4/3 with quarter-length ramps; 1.5
 # leaves margin for a controller's own ramp shape.
 PEAK_FACTOR = 1.5
+# What a plan may take, checked from the move's numbers before anything is allocated: a
+# 300,000-segment plan of 2 robots and 8 samples a segment peaks near 800 MB (about 140
+# bytes per sample per robot, measured), so 2 GiB holds some 700,000 segments at the
+# default sampling; a plan past either cap is refused, naming the key that makes it big.
+MAX_SEGMENTS = 1_000_000
+BYTES_PER_SAMPLE = 160
+MAX_PLAN_BYTES = 2 * 2**30
+# A point line carries a duration of 0.001 to 3600 s (protocol/messages.py, PT).
+DURATION_STEP_S = 0.001
+MAX_DURATION_S = 3600.0
 
 
 class PlanError(CellsyncError):
@@ -294,21 +304,12 @@ def plan(cell: CellConfig, req: CarryRequest) -> Plan:
 
     # Each move as the object's pose at its points, all moves concatenated.
     thetas, pivots, zs, pivot_body, seg_move, counts = [], [], [], [], [], []
-    theta, o, z = theta0, origin0.copy(), float(start[0, 2])
+    theta, z = theta0, float(start[0, 2])
     delta_chord = 2.0 * math.degrees(
         math.acos(1.0 - min(s.linkage_tolerance_mm / pair_len.max(), 1.0))
     )
-    for i, mv in enumerate(req.moves, 1):
-        c = _pivot_body(mv, body, theta, o, req)
-        c0 = o + rot(theta) @ c
-        radius = float(np.linalg.norm(body - c, axis=1).max())
-        length = float(np.linalg.norm(mv.by)) + math.radians(abs(mv.angle)) * radius
-        step_deg = min(s.max_segment_deg, delta_chord)
-        n = max(
-            1,
-            math.ceil(length / s.max_segment_mm - 1e-9),
-            math.ceil(abs(mv.angle) / step_deg - 1e-9),
-        )
+    cuts = _cuts(req, body, theta0, origin0, delta_chord)  # refused here if too many
+    for i, (mv, (c, c0, n)) in enumerate(zip(req.moves, cuts, strict=True), 1):
         u = np.arange(0 if i == 1 else 1, n + 1) / n
         thetas.append(theta + u * mv.angle)
         pivots.append(c0 + u[:, None] * np.array(mv.by[:2]))
@@ -317,8 +318,6 @@ def plan(cell: CellConfig, req: CarryRequest) -> Plan:
         seg_move.append(np.full(n, i))
         counts.append(n)
         theta += mv.angle
-        pivot_end = c0 + np.array(mv.by[:2])
-        o = pivot_end - rot(theta) @ c
         z += mv.by[2]
     th = np.concatenate(thetas)
     pv = np.concatenate(pivots)
@@ -365,7 +364,15 @@ def plan(cell: CellConfig, req: CarryRequest) -> Plan:
         robot_plans.append(RobotPlan(robot.name, lefty, pts, q[::m_sub], np.zeros(0)))
 
     durations = per_robot_min_time.max(axis=0)
-    durations = np.maximum(durations, 1e-3)  # V+ timer resolution: no zero-length segment
+    # Up to the point line's grid (1 ms, also V+'s timer resolution): what is planned is
+    # what is sent, and never shorter than the arm needs.
+    durations = np.maximum(np.ceil(durations * 1000.0 - 1e-6) / 1000.0, DURATION_STEP_S)
+    longest = int(np.argmax(durations))
+    if durations[longest] > MAX_DURATION_S:
+        raise PlanError(f"segment {longest + 1} would last {durations[longest]:.0f} s, longer "
+                        f"than a point line can carry ({MAX_DURATION_S:g} s): raise "
+                        "plan.speed_mmps or plan.angular_degps, or cut finer",
+                        int(move_of_segment[longest]))  # fmt: skip
     plans = []
     for rp in robot_plans:
         lengths = np.linalg.norm(np.diff(rp.points[:, :3], axis=0), axis=1)
@@ -392,6 +399,42 @@ def plan(cell: CellConfig, req: CarryRequest) -> Plan:
         segments_per_move=tuple(counts), linkage_error_mm=worst, limit_margin=worst_limit,
         singularity_margin_deg=worst_sing, linkage_tolerance_mm=s.linkage_tolerance_mm,
     )  # fmt: skip
+
+
+def _cuts(req: CarryRequest, body: Array, theta0: float, origin0: Array, delta_chord: float
+          ) -> list[tuple[Array, Array, int]]:  # fmt: skip
+    """Each move's pivot (object frame, and cell frame at its start) and how many segments
+    it is cut into; PlanError naming the key, before anything large is allocated, when
+    the plan would exceed MAX_SEGMENTS or MAX_PLAN_BYTES."""
+    s = req.settings
+    step_deg = min(s.max_segment_deg, delta_chord)
+    cuts: list[tuple[Array, Array, int]] = []
+    theta, o = theta0, origin0.copy()
+    for i, mv in enumerate(req.moves, 1):
+        c = _pivot_body(mv, body, theta, o, req)
+        c0 = o + rot(theta) @ c
+        radius = float(np.linalg.norm(body - c, axis=1).max())
+        length = math.hypot(*mv.by) + math.radians(abs(mv.angle)) * radius  # no overflow
+        by_length, by_angle = length / s.max_segment_mm, abs(mv.angle) / step_deg
+        need = max(1.0, by_length, by_angle)
+        if not math.isfinite(need) or need > MAX_SEGMENTS:
+            key = ("plan.max_segment_mm" if by_length >= by_angle
+                   else "plan.max_segment_deg (or the linkage tolerance)")  # fmt: skip
+            raise PlanError(f"it would be cut into {need:.3g} segments ({key} over "
+                            f"{length:.6g} mm and {abs(mv.angle):.6g} deg), more than a plan "
+                            f"may have ({MAX_SEGMENTS:,})", i)  # fmt: skip
+        cuts.append((c, c0, max(1, math.ceil(by_length - 1e-9), math.ceil(by_angle - 1e-9))))
+        theta += mv.angle
+        o = c0 + np.array(mv.by[:2]) - rot(theta) @ c  # the pivot travelled straight
+    total = sum(n for _, _, n in cuts)
+    estimate = total * (s.samples_per_segment + 1) * len(req.grasps) * BYTES_PER_SAMPLE
+    if total > MAX_SEGMENTS or estimate > MAX_PLAN_BYTES:
+        raise PlanError(f"the plan would have {total:,} segments of {s.samples_per_segment} "
+                        f"samples, about {estimate / 2**30:.1f} GiB to plan, over the "
+                        f"{MAX_SEGMENTS:,} segments and {MAX_PLAN_BYTES / 2**30:g} GiB a plan "
+                        "may take: fewer segments (plan.max_segment_mm, plan.max_segment_deg) "
+                        "or samples (plan.samples_per_segment), or a shorter move")  # fmt: skip
+    return cuts
 
 
 def _pivot_body(mv: Move, body: Array, theta: float, o: Array, req: CarryRequest) -> Array:

@@ -23,10 +23,12 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import structlog
+from numpy.typing import NDArray
 
-from drivers.download import PathPoint, PointDownload
+from drivers.download import PointDownload, PointPath
 from drivers.errors import LinkError
 from drivers.io.base import IoBackend
+from drivers.link import ControllerLink
 from gateway.config import CellConfig
 from gateway.geometry import movefile
 from gateway.geometry.frames import pose_error, to_cell
@@ -131,7 +133,7 @@ class Carry:
         async with self._connected(cell, io) as (cell, io):
             states = await self._states(cell)
             hints = {g.robot: states[g.robot].j4 for g in req.grasps}
-            the_plan = self._plan(req, hints)
+            the_plan = await asyncio.to_thread(self._plan, req, hints)  # off the event loop
             self._at_point(the_plan, states, 0, "the plan's start")
             jid = self.journal.start_run(
                 mode=self.options.mode, move_file=move_text, cell_file=self.cell_text,
@@ -149,7 +151,7 @@ class Carry:
         if row.cell_file != self.cell_text:
             raise CarryRefused(f"the cell configuration changed since run {run_id}: plan it anew")
         req = movefile.loads(row.move_file, f"<move file of run {run_id}>")
-        the_plan = self._plan(req, row.hints)
+        the_plan = await asyncio.to_thread(self._plan, req, row.hints)  # off the event loop
         async with self._connected(cell, io) as (cell, io):
             states = await self._states(cell)
             # Where each robot stands: near the controller's own count of completed
@@ -267,7 +269,6 @@ class Carry:
         )  # fmt: skip
         engine.last_segment = n
         self.journal.set_controller_run(jid, ctl_run)
-        downloads: dict[str, PointDownload] = {}
         recorded: set[int] = set()
         confirmed: list[tuple[int, SegmentRecord]] = []  # done on every robot, not journalled yet
         offsets: dict[str, float] = {}
@@ -276,15 +277,11 @@ class Carry:
         fault_segment: int | None = None
         try:
             await engine.prepare(1)
-            for rp in the_plan.robots:
-                pts = planned[rp.robot]
-                # Durations only: every controller runs each segment in exactly its
-                # duration with the same profile, so the grasps move in step.
-                path = [_point(pts[0], 0.0)] + [
-                    _point(pts[k + 1], float(durations[k])) for k in range(n)
-                ]
-                config = ArmConfig.LEFTY if rp.lefty else ArmConfig.RIGHTY
-                downloads[rp.robot] = PointDownload(cell.links[rp.robot], ctl_run, path, config)
+            # Every point line built and validated before the first is sent, off the loop
+            # (a long carry has hundreds of thousands): the links and the API go on meanwhile.
+            downloads = await asyncio.to_thread(
+                _downloads, the_plan, planned, durations, cell.links, ctl_run
+            )
             for rp in the_plan.robots:
                 await downloads[rp.robot].open()
             for name, link in cell.links.items():
@@ -352,7 +349,9 @@ class Carry:
             if outcome is not Outcome.DONE:
                 await self._hold(cell, ctl_run, the_plan)
             engine.close()
-            result = self._metrics(req, the_plan, engine, offsets, start, timed, block)
+            result = await asyncio.to_thread(
+                self._metrics, req, the_plan, engine, offsets, start, timed, block
+            )
             try:
                 for s, srec in confirmed:  # confirmed by the engine, whatever their DONEs say
                     self._record(jid, start, s, engine, srec, offsets)
@@ -443,9 +442,20 @@ class Carry:
                                checkpoints)  # fmt: skip
 
 
+def _downloads(the_plan: Plan, planned: Mapping[str, NDArray[np.float64]],
+               durations: NDArray[np.float64], links: Mapping[str, ControllerLink], run: int,
+               ) -> dict[str, PointDownload]:  # fmt: skip
+    """Each robot's point list: its planned points with the segments' durations only
+    (every controller runs each segment in exactly its duration with the same profile,
+    so the grasps move in step). Pure: builds and validates, sends nothing."""
+    out = {}
+    for rp in the_plan.robots:
+        pts = planned[rp.robot]
+        path = PointPath(pts, np.zeros(len(pts)), np.concatenate(([0.0], durations)))
+        config = ArmConfig.LEFTY if rp.lefty else ArmConfig.RIGHTY
+        out[rp.robot] = PointDownload(links[rp.robot], run, path, config)
+    return out
+
+
 def _pose(p: Sequence[float]) -> Pose:
     return (float(p[0]), float(p[1]), float(p[2]), float(p[3]))
-
-
-def _point(p: Sequence[float], duration: float) -> PathPoint:
-    return PathPoint(*_pose(p), 0.0, duration)

@@ -20,7 +20,7 @@ import sys
 import tempfile
 import time
 from collections.abc import AsyncIterator, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +45,12 @@ BENCH_RUN_ID = 900_001
 SEGMENT_DEADLINE_S = 1.0
 SIM_START_TIMEOUT_S = 20.0
 DAEMON_READY_TIMEOUT_S = 30.0  # both links and the I/O module up, on a loaded machine
+# The long carry of bench daemon: the demo's bar cut into about 300,000 segments (its
+# translation by 0.0009 mm, its turns by 0.00012 deg); a few hundred run, then it stops.
+LONG_SEGMENT_MM = 0.0009
+LONG_SEGMENT_DEG = 0.00012
+LONG_SEGMENTS_RUN = 200
+LAG_SAMPLE_S = 0.1
 
 
 def percentiles_us(samples: Sequence[float]) -> tuple[float, float]:
@@ -265,7 +271,66 @@ async def bench_daemon(seconds: float) -> dict[str, Any]:
         "idle_cpu_percent": round(100.0 * (cpu1 - cpu0) / (w1 - w0), 2), "seconds": seconds,
         "stop_s_all_answering": round(await _stop_time(silent=None), 3),
         "stop_s": round(await _stop_time(silent="r2"), 3),
+        **await _long_carry(),
     }  # fmt: skip
+
+
+async def _long_carry() -> dict[str, Any]:
+    """The daemon plans, validates and starts a carry of about 300,000 segments (the demo's
+    bar, finely cut) while its loop's lag is sampled every 100 ms; then it is stopped at a
+    boundary. ``links_dropped``: sessions the controllers' read timeouts ended meanwhile."""
+    from gateway.daemon.client import Endpoint, call, events
+
+    move = with_settings(example_text(DEMO_CARRY), max_segment_mm=LONG_SEGMENT_MM,
+                         max_segment_deg=LONG_SEGMENT_DEG)  # fmt: skip
+    base = config_mod.load_default_sim()
+    async with SimulatedCell(base, ephemeral=True) as sim, _daemon(sim.config()) as (proc, _):
+        ep = Endpoint.unix(proc.runtime)
+        await call(ep, "ping")  # the lag of start-up is not this measurement
+        before = await _sessions(ep)
+        lags: list[float] = []
+
+        async def sample() -> None:
+            while True:
+                lags.append(float((await call(ep, "ping", timeout=10))["loop_lag_ms_max"]))
+                await asyncio.sleep(LAG_SAMPLE_S)  # the sampling period
+
+        stream = events(ep)
+        await anext(stream)  # subscribed before the run starts: no event missed
+        sampler = asyncio.create_task(sample())
+        t0 = time.perf_counter()
+        try:
+            run = (await call(ep, "run_carry", {"move": move}, timeout=300))["run"]
+            started_s = time.perf_counter() - t0
+            segments, done = 0, 0
+            async with asyncio.timeout(120):
+                async for event in stream:
+                    if event.get("run") != run:
+                        continue
+                    if event["event"] == "run.start":
+                        segments = int(event["of"])
+                    elif event["event"] == "run.segment":
+                        done = int(event["done"])
+                        if done >= LONG_SEGMENTS_RUN:
+                            await call(ep, "run_stop")
+                    elif event["event"] in ("run.stopped", "run.fault", "run.done"):
+                        break
+        finally:
+            sampler.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await sampler
+            await stream.aclose()
+        lags.append(float((await call(ep, "ping"))["loop_lag_ms_max"]))
+        dropped = await _sessions(ep) - before
+    return {"long_carry": {"segments": segments, "run_started_s": round(started_s, 3),
+                           "segments_run": done}, "loop_lag_ms_max": round(max(lags), 2),
+            "links_dropped": dropped}  # fmt: skip
+
+
+async def _sessions(ep: Any) -> int:
+    from gateway.daemon.client import call
+
+    return sum(int(r["sessions"] or 0) for r in (await call(ep, "status"))["robots"])
 
 
 async def _stop_time(silent: str | None) -> float:
@@ -281,8 +346,24 @@ async def _stop_time(silent: str | None) -> float:
         return time.perf_counter() - t0
 
 
+@dataclass
+class _Served:
+    process: asyncio.subprocess.Process
+    runtime: Path  # its control socket's directory
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid
+
+    def terminate(self) -> None:
+        self.process.terminate()
+
+    async def wait(self) -> int:
+        return await self.process.wait()
+
+
 @contextlib.asynccontextmanager
-async def _daemon(cfg: CellConfig) -> AsyncIterator[tuple[asyncio.subprocess.Process, float]]:
+async def _daemon(cfg: CellConfig) -> AsyncIterator[tuple[_Served, float]]:
     """`cellsync serve` on the cell ``cfg`` points at, once it has sent READY=1: the
     process and its start-up time. Ended (and waited for) on the way out."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -303,7 +384,7 @@ async def _daemon(cfg: CellConfig) -> AsyncIterator[tuple[asyncio.subprocess.Pro
             async with asyncio.timeout(DAEMON_READY_TIMEOUT_S):
                 while not (await loop.sock_recv(notify, 4096)).startswith(b"READY=1"):
                     pass
-            yield proc, time.perf_counter() - t0
+            yield _Served(proc, Path(tmp) / "run"), time.perf_counter() - t0
         finally:
             if proc.returncode is None:
                 proc.terminate()

@@ -7,8 +7,10 @@ import math
 from collections.abc import Callable
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from drivers.download import PathPoint, PointDownload
+from drivers.download import PathPoint, PointDownload, PointPath
 from drivers.errors import (
     ConnectFailed,
     ControllerRefused,
@@ -18,6 +20,7 @@ from drivers.errors import (
 )
 from drivers.link import ControllerLink, LinkConfig, LinkState
 from protocol import messages as m
+from protocol.errors import ProtocolError
 from protocol.messages import ArmConfig, ErrorCode, StateFlag, Trigger
 from sim_controller import SimController
 from tests.conftest import SimFactory, link_for
@@ -351,3 +354,33 @@ async def test_requests_before_hello_are_refused_by_the_controller(sim: SimContr
     assert await reader.readline() == b"ERR 5 21 version 9 not supported\n"
     assert (await reader.readline()).startswith(b"WELCOME 6 1 r1 ")
     writer.close()
+
+
+# ------------------------------------------------------------------ point lists as arrays
+
+EDGE = st.sampled_from([0.0, -0.0, 0.0004, 0.0005, 0.0006, 9_999.999, 9_999.9994, 9_999.9996,
+                        -9_999.9996, 3_600.0, 3_600.0004, 3_600.0006, math.inf, -math.inf,
+                        math.nan, 1e300])  # fmt: skip
+VALUE = st.floats(-20_000, 20_000, allow_nan=False) | EDGE
+
+
+@given(rows=st.lists(st.tuples(*[VALUE] * 6), min_size=2, max_size=8))
+@settings(max_examples=300, deadline=None)
+def test_checking_a_point_path_at_once_agrees_with_building_every_line(
+    rows: list[tuple[float, ...]],
+) -> None:
+    """The array check finds a problem exactly when building some PT line would fail."""
+    path = PointPath([r[:4] for r in rows], [r[4] for r in rows], [r[5] for r in rows])
+    expected = None
+    for i in range(len(rows)):
+        try:
+            path.message(7, i)
+        except ProtocolError as exc:
+            expected = str(exc)
+            break
+    got = None
+    try:
+        path.check(7)
+    except ProtocolError as exc:
+        got = str(exc)
+    assert (got is None) == (expected is None), (got, expected)

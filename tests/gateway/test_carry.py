@@ -116,7 +116,8 @@ SLOW = with_settings(MOVE, speed_mmps=20.0)  # skew budget 2.5 ms
 async def test_timed_mode_is_refused_where_the_skew_budget_is_too_small(rig: Rig) -> None:
     with pytest.raises(
         CarryRefused,
-        match=r"timed mode: at 150\.0 mm/s a start skew of 2 ms moves the grasps 0\.300 mm apart",
+        # 150 mm/s, a little less with each duration up to the 1 ms grid; 2 ms of skew at it
+        match=r"timed mode: at 148\.3 mm/s a start skew of 2 ms moves the grasps 0\.297 mm apart",
     ):
         await rig.carry(mode="timed").run(MOVE)
     assert rig.journal.runs() == []
@@ -427,3 +428,33 @@ async def test_the_pose_tolerance_is_the_cell_files(rig: Rig) -> None:
     strict = Carry(replace(rig.cfg, pose_tolerance_mm=0.2), rig.journal, cell_text=CELL_TEXT)
     with pytest.raises(CarryFault, match=r"0\.300 mm .*\(tolerance 0\.2\)"):
         await strict.run(MOVE)
+
+
+async def test_preparing_a_long_carry_never_holds_the_event_loop(rig: Rig) -> None:
+    """Planning, checking and building tens of thousands of point lines happen off the
+    loop: it is never held near a controller's read timeout (1 s), so no session drops."""
+    long = with_settings(MOVE, max_segment_mm=0.004, max_segment_deg=0.0005)  # ~70,000 segments
+    loop = asyncio.get_running_loop()
+    worst = 0.0
+    started = asyncio.Event()
+
+    async def probe() -> None:
+        nonlocal worst
+        while not started.is_set():
+            t0 = loop.time()
+            await asyncio.sleep(0.01)  # the probe's period: its overshoot is the loop's lag
+            worst = max(worst, loop.time() - t0 - 0.01)
+
+    carry = rig.carry()
+    # the first segment, or the run's end if it never got that far (a dropped session)
+    carry.emit = lambda event: started.set() if event["event"] != "start" else None
+    probing = asyncio.create_task(probe())
+    running = asyncio.create_task(carry.run(long))
+    await asyncio.wait_for(started.wait(), 120)
+    carry.stop()
+    with pytest.raises(CarryFault) as exc:
+        await running
+    await probing
+    assert exc.value.outcome == "stopped"
+    assert worst < 0.5, f"the loop was held {worst * 1000:.0f} ms"  # the read timeout: 1 s
+    assert all(c.sessions_served == 1 for c in rig.sim.controllers.controllers)

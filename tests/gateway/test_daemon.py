@@ -59,7 +59,11 @@ async def test_a_malformed_request_gets_an_error_and_the_daemon_goes_on(served: 
         "v": 1,
         "id": 5,
         "ok": True,
-        "result": {"ready": True, "uptime_s": reply["result"]["uptime_s"]},
+        "result": {
+            "ready": True,
+            "uptime_s": reply["result"]["uptime_s"],
+            "loop_lag_ms_max": reply["result"]["loop_lag_ms_max"],
+        },  # fmt: skip
     }
     writer.close()
 

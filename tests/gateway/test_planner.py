@@ -85,8 +85,10 @@ def test_the_robot_that_needs_longest_sets_every_segments_duration() -> None:
     r1, r2 = result.robots
     assert np.allclose(r1.speeds, 0.0)
     lengths = np.linalg.norm(np.diff(r2.points[:, :3], axis=0), axis=1)
-    assert result.durations == pytest.approx(np.maximum(lengths / REQ.settings.speed_mmps,
-                                                        np.abs(np.diff(r1.points[:, 3])) / 45.0))  # fmt: skip
+    need = np.maximum(lengths / REQ.settings.speed_mmps, np.abs(np.diff(r1.points[:, 3])) / 45.0)
+    # the time needed, up to the point line's 1 ms grid: what is planned is what is sent
+    assert (result.durations >= need - 1e-12).all() and (result.durations - need < 0.001).all()
+    assert result.durations * 1000 == pytest.approx(np.round(result.durations * 1000), abs=1e-9)
 
 
 def test_joint_speeds_stay_under_their_limits_with_the_peak_margin() -> None:
@@ -204,3 +206,31 @@ def test_an_empty_move_list_in_a_file_is_refused() -> None:
     text = EXAMPLE.read_text()
     with pytest.raises(ConfigError, match="move: is required"):
         movefile.loads(text[: text.index("[[move]]")])
+
+
+@pytest.mark.parametrize(
+    ("request_", "pattern"),
+    [
+        (with_moves(Move("translate", by=(0.0, 20.0, 0.0)), max_segment_mm=1e-9),
+         r"move 1: it would be cut into 2e\+10 segments \(plan\.max_segment_mm over 20 mm"),
+        (with_moves(Move("rotate", angle=1e9, about=About("fraction", 0.5))),
+         r"move 1: it would be cut into .* segments \(plan\.max_segment_deg"),
+        (with_moves(Move("translate", by=(1e300, 0.0, 0.0))),
+         r"move 1: it would be cut into 2e\+299 segments"),
+        (with_moves(Move("translate", by=(0.0, 20.0, 0.0)), max_segment_mm=0.0001,
+                    samples_per_segment=1000),
+         r"200,000 segments of 1000 samples, about 59\.7 GiB to plan"),
+    ],
+    ids=["tiny-segments", "a-billion-degrees", "1e300-mm", "samples"],
+)  # fmt: skip
+def test_a_plan_too_big_to_make_is_refused_before_anything_is_allocated(
+    request_: CarryRequest, pattern: str
+) -> None:
+    with pytest.raises(PlanError, match=pattern):
+        plan(CELL, request_)
+
+
+def test_a_segment_longer_than_a_point_line_carries_is_refused() -> None:
+    slow = with_moves(Move("translate", by=(0.0, 20.0, 0.0)), speed_mmps=0.001)  # 5 mm: 5000 s
+    with pytest.raises(PlanError, match=r"segment 1 would last 5000 s, longer than a point line"):
+        plan(CELL, slow)
