@@ -39,6 +39,8 @@ R = TypeVar("R", bound=Message)
 READ_CHUNK = 65536
 # Four pings per read timeout: one lost or late ping never trips the controller's timeout.
 HEARTBEATS_PER_TIMEOUT = 4
+# close() cancels the supervisor again this often until it has ended (see close()).
+CLOSE_RETRY_S = 0.05
 # Sequence numbers wrap within the protocol's SEQ range; 0 is reserved for "no request".
 SEQ_MAX = 99_999
 
@@ -147,7 +149,12 @@ class ControllerLink:
                 await self.request(m.Bye, timeout=0.5)
         self._set_state(LinkState.CLOSED)
         if self._supervisor is not None:
-            self._supervisor.cancel()
+            # Cancelled until it has ended: on Python 3.11 asyncio.wait_for can swallow a
+            # cancellation that lands as its inner await completes (a reconnect's
+            # handshake), and the supervisor must not run on after close().
+            while not self._supervisor.done():
+                self._supervisor.cancel()
+                await asyncio.wait({self._supervisor}, timeout=CLOSE_RETRY_S)
             with contextlib.suppress(asyncio.CancelledError):
                 await self._supervisor
             self._supervisor = None
@@ -242,7 +249,7 @@ class ControllerLink:
 
     async def _supervise(self) -> None:
         backoff = self.config.backoff_initial
-        while True:
+        while not self._closing:
             try:
                 reader = await self._open_session()
             except (ConnectFailed, HandshakeFailed) as exc:
@@ -253,6 +260,9 @@ class ControllerLink:
                 backoff = min(backoff * 2.0, self.config.backoff_max)
                 continue
             backoff = self.config.backoff_initial
+            if self._closing:  # a session that opened as close() began is not used
+                self._drop("link closed")
+                return
             reason = await self._run_session(reader)
             if self._closing:
                 self._drop(reason)

@@ -62,9 +62,9 @@ def edited(toml_text: str, change: Callable[[dict[str, Any]], object]) -> str:
 
 
 def sim_config(scan_s: float | None = None, jitter_s: float | None = None,
-               io: IoConfig | None = None) -> CellConfig:  # fmt: skip
-    """The packaged simulated cell, with every robot's I/O scan (and jitter) and the I/O
-    module replaced where given."""
+               io: IoConfig | None = None, io_timeout_s: float | None = None) -> CellConfig:  # fmt: skip
+    """The packaged simulated cell, with every robot's I/O scan (and jitter), the I/O
+    module, and its per-request deadline replaced where given."""
     base = load_default_sim()
     robots = tuple(
         replace(r, sim=replace(
@@ -74,7 +74,10 @@ def sim_config(scan_s: float | None = None, jitter_s: float | None = None,
         ))
         for r in base.robots
     )  # fmt: skip
-    return replace(base, robots=robots, io=base.io if io is None else io)
+    module = base.io if io is None else io
+    if module is not None and io_timeout_s is not None:
+        module = replace(module, timeout_s=io_timeout_s)
+    return replace(base, robots=robots, io=module)
 
 
 async def download_and_arm(link: ControllerLink, run_id: int, path: list[PathPoint],

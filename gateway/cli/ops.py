@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import sys
 from collections.abc import Awaitable, Callable, Mapping, Sequence
 from typing import Any
 
-from drivers.link import ControllerLink
+from drivers.link import ControllerLink, LinkState
 from gateway.cli.args import Commands, config_arg, daemon_args, file_arg
 from gateway.cli.connect import ask, daemon_running, endpoint_or_fail, follow, guard
 from gateway.cli.output import ExitCode, fail, print_json
@@ -20,8 +21,8 @@ from gateway.run import recovery
 # status --watch shows poses again this often even when no event came (they move)
 WATCH_REFRESH_S = 1.0
 STANDALONE_CONFIG = (
-    "with no daemon running: the cell file to act on directly (default: the "
-    "packaged simulated cell)"
+    "with no daemon running: the cell file whose controllers to reach directly (without "
+    "it, the command needs the daemon)"
 )
 
 Show = Callable[[Any], None]  # a result on a terminal
@@ -33,6 +34,7 @@ def register(cmds: Commands) -> None:
     st = cmds.command("status", _status, "both robots, their links and lines, the privilege, "
                       "the run")  # fmt: skip
     st.add_argument("--watch", action="store_true", help="keep showing it, as it changes")
+    config_arg(st, STANDALONE_CONFIG)
     stop = cmds.command("stop", _stop, "stop all motion now (the arms brake, a run ends)")
     stop.add_argument("robots", nargs="*", help="default: every robot")
     config_arg(stop, STANDALONE_CONFIG)
@@ -104,7 +106,44 @@ def _status(args: argparse.Namespace) -> int:
         return ep
     if args.watch:
         return guard(args, watch(args, ep))
+    if args.config and not daemon_running(ep):
+        return _status_of_the_cell(args)
     return _one(args, ep, "status", {}, lambda st: _print_rich(status_view(st)))
+
+
+def _status_of_the_cell(args: argparse.Namespace) -> int:
+    """status with no daemon: the controllers and the I/O module of --config, asked
+    directly (nobody holds a privilege, no run is the daemon's)."""
+    from drivers.errors import IoError
+    from gateway.config import load_cell
+    from gateway.daemon.status import cell_status
+    from gateway.run.cell import Cell
+    from gateway.run.iomap import IoMap, make_io
+
+    cfg = load_cell(args.config)[0]
+
+    async def look() -> dict[str, Any]:
+        cell = Cell(cfg)
+        io = make_io(cfg) if cfg.io is not None else None
+        try:
+            await recovery.connect_each(cell.links, cfg.link.connect_timeout_s)
+            if io is not None:
+                with contextlib.suppress(IoError):  # status says the module is down
+                    await io.open()
+            iomap = IoMap.from_config(cfg) if io is not None else None
+            ready = all(lk.state is LinkState.READY for lk in cell.links.values())
+            return await cell_status(cfg, cell.links, io, iomap, ready=ready)
+        finally:
+            await cell.close()
+            if io is not None:
+                await io.close()
+
+    st = asyncio.run(look())
+    if args.json:
+        print_json(st)
+    else:
+        _print_rich(status_view(st))
+    return ExitCode.OK
 
 
 def _stop(args: argparse.Namespace) -> int:
@@ -214,7 +253,7 @@ def _request(args: argparse.Namespace, method: str, params: dict[str, Any], show
     ep = endpoint_or_fail(args)
     if isinstance(ep, ExitCode):
         return ep
-    if standalone is not None and not daemon_running(ep):
+    if standalone is not None and args.config and not daemon_running(ep):
         return _on_the_cell(args, standalone, show)
     return _one(args, ep, method, params, show)
 

@@ -29,10 +29,10 @@ from gateway.config import CellConfig
 from gateway.daemon import params as req
 from gateway.daemon.api import PEER, ControlServer
 from gateway.daemon.jog import Jogger
-from gateway.daemon.jogcaps import JogCaps
 from gateway.daemon.linkedjog import LinkedJogger
 from gateway.daemon.notify import Notifier
 from gateway.daemon.privilege import Holder, Privilege, PrivilegeBusy
+from gateway.daemon.status import cell_status
 from gateway.daemon.taught import TaughtPositions
 from gateway.errors import ApiCode, ApiError, ConfigError
 from gateway.geometry.kinematics import ScaraModel
@@ -55,42 +55,13 @@ log = structlog.get_logger("daemon")
 RUN_STOP_S = 10.0
 IO_RETRY_S = 1.0  # between attempts to open the I/O module while it is down
 MIN_TOKEN_CHARS = 16  # a TCP token shorter than this is guessable: refused at start-up
-STATUS_IO_TIMEOUT_S = 0.2  # status reads the lines once; a slow module must not stall it
 # STOP on the way out: a controller on the cell's LAN answers in milliseconds, and one that
 # does not still stops its arm when the session closes right after, so exit never waits
 # longer than this for a silent controller.
 EXIT_STOP_S = 0.25
-# The fields of a robot in `status`, always all present (None where unknown), so that a
-# script never sees a key vanish while a link reconnects.
-ROBOT_STATUS_KEYS = (
-    "mode",
-    "joints",
-    "pose",
-    "error",
-    "run",
-    "segment",
-    "flags",
-    "jog_caps",
-    "lines",
-    "state_error",
-    "link_error",
-    "sessions",
-)
 # The loop's lag is probed this often: a sleep that wakes late by more than this is work
 # that held the loop (planning on it would show as seconds; a healthy loop, under a ms).
 LAG_PROBE_S = 0.01  # fmt: skip
-
-
-def robot_mode(flags: int) -> str:
-    """One word for what a controller is doing, most important first."""
-    f = m.StateFlag(flags)
-    for flag, word in ((m.StateFlag.ESTOP, "estop"), (m.StateFlag.FAULT, "fault"),
-                       (m.StateFlag.RUNNING, "running"), (m.StateFlag.ARMED, "armed")):  # fmt: skip
-        if f & flag:
-            return word
-    if not f & m.StateFlag.POWER:
-        return "power off"
-    return "moving" if f & m.StateFlag.MOVING else "idle"
 
 
 def check_state_dir(state_dir: Path) -> None:
@@ -328,52 +299,17 @@ class Daemon:
     async def _status(self, params: dict[str, Any]) -> dict[str, Any]:
         if params:
             raise ApiError(ApiCode.BAD_REQUEST, f"status takes no params, got {sorted(params)}")
-        lines = await self._lines()
-        robots = []
-        for name, link in self.cell.links.items():
-            entry: dict[str, Any] = {"name": name, "link": link.state.value,
-                                     **dict.fromkeys(ROBOT_STATUS_KEYS)}  # fmt: skip
-            entry["sessions"] = link.sessions  # sessions opened: one more is a drop
-            if link.welcome is not None:
-                entry["jog_caps"] = JogCaps.of(link.welcome).as_json()
-            if link.state is not LinkState.READY:
-                entry["link_error"] = link.last_error  # why it is not up, as the link saw it
-            if link.state is LinkState.READY:
-                try:
-                    st = await link.get_state()
-                except CellsyncError as exc:
-                    entry["state_error"] = str(exc)
-                else:
-                    entry.update(
-                        mode=robot_mode(st.state_flags), joints=list(st.joints),
-                        pose=list(st.pose), error=st.error, run=st.run, segment=st.segment,
-                        flags=[f.name for f in m.StateFlag if st.state_flags & f],
-                    )  # fmt: skip
-            if name in lines:
-                entry["lines"] = lines[name]
-            robots.append(entry)
-        io = None if self.io is None else {"backend": self.io.name, "state": self.io.state.value}
         grant = self.privilege.grant
         privilege = None if grant is None else grant.as_json()
-        return {"cell": self.cfg.name, "ready": self.ready.is_set(), "robots": robots, "io": io,
-                "privilege": privilege, "run": self._run}  # fmt: skip
-
-    async def _lines(self) -> dict[str, dict[str, bool]]:
-        """Each robot's go output and done input as the module holds them now."""
-        if self.io is None or self.iomap is None or self.io.state is not IoState.READY:
-            return {}
-        mp = self.iomap
-        try:
-            go = await self.io.read_outputs(mp.go_first, mp.go_count, STATUS_IO_TIMEOUT_S)
-            done = await self.io.read_inputs(mp.done_first, mp.done_count, STATUS_IO_TIMEOUT_S)
-        except IoError:
-            return {}
-        out = {}
-        for r in self.cfg.robots:
-            if r.io is not None:
-                out[r.name] = {"go": go[r.io.go - mp.go_first],
-                               "done": done[mp.done_offset[r.name]]}  # fmt: skip
-        return out
+        return await cell_status(
+            self.cfg,
+            self.cell.links,
+            self.io,
+            self.iomap,
+            ready=self.ready.is_set(),
+            privilege=privilege,
+            run=self._run,
+        )
 
     async def _jog(self, params: dict[str, Any]) -> dict[str, Any]:
         return await self.jogger.step(params)

@@ -19,7 +19,7 @@ import pytest
 
 from gateway.config import load_cell, sim_text_with_ports
 from gateway.simcell.wiring import SimulatedCell
-from tests.support import cellsync, spawn_cellsync
+from tests.support import cellsync, edited, spawn_cellsync
 
 
 @dataclass
@@ -42,7 +42,9 @@ class Served:
 
 def cell_file(tmp: Path, sim: SimulatedCell, extra: str = "") -> Path:
     path = tmp / "cell.toml"
-    path.write_text(sim_text_with_ports(sim.config()) + extra)
+    # the simulated module answers from the test process's loop (see tests/gateway/test_carry.py)
+    text = edited(sim_text_with_ports(sim.config()), lambda doc: doc["io"].update(timeout_ms=500))
+    path.write_text(text + extra)
     return path
 
 

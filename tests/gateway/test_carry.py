@@ -71,7 +71,9 @@ class Rig:
 @pytest.fixture
 async def rig(tmp_path: Path, request: pytest.FixtureRequest) -> AsyncIterator[Rig]:
     scan = getattr(request, "param", 0.0)
-    async with SimulatedCell(sim_config(scan_s=scan), ephemeral=True) as sim:
+    # The simulated module answers from this process's own loop: a deadline of a real
+    # module's 50 ms would be missed by a garbage collection pause of a large test run.
+    async with SimulatedCell(sim_config(scan_s=scan, io_timeout_s=0.5), ephemeral=True) as sim:
         journal = Journal(tmp_path / "journal.sqlite3")
         try:
             yield Rig(sim, sim.config(), journal, tmp_path)

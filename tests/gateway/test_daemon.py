@@ -63,7 +63,7 @@ async def test_a_malformed_request_gets_an_error_and_the_daemon_goes_on(served: 
             "ready": True,
             "uptime_s": reply["result"]["uptime_s"],
             "loop_lag_ms_max": reply["result"]["loop_lag_ms_max"],
-        },  # fmt: skip
+        },
     }
     writer.close()
 

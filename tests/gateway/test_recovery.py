@@ -63,3 +63,27 @@ async def test_a_robot_not_in_the_cell_file_is_bad_input(
     _, args = cell
     out = await cellsync_async("reset", "r9", *args)
     assert out.returncode == 2 and "r9" in json.loads(out.stdout)["error"]
+
+
+async def test_status_without_a_daemon_asks_the_controllers_of_the_cell_file(
+    cell: tuple[SimulatedCell, list[str]],
+) -> None:
+    sim, args = cell
+    out = await cellsync_async("status", *args)
+    assert out.returncode == 0, out.stdout + out.stderr
+    st = json.loads(out.stdout)
+    assert st["ready"] is True and st["privilege"] is None and st["run"] is None
+    poses = {r["name"]: r["pose"] for r in st["robots"]}
+    for name in ("r1", "r2"):
+        assert poses[name] == pytest.approx(list(sim.controllers[name].arm.pose()), abs=1e-3)
+    assert all(r["lines"] is not None and r["mode"] == "idle" for r in st["robots"])
+
+
+async def test_without_a_cell_file_the_recovery_commands_still_need_the_daemon(
+    cell: tuple[SimulatedCell, list[str]],
+) -> None:
+    _, args = cell
+    no_config = [a for a in args if a != "--config" and not a.endswith("cell.toml")]
+    for command in ("status", "stop", "reset"):
+        out = await cellsync_async(command, *no_config)
+        assert out.returncode == 3 and "not reachable" in json.loads(out.stdout)["error"]
