@@ -61,7 +61,7 @@ MIN_TOKEN_CHARS = 16  # a TCP token shorter than this is guessable: refused at s
 EXIT_STOP_S = 0.25
 # The loop's lag is probed this often: a sleep that wakes late by more than this is work
 # that held the loop (planning on it would show as seconds; a healthy loop, under a ms).
-LAG_PROBE_S = 0.01  # fmt: skip
+LAG_PROBE_S = 0.01
 
 
 def check_state_dir(state_dir: Path) -> None:
@@ -140,6 +140,8 @@ class Daemon:
         self.started = time.monotonic()
         self.ready = asyncio.Event()
         self._lag_max = 0.0  # the loop's longest lag since the last ping
+        self._prober: asyncio.Task[None] | None = None
+        self._starting = 0  # run requests being handled now
         self._changed = asyncio.Event()  # a link or the module changed state
         self.api.method("ping", self._ping)
         self.api.method("status", self._status)
@@ -166,8 +168,7 @@ class Daemon:
             link.add_state_listener(functools.partial(self._link_changed, name))
             link.start()
         tasks = [asyncio.create_task(self._open_io(), name="io"),
-                 asyncio.create_task(self._await_ready(), name="ready"),
-                 asyncio.create_task(self._lag_probe(), name="lag")]  # fmt: skip
+                 asyncio.create_task(self._await_ready(), name="ready")]  # fmt: skip
         interval = self.notify.watchdog_interval()
         if interval is not None:
             tasks.append(asyncio.create_task(self._watchdog(interval), name="watchdog"))
@@ -190,6 +191,10 @@ class Daemon:
                         await self._run_task
             await self.jogger.close()
             await self.linked.close()
+            if self._prober is not None:
+                self._prober.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await self._prober
             for task in tasks:
                 task.cancel()
             for task in tasks:
@@ -288,10 +293,19 @@ class Daemon:
         return {"ready": self.ready.is_set(), "uptime_s": round(time.monotonic() - self.started, 3),
                 "loop_lag_ms_max": round(lag * 1000.0, 3)}  # fmt: skip
 
+    def _probe_lag(self) -> None:
+        """Probe the loop's lag while a run is being started or runs (the daemon's long
+        work); idle, the probe would cost more CPU than everything else."""
+        if self._prober is None or self._prober.done():
+            self._prober = asyncio.create_task(self._lag_probe(), name="lag")
+
+    def _busy(self) -> bool:
+        return self._starting > 0 or (self._run_task is not None and not self._run_task.done())
+
     async def _lag_probe(self) -> None:
         """How late a short sleep wakes: the longest stretch anything held the loop."""
         loop = asyncio.get_running_loop()
-        while True:
+        while self._busy():
             t0 = loop.time()
             await asyncio.sleep(LAG_PROBE_S)  # the probe's period: its overshoot is the lag
             self._lag_max = max(self._lag_max, loop.time() - t0 - LAG_PROBE_S)
@@ -376,7 +390,18 @@ class Daemon:
     async def _start_run(
         self, params: dict[str, Any], start: Callable[[Any], Any], started_by: str = "run"
     ) -> dict[str, Any]:
-        """Start a carry in the background; answer once it runs, or with why it did not."""
+        """Start a carry in the background; answer once it runs, or with why it did not.
+        The loop's lag is probed from here until the run ends."""
+        self._starting += 1
+        self._probe_lag()
+        try:
+            return await self._begin_run(params, start, started_by)
+        finally:
+            self._starting -= 1
+
+    async def _begin_run(
+        self, params: dict[str, Any], start: Callable[[Any], Any], started_by: str
+    ) -> dict[str, Any]:
         from gateway.run.carry import Carry, CarryOptions
         from gateway.run.errors import CarryFault, CarryRefused
 
