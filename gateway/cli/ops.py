@@ -117,26 +117,23 @@ def _status_of_the_cell(args: argparse.Namespace) -> int:
     from drivers.errors import IoError
     from gateway.config import load_cell
     from gateway.daemon.status import cell_status
-    from gateway.run.cell import Cell
     from gateway.run.iomap import IoMap, make_io
 
     cfg = load_cell(args.config)[0]
 
     async def look() -> dict[str, Any]:
-        cell = Cell(cfg)
         io = make_io(cfg) if cfg.io is not None else None
-        try:
-            await recovery.connect_each(cell.links, cfg.link.connect_timeout_s)
-            if io is not None:
-                with contextlib.suppress(IoError):  # status says the module is down
-                    await io.open()
-            iomap = IoMap.from_config(cfg) if io is not None else None
-            ready = all(lk.state is LinkState.READY for lk in cell.links.values())
-            return await cell_status(cfg, cell.links, io, iomap, ready=ready)
-        finally:
-            await cell.close()
-            if io is not None:
-                await io.close()
+        async with recovery.reachable(cfg) as cell:
+            try:
+                if io is not None:
+                    with contextlib.suppress(IoError):  # status says the module is down
+                        await io.open()
+                iomap = IoMap.from_config(cfg) if io is not None else None
+                ready = all(lk.state is LinkState.READY for lk in cell.links.values())
+                return await cell_status(cfg, cell.links, io, iomap, ready=ready)
+            finally:
+                if io is not None:
+                    await io.close()
 
     st = asyncio.run(look())
     if args.json:
@@ -261,7 +258,6 @@ def _request(args: argparse.Namespace, method: str, params: dict[str, Any], show
 def _on_the_cell(args: argparse.Namespace, action: Standalone, show: Show) -> int:
     """``action`` on the cell's own links: every controller that can be reached."""
     from gateway.config import load_cell
-    from gateway.run.cell import Cell
 
     cfg = load_cell(args.config)[0]
     names = [r.name for r in cfg.robots]
@@ -271,12 +267,8 @@ def _on_the_cell(args: argparse.Namespace, action: Standalone, show: Show) -> in
                     f"got {', '.join(unknown)}")  # fmt: skip
 
     async def act() -> dict[str, Any]:
-        cell = Cell(cfg)
-        try:
-            await recovery.connect_each(cell.links, cfg.link.connect_timeout_s)
+        async with recovery.reachable(cfg) as cell:
             return dict(await action(cell.links, args.robots or names))
-        finally:
-            await cell.close()
 
     result = asyncio.run(act())
     if args.json:

@@ -9,9 +9,12 @@ answer delays no other robot's stop. RESET clears latched faults once their caus
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Mapping, Sequence
+import contextlib
+from collections.abc import AsyncIterator, Mapping, Sequence
 
 from drivers.link import ControllerLink, LinkState
+from gateway.config import CellConfig
+from gateway.run.cell import Cell
 from gateway.run.journal import Journal
 from gateway.run.vocabulary import DoneVia, Outcome
 from protocol import messages as m
@@ -57,13 +60,19 @@ async def reset(links: Mapping[str, ControllerLink], robots: Sequence[str]
     return {"reset": done, "refused": refused}
 
 
-async def connect_each(links: Mapping[str, ControllerLink], timeout: float) -> dict[str, str]:
-    """Connect every link at once; {robot: why} for those that could not be reached (the
-    others are usable: a standalone stop must reach what it can)."""
-    results = await asyncio.gather(*(link.connect(timeout) for link in links.values()),
-                                   return_exceptions=True)  # fmt: skip
-    return {name: str(res) for name, res in zip(links, results, strict=True)
-            if isinstance(res, BaseException)}  # fmt: skip
+@contextlib.asynccontextmanager
+async def reachable(cfg: CellConfig) -> AsyncIterator[Cell]:
+    """The cell's own links (no daemon), every one tried at once and those that can be
+    reached ready; one that cannot is not an error here (a standalone stop must reach
+    what it can), its link says why. Closed on the way out."""
+    cell = Cell(cfg)
+    try:
+        wait = cfg.link.connect_timeout_s
+        tries = (link.connect(wait) for link in cell.links.values())
+        await asyncio.gather(*tries, return_exceptions=True)
+        yield cell
+    finally:
+        await cell.close()
 
 
 async def reconcile(journal: Journal, links: Mapping[str, ControllerLink]) -> list[str]:
