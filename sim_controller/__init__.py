@@ -8,12 +8,15 @@ from sim_controller.arm import ArmSpec, SimArm
 from sim_controller.cell import SimCell
 from sim_controller.kinematics import ArmGeometry
 from sim_controller.program import ControllerProgram, ProgramSpec
-from sim_controller.server import SimController, SimControllerSpec
+from sim_controller.controllers import AnyController, Implementation, SimController
+from sim_controller.spec import SimControllerSpec
 
 __all__ = [
     "ArmGeometry",
+    "AnyController",
     "ArmSpec",
     "ControllerProgram",
+    "Implementation",
     "ProgramSpec",
     "SimArm",
     "SimCell",

@@ -141,7 +141,12 @@ class SimArm:
         self._rest, self._motion = self.joints(), None
 
     def move_linear(
-        self, target: Pose, speed: float, min_duration: float = 0.0, start_at: float | None = None
+        self,
+        target: Pose,
+        speed: float,
+        min_duration: float = 0.0,
+        start_at: float | None = None,
+        angular_speed: float | None = None,
     ) -> Motion:
         """Straight line in tool space (V+ MOVES) to ``target``; raises Unreachable.
 
@@ -160,7 +165,8 @@ class SimArm:
         if dist == 0.0 and turn == 0.0 and min_duration <= 0.0:
             return self._start(Motion(t0, Profile(0.0, 0.0), lambda s: q0, q0))
         lin = trapezoid(dist, speed, self.spec.linear_accel) if speed > 0 else (0.0, 0.0)
-        rot = trapezoid(abs(turn), self.spec.angular_speed, self.spec.angular_accel)
+        rot_speed = self.spec.angular_speed if angular_speed is None else angular_speed
+        rot = trapezoid(abs(turn), rot_speed, self.spec.angular_accel)
         total, ramp = max(lin, rot)
         # Sample the line: every sample reachable in this configuration, and the joint
         # travel per unit of path tells the joint speeds the profile would ask for.
@@ -188,8 +194,11 @@ class SimArm:
 
         return self._start(Motion(t0, profile, at, final))
 
-    def move_joints(self, target: Joints, speed_scale: float = 1.0) -> Motion:
-        """Joint-interpolated move (V+ MOVE); ``speed_scale`` of each joint's max speed."""
+    def move_joints(
+        self, target: Joints, speed_scale: float = 1.0, min_duration: float = 0.0
+    ) -> Motion:
+        """Joint-interpolated move (V+ MOVE); ``speed_scale`` of each joint's max speed;
+        it lasts at least ``min_duration`` s (V+ DURATION)."""
         g = self.spec.geometry
         for i, v in enumerate(target):
             if not g.q_min[i] - 1e-9 <= v <= g.q_max[i] + 1e-9:
@@ -206,7 +215,7 @@ class SimArm:
                 self.spec.joint_accel[j],
             )
             total, ramp = max((total, ramp), t)
-        profile = Profile(total, min(ramp, total / 2.0))
+        profile = stretched(total, ramp, min_duration)
 
         def at(s: float) -> Joints:
             return _lerp(q0, target, s)

@@ -2,16 +2,21 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from collections.abc import Sequence
 from types import TracebackType
 
-from sim_controller.server import SimController, SimControllerSpec
+from sim_controller.controllers import SimController, SimControllerSpec
+
+if TYPE_CHECKING:
+    from sim_controller.controllers import AnyController
 
 
 class SimCell:
     def __init__(self, specs: Sequence[SimControllerSpec]) -> None:
         self.specs = tuple(specs)
-        self.controllers: list[SimController] = []
+        self.controllers: list[AnyController] = []
 
     async def start(self) -> SimCell:
         try:
@@ -29,7 +34,7 @@ class SimCell:
             await ctl.close()
         self.controllers.clear()
 
-    def __getitem__(self, name: str) -> SimController:
+    def __getitem__(self, name: str) -> AnyController:
         for ctl in self.controllers:
             if ctl.name == name:
                 return ctl

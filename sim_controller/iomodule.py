@@ -11,11 +11,15 @@ serial GPIO module (gpio_server.py). Fault hooks act on every transport at once.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import asyncio
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from sim_controller.server import SimController
+
+if TYPE_CHECKING:
+    from sim_controller.controllers import AnyController
 
 
 @dataclass(frozen=True)
@@ -33,7 +37,7 @@ class SimIoModule:
         self.size = size
         self.outputs = [False] * size
         self.inputs = [False] * size
-        self._wires: list[tuple[Wire, SimController]] = []
+        self._wires: list[tuple[Wire, AnyController]] = []
         self._answering = asyncio.Event()
         self._answering.set()
         self.delay = 0.0  # s before each answer (a slow module)
@@ -42,7 +46,7 @@ class SimIoModule:
         self.writes = 0  # output writes applied
         self._request_waiters: list[tuple[int, asyncio.Future[None]]] = []
 
-    def attach(self, controller: SimController, go_output: int, done_input: int) -> None:
+    def attach(self, controller: AnyController, go_output: int, done_input: int) -> None:
         wire = Wire(controller.name, go_output, done_input)
         self._wires.append((wire, controller))
         spec = controller.spec.program

@@ -14,7 +14,6 @@ import asyncio
 import contextlib
 import socket
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import structlog
 
@@ -22,9 +21,10 @@ from protocol import messages as m
 from protocol.connection import Connection, SessionState
 from protocol.errors import ProtocolError
 from protocol.messages import ErrorCode, Message, Role
-from sim_controller.arm import ArmSpec, SimArm
-from sim_controller.program import ControllerProgram, ProgramSpec
+from sim_controller.arm import SimArm
+from sim_controller.program import ControllerProgram
 from sim_controller.signals import SignalBus
+from sim_controller.spec import Implementation, SimControllerSpec
 
 log = structlog.get_logger("sim.controller")
 
@@ -36,15 +36,11 @@ READ_CHUNK = 4096
 CLOSE_TIMEOUT = 2.0
 
 
-@dataclass(frozen=True)
-class SimControllerSpec:
-    program: ProgramSpec = field(default_factory=ProgramSpec)
-    arm: ArmSpec = field(default_factory=ArmSpec)
-    host: str = "127.0.0.1"
-    port: int = 0  # 0: an ephemeral port, read back from .port
+class PythonController:
+    """The Python reference model of the V+ programs behind a TCP server."""
 
+    implementation = "python"
 
-class SimController:
     def __init__(self, spec: SimControllerSpec) -> None:
         self.spec = spec
         self._loop = asyncio.get_running_loop()
@@ -208,7 +204,7 @@ class SimController:
                     await self._speaking.wait()  # a hung task notices nothing
                     continue
                 log.warning("read timeout: stopping the arm", robot=self.name, timeout=timeout)
-                send(m.Closing(code=int(ErrorCode.HEARTBEAT), text=f"nothing for {timeout:g} s"))
+                send(m.Closing(code=int(ErrorCode.HEARTBEAT), text=f"nothing for {timeout * 1000:.0f} ms"))
                 with contextlib.suppress(ConnectionError):
                     await writer.drain()
                 program.session_lost(ErrorCode.HEARTBEAT)

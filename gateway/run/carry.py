@@ -33,7 +33,7 @@ from gateway.config import CellConfig
 from gateway.geometry import movefile
 from gateway.geometry.frames import pose_error, to_cell
 from gateway.geometry.planner import CarryRequest, Plan, PlanError, plan
-from gateway.run import clocks, metrics
+from gateway.run import clocks, metrics, recovery
 from gateway.run.cell import Cell
 from gateway.run.errors import CarryFault, CarryRefused
 from gateway.run.iomap import IoMap, make_io
@@ -153,6 +153,12 @@ class Carry:
         req = movefile.loads(row.move_file, f"<move file of run {run_id}>")
         the_plan = await asyncio.to_thread(self._plan, req, row.hints)  # off the event loop
         async with self._connected(cell, io) as (cell, io):
+            if row.outcome is Outcome.RUNNING:
+                # The gateway died during the run and no daemon has reconciled it: first
+                # journal what the controllers completed after the journal last heard.
+                for line in await recovery.reconcile(self.journal, cell.links):
+                    log.warning("run reconciled before its resume", said=line)
+                row = self.journal.run(run_id)
             states = await self._states(cell)
             # Where each robot stands: near the controller's own count of completed
             # segments (or the journal's, if the controller has lost the run), confirmed
@@ -296,14 +302,18 @@ class Carry:
             self.emit({"event": RunEvent.START, "run": jid, "segments": n, "first": start + 1,
                        "of": the_plan.segments, "mode": self.options.mode})  # fmt: skip
             t_begin = time.perf_counter()
+
+            def journal_release(unit: int) -> None:  # after the engine's checks, before the write
+                for s in range((unit - 1) * block + 1, min(unit * block, n) + 1):
+                    self.journal.released(jid, start + s)
+
+            engine.before_release = journal_release
             for j in range(1, units + 1):
                 segs = range((j - 1) * block + 1, min(j * block, n) + 1)
                 if self._stop_reason is not None:
                     outcome, fault_text = Outcome.STOPPED, self._stop_reason
                     fault_segment = start + segs.start - 1
                     break
-                for s in segs:
-                    self.journal.released(jid, start + s)  # before the go line changes
                 if self.before_unit is not None:
                     hook = self.before_unit(j, engine)
                     if hook is not None:

@@ -148,6 +148,10 @@ class Lockstep:
         self._robots = {name: _Robot() for name in iomap.robots}
         self._wake = asyncio.Event()
         self._link_problem: tuple[str, str] | None = None
+        # called with each unit just before its go write (the journal records the release)
+        self.before_release: Callable[[int], None] | None = None
+        # the unit a bad report concerns: the fault names it, not the unit being released
+        self._problem_unit: int | None = None
         self._current: SegmentRecord | None = None
         self._by_segment: dict[int, SegmentRecord] = {}
         self._undo: list[Callable[[], None]] = []
@@ -222,6 +226,9 @@ class Lockstep:
                 raise self._stop(k, f"not done with segment {self.released}", name)
         self._check_links(k)  # a FAULT or a lost link already seen: release nothing
         await self._tcp_within_one(k)
+        self._check_links(k)  # a report that came in meanwhile, checked
+        if self.before_release is not None:
+            self.before_release(k)  # the journal: released, before the go line changes
         rec = SegmentRecord(segment=k)
         self._current = rec
         self._by_segment[k] = rec
@@ -389,6 +396,7 @@ class Lockstep:
             return
         mm, deg = pose_error((msg.x, msg.y, msg.z, msg.yaw), self.planned[robot][msg.segment])
         if mm > self.pose_tolerance or deg > self.pose_tolerance:
+            self._problem_unit = -(-msg.segment // self.block)
             self._link_problem = (
                 robot,
                 f"reported pose at the end of segment {msg.segment} is {mm:.3f} mm and "
@@ -421,7 +429,8 @@ class Lockstep:
     def _check_links(self, k: int) -> None:
         if self._link_problem is not None:
             robot, reason = self._link_problem
-            raise self._stop(k, reason, robot)
+            unit = k if self._problem_unit is None else min(k, self._problem_unit)
+            raise self._stop(unit, reason, robot)
 
     def _stop(self, k: int, reason: str, robot: str | None = None) -> LockstepFault:
         if self.fault is None:

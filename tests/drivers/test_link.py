@@ -248,9 +248,9 @@ async def test_the_read_timeout_stops_the_simulated_robot_and_drops_the_session(
     writer.write(b"HELLO 1 1 200\nJOGW 2 0 -150 0 0 20\n")
     assert (await reader.readline()).startswith(b"WELCOME 1 ")
     assert await reader.readline() == b"OK 2\n"
-    assert sim.arm.moving()
+    await sim.wait_until(sim.arm.moving, timeout=1)  # the motion task starts it
     # ...and then the gateway says nothing more.
-    assert await reader.readline() == b"CLOSING 61 nothing for 0.2 s\n"
+    assert await reader.readline() == b"CLOSING 61 nothing for 200 ms\n"
     assert await reader.read() == b""
     await sim.wait_until(lambda: not sim.connected, timeout=2)
     assert not sim.arm.moving()

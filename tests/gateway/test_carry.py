@@ -344,7 +344,9 @@ async def test_the_gateway_killed_mid_run_leaves_a_consistent_journal_and_resume
         ).fetchone()[0]
         released = con.execute("SELECT COUNT(*) FROM segments").fetchone()[0]
         rows = con.execute("SELECT COUNT(*) FROM robot_segments").fetchone()[0]
-    assert kill_at <= completed <= released <= completed + 1  # at most one released, unfinished
+    # The progress line counts a segment once the done lines confirm it; the journal, once
+    # every robot's DONE (its times and pose) is in too, which may come a cycle later.
+    assert kill_at - 1 <= completed <= released <= completed + 2
     assert rows >= 2 * completed
     journal = Journal(db)
     try:

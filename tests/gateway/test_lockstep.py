@@ -265,6 +265,7 @@ async def test_an_estop_on_one_robot_stops_the_run_and_names_it(rig: Rig) -> Non
 async def test_a_controller_that_never_reports_done_stops_the_run(rig: Rig) -> None:
     await rig.arm()
     await rig.engine.step(1, DEADLINE)
+    await rig.engine.settle(1.0)  # segment 1's DONEs in (a line may confirm it first)
     ctl = rig.ctl("r2")
     ctl.set_silent(True)  # its network task hangs: no DONE over TCP...
     assert rig.sim.module is not None

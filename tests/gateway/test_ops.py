@@ -352,7 +352,8 @@ async def test_a_linked_hold_moves_the_object_while_the_key_is_held(served: Serv
     args = ("jog", "--linked", "--hold", "--object", DEMO, "--speed", "20")
     async with on_terminal(served, *args) as term:
         last_key = await term.hold(b"w", 0.8)  # +y
-        assert any(c.arm.moving() for c in ctls)
+        # still carrying at key-up (between two segments an arm may stand for a cycle)
+        assert not all(_run_over(c) for c in ctls)
         for c in ctls:
             await c.wait_until(lambda c=c: _run_over(c), timeout=5)
         stopped_after = time.monotonic() - last_key

@@ -12,7 +12,7 @@ import pytest
 from gateway.config import sim_text_with_ports
 from gateway.run.cell import Cell
 from gateway.simcell.wiring import SimulatedCell
-from protocol.messages import StateFlag
+from protocol.messages import ErrorCode, StateFlag
 from tests.support import cellsync_async, sim_config
 
 
@@ -32,6 +32,8 @@ async def test_reset_without_a_daemon_clears_latched_faults(
     for ctl in sim.controllers.controllers:  # an e-stop, opened and closed: faults latched
         ctl.set_estop(True)
         ctl.set_estop(False)
+    for ctl in sim.controllers.controllers:  # latched by the program within a cycle
+        await ctl.wait_until(lambda c=ctl: c.program.fault != ErrorCode.NONE, timeout=2)
     async with Cell(sim.config()) as links:
         flags = [(await lk.get_state()).state_flags for lk in links.links.values()]
     assert all(f & StateFlag.FAULT for f in flags)

@@ -1,0 +1,85 @@
+"""The V+ programs as text, and their per-robot CONFIGURATION block filled in.
+
+The shipped programs (protocol/vplus/*.v2) carry one CONFIGURATION block in cs.init, a line
+per setting (``name = literal ;comment``). Both the simulator (which loads the programs
+for each simulated controller) and ``cellsync vplus export`` (the file an integrator loads
+onto one controller) fill that block from the cell file through ``configure``; nothing else
+in the programs differs from robot to robot. Pure text: no I/O beyond reading the package.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping
+from importlib import resources
+
+from protocol.errors import CellsyncError
+
+BEGIN = "; ---- CONFIGURATION (per robot) ----"
+END = "; ---- end of CONFIGURATION ----"
+
+# setting -> the V+ variable that holds it
+SETTINGS = {
+    "robot": "$cs.robot",
+    "model": "$cs.model",
+    "port": "cs.port",
+    "capacity": "cs.cap",
+    "jog_mmps": "cs.jog.mm",
+    "jog_degps": "cs.jog.deg",
+    "go_input": "cs.go.in",
+    "done_output": "cs.done.out",
+    "joint1_degps": "cs.jmax[1]",
+    "joint2_degps": "cs.jmax[2]",
+    "joint3_mmps": "cs.jmax[3]",
+    "joint4_degps": "cs.jmax[4]",
+    **{f"joint{i}_min": f"cs.qlo[{i}]" for i in range(1, 5)},
+    **{f"joint{i}_max": f"cs.qhi[{i}]" for i in range(1, 5)},
+}
+
+
+class VplusConfigError(CellsyncError):
+    """The programs' CONFIGURATION block is missing a setting, or a value cannot go in it."""
+
+
+def program_files() -> dict[str, str]:
+    """The shipped .v2 files by name, in load order."""
+    root = resources.files("protocol").joinpath("vplus")
+    return {
+        f.name: f.read_text("utf-8")
+        for f in sorted(root.iterdir(), key=lambda f: f.name)
+        if f.name.endswith(".v2")
+    }
+
+
+def _literal(value: str | float | int) -> str:
+    if isinstance(value, str):
+        if '"' in value or not value.isprintable() or len(value) > 15:
+            raise VplusConfigError(f"{value!r}: a V+ string here is printable, <= 15 characters")
+        return f'"{value}"'
+    if isinstance(value, bool):
+        raise VplusConfigError("a boolean has no V+ literal here")
+    v = float(value)
+    return f"{int(v)}" if v.is_integer() else f"{v:.6g}".replace("e", "E")
+
+
+def configure(text: str, values: Mapping[str, str | float | int]) -> str:
+    """``text`` with its CONFIGURATION block set to ``values`` (keys of SETTINGS)."""
+    unknown = set(values) - set(SETTINGS)
+    if unknown:
+        raise VplusConfigError(f"unknown settings: {', '.join(sorted(unknown))}")
+    start, end = text.find(BEGIN), text.find(END)
+    if start < 0 or end < start:
+        raise VplusConfigError("no CONFIGURATION block in the programs")
+    block = text[start:end]
+    for key, value in values.items():
+        var = SETTINGS[key]
+        pattern = re.compile(r"^(\s*)" + re.escape(var) + r"\s*=\s*[^;\n]*?(\s*;.*)?$", re.M)
+        block, n = pattern.subn(
+            lambda m: f"{m.group(1)}{var} = {_literal(value)}" + (
+                f"    {m.group(2).strip()}" if m.group(2) else ""
+            ),
+            block,
+        )  # fmt: skip
+        if n != 1:
+            raise VplusConfigError(f"setting {key} ({var}) is not in the CONFIGURATION block")
+    return text[:start] + block + text[end:]

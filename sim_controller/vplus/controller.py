@@ -1,0 +1,222 @@
+"""A simulated SmartController that runs the shipped V+ programs (protocol/vplus/*.v2).
+
+It has the same face as the Python imitation (sim_controller/server.py): a TCP port, an
+arm, its signals, and the fault hooks tests use. Inside, a V+ machine runs cs.main, which
+starts the supervisor, the server task and the motion task, exactly as on a controller.
+The programs' CONFIGURATION block is filled from the ProgramSpec (as ``cellsync vplus
+export`` fills it from the cell file).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import random
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import structlog
+
+from protocol.messages import ErrorCode
+from protocol.vplusconfig import configure, program_files
+from sim_controller.arm import SimArm
+from sim_controller.program import RunPhase
+from sim_controller.signals import SignalBus
+from sim_controller.vplus import syntax
+from sim_controller.vplus.errors import VplusError
+from sim_controller.vplus.hardware import Hardware
+from sim_controller.vplus.loader import load
+from sim_controller.vplus.machine import Machine, TaskState
+from sim_controller.vplus.network import NetStack
+
+if TYPE_CHECKING:
+    from sim_controller.spec import SimControllerSpec
+
+log = structlog.get_logger("sim.vplus")
+
+SERVER_TASK = 1  # the task cs.super starts cs.server in (cs_main.v2)
+ENTRY = "cs.main"
+MOTION_PROGRAM = "cs.motion"
+BOOT_TIMEOUT_S = 10.0  # cs.init sizes the point arrays: a few thousand statements
+PHASES = {1: RunPhase.LOADING, 2: RunPhase.ARMED, 3: RunPhase.RUNNING, 4: RunPhase.ENDED}
+
+
+def settings(spec: SimControllerSpec, vplus_port: int) -> dict[str, str | float | int]:
+    p, arm = spec.program, spec.arm
+    return {
+        "robot": p.robot, "model": p.model, "port": vplus_port, "capacity": p.capacity,
+        "jog_mmps": p.jog_mmps, "jog_degps": p.jog_degps, "go_input": p.go_input,
+        "done_output": p.done_output, "joint1_degps": arm.joint_speed[0],
+        "joint2_degps": arm.joint_speed[1], "joint3_mmps": arm.joint_speed[2],
+        "joint4_degps": arm.joint_speed[3],
+        **{f"joint{i + 1}_min": arm.geometry.q_min[i] for i in range(4)},
+        **{f"joint{i + 1}_max": arm.geometry.q_max[i] for i in range(4)},
+    }  # fmt: skip
+
+
+@dataclass
+class RunView:
+    """The open run as the programs' globals hold it (for tests that watch a controller)."""
+
+    run_id: int
+    count: int
+    phase: RunPhase
+    done_segment: int
+    active_segment: int
+
+
+class ProgramView:
+    """``controller.program``: the run and the latched fault, read from the V+ globals."""
+
+    def __init__(self, machine: Machine) -> None:
+        self._g = machine.globals
+
+    @property
+    def run(self) -> RunView | None:
+        g = self._g
+        phase = int(g.get("run.phase", 0))
+        if phase == 0:
+            return None
+        return RunView(int(g.get("run.id", 0)), int(g.get("run.count", 0)), PHASES[phase],
+                       int(g.get("run.done", 0)), int(g.get("run.active", 0)))  # fmt: skip
+
+    @property
+    def fault(self) -> ErrorCode:
+        return ErrorCode(int(self._g.get("cs.fault", 0)))
+
+
+class VplusController:
+    implementation = "vplus"
+
+    def __init__(self, spec: SimControllerSpec, sources: dict[str, str] | None = None) -> None:
+        self.spec = spec
+        self._loop = asyncio.get_running_loop()
+        boot = self._loop.time()
+        p = spec.program
+        rng = random.Random(p.seed)
+        self.signals = SignalBus()
+        self.arm = SimArm(spec.arm, self._loop.time)
+        self.machine = Machine(
+            self._loop, boot, cycle_s=p.scan_period, phase_s=rng.uniform(0.0, p.scan_period)
+        )
+        vplus_port = spec.port or VPLUS_PORT
+        self.net = NetStack(self.machine, spec.host, spec.port, vplus_port=vplus_port)
+        self.hw = Hardware(self.machine, self.arm, self.signals, self.net, p.scan_period,
+                           p.fast_latency, p.seed)  # fmt: skip
+        self.machine.hw = self.hw  # type: ignore[attr-defined]
+        texts = sources if sources is not None else program_files()
+        cfg = settings(spec, vplus_port)
+        modules = []
+        for name, text in texts.items():
+            if "CONFIGURATION (per robot)" in text:
+                text = configure(text, cfg)
+            modules.append(syntax.parse(text, f"protocol/vplus/{name}"))
+        load(self.machine, modules)
+        self.program = ProgramView(self.machine)
+        self.errors: list[VplusError] = []
+        self.machine.on_change = self._changed
+        self.machine.on_task_error = self._task_error
+        self._waiters: list[tuple[Callable[[], bool], asyncio.Future[None]]] = []
+
+    # ---------------------------------------------------------------- the same face
+
+    @property
+    def name(self) -> str:
+        return self.spec.program.robot
+
+    @property
+    def port(self) -> int:
+        return self.net.port
+
+    @property
+    def connected(self) -> bool:
+        return bool(self.net.clients)
+
+    @property
+    def sessions_served(self) -> int:
+        return self.net.accepted
+
+    @property
+    def lines_received(self) -> int:
+        return self.net.lines_read
+
+    async def start(self) -> None:
+        """Boot: run cs.main, and return once the server task listens and the motion task
+        runs its loop (as an integrator starts the programs before the cell runs)."""
+        await self.net.start()
+        self.machine.execute(0, ENTRY)
+        try:
+            await self.wait_until(self._booted, timeout=BOOT_TIMEOUT_S)
+        except TimeoutError:
+            raise RuntimeError(f"{self.name}: the V+ programs did not start: {self.errors}") from None
+        log.info("listening", robot=self.name, port=self.port, controller="vplus")
+
+    def _booted(self) -> bool:
+        motion = self.machine.tasks[0]
+        return (
+            self.net.listening
+            and motion.state is not TaskState.IDLE
+            and bool(motion.frames)
+            and motion.frames[0].code.name == MOTION_PROGRAM
+        )
+
+    async def close(self) -> None:
+        self.machine.close()
+        await self.net.close()
+        for _, fut in self._waiters:
+            if not fut.done():
+                fut.cancel()
+
+    def _task_error(self, task: int, error: VplusError) -> None:
+        self.errors.append(error)
+
+    def _changed(self) -> None:
+        for pred, fut in list(self._waiters):
+            if not fut.done() and pred():
+                fut.set_result(None)
+        self._waiters = [(p, f) for p, f in self._waiters if not f.done()]
+
+    async def wait_until(self, pred: Callable[[], bool], timeout: float) -> None:
+        """Return once ``pred()`` holds, re-checked after each slice the controller runs."""
+        if pred():
+            return
+        fut: asyncio.Future[None] = self._loop.create_future()
+        self._waiters.append((pred, fut))
+        await asyncio.wait_for(fut, timeout)
+
+    def task_running(self, n: int) -> bool:
+        return self.machine.tasks[n].state is not TaskState.IDLE
+
+    def globals(self) -> dict[str, Any]:
+        return self.machine.globals
+
+    # ---------------------------------------------------------------- fault hooks
+
+    def drop_connection(self) -> None:
+        self.net.drop_all()
+
+    def set_silent(self, on: bool) -> None:
+        """The server task hangs: it reads, writes and checks nothing; motion goes on."""
+        self.machine.tasks[SERVER_TASK].suspended = on
+        if not on:
+            self.machine.poke()
+
+    def set_reply_delay(self, seconds: float) -> None:
+        self.net.reply_delay = seconds
+
+    def inject_raw(self, data: bytes) -> None:
+        self.net.inject(data)
+
+    def set_estop(self, on: bool) -> None:
+        self.hw.set_estop(on)
+
+    def misreport_pose(self, mm: float) -> None:
+        self.hw.misreport_mm = mm
+
+    def stall_next_segment(self, seconds: float) -> None:
+        self.hw.robot.stall = seconds
+
+
+# The port the programs' FOPEN names; the simulator binds whatever port the spec asks
+# for (0: ephemeral) and maps this one onto it.
+VPLUS_PORT = 47101

@@ -1,0 +1,334 @@
+"""What the V+ instructions act on: the simulated arm, the digital I/O, power, timers.
+
+The arm is sim_controller.arm.SimArm (closed-form motions). This module adds V+'s rules:
+forward processing (a motion instruction returns once the motion has started; the next one
+waits for it to end, then starts at that instant, so back-to-back segments leave no gap),
+SPEED and DURATION for the next motion or ALWAYS, BRAKE from any task, an e-stop that
+stops the arm and makes the robot's task fail at its next BREAK or motion, and the I/O
+scan: inputs are read as the last scan saw them, outputs reach the wire at the next scan.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from typing import Any
+
+import structlog
+
+from sim_controller.arm import SimArm
+from sim_controller.kinematics import Unreachable, inverse, is_lefty
+from sim_controller.signals import SignalBus
+from sim_controller.vplus import facts
+from sim_controller.vplus.errors import VplusRuntimeError
+from sim_controller.vplus.machine import Block, Machine
+from sim_controller.vplus.network import NetStack
+from sim_controller.vplus.values import PPoint, Trans, boolean
+
+log = structlog.get_logger("sim.vplus")
+
+FIRST_INPUT = 1001  # [SC] XDIO inputs 1001-1012; outputs are 1-8
+
+
+def roll_of_yaw(yaw: float) -> float:
+    """The roll angle of a location whose tool yaw is ``yaw``. NOT CONFIRMED (the programs
+    make the same assumption in cs.loc, protocol/vplus/README.md): taken as equal."""
+    return yaw
+
+
+def yaw_of_roll(roll: float) -> float:
+    return roll
+
+
+class Robot:
+    def __init__(self, hw: Hardware, arm: SimArm) -> None:
+        self.hw = hw
+        self.arm = arm
+        self.speed_always: tuple[float, str] = (facts.DEFAULT_SPEED_PERCENT, "percent")
+        self.speed_next: tuple[float, str] | None = None
+        self.rotation_always: float | None = None  # deg/s, SPEED's second value
+        self.rotation_next: float | None = None
+        self.duration_always = 0.0
+        self.duration_next: float | None = None
+        self.config = "lefty"
+        self.end = -math.inf  # loop time the last motion ends
+        self.braked = False
+        self.error: int = 0  # a motion failure the robot's task sees at its next BREAK
+        self.stall = 0.0  # fault hook: the next motion takes this much longer
+        self.motions = 0
+
+    def configure(self, which: str) -> None:
+        self.config = which
+
+    def set_speed(self, value: float, unit: str, always: bool, rotation: float | None) -> None:
+        """SPEED value [, rotation] [MMPS] [ALWAYS]. NOT CONFIRMED: the rotation value as
+        the tool's yaw speed in deg/s in a straight-line motion."""
+        if unit == "monitor":
+            return
+        if always:
+            self.speed_always = (value, unit)
+            self.rotation_always = rotation
+            self.speed_next = self.rotation_next = None
+        else:
+            self.speed_next = (value, unit)
+            self.rotation_next = rotation
+
+    def set_duration(self, value: float, always: bool) -> None:
+        if always:
+            self.duration_always, self.duration_next = value, None
+        else:
+            self.duration_next = value
+
+    def _check(self) -> None:
+        if self.error:
+            code, self.error = self.error, 0
+            raise VplusRuntimeError(code, facts.ERROR_TEXTS[code])
+        if not self.hw.power:
+            raise VplusRuntimeError(facts.POWER_OFF, facts.ERROR_TEXTS[facts.POWER_OFF])
+
+    def motion(self, kind: str, target: Any, dist: float, fvars: dict[str, Any],
+               h: str) -> Block | None:  # fmt: skip
+        """Start a motion, or wait (and retry) while the previous one runs."""
+        self._check()
+        if self.arm.moving():
+            return Block(until=self.end, ready=lambda: not self.arm.moving(), retry=True)
+        m = self.hw.machine
+        # Forward processing: the motion was planned while the previous one ran, so it
+        # starts where that one ended, unless a BRAKE ended it.
+        start_at = None
+        if not self.braked and m.now - self.end < m.slice * 1.5 and self.end <= m.now:
+            start_at = max(self.end, m.now - m.slice * 1.5)
+        self.braked = False
+        value, unit = self.speed_next or self.speed_always
+        rotation = self.rotation_next if self.speed_next else self.rotation_always
+        self.speed_next = self.rotation_next = None
+        duration = self.duration_next if self.duration_next is not None else self.duration_always
+        self.duration_next = None
+        duration += self.stall
+        self.stall = 0.0
+        try:
+            motion = self._start(kind, target, dist, value, unit, duration, start_at, rotation)
+        except Unreachable as exc:
+            code = facts.JOINT_LIMIT if exc.joint_limit else facts.LOCATION_OUT_OF_RANGE
+            raise VplusRuntimeError(code, f"{facts.ERROR_TEXTS[code]} {exc}") from None
+        self.motions += 1
+        self.end = motion
+        m.poke(at=motion)
+        return None
+
+    def _start(self, kind: str, target: Any, dist: float, value: float, unit: str,
+               duration: float, start_at: float | None,
+               rotation: float | None = None) -> float:  # fmt: skip
+        arm, g = self.arm, self.arm.spec.geometry
+        line = kind in ("line", "appro_line", "depart_line")
+        if kind.startswith("depart"):
+            p = arm.pose()
+            target = Trans(p[0], p[1], p[2] + dist, 0.0, 180.0, roll_of_yaw(p[3]))
+        elif kind.startswith("appro"):
+            if target.__class__ is not Trans:
+                raise VplusRuntimeError(facts.ILLEGAL_VALUE, "*Illegal value*: APPRO location")
+            target = Trans(target.x, target.y, target.z + dist, target.yaw, target.pitch,
+                           target.roll)  # fmt: skip
+        if line:
+            if target.__class__ is not Trans:
+                raise VplusRuntimeError(facts.ILLEGAL_VALUE, "*Illegal value*: MOVES location")
+            if unit == "mmps":
+                speed = value
+            elif unit == "ips":
+                speed = value * 25.4
+            else:
+                speed = value / 100.0 * facts.MAX_CARTESIAN_MMPS
+            pose = (target.x, target.y, target.z, yaw_of_roll(target.roll))
+            return arm.move_linear(pose, speed, duration, start_at, rotation).t_end
+        # Joint-interpolated: SPEED is a percent of each joint's maximum [RG speed_i]; a
+        # SPEED in MMPS applies to straight lines only, so the ALWAYS percent is used.
+        pct = value if unit == "percent" else (
+            self.speed_always[0] if self.speed_always[1] == "percent" else 100.0
+        )
+        if target.__class__ is PPoint:
+            q = tuple(target.joints[:4]) + (0.0,) * (4 - len(target.joints[:4]))
+        elif target.__class__ is Trans:
+            lefty = self.config != "righty" if self.config in ("lefty", "righty") else is_lefty(
+                arm.joints()
+            )
+            q = inverse(g, (target.x, target.y, target.z, yaw_of_roll(target.roll)), lefty,
+                        arm.joints()[3])  # fmt: skip
+        else:
+            raise VplusRuntimeError(facts.ILLEGAL_VALUE, "*Illegal value*: MOVE location")
+        qt = (float(q[0]), float(q[1]), float(q[2]), float(q[3]))
+        return arm.move_joints(qt, max(pct, 1e-6) / 100.0, duration).t_end
+
+    def wait_end(self) -> Block | None:
+        """BREAK: wait until the motion has ended; a failure during it is raised here."""
+        if self.arm.moving():
+            return Block(until=self.end, ready=lambda: not self.arm.moving(), retry=True)
+        self._check_error()
+        return None
+
+    def _check_error(self) -> None:
+        if self.error:
+            code, self.error = self.error, 0
+            raise VplusRuntimeError(code, facts.ERROR_TEXTS[code])
+
+    def brake(self) -> None:
+        moving = self.arm.moving()
+        self.arm.stop()
+        if moving:
+            self.braked = True
+        self.end = min(self.end, self.hw.machine.loop.time())
+        self.hw.machine.poke()
+
+    def fail(self, code: int) -> None:
+        """The arm stops with an error (e-stop, power lost) that its task will see."""
+        if self.arm.moving():
+            self.error = code
+        self.brake()
+
+
+class Hardware:
+    def __init__(self, machine: Machine, arm: SimArm, signals: SignalBus, net: NetStack,
+                 scan_period: float, fast_latency: float, seed: int) -> None:  # fmt: skip
+        self.machine = machine
+        self.signals = signals
+        self.net = net
+        self.robot = Robot(self, arm)
+        self.power = True
+        self.estop = False
+        self.scan = scan_period
+        self.fast_latency = fast_latency
+        self.misreport_mm = 0.0  # fault hook: HERE in the motion task reads x this far off
+        self._timers: dict[int, float] = {}
+        self._history: dict[int, list[tuple[float, bool]]] = {}
+        self._int_events: dict[int, int] = {}  # fast input -> task armed on it
+        self._rng = random.Random(seed)
+        self.typed: list[str] = []
+        signals.watch(self._on_signal)
+
+    # ---------------------------------------------------------------- time
+
+    def timer(self, n: int) -> float:
+        return self.machine.timer() - self._timers.get(n, 0.0)
+
+    def set_timer(self, n: int, value: float) -> None:
+        self._timers[n] = self.machine.timer() - value
+
+    # ---------------------------------------------------------------- I/O
+
+    def _on_signal(self, n: int, on: bool) -> None:
+        if n < FIRST_INPUT:
+            return
+        now = self.machine.loop.time()
+        hist = self._history.setdefault(n, [(-math.inf, not on)])
+        hist.append((now, on))
+        if len(hist) > 64:
+            del hist[: len(hist) - 64]
+        task = self._int_events.get(n)
+        if task is not None and on:  # a positive transition only [REL]
+            delay = self._rng.uniform(0.0, self.fast_latency)
+            self.machine.loop.call_at(now + delay, self._raise_event, task)
+        if self.scan > 0:
+            self.machine.poke(at=self.machine.next_cycle(now))
+        else:
+            self.machine.poke()
+
+    def _raise_event(self, task: int) -> None:
+        self.machine.tasks[task].events = 1
+        self.machine.poke()
+
+    def int_event(self, task: int, n: int) -> None:
+        if n <= 0:
+            self._int_events = {k: v for k, v in self._int_events.items() if v != task}
+            return
+        if n not in facts.FAST_INPUTS:
+            raise VplusRuntimeError(facts.ILLEGAL_VALUE, f"*Illegal value*: {n} is no fast input")
+        self._int_events[n] = task
+
+    def sig(self, n: int) -> bool:
+        if n < FIRST_INPUT or self.scan <= 0:
+            return self.signals.sig(n)
+        # An input as the last scan saw it: scans are at the start of each cycle.
+        m = self.machine
+        last_scan = m.next_cycle(m.now) - m.cycle
+        hist = self._history.get(n)
+        if not hist:
+            return self.signals.sig(n)
+        level = hist[0][1]
+        for t, on in hist:
+            if t <= last_scan + 1e-9:
+                level = on
+            else:
+                break
+        return level
+
+    def signal(self, n: int, on: bool) -> None:
+        if n >= FIRST_INPUT:
+            raise VplusRuntimeError(facts.ILLEGAL_VALUE, f"*Illegal value*: {n} is an input")
+        if self.scan <= 0:
+            self.signals.signal(n, on)
+        else:  # the output reaches the wire at the next scan
+            m = self.machine
+            m.loop.call_at(m.next_cycle(m.now), self.signals.signal, n, on)
+
+    # ---------------------------------------------------------------- the arm
+
+    def state(self, sel: int) -> float:
+        if sel == facts.STATE_ESTOP_SELECT:
+            return float(facts.STATE_ESTOP_BIT if self.estop else 0)
+        if sel == facts.STATE_MOVING_SELECT:
+            return 1.0 if self.robot.arm.moving() else 0.0
+        return 0.0
+
+    def inrange(self, loc: Any) -> int:
+        """INRANGE: 0 if the arm can reach ``loc`` in its current configuration; else bit
+        j-1 for joint j beyond its limit, 256 outside the reach. NOT CONFIRMED: the bits."""
+        arm = self.robot.arm
+        g = arm.spec.geometry
+        if loc.__class__ is PPoint:
+            q = loc.joints
+        elif loc.__class__ is Trans:
+            try:
+                q = inverse(g, (loc.x, loc.y, loc.z, yaw_of_roll(loc.roll)),
+                            is_lefty(arm.joints()), arm.joints()[3])  # fmt: skip
+            except Unreachable as exc:
+                if not exc.joint_limit:
+                    return 256
+                q = ()
+                return 1
+        else:
+            raise VplusRuntimeError(facts.ILLEGAL_VALUE, "*Illegal value*: INRANGE location")
+        bits = 0
+        for j, v in enumerate(q[:4]):
+            if not g.q_min[j] - 1e-9 <= v <= g.q_max[j] + 1e-9:
+                bits |= 1 << j
+        return bits
+
+    def here_trans(self, task: int) -> Trans:
+        p = self.robot.arm.pose()
+        off = self.misreport_mm if task == 0 else 0.0  # the motion task's reports (DONE)
+        return Trans(p[0] + off, p[1], p[2], 0.0, 180.0, roll_of_yaw(p[3]))
+
+    def here_ppoint(self) -> PPoint:
+        return PPoint(tuple(float(q) for q in self.robot.arm.joints()))
+
+    def enable_power(self) -> None:
+        if not self.estop:
+            self.power = True
+
+    def disable_power(self) -> None:
+        self.power = False
+        self.robot.fail(facts.POWER_OFF)
+
+    def set_estop(self, on: bool) -> None:
+        """The e-stop circuit opens (on) or closes: opening cuts high power."""
+        self.estop = on
+        if on:
+            self.power = False
+            self.robot.fail(facts.ESTOP)
+        self.machine.poke()
+
+    def type_line(self, task: int, text: str) -> None:
+        self.typed.append(text)
+        log.info("TYPE", task=task, text=text)
+
+
+__all__ = ["Hardware", "Robot", "boolean"]

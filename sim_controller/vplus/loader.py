@@ -1,0 +1,90 @@
+"""Load .v2 files into a machine: parse, refuse what V+ would refuse, compile.
+
+V+ refuses a program that uses a reserved word as a variable name [UG p.99]; so does the
+loader (and ``cellsync vplus check`` reports it with the rest). A name defined as a program
+twice, or a GOTO to a missing label, is refused too.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+from sim_controller.vplus import syntax as s
+from sim_controller.vplus.compiler import compile_program
+from sim_controller.vplus.errors import VplusLoadError
+from sim_controller.vplus.machine import Machine
+
+# V+ reserved words: its instruction, function and keyword names cannot name variables
+# [UG p.99]. This is the part of the list that programs are likely to collide with (from
+# the Reference Guide's index); NOT CONFIRMED to be complete.
+RESERVED = frozenset(
+    """
+    above abs accel align alter always and any appro appros asc atan2 attach base below
+    brake break by call case close closei coarse com config cos cpoff cpon cycle.end
+    decompose defined delay depart departs detach disable distance do drive
+    duration else enable end error execute false fine flip for frame goto halt hand here
+    if inrange int inverse joint kill last lefty len lock max min mmps mod move moves movet
+    noflip nonull not null of off on open openi or pause pi pos power prompt read
+    relax release return righty robot rx ry rz scale select set shift sig signal sign sin
+    single speed sqr sqrt state step stop switch task then timer to tool trans true type
+    until val value wait while write xor band bor bxor fract iostat
+    """.split()
+)
+
+
+def parse_file(path: Path) -> s.Module:
+    return s.parse(path.read_text("latin-1"), str(path))
+
+
+def declared_names(prog: s.Program) -> Iterator[tuple[str, int]]:
+    """Names a program uses as variables: parameters, declarations, assignment targets."""
+    for p in prog.params:
+        yield p.var.name, prog.line
+    for st in _walk(prog.body):
+        if isinstance(st, s.Decl):
+            for v, _ in st.items:
+                yield v.name, st.line
+        elif isinstance(st, s.Assign | s.For):
+            t = st.target if isinstance(st, s.Assign) else st.var
+            v = t if isinstance(t, s.Var) else t.var
+            yield v.name, st.line
+
+
+def _walk(body: tuple[s.Stmt, ...]) -> Iterator[s.Stmt]:
+    for st in body:
+        yield st
+        if isinstance(st, s.If):
+            yield from _walk(st.then)
+            yield from _walk(st.orelse)
+        elif isinstance(st, s.While | s.DoUntil | s.For):
+            yield from _walk(st.body)
+        elif isinstance(st, s.Case):
+            for _, b in st.clauses:
+                yield from _walk(b)
+            if st.otherwise:
+                yield from _walk(st.otherwise)
+
+
+def reserved_problems(prog: s.Program) -> Iterator[tuple[int, str]]:
+    for name, line in declared_names(prog):
+        bare = name.lstrip("$#")
+        if bare in RESERVED:
+            yield line, f"'{name}' is a reserved word and cannot name a variable"
+
+
+def load(machine: Machine, modules: Iterable[s.Module]) -> None:
+    """Compile every program of ``modules`` into ``machine``; refuse the lot on a problem."""
+    programs: dict[str, s.Program] = {}
+    for mod in modules:
+        for prog in mod.programs:
+            if prog.name in programs:
+                first = programs[prog.name]
+                raise VplusLoadError(
+                    prog.file, prog.line, f"{prog.name} is already defined ({first.file}:{first.line})"
+                )
+            for line, problem in reserved_problems(prog):
+                raise VplusLoadError(prog.file, line, problem)
+            programs[prog.name] = prog
+    for name, prog in programs.items():
+        machine.programs[name] = compile_program(machine, prog)

@@ -1,0 +1,313 @@
+"""Tasks, frames and the scheduler of one simulated controller.
+
+Programs run as compiled ops (compiler.py): each op is a Python closure over a Frame. A task
+runs ops until one blocks (WAIT, a motion while the robot moves, BREAK, READ with wait,
+WAIT.EVENT) or the slice's statement budget is spent. The scheduler runs on the simulator's
+clock, in the V+ grid: 1 ms slices, 16 to a major cycle [UG p.48-50]; in each slice the ready
+tasks run in priority order (a lower task number first) and share the slice's budget.
+Everything is deterministic given the clock: no threads, no wall-clock reads inside a slice
+(TIMER reads the slice's instant).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import TYPE_CHECKING, Any
+
+import structlog
+
+from sim_controller.vplus import facts
+from sim_controller.vplus.errors import VplusError, VplusRuntimeError
+
+if TYPE_CHECKING:
+    from sim_controller.vplus import syntax
+
+log = structlog.get_logger("sim.vplus")
+
+# The most slices one late pass runs to catch up (8 ms of a CX's CPU); beyond that the
+# controller is late, as the bench reports.
+MAX_CATCH_UP = 8
+
+
+class Ref:
+    """A variable passed by reference: the container that holds it and its key."""
+
+    __slots__ = ("container", "key")
+
+    def __init__(self, container: dict[Any, Any], key: Any) -> None:
+        self.container = container
+        self.key = key
+
+    def get(self) -> Any:
+        try:
+            return self.container[self.key]
+        except KeyError:
+            raise VplusRuntimeError(facts.UNDEFINED_VALUE, "*Undefined value*") from None
+
+    def set(self, value: Any) -> None:
+        self.container[self.key] = value
+
+
+@dataclass(frozen=True)
+class Block:
+    """Why a task waits. ``until``: wake at that instant; ``ready``: wake once it holds
+    (checked when the controller is poked); ``retry``: run the blocking op again on wake
+    (a motion that waited for the previous one) rather than go on after it (WAIT)."""
+
+    until: float | None = None
+    ready: Callable[[], bool] | None = None
+    retry: bool = True
+
+
+@dataclass
+class Code:
+    """A compiled program: its ops, the source line of each, its parameters."""
+
+    name: str
+    file: str
+    params: tuple[syntax.Param, ...]
+    ops: list[Callable[[Frame], Block | None]] = field(default_factory=list)
+    lines: list[int] = field(default_factory=list)
+
+    def enter(self, task: Task, args: tuple[Any, ...]) -> Frame:
+        f = Frame(task, self)
+        for p, a in zip(self.params, args, strict=False):
+            if a is not None:
+                f.vars[p.var.name] = a
+        return f
+
+
+class Frame:
+    """One program's activation in a task: its code, its position and its AUTO variables."""
+
+    __slots__ = ("code", "pc", "vars", "locals", "task")
+
+    def __init__(self, task: Task, code: Code) -> None:
+        self.task = task
+        self.code = code
+        self.pc = 0
+        self.vars: dict[str, Any] = {}
+        self.locals = task.program_locals.setdefault(code.name, {})
+
+
+class TaskState(Enum):
+    IDLE = "idle"  # no program executing (never started, returned, or stopped by an error)
+    READY = "ready"  # runnable: will run in the next slice it gets
+    WAITING = "waiting"  # blocked: see Task.block
+
+
+@dataclass
+class Task:
+    number: int
+    machine: Machine
+    state: TaskState = TaskState.IDLE
+    frames: list[Frame] = field(default_factory=list)
+    block: Block | None = None
+    program_locals: dict[str, dict[str, Any]] = field(default_factory=dict)
+    reacte: str | None = None  # program REACTE calls on an error
+    last_error: int = 0  # ERROR(-1, 0)
+    events: int = 0  # SET.EVENT / INT.EVENT flags not yet consumed by WAIT.EVENT
+    suspended: bool = False  # fault hook: the task hangs (set_silent)
+    robot: int = 0  # the robot attached to this task (task 0 has robot 1)
+    error: VplusError | None = None  # why the task stopped, if it did
+    statements: int = 0
+
+    @property
+    def frame(self) -> Frame:
+        return self.frames[-1]
+
+    def start(self, code: Code, args: tuple[Any, ...] = ()) -> None:
+        self.frames = [code.enter(self, args)]
+        self.state = TaskState.READY
+        self.block = None
+        self.error = None
+        self.reacte = None
+        self.robot = 1 if self.number == 0 else 0
+
+    def stop(self, error: VplusError | None = None) -> None:
+        self.frames = []
+        self.state = TaskState.IDLE
+        self.block = None
+        self.error = error
+        if error is not None:
+            log.error("task stopped", task=self.number, error=str(error))
+            self.machine.on_task_error(self.number, error)
+
+    def run(self, budget: int) -> int:
+        """Run ops until blocked, ended or out of budget; return the ops spent."""
+        spent = 0
+        while spent < budget:
+            if not self.frames:
+                self.state = TaskState.IDLE
+                break
+            f = self.frames[-1]
+            pc = f.pc
+            f.pc = pc + 1
+            spent += 1
+            try:
+                r = f.code.ops[pc](f)
+            except VplusRuntimeError as exc:
+                self._trap(f, pc, exc)
+                continue
+            if r is not None:
+                if r.retry:
+                    f.pc = pc
+                self.block = r
+                self.state = TaskState.WAITING
+                break
+        self.statements += spent
+        return spent
+
+    def _trap(self, f: Frame, pc: int, exc: VplusRuntimeError) -> None:
+        code = f.code
+        located = VplusError(code.file, code.lines[pc], f"{exc.message} in {code.name}")
+        self.last_error = exc.code
+        if self.reacte is not None:
+            target = self.machine.programs.get(self.reacte)
+            self.reacte = None  # NOT CONFIRMED: the trap is used once; the handler re-arms
+            if target is not None:
+                log.warning("error trapped", task=self.number, error=str(located))
+                self.frames.append(target.enter(self, ()))
+                return
+        self.stop(located)
+
+
+class Machine:
+    """The V+ system of one controller: its programs, globals, tasks and scheduler."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, boot: float, cycle_s: float,
+                 phase_s: float = 0.0, tasks: int = 7) -> None:  # fmt: skip
+        self.loop = loop
+        self.boot = boot
+        self.cycle = max(cycle_s, facts.MIN_CYCLE_S)
+        self.slice = self.cycle / facts.SLICES_PER_CYCLE
+        self.origin = boot + phase_s  # slice 0 of cycle 0: controllers are not in phase
+        self.budget = max(1, round(self.slice / facts.STATEMENT_S))
+        self.programs: dict[str, Code] = {}
+        self.globals: dict[str, Any] = {}
+        self.tasks = [Task(n, self) for n in range(tasks)]
+        self.now = boot  # the instant of the slice being run
+        self._timer: asyncio.TimerHandle | None = None
+        self._timer_at = math.inf
+        self._running = False
+        self.closed = False
+        self.on_change: Callable[[], None] = lambda: None
+        self.on_task_error: Callable[[int, VplusError], None] = lambda n, e: None
+        self.pass_us: list[float] = []  # CPU time of each scheduler pass (bench vplus)
+        self.record_passes = False
+
+    # ---------------------------------------------------------------- time grid
+
+    def slice_at(self, t: float) -> float:
+        """The first slice boundary at or after ``t``."""
+        n = math.ceil((t - self.origin) / self.slice - 1e-9)
+        return self.origin + n * self.slice
+
+    def next_cycle(self, t: float) -> float:
+        """The start of the next major cycle after ``t`` (bare WAIT)."""
+        n = math.floor((t - self.origin) / self.cycle + 1e-9) + 1
+        return self.origin + n * self.cycle
+
+    def timer(self) -> float:
+        """Seconds since boot, as TIMER reads them (the slice's instant)."""
+        return self.now - self.boot
+
+    # ---------------------------------------------------------------- running
+
+    def execute(self, task: int, program: str, args: tuple[Any, ...] = ()) -> None:
+        code = self.programs.get(program)
+        if code is None:
+            raise VplusRuntimeError(facts.UNKNOWN_INSTRUCTION, f"*Program not found* {program}")
+        if not 0 <= task < len(self.tasks):
+            raise VplusRuntimeError(facts.ILLEGAL_VALUE, f"*Illegal task number* {task}")
+        self.tasks[task].start(code, args)
+        self.poke()
+
+    def poke(self, at: float | None = None) -> None:
+        """Something changed (data arrived, a signal, a motion ended): run the slice at or
+        after ``at`` (default now)."""
+        if self.closed:
+            return
+        t = self.slice_at(self.loop.time() if at is None else at)
+        if self._running and t <= self.now:
+            return  # the pass under way will look again
+        self._arm(t)
+
+    def _arm(self, t: float) -> None:
+        if t >= self._timer_at:
+            return
+        if self._timer is not None:
+            self._timer.cancel()
+        self._timer_at = t
+        self._timer = self.loop.call_at(t, self._pass)
+
+    def close(self) -> None:
+        self.closed = True
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+
+    def _pass(self) -> None:
+        self._timer = None
+        self._timer_at = math.inf
+        if self.closed:
+            return
+        t0 = self.loop.time()
+        due = self.slice_at(t0 - self.slice / 2)
+        # A pass that fires late (a busy event loop) runs the slices it missed, each at its
+        # own instant, so that the controller's statements keep pace with its clock.
+        first = max(self.now + self.slice, due - self.slice * (MAX_CATCH_UP - 1))
+        instants = [due] if first >= due else [
+            first + i * self.slice for i in range(round((due - first) / self.slice) + 1)
+        ]
+        self._running = True
+        try:
+            for t in instants:
+                self.now = max(self.now, t)
+                if not self._run_slice():
+                    break
+        finally:
+            self._running = False
+        if self.record_passes:
+            self.pass_us.append((self.loop.time() - t0) * 1e6)
+        self._plan_next()
+        self.on_change()
+
+    def _run_slice(self) -> bool:
+        """Run one slice; True if some task is still ready (it used the whole budget)."""
+        now = self.now
+        for task in self.tasks:
+            b = task.block
+            if task.state is TaskState.WAITING and b is not None:
+                if (b.until is not None and now >= b.until - 1e-9) or (
+                    b.ready is not None and b.ready()
+                ):
+                    task.state = TaskState.READY
+                    task.block = None
+        budget = self.budget
+        for task in self.tasks:
+            if budget <= 0:
+                break
+            if task.state is TaskState.READY and not task.suspended:
+                budget -= task.run(budget)
+        return any(t.state is TaskState.READY and not t.suspended for t in self.tasks)
+
+    def _plan_next(self) -> None:
+        wake = math.inf
+        for task in self.tasks:
+            if task.suspended:
+                continue
+            if task.state is TaskState.READY:
+                wake = min(wake, self.now + self.slice)
+            elif task.state is TaskState.WAITING and task.block is not None:
+                if task.block.until is not None:
+                    wake = min(wake, task.block.until)
+        if wake < math.inf:
+            self._arm(self.slice_at(max(wake, self.now + self.slice * 0.5)))
+
+
+__all__ = ["Block", "Code", "Frame", "Machine", "Ref", "Task", "TaskState"]

@@ -1,0 +1,268 @@
+"""The controller's TCP units as V+ programs see them: ATTACH, FOPEN, READ, WRITE, FCMND.
+
+A real socket listens from the moment the controller starts (the simulated network card);
+a V+ program opens a server unit on it with FOPEN /LOCAL_PORT and reads what arrives with
+READ, which reports through IOSTAT: 100 a client connected (the handle is set), 1 data,
+101 the client closed, -526 nothing now (wait mode 0) [ROS]. The V+ port number in FOPEN is
+mapped onto the socket the simulator bound (an ephemeral port in tests).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import socket
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import structlog
+
+from sim_controller.vplus import facts
+from sim_controller.vplus.errors import VplusRuntimeError
+from sim_controller.vplus.machine import Block, Machine
+
+log = structlog.get_logger("sim.vplus.net")
+
+MAX_UNITS = 16
+READ_BYTES = 65536  # what the socket reader takes at once (not what one READ returns)
+FCMND_DISCONNECT = 600
+# A connection that arrives before any program listens waits this long in the backlog
+# (the server task is (re)started by the supervisor within its 2 s period).
+BACKLOG_S = 5.0  # FCMND (lun, 600) $INTB(handle): drop that client [ROS]
+
+
+@dataclass
+class Client:
+    handle: int
+    writer: asyncio.StreamWriter
+    task: asyncio.Task[None] | None = None
+
+
+@dataclass
+class Unit:
+    lun: int
+    device: str
+    listening: bool = False
+    clients_max: int = 1
+    status: int = 0
+    events: deque[tuple[str, int, bytes]] = field(default_factory=deque)
+
+
+class NetStack:
+    def __init__(self, machine: Machine, host: str, port: int, vplus_port: int) -> None:
+        self.machine = machine
+        self.host = host
+        self.bind_port = port
+        self.vplus_port = vplus_port  # the port the programs' FOPEN names
+        self.units: dict[int, Unit] = {}
+        self.clients: dict[int, Client] = {}
+        self._next_handle = 1
+        self._server: asyncio.Server | None = None
+        self._pending: list[Client] = []  # connected before any unit listened
+        self.reply_delay = 0.0  # fault hook: each write leaves this much later
+        self.accepted = 0
+        self.lines_read = 0
+        self.on_connect: Callable[[], None] = lambda: None
+        self._listening = asyncio.Event()
+
+    @property
+    def listening(self) -> bool:
+        return self._listener() is not None
+
+    @property
+    def port(self) -> int:
+        assert self._server is not None, "start() first"
+        return int(self._server.sockets[0].getsockname()[1])
+
+    async def start(self) -> None:
+        self._server = await asyncio.start_server(
+            self._on_client, self.host, self.bind_port, reuse_address=True
+        )
+
+    async def close(self) -> None:
+        if self._server is not None:
+            self._server.close()
+        for c in list(self.clients.values()) + self._pending:
+            c.writer.transport.abort()
+        tasks = [c.task for c in list(self.clients.values()) if c.task is not None]
+        if tasks:
+            await asyncio.wait(tasks, timeout=2.0)
+        if self._server is not None:
+            await self._server.wait_closed()
+            self._server = None
+
+    # ---------------------------------------------------------------- the socket side
+
+    async def _on_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        sock = writer.get_extra_info("socket")
+        if sock is not None:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        unit = self._listener()
+        if unit is None:  # the stack's backlog holds it until a program listens
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._listening.wait(), BACKLOG_S)
+            unit = self._listener()
+        open_clients = len(self.clients)
+        if unit is None or open_clients >= unit.clients_max:
+            writer.transport.abort()  # no unit listening, or /CLIENTS reached: refused
+            return
+        handle = self._next_handle
+        self._next_handle = self._next_handle % 32767 + 1
+        client = Client(handle, writer, asyncio.current_task())
+        self.clients[handle] = client
+        self.accepted += 1
+        unit.events.append(("conn", handle, b""))
+        self.machine.poke()
+        self.on_connect()
+        try:
+            while True:
+                try:
+                    data = await reader.read(READ_BYTES)
+                except ConnectionError:
+                    data = b""
+                if not data:
+                    break
+                if handle not in self.clients:
+                    return  # dropped by FCMND meanwhile
+                unit.events.append(("data", handle, data))
+                self.machine.poke()
+        finally:
+            if self.clients.pop(handle, None) is not None:
+                unit.events.append(("close", handle, b""))
+                self.machine.poke()
+            writer.transport.abort()
+
+    def _listener(self) -> Unit | None:
+        for u in self.units.values():
+            if u.listening:
+                return u
+        return None
+
+    # ---------------------------------------------------------------- the V+ side
+
+    def _unit(self, lun: int) -> Unit:
+        u = self.units.get(lun)
+        if u is None:
+            raise VplusRuntimeError(facts.ILLEGAL_IO_DEVICE, f"*Not attached* logical unit {lun}")
+        return u
+
+    def attach(self, device: str, mode: int, current: int | None) -> int:
+        if device.strip().upper() != "TCP":
+            raise VplusRuntimeError(facts.ILLEGAL_IO_DEVICE, f"*Unknown device* {device!r}")
+        if mode & 4 or current is None:  # mode 4: the next free unit [ROS]
+            lun = next(n for n in range(MAX_UNITS) if n not in self.units)
+        else:
+            lun = current
+            if lun in self.units:
+                raise VplusRuntimeError(facts.ILLEGAL_IO_DEVICE, f"*Device in use* unit {lun}")
+        self.units[lun] = Unit(lun, "TCP", status=facts.IO_OK)
+        return lun
+
+    def detach(self, lun: int) -> None:
+        self.fclose(lun)
+        self.units.pop(lun, None)
+
+    def fopen(self, lun: int, mode: int, options: str) -> None:
+        unit = self._unit(lun)
+        words = options.split()
+        opts: dict[str, str] = {}
+        for i, w in enumerate(words):
+            if w.startswith("/"):
+                opts[w[1:].upper()] = words[i + 1] if i + 1 < len(words) else ""
+        port = opts.get("LOCAL_PORT")
+        if port is None or not port.isdigit():
+            unit.status = facts.ILLEGAL_VALUE
+            raise VplusRuntimeError(facts.ILLEGAL_VALUE, "*Illegal value*: FOPEN /LOCAL_PORT")
+        if int(port) != self.vplus_port:
+            unit.status = facts.ILLEGAL_VALUE
+            raise VplusRuntimeError(
+                facts.ILLEGAL_VALUE, f"*Illegal value*: port {port}, the cell has {self.vplus_port}"
+            )
+        unit.clients_max = int(opts.get("CLIENTS", "1") or 1)
+        unit.listening = True
+        self._listening.set()
+        unit.status = facts.IO_OK
+
+    def fclose(self, lun: int) -> None:
+        unit = self.units.get(lun)
+        if unit is None:
+            return
+        unit.listening = False
+        self._listening.clear()
+        for c in list(self.clients.values()):
+            self._drop(c.handle)
+        unit.events.clear()
+
+    def fcmnd(self, lun: int, command: int, arg: str) -> None:
+        unit = self._unit(lun)
+        if command == FCMND_DISCONNECT and len(arg) == 2:
+            handle = (ord(arg[0]) << 8) | ord(arg[1])
+            self._drop(handle)
+            unit.events = deque(e for e in unit.events if e[1] != handle)
+            unit.status = facts.IO_OK
+            return
+        unit.status = facts.ILLEGAL_IO_DEVICE
+
+    def _drop(self, handle: int) -> None:
+        c = self.clients.pop(handle, None)
+        if c is not None:
+            with contextlib.suppress(Exception):
+                c.writer.transport.abort()
+
+    def read(self, lun: int, wait: bool) -> Block | tuple[int | None, str | None]:
+        unit = self._unit(lun)
+        if not unit.events:
+            if wait:
+                return Block(ready=lambda: bool(unit.events), retry=True)
+            unit.status = facts.NO_DATA
+            return (None, None)
+        kind, handle, data = unit.events[0]
+        if kind == "conn":
+            unit.events.popleft()
+            unit.status = facts.NEW_CONNECTION
+            return (handle, None)
+        if kind == "close":
+            unit.events.popleft()
+            unit.status = facts.CONNECTION_CLOSED
+            return (handle, None)
+        chunk, rest = data[: facts.READ_CHUNK], data[facts.READ_CHUNK :]
+        if rest:
+            unit.events[0] = ("data", handle, rest)
+        else:
+            unit.events.popleft()
+        unit.status = facts.IO_OK
+        self.lines_read += chunk.count(b"\n")
+        return (handle, chunk.decode("latin-1"))
+
+    def write(self, lun: int, handle: int | None, text: str) -> None:
+        unit = self._unit(lun)
+        client = self.clients.get(handle) if handle is not None else None
+        if client is None or client.writer.is_closing():
+            unit.status = facts.NETWORK_CLOSED
+            return
+        data = text.encode("latin-1", "replace")
+        if self.reply_delay > 0:
+            self.machine.loop.call_later(self.reply_delay, _write, client.writer, data)
+        else:
+            _write(client.writer, data)
+        unit.status = facts.IO_OK
+
+    def iostat(self, lun: int) -> int:
+        u = self.units.get(lun)
+        return facts.ILLEGAL_IO_DEVICE if u is None else u.status
+
+    # ---------------------------------------------------------------- fault hooks
+
+    def drop_all(self) -> None:
+        for c in list(self.clients.values()):
+            c.writer.transport.abort()
+
+    def inject(self, data: bytes) -> None:
+        for c in list(self.clients.values()):
+            _write(c.writer, data)
+
+
+def _write(writer: asyncio.StreamWriter, data: bytes) -> None:
+    if not writer.is_closing():
+        writer.write(data)

@@ -1,0 +1,490 @@
+"""V+ program text to a syntax tree: the lark grammar (grammar.lark) and its transformer.
+
+Every node carries the line it came from, so that a runtime error can name the file and
+line as V+ itself would. Names are folded to lower case (V+ names are case-insensitive);
+only 15 characters of a name are significant in V+, and the checker reports longer names
+that collide (check.py), the parser keeps them whole.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field
+from importlib import resources
+from typing import Any
+
+import lark
+from lark import Lark, Token, Transformer, v_args
+
+from sim_controller.vplus.errors import VplusSyntaxError
+
+# ---------------------------------------------------------------- expressions
+
+
+@dataclass(frozen=True)
+class Node:
+    line: int
+
+
+@dataclass(frozen=True)
+class Num(Node):
+    value: float
+
+
+@dataclass(frozen=True)
+class Str(Node):
+    value: str
+
+
+@dataclass(frozen=True)
+class Var(Node):
+    name: str  # lower case, with its $ or # sigil
+
+    @property
+    def kind(self) -> str:
+        """'$' string, '#' precision point, '' real or location (by use)."""
+        return self.name[0] if self.name[0] in "$#" else ""
+
+
+@dataclass(frozen=True)
+class Index(Node):
+    var: Var
+    index: tuple[Expr, ...]
+
+
+@dataclass(frozen=True)
+class Func(Node):
+    name: str
+    args: tuple[Expr | None, ...]
+
+
+@dataclass(frozen=True)
+class Shift(Node):
+    base: Expr
+    by: tuple[Expr, ...]
+
+
+@dataclass(frozen=True)
+class Unary(Node):
+    op: str
+    operand: Expr
+
+
+@dataclass(frozen=True)
+class Binary(Node):
+    op: str
+    left: Expr
+    right: Expr
+
+
+@dataclass(frozen=True)
+class Compose(Node):
+    left: Expr
+    right: Expr
+
+
+@dataclass(frozen=True)
+class Paren(Node):
+    inner: Expr
+
+
+@dataclass(frozen=True)
+class Format(Node):
+    spec: str  # upper case, without the slash: "S", "I0", "F16.3"
+
+
+@dataclass(frozen=True)
+class ArrayRef(Node):
+    """``name[]`` in a CALL: the whole array, by reference."""
+
+    var: Var
+
+
+Expr = Num | Str | Var | Index | Func | Shift | Unary | Binary | Compose | Paren
+
+# ---------------------------------------------------------------- statements
+
+
+@dataclass(frozen=True)
+class Stmt(Node):
+    pass
+
+
+@dataclass(frozen=True)
+class Assign(Stmt):
+    target: Var | Index
+    value: Expr
+
+
+@dataclass(frozen=True)
+class CallStmt(Stmt):
+    program: str
+    args: tuple[Expr | ArrayRef | None, ...]
+
+
+@dataclass(frozen=True)
+class Goto(Stmt):
+    label: int
+
+
+@dataclass(frozen=True)
+class Return(Stmt):
+    pass
+
+
+@dataclass(frozen=True)
+class Decl(Stmt):
+    scope: str  # auto, local, global
+    type: str  # "", real, double, loc, ...
+    items: tuple[tuple[Var, tuple[Expr, ...]], ...]
+
+
+@dataclass(frozen=True)
+class Item:
+    """One comma-separated item of an instruction."""
+
+    terms: tuple[Expr, ...] = ()
+    format: str | None = None
+    pair: tuple[Expr, Expr] | None = None
+
+
+@dataclass(frozen=True)
+class Instr(Stmt):
+    name: str
+    dev: tuple[Expr | None, ...] | None
+    items: tuple[Item | None, ...]
+
+
+@dataclass(frozen=True)
+class If(Stmt):
+    cond: Expr
+    then: tuple[Stmt, ...]
+    orelse: tuple[Stmt, ...]
+
+
+@dataclass(frozen=True)
+class IfGoto(Stmt):
+    cond: Expr
+    label: int
+
+
+@dataclass(frozen=True)
+class While(Stmt):
+    cond: Expr
+    body: tuple[Stmt, ...]
+
+
+@dataclass(frozen=True)
+class DoUntil(Stmt):
+    body: tuple[Stmt, ...]
+    cond: Expr
+
+
+@dataclass(frozen=True)
+class For(Stmt):
+    var: Var | Index
+    start: Expr
+    stop: Expr
+    step: Expr | None
+    body: tuple[Stmt, ...]
+
+
+@dataclass(frozen=True)
+class Case(Stmt):
+    subject: Expr
+    clauses: tuple[tuple[tuple[Expr, ...], tuple[Stmt, ...]], ...]
+    otherwise: tuple[Stmt, ...] | None
+
+
+@dataclass(frozen=True)
+class Label(Stmt):
+    """A step label: the target of GOTO."""
+
+    number: int
+
+
+@dataclass(frozen=True)
+class Param:
+    var: Var
+    array: bool
+
+
+@dataclass(frozen=True)
+class Program:
+    name: str
+    params: tuple[Param, ...]
+    body: tuple[Stmt, ...]
+    file: str
+    line: int
+    end_line: int
+
+
+@dataclass(frozen=True)
+class Module:
+    file: str
+    programs: tuple[Program, ...] = field(default=())
+
+
+# ---------------------------------------------------------------- the parser
+
+
+@functools.cache
+def _parser() -> Lark:
+    grammar = resources.files("sim_controller.vplus").joinpath("grammar.lark").read_text("utf-8")
+    return Lark(
+        grammar,
+        parser="lalr",
+        lexer="contextual",
+        propagate_positions=True,
+        maybe_placeholders=True,
+    )
+
+
+def _line(tok: Any) -> int:
+    if isinstance(tok, Token):
+        return int(tok.line or 0)
+    meta = getattr(tok, "line", None)
+    return int(meta or 0)
+
+
+def _flat(stmts: list[Any]) -> tuple[Stmt, ...]:
+    out: list[Stmt] = []
+    for s in stmts:
+        if isinstance(s, list):
+            out.extend(s)
+        elif s is not None:
+            out.append(s)
+    return tuple(out)
+
+
+def _number(text: str) -> float:
+    if text.startswith("^"):
+        body = text[1:]
+        base = 8
+        if body[:1] in ("h", "H"):
+            base, body = 16, body[1:]
+        elif body[:1] in ("b", "B") and all(c in "01" for c in body[1:]) and len(body) > 1:
+            base, body = 2, body[1:]
+        return float(int(body, base))
+    return float(text)
+
+
+@v_args(meta=True)
+class _ToAst(Transformer[Token, Any]):
+    def __init__(self, file: str) -> None:
+        super().__init__()
+        self.file = file
+
+    # -- file and programs
+
+    def start(self, meta: Any, items: list[Any]) -> Module:
+        return Module(self.file, tuple(p for p in items if isinstance(p, Program)))
+
+    def program(self, meta: Any, items: list[Any]) -> Program:
+        head, name, params, body, end = items
+        return Program(
+            name=str(name).lower(),
+            params=tuple(params or ()),
+            body=body,
+            file=self.file,
+            line=_line(head),
+            end_line=_line(end),
+        )
+
+    def params(self, meta: Any, items: list[Any]) -> list[Param]:
+        return list(items)
+
+    def param(self, meta: Any, items: list[Any]) -> Param:
+        return Param(items[0], items[1] is not None)
+
+    def array_dims(self, meta: Any, items: list[Any]) -> bool:
+        return True
+
+    def block(self, meta: Any, items: list[Any]) -> tuple[Stmt, ...]:
+        return _flat(items)
+
+    def line(self, meta: Any, items: list[Any]) -> list[Stmt]:
+        label, stmt = items
+        out: list[Stmt] = []
+        if label is not None:
+            out.append(Label(_line(label), int(str(label))))
+        if stmt is not None:
+            out.append(stmt)
+        return out
+
+    # -- control flow
+
+    def if_stmt(self, meta: Any, items: list[Any]) -> If:
+        _, cond, _, then, orelse, _ = items
+        return If(meta.line, cond, then, orelse or ())
+
+    def else_part(self, meta: Any, items: list[Any]) -> tuple[Stmt, ...]:
+        return items[1]  # type: ignore[no-any-return]
+
+    def if_goto(self, meta: Any, items: list[Any]) -> IfGoto:
+        return IfGoto(meta.line, items[1], int(str(items[3])))
+
+    def while_stmt(self, meta: Any, items: list[Any]) -> While:
+        return While(meta.line, items[1], items[3])
+
+    def do_stmt(self, meta: Any, items: list[Any]) -> DoUntil:
+        return DoUntil(meta.line, items[1], items[3])
+
+    def for_stmt(self, meta: Any, items: list[Any]) -> For:
+        _, var, start, _, stop, _, step, body, _ = items
+        return For(meta.line, var, start, stop, step, body)
+
+    def case_stmt(self, meta: Any, items: list[Any]) -> Case:
+        subject = items[1]
+        clauses = []
+        otherwise: tuple[Stmt, ...] | None = None
+        for c in items[3:-1]:
+            if c[0] == "any":
+                otherwise = c[1]
+            else:
+                clauses.append((c[1], c[2]))
+        return Case(meta.line, subject, tuple(clauses), otherwise)
+
+    def value_clause(self, meta: Any, items: list[Any]) -> tuple[Any, ...]:
+        return ("value", tuple(items[1:-1]), items[-1])
+
+    def any_clause(self, meta: Any, items: list[Any]) -> tuple[Any, ...]:
+        return ("any", items[-1])
+
+    # -- simple statements
+
+    def assign(self, meta: Any, items: list[Any]) -> Assign:
+        return Assign(meta.line, items[0], items[1])
+
+    def target(self, meta: Any, items: list[Any]) -> Var | Index:
+        if len(items) == 1:
+            return items[0]  # type: ignore[no-any-return]
+        return Index(meta.line, items[0], tuple(items[1]))
+
+    def call_stmt(self, meta: Any, items: list[Any]) -> CallStmt:
+        args = items[2] if len(items) > 2 and items[2] is not None else ()
+        return CallStmt(meta.line, str(items[1]).lower(), tuple(args))
+
+    def callargs(self, meta: Any, items: list[Any]) -> list[Any]:
+        return list(items)
+
+    def arrayref(self, meta: Any, items: list[Any]) -> ArrayRef:
+        return ArrayRef(meta.line, items[0])
+
+    def goto_stmt(self, meta: Any, items: list[Any]) -> Goto:
+        return Goto(meta.line, int(str(items[1])))
+
+    def return_stmt(self, meta: Any, items: list[Any]) -> Return:
+        return Return(meta.line)
+
+    def decl(self, meta: Any, items: list[Any]) -> Decl:
+        return Decl(meta.line, str(items[0]).lower(), "", tuple(items[1:]))
+
+    def typed_decl(self, meta: Any, items: list[Any]) -> Decl:
+        return Decl(meta.line, str(items[0]).lower(), str(items[1]).lower(), tuple(items[2:]))
+
+    def decl_item(self, meta: Any, items: list[Any]) -> tuple[Var, tuple[Expr, ...]]:
+        return (items[0], tuple(items[1]) if items[1] is not None else ())
+
+    def instr(self, meta: Any, items: list[Any]) -> Instr:
+        name, dev, its = items
+        return Instr(meta.line, str(name).lower(), dev, tuple(its) if its is not None else ())
+
+    def devargs(self, meta: Any, items: list[Any]) -> tuple[Any, ...]:
+        return tuple(items)
+
+    def items(self, meta: Any, items: list[Any]) -> list[Any]:
+        return [_as_item(x) for x in items]
+
+    def items_lead(self, meta: Any, items: list[Any]) -> list[Any]:
+        return [None, *(_as_item(x) for x in items)]
+
+    def item(self, meta: Any, items: list[Any]) -> Item:
+        return Item(terms=tuple(items[0]))
+
+    def terms(self, meta: Any, items: list[Any]) -> list[Any]:
+        return list(items)
+
+    def format_item(self, meta: Any, items: list[Any]) -> Item | Format:
+        tok = items[0]
+        spec = str(tok)[1:].upper()
+        return Format(_line(tok), spec)
+
+    def pair_item(self, meta: Any, items: list[Any]) -> Item:
+        return Item(pair=(items[0], items[1]))
+
+    def exprs(self, meta: Any, items: list[Any]) -> list[Any]:
+        return list(items)
+
+    # -- expressions
+
+    def compose(self, meta: Any, items: list[Any]) -> Compose:
+        return Compose(meta.line, items[0], items[1])
+
+    def binop(self, meta: Any, items: list[Any]) -> Binary:
+        return Binary(meta.line, str(items[1]).upper(), items[0], items[2])
+
+    def unop(self, meta: Any, items: list[Any]) -> Unary:
+        return Unary(meta.line, str(items[0]).upper(), items[1])
+
+    def number(self, meta: Any, items: list[Any]) -> Num:
+        return Num(_line(items[0]), _number(str(items[0])))
+
+    def string(self, meta: Any, items: list[Any]) -> Str:
+        return Str(_line(items[0]), str(items[0])[1:-1])
+
+    def var(self, meta: Any, items: list[Any]) -> Var:
+        return Var(_line(items[0]), str(items[0]).lower())
+
+    def index(self, meta: Any, items: list[Any]) -> Index:
+        return Index(meta.line, items[0], tuple(items[1]))
+
+    def func(self, meta: Any, items: list[Any]) -> Func:
+        return Func(meta.line, items[0].name, tuple(items[1] or ()))
+
+    def fargs(self, meta: Any, items: list[Any]) -> list[Any]:
+        return list(items)
+
+    def shift(self, meta: Any, items: list[Any]) -> Shift:
+        return Shift(meta.line, items[1], tuple(items[3]))
+
+    def paren(self, meta: Any, items: list[Any]) -> Paren:
+        return Paren(meta.line, items[0])
+
+
+def _as_item(x: Any) -> Any:
+    if isinstance(x, Format):
+        return Item(terms=(x,), format=x.spec)  # type: ignore[arg-type]
+    return x
+
+
+def parse(text: str, file: str = "<text>") -> Module:
+    """Parse one .v2 file; a syntax error names the file, the line and what was found."""
+    if not text.endswith("\n"):
+        text += "\n"
+    try:
+        tree = _parser().parse(text)
+    except lark.UnexpectedInput as exc:
+        raise VplusSyntaxError(file, int(getattr(exc, "line", 0) or 0), _describe(exc)) from None
+    try:
+        module = _ToAst(file).transform(tree)
+    except lark.exceptions.VisitError as exc:  # pragma: no cover - a transformer bug
+        raise VplusSyntaxError(file, 0, f"internal: {exc.orig_exc}") from None
+    assert isinstance(module, Module)
+    return module
+
+
+def _describe(exc: lark.UnexpectedInput) -> str:
+    if isinstance(exc, lark.UnexpectedToken):
+        tok = exc.token
+        if tok.type == "$END":
+            return "unexpected end of file (a .PROGRAM without .END, or an unclosed block)"
+        if tok.type == "_NL":
+            return "unexpected end of line"
+        text = str(tok).strip()
+        if tok.type.isupper() and tok.type == text.upper() and text.isalpha():
+            return f"unexpected '{text}' (a reserved word)"
+        return f"unexpected '{text}'"
+    if isinstance(exc, lark.UnexpectedCharacters):
+        return f"unexpected character {exc.char!r}"
+    return str(exc).splitlines()[0]  # pragma: no cover - other lark errors
