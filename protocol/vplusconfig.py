@@ -62,8 +62,10 @@ def _literal(value: str | float | int) -> str:
     return f"{int(v)}" if v.is_integer() else f"{v:.6g}".replace("e", "E")
 
 
-def configure(text: str, values: Mapping[str, str | float | int]) -> str:
-    """``text`` with its CONFIGURATION block set to ``values`` (keys of SETTINGS)."""
+def configure(text: str, values: Mapping[str, str | float | int], strict: bool = True) -> str:
+    """``text`` with its CONFIGURATION block set to ``values`` (keys of SETTINGS).
+    ``strict``: every value must have its line (not strict: programs of another version,
+    which lack some settings, keep the lines they have)."""
     unknown = set(values) - set(SETTINGS)
     if unknown:
         raise VplusConfigError(f"unknown settings: {', '.join(sorted(unknown))}")
@@ -74,12 +76,13 @@ def configure(text: str, values: Mapping[str, str | float | int]) -> str:
     for key, value in values.items():
         var = SETTINGS[key]
         pattern = re.compile(r"^(\s*)" + re.escape(var) + r"\s*=\s*[^;\n]*?(\s*;.*)?$", re.M)
-        block, n = pattern.subn(
-            lambda m: f"{m.group(1)}{var} = {_literal(value)}" + (
-                f"    {m.group(2).strip()}" if m.group(2) else ""
-            ),
-            block,
-        )  # fmt: skip
-        if n != 1:
+        literal = _literal(value)
+
+        def line(m: re.Match[str], var: str = var, literal: str = literal) -> str:
+            comment = f"    {m.group(2).strip()}" if m.group(2) else ""
+            return f"{m.group(1)}{var} = {literal}{comment}"
+
+        block, n = pattern.subn(line, block)
+        if n != 1 and (strict or n > 1):
             raise VplusConfigError(f"setting {key} ({var}) is not in the CONFIGURATION block")
     return text[:start] + block + text[end:]

@@ -6,14 +6,14 @@ connects to it exactly as to hardware. It imports the protocol package only.
 
 from sim_controller.arm import ArmSpec, SimArm
 from sim_controller.cell import SimCell
+from sim_controller.controllers import AnyController, Implementation, SimController
 from sim_controller.kinematics import ArmGeometry
 from sim_controller.program import ControllerProgram, ProgramSpec
-from sim_controller.controllers import AnyController, Implementation, SimController
 from sim_controller.spec import SimControllerSpec
 
 __all__ = [
-    "ArmGeometry",
     "AnyController",
+    "ArmGeometry",
     "ArmSpec",
     "ControllerProgram",
     "Implementation",

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 from collections.abc import Sequence
 from types import TracebackType
+from typing import TYPE_CHECKING
 
 from sim_controller.controllers import SimController, SimControllerSpec
 

@@ -9,7 +9,7 @@ from sim_controller.vplus.controller import VplusController
 AnyController = PythonController | VplusController
 
 
-def SimController(spec: SimControllerSpec) -> AnyController:  # noqa: N802 - a constructor
+def SimController(spec: SimControllerSpec) -> AnyController:
     """The V+ programs interpreted (the default), or the Python reference model."""
     if Implementation(spec.implementation) is Implementation.PYTHON:
         return PythonController(spec)

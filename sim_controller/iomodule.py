@@ -11,12 +11,10 @@ serial GPIO module (gpio_server.py). Fault hooks act on every transport at once.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import asyncio
 from collections.abc import Sequence
 from dataclasses import dataclass
-
+from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from sim_controller.controllers import AnyController

@@ -148,6 +148,10 @@ class ControllerProgram:
 
     # ---------------------------------------------------------------- session (srv task)
 
+    @property
+    def session_open(self) -> bool:
+        return self._send is not None
+
     def session_opened(self, send: Send) -> None:
         self._send = send
 
@@ -163,6 +167,20 @@ class ControllerProgram:
 
     def bad_line(self, exc: ProtocolError) -> None:
         code = ErrorCode.UNKNOWN_VERB if "unknown verb" in exc.reason else ErrorCode.SYNTAX
+        words = (exc.line or "").split()
+        run = self.run
+        if words[:1] == ["PT"] and self.session_open:
+            # PT has no reply (PROTOCOL.md 6.1): the first refused point is kept for
+            # VERIFY, as the V+ programs keep it
+            if (
+                run is not None
+                and run.phase is not RunPhase.ENDED
+                and run.load_error is None
+                and len(words) > 1
+                and words[1] == str(run.run_id)
+            ):
+                run.load_error = (ErrorCode.RANGE, _clip(exc.reason))
+            return
         self._emit(m.Err(seq=0, code=code, text=_clip(exc.reason)))
 
     def handle(self, msg: Message, raw: bytes) -> None:

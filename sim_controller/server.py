@@ -24,7 +24,7 @@ from protocol.messages import ErrorCode, Message, Role
 from sim_controller.arm import SimArm
 from sim_controller.program import ControllerProgram
 from sim_controller.signals import SignalBus
-from sim_controller.spec import Implementation, SimControllerSpec
+from sim_controller.spec import SimControllerSpec
 
 log = structlog.get_logger("sim.controller")
 
@@ -204,7 +204,11 @@ class PythonController:
                     await self._speaking.wait()  # a hung task notices nothing
                     continue
                 log.warning("read timeout: stopping the arm", robot=self.name, timeout=timeout)
-                send(m.Closing(code=int(ErrorCode.HEARTBEAT), text=f"nothing for {timeout * 1000:.0f} ms"))
+                send(
+                    m.Closing(
+                        code=int(ErrorCode.HEARTBEAT), text=f"nothing for {timeout * 1000:.0f} ms"
+                    )
+                )
                 with contextlib.suppress(ConnectionError):
                     await writer.drain()
                 program.session_lost(ErrorCode.HEARTBEAT)

@@ -7,7 +7,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from gateway.cli import logs, offline, ops, runs, serve, simulated
+from gateway.cli import logs, offline, ops, runs, serve, simulated, vplus
 from gateway.cli.args import Commands
 from gateway.cli.output import ExitCode, print_json, report_config_error
 from gateway.errors import ConfigError
@@ -21,7 +21,7 @@ def build() -> tuple[argparse.ArgumentParser, Commands]:
     )
     p.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
     cmds = Commands(p.add_subparsers(dest="command", required=True, metavar="COMMAND"))
-    for module in (simulated, offline, runs, serve, ops):
+    for module in (simulated, offline, runs, serve, ops, vplus):
         module.register(cmds)
     completion = cmds.command("completion", _completion, "print a shell completion script",
                               json_help='{"shell", "script"} as one object')  # fmt: skip

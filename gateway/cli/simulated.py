@@ -20,15 +20,28 @@ from protocol.errors import CellsyncError
 BENCH_CONFIG_HELP = "cell file (default: a simulated cell, scan period 0)"
 
 
+CONTROLLER_HELP = (
+    "what runs in each simulated controller: the V+ programs, interpreted "
+    "(vplus, the default), or their Python reference model (python)"
+)
+
+
+def _controller_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--controller", choices=("vplus", "python"), default="vplus",
+                   help=CONTROLLER_HELP)  # fmt: skip
+
+
 def register(cmds: Commands) -> None:
     demo = cmds.command("demo", _demo, "run the demo on an in-process simulated cell")
     config_arg(demo)
+    _controller_arg(demo)
     sim = cmds.command("sim", _sim, "serve a simulated cell until stopped",
                        json_help="say where it listens as one JSON line")  # fmt: skip
     config_arg(sim)
     sim.add_argument("--ephemeral", action="store_true",
                      help="bind free ports instead of the configured ones")  # fmt: skip
     sim.add_argument("--scan-ms", type=float, help="every controller's I/O scan period (0: none)")
+    _controller_arg(sim)
     bench = cmds.group("bench", "measurements, printed as JSON")
     json_help = "JSON (the only output format)"
     b_io = bench.command("io", _bench_io, "raw round trips of the configured I/O backend",
@@ -44,6 +57,11 @@ def register(cmds: Commands) -> None:
     b_carry = bench.command("carry", _bench_carry, "the same carry in lockstep and timed mode",
                             json_help)  # fmt: skip
     file_arg(b_carry, "--move", help="move file (default: the demo's bar, finely cut)")
+    _controller_arg(b_carry)
+    vplus_help = "the V+ interpreter: its speed, one segment-loop pass, bench carry on it"
+    b_vplus = bench.command("vplus", _bench_vplus, vplus_help, json_help)
+    b_vplus.add_argument("--seconds", type=float, default=5.0,
+                         help="how long the statement-rate workload runs")  # fmt: skip
     b_daemon = bench.command("daemon", _bench_daemon, "the daemon's start-up, memory, idle CPU "
                              "and stop time", json_help)  # fmt: skip
     b_daemon.add_argument("--seconds", type=float, default=30.0)
@@ -55,14 +73,16 @@ def _demo(args: argparse.Namespace) -> int:
     from gateway.simcell.demo import run_demo
 
     cfg, text = config_mod.load_cell(args.config)
-    reports, carried = asyncio.run(run_demo(cfg, text))
+    reports, carried = asyncio.run(run_demo(cfg, text, controller=args.controller))
     ok = all(r.connected and r.moved for r in reports) and carried.get("ok", False)
     if args.json:
-        out: dict[str, Any] = {"cell": cfg.name, "ok": ok, "robots": [r.as_json() for r in reports]}
+        out: dict[str, Any] = {"cell": cfg.name, "ok": ok, "controller": args.controller,
+                               "robots": [r.as_json() for r in reports]}  # fmt: skip
         out["carry"] = carried
         print_json(out)
     else:
-        print(f"cellsync demo on the simulated cell {cfg.name!r}")
+        what = "the V+ programs, interpreted" if args.controller == "vplus" else "Python model"
+        print(f"cellsync demo on the simulated cell {cfg.name!r} (controllers: {what})")
         for r in reports:
             state = "ok" if r.connected and r.moved else f"FAILED: {r.error}"
             print(
@@ -94,7 +114,9 @@ def _sim(args: argparse.Namespace) -> int:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-        async with SimulatedCell(cfg, ephemeral=args.ephemeral, scan_s=scan) as cell:
+        async with SimulatedCell(
+            cfg, ephemeral=args.ephemeral, scan_s=scan, controller=args.controller
+        ) as cell:
             if args.json:
                 live = cell.config()
                 print_json({"cell": live.name, "io": None if live.io is None else
@@ -135,11 +157,20 @@ def _bench_carry(args: argparse.Namespace) -> int:
         with open(args.move, encoding="utf-8") as f:
             move = f.read()
     try:
-        result = asyncio.run(bench.bench_carry(cell_cfg if args.config else None, text, move))
+        result = asyncio.run(
+            bench.bench_carry(cell_cfg if args.config else None, text, move, args.controller)
+        )
     except (CarryFault, CarryRefused) as exc:
         print_json({"ok": False, "error": str(exc)})
         return ExitCode.FAILED
     print_json(result)
+    return ExitCode.OK
+
+
+def _bench_vplus(args: argparse.Namespace) -> int:
+    from gateway.simcell.vplusbench import bench_vplus
+
+    print_json(asyncio.run(bench_vplus(args.seconds)))
     return ExitCode.OK
 
 

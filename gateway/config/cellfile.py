@@ -275,7 +275,7 @@ def _kinematics(r: Reader, t: Any, key: str) -> Kinematics:
 
 def _sim(r: Reader, t: Any, key: str, kin: Kinematics) -> SimRobot:
     allowed = {"home", "capacity", "jog_mmps", "jog_degps", "scan_period_s", "scan_jitter_s",
-               "fast_go_latency_s"}  # fmt: skip
+               "fast_go_latency_s", "go_input", "done_output"}  # fmt: skip
     t = r.table(t, key, allowed)
     d = SimRobot()
     s = SimRobot(
@@ -292,6 +292,8 @@ def _sim(r: Reader, t: Any, key: str, kin: Kinematics) -> SimRobot:
         fast_go_latency_s=r.number(
             t, "fast_go_latency_s", f"{key}.fast_go_latency_s", d.fast_go_latency_s, 0.0, 1.0
         ),
+        go_input=r.integer(t, "go_input", f"{key}.go_input", d.go_input, lo=1001, hi=1012),
+        done_output=r.integer(t, "done_output", f"{key}.done_output", d.done_output, lo=1, hi=8),
     )
     for i, v in enumerate(s.home):
         if not kin.joint_min[i] <= v <= kin.joint_max[i] and math.isfinite(v):

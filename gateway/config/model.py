@@ -55,7 +55,9 @@ class IoConfig:
 
 @dataclass(frozen=True)
 class SimRobot:
-    """How the simulator starts this robot's controller (ignored on a real cell)."""
+    """How the simulator starts this robot's controller. capacity, the jog caps and the
+    controller's own go input and done output are also the settings `cellsync vplus
+    export` writes into the V+ programs' CONFIGURATION block for the real controller."""
 
     home: tuple[float, float, float, float] = (0.0, 90.0, 50.0, 0.0)
     capacity: int = 2000
@@ -64,6 +66,8 @@ class SimRobot:
     scan_period_s: float = 0.016
     scan_jitter_s: float = 0.0
     fast_go_latency_s: float = 0.002  # go on a fast input (INT.EVENT); 0: the scan applies
+    go_input: int = 1001  # the controller's XDIO input wired to the go line (1001-1012)
+    done_output: int = 1  # the controller's XDIO output wired back as the done line (1-8)
 
 
 @dataclass(frozen=True)

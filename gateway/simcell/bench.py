@@ -218,7 +218,9 @@ def bench_plan(cell: CellConfig, segments: int, repeat: int) -> dict[str, Any]:
     }  # fmt: skip
 
 
-async def bench_carry(cfg: CellConfig | None, cell_text: str, move: str | None) -> dict[str, Any]:
+async def bench_carry(
+    cfg: CellConfig | None, cell_text: str, move: str | None, controller: str = "vplus"
+) -> dict[str, Any]:
     """The same carry in lockstep and in timed mode: metrics from the controllers' own
     timestamps. Without a cell file: the packaged simulated cell (CX scan, 16 ms) and the
     demo's bar, cut into 1.5 mm segments for the statistics."""
@@ -241,7 +243,7 @@ async def bench_carry(cfg: CellConfig | None, cell_text: str, move: str | None) 
                     scan = None
                 else:
                     base = config_mod.load_default_sim()
-                    async with SimulatedCell(base, ephemeral=True) as sim:
+                    async with SimulatedCell(base, ephemeral=True, controller=controller) as sim:
                         carry = Carry(sim.config(), journal, cell_text=cell_text, options=options)
                         result = await carry.run(move)
                     scan = base.robots[0].sim.scan_period_s * 1000.0
@@ -249,6 +251,8 @@ async def bench_carry(cfg: CellConfig | None, cell_text: str, move: str | None) 
                         "checkpoint_gap_ms_p99", "total_s", "min_total_s",
                         "grasp_error_mm_max")  # fmt: skip
                 out[mode] = {"scan_ms": scan, **{k: result.metrics[k] for k in keys}}
+                if cfg is None:
+                    out[mode]["controller"] = controller
                 if mode == "timed":
                     out[mode]["block"] = options.block
         finally:

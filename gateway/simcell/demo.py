@@ -109,12 +109,12 @@ class DoneWatch:
 
 
 async def run_demo(
-    cfg: CellConfig, cell_text: str = ""
+    cfg: CellConfig, cell_text: str = "", controller: str = "vplus"
 ) -> tuple[list[RobotReport], dict[str, Any]]:
     """Move each robot, then carry the demo bar (config/examples/demo-carry.toml) in lockstep."""
     reports = {r.name: RobotReport(r.name) for r in cfg.robots}
     carried: dict[str, Any] = {}
-    async with SimulatedCell(cfg, ephemeral=True) as sim:
+    async with SimulatedCell(cfg, ephemeral=True, controller=controller) as sim:
         cell = Cell(sim.config())
         try:
             await cell.connect()

@@ -15,7 +15,14 @@ from typing import Any
 
 from drivers.io.memory import MemoryModule
 from gateway.config import CellConfig, IoConfig, RobotConfig
-from sim_controller import ArmGeometry, ArmSpec, ProgramSpec, SimCell, SimControllerSpec
+from sim_controller import (
+    ArmGeometry,
+    ArmSpec,
+    Implementation,
+    ProgramSpec,
+    SimCell,
+    SimControllerSpec,
+)
 from sim_controller.gpio_server import GpioModuleServer
 from sim_controller.iomodule import SimIoModule
 from sim_controller.modbus_server import ModbusModuleServer
@@ -23,7 +30,12 @@ from sim_controller.ptys import NullModem
 
 
 def controller_spec(
-    robot: RobotConfig, *, ephemeral: bool = False, scan_s: float | None = None, seed: int = 0
+    robot: RobotConfig,
+    *,
+    ephemeral: bool = False,
+    scan_s: float | None = None,
+    seed: int = 0,
+    controller: str = Implementation.VPLUS,
 ) -> SimControllerSpec:
     k = robot.kinematics
     geometry = ArmGeometry(
@@ -39,23 +51,31 @@ def controller_spec(
         jog_degps=robot.sim.jog_degps,
         scan_period=robot.sim.scan_period_s if scan_s is None else scan_s,
         scan_jitter=robot.sim.scan_jitter_s if scan_s is None else 0.0,
-        fast_latency=robot.sim.fast_go_latency_s, seed=seed,
+        fast_latency=robot.sim.fast_go_latency_s, seed=seed, go_input=robot.sim.go_input,
+        done_output=robot.sim.done_output,
     )  # fmt: skip
     return SimControllerSpec(
-        program=program, arm=arm, host=robot.host, port=0 if ephemeral else robot.port
-    )
+        program=program, arm=arm, host=robot.host, port=0 if ephemeral else robot.port,
+        implementation=Implementation(controller),
+    )  # fmt: skip
 
 
 class SimulatedCell:
     """Both controllers, the I/O module and its server, started and stopped together."""
 
     def __init__(
-        self, cfg: CellConfig, *, ephemeral: bool = False, scan_s: float | None = None
+        self,
+        cfg: CellConfig,
+        *,
+        ephemeral: bool = False,
+        scan_s: float | None = None,
+        controller: str = Implementation.VPLUS,
     ) -> None:
         self.source = cfg
         self.ephemeral = ephemeral
+        self.implementation = Implementation(controller)  # what runs in each controller
         self.controllers = SimCell([
-            controller_spec(r, ephemeral=ephemeral, scan_s=scan_s, seed=i)
+            controller_spec(r, ephemeral=ephemeral, scan_s=scan_s, seed=i, controller=controller)
             for i, r in enumerate(cfg.robots)
         ])  # fmt: skip
         self.module: SimIoModule | None = None
@@ -135,8 +155,10 @@ class SimulatedCell:
         return replace(self.source, robots=robots, io=io)
 
     def describe(self) -> list[str]:
+        what = "V+ programs" if self.implementation is Implementation.VPLUS else "Python model"
         lines = [
-            f"{c.name} listening on {c.spec.host}:{c.port}" for c in self.controllers.controllers
+            f"{c.name} listening on {c.spec.host}:{c.port} ({what})"
+            for c in self.controllers.controllers
         ]
         io = self.source.io
         if io is not None:

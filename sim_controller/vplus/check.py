@@ -144,12 +144,10 @@ def _calls(prog: s.Program) -> Iterator[tuple[str, int, str]]:
     for st in _walk(prog.body):
         if isinstance(st, s.CallStmt):
             yield "CALL", st.line, st.program
-        elif isinstance(st, s.Instr) and st.name in ("execute", "reacte"):  # noqa: SIM114
+        elif isinstance(st, s.Instr) and st.name in ("execute", "reacte"):
             for it in st.items:
                 for t in it.terms if it else ():
-                    if isinstance(t, s.Func):
-                        yield st.name.upper(), st.line, t.name
-                    elif isinstance(t, s.Var) and t.name not in CONSTANTS:
+                    if isinstance(t, s.Func) or (isinstance(t, s.Var) and t.name not in CONSTANTS):
                         yield st.name.upper(), st.line, t.name
 
 
@@ -224,6 +222,8 @@ class _Flow:
         self.found: list[Problem] = []
         self.first_reads: set[str] = set()
         self.goto_defs: dict[int, Defined] = {}
+        self._end_defs = set()
+        self._ranges = []
 
     def summary(self) -> Summary:
         d = self._block(self.prog.body, set(), collect=False, top=True)
@@ -243,8 +243,8 @@ class _Flow:
 
     # -- the walk
 
-    _end_defs: Defined = set()
-    _ranges: list[tuple[int, int | float, int | float]] = []
+    _end_defs: Defined
+    _ranges: list[tuple[int, int | float, int | float]]
 
     def _block(self, body: tuple[s.Stmt, ...], d: Defined | None, collect: bool,
                top: bool = False) -> Defined | None:  # fmt: skip
@@ -312,8 +312,11 @@ class _Flow:
             inner = self._block(st.body, d | {loop_var}, collect)
             lo, hi = _const(st.start), _const(st.stop)
             step = 1.0 if st.step is None else _const(st.step)
-            runs_once = lo is not None and hi is not None and step is not None and (
-                (step > 0 and lo <= hi) or (step < 0 and lo >= hi)
+            runs_once = (
+                lo is not None
+                and hi is not None
+                and step is not None
+                and ((step > 0 and lo <= hi) or (step < 0 and lo >= hi))
             )
             out = d | {loop_var}
             if runs_once and inner is not None:
@@ -384,9 +387,7 @@ class _Flow:
             by_ref = isinstance(a, s.Var | s.Index) and not (
                 isinstance(a, s.Var) and a.name in CONSTANTS
             )
-            if by_ref and i in sm.reads_first:
-                self._reads(a, d, collect, st.line)
-            elif not by_ref:
+            if (by_ref and i in sm.reads_first) or not by_ref:
                 self._reads(a, d, collect, st.line)
             elif isinstance(a, s.Index):
                 for e in a.index:
@@ -397,16 +398,17 @@ class _Flow:
             if pos >= len(st.args) or not isinstance(st.args[pos], s.ArrayRef):
                 continue
             arr = st.args[pos].var.name  # type: ignore[union-attr]
-            bounds = []
+            bounds: list[float | None] = []
             for b in (lo, hi):
                 if isinstance(b, float):
                     bounds.append(b)
                 else:
                     arg = st.args[b] if b < len(st.args) else None
-                    c = _const(arg) if isinstance(arg, s.Node) else None
+                    c = _const(arg) if isinstance(arg, s.Num | s.Unary | s.Paren) else None
                     bounds.append(c)
-            if bounds[0] is not None and bounds[1] is not None and bounds[0] <= bounds[1]:
-                out |= {f"{arr}[{k}]" for k in range(int(bounds[0]), int(bounds[1]) + 1)}
+            b0, b1 = bounds
+            if b0 is not None and b1 is not None and b0 <= b1:
+                out |= {f"{arr}[{k}]" for k in range(int(b0), int(b1) + 1)}
         if target is None:
             return out
         return out
@@ -443,7 +445,7 @@ class _Flow:
             writes.append(dev[0] if st.name == "attach" else None)  # type: ignore[arg-type]
             if st.name == "read" and len(dev) > 1 and dev[1] is not None:
                 writes.append(dev[1])
-                dev = [dev[0]] + dev[2:]
+                dev = [dev[0], *dev[2:]]
             elif st.name == "attach":
                 dev = dev[1:]
         for e in dev:
@@ -469,8 +471,8 @@ class _Flow:
                     self.first_reads.add(x.name)
                     continue
                 if collect:
-                    self.found.append(Problem(self.prog.file, x.line or line,
-                                              f"{x.name} can be read before it is set"))  # fmt: skip
+                    text = f"{x.name} can be read before it is set"
+                    self.found.append(Problem(self.prog.file, x.line or line, text))
             elif isinstance(x, s.Index) and x.var.name in self.auto:
                 k = _const_index(x)
                 key = f"{x.var.name}[{k}]"
@@ -557,9 +559,12 @@ def _constant_globals(programs: dict[str, s.Program]) -> dict[str, float]:
             if isinstance(st, s.Decl) and st.scope in ("auto", "local"):
                 local |= {v.name for v, _ in st.items}
         for st in _walk(prog.body):
-            if isinstance(st, s.Assign) and isinstance(st.target, s.Var):
-                if st.target.name not in local:
-                    seen.setdefault(st.target.name, []).append(_const(st.value))
+            if (
+                isinstance(st, s.Assign)
+                and isinstance(st.target, s.Var)
+                and st.target.name not in local
+            ):
+                seen.setdefault(st.target.name, []).append(_const(st.value))
     return {k: v[0] for k, v in seen.items() if len(v) == 1 and v[0] is not None}
 
 
@@ -614,15 +619,17 @@ class _Lengths:
                     if callee is not None and i < len(callee.params):
                         key = f"{callee.name}:{callee.params[i].var.name}"
                         name = a.var.name
-                        have = st.get(name, 0) if name in self.local else self.r.old_globs.get(
-                            name, UNKNOWN_LEN
+                        have = (
+                            st.get(name, 0)
+                            if name in self.local
+                            else self.r.old_globs.get(name, UNKNOWN_LEN)
                         )
                         self.r.params[key] = max(self.r.params.get(key, 0), have)
                         if name in self.local:  # what the callee may leave in it
                             st = {**st, name: max(have, self.r.old_outs.get(key, 0))}
                     continue
                 if isinstance(a, s.Node) and not isinstance(a, s.ArrayRef):
-                    n = self._len(a, st, guard, x.line) if _is_string(a) else 0  # type: ignore[arg-type]
+                    n = self._len(a, st, guard, x.line) if _is_string(a) else 0
                     if callee is not None and i < len(callee.params):
                         key = f"{callee.name}:{callee.params[i].var.name}"
                         if callee.params[i].var.name.startswith("$"):
@@ -639,9 +646,9 @@ class _Lengths:
                         st = {**st, t.name: facts.READ_CHUNK}
             return st
         if isinstance(x, s.If):
-            a = self._block(x.then, dict(st), guard)
-            b = self._block(x.orelse, dict(st), _len_guard(x.cond, self.consts) or guard)
-            return _join(a, b)
+            then = self._block(x.then, dict(st), guard)
+            orelse = self._block(x.orelse, dict(st), _len_guard(x.cond, self.consts) or guard)
+            return _join(then, orelse)
         if isinstance(x, s.For):
             lo, hi = _const(x.start), _const(x.stop)
             count = int(hi - lo + 1) if lo is not None and hi is not None and hi >= lo else None
@@ -672,8 +679,8 @@ class _Lengths:
     def _len(self, e: s.Expr, st: Lengths, guard: Guard, line: int) -> int:
         n = _length(e, st, self.r.old_globs, guard, self.local)
         if n > facts.MAX_STRING:
-            self.found.append(Problem(self.prog.file, line,
-                                      f"a string here can reach {n} characters (V+ holds 128)"))  # fmt: skip
+            text = f"a string here can reach {n} characters (V+ holds 128)"
+            self.found.append(Problem(self.prog.file, line, text))
             return facts.MAX_STRING
         return n
 
@@ -719,8 +726,10 @@ def _len_guard(cond: s.Expr, consts: dict[str, float]) -> Guard:
         if isinstance(left, s.Binary) and left.op == "+":
             names = []
             for side in (left.left, left.right):
-                if isinstance(side, s.Func) and side.name == "len" and isinstance(
-                    side.args[0], s.Var
+                if (
+                    isinstance(side, s.Func)
+                    and side.name == "len"
+                    and isinstance(side.args[0], s.Var)
                 ):
                     names.append(side.args[0].name)
             if len(names) == 2:
@@ -743,18 +752,21 @@ def _length(e: s.Expr, st: Lengths, globs: dict[str, int], guard: Guard, local: 
     if isinstance(e, s.Index):
         return var_len(e.var.name)
     if isinstance(e, s.Binary) and e.op == "+":
-        if guard is not None and isinstance(e.left, s.Var) and isinstance(e.right, s.Var) and (
-            {e.left.name, e.right.name} == {guard[0], guard[1]}
+        if (
+            guard is not None
+            and isinstance(e.left, s.Var)
+            and isinstance(e.right, s.Var)
+            and ({e.left.name, e.right.name} == {guard[0], guard[1]})
         ):
             return guard[2]
         return _length(e.left, st, globs, guard, local) + _length(e.right, st, globs, guard, local)
     if isinstance(e, s.Func):
         args = e.args
         if e.name == "$mid" and len(args) == 3:
-            cap = _const(args[2])  # type: ignore[arg-type]
+            cap = _const(args[2])
             n3 = args[2]
             if cap is None and isinstance(n3, s.Func) and n3.name == "min":
-                caps = [_const(a) for a in n3.args if a is not None]  # type: ignore[arg-type]
+                caps = [_const(a) for a in n3.args if a is not None]
                 cap = min((c for c in caps if c is not None), default=None)
             whole = _length(args[0], st, globs, guard, local)  # type: ignore[arg-type]
             return whole if cap is None else min(int(cap), whole)
@@ -844,15 +856,17 @@ def _tasks(programs: dict[str, s.Program], shared: set[str]) -> list[Problem]:
         if len(tasks) > 1 and var not in shared:
             (f1, l1), (f2, l2) = list(tasks.values())[:2]
             t1, t2 = list(tasks)[:2]
-            out.append(Problem(f2, l2, f"global {var} is written by task {t1} ({f1}:{l1}) and "
-                                       f"task {t2}; list it in a ';shared:' comment if meant"))  # fmt: skip
+            text = (f"global {var} is written by task {t1} ({f1}:{l1}) and task {t2}; list it "
+                    "in a ';shared:' comment if meant")  # fmt: skip
+            out.append(Problem(f2, l2, text))
     for var, tasks in grown.items():
         other = {t: w for t, w in readers.get(var, {}).items() if t not in tasks}
         if other and var not in sized:
             t, (f, ln) = next(iter(tasks.items()))
             rt = next(iter(other))
-            out.append(Problem(f, ln, f"array {var}[] is extended at run time by task {t} "
-                                      f"while task {rt} reads it: size it at start-up"))  # fmt: skip
+            text = (f"array {var}[] is extended at run time by task {t} while task {rt} reads "
+                    "it: size it at start-up")  # fmt: skip
+            out.append(Problem(f, ln, text))
     return out
 
 

@@ -14,14 +14,12 @@ import math
 from collections.abc import Callable
 from typing import Any
 
-from sim_controller.vplus import facts
+from sim_controller.vplus import facts, library
 from sim_controller.vplus import syntax as s
 from sim_controller.vplus.errors import VplusLoadError, VplusRuntimeError
-from sim_controller.vplus import library
 from sim_controller.vplus.machine import Code, Frame, Machine, Ref
 from sim_controller.vplus.ops import Ev, Op
 from sim_controller.vplus.values import PPoint, Trans, boolean, checked_string, single, truth
-
 
 
 def undefined(name: str) -> VplusRuntimeError:
@@ -330,7 +328,7 @@ class Compiler:
                 c = get(f)
                 v = c.get(name)
                 if v.__class__ is Ref:
-                    return v  # type: ignore[no-any-return]
+                    return v
                 return Ref(c, name)
 
             return var_ref
@@ -359,7 +357,7 @@ class Compiler:
                 v = v.get()
             if v.__class__ is not dict:
                 raise VplusRuntimeError(facts.ILLEGAL_VALUE, f"*Illegal value* {name} is no array")
-            return v  # type: ignore[no-any-return]
+            return v
 
         return arr
 
@@ -505,10 +503,10 @@ class Compiler:
         return build(self, e)
 
     def ex_Shift(self, e: s.Shift) -> Ev:
-        return self.lib.shift(self, e)  # type: ignore[no-any-return]
+        return self.lib.shift(self, e)
 
     def ex_Compose(self, e: s.Compose) -> Ev:
-        return self.lib.compose(self, e)  # type: ignore[no-any-return]
+        return self.lib.compose(self, e)
 
     def ex_Unary(self, e: s.Unary) -> Ev:
         a = self.expr(e.operand)
@@ -609,7 +607,7 @@ def _index(v: Any) -> int:
 
 def _real(v: Any) -> float:
     if v.__class__ is float:
-        return v  # type: ignore[no-any-return]
+        return v
     if v.__class__ is int:
         return float(v)
     raise VplusRuntimeError(facts.ILLEGAL_VALUE, "*Illegal value*: a real was expected")

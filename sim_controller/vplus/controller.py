@@ -109,8 +109,8 @@ class VplusController:
         modules = []
         for name, text in texts.items():
             if "CONFIGURATION (per robot)" in text:
-                text = configure(text, cfg)
-            modules.append(syntax.parse(text, f"protocol/vplus/{name}"))
+                text = configure(text, cfg, strict=sources is None)
+            modules.append(syntax.parse(text, name if "/" in name else f"protocol/vplus/{name}"))
         load(self.machine, modules)
         self.program = ProgramView(self.machine)
         self.errors: list[VplusError] = []
@@ -148,7 +148,9 @@ class VplusController:
         try:
             await self.wait_until(self._booted, timeout=BOOT_TIMEOUT_S)
         except TimeoutError:
-            raise RuntimeError(f"{self.name}: the V+ programs did not start: {self.errors}") from None
+            raise RuntimeError(
+                f"{self.name}: the V+ programs did not start: {self.errors}"
+            ) from None
         log.info("listening", robot=self.name, port=self.port, controller="vplus")
 
     def _booted(self) -> bool:

@@ -16,8 +16,8 @@ from __future__ import annotations
 SLICES_PER_CYCLE = 16
 # "A WAIT program instruction with no argument suspends a task until the start of the next
 # major cycle (slice 0)." [UG p.50] The cycle's length is the cell file's scan_period_s
-# (16 ms on a CX); a period of 0 (tests that want no scan delay) runs a 2 ms cycle: shorter would cost the
-# simulator more CPU than it is worth (a pass per cycle per controller).
+# (16 ms on a CX); a period of 0 (tests that want no scan delay) runs a 2 ms cycle:
+# shorter would cost the simulator more CPU than it is worth (a pass per cycle).
 MIN_CYCLE_S = 0.002
 # NOT CONFIRMED: the CPU time of one V+ statement on a SmartController. It sets how many
 # statements fit in a 1 ms slice, shared by the tasks that are ready in it [UG p.49].

@@ -11,7 +11,14 @@ Matrix = tuple[tuple[float, float, float], ...]
 
 def rotation(t: Trans) -> Matrix:
     a, b, c = (math.radians(v) for v in (t.yaw, t.pitch, t.roll))
-    ca, sa, cb, sb, cc, sc = math.cos(a), math.sin(a), math.cos(b), math.sin(b), math.cos(c), math.sin(c)
+    ca, sa, cb, sb, cc, sc = (
+        math.cos(a),
+        math.sin(a),
+        math.cos(b),
+        math.sin(b),
+        math.cos(c),
+        math.sin(c),
+    )
     return (
         (ca * cb * cc - sa * sc, -ca * cb * sc - sa * cc, ca * sb),
         (sa * cb * cc + ca * sc, -sa * cb * sc + ca * cc, sa * sb),
@@ -39,8 +46,10 @@ def compose(a: Trans, b: Trans) -> Trans:
     ra, rb = rotation(a), rotation(b)
     o = (a.x, a.y, a.z)
     p = [o[i] + ra[i][0] * b.x + ra[i][1] * b.y + ra[i][2] * b.z for i in range(3)]
-    r = tuple(
-        tuple(sum(ra[i][k] * rb[k][j] for k in range(3)) for j in range(3)) for i in range(3)
-    )
+
+    def cell(i: int, j: int) -> float:
+        return ra[i][0] * rb[0][j] + ra[i][1] * rb[1][j] + ra[i][2] * rb[2][j]
+
+    r: Matrix = tuple((cell(i, 0), cell(i, 1), cell(i, 2)) for i in range(3))
     y, pt, rl = euler(r)
     return Trans(p[0], p[1], p[2], y, pt, rl)

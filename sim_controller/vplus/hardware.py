@@ -56,6 +56,7 @@ class Robot:
         self.error: int = 0  # a motion failure the robot's task sees at its next BREAK
         self.stall = 0.0  # fault hook: the next motion takes this much longer
         self.motions = 0
+        self.starts: list[float] = []  # loop time each motion started (bench vplus)
 
     def configure(self, which: str) -> None:
         self.config = which
@@ -112,6 +113,7 @@ class Robot:
             code = facts.JOINT_LIMIT if exc.joint_limit else facts.LOCATION_OUT_OF_RANGE
             raise VplusRuntimeError(code, f"{facts.ERROR_TEXTS[code]} {exc}") from None
         self.motions += 1
+        self.starts.append(m.now if start_at is None else start_at)
         self.end = motion
         m.poke(at=motion)
         return None
@@ -142,14 +144,18 @@ class Robot:
             return arm.move_linear(pose, speed, duration, start_at, rotation).t_end
         # Joint-interpolated: SPEED is a percent of each joint's maximum [RG speed_i]; a
         # SPEED in MMPS applies to straight lines only, so the ALWAYS percent is used.
-        pct = value if unit == "percent" else (
-            self.speed_always[0] if self.speed_always[1] == "percent" else 100.0
+        pct = (
+            value
+            if unit == "percent"
+            else (self.speed_always[0] if self.speed_always[1] == "percent" else 100.0)
         )
         if target.__class__ is PPoint:
             q = tuple(target.joints[:4]) + (0.0,) * (4 - len(target.joints[:4]))
         elif target.__class__ is Trans:
-            lefty = self.config != "righty" if self.config in ("lefty", "righty") else is_lefty(
-                arm.joints()
+            lefty = (
+                self.config != "righty"
+                if self.config in ("lefty", "righty")
+                else is_lefty(arm.joints())
             )
             q = inverse(g, (target.x, target.y, target.z, yaw_of_roll(target.roll)), lefty,
                         arm.joints()[3])  # fmt: skip

@@ -16,6 +16,7 @@ from sim_controller.vplus import facts
 from sim_controller.vplus import syntax as s
 from sim_controller.vplus.errors import VplusLoadError, VplusRuntimeError
 from sim_controller.vplus.machine import Block, Frame, TaskState
+from sim_controller.vplus.ops import Builder, Ev, Op
 from sim_controller.vplus.values import (
     PPoint,
     Trans,
@@ -25,8 +26,6 @@ from sim_controller.vplus.values import (
     string,
     truth,
 )
-
-from sim_controller.vplus.ops import Builder, Ev, Op
 
 if TYPE_CHECKING:
     from sim_controller.vplus.hardware import Hardware
@@ -44,7 +43,7 @@ KEYWORDS = {"mmps", "ips", "monitor", "always", "power", "robot", "by"}
 
 
 def hw(f: Frame) -> Hardware:
-    return f.task.machine.hw  # type: ignore[no-any-return]
+    return f.task.machine.hw  # type: ignore[attr-defined,no-any-return]
 
 
 def _err(code: int, text: str | None = None) -> VplusRuntimeError:
@@ -122,7 +121,7 @@ def i_wait(c: Builder, st: s.Instr) -> Op:
 
 
 def i_wait_event(c: Builder, st: s.Instr) -> Op:
-    items = list(st.items) + [None, None]
+    items = [*list(st.items), None, None]
     timeout_item = items[1]
     timeout = c.expr(timeout_item.terms[0]) if timeout_item and timeout_item.terms else None
     h = c.hidden()
@@ -193,6 +192,7 @@ def i_execute(c: Builder, st: s.Instr) -> Op:
     else:
         _need(c, st, len(terms) == 1, "EXECUTE [task] program()")
         call = terms[0]
+    args: tuple[s.Expr | None, ...]
     if isinstance(call, s.Var):
         name, args = call.name, ()
     elif isinstance(call, s.Func):
@@ -584,7 +584,7 @@ def i_fcmnd(c: Builder, st: s.Instr) -> Op:
 def i_read(c: Builder, st: s.Instr) -> Op:
     dev, items = _dev(c, st)
     lun = c.expr(dev[0])
-    handle = c.ref(dev[1]) if len(dev) > 1 and isinstance(dev[1], s.Var | s.Index) else None  # type: ignore[arg-type]
+    handle = c.ref(dev[1]) if len(dev) > 1 and isinstance(dev[1], s.Var | s.Index) else None
     mode = c.expr(dev[2]) if len(dev) > 2 and dev[2] is not None else None
     terms = [t for it in items if it is not None for t in it.terms]
     _need(c, st, len(terms) == 1 and isinstance(terms[0], s.Var | s.Index), "READ into a $variable")
@@ -611,7 +611,9 @@ def i_write(c: Builder, st: s.Instr) -> Op:
     handle = c.expr(dev[1]) if len(dev) > 1 and dev[1] is not None else None
     parts = _encoder(c, tuple(items), whole=False)
     formats = {it.format for it in items if it is not None and it.format}
-    formats |= {t.spec for it in items if it is not None for t in it.terms if isinstance(t, s.Format)}
+    formats |= {
+        t.spec for it in items if it is not None for t in it.terms if isinstance(t, s.Format)
+    }
     suppress = "S" in formats
 
     def op(f: Frame) -> None:
@@ -670,7 +672,7 @@ def encode_real(v: float, fmt: str) -> str:
     kind, spec = fmt[0], fmt[1:]
     if kind == "I":
         width = int(spec or 0)
-        return f"{int(round(v)):{width}d}"
+        return f"{round(v):{width}d}"
     if kind == "F":
         w, _, d = spec.partition(".")
         width, dec = int(w or 0), int(d or 0)
@@ -840,9 +842,7 @@ def _switch(c: Builder, e: s.Func) -> Ev:
 
 
 def _encode_fn(c: Builder, e: s.Func) -> Ev:
-    items: list[s.Item | None] = [
-        s.Item(terms=(a,)) if a is not None else None for a in e.args  # type: ignore[arg-type]
-    ]
+    items: list[s.Item | None] = [s.Item(terms=(a,)) if a is not None else None for a in e.args]
     return _encoder(c, items)
 
 

@@ -22,14 +22,14 @@ RESERVED = frozenset(
     """
     above abs accel align alter always and any appro appros asc atan2 attach base below
     brake break by call case close closei coarse com config cos cpoff cpon cycle.end
-    decompose defined delay depart departs detach disable distance do drive
-    duration else enable end error execute false fine flip for frame goto halt hand here
-    if inrange int inverse joint kill last lefty len lock max min mmps mod move moves movet
-    noflip nonull not null of off on open openi or pause pi pos power prompt read
-    relax release return righty robot rx ry rz scale select set shift sig signal sign sin
+    decompose defined delay depart departs detach disable distance do drive duration
+    else enable end error execute false fine flip for frame goto halt hand here if
+    inrange int inverse joint kill last lefty len lock max min mmps mod move moves movet
+    noflip nonull not null of off on open openi or pause pi pos power prompt read relax
+    release return righty robot rx ry rz scale select set shift sig signal sign sin
     single speed sqr sqrt state step stop switch task then timer to tool trans true type
     until val value wait while write xor band bor bxor fract iostat
-    """.split()
+    """.split()  # noqa: SIM905 - a word list is easier to read and extend as text
 )
 
 
@@ -81,7 +81,9 @@ def load(machine: Machine, modules: Iterable[s.Module]) -> None:
             if prog.name in programs:
                 first = programs[prog.name]
                 raise VplusLoadError(
-                    prog.file, prog.line, f"{prog.name} is already defined ({first.file}:{first.line})"
+                    prog.file,
+                    prog.line,
+                    f"{prog.name} is already defined ({first.file}:{first.line})",
                 )
             for line, problem in reserved_problems(prog):
                 raise VplusLoadError(prog.file, line, problem)

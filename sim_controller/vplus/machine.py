@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
@@ -84,7 +85,7 @@ class Code:
 class Frame:
     """One program's activation in a task: its code, its position and its AUTO variables."""
 
-    __slots__ = ("code", "pc", "vars", "locals", "task")
+    __slots__ = ("code", "locals", "pc", "task", "vars")
 
     def __init__(self, task: Task, code: Code) -> None:
         self.task = task
@@ -198,6 +199,7 @@ class Machine:
         self.on_change: Callable[[], None] = lambda: None
         self.on_task_error: Callable[[int, VplusError], None] = lambda n, e: None
         self.pass_us: list[float] = []  # CPU time of each scheduler pass (bench vplus)
+        self.motion_us: list[float] = []  # ... of the motion task (task 0) in each pass
         self.record_passes = False
 
     # ---------------------------------------------------------------- time grid
@@ -257,13 +259,16 @@ class Machine:
         if self.closed:
             return
         t0 = self.loop.time()
+        c0 = time.perf_counter() if self.record_passes else 0.0
         due = self.slice_at(t0 - self.slice / 2)
         # A pass that fires late (a busy event loop) runs the slices it missed, each at its
         # own instant, so that the controller's statements keep pace with its clock.
         first = max(self.now + self.slice, due - self.slice * (MAX_CATCH_UP - 1))
-        instants = [due] if first >= due else [
-            first + i * self.slice for i in range(round((due - first) / self.slice) + 1)
-        ]
+        instants = (
+            [due]
+            if first >= due
+            else [first + i * self.slice for i in range(round((due - first) / self.slice) + 1)]
+        )
         self._running = True
         try:
             for t in instants:
@@ -273,7 +278,7 @@ class Machine:
         finally:
             self._running = False
         if self.record_passes:
-            self.pass_us.append((self.loop.time() - t0) * 1e6)
+            self.pass_us.append((time.perf_counter() - c0) * 1e6)
         self._plan_next()
         self.on_change()
 
@@ -282,18 +287,27 @@ class Machine:
         now = self.now
         for task in self.tasks:
             b = task.block
-            if task.state is TaskState.WAITING and b is not None:
-                if (b.until is not None and now >= b.until - 1e-9) or (
-                    b.ready is not None and b.ready()
-                ):
-                    task.state = TaskState.READY
-                    task.block = None
+            if (
+                task.state is TaskState.WAITING
+                and b is not None
+                and (
+                    (b.until is not None and now >= b.until - 1e-9)
+                    or (b.ready is not None and b.ready())
+                )
+            ):
+                task.state = TaskState.READY
+                task.block = None
         budget = self.budget
         for task in self.tasks:
             if budget <= 0:
                 break
             if task.state is TaskState.READY and not task.suspended:
-                budget -= task.run(budget)
+                if self.record_passes and task.number == 0:
+                    t0 = time.perf_counter()
+                    budget -= task.run(budget)
+                    self.motion_us.append((time.perf_counter() - t0) * 1e6)
+                else:
+                    budget -= task.run(budget)
         return any(t.state is TaskState.READY and not t.suspended for t in self.tasks)
 
     def _plan_next(self) -> None:
@@ -303,9 +317,12 @@ class Machine:
                 continue
             if task.state is TaskState.READY:
                 wake = min(wake, self.now + self.slice)
-            elif task.state is TaskState.WAITING and task.block is not None:
-                if task.block.until is not None:
-                    wake = min(wake, task.block.until)
+            elif (
+                task.state is TaskState.WAITING
+                and task.block is not None
+                and task.block.until is not None
+            ):
+                wake = min(wake, task.block.until)
         if wake < math.inf:
             self._arm(self.slice_at(max(wake, self.now + self.slice * 0.5)))
 

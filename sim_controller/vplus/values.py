@@ -69,9 +69,7 @@ def string(v: object) -> str:
 
 def checked_string(s: str) -> str:
     if len(s) > facts.MAX_STRING:
-        raise VplusRuntimeError(
-            facts.STRING_TOO_LONG, f"*String too long*: {len(s)} characters"
-        )
+        raise VplusRuntimeError(facts.STRING_TOO_LONG, f"*String too long*: {len(s)} characters")
     return s
 
 

@@ -76,7 +76,7 @@ async def test_sim_serves_a_cell_that_a_link_drives_and_stops_on_sigterm() -> No
         ports = {}
         for _ in range(2):
             line = (await asyncio.wait_for(proc.stdout.readline(), 20)).decode()
-            found = re.fullmatch(r"(\w+) listening on 127\.0\.0\.1:(\d+)\n", line)
+            found = re.fullmatch(r"(\w+) listening on 127\.0\.0\.1:(\d+) \(V\+ programs\)\n", line)
             assert found is not None, line
             ports[found[1]] = int(found[2])
         assert set(ports) == {"r1", "r2"}

@@ -1,0 +1,56 @@
+"""`cellsync vplus check FILE...` and `cellsync vplus export --config CELL --robot NAME -o FILE`."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from gateway import config as config_mod
+from gateway.cli.args import Commands, config_arg
+from gateway.cli.output import ExitCode, print_json
+
+
+def register(cmds: Commands) -> None:
+    group = cmds.group("vplus", "the V+ programs the controllers run")
+    check = group.command("check", _check, "check V+ files without running them",
+                          json_help="the problems as a JSON list")  # fmt: skip
+    check.add_argument("files", nargs="+", type=Path, metavar="FILE")
+    check.add_argument("--syntax", action="store_true",
+                       help="the grammar alone (for programs written by others)")  # fmt: skip
+    export = group.command("export", _export, "write one robot's programs, configured",
+                           json_help="say what was written as JSON")  # fmt: skip
+    config_arg(export)
+    export.add_argument("--robot", required=True, help="the robot of the cell file")
+    export.add_argument("-o", "--output", required=True, type=Path, help="the .v2 file to write")
+
+
+def _check(args: argparse.Namespace) -> int:
+    from gateway.simcell.vplustools import check_files
+
+    problems = check_files(list(args.files), syntax_only=args.syntax)
+    if args.json:
+        print_json([{"file": p.file, "line": p.line, "message": p.message} for p in problems])
+    else:
+        for p in problems:
+            print(p)
+    return ExitCode.FAILED if problems else ExitCode.OK
+
+
+def _export(args: argparse.Namespace) -> int:
+    from gateway.simcell.vplustools import export
+
+    cfg = config_mod.load_cell(args.config)[0]
+    try:
+        text, problems = export(cfg, args.robot)
+    except KeyError as exc:
+        raise SystemExit(f"cellsync vplus export: {exc.args[0]}") from None
+    if problems:
+        for p in problems:
+            print(p)
+        return ExitCode.FAILED
+    args.output.write_text(text, encoding="latin-1")
+    if args.json:
+        print_json({"robot": args.robot, "file": str(args.output), "bytes": len(text)})
+    else:
+        print(f"wrote {args.output} for {args.robot} ({len(text)} bytes, checked)")
+    return ExitCode.OK

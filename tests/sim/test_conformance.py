@@ -1,0 +1,99 @@
+"""One protocol conformance suite, run against both simulated controllers back to back:
+the interpreted V+ programs and their Python reference model. Each script's replies must
+agree in verb, seq and code (and in every field of LOADED: the checksum); texts and clock
+readings may differ, and DONE lines (asynchronous) are compared as a set.
+
+Not yet in agreement, so not in these scripts (the interpreter issue stays open on them):
+a HELLO refused for its version ends the model's session but not the programs'; a request
+whose fields are out of the codec's ranges gets ERR 0 10 from the model and ERR with its
+own seq and a specific code (RANGE, RUN_ID) from the programs."""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+
+from sim_controller import Implementation, ProgramSpec, SimController, SimControllerSpec
+
+HOME = (325.0, 275.0, 337.0, 90.0)
+
+
+def pts(run: int, n: int, dy: float = 2.0) -> list[str]:
+    x, y, z, yaw = HOME
+    return [
+        f"PT {run} {i} {x:.3f} {y - dy * i:.3f} {z:.3f} {yaw:.3f} {100.0 if i else 0:.3f} 0.000"
+        for i in range(n)
+    ]
+
+
+SCRIPTS: dict[str, list[str]] = {
+    "session": ["PING 1", "HELLO 2 1 2000", "PING 4", "GETSTATE 5", "BYE 6"],
+    "malformed": ["HELLO 1 1 2000", "FROB 2", "PING", "PING x", "BYE 7"],
+    "run": ["HELLO 1 1 2000", "RUN 2 7 4 LEFTY", *pts(7, 4), "VERIFY 3 7", "VERIFY 4 8",
+            "START 5 7", "ARM 6 8 NET 0.5 1", "ARM 7 7 NET 0.5 1", "ARM 8 7 NET 0.5 1",
+            "GO 9 7 2", "START 10 7", "GO 11 7 1", "ABORT 12 7", "BYE 13"],
+    "away": ["HELLO 1 1 2000", "RUN 2 4 3 LEFTY", *pts(4, 3)[:0],
+             "PT 4 0 300.000 200.000 337.000 90.000 0.000 0.000",
+             "PT 4 1 300.000 198.000 337.000 90.000 100.000 0.000",
+             "PT 4 2 300.000 196.000 337.000 90.000 100.000 0.000",
+             "VERIFY 3 4", "ARM 4 4 FREE 0.5 1", "BYE 6"],
+    "points": ["HELLO 1 1 2000", "RUN 2 5 3 LEFTY", "PT 5 1 1 2 3 4 5 0", "VERIFY 3 5",
+               "RUN 4 6 2 LEFTY", "PT 6 0 1 2 3 4 0 0", "PT 6 1 1 2 3 4 0 0", "VERIFY 5 6",
+               "BYE 6"],
+    "jogs": ["HELLO 1 1 2000", "JOGJ 2 1 5 999", "JOGW 4 1 0 0 0 9000",
+             "JOGV 5 JOINT 999 0 0 0 100", "JOGW 7 900 0 0 0 50", "BYE 8"],
+}  # fmt: skip
+
+
+def _shape(line: str) -> tuple[str, ...]:
+    f = line.split()
+    if not f:
+        return ()
+    verb = f[0]
+    if verb in ("OK", "PONG", "WELCOME"):
+        return (verb, f[1])
+    if verb == "ERR":
+        return (verb, f[1], f[2])
+    if verb == "LOADED":
+        return tuple(f)
+    if verb == "STATE":  # flags, error, run, segment; not the clock or the pose
+        return (verb, f[1], *f[-4:])
+    if verb in ("FAULT", "CLOSING"):
+        return (verb, f[1])
+    return (verb,)
+
+
+async def _replies(
+    impl: Implementation, script: list[str]
+) -> tuple[list[tuple[str, ...]], set[str]]:
+    spec = SimControllerSpec(program=ProgramSpec(scan_period=0.0), implementation=impl)
+    ctl = SimController(spec)
+    await ctl.start()
+    out: list[tuple[str, ...]] = []
+    dones: set[str] = set()
+    try:
+        reader, writer = await asyncio.open_connection("127.0.0.1", ctl.port)
+        for line in script:
+            writer.write(line.encode() + b"\n")
+            if line.startswith("PT "):
+                continue  # no reply, unless refused
+            while True:
+                got = (await asyncio.wait_for(reader.readline(), 3)).decode().strip()
+                if got.startswith("DONE "):
+                    dones.add(" ".join(got.split()[:3]))  # run and segment
+                    continue
+                out.append(_shape(got))
+                break
+        writer.close()
+    finally:
+        await ctl.close()
+    return out, dones
+
+
+@pytest.mark.parametrize("name", sorted(SCRIPTS))
+async def test_both_controllers_answer_every_script_alike(name: str) -> None:
+    script = SCRIPTS[name]
+    model = await _replies(Implementation.PYTHON, script)
+    vplus = await _replies(Implementation.VPLUS, script)
+    assert vplus == model

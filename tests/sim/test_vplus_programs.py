@@ -1,0 +1,200 @@
+"""The shipped V+ programs, interpreted: each defect the interpreter found in them, shown
+by a test that fails on the old programs (tests/sim/old_vplus/, with only the reserved
+words renamed so that they load) and passes on protocol/vplus/."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from collections.abc import AsyncIterator, Awaitable, Callable
+from pathlib import Path
+
+import pytest
+
+from protocol.vplusconfig import program_files
+from sim_controller import ProgramSpec, SimControllerSpec
+from sim_controller.vplus.controller import VplusController
+from sim_controller.vplus.errors import VplusLoadError
+
+OLD = Path(__file__).parent / "old_vplus"
+HOME = (325.0, 275.0, 337.0, 90.0)  # the simulated arm's home pose (x, y, z, yaw)
+
+
+def old_sources(raw: bool = False) -> dict[str, str]:
+    if raw:  # as they were, reserved words and all
+        import subprocess
+
+        return {
+            f"old/{n}": subprocess.run(
+                ["git", "show", f"652a0a5:protocol/vplus/{n}"], capture_output=True, text=True,
+                check=True, cwd=Path(__file__).parent,
+            ).stdout
+            for n in program_files()
+        }  # fmt: skip
+    return {str(p): p.read_text() for p in sorted(OLD.glob("*.v2"))}
+
+
+class Client:
+    def __init__(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self.reader, self.writer = reader, writer
+
+    def send(self, *lines: str) -> None:
+        self.writer.write("".join(line + "\n" for line in lines).encode())
+
+    async def line(self, timeout: float = 2.0) -> str:
+        return (await asyncio.wait_for(self.reader.readline(), timeout)).decode().strip()
+
+    async def ask(self, line: str, timeout: float = 2.0) -> str:
+        self.send(line)
+        return await self.line(timeout)
+
+
+Start = Callable[[str], Awaitable[tuple[VplusController, Client]]]
+
+
+@pytest.fixture
+async def start() -> AsyncIterator[Start]:
+    made: list[tuple[VplusController, Client]] = []
+
+    async def go(which: str) -> tuple[VplusController, Client]:
+        sources = old_sources() if which == "old" else None
+        spec = SimControllerSpec(program=ProgramSpec(scan_period=0.0))
+        ctl = VplusController(spec, sources=sources)
+        await ctl.start()
+        r, w = await asyncio.open_connection("127.0.0.1", ctl.port)
+        client = Client(r, w)
+        made.append((ctl, client))
+        return ctl, client
+
+    yield go
+    for ctl, client in made:
+        client.writer.close()
+        await ctl.close()
+
+
+def points(run: int, n: int, speed: float = 200.0, duration: float = 0.0) -> list[str]:
+    x, y, z, yaw = HOME
+    return [
+        f"PT {run} {i} {x:.3f} {y - 2.0 * i:.3f} {z:.3f} {yaw:.3f} "
+        f"{speed if i else 0:.3f} {duration if i else 0:.3f}"
+        for i in range(n)
+    ]
+
+
+async def session(client: Client) -> None:
+    assert (await client.ask("HELLO 1 1 5000")).startswith("WELCOME 1 1 ")
+
+
+def test_the_old_programs_do_not_load_reserved_words_named_variables() -> None:
+    async def go() -> None:
+        with pytest.raises(VplusLoadError, match="is a reserved word"):
+            VplusController(SimControllerSpec(), sources=old_sources(raw=True))
+
+    asyncio.run(go())
+
+
+@pytest.mark.parametrize("which", ["old", "new"])
+async def test_a_short_request_line_is_refused_and_the_server_lives(
+    start: Start, which: str
+) -> None:
+    ctl, client = await start(which)
+    await session(client)
+    client.send("GO 5")  # GO seq, without its run and segment fields
+    if which == "old":  # $tok[3] was never set: the server task stopped, nobody answers
+        await ctl.wait_until(lambda: not ctl.task_running(1), timeout=2)
+        assert "*Undefined value*" in str(ctl.errors[0])
+        return
+    assert (await client.line()).startswith("ERR 5 31 ")
+    assert (await client.ask("PING 6")).startswith("PONG 6 ")
+    assert ctl.task_running(1) and ctl.errors == []
+
+
+@pytest.mark.parametrize("which", ["old", "new"])
+async def test_a_point_before_hello_is_refused(start: Start, which: str) -> None:
+    _ctl, client = await start(which)
+    client.send(*points(3, 1))
+    if which == "old":  # accepted without a session
+        with pytest.raises(TimeoutError):
+            await client.line(timeout=0.3)
+        return
+    assert await client.line() == "ERR 0 20 HELLO first"
+
+
+@pytest.mark.parametrize("which", ["old", "new"])
+async def test_a_joint_jog_never_exceeds_its_cap_in_deg_per_s(start: Start, which: str) -> None:
+    ctl, client = await start(which)
+    await session(client)
+    assert await client.ask("JOGJ 2 1 -30 60") == "OK 2"  # joint 1, 30 deg at the 60 cap
+    await ctl.wait_until(ctl.arm.moving, timeout=2)
+    motion = ctl.arm._motion
+    assert motion is not None
+    peak = 30.0 * motion.profile.peak_rate  # deg/s at the cruise
+    if which == "old":  # SPEED 60 is 60 % of 386 deg/s
+        assert peak > 200.0
+    else:
+        assert peak <= 60.0 + 1e-6
+
+
+async def _timed_run(client: Client, n: int, block: int) -> None:
+    assert await client.ask(f"RUN 2 9 {n} LEFTY") == "OK 2"
+    client.send(*points(9, n, speed=0.0, duration=0.1))
+    assert (await client.ask("VERIFY 3 9", timeout=5)).startswith(f"LOADED 3 9 {n} ")
+    assert await client.ask(f"ARM 4 9 TIMED 0.5 {block}") == "OK 4"
+    assert await client.ask("START 5 9") == "OK 5"
+
+
+@pytest.mark.parametrize("which", ["old", "new"])
+async def test_stop_inside_a_timed_block_starts_no_more_of_it(start: Start, which: str) -> None:
+    ctl, client = await start(which)
+    await session(client)
+    await _timed_run(client, 12, 10)
+    ctl.signals.signal(ctl.spec.program.go_input, True)  # release block 1 (segments 1-10)
+    await ctl.wait_until(lambda: ctl.hw.robot.motions >= 2, timeout=3)
+    assert await client.ask("STOP 6") == "OK 6"
+    at_stop = ctl.hw.robot.motions
+    await ctl.wait_until(lambda: not ctl.arm.moving() and ctl.program.run is not None, 2)
+    await asyncio.sleep(0.4)  # four segments' time: any further motion would have begun
+    if which == "old":
+        assert ctl.hw.robot.motions > at_stop + 1  # the rest of the block went on
+    else:
+        assert ctl.hw.robot.motions == at_stop
+
+
+@pytest.mark.parametrize("which", ["old", "new"])
+async def test_a_block_of_20_reports_every_done_in_order(start: Start, which: str) -> None:
+    ctl, client = await start(which)
+    await session(client)
+    await _timed_run(client, 21, 20)
+    ctl.signals.signal(ctl.spec.program.go_input, True)
+    dones: list[int] = []
+    loop = asyncio.get_running_loop()
+    end = loop.time() + 6.0  # the block takes 2 s
+    with contextlib.suppress(TimeoutError):
+        while len(dones) < 20 and loop.time() < end:
+            line = await client.line(timeout=max(0.01, min(3.0, end - loop.time())))
+            if line.startswith("DONE"):
+                dones.append(int(line.split()[2]))
+    if which == "old":  # a ring of 16 lines: four were overwritten
+        assert dones != list(range(1, 21))
+    else:
+        assert dones == list(range(1, 21))
+
+
+@pytest.mark.parametrize("which", ["old", "new"])
+async def test_an_estop_opened_and_closed_within_a_cycle_latches_a_fault(
+    start: Start, which: str
+) -> None:
+    ctl, client = await start(which)
+    await session(client)
+    ctl.set_estop(True)
+    ctl.set_estop(False)
+    await asyncio.sleep(0.05)  # many 2 ms cycles of the motion task
+    client.send("GETSTATE 2")
+    lines = [await client.line()]
+    while not lines[-1].startswith("STATE"):
+        lines.append(await client.line())
+    error = int(lines[-1].split()[-3])
+    if which == "old":
+        assert error == 0 and len(lines) == 1  # nothing seen: power off, no fault says why
+    else:
+        assert error == 51 and lines[0].startswith("FAULT 51 ")
