@@ -76,7 +76,7 @@ async def simulated_cell_process(scan_ms: float = 0.0) -> AsyncIterator[CellConf
                 line = (await proc.stdout.readline()).decode()
                 if not line:
                     raise CellsyncError("the simulated cell exited before it was ready")
-                if found := re.match(r"(\S+) listening on [\d.]+:(\d+)$", line.strip()):
+                if found := re.match(r"(\S+) listening on [\d.]+:(\d+)( \(.*\))?$", line.strip()):
                     ports[found[1]] = int(found[2])
                 elif found := re.match(r"io modbus-tcp listening on [\d.]+:(\d+)$", line.strip()):
                     io_port = int(found[1])

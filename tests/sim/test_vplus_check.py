@@ -32,7 +32,9 @@ def test_the_old_programs_show_each_kind_of_defect_with_file_and_line() -> None:
 
 def test_syntax_only_accepts_programs_the_full_check_refuses(tmp_path: Path) -> None:
     other = tmp_path / "theirs.v2"
-    other.write_text(".PROGRAM their.prog()\n    AUTO value\n    CALL nowhere()\n    WELD 3\n.END\n")
+    other.write_text(
+        ".PROGRAM their.prog()\n    AUTO value\n    CALL nowhere()\n    WELD 3\n.END\n"
+    )
     assert cellsync("vplus", "check", "--syntax", str(other)).returncode == 0
     full = cellsync("vplus", "check", str(other))
     assert full.returncode == 1
