@@ -181,7 +181,11 @@ class ControllerProgram:
             ):
                 run.load_error = (ErrorCode.RANGE, _clip(exc.reason))
             return
-        self._emit(m.Err(seq=0, code=code, text=_clip(exc.reason)))
+        # a request whose seq field is a plain integer is answered with it (PROTOCOL.md 2)
+        seq = int(words[1]) if code == ErrorCode.SYNTAX and len(words) > 1 and (
+            words[1].isdigit() and len(words[1]) <= 5
+        ) else 0  # fmt: skip
+        self._emit(m.Err(seq=seq, code=code, text=_clip(exc.reason)))
 
     def handle(self, msg: Message, raw: bytes) -> None:
         handler = getattr(self, "_on_" + type(msg).__name__, None)

@@ -119,7 +119,8 @@ def _sim(args: argparse.Namespace) -> int:
         ) as cell:
             if args.json:
                 live = cell.config()
-                print_json({"cell": live.name, "io": None if live.io is None else
+                print_json({"cell": live.name, "controller": args.controller,
+                            "io": None if live.io is None else
                             {"backend": live.io.backend, **live.io.params},
                             "robots": {r.name: {"host": r.host, "port": r.port}
                                        for r in live.robots}})  # fmt: skip

@@ -3,9 +3,10 @@
 - ``statements_per_s``: V+ statements the interpreter runs per second of CPU, on a
   workload of the kinds the programs use (real arithmetic, string slicing, array writes,
   calls), in one task with no time slices.
-- ``segment_loop_us_p99``: the CPU time of one scheduler pass of a simulated controller
-  (a slice: every task's statements in it) while a carry runs, both controllers in this
-  process, p99 and max. A pass over 1000 us would make a simulated controller late.
+- ``segment_loop_us_p99``: the CPU time (thread time: not the GIL's waits) of the motion
+  task's run in one slice, while a carry runs with both controllers in this process, p99
+  and max; ``slice_us_p99`` the same for a whole slice (every task). A slice over 1000 us
+  would make a simulated controller late.
 - ``carry``: bench carry (lockstep and timed) on the interpreted programs, and what the
   programs' timing rules predict for lockstep's start skew: each robot starts a segment
   at the first cycle start after its go line changed (the motion task polls once per
@@ -118,9 +119,11 @@ async def carry_on_vplus() -> dict[str, Any]:
                     d = ((origins[1] - origins[0]) % period) * 1000.0
                     out[mode]["arm_skew_ms_p50"] = round(float(np.percentile(true_ms, 50)), 3)
                     out[mode]["arm_skew_ms_p99"] = round(float(np.percentile(true_ms, 99)), 3)
-                    out[mode]["predicted_skew_ms"] = sorted(
-                        {round(d, 3), round(period * 1000.0 - d, 3)}
-                    )
+                    predicted = sorted({round(d, 3), round(period * 1000.0 - d, 3)})
+                    out[mode]["predicted_skew_ms"] = predicted
+                    # each segment's measured skew against the nearer of the two
+                    off = np.min(np.abs(true_ms[:, None] - np.asarray(predicted)[None, :]), 1)
+                    out[mode]["arm_skew_off_prediction_ms_max"] = round(float(off.max()), 3)
         finally:
             journal.close()
     arr, mot = np.asarray(passes), np.asarray(motion)

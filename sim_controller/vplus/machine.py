@@ -259,7 +259,7 @@ class Machine:
         if self.closed:
             return
         t0 = self.loop.time()
-        c0 = time.perf_counter() if self.record_passes else 0.0
+        c0 = time.thread_time() if self.record_passes else 0.0
         due = self.slice_at(t0 - self.slice / 2)
         # A pass that fires late (a busy event loop) runs the slices it missed, each at its
         # own instant, so that the controller's statements keep pace with its clock.
@@ -278,7 +278,7 @@ class Machine:
         finally:
             self._running = False
         if self.record_passes:
-            self.pass_us.append((time.perf_counter() - c0) * 1e6)
+            self.pass_us.append((time.thread_time() - c0) * 1e6)
         self._plan_next()
         self.on_change()
 
@@ -303,9 +303,9 @@ class Machine:
                 break
             if task.state is TaskState.READY and not task.suspended:
                 if self.record_passes and task.number == 0:
-                    t0 = time.perf_counter()
+                    t0 = time.thread_time()  # CPU time: not the GIL's or the loop's waits
                     budget -= task.run(budget)
-                    self.motion_us.append((time.perf_counter() - t0) * 1e6)
+                    self.motion_us.append((time.thread_time() - t0) * 1e6)
                 else:
                     budget -= task.run(budget)
         return any(t.state is TaskState.READY and not t.suspended for t in self.tasks)

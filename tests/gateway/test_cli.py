@@ -26,6 +26,7 @@ def test_demo_json_reports_both_robots_connected_and_moved() -> None:
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     assert out["ok"] is True
+    assert out["controller"] == "vplus"  # the shipped V+ programs ran, interpreted
     robots = {r["name"]: r for r in out["robots"]}
     assert set(robots) == {"r1", "r2"}
     for r in robots.values():
@@ -238,6 +239,17 @@ def test_bench_carry_prints_both_modes() -> None:
                     "gap_ms_p99", "total_s", "min_total_s", "grasp_error_mm_max"):  # fmt: skip
             assert key in out[mode]
         assert out[mode]["segments"] > 0
+
+
+def test_bench_vplus_prints_the_interpreters_figures() -> None:
+    proc = run("bench", "vplus", "--json", "--seconds", "0.3", timeout=180)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["statements_per_s"] > 0 and out["segment_loop_us_p99"] > 0
+    assert {"lockstep", "timed"} <= set(out["carry"])
+    lock = out["carry"]["lockstep"]
+    assert lock["segments"] > 0 and len(lock["predicted_skew_ms"]) in (1, 2)
+    assert lock["arm_skew_ms_p50"] >= 0
 
 
 def test_bench_daemon_prints_its_figures() -> None:

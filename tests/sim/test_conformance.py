@@ -3,10 +3,7 @@ the interpreted V+ programs and their Python reference model. Each script's repl
 agree in verb, seq and code (and in every field of LOADED: the checksum); texts and clock
 readings may differ, and DONE lines (asynchronous) are compared as a set.
 
-Not yet in agreement, so not in these scripts (the interpreter issue stays open on them):
-a HELLO refused for its version ends the model's session but not the programs'; a request
-whose fields are out of the codec's ranges gets ERR 0 10 from the model and ERR with its
-own seq and a specific code (RANGE, RUN_ID) from the programs."""
+"""
 
 from __future__ import annotations
 
@@ -28,8 +25,10 @@ def pts(run: int, n: int, dy: float = 2.0) -> list[str]:
 
 
 SCRIPTS: dict[str, list[str]] = {
-    "session": ["PING 1", "HELLO 2 1 2000", "PING 4", "GETSTATE 5", "BYE 6"],
-    "malformed": ["HELLO 1 1 2000", "FROB 2", "PING", "PING x", "BYE 7"],
+    "session": ["PING 1", "HELLO 2 1 2000", "HELLO 3 9 2000", "PING 4", "HELLO 5 1 2000",
+                "GETSTATE 6", "BYE 7"],
+    "malformed": ["HELLO 1 1 2000", "FROB 2", "PING", "PING x", "GO 5", "RUN 6 1",
+                  "VERIFY 7 x", "START 8", "ABORT 9 1 2", "ARM 10 1 IO 0.5", "BYE 11"],
     "run": ["HELLO 1 1 2000", "RUN 2 7 4 LEFTY", *pts(7, 4), "VERIFY 3 7", "VERIFY 4 8",
             "START 5 7", "ARM 6 8 NET 0.5 1", "ARM 7 7 NET 0.5 1", "ARM 8 7 NET 0.5 1",
             "GO 9 7 2", "START 10 7", "GO 11 7 1", "ABORT 12 7", "BYE 13"],
@@ -37,12 +36,15 @@ SCRIPTS: dict[str, list[str]] = {
              "PT 4 0 300.000 200.000 337.000 90.000 0.000 0.000",
              "PT 4 1 300.000 198.000 337.000 90.000 100.000 0.000",
              "PT 4 2 300.000 196.000 337.000 90.000 100.000 0.000",
-             "VERIFY 3 4", "ARM 4 4 FREE 0.5 1", "BYE 6"],
+             "VERIFY 3 4", "ARM 4 4 FREE 0.5 1", "ARM 5 4 IO 0.5 3", "BYE 6"],
     "points": ["HELLO 1 1 2000", "RUN 2 5 3 LEFTY", "PT 5 1 1 2 3 4 5 0", "VERIFY 3 5",
                "RUN 4 6 2 LEFTY", "PT 6 0 1 2 3 4 0 0", "PT 6 1 1 2 3 4 0 0", "VERIFY 5 6",
                "BYE 6"],
-    "jogs": ["HELLO 1 1 2000", "JOGJ 2 1 5 999", "JOGW 4 1 0 0 0 9000",
-             "JOGV 5 JOINT 999 0 0 0 100", "JOGW 7 900 0 0 0 50", "BYE 8"],
+    "jogs": ["HELLO 1 1 2000", "JOGJ 2 1 5 999", "JOGJ 3 9 5 10", "JOGW 4 1 0 0 0 9000",
+             "JOGV 5 JOINT 999 0 0 0 100", "JOGV 6 WORLD 0 0 0 0 5000", "JOGW 7 900 0 0 0 50",
+             "BYE 8"],
+    "jog-then-state": ["HELLO 1 1 2000", "JOGJ 2 1 5 30", "GETSTATE 3", "STOP 4",
+                       "RESET 5", "JOGW 6 0 -3 0 0 50", "GETSTATE 7", "BYE 8"],
 }  # fmt: skip
 
 

@@ -409,3 +409,38 @@ def test_formats_of_encode() -> None:
     assert encode_real(3.0, "I0") == "3" and encode_real(-2.5, "F0.3") == "-2.500"
     assert encode_real(1.5, "F8.2") == "    1.50" and encode_real(123456.0, "F4.1") == "****"
     assert math.isclose(float(encode_real(math.pi, "F0.3")), 3.142)
+
+
+async def test_the_functions_the_programs_use(make: Callable[..., Rig]) -> None:
+    rig = make(
+        ".PROGRAM t.main()\n    AUTO p[6]\n"
+        "    SET l = TRANS(1, 2, 3, 0, 180, 45)\n    DECOMPOSE p[1] = l\n"
+        '    a = p[3]+p[6]\n    v = VAL(" 12.5x")\n    $m = $MID("abcdef", 2, 3)\n'
+        '    k = POS("a b c", " ", 3)\n    c = ASC("AB", 2)+ASC("", 1)\n'
+        "    $b = $INTB(258)\n    n = LEN($b)\n    q = ASC($b, 1)*256+ASC($b, 2)\n"
+        '    $e = $ENCODE(/I0, 7, "/", /F0.2, 1.5)\n    TIMER 2 = 0\n    WAIT\n'
+        "    t2 = TIMER(2)\n    i = INT(-2.7)\n    mx = MAX(1, 5, 3)\n"
+        "    s = SHIFT(l BY 10, 0, 0):RZ(5)\n    DECOMPOSE p[1] = s\n    sx = p[1]\n    sr = p[6]\n"
+        ".END\n"
+    )
+    await rig.run()
+    g = rig.g
+    assert (g["a"], g["v"], g["$m"], g["k"], g["c"]) == (48.0, 12.5, "bcd", 4.0, 65.0)
+    assert (g["n"], g["q"], g["$e"], g["i"], g["mx"]) == (2.0, 258.0, "7/1.50", -2.0, 5.0)
+    assert 0.0 < g["t2"] <= CYCLE + 1e-3  # TIMER 2 counts from its reset
+    assert g["sx"] == pytest.approx(11.0) and g["sr"] == pytest.approx(50.0, abs=1e-4)
+
+
+async def test_duration_applies_once_or_always(make: Callable[..., Rig]) -> None:
+    rig = make(
+        ".PROGRAM t.main()\n    HERE l\n    SPEED 500 MMPS ALWAYS\n"
+        "    DURATION 0.3\n    t0 = TIMER(1)\n    MOVES SHIFT(l BY 0, -5, 0)\n    BREAK\n"
+        "    once = TIMER(1)-t0\n    t0 = TIMER(1)\n    MOVES l\n    BREAK\n"
+        "    after = TIMER(1)-t0\n    DURATION 0.2 ALWAYS\n    t0 = TIMER(1)\n"
+        "    MOVES SHIFT(l BY 0, -5, 0)\n    MOVES l\n    BREAK\n    both = TIMER(1)-t0\n.END\n"
+    )
+    await rig.run(timeout=5)
+    g = rig.g
+    assert g["once"] == pytest.approx(0.3, abs=0.02)
+    assert g["after"] < 0.15  # DURATION without ALWAYS: the next motion only
+    assert g["both"] == pytest.approx(0.4, abs=0.03)  # ALWAYS: each of the two

@@ -104,7 +104,7 @@ async def test_a_short_request_line_is_refused_and_the_server_lives(
         await ctl.wait_until(lambda: not ctl.task_running(1), timeout=2)
         assert "*Undefined value*" in str(ctl.errors[0])
         return
-    assert (await client.line()).startswith("ERR 5 31 ")
+    assert (await client.line()).startswith("ERR 5 10 ")
     assert (await client.ask("PING 6")).startswith("PONG 6 ")
     assert ctl.task_running(1) and ctl.errors == []
 
@@ -198,3 +198,37 @@ async def test_an_estop_opened_and_closed_within_a_cycle_latches_a_fault(
         assert error == 0 and len(lines) == 1  # nothing seen: power off, no fault says why
     else:
         assert error == 51 and lines[0].startswith("FAULT 51 ")
+
+
+@pytest.mark.parametrize("which", ["old", "new"])
+async def test_a_line_of_129_bytes_is_refused_without_a_string_over_128(
+    start: Start, which: str
+) -> None:
+    ctl, client = await start(which)
+    await session(client)
+    client.send("PING 2 " + "x" * 122)  # 129 bytes before the LF
+    if which == "old":  # the line buffer reached 129 characters: *String too long*
+        await ctl.wait_until(lambda: not ctl.task_running(1), timeout=2)
+        assert "*String too long*" in str(ctl.errors[0])
+        return
+    assert await client.line() == "ERR 0 10 line longer than 128 bytes"
+    assert (await client.ask("PING 3")).startswith("PONG 3 ")
+
+
+def _jog_path_brakes(sources: dict[str, str]) -> bool:
+    """Does the server task's jog handler BRAKE (which can stop the jog it just queued)?"""
+    from sim_controller.vplus import syntax
+    from sim_controller.vplus.check import _walk
+
+    for name, text in sources.items():
+        for prog in syntax.parse(text, name).programs:
+            if prog.name == "cs.jog":
+                return any(
+                    isinstance(st, syntax.Instr) and st.name == "brake" for st in _walk(prog.body)
+                )
+    raise AssertionError("no cs.jog")
+
+
+def test_the_server_task_never_brakes_a_jog_it_queued() -> None:
+    assert _jog_path_brakes(old_sources())  # the old handler braked after filling the mailbox
+    assert not _jog_path_brakes(program_files())  # the motion task brakes the old jog itself
