@@ -40,9 +40,10 @@ class ProgramSpec:
     scan_period: float = 0.0  # I/O scan, s (CX 0.016, EX 0.001, 0 = react at once)
     scan_jitter: float = 0.0  # s: each scan instant lands up to this much late
     # A CX's fast inputs (1001-1004) with INT.EVENT react within 2 ms, whatever the scan
-    # (SmartController User's Guide): the go line belongs on one of them.
+    # (SmartController User's Guide). The programs do not use INT.EVENT for the go line
+    # (they poll it once per cycle); the V+ interpreter models it for programs that do.
     fast_inputs: tuple[int, ...] = (1001, 1002, 1003, 1004)
-    fast_latency: float = 0.002  # s, the most an INT.EVENT on a fast input takes; 0: scan
+    fast_latency: float = 0.002  # s, the most an INT.EVENT on a fast input takes
     seed: int = 0  # for the jitter and the scan phase: a run is reproducible
 
 
@@ -97,6 +98,7 @@ class ControllerProgram:
         self._motion_timer: asyncio.TimerHandle | None = None
         self._scan_timer: asyncio.TimerHandle | None = None
         self._segment_started = 0.0
+        self._block_start: float | None = None  # controller time a TIMED block began
         self._segment_end = 0.0  # loop time the current segment's motion ends
         self._rng = random.Random(spec.seed)
         # Separate controllers scan at unrelated instants: each its own phase.
@@ -403,16 +405,36 @@ class ControllerProgram:
         p = self.arm.pose()
         run.active_segment = 0
         run.done_segment = k
-        run.points.pop(k - 1, None)  # free the slot of the point this segment left
+        if run.trigger is not Trigger.TIMED:
+            run.points.pop(k - 1, None)  # free the slot of the point this segment left
         last = k >= run.count - 1
         block_end = run.trigger is not Trigger.TIMED or k % run.block == 0 or last
         if block_end:  # the done line: parity of the segment, or of the block (TIMED)
             self._publish_done(_unit(run, k) % 2 == 1)
-        self._emit(m.Done(
-            run=run.run_id, segment=k, started=round(self._segment_started, 4),
-            ended=round(self._segment_end - self._boot, 4), x=p[0] + self.misreport_mm, y=p[1],
-            z=p[2], yaw=p[3],
-        ))  # fmt: skip
+        if run.trigger is Trigger.TIMED:
+            # as cs.block reports a block (PROTOCOL.md 6.7): at its end, a DONE per segment,
+            # times from the block's start and the durations, the pose after the block
+            if self._block_start is None:
+                self._block_start = self._segment_started
+            if block_end:
+                t = self._block_start
+                first = (_unit(run, k) - 1) * run.block + 1
+                for s in range(first, k + 1):
+                    dur = run.points[s].duration if s in run.points else 0.0
+                    self._emit(m.Done(
+                        run=run.run_id, segment=s, started=round(t, 4),
+                        ended=round(t + dur, 4), x=p[0] + self.misreport_mm, y=p[1], z=p[2],
+                        yaw=p[3],
+                    ))  # fmt: skip
+                    t += dur
+                    run.points.pop(s - 1, None)  # the block's slots are free once it ends
+                self._block_start = None
+        else:
+            self._emit(m.Done(
+                run=run.run_id, segment=k, started=round(self._segment_started, 4),
+                ended=round(self._segment_end - self._boot, 4), x=p[0] + self.misreport_mm,
+                y=p[1], z=p[2], yaw=p[3],
+            ))  # fmt: skip
         if last:
             run.phase = RunPhase.ENDED
         elif run.trigger is Trigger.FREE or not block_end:
@@ -447,12 +469,9 @@ class ControllerProgram:
         if self.spec.scan_period <= 0.0:
             self._sample_go()
             return
-        s = self.spec
-        if s.go_input in s.fast_inputs and s.fast_latency > 0.0:  # INT.EVENT on a fast input
-            at = self._loop.time() + self._rng.uniform(0.0, s.fast_latency)
-        else:
-            at = self._next_scan()
-        self._scan_timer = self._loop.call_at(at, self._sample_go)
+        # The programs poll the go line once per cycle (cs.motion: INT.EVENT fires on rising
+        # edges only, and the parity levels fall on every even segment): the next scan.
+        self._scan_timer = self._loop.call_at(self._next_scan(), self._sample_go)
 
     def _sample_go(self) -> None:
         self._scan_timer = None

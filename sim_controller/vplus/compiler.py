@@ -411,11 +411,30 @@ class Compiler:
         array = self.array(target.var)
         key = self.key(target.index)
         vname = target.var.name
+        if self._is_global(vname):
+            readers = self.machine.array_readers.setdefault(vname, set())
+
+            def set_global_el(f: Frame, v: Any) -> None:
+                arr = array(f, True)
+                k = key(f)
+                if k not in arr and readers - {f.task.number}:
+                    # "extending a global array from one task while another task reads it
+                    # can crash the system" [UG p.105]: the simulator stops the writer
+                    raise VplusRuntimeError(
+                        facts.ARRAY_INDEX,
+                        f"*Array extended while another task uses it* {vname}[{k}]",
+                    )
+                arr[k] = coerce(vname, v)
+
+            return set_global_el
 
         def set_el(f: Frame, v: Any) -> None:
             array(f, True)[key(f)] = coerce(vname, v)
 
         return set_el
+
+    def _is_global(self, name: str) -> bool:
+        return name not in self.scope.auto and name not in self.scope.local
 
     # ---------------------------------------------------------------- expressions
 
@@ -481,6 +500,18 @@ class Compiler:
         array = self.array(e.var)
         key = self.key(e.index)
         name = e.var.name
+        if self._is_global(name):
+            readers = self.machine.array_readers.setdefault(name, set())
+
+            def read_global(f: Frame) -> Any:
+                readers.add(f.task.number)
+                k = key(f)
+                try:
+                    return array(f, False)[k]
+                except KeyError:
+                    raise undefined(f"{name}[{k}]") from None
+
+            return read_global
 
         def read(f: Frame) -> Any:
             k = key(f)

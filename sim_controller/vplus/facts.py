@@ -30,6 +30,9 @@ MAX_STRING = 128  # "a string can contain from 0 to 128 characters" [UG p.100]
 TRUE = -1.0  # [UG p.103]
 FALSE = 0.0
 MAX_ARRAY_DIMS = 3  # [UG p.105]
+# "Extending a global array from one task while another task reads it can crash the
+# system" [UG p.105]. NOT CONFIRMED how: the simulator stops the extending task with an
+# error (compiler.py), which is the safe reading of "can crash".
 SIGNIFICANT_NAME = 15  # characters of a name that count [UG p.99]
 
 # ---------------------------------------------------------------- error codes

@@ -190,6 +190,9 @@ class Machine:
         self.budget = max(1, round(self.slice / facts.STATEMENT_S))
         self.programs: dict[str, Code] = {}
         self.globals: dict[str, Any] = {}
+        # the tasks that have read each global array (an extension by another task is an
+        # error: UG p.105)
+        self.array_readers: dict[str, set[int]] = {}
         self.tasks = [Task(n, self) for n in range(tasks)]
         self.now = boot  # the instant of the slice being run
         self._timer: asyncio.TimerHandle | None = None

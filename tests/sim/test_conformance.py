@@ -99,3 +99,70 @@ async def test_both_controllers_answer_every_script_alike(name: str) -> None:
     model = await _replies(Implementation.PYTHON, script)
     vplus = await _replies(Implementation.VPLUS, script)
     assert vplus == model
+
+
+async def _timed_dones(impl: Implementation) -> list[tuple[str, ...]]:
+    """A TIMED run of two blocks of 3: the DONEs, their order, poses and times."""
+    spec = SimControllerSpec(program=ProgramSpec(scan_period=0.0), implementation=impl)
+    ctl = SimController(spec)
+    await ctl.start()
+    try:
+        reader, writer = await asyncio.open_connection("127.0.0.1", ctl.port)
+        x, y, z, yaw = HOME
+        lines = ["HELLO 1 1 5000", "RUN 2 3 7 LEFTY"] + [
+            f"PT 3 {i} {x:.3f} {y - 2.0 * i:.3f} {z:.3f} {yaw:.3f} 0.000 {0.1 if i else 0:.3f}"
+            for i in range(7)
+        ] + ["VERIFY 3 3", "ARM 4 3 TIMED 0.5 3", "START 5 3"]  # fmt: skip
+        writer.write("".join(f"{line}\n" for line in lines).encode())
+        for _ in range(5):
+            await asyncio.wait_for(reader.readline(), 3)
+        out = []
+        for level in (True, False):  # block 1 (odd: go high), block 2 (go low)
+            ctl.signals.signal(spec.program.go_input, level)
+            for _ in range(3):
+                f = (await asyncio.wait_for(reader.readline(), 3)).decode().split()
+                t0, t1 = float(f[3]), float(f[4])
+                pose = (f"{float(v):.3f}" for v in f[5:])  # "325" and "325.000" alike
+                out.append((f[0], f[1], f[2], f"{t1 - t0:.3f}", *pose))
+        writer.close()
+        return out
+    finally:
+        await ctl.close()
+
+
+async def test_both_controllers_report_a_timed_block_alike() -> None:
+    model = await _timed_dones(Implementation.PYTHON)
+    vplus = await _timed_dones(Implementation.VPLUS)
+    assert vplus == model
+    assert [d[2] for d in vplus] == ["1", "2", "3", "4", "5", "6"]
+    assert len({d[5] for d in vplus[:3]}) == 1  # the pose after the block, for each of it
+
+
+async def _estop_story(impl: Implementation) -> list[tuple[str, ...]]:
+    spec = SimControllerSpec(program=ProgramSpec(scan_period=0.0), implementation=impl)
+    ctl = SimController(spec)
+    await ctl.start()
+    try:
+        reader, writer = await asyncio.open_connection("127.0.0.1", ctl.port)
+
+        async def ask(line: str) -> tuple[str, ...]:
+            writer.write(line.encode() + b"\n")
+            return _shape((await asyncio.wait_for(reader.readline(), 3)).decode())
+
+        out = [await ask("HELLO 1 1 5000")]
+        ctl.set_estop(True)
+        out.append(_shape((await asyncio.wait_for(reader.readline(), 3)).decode()))  # FAULT
+        out += [await ask("GETSTATE 2"), await ask("RESET 3"), await ask("JOGJ 4 1 5 10")]
+        ctl.set_estop(False)
+        out += [await ask("JOGJ 5 1 5 10"), await ask("RESET 6"), await ask("GETSTATE 7")]
+        writer.close()
+        return out
+    finally:
+        await ctl.close()
+
+
+async def test_both_controllers_handle_an_estop_alike() -> None:
+    model = await _estop_story(Implementation.PYTHON)
+    vplus = await _estop_story(Implementation.VPLUS)
+    assert vplus == model
+    assert vplus[1] == ("FAULT", "50") and vplus[3] == ("ERR", "3", "50")

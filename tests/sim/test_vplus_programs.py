@@ -232,3 +232,30 @@ def _jog_path_brakes(sources: dict[str, str]) -> bool:
 def test_the_server_task_never_brakes_a_jog_it_queued() -> None:
     assert _jog_path_brakes(old_sources())  # the old handler braked after filling the mailbox
     assert not _jog_path_brakes(program_files())  # the motion task brakes the old jog itself
+
+
+@pytest.mark.parametrize("which", ["old", "new"])
+async def test_a_longer_second_run_does_not_extend_arrays_the_motion_task_read(
+    start: Start, which: str
+) -> None:
+    """Run 6 (4 points) is read by the motion task; run 7 (8 points) then writes pt.x[5..8],
+    which the old programs had never sized: the server task extends a global array that
+    task 0 reads (UG p.105: this can crash the controller)."""
+    ctl, client = await start(which)
+    await session(client)
+    for run, n, seq in ((6, 4, 10), (7, 8, 20)):
+        assert await client.ask(f"RUN {seq} {run} {n} LEFTY") == f"OK {seq}"
+        client.send(*points(run, n, speed=400.0))
+        if which == "old" and run == 7:
+            await ctl.wait_until(lambda: not ctl.task_running(1), timeout=2)
+            assert "*Array extended while another task uses it* pt.x[5]" in str(ctl.errors[0])
+            return
+        assert (await client.ask(f"VERIFY {seq + 1} {run}")).startswith(f"LOADED {seq + 1} ")
+        assert await client.ask(f"ARM {seq + 2} {run} FREE 0.5 1") == f"OK {seq + 2}"
+        assert await client.ask(f"START {seq + 3} {run}") == f"OK {seq + 3}"
+        dones = [await client.line(timeout=3) for _ in range(n - 1)]
+        assert all(d.startswith(f"DONE {run} ") for d in dones)
+        x, y, z, yaw = HOME  # back to the start for the next run
+        assert await client.ask(f"JOGW {seq + 4} 0 {2.0 * (n - 1):.3f} 0 0 200") == f"OK {seq + 4}"
+        await ctl.wait_until(lambda: not ctl.arm.moving(), timeout=3)
+    assert ctl.errors == []
