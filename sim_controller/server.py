@@ -25,6 +25,7 @@ from sim_controller.arm import SimArm
 from sim_controller.program import ControllerProgram
 from sim_controller.signals import SignalBus
 from sim_controller.spec import SimControllerSpec
+from sim_controller.waiting import Waiters
 
 log = structlog.get_logger("sim.controller")
 
@@ -56,7 +57,7 @@ class PythonController:
         self._speaking = asyncio.Event()
         self._speaking.set()
         self._reply_delay = 0.0
-        self._waiters: list[tuple[Callable[[], bool], asyncio.Future[None]]] = []
+        self._waits = Waiters()
         self.sessions_served = 0
         self.lines_received = 0
 
@@ -95,25 +96,16 @@ class PythonController:
         if self._server is not None:
             await self._server.wait_closed()
             self._server = None
-        for _, fut in self._waiters:
-            if not fut.done():
-                fut.cancel()
+        self._waits.cancel()
 
     # ---------------------------------------------------------------- waiting (tests)
 
     def _changed(self) -> None:
-        for pred, fut in list(self._waiters):
-            if not fut.done() and pred():
-                fut.set_result(None)
-        self._waiters = [(p, f) for p, f in self._waiters if not f.done()]
+        self._waits.changed()
 
     async def wait_until(self, pred: Callable[[], bool], timeout: float) -> None:
         """Return once ``pred()`` holds, re-checked whenever the controller changes."""
-        if pred():
-            return
-        fut: asyncio.Future[None] = self._loop.create_future()
-        self._waiters.append((pred, fut))
-        await asyncio.wait_for(fut, timeout)
+        await self._waits.wait_until(pred, timeout)
 
     # ---------------------------------------------------------------- fault hooks
 

@@ -23,7 +23,7 @@ Each problem is (file, line, message). The checks, each in its own function:
 from __future__ import annotations
 
 import re
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 from sim_controller.vplus import facts
@@ -78,21 +78,6 @@ def check_texts(texts: dict[str, str], syntax_only: bool = False) -> list[Proble
 # ---------------------------------------------------------------- walking
 
 
-def _walk(body: Iterable[s.Stmt]) -> Iterator[s.Stmt]:
-    for st in body:
-        yield st
-        if isinstance(st, s.If):
-            yield from _walk(st.then)
-            yield from _walk(st.orelse)
-        elif isinstance(st, s.While | s.DoUntil | s.For):
-            yield from _walk(st.body)
-        elif isinstance(st, s.Case):
-            for _, b in st.clauses:
-                yield from _walk(b)
-            if st.otherwise:
-                yield from _walk(st.otherwise)
-
-
 def _exprs(node: object) -> Iterator[object]:
     """Every expression node under ``node`` (a statement, expression or item)."""
     if isinstance(node, list | tuple):
@@ -141,7 +126,7 @@ def _exprs(node: object) -> Iterator[object]:
 
 def _calls(prog: s.Program) -> Iterator[tuple[str, int, str]]:
     """(kind, line, program) for every CALL, EXECUTE and REACTE."""
-    for st in _walk(prog.body):
+    for st in s.walk(prog.body):
         if isinstance(st, s.CallStmt):
             yield "CALL", st.line, st.program
         elif isinstance(st, s.Instr) and st.name in ("execute", "reacte"):
@@ -156,8 +141,8 @@ def _missing(prog: s.Program, programs: dict[str, s.Program]) -> list[Problem]:
     for kind, line, name in _calls(prog):
         if name not in programs:
             out.append(Problem(prog.file, line, f"{kind} {name}: no such program"))
-    labels = {st.number for st in _walk(prog.body) if isinstance(st, s.Label)}
-    for st in _walk(prog.body):
+    labels = {st.number for st in s.walk(prog.body) if isinstance(st, s.Label)}
+    for st in s.walk(prog.body):
         if isinstance(st, s.Goto | s.IfGoto) and st.label not in labels:
             out.append(Problem(prog.file, st.line, f"GOTO {st.label}: no such step label"))
     return out
@@ -166,7 +151,7 @@ def _missing(prog: s.Program, programs: dict[str, s.Program]) -> list[Problem]:
 def _unknown_words(prog: s.Program, programs: dict[str, s.Program]) -> list[Problem]:
     """Instructions and functions the simulator cannot run (V+ may know them)."""
     out = []
-    for st in _walk(prog.body):
+    for st in s.walk(prog.body):
         if isinstance(st, s.Instr) and st.name not in INSTRUCTIONS:
             out.append(Problem(prog.file, st.line, f"{st.name.upper()}: unknown instruction"))
         if isinstance(st, s.Instr) and st.name == "execute":
@@ -215,7 +200,7 @@ class _Flow:
         self.summaries = summaries
         self.params = [p.var.name for p in prog.params]
         self.auto: set[str] = set()
-        for st in _walk(prog.body):
+        for st in s.walk(prog.body):
             if isinstance(st, s.Decl) and st.scope == "auto":
                 self.auto |= {v.name for v, _ in st.items}
         self.tracked = self.auto | set(self.params)
@@ -555,10 +540,10 @@ def _constant_globals(programs: dict[str, s.Program]) -> dict[str, float]:
     seen: dict[str, list[float | None]] = {}
     for prog in programs.values():
         local = {p.var.name for p in prog.params}
-        for st in _walk(prog.body):
+        for st in s.walk(prog.body):
             if isinstance(st, s.Decl) and st.scope in ("auto", "local"):
                 local |= {v.name for v, _ in st.items}
-        for st in _walk(prog.body):
+        for st in s.walk(prog.body):
             if (
                 isinstance(st, s.Assign)
                 and isinstance(st.target, s.Var)
@@ -578,7 +563,7 @@ class _Lengths:
         self.prog, self.programs, self.r = prog, programs, r
         self.found, self.consts = found, consts
         self.local = {p.var.name for p in prog.params}
-        for st in _walk(prog.body):
+        for st in s.walk(prog.body):
             if isinstance(st, s.Decl) and st.scope in ("auto", "local"):
                 self.local |= {v.name for v, _ in st.items}
 
@@ -818,7 +803,7 @@ def _tasks(programs: dict[str, s.Program], shared: set[str]) -> list[Problem]:
             if isinstance(st, s.CallStmt) and pre:
                 startup |= _reach(st.program, programs)
     for p in programs.values():
-        for st in _walk(p.body):
+        for st in s.walk(p.body):
             if isinstance(st, s.Instr) and st.name == "execute":
                 terms = [t for it in st.items if it for t in it.terms]
                 task = int(terms[0].value) if len(terms) == 2 and isinstance(terms[0], s.Num) else 0
@@ -833,10 +818,10 @@ def _tasks(programs: dict[str, s.Program], shared: set[str]) -> list[Problem]:
             if prog is None:
                 continue
             local = {pp.var.name for pp in prog.params}
-            for st in _walk(prog.body):
+            for st in s.walk(prog.body):
                 if isinstance(st, s.Decl) and st.scope in ("auto", "local"):
                     local |= {v.name for v, _ in st.items}
-            for st in _walk(prog.body):
+            for st in s.walk(prog.body):
                 for w in _global_writes(st, local):
                     writers.setdefault(w, {}).setdefault(task, (prog.file, st.line))
                     if isinstance(st, s.Assign) and isinstance(st.target, s.Index):
@@ -848,7 +833,7 @@ def _tasks(programs: dict[str, s.Program], shared: set[str]) -> list[Problem]:
     for name in startup:
         prog = programs.get(name)
         if prog is not None:
-            for st in _walk(prog.body):
+            for st in s.walk(prog.body):
                 if isinstance(st, s.Assign) and isinstance(st.target, s.Index):
                     sized.add(st.target.var.name)
     out: list[Problem] = []

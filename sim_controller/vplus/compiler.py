@@ -52,7 +52,7 @@ class Scope:
         self.auto: set[str] = {p.var.name for p in prog.params}
         self.params = set(self.auto)
         self.local: set[str] = set()
-        for st in _walk(prog.body):
+        for st in s.walk(prog.body):
             if isinstance(st, s.Decl):
                 names = {v.name for v, _ in st.items}
                 if st.scope == "auto":
@@ -75,22 +75,6 @@ def _frame_vars(f: Frame) -> dict[str, Any]:
 
 def _frame_locals(f: Frame) -> dict[str, Any]:
     return f.locals
-
-
-def _walk(body: tuple[s.Stmt, ...]) -> list[s.Stmt]:
-    out: list[s.Stmt] = []
-    for st in body:
-        out.append(st)
-        if isinstance(st, s.If):
-            out += _walk(st.then) + _walk(st.orelse)
-        elif isinstance(st, s.While | s.DoUntil | s.For):
-            out += _walk(st.body)
-        elif isinstance(st, s.Case):
-            for _, b in st.clauses:
-                out += _walk(b)
-            if st.otherwise:
-                out += _walk(st.otherwise)
-    return out
 
 
 class Compiler:

@@ -28,6 +28,7 @@ from sim_controller.vplus.hardware import Hardware
 from sim_controller.vplus.loader import load
 from sim_controller.vplus.machine import Machine, TaskState
 from sim_controller.vplus.network import NetStack
+from sim_controller.waiting import Waiters
 
 if TYPE_CHECKING:
     from sim_controller.spec import SimControllerSpec
@@ -116,7 +117,7 @@ class VplusController:
         self.errors: list[VplusError] = []
         self.machine.on_change = self._changed
         self.machine.on_task_error = self._task_error
-        self._waiters: list[tuple[Callable[[], bool], asyncio.Future[None]]] = []
+        self._waits = Waiters()
 
     # ---------------------------------------------------------------- the same face
 
@@ -165,26 +166,17 @@ class VplusController:
     async def close(self) -> None:
         self.machine.close()
         await self.net.close()
-        for _, fut in self._waiters:
-            if not fut.done():
-                fut.cancel()
+        self._waits.cancel()
 
     def _task_error(self, task: int, error: VplusError) -> None:
         self.errors.append(error)
 
     def _changed(self) -> None:
-        for pred, fut in list(self._waiters):
-            if not fut.done() and pred():
-                fut.set_result(None)
-        self._waiters = [(p, f) for p, f in self._waiters if not f.done()]
+        self._waits.changed()
 
     async def wait_until(self, pred: Callable[[], bool], timeout: float) -> None:
         """Return once ``pred()`` holds, re-checked after each slice the controller runs."""
-        if pred():
-            return
-        fut: asyncio.Future[None] = self._loop.create_future()
-        self._waiters.append((pred, fut))
-        await asyncio.wait_for(fut, timeout)
+        await self._waits.wait_until(pred, timeout)
 
     def task_running(self, n: int) -> bool:
         return self.machine.tasks[n].state is not TaskState.IDLE

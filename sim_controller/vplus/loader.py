@@ -41,7 +41,7 @@ def declared_names(prog: s.Program) -> Iterator[tuple[str, int]]:
     """Names a program uses as variables: parameters, declarations, assignment targets."""
     for p in prog.params:
         yield p.var.name, prog.line
-    for st in _walk(prog.body):
+    for st in s.walk(prog.body):
         if isinstance(st, s.Decl):
             for v, _ in st.items:
                 yield v.name, st.line
@@ -49,21 +49,6 @@ def declared_names(prog: s.Program) -> Iterator[tuple[str, int]]:
             t = st.target if isinstance(st, s.Assign) else st.var
             v = t if isinstance(t, s.Var) else t.var
             yield v.name, st.line
-
-
-def _walk(body: tuple[s.Stmt, ...]) -> Iterator[s.Stmt]:
-    for st in body:
-        yield st
-        if isinstance(st, s.If):
-            yield from _walk(st.then)
-            yield from _walk(st.orelse)
-        elif isinstance(st, s.While | s.DoUntil | s.For):
-            yield from _walk(st.body)
-        elif isinstance(st, s.Case):
-            for _, b in st.clauses:
-                yield from _walk(b)
-            if st.otherwise:
-                yield from _walk(st.otherwise)
 
 
 def reserved_problems(prog: s.Program) -> Iterator[tuple[int, str]]:

@@ -9,6 +9,7 @@ that collide (check.py), the parser keeps them whole.
 from __future__ import annotations
 
 import functools
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from importlib import resources
 from typing import Any
@@ -223,6 +224,22 @@ class Program:
 class Module:
     file: str
     programs: tuple[Program, ...] = field(default=())
+
+
+def walk(body: tuple[Stmt, ...]) -> Iterator[Stmt]:
+    """Every statement of a body, nested ones included, in order."""
+    for st in body:
+        yield st
+        if isinstance(st, If):
+            yield from walk(st.then)
+            yield from walk(st.orelse)
+        elif isinstance(st, While | DoUntil | For):
+            yield from walk(st.body)
+        elif isinstance(st, Case):
+            for _, b in st.clauses:
+                yield from walk(b)
+            if st.otherwise:
+                yield from walk(st.otherwise)
 
 
 # ---------------------------------------------------------------- the parser

@@ -218,13 +218,13 @@ async def test_a_line_of_129_bytes_is_refused_without_a_string_over_128(
 def _jog_path_brakes(sources: dict[str, str]) -> bool:
     """Does the server task's jog handler BRAKE (which can stop the jog it just queued)?"""
     from sim_controller.vplus import syntax
-    from sim_controller.vplus.check import _walk
 
     for name, text in sources.items():
         for prog in syntax.parse(text, name).programs:
             if prog.name == "cs.jog":
                 return any(
-                    isinstance(st, syntax.Instr) and st.name == "brake" for st in _walk(prog.body)
+                    isinstance(st, syntax.Instr) and st.name == "brake"
+                    for st in syntax.walk(prog.body)
                 )
     raise AssertionError("no cs.jog")
 
@@ -255,7 +255,6 @@ async def test_a_longer_second_run_does_not_extend_arrays_the_motion_task_read(
         assert await client.ask(f"START {seq + 3} {run}") == f"OK {seq + 3}"
         dones = [await client.line(timeout=3) for _ in range(n - 1)]
         assert all(d.startswith(f"DONE {run} ") for d in dones)
-        x, y, z, yaw = HOME  # back to the start for the next run
         assert await client.ask(f"JOGW {seq + 4} 0 {2.0 * (n - 1):.3f} 0 0 200") == f"OK {seq + 4}"
         await ctl.wait_until(lambda: not ctl.arm.moving(), timeout=3)
     assert ctl.errors == []
