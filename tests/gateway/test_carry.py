@@ -346,22 +346,24 @@ async def test_the_gateway_killed_mid_run_leaves_a_consistent_journal_and_resume
         rows = con.execute("SELECT COUNT(*) FROM robot_segments").fetchone()[0]
     # The progress line counts a segment once the done lines confirm it; the journal, once
     # every robot's DONE (its times and pose) is in too, which may come a cycle later.
-    assert kill_at - 1 <= completed <= released <= completed + 2
-    assert rows >= 2 * completed
+    counts = f"killed at {kill_at}: completed {completed}, released {released}, rows {rows}"
+    assert kill_at - 1 <= completed <= released <= completed + 2, counts
+    assert rows >= 2 * completed, counts
     journal = Journal(db)
     try:
         row = journal.runs()[0]
         assert row.outcome == "running"  # it never ended: killed
         await rig.reset()
         states = await rig.states()
-        assert len({st.segment for st in states.values()}) == 1  # at a common boundary
+        at = {name: st.segment for name, st in states.items()}
+        assert len(set(at.values())) == 1, at  # at a common boundary
         carry = Carry(
             rig.cfg, journal, cell_text=cell_file.read_text(), options=CarryOptions(line_lag_s=0.1)
         )
         result = await carry.resume(row.id)
-        assert result.outcome == "done"
+        assert result.outcome == "done", result
         done = journal.executions(result.run_id)
-        assert len(done) == len(set(done))
+        assert len(done) == len(set(done)), done
         for robot in ("r1", "r2"):
             assert sorted(s for s, r in done if r == robot) == list(range(1, SEGMENTS + 1))
     finally:
