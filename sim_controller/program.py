@@ -24,6 +24,7 @@ from protocol.messages import ErrorCode, Message, StateFlag, Trigger
 from sim_controller.arm import Motion, SimArm
 from sim_controller.kinematics import Unreachable
 from sim_controller.signals import SignalBus
+from sim_controller.vplus import facts
 
 Send = Callable[[Message], None]
 
@@ -381,11 +382,12 @@ class ControllerProgram:
             return
         try:
             stall, self.stall = self.stall, 0.0
+            # A point without a speed moves at the program's ALWAYS speed (SPEED 100 %, as
+            # cs.segment leaves it), its DURATION a minimum: a short segment still takes
+            # the time the arm's acceleration needs.
+            speed = target.speed if target.speed > 0 else facts.MAX_CARTESIAN_MMPS
             motion = self.arm.move_linear(
-                (target.x, target.y, target.z, target.yaw),
-                target.speed,
-                target.duration + stall,
-                at,
+                (target.x, target.y, target.z, target.yaw), speed, target.duration + stall, at
             )
         except Unreachable as exc:
             code = ErrorCode.JOINT_LIMIT if exc.joint_limit else ErrorCode.UNREACHABLE

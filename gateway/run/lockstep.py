@@ -100,7 +100,6 @@ class _Robot:
     tcp_times: dict[int, float] = field(default_factory=dict)  # unit -> its TCP DONE's time
     line_level: bool | None = None  # the line's last level read
     line_changed_at: float = 0.0  # when that level was first read
-    tcp_at_change: int = 0  # tcp_done when the line last changed
 
     @property
     def done(self) -> int:
@@ -178,7 +177,6 @@ class Lockstep:
             st.line_seen = st.tcp_done = before
             st.tcp_times.clear()
             st.line_level, st.line_changed_at = None, self.clock()
-            st.tcp_at_change = before
         for seen in self.dones.values():
             seen.clear()
         try:
@@ -320,7 +318,6 @@ class Lockstep:
             level = levels[self.map.done_offset[name]]
             if level != st.line_level:
                 st.line_level, st.line_changed_at = level, now
-                st.tcp_at_change = st.tcp_done
             if level != parity(st.line_seen):  # the line changed: it confirms line_seen + 1
                 nxt = st.line_seen + 1
                 if nxt > self.released:
@@ -335,8 +332,11 @@ class Lockstep:
             still = now - st.line_changed_at > self.line_lag
             first = st.tcp_times.get(st.line_seen + 1, now)
             behind = st.tcp_done > st.line_seen and now - first > self.line_lag
-            if still and (behind or st.tcp_done - st.tcp_at_change >= 2):
-                # not followed TCP, or not changed at all while TCP counted two or more
+            if still and (behind or st.tcp_done - st.line_seen >= 2):
+                # not followed TCP, or two units behind it (a unit is released only once
+                # the one before is confirmed, so a working line is at most one behind;
+                # counted from what the line shows, not from when it last changed, as a
+                # report of the unit it shows may be read just after the line's change)
                 raise self._stop(
                     k,
                     f"done line stuck: unchanged for {1000 * (now - st.line_changed_at):.0f} ms "

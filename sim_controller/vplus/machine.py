@@ -198,6 +198,8 @@ class Machine:
         self._timer: asyncio.TimerHandle | None = None
         self._timer_at = math.inf
         self._running = False
+        self._again = False
+        self._backlog = False  # the last slice ended with a task still ready
         self.closed = False
         self.on_change: Callable[[], None] = lambda: None
         self.on_task_error: Callable[[int, VplusError], None] = lambda n, e: None
@@ -239,7 +241,8 @@ class Machine:
             return
         t = self.slice_at(self.loop.time() if at is None else at)
         if self._running and t <= self.now:
-            return  # the pass under way will look again
+            self._again = True  # from inside a slice: the next slice looks again
+            return
         self._arm(t)
 
     def _arm(self, t: float) -> None:
@@ -263,20 +266,29 @@ class Machine:
             return
         t0 = self.loop.time()
         c0 = time.thread_time() if self.record_passes else 0.0
-        due = self.slice_at(t0 - self.slice / 2)
-        # A pass that fires late (a busy event loop) runs the slices it missed, each at its
-        # own instant, so that the controller's statements keep pace with its clock.
+        # the slice this pass is for: the latest boundary at or before now (a timer armed
+        # at a boundary fires at it or after it)
+        due = self.origin + math.floor((t0 - self.origin) / self.slice + 1e-6) * self.slice
+        # A task that still had work when its slice ended (a backlog) is owed the slices a
+        # late pass (a busy event loop) missed: they run each at its own instant, so the
+        # controller's statements keep pace with its clock. After an idle wait only the
+        # slice that is due runs: nothing was owed meanwhile. What a predicate waits on
+        # (the arm, data, an event) is the state of now: it wakes a task only in the slice
+        # that is due, never in one caught up.
         first = max(self.now + self.slice, due - self.slice * (MAX_CATCH_UP - 1))
-        instants = (
-            [due]
-            if first >= due
-            else [first + i * self.slice for i in range(round((due - first) / self.slice) + 1)]
-        )
+        instants = [due]
+        if self._backlog and first < due:
+            count = round((due - first) / self.slice)
+            instants = [first + i * self.slice for i in range(count)] + [due]
         self._running = True
         try:
-            for t in instants:
+            for i, t in enumerate(instants):
+                last = i == len(instants) - 1
                 self.now = max(self.now, t)
-                if not self._run_slice():
+                self._backlog = self._run_slice(events=last)
+                if not self._backlog and not last:
+                    self.now = due
+                    self._backlog = self._run_slice(events=True)
                     break
         finally:
             self._running = False
@@ -285,8 +297,9 @@ class Machine:
         self._plan_next()
         self.on_change()
 
-    def _run_slice(self) -> bool:
-        """Run one slice; True if some task is still ready (it used the whole budget)."""
+    def _run_slice(self, events: bool = True) -> bool:
+        """Run one slice; True if some task is still ready (it used the whole budget).
+        ``events``: a wait on a predicate may end in it (else only a wait on a time)."""
         now = self.now
         for task in self.tasks:
             b = task.block
@@ -295,7 +308,7 @@ class Machine:
                 and b is not None
                 and (
                     (b.until is not None and now >= b.until - 1e-9)
-                    or (b.ready is not None and b.ready())
+                    or (events and b.ready is not None and b.ready())
                 )
             ):
                 task.state = TaskState.READY
@@ -315,6 +328,9 @@ class Machine:
 
     def _plan_next(self) -> None:
         wake = math.inf
+        if self._again:
+            self._again = False
+            wake = self.now + self.slice
         for task in self.tasks:
             if task.suspended:
                 continue

@@ -123,7 +123,7 @@ async def _timed_dones(impl: Implementation) -> list[tuple[str, ...]]:
                 f = (await asyncio.wait_for(reader.readline(), 3)).decode().split()
                 t0, t1 = float(f[3]), float(f[4])
                 pose = (f"{float(v):.3f}" for v in f[5:])  # "325" and "325.000" alike
-                out.append((f[0], f[1], f[2], f"{t1 - t0:.3f}", *pose))
+                out.append((f[0], f[1], f[2], f"{t1 - t0:.2f}", *pose))  # clocks in ms
         writer.close()
         return out
     finally:

@@ -258,3 +258,29 @@ async def test_a_longer_second_run_does_not_extend_arrays_the_motion_task_read(
         assert await client.ask(f"JOGW {seq + 4} 0 {2.0 * (n - 1):.3f} 0 0 200") == f"OK {seq + 4}"
         await ctl.wait_until(lambda: not ctl.arm.moving(), timeout=3)
     assert ctl.errors == []
+
+
+async def test_a_done_leaves_at_once_not_a_cycle_later() -> None:
+    """On a 16 ms cycle the server task sleeps until the next cycle, or until the motion
+    task posts a line (SET.EVENT): a DONE reaches the gateway within a slice or two."""
+    spec = SimControllerSpec(program=ProgramSpec(scan_period=0.016))
+    ctl = VplusController(spec)
+    await ctl.start()
+    try:
+        reader, writer = await asyncio.open_connection("127.0.0.1", ctl.port)
+        client = Client(reader, writer)
+        await session(client)
+        assert await client.ask("RUN 2 5 4 LEFTY") == "OK 2"
+        client.send(*points(5, 4))
+        assert (await client.ask("VERIFY 3 5")).startswith("LOADED 3 5 4 ")
+        assert await client.ask("ARM 4 5 FREE 0.5 1") == "OK 4"
+        assert await client.ask("START 5 5") == "OK 5"
+        loop = asyncio.get_running_loop()
+        late = []
+        for _ in range(3):
+            done = (await client.line()).split()
+            late.append(loop.time() - (ctl.machine.boot + float(done[4])))
+        writer.close()
+    finally:
+        await ctl.close()
+    assert max(late) < 0.004, late  # a 16 ms WAIT would leave up to 16 ms
