@@ -269,15 +269,26 @@ class Machine:
         # the slice this pass is for: the latest boundary at or before now (a timer armed
         # at a boundary fires at it or after it)
         due = self.origin + math.floor((t0 - self.origin) / self.slice + 1e-6) * self.slice
-        # A task that still had work when its slice ended (a backlog) is owed the slices a
-        # late pass (a busy event loop) missed: they run each at its own instant, so the
-        # controller's statements keep pace with its clock. After an idle wait only the
-        # slice that is due runs: nothing was owed meanwhile. What a predicate waits on
+        # A task that still had work when its slice ended (a backlog), or whose timed wait
+        # ended in them, is owed the slices a late pass (a busy event loop) missed: they
+        # run each at its own instant, so that the controller keeps its own time. After
+        # an idle wait only the slice that is due runs. What a predicate waits on
         # (the arm, data, an event) is the state of now: it wakes a task only in the slice
         # that is due, never in one caught up.
-        first = max(self.now + self.slice, due - self.slice * (MAX_CATCH_UP - 1))
+        earliest = due - self.slice * (MAX_CATCH_UP - 1)
+        first = max(self.now + self.slice, earliest)
+        if not self._backlog:  # nothing owed, unless a timed wake fell in the missed slices
+            owed = [
+                t.block.until
+                for t in self.tasks
+                if t.state is TaskState.WAITING
+                and t.block is not None
+                and t.block.until is not None
+                and self.now < t.block.until < due
+            ]
+            first = max(self.slice_at(min(owed)), earliest) if owed else due
         instants = [due]
-        if self._backlog and first < due:
+        if first < due:
             count = round((due - first) / self.slice)
             instants = [first + i * self.slice for i in range(count)] + [due]
         self._running = True
@@ -286,10 +297,6 @@ class Machine:
                 last = i == len(instants) - 1
                 self.now = max(self.now, t)
                 self._backlog = self._run_slice(events=last)
-                if not self._backlog and not last:
-                    self.now = due
-                    self._backlog = self._run_slice(events=True)
-                    break
         finally:
             self._running = False
         if self.record_passes:
