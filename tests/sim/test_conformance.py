@@ -8,10 +8,18 @@ readings may differ, and DONE lines (asynchronous) are compared as a set.
 from __future__ import annotations
 
 import asyncio
+import contextlib
+from collections.abc import AsyncIterator
 
 import pytest
 
-from sim_controller import Implementation, ProgramSpec, SimController, SimControllerSpec
+from sim_controller import (
+    AnyController,
+    Implementation,
+    ProgramSpec,
+    SimController,
+    SimControllerSpec,
+)
 
 HOME = (325.0, 275.0, 337.0, 90.0)
 
@@ -66,16 +74,27 @@ def _shape(line: str) -> tuple[str, ...]:
     return (verb,)
 
 
-async def _replies(
-    impl: Implementation, script: list[str]
-) -> tuple[list[tuple[str, ...]], set[str]]:
+@contextlib.asynccontextmanager
+async def _connected(
+    impl: Implementation,
+) -> AsyncIterator[tuple[AnyController, asyncio.StreamReader, asyncio.StreamWriter]]:
     spec = SimControllerSpec(program=ProgramSpec(scan_period=0.0), implementation=impl)
     ctl = SimController(spec)
     await ctl.start()
-    out: list[tuple[str, ...]] = []
-    dones: set[str] = set()
     try:
         reader, writer = await asyncio.open_connection("127.0.0.1", ctl.port)
+        yield ctl, reader, writer
+        writer.close()
+    finally:
+        await ctl.close()
+
+
+async def _replies(
+    impl: Implementation, script: list[str]
+) -> tuple[list[tuple[str, ...]], set[str]]:
+    out: list[tuple[str, ...]] = []
+    dones: set[str] = set()
+    async with _connected(impl) as (_, reader, writer):
         for line in script:
             writer.write(line.encode() + b"\n")
             if line.startswith("PT "):
@@ -87,9 +106,6 @@ async def _replies(
                     continue
                 out.append(_shape(got))
                 break
-        writer.close()
-    finally:
-        await ctl.close()
     return out, dones
 
 
@@ -103,11 +119,7 @@ async def test_both_controllers_answer_every_script_alike(name: str) -> None:
 
 async def _timed_dones(impl: Implementation) -> list[tuple[str, ...]]:
     """A TIMED run of two blocks of 3: the DONEs, their order, poses and times."""
-    spec = SimControllerSpec(program=ProgramSpec(scan_period=0.0), implementation=impl)
-    ctl = SimController(spec)
-    await ctl.start()
-    try:
-        reader, writer = await asyncio.open_connection("127.0.0.1", ctl.port)
+    async with _connected(impl) as (ctl, reader, writer):
         x, y, z, yaw = HOME
         lines = ["HELLO 1 1 5000", "RUN 2 3 7 LEFTY"] + [
             f"PT 3 {i} {x:.3f} {y - 2.0 * i:.3f} {z:.3f} {yaw:.3f} 0.000 {0.1 if i else 0:.3f}"
@@ -118,16 +130,13 @@ async def _timed_dones(impl: Implementation) -> list[tuple[str, ...]]:
             await asyncio.wait_for(reader.readline(), 3)
         out = []
         for level in (True, False):  # block 1 (odd: go high), block 2 (go low)
-            ctl.signals.signal(spec.program.go_input, level)
+            ctl.signals.signal(ctl.spec.program.go_input, level)
             for _ in range(3):
                 f = (await asyncio.wait_for(reader.readline(), 3)).decode().split()
                 t0, t1 = float(f[3]), float(f[4])
                 pose = (f"{float(v):.3f}" for v in f[5:])  # "325" and "325.000" alike
                 out.append((f[0], f[1], f[2], f"{t1 - t0:.2f}", *pose))  # clocks in ms
-        writer.close()
         return out
-    finally:
-        await ctl.close()
 
 
 async def test_both_controllers_report_a_timed_block_alike() -> None:
@@ -139,11 +148,7 @@ async def test_both_controllers_report_a_timed_block_alike() -> None:
 
 
 async def _estop_story(impl: Implementation) -> list[tuple[str, ...]]:
-    spec = SimControllerSpec(program=ProgramSpec(scan_period=0.0), implementation=impl)
-    ctl = SimController(spec)
-    await ctl.start()
-    try:
-        reader, writer = await asyncio.open_connection("127.0.0.1", ctl.port)
+    async with _connected(impl) as (ctl, reader, writer):
 
         async def ask(line: str) -> tuple[str, ...]:
             writer.write(line.encode() + b"\n")
@@ -155,10 +160,7 @@ async def _estop_story(impl: Implementation) -> list[tuple[str, ...]]:
         out += [await ask("GETSTATE 2"), await ask("RESET 3"), await ask("JOGJ 4 1 5 10")]
         ctl.set_estop(False)
         out += [await ask("JOGJ 5 1 5 10"), await ask("RESET 6"), await ask("GETSTATE 7")]
-        writer.close()
         return out
-    finally:
-        await ctl.close()
 
 
 async def test_both_controllers_handle_an_estop_alike() -> None:
