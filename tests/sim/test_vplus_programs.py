@@ -20,18 +20,22 @@ OLD = Path(__file__).parent / "old_vplus"
 HOME = (325.0, 275.0, 337.0, 90.0)  # the simulated arm's home pose (x, y, z, yaw)
 
 
-def old_sources(raw: bool = False) -> dict[str, str]:
-    if raw:  # as they were, reserved words and all
-        import subprocess
+# The renames that let the old programs load, undone: as they were (reserved words and all).
+UNRENAMED = (
+    ("cs.estop(isopen)", "cs.estop(open)"), ("        isopen = ", "        open = "),
+    ("cs.fmt(v, $s)", "cs.fmt(value, $s)"), ("$ENCODE(/F16.3, v)", "$ENCODE(/F16.3, value)"),
+    ("dist, turn, trig, lft,", "off, turn, trig, lefty,"), ("first, final, k,", "first, last, k,"),
+)  # fmt: skip
 
-        return {
-            f"old/{n}": subprocess.run(
-                ["git", "show", f"652a0a5:protocol/vplus/{n}"], capture_output=True, text=True,
-                check=True, cwd=Path(__file__).parent,
-            ).stdout
-            for n in program_files()
-        }  # fmt: skip
-    return {str(p): p.read_text() for p in sorted(OLD.glob("*.v2"))}
+
+def old_sources(raw: bool = False) -> dict[str, str]:
+    texts = {str(p): p.read_text() for p in sorted(OLD.glob("*.v2"))}
+    if raw:
+        for name, text in texts.items():
+            for renamed, was in UNRENAMED:
+                text = text.replace(renamed, was)
+            texts[name] = text
+    return texts
 
 
 class Client:
@@ -85,12 +89,15 @@ async def session(client: Client) -> None:
     assert (await client.ask("HELLO 1 1 5000")).startswith("WELCOME 1 1 ")
 
 
-def test_the_old_programs_do_not_load_reserved_words_named_variables() -> None:
-    async def go() -> None:
-        with pytest.raises(VplusLoadError, match="is a reserved word"):
-            VplusController(SimControllerSpec(), sources=old_sources(raw=True))
+async def test_the_old_programs_do_not_load_reserved_words_named_variables() -> None:
+    with pytest.raises(VplusLoadError, match="is a reserved word"):
+        VplusController(SimControllerSpec(), sources=old_sources(raw=True))
+    from sim_controller.vplus.check import check_texts
 
-    asyncio.run(go())
+    named = {p.message.split("'")[1] for p in check_texts(old_sources(raw=True))
+             if "reserved word" in p.message}  # fmt: skip
+    assert named == {"open", "value", "lefty", "off", "last"}
+    assert not [p for p in check_texts(old_sources()) if "reserved word" in p.message]
 
 
 @pytest.mark.parametrize("which", ["old", "new"])
