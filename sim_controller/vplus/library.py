@@ -9,6 +9,7 @@ applies V+'s rules for them. SEMANTICS.md lists every one with its source.
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
@@ -504,6 +505,20 @@ def i_brake(c: Builder, st: s.Instr) -> Op:
     return op
 
 
+def i_accel(c: Builder, st: s.Instr) -> Op:
+    """ACCEL (profile) acc, dec: percent of the arm's acceleration. NOT CONFIRMED how a
+    Cobra scales its ramps by it: the simulator accepts and ignores it (it keeps the
+    arm's own accelerations), so that programs that set it run."""
+    evs = [c.expr(t) for t in _terms(st) if not isinstance(t, s.Paren)]
+
+    def op(f: Frame) -> None:
+        for e in evs:
+            if real(e(f)) <= 0:
+                raise _err(facts.ILLEGAL_VALUE, "*Illegal value*: ACCEL")
+
+    return op
+
+
 def i_enable(c: Builder, st: s.Instr) -> Op:
     _, words = _words(_terms(st))
 
@@ -846,6 +861,27 @@ def _encode_fn(c: Builder, e: s.Func) -> Ev:
     return _encoder(c, items)
 
 
+def _lngb_str(x: Any) -> str:
+    """$LNGB: a 32-bit integer as 4 bytes, most significant first."""
+    return struct.pack(">i", int(real(x))).decode("latin-1")
+
+
+def _lngb(sv: Any) -> float:
+    """LNGB: 4 bytes, most significant first, as a signed 32-bit integer."""
+    raw = string(sv).encode("latin-1")[:4].rjust(4, b"\0")
+    return float(struct.unpack(">i", raw)[0])
+
+
+def _fltb_str(x: Any) -> str:
+    """$FLTB: a real as 4 bytes of IEEE single precision, most significant first."""
+    return struct.pack(">f", real(x)).decode("latin-1")
+
+
+def _fltb(sv: Any) -> float:
+    raw = string(sv).encode("latin-1")[:4].rjust(4, b"\0")
+    return float(struct.unpack(">f", raw)[0])
+
+
 def _min(*a: Any) -> float:
     return min(real(x) for x in a)
 
@@ -889,6 +925,10 @@ FUNCTIONS: dict[str, FnBuilder] = {
     "dx": _pure(_component(0), (1, 1)),
     "dy": _pure(_component(1), (1, 1)),
     "dz": _pure(_component(2), (1, 1)),
+    "$lngb": _pure(_lngb_str, (1, 1)),
+    "lngb": _pure(_lngb, (1, 1)),
+    "$fltb": _pure(_fltb_str, (1, 1)),
+    "fltb": _pure(_fltb, (1, 1)),
 }
 
 
@@ -957,6 +997,7 @@ INSTRUCTIONS: dict[str, Callable[[Builder, s.Instr], Op]] = {
     "departs": i_depart(True),
     "break": i_break,
     "brake": i_brake,
+    "accel": i_accel,
     "enable": i_enable,
     "disable": i_disable,
     "signal": i_signal,

@@ -17,18 +17,20 @@ from sim_controller.vplus.machine import Machine
 
 # V+ reserved words: its instruction, function and keyword names cannot name variables
 # [UG p.99]. This is the part of the list that programs are likely to collide with (from
-# the Reference Guide's index); NOT CONFIRMED to be complete.
+# the Reference Guide's index); NOT CONFIRMED to be complete, nor exact: `stop`, `delay`,
+# `mode` and `status` are left out, as public V+ derived from Adept's own code uses them
+# as variable names.
 RESERVED = frozenset(
     """
     above abs accel align alter always and any appro appros asc atan2 attach base below
     brake break by call case close closei coarse com config cos cpoff cpon cycle.end
-    decompose defined delay depart departs detach disable distance do drive duration
-    else enable end error execute false fine flip for frame goto halt hand here if
-    inrange int inverse joint kill last lefty len lock max min mmps mod move moves movet
-    noflip nonull not null of off on open openi or pause pi pos power prompt read relax
-    release return righty robot rx ry rz scale select set shift sig signal sign sin
-    single speed sqr sqrt state step stop switch task then timer to tool trans true type
-    until val value wait while write xor band bor bxor fract iostat
+    decompose defined depart departs detach disable distance do drive duration else
+    enable end error execute false fine flip for frame goto halt hand here if inrange
+    int inverse joint kill last lefty len lock max min mmps mod move moves movet noflip
+    nonull not null of off on open openi or pause pi pos power prompt read relax release
+    return righty robot rx ry rz scale select set shift sig signal sign sin single speed
+    sqr sqrt state step switch task then timer to tool trans true type until val value
+    wait while write xor band bor bxor fract iostat
     """.split()  # noqa: SIM905 - a word list is easier to read and extend as text
 )
 

@@ -57,3 +57,12 @@ def test_export_fills_one_robots_configuration_from_the_cell_file(tmp_path: Path
     assert cellsync("vplus", "check", str(target)).returncode == 0
     bad = cellsync("vplus", "export", "--robot", "r9", "-o", str(tmp_path / "x.v2"))
     assert bad.returncode != 0 and "r9" in bad.stdout + bad.stderr
+
+
+def test_constructs_of_public_v_plus_code_parse_and_check() -> None:
+    """Labels alone on a line, WAIT n, SIGNAL (n), ACCEL (1) a, d, LOCAL #points, 1E-03,
+    $LNGB: forms that public V+ servers derived from Adept's code use."""
+    sample = str(Path(__file__).parent / "public_constructs.v2")
+    assert cellsync("vplus", "check", "--syntax", sample).returncode == 0
+    out = cellsync("vplus", "check", sample)
+    assert (out.returncode, out.stdout) == (0, "")

@@ -444,3 +444,12 @@ async def test_duration_applies_once_or_always(make: Callable[..., Rig]) -> None
     assert g["once"] == pytest.approx(0.3, abs=0.02)
     assert g["after"] < 0.15  # DURATION without ALWAYS: the next motion only
     assert g["both"] == pytest.approx(0.4, abs=0.03)  # ALWAYS: each of the two
+
+
+async def test_binary_conversions_and_accel(make: Callable[..., Rig]) -> None:
+    rig = make(
+        ".PROGRAM t.main()\n    $b = $LNGB(-2)\n    n = LNGB($b)\n    k = LEN($b)\n"
+        "    x = FLTB($FLTB(1.5))\n    ACCEL (1) 50, 50\n.END\n"
+    )
+    await rig.run()
+    assert (rig.g["n"], rig.g["k"], rig.g["x"]) == (-2.0, 4.0, 1.5) and rig.errors == []
