@@ -210,6 +210,54 @@ class VplusController:
     def stall_next_segment(self, seconds: float) -> None:
         self.hw.robot.stall = seconds
 
+    def garble_next_point(self) -> None:
+        """The next PT line arrives with one digit of its x changed (a corrupted byte that
+        still parses): the controller holds a point the gateway did not send."""
+        self.net.tap = _PointTap(garble=True).feed
+
+    def swallow_last_point(self) -> None:
+        """The last PT line before the next VERIFY never arrives: one point short."""
+        self.net.tap = _PointTap(garble=False).feed
+
+
+class _PointTap:
+    """Incoming bytes, line by line, with one PT line altered or dropped (once)."""
+
+    def __init__(self, garble: bool) -> None:
+        self.garble = garble
+        self.done = False
+        self.partial = b""
+        self.held: bytes | None = None  # a PT line kept back until the next line shows
+
+    def feed(self, data: bytes) -> bytes:
+        *lines, self.partial = (self.partial + data).split(b"\n")
+        out = []
+        for line in lines:
+            out += self._line(line + b"\n")
+        return b"".join(out)
+
+    def _line(self, line: bytes) -> list[bytes]:
+        if self.done:
+            return [line]
+        is_point = line.startswith(b"PT ")
+        if self.garble:
+            if not is_point:
+                return [line]
+            f = line.split(b" ")
+            x = f[4]
+            last = x[-1:]
+            f[4] = x[:-1] + (b"1" if last != b"1" else b"2")
+            self.done = True
+            return [b" ".join(f)]
+        held, self.held = self.held, None
+        if is_point:
+            self.held = line
+            return [held] if held is not None else []
+        if line.startswith(b"VERIFY ") and held is not None:
+            self.done = True
+            return [line]  # the point before it swallowed
+        return ([held] if held is not None else []) + [line]
+
 
 # The port the programs' FOPEN names; the simulator binds whatever port the spec asks
 # for (0: ephemeral) and maps this one onto it.

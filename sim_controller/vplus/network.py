@@ -64,6 +64,7 @@ class NetStack:
         self.accepted = 0
         self.lines_read = 0
         self.on_connect: Callable[[], None] = lambda: None
+        self.tap: Callable[[bytes], bytes] | None = None  # fault hook: what arrives, altered
         self._listening = asyncio.Event()
 
     @property
@@ -125,6 +126,10 @@ class NetStack:
                     break
                 if handle not in self.clients:
                     return  # dropped by FCMND meanwhile
+                if self.tap is not None:
+                    data = self.tap(data)
+                    if not data:
+                        continue
                 unit.events.append(("data", handle, data))
                 self.machine.poke()
         finally:

@@ -384,3 +384,27 @@ def test_checking_a_point_path_at_once_agrees_with_building_every_line(
     except ProtocolError as exc:
         got = str(exc)
     assert (got is None) == (expected is None), (got, expected)
+
+
+@pytest.mark.parametrize(
+    ("fault", "found"),
+    [
+        ("garble_next_point", r"controller holds 5 points with checksum \d+/\d+, sent 5 with"),
+        ("swallow_last_point", r"controller holds 4 points with checksum \d+/\d+, sent 5 with"),
+    ],
+)
+async def test_a_download_the_controller_holds_differently_is_refused_before_arm(
+    sim: SimController, link: ControllerLink, fault: str, found: str
+) -> None:
+    """The count and checksum check after each chunk, alone: the controller accepts every
+    line (no load error), but what it holds is not what was sent."""
+    path = square((await link.get_state()).pose)
+    getattr(sim, fault)()
+    with pytest.raises(DownloadFailed, match=found):
+        await PointDownload(link, 12, path, ArmConfig.LEFTY).open()
+    run = sim.program.run
+    assert run is not None and run.phase.value == "loading"  # never armed
+    start = sim.arm.joints()
+    with pytest.raises(ControllerRefused):  # and nothing moves: no START is possible
+        await link.ok(m.Start, run=12)
+    assert sim.arm.joints() == start
