@@ -85,7 +85,8 @@ class Compiler:
         self.scope = Scope(machine, prog)
         self.code = Code(prog.name, prog.file, prog.params)
         self.labels: dict[int, int] = {}
-        self.gotos: list[tuple[int, int, int]] = []  # (op index, label, line)
+        # (op index, label, line, the op that jumps to the label's index)
+        self.gotos: list[tuple[int, int, int, Callable[[int], Op]]] = []
         self._hidden = 0
 
     # ---------------------------------------------------------------- output
@@ -108,11 +109,10 @@ class Compiler:
     def compile(self) -> Code:
         self.block(self.prog.body)
         self.emit(_ret, self.prog.end_line)
-        for at, label, line in self.gotos:
+        for at, label, line, make in self.gotos:
             if label not in self.labels:
                 raise VplusLoadError(self.prog.file, line, f"GOTO {label}: no such step label")
-            target = self.labels[label]
-            self.patch(at, _jump(target))
+            self.patch(at, make(self.labels[label]))
         return self.code
 
     # ---------------------------------------------------------------- statements
@@ -152,7 +152,7 @@ class Compiler:
 
     def st_Goto(self, st: s.Goto) -> None:
         at = self.emit(_nop, st.line)
-        self.gotos.append((at, st.label, st.line))
+        self.gotos.append((at, st.label, st.line, _jump))
 
     def st_Return(self, st: s.Return) -> None:
         self.emit(_ret, st.line)
@@ -172,23 +172,15 @@ class Compiler:
     def st_IfGoto(self, st: s.IfGoto) -> None:
         cond = self.expr(st.cond)
         at = self.emit(_nop, st.line)
-        self.gotos.append((at, st.label, st.line))
-        jump_at = at
 
-        def fix(target: int) -> Op:
+        def jump_if(target: int) -> Op:
             def op(f: Frame) -> None:
                 if truth(cond(f)):
                     f.pc = target
 
             return op
 
-        self._late.append((jump_at, st.label, fix))
-
-    @property
-    def _late(self) -> list[tuple[int, int, Callable[[int], Op]]]:
-        if not hasattr(self, "_late_list"):
-            self._late_list: list[tuple[int, int, Callable[[int], Op]]] = []
-        return self._late_list
+        self.gotos.append((at, st.label, st.line, jump_if))
 
     def st_While(self, st: s.While) -> None:
         cond = self.expr(st.cond)
@@ -712,8 +704,4 @@ _FAST: dict[str, Callable[[float, float], float]] = {
 
 
 def compile_program(machine: Machine, prog: s.Program) -> Code:
-    c = Compiler(machine, prog)
-    code = c.compile()
-    for at, label, fix in c._late:
-        code.ops[at] = fix(c.labels[label])
-    return code
+    return Compiler(machine, prog).compile()
