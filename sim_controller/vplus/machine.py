@@ -29,6 +29,11 @@ if TYPE_CHECKING:
 
 log = structlog.get_logger("sim.vplus")
 
+# Instants on the slice grid are compared with this tolerance, in slices: loop times are
+# large (thousands of seconds), so a boundary recomputed by subtraction is off by ~1e-12 s,
+# over 1e-9 of a 1 ms slice; 1e-6 of a slice (a nanosecond) absorbs that.
+GRID_EPS = 1e-6
+
 # The most slices one late pass runs to catch up (8 ms of a CX's CPU); beyond that the
 # controller is late, as the bench reports.
 MAX_CATCH_UP = 8
@@ -211,12 +216,12 @@ class Machine:
 
     def slice_at(self, t: float) -> float:
         """The first slice boundary at or after ``t``."""
-        n = math.ceil((t - self.origin) / self.slice - 1e-9)
+        n = math.ceil((t - self.origin) / self.slice - GRID_EPS)
         return self.origin + n * self.slice
 
     def next_cycle(self, t: float) -> float:
         """The start of the next major cycle after ``t`` (bare WAIT)."""
-        n = math.floor((t - self.origin) / self.cycle + 1e-9) + 1
+        n = math.floor((t - self.origin) / self.cycle + GRID_EPS) + 1
         return self.origin + n * self.cycle
 
     def timer(self) -> float:
@@ -268,7 +273,7 @@ class Machine:
         c0 = time.thread_time() if self.record_passes else 0.0
         # the slice this pass is for: the latest boundary at or before now (a timer armed
         # at a boundary fires at it or after it)
-        due = self.origin + math.floor((t0 - self.origin) / self.slice + 1e-6) * self.slice
+        due = self.origin + math.floor((t0 - self.origin) / self.slice + GRID_EPS) * self.slice
         # A task that still had work when its slice ended (a backlog), or whose timed wait
         # ended in them, is owed the slices a late pass (a busy event loop) missed: they
         # run each at its own instant, so that the controller keeps its own time. After
