@@ -476,20 +476,14 @@ class Compiler:
         array = self.array(e.var)
         key = self.key(e.index)
         name = e.var.name
-        if self._is_global(name):
-            readers = self.machine.array_readers.setdefault(name, set())
-
-            def read_global(f: Frame) -> Any:
-                readers.add(f.task.number)
-                k = key(f)
-                try:
-                    return array(f, False)[k]
-                except KeyError:
-                    raise undefined(f"{name}[{k}]") from None
-
-            return read_global
+        # a global array's readers, for the extension check in store()
+        readers = (
+            self.machine.array_readers.setdefault(name, set()) if self._is_global(name) else None
+        )
 
         def read(f: Frame) -> Any:
+            if readers is not None:
+                readers.add(f.task.number)
             k = key(f)
             try:
                 return array(f, False)[k]
