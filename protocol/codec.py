@@ -28,7 +28,7 @@ class _Spec:
 
 
 def _spec(cls: type[Message]) -> _Spec:
-    hints = typing.get_type_hints(cls, vars(m))
+    hints = typing.get_type_hints(cls)
     fields = dataclasses.fields(cls)  # type: ignore[arg-type]
     kinds = tuple(f.metadata["kind"] for f in fields)
     for kind in kinds[:-1]:
@@ -93,7 +93,7 @@ def decode(line: bytes, sender: Role) -> Message:
         raise ProtocolError(f"unknown verb {verb!r} from the {sender.value}", line)
     n = len(spec.names)
     if spec.has_text:
-        tokens = rest.split(None, n - 1) if n > 1 else [rest.strip(" ")]
+        tokens = rest.split(None, n - 1)  # the last token keeps its inner spaces
         if len(tokens) == n - 1:
             tokens.append("")  # empty free text
     else:

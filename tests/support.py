@@ -82,8 +82,8 @@ def sim_config(scan_s: float | None = None, jitter_s: float | None = None,
 
 async def download_and_arm(link: ControllerLink, run_id: int, path: list[PathPoint],
                            trigger: Trigger, config: ArmConfig = ArmConfig.LEFTY,
-                           tolerance: float = 0.1) -> None:  # fmt: skip
+                           tolerance: float = 0.1, block: int = 1) -> None:  # fmt: skip
     """A run's point list downloaded (count and checksum confirmed) and ARMed; START is
     the caller's, once every controller is armed."""
     await PointDownload(link, run_id, path, config).open()
-    await link.ok(m.Arm, run=run_id, trigger=trigger, tolerance=tolerance, block=1)
+    await link.ok(m.Arm, run=run_id, trigger=trigger, tolerance=tolerance, block=block)

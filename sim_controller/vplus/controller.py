@@ -219,6 +219,23 @@ class VplusController:
         """The last PT line before the next VERIFY never arrives: one point short."""
         self.net.tap = _PointTap(garble=False).feed
 
+    def misreport_loaded(self, count: int = 0, sum_a: int = 0, sum_b: int = 0) -> None:
+        """The next LOADED reply leaves with its count and checksum halves offset by these
+        (a controller whose report is wrong although it holds what was sent): each check
+        of the download tested on its own."""
+        deltas = (count, sum_a, sum_b)
+
+        def alter(data: bytes) -> bytes:
+            if not data.startswith(b"LOADED "):
+                return data
+            self.net.out_tap = None
+            f = data.split()
+            for k, d in enumerate(deltas, start=3):
+                f[k] = str(int(f[k]) + d).encode()
+            return b" ".join(f) + data[len(data.rstrip()) :]
+
+        self.net.out_tap = alter
+
 
 class _PointTap:
     """Incoming bytes, line by line, with one PT line altered or dropped (once)."""

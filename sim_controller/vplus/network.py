@@ -65,6 +65,7 @@ class NetStack:
         self.lines_read = 0
         self.on_connect: Callable[[], None] = lambda: None
         self.tap: Callable[[bytes], bytes] | None = None  # fault hook: what arrives, altered
+        self.out_tap: Callable[[bytes], bytes] | None = None  # fault hook: what leaves, altered
         self._listening = asyncio.Event()
 
     @property
@@ -247,6 +248,8 @@ class NetStack:
             unit.status = facts.NETWORK_CLOSED
             return
         data = text.encode("latin-1", "replace")
+        if self.out_tap is not None:
+            data = self.out_tap(data)
         if self.reply_delay > 0:
             self.machine.loop.call_later(self.reply_delay, _write, client.writer, data)
         else:

@@ -19,6 +19,7 @@ import pytest
 
 from gateway.config import load_cell, sim_text_with_ports
 from gateway.simcell.wiring import SimulatedCell
+from tests.gateway.lockstep_rig import rig  # noqa: F401  # the lockstep rig fixture
 from tests.support import cellsync, edited, spawn_cellsync
 
 

@@ -4,112 +4,22 @@ simulated I/O module over each backend, faults injected at chosen segments."""
 from __future__ import annotations
 
 import asyncio
-from collections.abc import AsyncIterator
-from dataclasses import dataclass, replace
 
 import pytest
 
-from drivers.download import PathPoint
-from drivers.io.base import IoBackend
-from gateway.config import CellConfig, IoConfig
-from gateway.run.cell import Cell
-from gateway.run.iomap import IoMap, make_io
+from gateway.run.iomap import IoMap
 from gateway.run.lockstep import Lockstep, LockstepFault
-from gateway.simcell.wiring import SimulatedCell
 from protocol import messages as m
-from protocol.messages import ArmConfig, StateFlag, Trigger
-from sim_controller import SimController
-from tests.support import download_and_arm, sim_config
-
-RUN = 77
-SEGMENTS = 6
-STEP_MM = 4.0
-DEADLINE = 2.0
-
-IO_BACKENDS = {
-    "memory": IoConfig("memory", {"module": "lockstep"}),
-    "modbus-tcp": IoConfig("modbus-tcp", {"host": "127.0.0.1", "port": 1}),
-    "modbus-rtu": IoConfig("modbus-rtu", {"device": "/dev/null"}),
-    "serial-gpio": IoConfig("serial-gpio", {"device": "/dev/null"}),
-}
-
-
-@dataclass
-class Rig:
-    sim: SimulatedCell
-    cell: Cell
-    io: IoBackend
-    engine: Lockstep
-    cfg: CellConfig
-
-    def ctl(self, name: str) -> SimController:
-        return self.sim.controllers[name]
-
-    async def arm(self, durations: dict[tuple[str, int], float] | None = None) -> None:
-        """Download a path of SEGMENTS small steps to each robot, ARM on IO, START."""
-        await self.engine.prepare(1)
-        for name, link in self.cell.links.items():
-            st = await link.get_state()
-            x, y, z, yaw = st.pose
-            path = [PathPoint(x, y, z, yaw)] + [
-                PathPoint(x + STEP_MM * k, y, z, yaw, speed=200.0,
-                          duration=(durations or {}).get((name, k), 0.0))
-                for k in range(1, SEGMENTS + 1)
-            ]  # fmt: skip
-            cfg = ArmConfig.LEFTY if st.state_flags & StateFlag.LEFTY else ArmConfig.RIGHTY
-            await download_and_arm(link, self.engine.run_id, path, Trigger.IO, cfg)
-        await self.engine.confirm_ready()
-        for link in self.cell.links.values():
-            await link.ok(m.Start, run=self.engine.run_id)
-
-    async def held(self) -> list[int]:
-        """Wait until both arms stand still; the last segment each completed."""
-        for name in self.cell.links:
-            ctl = self.ctl(name)
-            await ctl.wait_until(lambda c=ctl: not c.arm.moving(), timeout=5)
-        done = []
-        for link in self.cell.links.values():
-            done.append((await link.get_state()).segment)
-        return done
-
-
-@pytest.fixture
-async def rig(request: pytest.FixtureRequest) -> AsyncIterator[Rig]:
-    backend, scan = getattr(request, "param", ("modbus-tcp", 0.0))
-    cfg = sim_config(
-        scan_s=scan, jitter_s=scan / 8, io=replace(IO_BACKENDS[backend], timeout_s=0.2)
-    )
-    if backend == "serial-gpio":  # one pin is one line: go on 0-1, done on 2-3
-        robots = tuple(replace(r, io=replace(r.io, done=r.io.done + 2)) for r in cfg.robots if r.io)
-        cfg = replace(cfg, robots=robots)
-    async with SimulatedCell(cfg, ephemeral=True) as sim:
-        live = sim.config()
-        assert live.io is not None
-        async with Cell(live) as cell:
-            io = make_io(live)
-            await io.open()
-            engine = Lockstep(io, IoMap.from_config(live), run_id=RUN, links=cell.links,
-                              io_timeout_s=0.2, line_lag_s=0.1)  # fmt: skip
-            try:
-                yield Rig(sim, cell, io, engine, live)
-            finally:
-                engine.close()
-                await io.close()
-
-
-def assert_held_after(rig: Rig, fault: LockstepFault, done: list[int]) -> None:
-    """The invariants after any fault: released no more, robots within one segment."""
-    assert rig.engine.fault is fault
-    assert max(done) - min(done) <= 1, done
-    assert max(done) <= fault.segment, (done, fault.segment)
-
-
-async def expect_no_more_release(rig: Rig, k: int) -> None:
-    module = rig.sim.module
-    writes = module.writes if module is not None else 0
-    with pytest.raises(LockstepFault):
-        await rig.engine.step(k, DEADLINE)
-    assert (module.writes if module is not None else 0) == writes
+from protocol.messages import StateFlag
+from tests.gateway.lockstep_rig import (
+    DEADLINE,
+    IO_BACKENDS,
+    RUN,
+    SEGMENTS,
+    Rig,
+    assert_held_after,
+    expect_no_more_release,
+)
 
 
 @pytest.mark.parametrize(

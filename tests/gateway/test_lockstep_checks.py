@@ -1,0 +1,462 @@
+"""Each check of the lockstep engine on its own, on the simulated cell.
+
+Every test breaks exactly one condition while every other defence would pass, and asserts
+the specific outcome: which fault (its exact reason), which robot, which segment, and that
+no go write left after it. The end-state invariants (robots at most one segment apart) are
+test_lockstep.py's; here each test is what fails when that one check is gone.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+import pytest
+
+from drivers.link import ControllerLink, LinkState
+from gateway.run.lockstep import LockstepFault, SegmentRecord, parity
+from gateway.run.vocabulary import DoneVia
+from protocol import messages as m
+from protocol.messages import Trigger
+from tests.gateway.lockstep_rig import DEADLINE, RUN, SEGMENTS, STEP_MM, Rig
+
+
+def writes(rig: Rig) -> int:
+    assert rig.sim.module is not None
+    return rig.sim.module.writes
+
+
+def go_levels(rig: Rig) -> list[bool]:
+    assert rig.sim.module is not None
+    first, n = rig.engine.map.go_first, rig.engine.map.go_count
+    return rig.sim.module.outputs[first : first + n]
+
+
+async def refused(rig: Rig, k: int, deadline: float = DEADLINE) -> LockstepFault:
+    """step(k) fails; nothing was written to the go lines meanwhile."""
+    before = writes(rig)
+    with pytest.raises(LockstepFault) as info:
+        await rig.engine.step(k, deadline)
+    assert writes(rig) == before, "a go write left after the fault"
+    assert rig.engine.fault is info.value
+    return info.value
+
+
+async def heard(link: ControllerLink, pred: object, timeout: float = 5.0) -> m.Message:
+    """The next message from ``link`` that ``pred`` accepts (the engine, listening since
+    it was made, has handled it by the time this returns)."""
+    got: asyncio.Future[m.Message] = asyncio.get_running_loop().create_future()
+
+    def on(msg: m.Message) -> None:
+        if not got.done() and pred(msg):  # type: ignore[operator]
+            got.set_result(msg)
+
+    undo = link.add_listener(on)
+    try:
+        return await asyncio.wait_for(got, timeout)
+    finally:
+        undo()
+
+
+async def inject(rig: Rig, robot: str, line: str) -> m.Message:
+    verb = line.split()[0]
+    waiting = asyncio.ensure_future(heard(rig.cell.links[robot], lambda x: verb == x.VERB))
+    await asyncio.sleep(0)  # the listener is in place before the line can arrive
+    rig.ctl(robot).inject_raw(line.encode() + b"\n")
+    return await waiting
+
+
+async def state(link: ControllerLink, pred: object, timeout: float = 5.0) -> None:
+    changed = asyncio.Event()
+    undo = link.add_state_listener(lambda s: changed.set())
+    try:
+        async with asyncio.timeout(timeout):
+            while not pred(link.state):  # type: ignore[operator]
+                changed.clear()
+                await changed.wait()
+    finally:
+        undo()
+
+
+def done_line(segment: int, run: int = RUN,
+              pose: tuple[float, float, float, float] = (0.0, 300.0, 0.0, 0.0)) -> str:  # fmt: skip
+    x, y, z, yaw = pose
+    return f"DONE {run} {segment} 1.0 2.0 {x:.3f} {y:.3f} {z:.3f} {yaw:.3f}"
+
+
+# ---------------------------------------------------------------- release order
+
+
+async def test_a_step_out_of_order_is_refused_before_any_write(rig: Rig) -> None:
+    await rig.arm()
+    fault = await refused(rig, 2)
+    assert (fault.segment, fault.robot) == (2, None)
+    assert fault.reason == "segment 2 out of order: 0 was the last released"
+    assert rig.engine.released == 0
+
+
+async def test_a_segment_released_twice_is_refused(rig: Rig) -> None:
+    await rig.arm()
+    await rig.engine.step(1, DEADLINE)
+    fault = await refused(rig, 1)
+    assert fault.reason == "segment 1 out of order: 1 was the last released"
+
+
+async def test_a_step_after_one_that_was_abandoned_is_refused_naming_the_robot(rig: Rig) -> None:
+    """The caller gave up on segment 1 (cancelled) while r2 was still in it: segment 2
+    is not released to anyone, and the robot not done is named."""
+    await rig.arm(durations={("r2", 1): 1.0})
+    r1_done = asyncio.ensure_future(heard(rig.cell.links["r1"], lambda x: isinstance(x, m.Done)))
+    with pytest.raises(TimeoutError):
+        await asyncio.wait_for(rig.engine.step(1, DEADLINE), 0.4)
+    await r1_done  # r1 finished and reported; r2 is still moving
+    fault = await refused(rig, 2)
+    assert (fault.segment, fault.robot) == (2, "r2")
+    assert fault.reason == "not done with segment 1"
+
+
+async def test_after_a_fault_the_first_fault_is_kept_and_raised_again(rig: Rig) -> None:
+    await rig.arm()
+    first = await refused(rig, 3)
+    await inject(rig, "r2", "FAULT 50 1.0 estop")  # a later problem does not replace it
+    again = await refused(rig, 1)
+    assert again is first and rig.engine.fault is first
+    assert str(first) == (
+        "segment 3: segment 3 out of order: 0 was the last released; "
+        "no robot will be released again"
+    )
+
+
+# ---------------------------------------------------------------- reports before release
+
+
+async def test_a_fault_report_already_in_stops_the_next_release(rig: Rig) -> None:
+    await rig.arm()
+    await rig.engine.step(1, DEADLINE)
+    await rig.engine.settle(1.0)
+    await inject(rig, "r2", "FAULT 50 3.5 estop circuit open")
+    fault = await refused(rig, 2)
+    assert (fault.segment, fault.robot) == (2, "r2")
+    assert fault.reason == "controller FAULT 50: estop circuit open"
+
+
+async def test_a_closing_session_stops_the_next_release(rig: Rig) -> None:
+    await rig.arm()
+    await rig.engine.step(1, DEADLINE)
+    await rig.engine.settle(1.0)
+    await inject(rig, "r1", "CLOSING 60 controller shutting down")
+    fault = await refused(rig, 2)
+    assert (fault.segment, fault.robot) == (2, "r1")
+    assert fault.reason == "controller closing the session: 60 controller shutting down"
+
+
+async def test_a_lost_link_stops_the_next_release(rig: Rig) -> None:
+    await rig.arm()
+    await rig.engine.step(1, DEADLINE)
+    await rig.engine.settle(1.0)
+    link = rig.cell.links["r2"]
+    rig.ctl("r2").drop_connection()
+    await state(link, lambda s: s is not LinkState.READY)
+    fault = await refused(rig, 2)
+    assert (fault.segment, fault.robot) == (2, "r2")
+    assert fault.reason.startswith("link ")
+    assert fault.reason.removeprefix("link ") in {s.value for s in LinkState} - {"ready"}
+
+
+async def test_the_first_link_problem_is_the_one_reported(rig: Rig) -> None:
+    """A FAULT report, then the link drops: the fault names the report, the cause."""
+    await rig.arm()
+    await rig.engine.step(1, DEADLINE)
+    await rig.engine.settle(1.0)
+    await inject(rig, "r2", "FAULT 51 2.0 power off")
+    rig.ctl("r2").drop_connection()
+    await state(rig.cell.links["r2"], lambda s: s is not LinkState.READY)
+    fault = await refused(rig, 2)
+    assert fault.reason == "controller FAULT 51: power off"
+
+
+async def test_a_done_line_ahead_of_its_controller_stops_the_next_release(rig: Rig) -> None:
+    """r2's network task hangs after ARM: its done line confirms segment 1 (the step
+    completes on it), but no TCP DONE follows within the line lag."""
+    await rig.arm()
+    rig.ctl("r2").set_silent(True)
+    try:
+        rec = await rig.engine.step(1, DEADLINE)
+        assert rec.done_via["r2"] is DoneVia.LINE
+        fault = await refused(rig, 2)
+    finally:
+        rig.ctl("r2").set_silent(False)
+    assert (fault.segment, fault.robot) == (2, "r2")
+    assert fault.reason == (
+        "done line ahead of the controller: the line shows segment 1, the controller "
+        "reported 0 (miswired done input?)"
+    )
+
+
+async def test_a_report_that_arrives_while_the_release_waits_is_checked_first(rig: Rig) -> None:
+    """The release waits for r2's TCP DONE of segment 1; the DONE that ends the wait is
+    off the plan: the fault comes before the go write, and names segment 1."""
+    rig.new_engine(line_lag_s=2.0)
+    await rig.arm()
+    rig.engine.planned = rig.planned()
+    rig.ctl("r2").set_silent(True)
+    try:
+        await rig.engine.step(1, DEADLINE)
+        before = writes(rig)
+        step = asyncio.ensure_future(rig.engine.step(2, DEADLINE))
+        x, y, z, yaw = rig.starts["r2"]
+        await asyncio.sleep(0)
+        await inject(rig, "r2", done_line(1, pose=(x + STEP_MM + 3.0, y, z, yaw)))
+        with pytest.raises(LockstepFault) as info:
+            await step
+    finally:
+        rig.ctl("r2").set_silent(False)
+    assert writes(rig) == before
+    assert (info.value.segment, info.value.robot) == (1, "r2")
+    assert info.value.reason.startswith("reported pose at the end of segment 1 is 3.000 mm")
+
+
+async def test_before_release_sees_the_go_lines_unchanged(rig: Rig) -> None:
+    await rig.arm()
+    seen: list[tuple[int, int, list[bool]]] = []
+    rig.engine.before_release = lambda k: seen.append((k, writes(rig), go_levels(rig)))
+    w = writes(rig)
+    await rig.engine.step(1, DEADLINE)
+    await rig.engine.step(2, DEADLINE)
+    n = rig.engine.map.go_count
+    assert seen == [(1, w, [False] * n), (2, w + 1, [True] * n)]
+    assert go_levels(rig) == [False] * n
+
+
+# ---------------------------------------------------------------- while a segment runs
+
+
+async def test_a_failed_go_write_names_the_write(rig: Rig) -> None:
+    await rig.arm()
+    await rig.engine.step(1, DEADLINE)
+    assert rig.sim._server is not None
+    await rig.sim._server.close()
+    with pytest.raises(LockstepFault) as info:
+        await rig.engine.step(2, DEADLINE)
+    assert (info.value.segment, info.value.robot) == (2, None)
+    assert info.value.reason.startswith("I/O module: go write failed: ")
+    assert rig.engine.released == 2  # released from the moment the write left
+
+
+async def test_a_read_cut_short_by_the_deadline_is_a_missed_deadline(rig: Rig) -> None:
+    """Each module answer takes 0.4 s (the write too): the first read after the write
+    is cut at the 0.6 s deadline. That is the deadline's fault, not the module's."""
+    rig.new_engine(io_timeout_s=1.0)
+    await rig.arm(durations={("r1", 1): 3.0, ("r2", 1): 3.0})
+    assert rig.sim.module is not None
+    rig.sim.module.delay = 0.4
+    try:
+        with pytest.raises(LockstepFault) as info:
+            await rig.engine.step(1, 0.6)
+    finally:
+        rig.sim.module.delay = 0.0
+    assert (info.value.segment, info.value.robot) == (1, "r1")
+    assert info.value.reason == "no done within 600 ms"
+
+
+async def test_a_missed_deadline_names_the_first_robot_not_done(rig: Rig) -> None:
+    await rig.arm(durations={("r1", 1): 2.0})
+    with pytest.raises(LockstepFault) as info:
+        await rig.engine.step(1, 0.3)
+    assert (info.value.segment, info.value.robot) == (1, "r1")
+    assert info.value.reason == "no done within 300 ms"
+
+
+async def test_a_done_line_alone_completes_a_segment(rig: Rig) -> None:
+    await rig.arm()
+    rig.ctl("r1").set_silent(True)
+    try:
+        rec = await rig.engine.step(1, DEADLINE)
+    finally:
+        rig.ctl("r1").set_silent(False)
+    assert rec.done_via["r1"] is DoneVia.LINE
+    assert rec.reads >= 1
+    assert rec.done_at["r1"] >= rec.go_acked_at >= rec.go_at
+
+
+async def test_a_stuck_line_reports_what_tcp_and_the_line_show(rig: Rig) -> None:
+    await rig.arm(durations={(r, k): 0.15 for r in ("r1", "r2") for k in range(2, SEGMENTS + 1)})
+    await rig.engine.step(1, DEADLINE)
+    assert rig.sim.module is not None
+    line = rig.cfg.robot("r1").io
+    assert line is not None
+    rig.sim.module.stick_input(line.done, True)  # stays at segment 1's level
+    fault = None
+    for k in range(2, SEGMENTS + 1):
+        try:
+            await rig.engine.step(k, DEADLINE)
+        except LockstepFault as exc:
+            fault = exc
+            break
+    assert fault is not None and fault.robot == "r1"
+    reported = int(fault.reason.split("reported segment ")[1].split()[0])
+    unchanged = int(fault.reason.split("unchanged for ")[1].split()[0])
+    assert reported >= 2 and unchanged > 100  # the line lag is 100 ms
+    assert fault.reason.endswith("done over TCP; the line still shows segment 1")
+    assert fault.segment == reported or fault.segment == reported + 1
+
+
+# ---------------------------------------------------------------- DONE reports
+
+
+@pytest.mark.parametrize(
+    ("line", "reason"),
+    [
+        (done_line(2, run=RUN + 1),
+         f"DONE run {RUN + 1} segment 2 out of order (expected run {RUN} segment 2, released 1)"),
+        (done_line(2),
+         f"DONE run {RUN} segment 2 out of order (expected run {RUN} segment 2, released 1)"),
+        (done_line(3),
+         f"DONE run {RUN} segment 3 out of order (expected run {RUN} segment 2, released 1)"),
+        (done_line(1),
+         f"DONE run {RUN} segment 1 out of order (expected run {RUN} segment 2, released 1)"),
+    ],
+    ids=["another-run", "not-yet-released", "skips-ahead", "repeated"],
+)  # fmt: skip
+async def test_a_done_report_that_does_not_fit_stops_the_next_release(
+    rig: Rig, line: str, reason: str
+) -> None:
+    await rig.arm()
+    await rig.engine.step(1, DEADLINE)
+    await rig.engine.settle(1.0)
+    await inject(rig, "r1", line)
+    fault = await refused(rig, 2)
+    assert (fault.segment, fault.robot) == (2, "r1")
+    assert fault.reason == reason
+
+
+@pytest.mark.parametrize(("mm", "deg", "bad"), [(0.4, 0.0, False), (0.0, 0.4, False),
+                                                 (0.7, 0.0, True), (0.0, 0.7, True)])  # fmt: skip
+async def test_a_report_off_the_plan_by_more_than_the_tolerance_stops_the_run(
+    rig: Rig, mm: float, deg: float, bad: bool
+) -> None:
+    rig.new_engine(pose_tolerance_mm=0.5)
+    await rig.arm()
+    planned = rig.planned()
+    planned["r2"][2] += (0.0, mm, 0.0, deg)
+    rig.engine.planned = planned
+    await rig.engine.step(1, DEADLINE)
+    if not bad:
+        for k in range(2, SEGMENTS + 1):
+            await rig.engine.step(k, DEADLINE)
+        await rig.engine.settle(1.0)
+        assert rig.engine.fault is None
+        return
+
+    async def two_more() -> None:  # the DONE of 2 may come in after its line confirmed it
+        await rig.engine.step(2, DEADLINE)
+        await rig.engine.step(3, DEADLINE)
+
+    with pytest.raises(LockstepFault) as info:
+        await two_more()
+    assert (info.value.segment, info.value.robot) == (2, "r2")
+    assert info.value.reason == (
+        f"reported pose at the end of segment 2 is {mm:.3f} mm and {deg:.3f} deg from the "
+        "planned point (tolerance 0.5)"
+    )
+
+
+async def test_settle_waits_for_the_last_report_and_names_the_robot_without_it(rig: Rig) -> None:
+    await rig.arm()
+    rig.ctl("r2").set_silent(True)
+    try:
+        await rig.engine.step(1, DEADLINE)  # r2's line confirms it
+        with pytest.raises(LockstepFault) as info:
+            await rig.engine.settle(0.3)
+    finally:
+        rig.ctl("r2").set_silent(False)
+    assert (info.value.segment, info.value.robot) == (1, "r2")
+    assert info.value.reason == "no DONE report of segment 1 within 300 ms"
+
+
+async def test_settle_returns_once_every_report_is_in(rig: Rig) -> None:
+    await rig.arm()
+    rec = await rig.engine.step(1, DEADLINE)
+    await rig.engine.settle(2.0)
+    assert set(rec.controller_times) == {"r1", "r2"}
+    for started, ended in rec.controller_times.values():
+        assert ended > started
+
+
+# ---------------------------------------------------------------- set-up
+
+
+@pytest.mark.parametrize(("first", "level"), [(1, False), (2, True), (3, False), (4, True)])
+async def test_prepare_sets_the_go_lines_to_the_parity_before_the_first_segment(
+    rig: Rig, first: int, level: bool
+) -> None:
+    await rig.engine.prepare(first)
+    assert go_levels(rig) == [level] * rig.engine.map.go_count
+    assert rig.engine.released == first - 1
+
+
+async def test_prepare_and_confirm_ready_report_a_module_error(rig: Rig) -> None:
+    assert rig.sim._server is not None
+    await rig.sim._server.close()
+    with pytest.raises(LockstepFault) as info:
+        await rig.engine.prepare(1)
+    assert (info.value.segment, info.value.robot) == (1, None)
+    assert info.value.reason.startswith("I/O module: ")
+    rig.new_engine()
+    with pytest.raises(LockstepFault) as info:
+        await rig.engine.confirm_ready()
+    assert info.value.reason.startswith("I/O module: ")
+
+
+async def test_a_second_run_starts_from_nothing_done(rig: Rig) -> None:
+    await rig.arm()
+    for k in range(1, SEGMENTS + 1):
+        await rig.engine.step(k, DEADLINE)
+    await rig.engine.settle(1.0)
+    await rig.held()
+    for link in rig.cell.links.values():
+        await link.ok(m.Stop)
+    await rig.arm()  # the same engine, a new run of the same id: prepare resets it
+    rec = await rig.engine.step(1, DEADLINE)
+    assert rec.segment == 1
+    assert all(len(seen) <= 1 for seen in rig.engine.dones.values())
+
+
+# ---------------------------------------------------------------- TIMED blocks
+
+
+async def test_timed_blocks_count_as_units_and_the_last_may_be_short(rig: Rig) -> None:
+    rig.new_engine(block=4)
+    rig.engine.last_segment = SEGMENTS  # units: 1-4, then 5-6
+    await rig.arm(trigger=Trigger.TIMED, block=4)
+    await rig.engine.step(1, DEADLINE)
+    await rig.engine.step(2, DEADLINE)
+    await rig.engine.settle(2.0)
+    assert [r.segment for r in rig.engine.records] == [1, 2]
+    for name in ("r1", "r2"):
+        assert sorted(rig.engine.dones[name]) == list(range(1, SEGMENTS + 1))
+    assert all(set(r.controller_times) == {"r1", "r2"} for r in rig.engine.records)
+    assert await rig.held() == [SEGMENTS, SEGMENTS]
+
+
+# ---------------------------------------------------------------- small parts
+
+
+def test_parity_is_on_for_odd_segments() -> None:
+    assert [parity(k) for k in range(5)] == [False, True, False, True, False]
+
+
+def test_a_record_times_its_handshake_to_the_last_done() -> None:
+    rec = SegmentRecord(segment=3, go_at=10.0)
+    assert math.isnan(rec.handshake_s)
+    rec.done_at.update(r1=10.5, r2=10.25)
+    assert rec.handshake_s == 0.5
+
+
+def test_a_fault_without_a_robot_names_only_the_segment() -> None:
+    assert str(LockstepFault(4, "I/O module: gone")) == (
+        "segment 4: I/O module: gone; no robot will be released again"
+    )
+    named = LockstepFault(4, "stuck", "r2")
+    assert (named.segment, named.robot, named.reason) == (4, "r2", "stuck")
+    assert str(named) == "segment 4: r2: stuck; no robot will be released again"
