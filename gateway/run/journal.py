@@ -17,17 +17,17 @@ resumes), so "no segment executed twice" is a property of the table.
 
 from __future__ import annotations
 
-import functools
+import contextlib
 import getpass
 import hashlib
 import json
 import os
 import sqlite3
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple, TypeVar
+from typing import Any, NamedTuple
 
 from gateway.run.vocabulary import CarryMode, DoneVia, Metrics, Outcome
 from protocol.errors import CellsyncError
@@ -85,23 +85,6 @@ class JournalFailed(JournalError):
     directory that cannot be written): the text names the journal and SQLite's reason."""
 
 
-F = TypeVar("F", bound=Callable[..., Any])
-
-
-def _reports_failures(method: F) -> F:
-    """SQLite's and the file system's errors as JournalFailed, naming the journal."""
-
-    @functools.wraps(method)
-    def wrapper(self: Journal, *args: Any, **kw: Any) -> Any:
-        try:
-            return method(self, *args, **kw)
-        except (sqlite3.Error, OSError) as exc:
-            what = method.__name__.strip("_") or "use"
-            raise JournalFailed(f"the journal {self.path} failed ({what}): {exc}") from exc
-
-    return wrapper  # type: ignore[return-value]
-
-
 def default_state_dir() -> Path:
     """$STATE_DIRECTORY (systemd's StateDirectory), $CELLSYNC_STATE_DIR, or ~/.local/state."""
     for var in ("CELLSYNC_STATE_DIR", "STATE_DIRECTORY"):
@@ -157,25 +140,35 @@ class Journal:
         self.path = Path(path)
         self._open()
 
-    @_reports_failures
     def _open(self) -> None:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        # One connection, used from the event loop's thread only.
-        self._db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=True)
-        self._db.execute("PRAGMA journal_mode=WAL")
-        # NORMAL in WAL mode: a committed transaction survives a crash of the process
-        # (kill -9); only a power loss can lose the last ones, never consistency.
-        self._db.execute("PRAGMA synchronous=NORMAL")
-        self._db.execute("PRAGMA foreign_keys=ON")
-        self._db.executescript(SCHEMA)
+        with self._failing("open"):
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            # One connection, used from the event loop's thread only.
+            self._db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=True)
+            self._db.execute("PRAGMA journal_mode=WAL")
+            # NORMAL in WAL mode: a committed transaction survives a crash of the process
+            # (kill -9); only a power loss can lose the last ones, never consistency.
+            self._db.execute("PRAGMA synchronous=NORMAL")
+            self._db.execute("PRAGMA foreign_keys=ON")
+            self._db.executescript(SCHEMA)
 
     @classmethod
     def in_dir(cls, state_dir: str | Path | None = None) -> Journal:
         return cls(Path(state_dir or default_state_dir()) / "journal.sqlite3")
 
-    @_reports_failures
     def close(self) -> None:
-        self._db.close()
+        with self._failing("close"):
+            self._db.close()
+
+    @contextlib.contextmanager
+    def _failing(self, what: str) -> Iterator[None]:
+        """SQLite's and the file system's errors as JournalFailed, naming the journal and
+        what it was doing. (A context, not a decorator: each method's own code stays
+        plain, which is what the mutation tests can change.)"""
+        try:
+            yield
+        except (sqlite3.Error, OSError) as exc:
+            raise JournalFailed(f"the journal {self.path} failed ({what}): {exc}") from exc
 
     def _tx(self, sql: str, args: tuple[object, ...]) -> sqlite3.Cursor:
         with self._db:  # one transaction
@@ -183,41 +176,40 @@ class Journal:
 
     # ---------------------------------------------------------------- writing
 
-    @_reports_failures
     def start_run(
         self, *, mode: CarryMode, move_file: str, cell_file: str, segments: int, first_segment: int,
         controller_run: int, min_total_s: float, hints: dict[str, float],
         resumed_from: int | None = None, started_by: str | None = None,
     ) -> int:  # fmt: skip
-        cur = self._tx(
-            "INSERT INTO runs (kind, mode, plan_hash, config_hash, move_file, cell_file, "
-            "started_by, started_at, segments, first_segment, resumed_from, controller_run, "
-            "min_total_s, hints) VALUES ('carry', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-            (mode, digest(move_file), digest(cell_file), move_file, cell_file,
-             started_by or _who(), time.time(), segments, first_segment, resumed_from,
-             controller_run, min_total_s, json.dumps(hints)),
-        )  # fmt: skip
-        assert cur.lastrowid is not None
-        return cur.lastrowid
+        with self._failing("start run"):
+            cur = self._tx(
+                "INSERT INTO runs (kind, mode, plan_hash, config_hash, move_file, cell_file, "
+                "started_by, started_at, segments, first_segment, resumed_from, controller_run, "
+                "min_total_s, hints) VALUES ('carry', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (mode, digest(move_file), digest(cell_file), move_file, cell_file,
+                 started_by or _who(), time.time(), segments, first_segment, resumed_from,
+                 controller_run, min_total_s, json.dumps(hints)),
+            )  # fmt: skip
+            assert cur.lastrowid is not None
+            return cur.lastrowid
 
-    @_reports_failures
     def set_controller_run(self, run_id: int, controller_run: int) -> None:
-        self._tx("UPDATE runs SET controller_run = ? WHERE id = ?", (controller_run, run_id))
+        with self._failing("set controller run"):
+            self._tx("UPDATE runs SET controller_run = ? WHERE id = ?", (controller_run, run_id))
 
-    @_reports_failures
     def released(self, run_id: int, segment: int) -> None:
-        self._tx(
-            "INSERT INTO segments (run_id, segment, released_at) VALUES (?, ?, ?)",
-            (run_id, segment, time.time()),
-        )
+        with self._failing("released"):
+            self._tx(
+                "INSERT INTO segments (run_id, segment, released_at) VALUES (?, ?, ?)",
+                (run_id, segment, time.time()),
+            )
 
-    @_reports_failures
     def completed(
         self, run_id: int, segment: int, skew_ms: float | None,
         robots: list[RobotDone],
     ) -> None:  # fmt: skip
         """Segment done on every robot."""
-        with self._db:
+        with self._failing("completed"), self._db:
             self._db.execute(
                 "UPDATE segments SET completed_at = ?, skew_ms = ? "
                 "WHERE run_id = ? AND segment = ?",
@@ -230,70 +222,70 @@ class Journal:
                  for r, at, via, t0, t1, pose in robots],
             )  # fmt: skip
 
-    @_reports_failures
     def robot_done(
         self, run_id: int, segment: int, robot: str, ctl: tuple[float, float] | None,
         pose: tuple[float, float, float, float] | None, via: DoneVia = DoneVia.TCP,
     ) -> None:  # fmt: skip
         """One robot finished a segment the others did not (recorded at a fault), or was
         found at a segment's end when a run resumed (via 'found at resume')."""
-        t0, t1 = ctl if ctl else (None, None)
-        self._tx(
-            "INSERT OR IGNORE INTO robot_segments (run_id, segment, robot, via, ctl_started, "
-            "ctl_ended, x, y, z, yaw) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-            (run_id, segment, robot, via, t0, t1, *(pose or (None,) * 4)),
-        )
+        with self._failing("robot done"):
+            t0, t1 = ctl if ctl else (None, None)
+            self._tx(
+                "INSERT OR IGNORE INTO robot_segments (run_id, segment, robot, via, ctl_started, "
+                "ctl_ended, x, y, z, yaw) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (run_id, segment, robot, via, t0, t1, *(pose or (None,) * 4)),
+            )
 
-    @_reports_failures
     def end_run(
         self, run_id: int, outcome: Outcome, fault: str | None, metrics: Metrics | None
     ) -> None:
-        self._tx(
-            "UPDATE runs SET ended_at = ?, outcome = ?, fault = ?, metrics = ? WHERE id = ?",
-            (time.time(), outcome, fault, json.dumps(metrics) if metrics else None, run_id),
-        )
+        with self._failing("end run"):
+            self._tx(
+                "UPDATE runs SET ended_at = ?, outcome = ?, fault = ?, metrics = ? WHERE id = ?",
+                (time.time(), outcome, fault, json.dumps(metrics) if metrics else None, run_id),
+            )
 
     # ---------------------------------------------------------------- reading
 
-    @_reports_failures
     def unfinished(self) -> list[RunRow]:
         """Runs that never ended (the gateway died during them), oldest first."""
-        cur = self._db.execute("SELECT * FROM runs WHERE outcome = ? ORDER BY id",
-                               (Outcome.RUNNING,))  # fmt: skip
-        return [self._row(r, cur) for r in cur.fetchall()]
+        with self._failing("unfinished"):
+            cur = self._db.execute("SELECT * FROM runs WHERE outcome = ? ORDER BY id",
+                                   (Outcome.RUNNING,))  # fmt: skip
+            return [self._row(r, cur) for r in cur.fetchall()]
 
-    @_reports_failures
     def runs(self, limit: int = 50) -> list[RunRow]:
-        cur = self._db.execute("SELECT * FROM runs ORDER BY id DESC LIMIT ?", (limit,))
-        return [self._row(r, cur) for r in cur.fetchall()]
+        with self._failing("runs"):
+            cur = self._db.execute("SELECT * FROM runs ORDER BY id DESC LIMIT ?", (limit,))
+            return [self._row(r, cur) for r in cur.fetchall()]
 
-    @_reports_failures
     def run(self, run_id: int) -> RunRow:
-        cur = self._db.execute("SELECT * FROM runs WHERE id = ?", (run_id,))
-        row = cur.fetchone()
-        if row is None:
-            raise JournalError(f"no run {run_id} in {self.path}")
-        return self._row(row, cur)
+        with self._failing("run"):
+            cur = self._db.execute("SELECT * FROM runs WHERE id = ?", (run_id,))
+            row = cur.fetchone()
+            if row is None:
+                raise JournalError(f"no run {run_id} in {self.path}")
+            return self._row(row, cur)
 
-    @_reports_failures
     def segments(self, run_id: int) -> list[dict[str, float | None]]:
-        cur = self._db.execute(
-            "SELECT segment, released_at, completed_at, skew_ms FROM segments WHERE run_id = ? "
-            "ORDER BY segment", (run_id,),
-        )  # fmt: skip
-        return [
-            dict(zip(("segment", "released_at", "completed_at", "skew_ms"), r, strict=True))
-            for r in cur
-        ]
+        with self._failing("segments"):
+            cur = self._db.execute(
+                "SELECT segment, released_at, completed_at, skew_ms FROM segments WHERE run_id = ? "
+                "ORDER BY segment", (run_id,),
+            )  # fmt: skip
+            return [
+                dict(zip(("segment", "released_at", "completed_at", "skew_ms"), r, strict=True))
+                for r in cur
+            ]
 
-    @_reports_failures
     def last_completed(self, run_id: int) -> dict[str, int]:
         """Per robot, the last segment the journal knows it completed (0: none)."""
-        cur = self._db.execute(
-            "SELECT robot, MAX(segment) FROM robot_segments WHERE run_id = ? GROUP BY robot",
-            (run_id,),
-        )
-        return {robot: int(seg) for robot, seg in cur}
+        with self._failing("last completed"):
+            cur = self._db.execute(
+                "SELECT robot, MAX(segment) FROM robot_segments WHERE run_id = ? GROUP BY robot",
+                (run_id,),
+            )
+            return {robot: int(seg) for robot, seg in cur}
 
     def chain(self, run_id: int) -> Iterator[RunRow]:
         """The run and the runs it resumed, newest first."""
@@ -302,16 +294,17 @@ class Journal:
             yield row
             row = self.run(row.resumed_from) if row.resumed_from else None
 
-    @_reports_failures
     def executions(self, run_id: int) -> list[tuple[int, str]]:
         """(segment, robot) for every recorded completion of the run's whole chain."""
-        ids = [r.id for r in self.chain(run_id)]
-        marks = ",".join("?" * len(ids))
-        cur = self._db.execute(
-            f"SELECT segment, robot FROM robot_segments WHERE run_id IN ({marks}) ORDER BY segment",
-            ids,
-        )
-        return [(int(s), str(r)) for s, r in cur]
+        with self._failing("executions"):
+            ids = [r.id for r in self.chain(run_id)]
+            marks = ",".join("?" * len(ids))
+            cur = self._db.execute(
+                f"SELECT segment, robot FROM robot_segments WHERE run_id IN ({marks}) "
+                "ORDER BY segment",
+                ids,
+            )
+            return [(int(s), str(r)) for s, r in cur]
 
     @staticmethod
     def _row(row: tuple[Any, ...], cur: sqlite3.Cursor) -> RunRow:  # SQLite's values: typed here

@@ -1,0 +1,385 @@
+"""Each check of the planner on its own: the request that fails exactly that check (every
+other check would pass it), the error's exact text and what it names, and the edge just
+inside the check that plans."""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from gateway import config as config
+from gateway.geometry import planner
+from gateway.geometry.frames import to_cell, to_robot
+from gateway.geometry.kinematics import ScaraModel
+from gateway.geometry.planner import (
+    About,
+    CarryRequest,
+    Grasp,
+    Move,
+    Plan,
+    PlanError,
+    PlanSettings,
+    plan,
+)
+from tests.gateway.test_planner import CELL, REQ, with_moves
+
+MODEL = ScaraModel.from_config(CELL.robot("r1").kinematics)
+UP = Move("translate", by=(0.0, 0.0, 10.0))
+
+
+def refused(req: CarryRequest) -> PlanError:
+    with pytest.raises(PlanError) as info:
+        plan(CELL, req)
+    return info.value
+
+
+# --------------------------------------------------------------------------- settings
+
+
+@pytest.mark.parametrize(
+    "name", ["max_segment_mm", "max_segment_deg", "linkage_tolerance_mm", "speed_mmps",
+             "angular_degps"],
+)  # fmt: skip
+@pytest.mark.parametrize("bad", [0.0, -1.0, math.nan, math.inf])
+def test_each_setting_must_be_a_positive_number(name: str, bad: float) -> None:
+    err = refused(with_moves(UP, **{name: bad}))
+    assert str(err) == f"setting {name} must be a positive number, got {bad}"
+    assert (err.move, err.point, err.robot) == (None, None, None)
+
+
+def test_samples_per_segment_must_be_at_least_one() -> None:
+    err = refused(replace(REQ, moves=(UP,), settings=replace(REQ.settings, samples_per_segment=0)))
+    assert str(err) == "setting samples_per_segment must be at least 1"
+    one = plan(CELL, replace(REQ, moves=(UP,), settings=replace(REQ.settings,
+                                                                samples_per_segment=1)))  # fmt: skip
+    assert one.segments == 2
+
+
+@pytest.mark.parametrize("length", [math.nan, -150.0, 0.0, math.inf])
+def test_the_grasp_length_must_be_a_positive_number(length: float) -> None:
+    err = refused(replace(REQ, grasp_length=length))
+    assert str(err) == f"object 'bar': grasp length must be positive, got {length}"
+
+
+def test_two_grasps_of_one_robot_are_refused() -> None:
+    err = refused(replace(REQ, grasps=(REQ.grasps[0], REQ.grasps[0])))
+    assert str(err) == "a robot holds two grasps: ['r1', 'r1']"
+
+
+def test_a_grasp_of_a_robot_not_in_the_cell_is_refused() -> None:
+    err = refused(replace(REQ, grasps=(REQ.grasps[0], replace(REQ.grasps[1], robot="r7"))))
+    assert str(err) == "grasp of 'r7': no such robot in the cell"
+
+
+@pytest.mark.parametrize("k", range(4))
+def test_a_grasp_pose_that_is_not_finite_is_refused(k: int) -> None:
+    pose = list(REQ.grasps[1].pose)
+    pose[k] = math.nan
+    err = refused(replace(REQ, grasps=(REQ.grasps[0], replace(REQ.grasps[1], pose=tuple(pose)))))
+    assert str(err) == f"grasp of r2 pose is not a finite number: {pose}"
+
+
+def test_one_grasp_is_not_enough() -> None:
+    assert str(refused(replace(REQ, grasps=REQ.grasps[:1]))) == (
+        "object 'bar': needs at least two grasps, got 1"
+    )
+
+
+# --------------------------------------------------------------------------- moves
+
+
+def test_a_translation_with_an_angle_is_refused() -> None:
+    err = refused(with_moves(UP, Move("translate", by=(1.0, 0.0, 0.0), angle=5.0)))
+    assert (str(err), err.move) == ("move 2: a translation has no angle (use compose)", 2)
+
+
+def test_a_rotation_with_a_translation_is_refused() -> None:
+    err = refused(with_moves(Move("rotate", by=(0.0, 0.0, 1.0), angle=5.0,
+                                  about=About("fraction", 0.5))))  # fmt: skip
+    assert str(err) == "move 1: a rotation has no translation (use compose)"
+
+
+def test_a_compose_needs_its_rotation_point() -> None:
+    err = refused(with_moves(Move("compose", by=(1.0, 0.0, 0.0), angle=5.0)))
+    assert str(err) == "move 1: a compose needs a rotation point ('about')"
+
+
+@pytest.mark.parametrize("k", range(2))
+def test_a_rotation_point_that_is_not_finite_is_refused(k: int) -> None:
+    point = [10.0, 10.0]
+    point[k] = math.inf
+    err = refused(with_moves(Move("rotate", angle=5.0,
+                                  about=About("object", point=(point[0], point[1])))))  # fmt: skip
+    assert (
+        str(err)
+        == f"move 1: the rotation point is not a finite number: [0.0, {point[0]}, {point[1]}]"
+    )
+
+
+def test_a_move_that_does_nothing_is_refused_but_a_lift_alone_is_a_move() -> None:
+    assert str(refused(with_moves(UP, Move("translate")))) == (
+        "move 2: the move does nothing (no translation, no rotation)"
+    )
+    plan(CELL, with_moves(Move("translate", by=(0.0, 0.0, -1.0))))
+    plan(CELL, with_moves(Move("translate", by=(0.0, 1.0, 0.0))))
+
+
+def test_grasps_that_coincide_are_refused() -> None:
+    g2 = to_robot(CELL.robot("r2").base, to_cell(CELL.robot("r1").base,
+                                                  np.array(REQ.grasps[0].pose)))  # fmt: skip
+    err = refused(replace(REQ, grasps=(REQ.grasps[0], Grasp("r2", tuple(g2)))))
+    assert str(err) == "object 'bar': grasps 1 and 2 coincide: a zero-length object"
+
+
+@pytest.mark.parametrize(("length", "ok"), [(150.049, True), (149.951, True), (150.051, False),
+                                            (149.949, False)])  # fmt: skip
+def test_the_grasps_must_be_the_grasp_length_apart_within_the_tolerance(
+    length: float, ok: bool
+) -> None:
+    req = replace(REQ, grasp_length=length, moves=(UP,))
+    if ok:
+        plan(CELL, req)
+        return
+    assert str(refused(req)) == (
+        f"object 'bar': the grasps are 150.000 mm apart, the object's grasp length is "
+        f"{length:g} mm (tolerance 0.05)"
+    )
+
+
+# --------------------------------------------------------------------------- pivots
+
+
+def pivot_cell_track(result: Plan) -> np.ndarray:
+    """Each point's cell xy of grasp 1 and 2, shape (2, n, 2)."""
+    return np.stack([to_cell(CELL.robot(rp.robot).base, rp.points)[:, :2] for rp in result.robots])
+
+
+@pytest.mark.parametrize(
+    ("about", "pivot"),
+    [
+        (About("fraction", 0.25), (437.5, 150.0)),
+        (About("grasp", robot="r2"), (550.0, 150.0)),
+        (About("grasp", robot="r1"), (400.0, 150.0)),
+        (About("object", point=(30.0, 40.0)), (430.0, 190.0)),
+        (About("cell", point=(480.0, 100.0)), (480.0, 100.0)),
+    ],
+    ids=["fraction", "grasp-r2", "grasp-r1", "object", "cell"],
+)
+def test_each_kind_of_rotation_point_stays_put(about: About, pivot: tuple[float, float]) -> None:
+    result = plan(CELL, with_moves(Move("rotate", angle=12.0, about=about)))
+    track = pivot_cell_track(result)
+    for g in range(2):
+        r = np.linalg.norm(track[g] - np.array(pivot), axis=1)
+        assert np.ptp(r) < 1e-6  # each grasp on a circle about the pivot
+    # and the object turned by the angle about it: grasp 1's bearing from the pivot
+    a0 = np.degrees(np.arctan2(*(track[0, 0] - pivot)[::-1]))
+    a1 = np.degrees(np.arctan2(*(track[0, -1] - pivot)[::-1]))
+    if np.linalg.norm(track[0, 0] - pivot) > 1e-6:
+        assert (a1 - a0 + 180) % 360 - 180 == pytest.approx(12.0)
+
+
+def test_a_compose_moves_its_pivot_straight_while_turning() -> None:
+    result = plan(CELL, with_moves(Move("compose", by=(0.0, 40.0, 0.0), angle=-10.0,
+                                        about=About("fraction", 0.5))))  # fmt: skip
+    track = pivot_cell_track(result)
+    mid = (track[0] + track[1]) / 2
+    assert mid[-1] == pytest.approx((475.0, 190.0), abs=1e-9)
+    u = np.linspace(0, 1, len(mid))
+    assert mid == pytest.approx(np.column_stack([475.0 + 0 * u, 150.0 + 40 * u]), abs=1e-9)
+
+
+def test_moves_after_a_turn_start_from_where_the_last_one_ended() -> None:
+    """The second rotation's pivot, given as a cell point, is taken in the object frame
+    after the first move: the grasp it names must stay put."""
+    first = Move("rotate", angle=30.0, about=About("grasp", robot="r1"))
+    result = plan(
+        CELL, with_moves(first, Move("rotate", angle=-30.0, about=About("grasp", robot="r2")))
+    )
+    track = pivot_cell_track(result)
+    n1 = result.segments_per_move[0]
+    assert np.ptp(np.linalg.norm(track[0, n1:] - track[1, n1], axis=1)) < 1e-6
+    assert np.ptp(track[1, n1:], axis=0) == pytest.approx((0, 0), abs=1e-9)
+
+
+# --------------------------------------------------------------------------- joints
+
+
+@pytest.mark.parametrize(("dz", "ok"), [(86.999, True), (87.01, False), (-122.999, True),
+                                        (-123.01, False)])  # fmt: skip
+def test_the_joint_limits_are_exact(dz: float, ok: bool) -> None:
+    """Both grasps at z 300: q3 = z_top - z = 87 mm; joint 3 runs 0..210 mm."""
+    req = with_moves(Move("translate", by=(0.0, 0.0, dz)))
+    if ok:
+        result = plan(CELL, req)
+        assert result.limit_margin[0] == pytest.approx(0.001, abs=1e-6)
+        assert result.limit_margin[2] == 3
+        return
+    err = refused(req)
+    q3 = 87.0 - dz
+    assert err.robot == "r1" and err.move == 1 and err.point == result_points(req)
+    assert err.reason.endswith(f": joint 3 would be {q3:.3f}, outside 0..210")
+
+
+def result_points(req: CarryRequest) -> int:
+    """The last point of a single-move plan (where a straight lift first crosses a limit)."""
+    by = req.moves[0].by
+    return math.ceil(math.dist((0, 0, 0), by) / req.settings.max_segment_mm)
+
+
+def radial(d: float) -> Move:
+    """r1's grasp d mm farther from r1's base (towards full stretch)."""
+    x, y = REQ.grasps[0].pose[:2]
+    r = math.hypot(x, y)
+    return Move("translate", by=(d * x / r, d * y / r, 0.0))
+
+
+def test_the_singularity_margin_is_a_limit_of_its_own() -> None:
+    """Out along r1's radius until |q2| is 1.5 deg at the end: inside every joint range
+    and within reach, refused with a 2 deg margin, planned with a 1 deg one."""
+    q2 = math.radians(1.5)
+    target = math.sqrt(MODEL.a1**2 + MODEL.a2**2 + 2 * MODEL.a1 * MODEL.a2 * math.cos(q2))
+    d = target - math.hypot(*REQ.grasps[0].pose[:2])
+    req = with_moves(radial(d), max_segment_mm=1000.0)
+    loose = plan(CELL, replace(req, settings=replace(req.settings, singularity_margin_deg=1.0)))
+    assert loose.singularity_margin_deg == pytest.approx(1.5, abs=1e-6)
+    err = refused(req)  # the default margin: 2 deg
+    assert (err.move, err.point, err.robot) == (1, 1, "r1")
+    assert "joint 2 at 1.500 deg is within 2 deg of the stretched-arm singularity" in err.reason
+
+
+def test_a_point_out_of_reach_names_the_point_and_the_reach() -> None:
+    req = with_moves(radial(200.0), max_segment_mm=1000.0)
+    err = refused(replace(req, settings=replace(req.settings, samples_per_segment=1)))
+    assert (err.move, err.point, err.robot) == (1, 1, "r1")  # the end point
+    assert re.fullmatch(r"\([-\d.]+, [-\d.]+, 300\.000, 0\.000\) is outside the reach of the "
+                        r"arm \(50 to 600 mm\)", err.reason), err.reason  # fmt: skip
+
+
+def test_a_bad_sample_inside_a_segment_names_the_segment() -> None:
+    err = refused(with_moves(radial(200.0), max_segment_mm=1000.0))  # 8 samples a segment
+    assert (err.move, err.point, err.robot) == (1, 0, "r1")  # the segment from point 0
+    assert err.reason.startswith("segment 1, inside the straight line: (")
+    assert err.reason.endswith("is outside the reach of the arm (50 to 600 mm)")
+
+
+def test_joint_4_stays_on_the_turn_of_the_grasp() -> None:
+    q4 = 300.0  # the start's joint 4 one turn up: kept, not re-chosen
+    req = replace(with_moves(Move("rotate", angle=10.0, about=About("fraction", 0.5))),
+                  grasps=(replace(REQ.grasps[0], q4=q4), REQ.grasps[1]))  # fmt: skip
+    result = plan(CELL, req)
+    j4 = result.robots[0].joints[:, 3]
+    assert j4[0] > 180.0  # the turn nearest 300
+    assert np.abs(np.diff(j4)).max() < 2.0  # continuous
+    free = plan(CELL, with_moves(Move("rotate", angle=10.0, about=About("fraction", 0.5))))
+    assert free.robots[0].joints[:, 3] == pytest.approx(j4 - 360.0, abs=1e-6)
+
+
+# --------------------------------------------------------------------------- pacing
+
+
+def test_joint_speed_binds_and_is_kept_with_the_profile_peak() -> None:
+    """Caps on the Cartesian speed and yaw rate far above what the joints allow: every
+    segment's duration is then set by its fastest joint, whose average rate times the
+    trapezoid's peak factor (1.5) stays under that joint's limit, and reaches it."""
+    req = with_moves(Move("rotate", angle=40.0, about=About("grasp", robot="r1")),
+                     speed_mmps=1e6, angular_degps=1e6)  # fmt: skip
+    result = plan(CELL, req)
+    worst = 0.0
+    for rp in result.robots:
+        model = ScaraModel.from_config(CELL.robot(rp.robot).kinematics)
+        rate = np.abs(np.diff(rp.joints, axis=0)) / result.durations[:, None]
+        use = 1.5 * rate / np.asarray(model.qdot_max)
+        assert (use <= 1 + 1e-9).all()
+        worst = max(worst, float(use.max()))
+    assert worst > 0.9  # the joint limit is what paced it (up to the 1 ms grid)
+
+
+def test_durations_are_on_the_millisecond_grid_and_never_zero() -> None:
+    # a turn about r1's own grasp in place: r1 only turns its tool, 1 ms steps at least
+    result = plan(CELL, with_moves(Move("rotate", angle=0.01, about=About("grasp", robot="r1")),
+                                   angular_degps=1e6, speed_mmps=1e6))  # fmt: skip
+    assert result.durations.min() == pytest.approx(0.001)
+    assert (np.abs(result.durations * 1000 - np.round(result.durations * 1000)) < 1e-9).all()
+    lin = plan(CELL, with_moves(Move("translate", by=(0.0, 10.0, 0.0)), speed_mmps=3.0))
+    assert lin.durations.tolist() == [1.667, 1.667]  # 5 mm at 3 mm/s, rounded up
+    assert lin.robots[0].speeds.tolist() == pytest.approx([5 / 1.667] * 2)
+
+
+def test_the_longest_duration_a_point_line_carries_is_allowed() -> None:
+    ok = plan(CELL, with_moves(Move("translate", by=(0.0, 3.6, 0.0)), speed_mmps=0.001))
+    assert ok.durations.tolist() == [3600.0]
+    err = refused(with_moves(Move("translate", by=(0.0, 3.601, 0.0)), speed_mmps=0.001))
+    assert err.move == 1
+    assert str(err).startswith("move 1: segment 1 would last 3601 s, longer than a point line")
+
+
+def test_the_plan_reports_its_margins_speeds_and_budget() -> None:
+    result = plan(CELL, with_moves(Move("translate", by=(0.0, 20.0, 0.0))))
+    assert result.segments == 4 and result.duration_s == pytest.approx(0.2)
+    assert result.max_grasp_speed == pytest.approx(100.0)
+    assert result.skew_budget_s == pytest.approx(0.05 / 100.0)
+    assert result.timed_allowed(0.0005) and not result.timed_allowed(0.00051)
+    summary = result.summary()
+    assert summary["segments"] == 4
+    assert summary["segments_per_robot"] == {"r1": 4, "r2": 4}
+    assert summary["segments_per_move"] == [4]
+    assert summary["duration_s"] == 0.2
+    assert summary["max_grasp_speed_mmps"] == 100.0
+    assert summary["timed_skew_budget_ms"] == 0.5
+    margin, robot, joint = result.limit_margin
+    assert summary["closest_joint_limit"] == {"robot": robot, "joint": joint,
+                                              "margin": round(margin, 3)}  # fmt: skip
+    assert summary["singularity_margin_deg"] == round(result.singularity_margin_deg, 3)
+    assert result.move_of_segment.tolist() == [1, 1, 1, 1]
+
+
+def test_a_plan_without_motion_has_no_speed_and_no_budget_limit() -> None:
+    still = Plan(robots=(), durations=np.zeros(0), move_of_segment=np.zeros(0, dtype=np.int64),
+                 segments_per_move=(), linkage_error_mm=0.0, limit_margin=(1.0, "r1", 1),
+                 singularity_margin_deg=10.0)  # fmt: skip
+    assert still.max_grasp_speed == 0.0 and still.skew_budget_s == math.inf
+
+
+# --------------------------------------------------------------------------- the linkage
+
+
+def test_the_final_linkage_check_catches_a_rotation_cut_too_coarsely(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The cut keeps the chord error within the tolerance, so the final check never fires
+    on its own: with the cut made coarse, the final check alone refuses the plan, naming
+    the pair, the error, where it is and the move."""
+    real = planner._cuts
+
+    def coarse(*args, **kw):  # type: ignore[no-untyped-def]
+        return [(c, c0, max(1, n // 4)) for c, c0, n in real(*args, **kw)]
+
+    monkeypatch.setattr(planner, "_cuts", coarse)
+    req = with_moves(UP, Move("rotate", angle=20.0, about=About("fraction", 0.5)),
+                     max_segment_deg=20.0)  # fmt: skip
+    err = refused(req)
+    assert err.move == 2
+    m = re.match(r"the grasps of r1 and r2 are (\d+\.\d{4}) mm off the object's length "
+                 r"mid-segment \(tolerance 0\.05\)$", err.reason)  # fmt: skip
+    assert m is not None, err.reason
+    n = real(req, *_frame(req))[1][2] // 4
+    chord = 150.0 * (1 - math.cos(math.radians(20.0 / n / 2)))
+    assert float(m.group(1)) == pytest.approx(chord, abs=1e-4)
+    assert err.point == 1  # move 1 is one segment when cut coarsely: k = 1 is move 2's first
+
+
+def _frame(req: CarryRequest) -> tuple[np.ndarray, float, np.ndarray, float]:
+    body = np.array([[0.0, 0.0], [150.0, 0.0]])
+    delta = 2.0 * math.degrees(math.acos(1.0 - req.settings.linkage_tolerance_mm / 150.0))
+    return body, 0.0, np.array([400.0, 150.0]), delta
+
+
+def test_the_default_settings_are_the_documented_ones() -> None:
+    s = PlanSettings()
+    assert (s.max_segment_mm, s.max_segment_deg, s.linkage_tolerance_mm, s.speed_mmps,
+            s.angular_degps, s.samples_per_segment, s.singularity_margin_deg) == (
+        5.0, 1.0, 0.05, 100.0, 45.0, 8, 2.0)  # fmt: skip
