@@ -75,7 +75,7 @@ class Real(FieldKind):
         text = f"{value:.{self.decimals}f}"
         if "." in text:
             text = text.rstrip("0").rstrip(".")
-        return "0" if text in ("-0", "") else text
+        return "0" if text == "-0" else text  # a negative value that rounds to zero
 
     def on_grid(self, value: float) -> float:
         """The value the wire carries: rounded to the field's decimals (and -0 as 0), so

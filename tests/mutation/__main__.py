@@ -45,10 +45,13 @@ class Report:
     no_tests: int = 0
     stale_equivalents: list[str] = field(default_factory=list)
     survivors: list[str] = field(default_factory=list)
+    error: str | None = None  # mutmut itself failed (its log says why)
 
     @property
     def score(self) -> float:
         tested = self.total - self.equivalent
+        if self.error is not None:
+            return 0.0
         return 100.0 if tested <= 0 else 100.0 * self.killed / tested
 
 
@@ -165,11 +168,17 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     entries = tomllib.loads((HERE / "equivalent.toml").read_text(encoding="utf-8"))
     equivalents = {e["name"]: e for e in entries.get("mutant", [])}
-    reports = [run_module(n, modules[n], equivalents, args.jobs) for n in args.modules or modules]
+    reports = [
+        run_module(n, modules[n], equivalents, args.jobs, args.report_only)
+        for n in args.modules or modules
+    ]
     if args.json:
         print(json.dumps([{**asdict(r), "score": round(r.score, 1)} for r in reports], indent=2))
     else:
         for r in reports:
+            if r.error is not None:
+                print(f"{r.module:10} {r.error}")
+                continue
             print(
                 f"{r.module:10} killed {r.killed:4}  survived {r.survived:4}  "
                 f"equivalent {r.equivalent:4}  score {r.score:5.1f} %  "

@@ -174,8 +174,19 @@ class _TextLast(m.Message):
     note: str = m._f(Text(20))
 
 
+@dataclass(frozen=True, slots=True)
+class _TextMiddle(m.Message):
+    VERB = "TEXTMIDDLE"
+    SENDER = Role.CONTROLLER
+    seq: int = m._f(Int(0, 9))
+    note: str = m._f(Text(20))
+    a: int = m._f(Int(0, 9))
+
+
 def test_free_text_anywhere_but_last_is_a_definition_error() -> None:
     with pytest.raises(TypeError, match=r"^_TextFirst: only the last field may be free text$"):
         codec._spec(_TextFirst)
+    with pytest.raises(TypeError, match=r"^_TextMiddle: only the last field may be free text$"):
+        codec._spec(_TextMiddle)
     spec = codec._spec(_TextLast)
     assert spec.has_text and spec.names == ("seq", "a", "note")

@@ -201,7 +201,7 @@ def test_text_length_cap_is_inclusive() -> None:
 
 @pytest.mark.parametrize("char", ["\n", "\r", "\t", "\x00", "\x1f", "\x7f", "é"])
 def test_text_refuses_any_character_outside_printable_ascii(char: str) -> None:
-    with pytest.raises(ValueError, match="outside printable ASCII"):
+    with pytest.raises(ValueError, match=r"^text holds a character outside printable ASCII$"):
         TEXT.check(f"a{char}b")
 
 
@@ -209,11 +209,12 @@ def test_text_takes_every_printable_character_and_inner_spaces() -> None:
     Text(max_len=200).check("".join(chr(c) for c in range(33, 127)))
     TEXT.check("a  b ~")
     TEXT.check("")
+    TEXT.check("Xa b0X")  # only spaces count as padding
 
 
 @pytest.mark.parametrize("value", [" a", "a ", " "])
 def test_text_refuses_a_leading_or_trailing_space(value: str) -> None:
-    with pytest.raises(ValueError, match="starts or ends with a space"):
+    with pytest.raises(ValueError, match=r"^text starts or ends with a space$"):
         TEXT.check(value)
 
 
