@@ -113,13 +113,22 @@ def _mutmut(dest: Path, *args: str, log: Path | None = None) -> str:
 
 
 def run_module(
-    name: str, spec: dict[str, list[str]], equivalents: dict[str, dict[str, str]], jobs: int
+    name: str,
+    spec: dict[str, list[str]],
+    equivalents: dict[str, dict[str, str]],
+    jobs: int,
+    report_only: bool = False,
 ) -> Report:
     dest = ROOT / "build" / "mutation" / name
-    _copy_tree(dest)
-    _configure(dest, spec)
-    _mutmut(dest, "run", "--max-children", str(jobs), log=dest / "mutmut-run.log")
     report = Report(module=name)
+    if not report_only:
+        _copy_tree(dest)
+        _configure(dest, spec)
+        try:
+            _mutmut(dest, "run", "--max-children", str(jobs), log=dest / "mutmut-run.log")
+        except subprocess.CalledProcessError:
+            report.error = f"mutmut failed: see build/mutation/{name}/mutmut-run.log"
+            return report
     survivors_text = []
     for line in _mutmut(dest, "results", "--all", "true").splitlines():
         key, _, status = line.strip().rpartition(": ")
@@ -158,6 +167,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
     parser.add_argument(
         "--jobs", type=int, default=os.cpu_count() or 1, help="mutants run in parallel"
+    )
+    parser.add_argument(
+        "--report-only",
+        action="store_true",
+        help="report the last run's results again (after editing equivalent.toml)",
     )
     parser.add_argument(
         "--min-score",

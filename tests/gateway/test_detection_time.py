@@ -1,0 +1,88 @@
+"""How fast the faults whose detection time is the safety property are found: a missed
+deadline, a stuck done line, a silent link. Each is measured on the simulated cell against
+the bound the code states, with margin for a loaded two-core machine, waiting on the
+events themselves (a fault raised, a message heard), never on a sleep.
+
+The bounds:
+- a missed deadline: the step polls the module continuously (poll_interval 0) and reads
+  are cut at the deadline, so the fault follows the deadline within one module read;
+- a stuck line (gateway/run/lockstep.py): a done line that has not followed its robot's
+  TCP DONE for LINE_LAG is stuck, found at the next read after that;
+- a silent link (drivers/link.py): checked every read_timeout / HEARTBEATS_PER_TIMEOUT;
+  silent when nothing has arrived for read_timeout. With heartbeats answered until the
+  silence began, it is found between read_timeout - interval and read_timeout + interval
+  after it began.
+"""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from drivers.link import HEARTBEATS_PER_TIMEOUT
+from gateway.run.lockstep import LockstepFault
+from protocol import messages as m
+from tests.gateway.lockstep_rig import DEADLINE, SEGMENTS, Rig
+
+# What a loaded two-core machine may add to a bound: scheduling and event-loop latency
+# (the suite runs beside the simulated controllers' interpreters on the same cores).
+MARGIN_S = 0.25
+
+
+async def test_a_missed_deadline_is_found_within_one_read_of_it(rig: Rig) -> None:
+    await rig.arm(durations={("r1", 1): 3.0, ("r2", 1): 3.0})
+    deadline = 0.3
+    t0 = time.perf_counter()
+    with pytest.raises(LockstepFault, match="no done within 300 ms"):
+        await rig.engine.step(1, deadline)
+    elapsed = time.perf_counter() - t0
+    go_at = rig.engine._by_segment[1].go_at
+    assert go_at - t0 < MARGIN_S
+    assert deadline <= time.perf_counter() - go_at
+    assert elapsed <= deadline + MARGIN_S, elapsed
+
+
+async def test_a_stuck_done_line_is_found_within_the_line_lag(rig: Rig) -> None:
+    lag = rig.engine.line_lag
+    await rig.arm(durations={(r, k): 0.15 for r in ("r1", "r2") for k in range(2, SEGMENTS + 1)})
+    heard: dict[int, float] = {}
+    rig.cell.links["r1"].add_listener(
+        lambda msg: heard.setdefault(msg.segment, time.perf_counter())
+        if isinstance(msg, m.Done) else None
+    )  # fmt: skip
+    await rig.engine.step(1, DEADLINE)
+    assert rig.sim.module is not None
+    line = rig.cfg.robot("r1").io
+    assert line is not None
+    rig.sim.module.stick_input(line.done, True)  # stays at segment 1's level from now on
+
+    async def the_rest() -> None:
+        for k in range(2, SEGMENTS + 1):
+            await rig.engine.step(k, DEADLINE)
+
+    with pytest.raises(LockstepFault, match="done line stuck") as info:
+        await the_rest()
+    found = time.perf_counter()
+    assert info.value.robot == "r1"
+    # the first report the line did not follow: segment 2's
+    late = found - heard[2]
+    assert lag <= late <= lag + rig.engine.io_timeout + MARGIN_S, late
+
+
+async def test_a_silent_link_is_found_within_its_read_timeout(rig: Rig) -> None:
+    link = rig.cell.links["r2"]
+    timeout = link.config.read_timeout
+    interval = timeout / HEARTBEATS_PER_TIMEOUT
+    await rig.arm(durations={("r1", 1): 4.0, ("r2", 1): 4.0})
+    step = rig.engine.step(1, 10.0)
+    rig.ctl("r2").set_silent(True)  # no reply, no DONE, no heartbeat answer from now on
+    began = time.perf_counter()
+    try:
+        with pytest.raises(LockstepFault, match=r"r2: link ") as info:
+            await step
+    finally:
+        rig.ctl("r2").set_silent(False)
+    found = time.perf_counter() - began
+    assert info.value.segment == 1
+    assert timeout - interval <= found <= timeout + interval + MARGIN_S, found
