@@ -298,12 +298,6 @@ class Lockstep:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._wake.wait(), left)
 
-    async def run(
-        self, first: int, last: int, deadline_s: Callable[[int], float]
-    ) -> list[SegmentRecord]:
-        """Steps first..last, for controllers already armed and started."""
-        return [await self.step(k, deadline_s(k)) for k in range(first, last + 1)]
-
     # ---------------------------------------------------------------- evidence
 
     async def _read(self, timeout: float | None = None) -> tuple[bool, ...]:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import time
 
 import pytest
 
@@ -460,3 +461,18 @@ def test_a_fault_without_a_robot_names_only_the_segment() -> None:
     named = LockstepFault(4, "stuck", "r2")
     assert (named.segment, named.robot, named.reason) == (4, "r2", "stuck")
     assert str(named) == "segment 4: r2: stuck; no robot will be released again"
+
+
+# ---------------------------------------------------------------- pacing
+
+
+async def test_a_tcp_done_ends_the_pause_between_polls(rig: Rig) -> None:
+    """With a long pause between done polls, the robots' TCP DONEs end the pause: the
+    segment completes long before one pause has passed, after a few reads."""
+    rig.new_engine(poll_interval_s=2.0)
+    await rig.arm()
+    t0 = time.perf_counter()
+    rec = await rig.engine.step(1, 5.0)
+    assert time.perf_counter() - t0 < 1.0
+    assert 1 <= rec.reads <= 2
+    assert set(rec.done_via.values()) <= {DoneVia.TCP, DoneVia.LINE}

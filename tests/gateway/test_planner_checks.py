@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -383,3 +384,243 @@ def test_the_default_settings_are_the_documented_ones() -> None:
     assert (s.max_segment_mm, s.max_segment_deg, s.linkage_tolerance_mm, s.speed_mmps,
             s.angular_degps, s.samples_per_segment, s.singularity_margin_deg) == (
         5.0, 1.0, 0.05, 100.0, 45.0, 8, 2.0)  # fmt: skip
+
+
+# --------------------------------------------------------------------------- a general object
+
+
+def rigid(pose: np.ndarray, pivot: np.ndarray, angle: float, by: np.ndarray) -> np.ndarray:
+    """A cell pose (x, y, z, yaw) after the object turned by ``angle`` about ``pivot`` and
+    its pivot moved by ``by``: an independent statement of the move (rows of poses)."""
+    a = math.radians(angle)
+    r = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    out = pose.copy()
+    out[..., :2] = (pose[..., :2] - pivot) @ r.T + pivot + by[:2]
+    out[..., 2] += by[2]
+    out[..., 3] += angle
+    return out
+
+
+def tilted() -> CarryRequest:
+    """An object at 30 deg in the cell, its grasps at different heights, each tool turned
+    its own way: nothing about it is zero or symmetric."""
+    g1_cell = np.array([380.0, 120.0, 300.0, 25.0])
+    d = np.array([math.cos(math.radians(30.0)), math.sin(math.radians(30.0))]) * 150.0
+    g2_cell = np.array([g1_cell[0] + d[0], g1_cell[1] + d[1], 312.0, -40.0])
+    g1 = to_robot(CELL.robot("r1").base, g1_cell)
+    g2 = to_robot(CELL.robot("r2").base, g2_cell)
+    return replace(REQ, grasps=(Grasp("r1", tuple(g1)), Grasp("r2", tuple(g2))))
+
+
+def cell_start(req: CarryRequest) -> np.ndarray:
+    return np.array([to_cell(CELL.robot(g.robot).base, np.array(g.pose)) for g in req.grasps])
+
+
+def cell_end(result: Plan) -> np.ndarray:
+    return np.array([to_cell(CELL.robot(rp.robot).base, rp.points[-1]) for rp in result.robots])
+
+
+def test_a_general_object_moves_as_one_rigid_body() -> None:
+    req = tilted()
+    start = cell_start(req)
+    mid = (start[0, :2] + start[1, :2]) / 2
+    moves = (Move("compose", by=(10.0, -20.0, 5.0), angle=15.0, about=About("fraction", 0.5)),)
+    result = plan(CELL, replace(req, moves=moves))
+    want = rigid(start, mid, 15.0, np.array([10.0, -20.0, 5.0]))
+    assert cell_end(result) == pytest.approx(want, abs=1e-6)
+
+
+def test_headings_add_up_over_moves() -> None:
+    """Three turns of 10 deg about a cell point: the object ends turned by 30 deg about it
+    (each move starts where the last ended; a cell point is taken in the frame of the
+    object as the move begins)."""
+    req = tilted()
+    start = cell_start(req)
+    p = np.array([470.0, 180.0])
+    turn = Move("rotate", angle=10.0, about=About("cell", point=(470.0, 180.0)))
+    result = plan(CELL, replace(req, moves=(turn, turn, turn)))
+    assert cell_end(result) == pytest.approx(rigid(start, p, 30.0, np.zeros(3)), abs=1e-6)
+    both = plan(CELL, replace(req, moves=(
+        Move("rotate", angle=10.0, about=About("grasp", robot="r2")),
+        Move("rotate", angle=10.0, about=About("cell", point=(470.0, 180.0))))))  # fmt: skip
+    after_first = rigid(start, start[1, :2], 10.0, np.zeros(3))
+    assert cell_end(both) == pytest.approx(rigid(after_first, p, 10.0, np.zeros(3)), abs=1e-6)
+
+
+def test_each_robots_arm_configuration_is_in_its_plan() -> None:
+    result = plan(CELL, with_moves(UP))
+    assert [(rp.robot, rp.lefty) for rp in result.robots] == [("r1", True), ("r2", False)]
+    assert all(type(rp.lefty) is bool for rp in result.robots)
+    assert result.move_of_segment.dtype == np.int64
+    assert result.linkage_tolerance_mm == 0.05
+    wide = plan(CELL, with_moves(UP, linkage_tolerance_mm=0.2))
+    assert wide.linkage_tolerance_mm == 0.2
+
+
+def test_a_tiny_object_is_an_object() -> None:
+    """Half a millimetre between the grasps (a tolerance larger than the object): still a
+    rigid body; a rotation is cut by max_segment_deg, the chord never binds (capped at 180)."""
+    g1_cell = np.array([400.0, 150.0, 300.0, 0.0])
+    g2_cell = np.array([400.5, 150.0, 300.0, 0.0])
+    req = replace(REQ, grasp_length=0.5, grasps=(
+        Grasp("r1", tuple(to_robot(CELL.robot("r1").base, g1_cell))),
+        Grasp("r2", tuple(to_robot(CELL.robot("r2").base, g2_cell)))),
+        moves=(Move("rotate", angle=300.0, about=About("fraction", 0.5)),),
+        settings=replace(REQ.settings, max_segment_deg=360.0, linkage_tolerance_mm=1.0))  # fmt: skip
+    result = plan(CELL, req)
+    assert result.segments == 2  # 300 deg in steps of at most 180 (the chord's cap)
+
+
+def test_a_rotation_is_cut_by_the_arc_its_farthest_grasp_travels() -> None:
+    result = plan(CELL, with_moves(Move("rotate", angle=20.0, about=About("grasp", robot="r1")),
+                                   max_segment_deg=90.0, linkage_tolerance_mm=5.0))  # fmt: skip
+    arc = math.radians(20.0) * 150.0  # r2's grasp, 150 mm from the pivot
+    assert result.segments == math.ceil(arc / 5.0)
+
+
+def test_a_vanishingly_short_move_is_one_segment() -> None:
+    result = plan(CELL, with_moves(Move("translate", by=(0.0, 0.0, 1e-12))))
+    assert result.segments == 1
+
+
+def test_too_many_segments_by_angle_alone_names_the_angle() -> None:
+    err = refused(with_moves(Move("rotate", angle=2e6, about=About("grasp", robot="r1")),
+                             max_segment_mm=100.0))  # fmt: skip
+    assert str(err).startswith(
+        "move 1: it would be cut into 2e+06 segments (plan.max_segment_deg (or the linkage "
+        "tolerance) over 5.23599e+06 mm and 2e+06 deg), more than a plan may have (1,000,000)"
+    )
+
+
+def _start_frame(req: CarryRequest) -> tuple[np.ndarray, float, np.ndarray, float]:
+    start = cell_start(req)
+    theta0 = math.degrees(math.atan2(*(start[1, :2] - start[0, :2])[::-1]))
+    body = np.array([[0.0, 0.0], [req.grasp_length, 0.0]])
+    return body, theta0, start[0, :2], 180.0
+
+
+def test_exactly_the_most_segments_a_plan_may_have_is_allowed() -> None:
+    req = with_moves(Move("translate", by=(0.0, 5e6, 0.0)), samples_per_segment=1)
+    cuts = planner._cuts(req, *_start_frame(req))
+    assert [n for _, _, n in cuts] == [1_000_000]
+    over = with_moves(Move("translate", by=(0.0, 5e6 + 5.0, 0.0)), samples_per_segment=1)
+    with pytest.raises(PlanError, match="more than a plan may have"):
+        planner._cuts(over, *_start_frame(over))
+
+
+def test_a_plan_too_big_in_memory_names_its_size() -> None:
+    req = with_moves(Move("translate", by=(0.0, 3.5e6, 0.0)), samples_per_segment=10)
+    with pytest.raises(PlanError) as info:
+        planner._cuts(req, *_start_frame(req))
+    assert str(info.value) == (
+        "the plan would have 700,000 segments of 10 samples, about 2.3 GiB to plan, over the "
+        "1,000,000 segments and 2 GiB a plan may take: fewer segments (plan.max_segment_mm, "
+        "plan.max_segment_deg) or samples (plan.samples_per_segment), or a shorter move"
+    )
+
+
+def test_the_segment_too_long_for_a_point_line_is_named() -> None:
+    err = refused(with_moves(Move("translate", by=(0.0, 0.1, 0.0)),
+                             Move("translate", by=(0.0, 5.0, 0.0)), speed_mmps=0.001))  # fmt: skip
+    assert str(err) == (
+        "move 2: segment 2 would last 5000 s, longer than a point line can carry (3600 s): "
+        "raise plan.speed_mmps or plan.angular_degps, or cut finer"
+    )
+
+
+def test_the_summary_rounds_each_figure_to_its_own_places() -> None:
+    result = plan(CELL, with_moves(Move("rotate", angle=7.0, about=About("fraction", 0.3)),
+                                   speed_mmps=3.0))  # fmt: skip
+    s = result.summary()
+    assert s["linkage_error_mm_max"] == round(result.linkage_error_mm, 6)
+    assert s["max_grasp_speed_mmps"] == round(result.max_grasp_speed, 3)
+    assert s["timed_skew_budget_ms"] == round(result.skew_budget_s * 1000.0, 3)
+    # figures with more places than shown (so that a different rounding would show)
+    assert s["linkage_error_mm_max"] != round(result.linkage_error_mm, 7)
+    assert s["max_grasp_speed_mmps"] != round(result.max_grasp_speed, 4)
+    assert s["timed_skew_budget_ms"] != round(result.skew_budget_s * 1000.0, 4)
+
+
+def test_a_bad_sample_is_named_in_the_segment_it_lies_in() -> None:
+    """Two segments out along r1's radius; the first sample past the reach is the first
+    inside segment 2 (the stretched-arm margin off, so the reach is the only check)."""
+    r0 = math.hypot(*REQ.grasps[0].pose[:2])
+    d = 2 * (599.9 - r0)  # point 1 at 599.9 mm, the first sample after it past 600
+    req = with_moves(radial(d), max_segment_mm=d / 2 + 1e-6, singularity_margin_deg=0.0)
+    err = refused(req)
+    assert (err.move, err.point, err.robot) == (1, 1, "r1")
+    assert str(err).startswith("move 1, point 1, robot r1: segment 2, inside the straight line: (")
+
+
+def test_a_bad_end_point_is_named_as_a_point_and_its_pose_exactly() -> None:
+    req = with_moves(UP, radial(200.0), max_segment_mm=1000.0)
+    req = replace(req, settings=replace(req.settings, samples_per_segment=1))
+    err = refused(req)
+    x, y, z, _ = REQ.grasps[0].pose
+    r = math.hypot(x, y)
+    want = f"({x + 200 * x / r:.3f}, {y + 200 * y / r:.3f}, {z + 10:.3f}, 0.000)"
+    assert str(err) == (f"move 2, point 2, robot r1: {want} is outside the reach of the arm "
+                        "(50 to 600 mm)")  # fmt: skip
+
+
+def test_the_final_check_at_the_points_names_the_point_and_its_move(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The points are one rigid transform of the grasps, so they hold the linkage by
+    construction: with r2's last point moved 1 mm (as if the frames disagreed), the final
+    check alone refuses the plan, at that point."""
+    real = planner.to_robot
+    calls = []
+
+    def shifted(base, pose):  # type: ignore[no-untyped-def]
+        out = real(base, pose)
+        calls.append(1)
+        if len(calls) == 2 and out.ndim == 2:  # r2's points
+            out = out.copy()
+            out[-1, 0] += 1.0
+        return out
+
+    monkeypatch.setattr(planner, "to_robot", shifted)
+    req = with_moves(UP, Move("translate", by=(0.0, 10.0, 0.0)))
+    err = refused(req)
+    assert err.move == 2 and err.point == 4  # the last point of the plan
+    assert re.fullmatch(r"the grasps of r1 and r2 are 1\.0\d{3} mm off the object's length "
+                        r"\(tolerance 0\.05\)", err.reason), err.reason  # fmt: skip
+
+
+def test_the_final_check_names_the_pair_that_is_off_among_three(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    text = (Path(config.__file__).parent / "examples" / "sim-cell.toml").read_text()
+    three = config.loads(text + '\n[[robot]]\nname = "r3"\nhost = "127.0.0.1"\nport = 47103\n'
+                         'arm = "lefty"\nbase = { x = 450.0, y = 700.0, alpha = -90.0 }\n'
+                         'io = { go = 2, done = 2 }\n')  # fmt: skip
+    g3 = to_robot(three.robot("r3").base, np.array([460.0, 300.0, 300.0, 0.0]))
+    req = replace(REQ, grasps=(*REQ.grasps, replace(REQ.grasps[0], robot="r3", pose=tuple(g3))),
+                  moves=(Move("rotate", angle=20.0, about=About("fraction", 0.5)),),
+                  settings=replace(REQ.settings, max_segment_deg=20.0))  # fmt: skip
+    real = planner._cuts
+    monkeypatch.setattr(
+        planner, "_cuts", lambda *a, **k: [(c, c0, 1) for c, c0, _ in real(*a, **k)]
+    )
+    with pytest.raises(PlanError) as info:
+        plan(three, req)
+    # the pair farthest apart (r2 and r3, 175 mm; r1 and r3 162) has the largest chord error
+    assert info.value.reason.startswith("the grasps of r2 and r3 are ")
+    assert info.value.reason.endswith(" mm off the object's length mid-segment (tolerance 0.05)")
+    assert (info.value.move, info.value.point) == (1, 0)
+
+
+def test_grasps_exactly_the_tolerance_off_the_length_are_accepted() -> None:
+    """0.125 mm apart, a grasp length of 0.0625 and a tolerance of 0.0625: binary-exact
+    numbers, so the difference is exactly the tolerance, which is allowed (> refuses)."""
+    g1_cell = np.array([400.0, 150.0, 300.0, 0.0])
+    g2_cell = np.array([400.125, 150.0, 300.0, 0.0])
+    grasps = (Grasp("r1", tuple(g1_cell)),  # r1's frame is the cell's
+              Grasp("r2", tuple(to_robot(CELL.robot("r2").base, g2_cell))))  # fmt: skip
+    assert to_cell(CELL.robot("r2").base, np.array(grasps[1].pose))[0] == 400.125
+    req = replace(REQ, grasp_length=0.0625, grasps=grasps, moves=(UP,),
+                  settings=replace(REQ.settings, linkage_tolerance_mm=0.0625))  # fmt: skip
+    plan(CELL, req)
+    with pytest.raises(PlanError, match=r"the grasps are 0\.125 mm apart"):
+        plan(CELL, replace(req, grasp_length=0.0624))
