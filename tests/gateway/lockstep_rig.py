@@ -74,9 +74,10 @@ class Rig:
     def new_engine(self, **kw: object) -> Lockstep:
         """A fresh engine on the same cell (the rig's settings, with ``kw`` on top)."""
         self.engine.close()
-        args: dict[str, object] = {"io_timeout_s": 0.2, "line_lag_s": 0.1, **kw}
+        args: dict[str, object] = {"io_timeout_s": 0.2, "line_lag_s": 0.1,
+                                   "links": self.cell.links, **kw}  # fmt: skip
         self.engine = Lockstep(self.io, IoMap.from_config(self.cfg), run_id=RUN,
-                               links=self.cell.links, **args)  # type: ignore[arg-type]  # fmt: skip
+                               **args)  # type: ignore[arg-type]  # fmt: skip
         return self.engine
 
     async def held(self) -> list[int]:

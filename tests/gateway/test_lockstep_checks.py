@@ -476,3 +476,82 @@ async def test_a_tcp_done_ends_the_pause_between_polls(rig: Rig) -> None:
     assert time.perf_counter() - t0 < 1.0
     assert 1 <= rec.reads <= 2
     assert set(rec.done_via.values()) <= {DoneVia.TCP, DoneVia.LINE}
+
+
+async def test_confirm_ready_paces_its_polls(rig: Rig) -> None:
+    """A done line that never shows the released parity, polled with a 50 ms pause: the
+    check gives up after the line lag, having read a few times, not hundreds."""
+    rig.new_engine(poll_interval_s=0.05, line_lag_s=0.3)
+    await rig.engine.prepare(1)
+    assert rig.sim.module is not None
+    line = rig.cfg.robot("r2").io
+    assert line is not None
+    rig.sim.module.stick_input(line.done, True)
+    before = rig.sim.module.requests
+    with pytest.raises(LockstepFault) as info:
+        await rig.engine.confirm_ready()
+    reads = rig.sim.module.requests - before
+    assert info.value.robot == "r2"
+    assert 3 <= reads <= 0.3 / 0.05 + 2, reads
+
+
+async def after_the_go_write(rig: Rig, k: int) -> None:
+    """Return once the module has taken segment k's go write (its request has arrived),
+    before the engine's next read can: that read is the next request."""
+    assert rig.sim.module is not None
+    await rig.sim.module.wait_requests(rig.sim.module.requests + 1, timeout=5)
+    assert go_levels(rig) == [parity(k)] * rig.engine.map.go_count
+
+
+async def test_a_module_that_falls_silent_after_the_go_write_is_a_module_fault(rig: Rig) -> None:
+    """The read after the write times out (0.2 s) long before the segment's deadline: the
+    module's fault, with the write already out (both robots move)."""
+    await rig.arm(durations={("r1", 1): 2.0, ("r2", 1): 2.0})
+    assert rig.sim.module is not None
+    step = asyncio.ensure_future(rig.engine.step(1, 10.0))
+    await after_the_go_write(rig, 1)
+    rig.sim.module.set_silent(True)
+    try:
+        with pytest.raises(LockstepFault) as info:
+            await step
+    finally:
+        rig.sim.module.set_silent(False)
+    assert (info.value.segment, info.value.robot) == (1, None)
+    assert info.value.reason.startswith("I/O module: ")
+    assert "go write failed" not in info.value.reason
+
+
+async def test_a_module_that_goes_away_after_the_go_write_is_a_module_fault(rig: Rig) -> None:
+    await rig.arm(durations={("r1", 1): 2.0, ("r2", 1): 2.0})
+    assert rig.sim._server is not None
+    step = asyncio.ensure_future(rig.engine.step(1, 10.0))
+    await after_the_go_write(rig, 1)
+    await rig.sim._server.close()
+    with pytest.raises(LockstepFault) as info:
+        await step
+    assert (info.value.segment, info.value.robot) == (1, None)
+    assert info.value.reason.startswith("I/O module: ")
+    assert "go write failed" not in info.value.reason
+
+
+async def test_without_links_the_lines_alone_carry_the_run(rig: Rig) -> None:
+    rig.new_engine(links={})
+    await rig.arm()
+    for k in range(1, SEGMENTS + 1):
+        rec = await rig.engine.step(k, DEADLINE)
+        assert set(rec.done_via.values()) == {DoneVia.LINE}
+        assert rec.controller_times == {}
+    await rig.engine.settle(0.1)  # nothing to wait for
+    assert await rig.held() == [SEGMENTS, SEGMENTS]
+
+
+async def test_a_closed_engine_hears_nothing(rig: Rig) -> None:
+    await rig.arm()
+    await rig.engine.step(1, DEADLINE)
+    await rig.engine.settle(1.0)
+    rig.engine.close()
+    rig.engine.close()  # twice is harmless
+    await inject(rig, "r1", "FAULT 50 1.0 estop")
+    await inject(rig, "r2", done_line(7))
+    assert rig.engine.fault is None
+    assert rig.engine._link_problem is None
