@@ -223,3 +223,89 @@ def test_arrays_of_different_lengths_are_refused() -> None:
     msg = p.message(3, 1)
     assert (msg.run, msg.index, msg.x, msg.y, msg.z, msg.yaw, msg.speed, msg.duration) == (
         3, 1, 7, 8, 9, 10, 11, 12)  # fmt: skip
+
+
+GOOD = [0.0, 300.0, 0.0, 0.0]
+
+
+@pytest.mark.parametrize(
+    ("column", "value", "field"),
+    [(0, 10_000.0, "x"), (1, -10_000.0, "y"), (2, 10_000.0, "z"), (3, -10_000.0, "yaw"),
+     (1, float("nan"), "y"), (2, float("inf"), "z"), (3, float("nan"), "yaw"),
+     (4, 10_000.0, "speed"), (5, 4000.0, "duration"), (4, float("nan"), "speed"),
+     (5, float("inf"), "duration")],
+)  # fmt: skip
+def test_each_column_is_checked_on_the_arrays(column: int, value: float, field: str) -> None:
+    """One field of one later point out of its range (or not a number) while every other
+    value is fine: check() finds it before anything is sent, naming the field."""
+    rows = [[*GOOD, 0.0, 0.0], [*GOOD, 10.0, 0.0], [*GOOD, 10.0, 0.0]]
+    rows[2][column] = value
+    path = PointPath([r[:4] for r in rows], [r[4] for r in rows], [r[5] for r in rows])
+    with pytest.raises(ProtocolError, match=f"field {field}"):
+        path.check(1)
+
+
+@pytest.mark.parametrize(("speed", "duration"), [(0.0004, 0.0), (0.0, 0.0004), (0.0004, 0.0004),
+                                                 (0.00049, 0.00049)])  # fmt: skip
+def test_a_speed_and_duration_that_both_round_to_zero_are_found(
+    speed: float, duration: float
+) -> None:
+    path = PointPath([GOOD, GOOD], [0.0, speed], [0.0, duration])
+    with pytest.raises(ProtocolError):
+        path.check(1)
+    PointPath([GOOD, GOOD], [0.0, 0.0005 if speed else 0.0], [0.0, 0.0005 if duration else 0.0005]
+              ).check(1)  # fmt: skip
+
+
+def test_arrays_of_any_shape_are_taken_as_rows() -> None:
+    path = PointPath(np.array(GOOD * 3), np.array([[0.0], [5.0], [5.0]]),
+                     np.zeros((3, 1)))  # fmt: skip
+    assert path.poses.shape == (3, 4) and path.speeds.shape == (3,)
+    assert path.durations.shape == (3,)
+    path.check(1)
+    assert path.message(1, 2).speed == 5.0
+
+
+def test_the_length_mismatch_and_short_run_messages_are_exact() -> None:
+    with pytest.raises(ValueError, match=r"^poses, speeds and durations of different lengths$"):
+        PointPath(np.zeros((3, 4)), np.zeros(3), np.zeros(2))
+    with pytest.raises(ValueError, match=r"^a run needs a start point and at least one more$"):
+        PointDownload(link_for_nothing(), 1, [PathPoint(0, 300, 0, 0)], ArmConfig.LEFTY)
+
+
+def link_for_nothing() -> ControllerLink:
+    from drivers.link import LinkConfig
+
+    return ControllerLink(LinkConfig(robot="r1", host="127.0.0.1", port=9))
+
+
+async def test_a_point_path_is_downloaded_as_it_is(
+    sim: SimController, link: ControllerLink
+) -> None:
+    lines = Lines(sim)
+    path = PointPath.of(line_of((await link.get_state()).pose, 3))
+    dl = PointDownload(link, 31, path, ArmConfig.LEFTY)
+    await dl.open()
+    assert dl.complete and len(lines.verbs(b"PT")) == 4
+
+
+async def test_no_session_is_named_with_its_robot(sim: SimController) -> None:
+    dl = PointDownload(link_for(sim), 32, line_of((0.0, 300.0, 0.0, 0.0), 2), ArmConfig.LEFTY)
+    with pytest.raises(LinkDown) as info:
+        dl.capacity()
+    assert info.value.robot == "r1" and str(info.value) == "r1: no session"
+
+
+async def test_a_refused_verify_is_a_download_failure_naming_the_robot(
+    make_sim: SimFactory,
+) -> None:
+    sim = await make_sim(capacity=4)
+    async with link_for(sim) as link:
+        path = line_of((await link.get_state()).pose, 8)
+        dl = PointDownload(link, 33, path, ArmConfig.LEFTY, chunk=8)
+        dl.capacity = lambda: 100  # type: ignore[method-assign]  # a gateway that ignores WELCOME
+        with pytest.raises(DownloadFailed) as info:
+            await dl.open()
+    assert info.value.robot == "r1"
+    assert str(info.value).startswith("r1: run 33: ")
+    assert dl.sent == 0
