@@ -253,8 +253,8 @@ def test_a_speed_and_duration_that_both_round_to_zero_are_found(
     path = PointPath([GOOD, GOOD], [0.0, speed], [0.0, duration])
     with pytest.raises(ProtocolError):
         path.check(1)
-    PointPath([GOOD, GOOD], [0.0, 0.0005 if speed else 0.0], [0.0, 0.0005 if duration else 0.0005]
-              ).check(1)  # fmt: skip
+    PointPath([GOOD, GOOD], [0.0, 0.0006], [0.0, 0.0]).check(1)  # 0.001 on the wire
+    PointPath([GOOD, GOOD], [0.0, 0.0], [0.0, 0.0006]).check(1)
 
 
 def test_arrays_of_any_shape_are_taken_as_rows() -> None:
