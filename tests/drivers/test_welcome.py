@@ -17,7 +17,7 @@ from protocol.connection import Connection
 from protocol.messages import Role
 from tests.conftest import SimFactory
 
-Answer = Callable[[m.Hello], m.Welcome]
+Answer = Callable[[m.Hello], m.Message | None]
 
 
 @pytest.fixture
@@ -30,8 +30,10 @@ async def controller(request: pytest.FixtureRequest) -> AsyncIterator[int]:
         conn.receive_data(await reader.readline())
         hello = next(iter(conn.events()))
         assert isinstance(hello, m.Hello)
-        writer.write(codec.encode(answer(hello)))
-        await writer.drain()
+        reply = answer(hello)
+        if reply is not None:  # None: the controller never answers
+            writer.write(codec.encode(reply))
+            await writer.drain()
         await reader.read()  # hold the connection until the link drops it
         writer.close()
 
@@ -54,9 +56,18 @@ def welcome(hello: m.Hello, **change: object) -> m.Welcome:
         (lambda h: welcome(h, version=999), "speaks protocol version 999, this gateway version"),
         (lambda h: welcome(h, seq=h.seq + 1), "not the HELLO"),
         (lambda h: welcome(h, robot="r2"), "is robot 'r2'; the cell file names 'r1' there"),
+        (
+            lambda h: m.Err(seq=h.seq, code=40, text="a session is open"),
+            "HELLO refused: 40 a session is open",
+        ),
+        (
+            lambda h: m.Closing(code=60, text="shutting down"),
+            "controller closing: 60 shutting down",
+        ),
+        (lambda h: None, "no WELCOME in time"),
     ],
     indirect=["controller"],
-    ids=["version", "seq", "robot"],
+    ids=["version", "seq", "robot", "refused", "closing", "silent"],
 )
 async def test_a_welcome_that_does_not_fit_is_refused_saying_what_it_found(
     controller: int, reason: str

@@ -184,8 +184,12 @@ async def tcp_server(tmp_path: Path) -> AsyncIterator[ControlServer]:
 @pytest.mark.parametrize(
     "first",
     [b"[1, 2]\n", b'"auth"\n', b'{"method": "auth", "params": [1]}\n', DEEP,
-     b'{"method": "auth", "params": {"token": 7}}\n'],
-    ids=["array", "string", "params-array", "deep", "token-number"],
+     b'{"method": "auth", "params": {"token": 7}}\n',
+     json.dumps({"method": "auth", "params": {"token": TOKEN + "x"}}).encode() + b"\n",
+     json.dumps({"method": "auth", "params": {"token": TOKEN[:-1]}}).encode() + b"\n",
+     json.dumps({"method": "echo", "params": {"token": TOKEN}}).encode() + b"\n"],
+    ids=["array", "string", "params-array", "deep", "token-number", "token-longer",
+         "token-shorter", "not-auth-with-token"],
 )  # fmt: skip
 async def test_a_tcp_client_whose_first_line_is_not_auth_is_refused_and_others_served(
     tcp_server: ControlServer, first: bytes
@@ -247,3 +251,19 @@ def test_any_request_shape_gets_one_json_answer_and_the_connection_goes_on(
         assert replies[-1]["result"] == {"echo": {"last": True}}
 
     asyncio.run(exchange())
+
+
+def test_only_root_the_daemons_user_and_its_group_may_connect(tmp_path: Path) -> None:
+    """The peer-credential check on its own (the tests run as root)."""
+    import grp
+    import os
+
+    nobody = 65534
+    alone = ControlServer(tmp_path / "a")
+    assert alone.allowed(0, 0) and alone.allowed(os.getuid(), nobody)
+    assert not alone.allowed(nobody, nobody)  # no group: only root and the daemon's user
+    group = grp.getgrgid(nobody).gr_name
+    shared = ControlServer(tmp_path / "b", group=group)
+    assert shared.allowed(nobody, nobody)  # its primary group is the daemon's group
+    assert not shared.allowed(nobody, nobody - 1)
+    assert not ControlServer(tmp_path / "c", group="no-such-group-here").allowed(nobody, nobody)

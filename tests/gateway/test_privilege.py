@@ -53,3 +53,29 @@ def test_relabelling_keeps_the_grant_and_only_the_current_one() -> None:
     assert p.grant is named  # only the current grant gives it back
     p.release(named)
     assert p.grant is None
+
+
+@pytest.mark.parametrize(
+    ("first", "second"),
+    [
+        ((Holder.JOG, ("r1",)), (Holder.RUN, ("r1",))),  # same robots, but a run: not a jog
+        ((Holder.RUN, ("r1", "r2")), (Holder.JOG, ("r1", "r2"))),  # same robots, run held
+        ((Holder.JOG, ("r1",)), (Holder.JOG, ("r1", "r2"))),  # a jog of more robots
+    ],
+)
+def test_only_a_jog_replaces_only_a_jog_of_the_same_robots(
+    first: tuple[Holder, tuple[str, ...]], second: tuple[Holder, tuple[str, ...]]
+) -> None:
+    """Each condition of the replacement rule on its own: every other one holds."""
+    p = Privilege()
+    held = p.acquire(*first, "the first")
+    with pytest.raises(PrivilegeBusy) as exc:
+        p.acquire(*second, "the second")
+    assert str(exc.value) == "the cell's motion privilege is held by the first"
+    assert p.grant is held
+
+
+def test_a_grant_says_who_holds_what_since_when() -> None:
+    grant = Privilege().acquire(Holder.JOG, ("r2",), "jog r2 world")
+    assert grant.as_json() == {"holder": "jog", "robots": ["r2"], "detail": "jog r2 world",
+                               "since": round(grant.since, 3)}  # fmt: skip
