@@ -197,7 +197,10 @@ class ControllerLink:
             self._write(self._conn.send(msg))
             deadline = timeout if timeout is not None else self.config.request_timeout
             try:
-                reply = await asyncio.wait_for(asyncio.shield(fut), deadline)
+                # asyncio.timeout, not wait_for: on Python 3.11 wait_for can swallow a
+                # cancellation that lands as the reply arrives (gh-86296)
+                async with asyncio.timeout(deadline):
+                    reply = await asyncio.shield(fut)
             except TimeoutError:
                 self.unanswered = True
                 raise RequestTimeout(

@@ -144,6 +144,7 @@ class ModbusIo(IoBackend):
     async def _call(self, what: str, timeout: float, method: str, *args: Any, **kw: Any) -> Any:
         self._lost = False
         caller = asyncio.current_task()
+        pending = caller.cancelling() if caller is not None else 0
         try:
             async with asyncio.timeout(timeout):
                 client = await self._ready_client(timeout)
@@ -152,6 +153,11 @@ class ModbusIo(IoBackend):
                     reply = await getattr(client, method)(*args, device_id=self.device_id, **kw)
                 finally:
                     self._caller = None
+            if caller is not None and caller.cancelling() > pending:
+                # Our caller was cancelled just as the answer arrived, and pymodbus's
+                # asyncio.wait_for swallowed the cancellation (Python 3.11, gh-86296; fixed
+                # in 3.12): deliver it, or a cancelled run step would go on polling.
+                raise asyncio.CancelledError
         except asyncio.CancelledError:
             if not self._lost or caller is None:
                 raise  # our caller is being cancelled

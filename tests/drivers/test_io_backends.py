@@ -184,3 +184,29 @@ async def test_gpio_without_readall_serves_single_pins_only() -> None:
         await io.write_outputs(0, [True, True], DEADLINE)
     await io.close()
     await server.close()
+
+
+async def test_a_cancelled_read_is_cancelled_even_as_its_answer_arrives(rig: Rig) -> None:
+    """A request cancelled at any instant ends cancelled, never with a value: on Python
+    3.11 the Modbus client's wait_for swallows a cancellation that lands as the answer
+    arrives (gh-86296), and the backend delivers it. Cancelled after 0..40 loop turns,
+    so some land on that instant."""
+    import asyncio
+    import random
+
+    rng = random.Random(7)
+    swallowed = 0
+    for _ in range(300):
+        task = asyncio.ensure_future(rig.io.read_inputs(0, 4, 1.0))
+        for _ in range(rng.randrange(40)):
+            await asyncio.sleep(0)
+        if not task.cancel():  # already done: nothing to deliver
+            await task
+            continue
+        try:
+            await task
+        except asyncio.CancelledError:
+            continue
+        swallowed += 1
+    assert swallowed == 0
+    assert len(await rig.io.read_inputs(0, 4, 1.0)) == 4  # and the backend still works

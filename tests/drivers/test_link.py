@@ -408,3 +408,29 @@ async def test_a_download_the_controller_holds_differently_is_refused_before_arm
     with pytest.raises(ControllerRefused):  # and nothing moves: no START is possible
         await link.ok(m.Start, run=12)
     assert sim.arm.joints() == start
+
+
+async def test_a_cancelled_request_is_cancelled_even_as_its_reply_arrives(
+    link: ControllerLink,
+) -> None:
+    """As for the I/O backends: a request cancelled at any instant ends cancelled, never
+    with its reply (request() waits with asyncio.timeout: on Python 3.11 wait_for can
+    swallow a cancellation that lands as the awaited future completes, gh-86296)."""
+    import random
+
+    rng = random.Random(11)
+    swallowed = 0
+    for _ in range(200):
+        task = asyncio.ensure_future(link.request(m.Ping))
+        for _ in range(rng.randrange(60)):
+            await asyncio.sleep(0)
+        if not task.cancel():
+            await task
+            continue
+        try:
+            await task
+        except asyncio.CancelledError:
+            continue
+        swallowed += 1
+    assert swallowed == 0
+    assert isinstance(await link.request(m.Ping), m.Pong)

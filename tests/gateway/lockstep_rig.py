@@ -3,6 +3,7 @@ module over a chosen backend), a Cell of links to it, and a Lockstep engine on b
 
 from __future__ import annotations
 
+import os
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field, replace
 
@@ -20,6 +21,12 @@ from protocol import messages as m
 from protocol.messages import ArmConfig, StateFlag, Trigger
 from sim_controller import SimController
 from tests.support import download_and_arm, sim_config
+
+# What runs in the rig's simulated controllers: the V+ programs (the default, as
+# everywhere), or the Python model, which boots faster: the mutation runner selects it for
+# the lockstep engine's mutants, whose verdicts do not depend on what answers (both
+# implementations pass the same conformance suite, tests/sim/test_conformance.py).
+RIG_CONTROLLER = os.environ.get("CELLSYNC_RIG_CONTROLLER", "vplus")
 
 RUN = 77
 SEGMENTS = 6
@@ -100,7 +107,7 @@ async def rig(request: pytest.FixtureRequest) -> AsyncIterator[Rig]:
     if backend == "serial-gpio":  # one pin is one line: go on 0-1, done on 2-3
         robots = tuple(replace(r, io=replace(r.io, done=r.io.done + 2)) for r in cfg.robots if r.io)
         cfg = replace(cfg, robots=robots)
-    async with SimulatedCell(cfg, ephemeral=True) as sim:
+    async with SimulatedCell(cfg, ephemeral=True, controller=RIG_CONTROLLER) as sim:
         live = sim.config()
         assert live.io is not None
         async with Cell(live) as cell:

@@ -21,6 +21,7 @@ import sys
 import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent.parent
@@ -88,7 +89,7 @@ def _copy_tree(dest: Path) -> None:
             shutil.copy2(src, target)
 
 
-def _configure(dest: Path, spec: dict[str, list[str]]) -> None:
+def _configure(dest: Path, spec: dict[str, Any]) -> None:
     lines = [
         "",
         "[tool.mutmut]",
@@ -103,18 +104,22 @@ def _configure(dest: Path, spec: dict[str, list[str]]) -> None:
         f.write("\n".join(lines))
 
 
-def _mutmut(dest: Path, *args: str, log: Path | None = None) -> str:
+def _mutmut(dest: Path, *args: str, log: Path | None = None,
+            env: dict[str, str] | None = None) -> str:  # fmt: skip
     cmd = [sys.executable, "-m", "mutmut", *args]
+    full_env = {**os.environ, **(env or {})}
     if log is None:
-        return subprocess.run(cmd, cwd=dest, check=True, capture_output=True, text=True).stdout
+        return subprocess.run(cmd, cwd=dest, check=True, capture_output=True, text=True,
+                              env=full_env).stdout  # fmt: skip
     with log.open("w", encoding="utf-8") as f:
-        subprocess.run(cmd, cwd=dest, check=True, stdout=f, stderr=subprocess.STDOUT)
+        subprocess.run(cmd, cwd=dest, check=True, stdout=f, stderr=subprocess.STDOUT,
+                       env=full_env)  # fmt: skip
     return ""
 
 
 def run_module(
     name: str,
-    spec: dict[str, list[str]],
+    spec: dict[str, Any],
     equivalents: dict[str, dict[str, str]],
     jobs: int,
     report_only: bool = False,
@@ -125,7 +130,8 @@ def run_module(
         _copy_tree(dest)
         _configure(dest, spec)
         try:
-            _mutmut(dest, "run", "--max-children", str(jobs), log=dest / "mutmut-run.log")
+            _mutmut(dest, "run", "--max-children", str(jobs), log=dest / "mutmut-run.log",
+                    env=dict(spec.get("env", {})))  # fmt: skip
         except subprocess.CalledProcessError:
             report.error = f"mutmut failed: see build/mutation/{name}/mutmut-run.log"
             return report
