@@ -40,6 +40,8 @@ class SimIoModule:
         self._answering.set()
         self.delay = 0.0  # s before each answer (a slow module)
         self.stuck: dict[int, bool] = {}  # input -> level it is stuck at
+        self.input_lag: dict[int, float] = {}  # input -> s each change takes to show
+        self.missed: dict[int, int] = {}  # input -> changes still to be missed
         self.requests = 0  # requests that reached the module (answered or held)
         self.writes = 0  # output writes applied
         self._request_waiters: list[tuple[int, asyncio.Future[None]]] = []
@@ -50,7 +52,15 @@ class SimIoModule:
         spec = controller.spec.program
 
         def done_changed(n: int, level: bool) -> None:
-            if n == spec.done_output:
+            if n != spec.done_output:
+                return
+            if self.missed.get(done_input, 0) > 0:  # a change the module never shows
+                self.missed[done_input] -= 1
+                return
+            lag = self.input_lag.get(done_input, 0.0)
+            if lag > 0:  # a slow input filter: each change shows that much later
+                asyncio.get_running_loop().call_later(lag, self._set_input, done_input, level)
+            else:
                 self.inputs[done_input] = level
 
         controller.signals.watch(done_changed)
@@ -105,6 +115,19 @@ class SimIoModule:
             self._answering.clear()
         else:
             self._answering.set()
+
+    def _set_input(self, n: int, level: bool) -> None:
+        self.inputs[n] = level
+
+    def lag_input(self, n: int, seconds: float) -> None:
+        """An input whose changes show ``seconds`` late (a module's input filter, a slow
+        optocoupler): a healthy line that trails its controller's reports."""
+        self.input_lag[n] = seconds
+
+    def miss_changes(self, n: int, count: int) -> None:
+        """The next ``count`` changes of input n never show (two flips inside one update
+        of the module, as two segments done within one controller scan are)."""
+        self.missed[n] = count
 
     def stick_input(self, n: int, level: bool | None) -> None:
         """An input stuck at a level (a broken wire or relay); None frees it."""

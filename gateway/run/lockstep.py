@@ -323,14 +323,16 @@ class Lockstep:
                 st.line_seen = nxt
                 if nxt == k and name not in rec.done_at:
                     rec.done_at[name], rec.done_via[name] = now, DoneVia.LINE
+            # Stuck: the line owes a change (its count trails TCP's), and it has neither
+            # changed nor followed the first report it owes for the line lag. Both clocks
+            # matter: the first owed report's age alone would call a line stuck whose count
+            # fell behind for good (two flips inside one scan show as none) although it
+            # moves; the time since its last change alone would call a slow but healthy line
+            # stuck (an input filter) before it could show the first report it owes.
             still = now - st.line_changed_at > self.line_lag
             first = st.tcp_times.get(st.line_seen + 1, now)
             behind = st.tcp_done > st.line_seen and now - first > self.line_lag
-            if still and (behind or st.tcp_done - st.line_seen >= 2):
-                # not followed TCP, or two units behind it (a unit is released only once
-                # the one before is confirmed, so a working line is at most one behind;
-                # counted from what the line shows, not from when it last changed, as a
-                # report of the unit it shows may be read just after the line's change)
+            if still and behind:
                 raise self._stop(
                     k,
                     f"done line stuck: unchanged for {1000 * (now - st.line_changed_at):.0f} ms "

@@ -54,7 +54,8 @@ class Rig:
         return self.sim.controllers[name]
 
     async def arm(self, durations: dict[tuple[str, int], float] | None = None,
-                  trigger: Trigger = Trigger.IO, block: int = 1) -> None:  # fmt: skip
+                  trigger: Trigger = Trigger.IO, block: int = 1,
+                  segments: int = SEGMENTS) -> None:  # fmt: skip
         """Download a path of SEGMENTS small steps to each robot, ARM on IO, START."""
         await self.engine.prepare(1)
         for name, link in self.cell.links.items():
@@ -63,7 +64,7 @@ class Rig:
             path = [PathPoint(x, y, z, yaw)] + [
                 PathPoint(x + STEP_MM * k, y, z, yaw, speed=200.0,
                           duration=(durations or {}).get((name, k), 0.0))
-                for k in range(1, SEGMENTS + 1)
+                for k in range(1, segments + 1)
             ]  # fmt: skip
             cfg = ArmConfig.LEFTY if st.state_flags & StateFlag.LEFTY else ArmConfig.RIGHTY
             await download_and_arm(link, self.engine.run_id, path, trigger, cfg, block=block)

@@ -214,6 +214,7 @@ async def test_a_report_that_arrives_while_the_release_waits_is_checked_first(ri
         rig.ctl("r2").set_silent(False)
     assert writes(rig) == before
     assert (info.value.segment, info.value.robot) == (1, "r2")
+    assert str(info.value).startswith("segment 1: r2: ")
     assert info.value.reason.startswith("reported pose at the end of segment 1 is 3.000 mm")
 
 
@@ -332,6 +333,7 @@ async def test_a_done_report_that_does_not_fit_stops_the_next_release(
 
 
 @pytest.mark.parametrize(("mm", "deg", "bad"), [(0.4, 0.0, False), (0.0, 0.4, False),
+                                                 (0.5, 0.0, False), (0.0, 0.5, False),
                                                  (0.7, 0.0, True), (0.0, 0.7, True)])  # fmt: skip
 async def test_a_report_off_the_plan_by_more_than_the_tolerance_stops_the_run(
     rig: Rig, mm: float, deg: float, bad: bool
@@ -356,6 +358,7 @@ async def test_a_report_off_the_plan_by_more_than_the_tolerance_stops_the_run(
     with pytest.raises(LockstepFault) as info:
         await two_more()
     assert (info.value.segment, info.value.robot) == (2, "r2")
+    assert str(info.value).startswith("segment 2: r2: ")  # the segment an int
     assert info.value.reason == (
         f"reported pose at the end of segment 2 is {mm:.3f} mm and {deg:.3f} deg from the "
         "planned point (tolerance 0.5)"
@@ -555,3 +558,112 @@ async def test_a_closed_engine_hears_nothing(rig: Rig) -> None:
     await inject(rig, "r2", done_line(7))
     assert rig.engine.fault is None
     assert rig.engine._link_problem is None
+
+
+async def test_a_tcp_done_alone_completes_a_segment(rig: Rig) -> None:
+    """r1's done line stuck at the level it shows before the run: its TCP DONE completes
+    segment 1 long before the line lag could call the line stuck."""
+    rig.new_engine(line_lag_s=1.0)
+    await rig.arm()
+    assert rig.sim.module is not None
+    line = rig.cfg.robot("r1").io
+    assert line is not None
+    rig.sim.module.stick_input(line.done, False)
+    t0 = time.perf_counter()
+    rec = await rig.engine.step(1, DEADLINE)
+    assert time.perf_counter() - t0 < 0.5
+    assert rec.done_via["r1"] is DoneVia.TCP
+
+
+async def test_settle_waits_out_a_late_report(rig: Rig) -> None:
+    """r2's reports leave 0.2 s late: its line completes the segment, settle waits for the
+    report (well inside its 0.8 s), and checks it."""
+    await rig.arm()
+    rig.ctl("r2").set_reply_delay(0.2)
+    try:
+        rec = await rig.engine.step(1, DEADLINE)
+        assert rec.done_via["r2"] is DoneVia.LINE
+        await rig.engine.settle(0.8)
+    finally:
+        rig.ctl("r2").set_reply_delay(0.0)
+    assert set(rec.controller_times) == {"r1", "r2"}
+
+
+async def test_settle_reports_a_link_problem_at_the_last_segment(rig: Rig) -> None:
+    await rig.arm()
+    await rig.engine.step(1, DEADLINE)
+    await rig.engine.settle(1.0)
+    await inject(rig, "r1", "FAULT 50 1.0 estop")
+    with pytest.raises(LockstepFault) as info:
+        await rig.engine.settle(1.0)
+    assert str(info.value).startswith("segment 1: r1: controller FAULT 50: estop")
+
+
+async def test_a_line_that_trails_its_reports_but_moves_is_not_stuck(rig: Rig) -> None:
+    """r1's done input shows each change 80 ms late (an input filter), its segments last
+    about 30 ms: its TCP DONEs run two and more ahead of the line, but the line keeps
+    changing, and a moving line is not stuck (line lag 100 ms)."""
+    assert rig.sim.module is not None
+    line = rig.cfg.robot("r1").io
+    assert line is not None
+    rig.sim.module.lag_input(line.done, 0.08)
+    await rig.arm(durations={(r, k): 0.03 for r in ("r1", "r2") for k in range(1, SEGMENTS + 1)})
+    ahead = 0
+    for k in range(1, SEGMENTS + 1):
+        await rig.engine.step(k, DEADLINE)
+        st = rig.engine._robots["r1"]
+        ahead = max(ahead, st.tcp_done - st.line_seen)
+    await rig.engine.settle(1.0)
+    assert rig.engine.fault is None
+    assert ahead >= 2  # the case the two-ahead rule is about, met and passed
+
+
+async def test_a_stuck_line_one_report_behind_is_found_by_the_time_rule(rig: Rig) -> None:
+    """Segments of 0.3 s, line lag 0.1 s: the line stuck after segment 1 is one report
+    behind when segment 2's DONE is 0.1 s old, long before segment 3's DONE: the fault
+    names segment 2's report, during segment 3."""
+    await rig.arm(durations={(r, k): 0.3 for r in ("r1", "r2") for k in range(2, SEGMENTS + 1)})
+    await rig.engine.step(1, DEADLINE)
+    assert rig.sim.module is not None
+    line = rig.cfg.robot("r1").io
+    assert line is not None
+    rig.sim.module.stick_input(line.done, True)
+    await rig.engine.step(2, DEADLINE)  # TCP completes it
+    fault = await refused_during(rig, 3)
+    assert fault.robot == "r1"
+    assert "reported segment 2 done over TCP; the line still shows segment 1" in fault.reason
+
+
+async def test_a_line_whose_count_fell_behind_but_moves_is_not_stuck(rig: Rig) -> None:
+    """Four times, two of r1's line changes never show (two segments inside one scan):
+    its count ends eight behind TCP's, so the first report it owes is some 0.45 s old, past
+    the line lag (0.3 s); but the line keeps changing (every segment of 55 to 70 ms, with
+    gaps of three segments where changes were missed, inside the lag): not stuck."""
+    n = 14
+    rig.new_engine(line_lag_s=0.3)
+    await rig.arm(durations={(r, k): 0.05 for r in ("r1", "r2") for k in range(1, n + 1)},
+                  segments=n)  # fmt: skip
+    assert rig.sim.module is not None
+    line = rig.cfg.robot("r1").io
+    assert line is not None
+    oldest_owed = 0.0
+    for k in range(1, n + 1):
+        await rig.engine.step(k, DEADLINE)
+        if k in (1, 4, 7, 10):
+            rig.sim.module.miss_changes(line.done, 2)  # segments k+1 and k+2 unseen
+        st = rig.engine._robots["r1"]
+        if st.tcp_done > st.line_seen:
+            owed = st.tcp_times[st.line_seen + 1]
+            oldest_owed = max(oldest_owed, rig.engine.clock() - owed)
+    await rig.engine.settle(1.0)
+    st = rig.engine._robots["r1"]
+    assert rig.engine.fault is None
+    assert (st.tcp_done, st.line_seen) == (n, n - 8)
+    assert oldest_owed > 0.3  # the owed report did age past the lag: only the moving line
+    # (changed within the lag) kept it from being called stuck
+
+
+async def refused_during(rig: Rig, k: int) -> LockstepFault:
+    with pytest.raises(LockstepFault) as info:
+        await rig.engine.step(k, DEADLINE)
+    return info.value
