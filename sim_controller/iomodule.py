@@ -39,6 +39,7 @@ class SimIoModule:
         self._answering = asyncio.Event()
         self._answering.set()
         self.delay = 0.0  # s before each answer (a slow module)
+        self.ack_delay = 0.0  # s between applying a write and answering it (a slow link)
         self.stuck: dict[int, bool] = {}  # input -> level it is stuck at
         self.input_lag: dict[int, float] = {}  # input -> s each change takes to show
         self.missed: dict[int, int] = {}  # input -> changes still to be missed

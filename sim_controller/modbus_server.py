@@ -37,6 +37,8 @@ def _device(module: SimIoModule, device_id: int) -> SimDevice:
         await module.gate()
         if fc in (FC_WRITE_COIL, FC_WRITE_COILS) and values is not None:
             module.write_outputs(address, [bool(v) for v in values])
+            if module.ack_delay > 0:  # applied at once, answered late (a slow network)
+                await asyncio.sleep(module.ack_delay)
         elif fc in (FC_READ_DISCRETE, FC_READ_COILS):
             # Both from the module: its outputs may change other than by a Modbus write
             # (a test, a fault), and a read answers what the module holds.

@@ -283,6 +283,7 @@ async def test_a_done_line_alone_completes_a_segment(rig: Rig) -> None:
 
 async def test_a_stuck_line_reports_what_tcp_and_the_line_show(rig: Rig) -> None:
     await rig.arm(durations={(r, k): 0.15 for r in ("r1", "r2") for k in range(2, SEGMENTS + 1)})
+    t0 = time.perf_counter()  # the line's last change comes after this, in segment 1
     await rig.engine.step(1, DEADLINE)
     assert rig.sim.module is not None
     line = rig.cfg.robot("r1").io
@@ -296,9 +297,11 @@ async def test_a_stuck_line_reports_what_tcp_and_the_line_show(rig: Rig) -> None
             fault = exc
             break
     assert fault is not None and fault.robot == "r1"
+    found = time.perf_counter()
     reported = int(fault.reason.split("reported segment ")[1].split()[0])
     unchanged = int(fault.reason.split("unchanged for ")[1].split()[0])
     assert reported >= 2 and unchanged > 100  # the line lag is 100 ms
+    assert unchanged <= 1000 * (found - t0) + 1  # no longer than since before segment 1
     assert fault.reason.endswith("done over TCP; the line still shows segment 1")
     assert fault.segment == reported or fault.segment == reported + 1
 
@@ -667,3 +670,43 @@ async def refused_during(rig: Rig, k: int) -> LockstepFault:
     with pytest.raises(LockstepFault) as info:
         await rig.engine.step(k, DEADLINE)
     return info.value
+
+
+async def test_tcp_dones_that_beat_the_go_writes_answer_complete_the_segment(rig: Rig) -> None:
+    """The module applies the go write at once but its answer takes 0.3 s: both robots
+    finish and report before the engine hears the write was done; their TCP DONEs, taken
+    when they came, complete the segment."""
+    rig.new_engine(io_timeout_s=1.0)
+    await rig.arm()
+    assert rig.sim.module is not None
+    rig.sim.module.ack_delay = 0.3
+    try:
+        rec = await rig.engine.step(1, DEADLINE)
+    finally:
+        rig.sim.module.ack_delay = 0.0
+    assert rec.done_via == {"r1": DoneVia.TCP, "r2": DoneVia.TCP}
+    assert all(t < rec.go_acked_at for t in rec.done_at.values())
+    assert rec.go_acked_at - rec.go_at >= 0.3
+    assert rec.reads == 0
+
+
+async def test_a_fault_report_while_the_release_waits_stops_it(rig: Rig) -> None:
+    """The release of segment 2 waits for r2's report of segment 1 (r2's network task
+    hangs; its line confirmed 1); a FAULT from r2 arrives meanwhile: no release."""
+    rig.new_engine(line_lag_s=2.0)
+    await rig.arm()
+    rig.ctl("r2").set_silent(True)
+    try:
+        await rig.engine.step(1, DEADLINE)
+        before = writes(rig)
+        step = asyncio.ensure_future(rig.engine.step(2, DEADLINE))
+        await asyncio.sleep(0)
+        await inject(rig, "r2", "FAULT 50 2.5 estop")
+        with pytest.raises(LockstepFault) as info:
+            await step
+    finally:
+        rig.ctl("r2").set_silent(False)
+    assert writes(rig) == before
+    assert str(info.value) == (
+        "segment 2: r2: controller FAULT 50: estop; no robot will be released again"
+    )
