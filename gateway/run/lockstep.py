@@ -114,13 +114,13 @@ class Lockstep:
         *,
         run_id: int,
         links: Mapping[str, ControllerLink] | None = None,
-        io_timeout_s: float = 0.05,
+        io_timeout_s: float,
         poll_interval_s: float = 0.0,
         line_lag_s: float = LINE_LAG_S,
         block: int = 1,
         clock: Callable[[], float] = time.perf_counter,
         planned: Mapping[str, NDArray[np.float64]] | None = None,
-        pose_tolerance_mm: float = 0.5,
+        pose_tolerance_mm: float | None = None,
     ) -> None:
         self.io = io
         self.map = iomap
@@ -137,7 +137,9 @@ class Lockstep:
         # its own frame): every DONE that ends a unit is checked against it, so a run that
         # ends done went where it was planned to (None: no check, a measurement's run).
         self.planned = dict(planned) if planned is not None else None
-        self.pose_tolerance = pose_tolerance_mm
+        if planned is not None and pose_tolerance_mm is None:
+            raise ValueError("a plan to check the reports against needs its pose tolerance")
+        self.pose_tolerance = pose_tolerance_mm if pose_tolerance_mm is not None else 0.0
         self.last_segment: int | None = None  # the run's last segment (its last block may be short)
         self.dones: dict[str, dict[int, m.Done]] = {name: {} for name in iomap.robots}
         self.clock = clock
@@ -166,7 +168,7 @@ class Lockstep:
 
     # ---------------------------------------------------------------- set-up
 
-    async def prepare(self, first: int = 1) -> None:
+    async def prepare(self, first: int) -> None:
         """Before the controllers are armed: go lines to parity(first-1). A controller whose
         go input showed parity(first) when started would start at once, so this comes
         first. The done lines may still show the previous run's last level here: ARM

@@ -72,6 +72,11 @@ class Rig:
         for link in self.cell.links.values():
             await link.ok(m.Start, run=self.engine.run_id)
 
+    async def fetch_starts(self) -> None:
+        """Each robot's pose now: where arm() will start its path (for planned())."""
+        for name, link in self.cell.links.items():
+            self.starts[name] = (await link.get_state()).pose
+
     def planned(self) -> dict[str, np.ndarray]:
         """Each robot's planned pose after each segment of the path arm() downloads."""
         out = {}

@@ -197,9 +197,9 @@ async def test_a_done_line_ahead_of_its_controller_stops_the_next_release(rig: R
 async def test_a_report_that_arrives_while_the_release_waits_is_checked_first(rig: Rig) -> None:
     """The release waits for r2's TCP DONE of segment 1; the DONE that ends the wait is
     off the plan: the fault comes before the go write, and names segment 1."""
-    rig.new_engine(line_lag_s=2.0)
+    await rig.fetch_starts()
+    rig.new_engine(line_lag_s=2.0, planned=rig.planned(), pose_tolerance_mm=0.5)
     await rig.arm()
-    rig.engine.planned = rig.planned()
     rig.ctl("r2").set_silent(True)
     try:
         await rig.engine.step(1, DEADLINE)
@@ -341,11 +341,11 @@ async def test_a_done_report_that_does_not_fit_stops_the_next_release(
 async def test_a_report_off_the_plan_by_more_than_the_tolerance_stops_the_run(
     rig: Rig, mm: float, deg: float, bad: bool
 ) -> None:
-    rig.new_engine(pose_tolerance_mm=0.5)
-    await rig.arm()
+    await rig.fetch_starts()
     planned = rig.planned()
     planned["r2"][2] += (0.0, mm, 0.0, deg)
-    rig.engine.planned = planned
+    rig.new_engine(pose_tolerance_mm=0.5, planned=planned)
+    await rig.arm()
     await rig.engine.step(1, DEADLINE)
     if not bad:
         for k in range(2, SEGMENTS + 1):
@@ -412,7 +412,7 @@ async def test_prepare_and_confirm_ready_report_a_module_error(rig: Rig) -> None
     rig.new_engine()
     with pytest.raises(LockstepFault) as info:
         await rig.engine.confirm_ready()
-    assert info.value.reason.startswith("I/O module: ")
+    assert str(info.value).startswith("segment 1: I/O module: ")
 
 
 async def test_a_second_run_starts_from_nothing_done(rig: Rig) -> None:
@@ -710,3 +710,85 @@ async def test_a_fault_report_while_the_release_waits_stops_it(rig: Rig) -> None
     assert str(info.value) == (
         "segment 2: r2: controller FAULT 50: estop; no robot will be released again"
     )
+
+
+def test_a_plan_to_check_against_needs_its_tolerance(rig: Rig) -> None:
+    with pytest.raises(ValueError, match="needs its pose tolerance"):
+        rig.new_engine(planned=rig.planned())
+
+
+async def test_a_wrong_done_line_at_the_start_is_named_exactly(rig: Rig) -> None:
+    await rig.engine.prepare(1)
+    assert rig.sim.module is not None
+    line = rig.cfg.robot("r2").io
+    assert line is not None
+    rig.sim.module.stick_input(line.done, True)
+    with pytest.raises(LockstepFault) as info:
+        await rig.engine.confirm_ready()
+    assert str(info.value) == (
+        "segment 1: r2: done line shows segment 1's parity before it was released (stuck "
+        "line, or a controller ahead of the gateway); no robot will be released again"
+    )
+
+
+async def test_prepare_gives_up_on_a_silent_module_at_its_timeout(rig: Rig) -> None:
+    assert rig.sim.module is not None
+    rig.sim.module.set_silent(True)
+    try:
+        t0 = time.perf_counter()
+        async with asyncio.timeout(3.0):
+            with pytest.raises(LockstepFault, match=r"^segment 1: I/O module: "):
+                await rig.engine.prepare(1)
+        assert time.perf_counter() - t0 < rig.engine.io_timeout + 0.25
+    finally:
+        rig.sim.module.set_silent(False)
+
+
+async def test_a_read_that_hangs_is_cut_at_the_segments_deadline(rig: Rig) -> None:
+    """The module falls silent after the go write; its timeout (1 s) is longer than the
+    segment's deadline (0.6 s): the read is cut at the deadline, and the fault is the
+    deadline's, on time."""
+    rig.new_engine(io_timeout_s=1.0)
+    await rig.arm(durations={("r1", 1): 3.0, ("r2", 1): 3.0})
+    assert rig.sim.module is not None
+    t0 = time.perf_counter()
+    step = asyncio.ensure_future(rig.engine.step(1, 0.6))
+    await after_the_go_write(rig, 1)
+    rig.sim.module.set_silent(True)
+    try:
+        async with asyncio.timeout(3.0):
+            with pytest.raises(LockstepFault) as info:
+                await step
+    finally:
+        rig.sim.module.set_silent(False)
+    assert info.value.reason == "no done within 600 ms"
+    assert time.perf_counter() - t0 < 0.6 + 0.25
+
+
+async def test_each_read_of_the_done_lines_is_counted(rig: Rig) -> None:
+    await rig.arm(durations={("r1", 1): 0.2})
+    assert rig.sim.module is not None
+    before = rig.sim.module.requests
+    rec = await rig.engine.step(1, DEADLINE)
+    assert rec.reads == rig.sim.module.requests - before - 1  # all but the go write
+    assert rec.reads > 2
+
+
+async def test_with_lines_alone_the_pause_between_polls_paces_the_step(rig: Rig) -> None:
+    """No TCP DONE to end a pause (both network tasks hang): the lines, polled every
+    0.3 s, complete the segment on the first poll that sees both, with no pause after."""
+    rig.new_engine(poll_interval_s=0.3)
+    await rig.arm()
+    for name in ("r1", "r2"):
+        rig.ctl(name).set_silent(True)
+    try:
+        t0 = time.perf_counter()
+        async with asyncio.timeout(3.0):
+            rec = await rig.engine.step(1, DEADLINE)
+        took = time.perf_counter() - t0
+    finally:
+        for name in ("r1", "r2"):
+            rig.ctl(name).set_silent(False)
+    assert rec.done_via == {"r1": DoneVia.LINE, "r2": DoneVia.LINE}
+    assert 2 <= rec.reads <= 3
+    assert took < 0.3 * (rec.reads - 1) + 0.25
