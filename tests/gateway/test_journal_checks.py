@@ -253,3 +253,60 @@ def test_the_user_falls_back_to_the_uid(monkeypatch: pytest.MonkeyPatch) -> None
 
     monkeypatch.setattr(journal_module.getpass, "getuser", nobody)
     assert journal_module._who() == f"uid {os.getuid()}"
+
+
+DROP = {
+    "runs": ("robot_segments", "segments", "runs"),
+    "segments": ("robot_segments", "segments"),
+    "robot_segments": ("robot_segments",),
+}
+
+
+@pytest.mark.parametrize(
+    ("what", "tables", "call"),
+    [
+        ("start run", "runs", lambda j, r: start(j)),
+        ("set controller run", "runs", lambda j, r: j.set_controller_run(r, 3)),
+        ("end run", "runs", lambda j, r: j.end_run(r, Outcome.DONE, None, None)),
+        ("unfinished", "runs", lambda j, r: j.unfinished()),
+        ("runs", "runs", lambda j, r: j.runs()),
+        ("run", "runs", lambda j, r: j.run(r)),
+        ("released", "segments", lambda j, r: j.released(r, 1)),
+        ("completed", "segments", lambda j, r: j.completed(r, 1, None, [])),
+        ("segments", "segments", lambda j, r: j.segments(r)),
+        ("robot done", "robot_segments", lambda j, r: j.robot_done(r, 1, "r1", None, None)),
+        ("last completed", "robot_segments", lambda j, r: j.last_completed(r)),
+        ("executions", "robot_segments", lambda j, r: j.executions(r)),
+    ],
+)
+def test_each_failing_step_names_itself(
+    journal: Journal, what: str, tables: str, call: object
+) -> None:
+    """The table a step needs is gone (dropped by another connection): the failure names
+    the journal, the step, and SQLite's reason."""
+    rid = start(journal)
+    with sqlite3.connect(journal.path) as db:
+        for table in DROP[tables]:
+            db.execute(f"DROP TABLE {table}")
+    with pytest.raises(JournalFailed) as info:
+        call(journal, rid)  # type: ignore[operator]
+    assert str(info.value).startswith(f"the journal {journal.path} failed ({what}): ")
+    assert "no such table" in str(info.value)
+
+
+def test_closing_from_another_thread_fails_naming_the_step(journal: Journal) -> None:
+    import threading
+
+    got: list[BaseException] = []
+
+    def close() -> None:
+        try:
+            journal.close()
+        except BaseException as exc:  # noqa: BLE001  # handed to the test's thread
+            got.append(exc)
+
+    t = threading.Thread(target=close)
+    t.start()
+    t.join()
+    assert len(got) == 1 and isinstance(got[0], JournalFailed)
+    assert str(got[0]).startswith(f"the journal {journal.path} failed (close): ")
