@@ -178,7 +178,9 @@ def test_executions_of_a_chain_are_in_segment_order_and_only_the_chain(journal: 
     journal.robot_done(first, 2, "r1", None, None)
     journal.robot_done(first, 1, "r2", None, None)
     unrelated = start(journal)
-    journal.robot_done(unrelated, 1, "r9", None, None)
+    # its pose's x is its own run id: a query that compared run_id with a column by
+    # mistake (x) would take this row in
+    journal.robot_done(unrelated, 1, "r9", None, (float(unrelated), 0.0, 0.0, 0.0))
     second = start(journal, first_segment=3, resumed_from=first)
     journal.robot_done(second, 3, "r1", None, None)
     third = start(journal, first_segment=4, resumed_from=second)
@@ -310,3 +312,11 @@ def test_closing_from_another_thread_fails_naming_the_step(journal: Journal) -> 
     t.join()
     assert len(got) == 1 and isinstance(got[0], JournalFailed)
     assert str(got[0]).startswith(f"the journal {journal.path} failed (close): ")
+
+
+def test_the_journal_makes_its_directories(tmp_path: Path) -> None:
+    j = Journal(tmp_path / "a" / "b" / "journal.sqlite3")
+    try:
+        assert j.path.exists()
+    finally:
+        j.close()
