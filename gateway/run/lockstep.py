@@ -244,10 +244,7 @@ class Lockstep:
             )
         except IoError as exc:
             raise self._stop(k, f"I/O module: go write failed: {exc}") from None
-        rec.go_acked_at = clock()
-        for name, st in self._robots.items():  # TCP DONEs that beat the write's ack
-            if st.tcp_done >= k and name not in rec.done_at:
-                rec.done_at[name], rec.done_via[name] = st.tcp_at, DoneVia.TCP
+        rec.go_acked_at = clock()  # (a TCP DONE that beat it is in done_at already: rec is current)
         while len(rec.done_at) < len(self._robots):
             self._check_links(k)
             now = clock()

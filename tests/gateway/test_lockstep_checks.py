@@ -713,7 +713,9 @@ async def test_a_fault_report_while_the_release_waits_stops_it(rig: Rig) -> None
 
 
 def test_a_plan_to_check_against_needs_its_tolerance(rig: Rig) -> None:
-    with pytest.raises(ValueError, match="needs its pose tolerance"):
+    with pytest.raises(
+        ValueError, match=r"^a plan to check the reports against needs its pose tolerance$"
+    ):
         rig.new_engine(planned=rig.planned())
 
 
