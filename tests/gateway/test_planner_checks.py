@@ -624,3 +624,16 @@ def test_grasps_exactly_the_tolerance_off_the_length_are_accepted() -> None:
     plan(CELL, req)
     with pytest.raises(PlanError, match=r"the grasps are 0\.125 mm apart"):
         plan(CELL, replace(req, grasp_length=0.0624))
+
+
+def test_an_object_frame_point_of_a_tilted_object_is_where_the_frame_puts_it() -> None:
+    """The object frame: origin at grasp 1, x towards grasp 2 (here 30 deg in the cell).
+    Its point (30, 40) is grasp 1 + R(30 deg) (30, 40) in the cell, and stays put."""
+    req = tilted()
+    start = cell_start(req)
+    a = math.radians(30.0)
+    pivot = start[0, :2] + np.array([30 * math.cos(a) - 40 * math.sin(a),
+                                     30 * math.sin(a) + 40 * math.cos(a)])  # fmt: skip
+    result = plan(CELL, replace(req, moves=(Move("rotate", angle=12.0,
+                                                 about=About("object", point=(30.0, 40.0))),)))  # fmt: skip
+    assert cell_end(result) == pytest.approx(rigid(start, pivot, 12.0, np.zeros(3)), abs=1e-6)
