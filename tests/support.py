@@ -87,3 +87,27 @@ async def download_and_arm(link: ControllerLink, run_id: int, path: list[PathPoi
     the caller's, once every controller is armed."""
     await PointDownload(link, run_id, path, config).open()
     await link.ok(m.Arm, run=run_id, trigger=trigger, tolerance=tolerance, block=block)
+
+
+async def swallowed_cancellations(start: Callable[[], Any], tries: int, seed: int,
+                                  turns: int) -> int:  # fmt: skip
+    """Start a request ``tries`` times and cancel it after 0..turns-1 turns of the event
+    loop: how many times it ended with a value although it was cancelled while running
+    (a cancellation swallowed; 0 is right)."""
+    import random
+
+    rng = random.Random(seed)
+    swallowed = 0
+    for _ in range(tries):
+        task = asyncio.ensure_future(start())
+        for _ in range(rng.randrange(turns)):
+            await asyncio.sleep(0)
+        if not task.cancel():  # already done: nothing to deliver
+            await task
+            continue
+        try:
+            await task
+        except asyncio.CancelledError:
+            continue
+        swallowed += 1
+    return swallowed

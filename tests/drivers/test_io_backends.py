@@ -191,22 +191,10 @@ async def test_a_cancelled_read_is_cancelled_even_as_its_answer_arrives(rig: Rig
     3.11 the Modbus client's wait_for swallows a cancellation that lands as the answer
     arrives (gh-86296), and the backend delivers it. Cancelled after 0..40 loop turns,
     so some land on that instant."""
-    import asyncio
-    import random
+    from tests.support import swallowed_cancellations
 
-    rng = random.Random(7)
-    swallowed = 0
-    for _ in range(300):
-        task = asyncio.ensure_future(rig.io.read_inputs(0, 4, 1.0))
-        for _ in range(rng.randrange(40)):
-            await asyncio.sleep(0)
-        if not task.cancel():  # already done: nothing to deliver
-            await task
-            continue
-        try:
-            await task
-        except asyncio.CancelledError:
-            continue
-        swallowed += 1
+    swallowed = await swallowed_cancellations(
+        lambda: rig.io.read_inputs(0, 4, 1.0), tries=300, seed=7, turns=40
+    )
     assert swallowed == 0
     assert len(await rig.io.read_inputs(0, 4, 1.0)) == 4  # and the backend still works

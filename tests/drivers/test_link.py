@@ -416,21 +416,10 @@ async def test_a_cancelled_request_is_cancelled_even_as_its_reply_arrives(
     """As for the I/O backends: a request cancelled at any instant ends cancelled, never
     with its reply (request() waits with asyncio.timeout: on Python 3.11 wait_for can
     swallow a cancellation that lands as the awaited future completes, gh-86296)."""
-    import random
+    from tests.support import swallowed_cancellations
 
-    rng = random.Random(11)
-    swallowed = 0
-    for _ in range(200):
-        task = asyncio.ensure_future(link.request(m.Ping))
-        for _ in range(rng.randrange(60)):
-            await asyncio.sleep(0)
-        if not task.cancel():
-            await task
-            continue
-        try:
-            await task
-        except asyncio.CancelledError:
-            continue
-        swallowed += 1
+    swallowed = await swallowed_cancellations(
+        lambda: link.request(m.Ping), tries=200, seed=11, turns=60
+    )
     assert swallowed == 0
     assert isinstance(await link.request(m.Ping), m.Pong)

@@ -131,24 +131,23 @@ async def test_after_a_fault_the_first_fault_is_kept_and_raised_again(rig: Rig) 
 # ---------------------------------------------------------------- reports before release
 
 
-async def test_a_fault_report_already_in_stops_the_next_release(rig: Rig) -> None:
+@pytest.mark.parametrize(
+    ("robot", "line", "reason"),
+    [("r2", "FAULT 50 3.5 estop circuit open", "controller FAULT 50: estop circuit open"),
+     ("r1", "CLOSING 60 controller shutting down",
+      "controller closing the session: 60 controller shutting down")],
+    ids=["fault", "closing"],
+)  # fmt: skip
+async def test_a_report_already_in_stops_the_next_release(
+    rig: Rig, robot: str, line: str, reason: str
+) -> None:
     await rig.arm()
     await rig.engine.step(1, DEADLINE)
     await rig.engine.settle(1.0)
-    await inject(rig, "r2", "FAULT 50 3.5 estop circuit open")
+    await inject(rig, robot, line)
     fault = await refused(rig, 2)
-    assert (fault.segment, fault.robot) == (2, "r2")
-    assert fault.reason == "controller FAULT 50: estop circuit open"
-
-
-async def test_a_closing_session_stops_the_next_release(rig: Rig) -> None:
-    await rig.arm()
-    await rig.engine.step(1, DEADLINE)
-    await rig.engine.settle(1.0)
-    await inject(rig, "r1", "CLOSING 60 controller shutting down")
-    fault = await refused(rig, 2)
-    assert (fault.segment, fault.robot) == (2, "r1")
-    assert fault.reason == "controller closing the session: 60 controller shutting down"
+    assert (fault.segment, fault.robot) == (2, robot)
+    assert fault.reason == reason
 
 
 async def test_a_lost_link_stops_the_next_release(rig: Rig) -> None:
@@ -194,28 +193,47 @@ async def test_a_done_line_ahead_of_its_controller_stops_the_next_release(rig: R
     )
 
 
-async def test_a_report_that_arrives_while_the_release_waits_is_checked_first(rig: Rig) -> None:
-    """The release waits for r2's TCP DONE of segment 1; the DONE that ends the wait is
-    off the plan: the fault comes before the go write, and names segment 1."""
-    await rig.fetch_starts()
-    rig.new_engine(line_lag_s=2.0, planned=rig.planned(), pose_tolerance_mm=0.5)
-    await rig.arm()
+async def fault_while_the_release_waits(rig: Rig, line: str) -> LockstepFault:
+    """r2's network task hangs after ARM: its line confirms segment 1, and the release of
+    segment 2 waits for its report of 1; ``line`` arrives from r2 meanwhile. The fault
+    it causes, with nothing written to the go lines."""
     rig.ctl("r2").set_silent(True)
     try:
         await rig.engine.step(1, DEADLINE)
         before = writes(rig)
         step = asyncio.ensure_future(rig.engine.step(2, DEADLINE))
-        x, y, z, yaw = rig.starts["r2"]
         await asyncio.sleep(0)
-        await inject(rig, "r2", done_line(1, pose=(x + STEP_MM + 3.0, y, z, yaw)))
+        await inject(rig, "r2", line)
         with pytest.raises(LockstepFault) as info:
             await step
     finally:
         rig.ctl("r2").set_silent(False)
     assert writes(rig) == before
-    assert (info.value.segment, info.value.robot) == (1, "r2")
-    assert str(info.value).startswith("segment 1: r2: ")
-    assert info.value.reason.startswith("reported pose at the end of segment 1 is 3.000 mm")
+    return info.value
+
+
+async def test_a_report_that_arrives_while_the_release_waits_is_checked_first(rig: Rig) -> None:
+    """The DONE that ends the wait is off the plan: the fault comes before the go write,
+    and names segment 1."""
+    await rig.fetch_starts()
+    rig.new_engine(line_lag_s=2.0, planned=rig.planned(), pose_tolerance_mm=0.5)
+    await rig.arm()
+    x, y, z, yaw = rig.starts["r2"]
+    fault = await fault_while_the_release_waits(
+        rig, done_line(1, pose=(x + STEP_MM + 3.0, y, z, yaw))
+    )
+    assert (fault.segment, fault.robot) == (1, "r2")
+    assert str(fault).startswith("segment 1: r2: ")
+    assert fault.reason.startswith("reported pose at the end of segment 1 is 3.000 mm")
+
+
+async def test_a_fault_report_while_the_release_waits_stops_it(rig: Rig) -> None:
+    rig.new_engine(line_lag_s=2.0)
+    await rig.arm()
+    fault = await fault_while_the_release_waits(rig, "FAULT 50 2.5 estop")
+    assert (
+        str(fault) == "segment 2: r2: controller FAULT 50: estop; no robot will be released again"
+    )
 
 
 async def test_before_release_sees_the_go_lines_unchanged(rig: Rig) -> None:
@@ -688,28 +706,6 @@ async def test_tcp_dones_that_beat_the_go_writes_answer_complete_the_segment(rig
     assert all(t < rec.go_acked_at for t in rec.done_at.values())
     assert rec.go_acked_at - rec.go_at >= 0.3
     assert rec.reads == 0
-
-
-async def test_a_fault_report_while_the_release_waits_stops_it(rig: Rig) -> None:
-    """The release of segment 2 waits for r2's report of segment 1 (r2's network task
-    hangs; its line confirmed 1); a FAULT from r2 arrives meanwhile: no release."""
-    rig.new_engine(line_lag_s=2.0)
-    await rig.arm()
-    rig.ctl("r2").set_silent(True)
-    try:
-        await rig.engine.step(1, DEADLINE)
-        before = writes(rig)
-        step = asyncio.ensure_future(rig.engine.step(2, DEADLINE))
-        await asyncio.sleep(0)
-        await inject(rig, "r2", "FAULT 50 2.5 estop")
-        with pytest.raises(LockstepFault) as info:
-            await step
-    finally:
-        rig.ctl("r2").set_silent(False)
-    assert writes(rig) == before
-    assert str(info.value) == (
-        "segment 2: r2: controller FAULT 50: estop; no robot will be released again"
-    )
 
 
 def test_a_plan_to_check_against_needs_its_tolerance(rig: Rig) -> None:
