@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
+from collections.abc import Callable
 
 import pytest
 
@@ -43,28 +44,32 @@ async def refused(rig: Rig, k: int, deadline: float = DEADLINE) -> LockstepFault
     return info.value
 
 
-async def heard(link: ControllerLink, pred: object, timeout: float = 5.0) -> m.Message:
-    """The next message from ``link`` that ``pred`` accepts (the engine, listening since
-    it was made, has handled it by the time this returns)."""
-    got: asyncio.Future[m.Message] = asyncio.get_running_loop().create_future()
+class Heard:
+    """The next message from a link that ``pred`` accepts, listened for from the moment
+    this is made (the engine, listening since it was made, has handled the message by the
+    time ``wait`` returns)."""
 
-    def on(msg: m.Message) -> None:
-        if not got.done() and pred(msg):  # type: ignore[operator]
-            got.set_result(msg)
+    def __init__(self, link: ControllerLink, pred: Callable[[m.Message], bool]) -> None:
+        self.got: asyncio.Future[m.Message] = asyncio.get_running_loop().create_future()
+        self.pred = pred
+        self._undo = link.add_listener(self._on)
 
-    undo = link.add_listener(on)
-    try:
-        return await asyncio.wait_for(got, timeout)
-    finally:
-        undo()
+    def _on(self, msg: m.Message) -> None:
+        if not self.got.done() and self.pred(msg):
+            self.got.set_result(msg)
+
+    async def wait(self, timeout: float = 5.0) -> m.Message:
+        try:
+            return await asyncio.wait_for(self.got, timeout)
+        finally:
+            self._undo()
 
 
 async def inject(rig: Rig, robot: str, line: str) -> m.Message:
     verb = line.split()[0]
-    waiting = asyncio.ensure_future(heard(rig.cell.links[robot], lambda x: verb == x.VERB))
-    await asyncio.sleep(0)  # the listener is in place before the line can arrive
+    heard = Heard(rig.cell.links[robot], lambda x: verb == x.VERB)
     rig.ctl(robot).inject_raw(line.encode() + b"\n")
-    return await waiting
+    return await heard.wait()
 
 
 async def state(link: ControllerLink, pred: object, timeout: float = 5.0) -> None:
@@ -107,10 +112,10 @@ async def test_a_step_after_one_that_was_abandoned_is_refused_naming_the_robot(r
     """The caller gave up on segment 1 (cancelled) while r2 was still in it: segment 2
     is not released to anyone, and the robot not done is named."""
     await rig.arm(durations={("r2", 1): 1.0})
-    r1_done = asyncio.ensure_future(heard(rig.cell.links["r1"], lambda x: isinstance(x, m.Done)))
+    r1_done = Heard(rig.cell.links["r1"], lambda x: isinstance(x, m.Done))
     with pytest.raises(TimeoutError):
         await asyncio.wait_for(rig.engine.step(1, DEADLINE), 0.4)
-    await r1_done  # r1 finished and reported; r2 is still moving
+    await r1_done.wait()  # r1 finished and reported; r2 is still moving
     fault = await refused(rig, 2)
     assert (fault.segment, fault.robot) == (2, "r2")
     assert fault.reason == "not done with segment 1"
@@ -202,7 +207,7 @@ async def fault_while_the_release_waits(rig: Rig, line: str) -> LockstepFault:
         await rig.engine.step(1, DEADLINE)
         before = writes(rig)
         step = asyncio.ensure_future(rig.engine.step(2, DEADLINE))
-        await asyncio.sleep(0)
+        await asyncio.sleep(0)  # one turn of the loop: the step runs up to its wait
         await inject(rig, "r2", line)
         with pytest.raises(LockstepFault) as info:
             await step
@@ -621,14 +626,16 @@ async def test_settle_reports_a_link_problem_at_the_last_segment(rig: Rig) -> No
 
 
 async def test_a_line_that_trails_its_reports_but_moves_is_not_stuck(rig: Rig) -> None:
-    """r1's done input shows each change 80 ms late (an input filter), its segments last
-    about 30 ms: its TCP DONEs run two and more ahead of the line, but the line keeps
-    changing, and a moving line is not stuck (line lag 100 ms)."""
+    """r1's done input shows each change 0.2 s late (an input filter) with a line lag of
+    0.3 s, its segments last about 0.16 s: its TCP DONEs run two ahead of the line, and
+    its first change shows more than the lag after the first read, but it follows each
+    report within the lag, and a moving line is not stuck."""
+    rig.new_engine(line_lag_s=0.3)
     assert rig.sim.module is not None
     line = rig.cfg.robot("r1").io
     assert line is not None
-    rig.sim.module.lag_input(line.done, 0.08)
-    await rig.arm(durations={(r, k): 0.03 for r in ("r1", "r2") for k in range(1, SEGMENTS + 1)})
+    rig.sim.module.lag_input(line.done, 0.2)
+    await rig.arm(durations={(r, k): 0.15 for r in ("r1", "r2") for k in range(1, SEGMENTS + 1)})
     ahead = 0
     for k in range(1, SEGMENTS + 1):
         await rig.engine.step(k, DEADLINE)
