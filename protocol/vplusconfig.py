@@ -15,6 +15,14 @@ from importlib import resources
 
 from protocol.errors import CellsyncError
 
+# SmartController CX XDIO: fast inputs 1001-1004 raise INT.EVENT within 2 ms, whatever the
+# 16 ms I/O scan [SC: SmartController User's Guide, Rev E, "XDIO"]. (V+ 12.x release notes
+# list 1001-1003 for INT.EVENT; the V+ 17 range is not confirmed: protocol/vplus/README.md.)
+FAST_INPUTS = (1001, 1002, 1003, 1004)
+FAST_GO_LATENCY_S = 0.002
+XDIO_INPUTS = range(1001, 1013)
+XDIO_OUTPUTS = range(1, 9)
+
 BEGIN = "; ---- CONFIGURATION (per robot) ----"
 END = "; ---- end of CONFIGURATION ----"
 
@@ -26,7 +34,9 @@ SETTINGS = {
     "capacity": "cs.cap",
     "jog_mmps": "cs.jog.mm",
     "jog_degps": "cs.jog.deg",
-    "go_input": "cs.go.in",
+    "go_a": "cs.go.a",
+    "go_b": "cs.go.b",
+    "go_fast": "cs.go.fast",
     "done_output": "cs.done.out",
     "joint1_degps": "cs.jmax[1]",
     "joint2_degps": "cs.jmax[2]",

@@ -77,9 +77,12 @@ def trapezoid(distance: float, speed: float, accel: float) -> tuple[float, float
 
 
 def stretched(total: float, ramp: float, minimum: float) -> Profile:
-    """A profile lasting at least ``minimum`` s; ramps keep their length (V+ DURATION)."""
+    """A profile lasting at least ``minimum`` s (V+ DURATION): the whole profile slowed in
+    time, its shape kept (ramps stretch with it). NOT CONFIRMED: how V+ stretches a
+    motion to its DURATION (protocol/vplus/README.md); cellsync's planner and strain model
+    assume this, and a robot's reported strain shows it if V+ differs."""
     if minimum > total:
-        ramp = min(ramp, minimum / 2.0) if ramp > 0.0 else minimum / 4.0
+        ramp = ramp * minimum / total if total > 0.0 else minimum / 2.0
         total = minimum
     return Profile(total, min(ramp, total / 2.0))
 

@@ -22,11 +22,11 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class Wire:
-    """One robot's two lines: module output -> controller go input, controller done output
-    -> module input."""
+    """One robot's lines: module outputs -> controller go inputs A and B, controller done
+    output -> module input."""
 
     robot: str
-    go_output: int
+    go_outputs: tuple[int, int]
     done_input: int
 
 
@@ -47,8 +47,10 @@ class SimIoModule:
         self.writes = 0  # output writes applied
         self._request_waiters: list[tuple[int, asyncio.Future[None]]] = []
 
-    def attach(self, controller: AnyController, go_output: int, done_input: int) -> None:
-        wire = Wire(controller.name, go_output, done_input)
+    def attach(
+        self, controller: AnyController, go_outputs: tuple[int, int], done_input: int
+    ) -> None:
+        wire = Wire(controller.name, go_outputs, done_input)
         self._wires.append((wire, controller))
         spec = controller.spec.program
 
@@ -66,7 +68,8 @@ class SimIoModule:
 
         controller.signals.watch(done_changed)
         self.inputs[done_input] = controller.signals.sig(spec.done_output)
-        controller.signals.signal(spec.go_input, self.outputs[go_output])
+        for out, inp in zip(go_outputs, spec.go_inputs, strict=True):
+            controller.signals.signal(inp, self.outputs[out])
 
     # ---------------------------------------------------------------- the module's I/O
 
@@ -90,9 +93,12 @@ class SimIoModule:
         asyncio.get_running_loop().call_soon(self._drive_controllers, first, len(values))
 
     def _drive_controllers(self, first: int, count: int) -> None:
+        # Each line's change reaches its input in the order of the lines; a controller sees
+        # both in the same instant (one module update).
         for wire, ctl in self._wires:
-            if first <= wire.go_output < first + count:
-                ctl.signals.signal(ctl.spec.program.go_input, self.outputs[wire.go_output])
+            for out, inp in zip(wire.go_outputs, ctl.spec.program.go_inputs, strict=True):
+                if first <= out < first + count:
+                    ctl.signals.signal(inp, self.outputs[out])
 
     def read_inputs(self, first: int, count: int) -> list[bool]:
         return [self.stuck.get(n, self.inputs[n]) for n in range(first, first + count)]

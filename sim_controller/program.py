@@ -36,13 +36,16 @@ class ProgramSpec:
     capacity: int = 2000  # points the run buffer holds (PROTOCOL.md "Point buffer")
     jog_mmps: float = 250.0  # jog speed caps (250 mm/s: a reduced-speed limit for jogging)
     jog_degps: float = 60.0
-    go_input: int = 1001  # XDIO input wired to the cell's go line
+    # XDIO inputs wired to go lines A and B (PROTOCOL.md 6.5): A rises on odd releases, B
+    # on even ones. go_fast: they are fast inputs and the programs wait with INT.EVENT;
+    # otherwise the programs poll them once per scan.
+    go_inputs: tuple[int, int] = (1001, 1002)
+    go_fast: bool = True
     done_output: int = 1  # XDIO output wired back as the done line
     scan_period: float = 0.0  # I/O scan, s (CX 0.016, EX 0.001, 0 = react at once)
     scan_jitter: float = 0.0  # s: each scan instant lands up to this much late
     # A CX's fast inputs (1001-1004) with INT.EVENT react within 2 ms, whatever the scan
-    # (SmartController User's Guide). The programs do not use INT.EVENT for the go line
-    # (they poll it once per cycle); the V+ interpreter models it for programs that do.
+    # (SmartController User's Guide).
     fast_inputs: tuple[int, ...] = (1001, 1002, 1003, 1004)
     fast_latency: float = 0.002  # s, the most an INT.EVENT on a fast input takes
     seed: int = 0  # for the jitter and the scan phase: a run is reproducible
@@ -445,9 +448,38 @@ class ControllerProgram:
             self._scan()
         self.on_change()
 
+    def _go_line(self, unit: int) -> int:
+        """The input whose rising edge releases ``unit``: A for odd, B for even."""
+        a, b = self.spec.go_inputs
+        return a if unit % 2 == 1 else b
+
+    def _waiting_unit(self) -> int | None:
+        run = self.run
+        if run is None or run.phase is not RunPhase.RUNNING or run.active_segment:
+            return None
+        if run.trigger not in (Trigger.IO, Trigger.TIMED):
+            return None
+        return _unit(run, run.done_segment + 1)
+
     def _on_signal(self, n: int, on: bool) -> None:
-        if n == self.spec.go_input:
+        if n not in self.spec.go_inputs:
+            return
+        if not self.spec.go_fast:
             self._scan()
+            return
+        # Fast inputs (cs.go): the rising edge of the waited unit's line is its release,
+        # seen within fast_latency whatever the scan; a falling edge raises nothing.
+        unit = self._waiting_unit()
+        if on and unit is not None and n == self._go_line(unit):
+            delay = self._rng.uniform(0.0, self.spec.fast_latency)
+            self._loop.call_later(delay, self._edge_go, unit)
+
+    def _edge_go(self, unit: int) -> None:
+        run = self.run
+        if self._waiting_unit() != unit or run is None:
+            return
+        self._start_segment(run.done_segment + 1)
+        self.on_change()
 
     def _next_scan(self) -> float:
         """Loop time of the next I/O scan instant (with its jitter)."""
@@ -465,14 +497,14 @@ class ControllerProgram:
             self._loop.call_at(self._next_scan(), self.signals.signal, self.spec.done_output, level)
 
     def _scan(self) -> None:
-        """Sample the go input at the next scan instant (PROTOCOL.md 6.5)."""
-        if self._scan_timer is not None:
+        """Sample the go input at the next scan instant (PROTOCOL.md 6.5): regular inputs
+        only; fast ones release on their edge (_on_signal)."""
+        if self._scan_timer is not None or self.spec.go_fast:
             return
         if self.spec.scan_period <= 0.0:
             self._sample_go()
             return
-        # The programs poll the go line once per cycle (cs.motion: INT.EVENT fires on rising
-        # edges only, and the parity levels fall on every even segment): the next scan.
+        # The programs poll a regular input once per cycle (cs.go): the next scan.
         self._scan_timer = self._loop.call_at(self._next_scan(), self._sample_go)
 
     def _sample_go(self) -> None:
@@ -483,7 +515,7 @@ class ControllerProgram:
         if run.trigger not in (Trigger.IO, Trigger.TIMED) or run.active_segment:
             return
         k = run.done_segment + 1
-        if self.signals.sig(self.spec.go_input) == (_unit(run, k) % 2 == 1):
+        if self.signals.sig(self._go_line(_unit(run, k))):
             self._start_segment(k)
             self.on_change()
 

@@ -20,7 +20,7 @@ import tomli_w
 
 from drivers.download import PathPoint, PointDownload
 from drivers.link import ControllerLink
-from gateway.config import CellConfig, IoConfig, load_default_sim
+from gateway.config import CellConfig, GoKind, IoConfig, RobotConfig, RobotIo, load_default_sim
 from protocol import messages as m
 from protocol.messages import ArmConfig, Trigger
 
@@ -62,12 +62,25 @@ def edited(toml_text: str, change: Callable[[dict[str, Any]], object]) -> str:
 
 
 def sim_config(scan_s: float | None = None, jitter_s: float | None = None,
-               io: IoConfig | None = None, io_timeout_s: float | None = None) -> CellConfig:  # fmt: skip
-    """The packaged simulated cell, with every robot's I/O scan (and jitter), the I/O
-    module, and its per-request deadline replaced where given."""
+               io: IoConfig | None = None, io_timeout_s: float | None = None,
+               go_kind: GoKind | None = None) -> CellConfig:  # fmt: skip
+    """The packaged simulated cell, with every robot's I/O scan (and jitter), the kind of
+    its go inputs, the I/O module, and its per-request deadline replaced where given. The
+    scan given is the cell's figure too (what the planner assumes)."""
     base = load_default_sim()
+
+    def lines(r: RobotConfig) -> RobotIo | None:
+        if r.io is None:
+            return None
+        return replace(
+            r.io,
+            scan_period_s=r.io.scan_period_s if scan_s is None else scan_s,
+            go_kind=r.io.go_kind if go_kind is None else go_kind,
+            go_inputs=(1005, 1006) if go_kind is GoKind.REGULAR else r.io.go_inputs,
+        )
+
     robots = tuple(
-        replace(r, sim=replace(
+        replace(r, io=lines(r), sim=replace(
             r.sim,
             scan_period_s=r.sim.scan_period_s if scan_s is None else scan_s,
             scan_jitter_s=r.sim.scan_jitter_s if jitter_s is None else jitter_s,

@@ -310,7 +310,7 @@ def status_view(st: dict[str, Any]) -> Any:
     if st.get("io"):
         caption.append(f"io {st['io']['backend']}: {st['io']['state']}")
     ready = "ready" if st["ready"] else "not ready"
-    t = Table("robot", "link", "mode", "flags", "pose (x y z yaw)", "joints", "go", "done",
+    t = Table("robot", "link", "mode", "flags", "pose (x y z yaw)", "joints", "go A/B", "done",
               title=f"cell {st['cell']}: {ready}", caption="; ".join(caption))  # fmt: skip
     for r in st["robots"]:
         pose = " ".join(f"{v:.2f}" for v in r.get("pose") or [])
@@ -318,7 +318,8 @@ def status_view(st: dict[str, Any]) -> Any:
         lines = r.get("lines") or {}
         flags = " ".join(r.get("flags") or [])
         t.add_row(r["name"], r["link"], r.get("mode") or "-", flags, pose, joints,
-                  _level(lines.get("go")), _level(lines.get("done")))  # fmt: skip
+                  f"{_level(lines.get('go_a'))}/{_level(lines.get('go_b'))}",
+                  _level(lines.get("done")))  # fmt: skip
     return t
 
 

@@ -12,6 +12,7 @@ from gateway.config.model import (
     Kinematics,
     LinkSettings,
     RobotConfig,
+    GoKind,
     RobotIo,
     SimRobot,
 )  # fmt: skip
@@ -19,6 +20,6 @@ from gateway.config.packaged import load_cell, load_default_sim, sim_text_with_p
 
 __all__ = [
     "BasePose", "CellConfig", "DaemonConfig", "IoConfig", "Kinematics", "LinkSettings",
-    "RobotConfig", "RobotIo", "SimRobot", "load", "load_cell", "load_default_sim", "loads",
+    "GoKind", "RobotConfig", "RobotIo", "SimRobot", "load", "load_cell", "load_default_sim", "loads",
     "sim_text_with_ports",
 ]  # fmt: skip

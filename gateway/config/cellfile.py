@@ -22,10 +22,12 @@ from gateway.config.model import (
     Kinematics,
     LinkSettings,
     RobotConfig,
+    GoKind,
     RobotIo,
     SimRobot,
 )  # fmt: skip
 from gateway.config.tomlreader import Reader, read
+from protocol.vplusconfig import FAST_INPUTS, XDIO_INPUTS
 
 # V+ keeps 15 significant characters of a name; the protocol carries robot names as words.
 _NAME_RE = re.compile(r"[A-Za-z][A-Za-z0-9._-]{0,14}\Z")
@@ -42,10 +44,9 @@ def loads(text: str, source: str = "<string>") -> CellConfig:
 def _cell(r: Reader, doc: dict[str, Any], source: str) -> CellConfig | None:
     top = r.table(doc, "", {"cell", "link", "robot", "io", "daemon"})
     cell = r.table(
-        r.get(top, "cell", "cell", {}), "cell", {"name", "expected_skew_ms", "pose_tolerance_mm"}
+        r.get(top, "cell", "cell", {}), "cell", {"name", "pose_tolerance_mm"}
     )
     name = r.string(cell, "name", "cell.name")
-    skew = r.number(cell, "expected_skew_ms", "cell.expected_skew_ms", 2.0, 0.0, 1000.0)
     pose_tol = r.number(cell, "pose_tolerance_mm", "cell.pose_tolerance_mm", 0.5, 0.001, 100.0)
     lk = r.table(
         r.get(top, "link", "link", {}),
@@ -95,7 +96,7 @@ def _cell(r: Reader, doc: dict[str, Any], source: str) -> CellConfig | None:
     if r.problems:
         return None
     return CellConfig(
-        name=name, robots=tuple(robots), link=link, io=io, daemon=daemon, expected_skew_ms=skew,
+        name=name, robots=tuple(robots), link=link, io=io, daemon=daemon,
         pose_tolerance_mm=pose_tol,
         source=source,
     )  # fmt: skip
@@ -165,12 +166,13 @@ def _io(r: Reader, t: Any, robots: list[RobotConfig]) -> IoConfig:
     missing = [f"robot[{i}]" for i, rb in enumerate(robots) if rb.io is None]
     if missing:
         r.fail(
-            "io", f"every robot needs io = {{ go = N, done = N }}: missing on {', '.join(missing)}"
+            "io",
+            f"every robot needs io = {{ go = [A, B], done = N }}: missing on {', '.join(missing)}",
         )
-    gos = sorted(rb.io.go for rb in robots if rb.io is not None)
+    gos = sorted(n for rb in robots if rb.io is not None for n in rb.io.go)
     dones = sorted(rb.io.done for rb in robots if rb.io is not None)
     if len(set(gos)) != len(gos):
-        r.fail("robot.io.go", f"two robots share a go output: {gos}")
+        r.fail("robot.io.go", f"a go output is used twice: {gos}")
     elif gos and gos != list(range(gos[0], gos[0] + len(gos))):
         r.fail(
             "robot.io.go", f"go outputs {gos} must be contiguous: they are written in one request"
@@ -216,15 +218,51 @@ def _robot(r: Reader, t: Any, key: str) -> RobotConfig:
     arm = r.choice(t, "arm", f"{key}.arm", ("lefty", "righty"), "lefty")
     kin = _kinematics(r, r.get(t, "kinematics", f"{key}.kinematics", {}), f"{key}.kinematics")
     sim = _sim(r, r.get(t, "sim", f"{key}.sim", {}), f"{key}.sim", kin)
-    io = None
-    if "io" in t:
-        it = r.table(t["io"], f"{key}.io", {"go", "done"})
-        io = RobotIo(
-            go=r.integer(it, "go", f"{key}.io.go", lo=0, hi=65535),
-            done=r.integer(it, "done", f"{key}.io.done", lo=0, hi=65535),
-        )
+    io = _robot_io(r, t["io"], f"{key}.io") if "io" in t else None
     return RobotConfig(
         name=name, host=host, port=port, base=base, arm=arm, kinematics=kin, sim=sim, io=io
+    )
+
+
+def _robot_io(r: Reader, t: Any, key: str) -> RobotIo | None:
+    t = r.table(t, key, {"go", "done", "go_inputs", "go_kind", "done_output", "scan_period_s"})
+    d = RobotIo(go=(0, 1), done=0)
+    raw = t.get("go")
+    if isinstance(raw, int) and not isinstance(raw, bool):
+        r.fail(f"{key}.go", "takes the module outputs of both go lines, [A, B]: each release "
+               "is a rising edge on one of them (PROTOCOL.md 6.5)")  # fmt: skip
+        return None
+    go = r.vector(t, "go", f"{key}.go", 2)
+    if not all(math.isfinite(v) for v in go):
+        pass  # reported by the reader
+    elif any(not float(v).is_integer() or not 0 <= v <= 65535 for v in go):
+        r.fail(f"{key}.go", f"module outputs are integers 0..65535, got {list(go)}")
+    elif go[0] == go[1]:
+        r.fail(f"{key}.go", f"go lines A and B need two outputs, both are {int(go[0])}")
+    ins = r.vector(t, "go_inputs", f"{key}.go_inputs", 2, d.go_inputs)
+    named = r.choice(t, "go_kind", f"{key}.go_kind", tuple(GoKind), d.go_kind.value)
+    kind = GoKind(named) if named in tuple(GoKind) else d.go_kind
+    bad = [v for v in ins if v not in XDIO_INPUTS]
+    if not all(math.isfinite(v) for v in ins):
+        pass  # reported by the reader
+    elif bad:
+        r.fail(f"{key}.go_inputs", f"{bad} are not controller inputs (XDIO 1001-1012)")
+    elif ins[0] == ins[1]:
+        r.fail(f"{key}.go_inputs", f"go lines A and B need two inputs, both are {int(ins[0])}")
+    elif kind is GoKind.FAST and any(v not in FAST_INPUTS for v in ins):
+        slow = [int(v) for v in ins if v not in FAST_INPUTS]
+        r.fail(f"{key}.go_kind", f"\"fast\" is false for input {slow[0]}: only XDIO "
+               "1001-1004 are fast inputs (INT.EVENT); wire the go lines there, or say "
+               "go_kind = \"regular\" (polled once per scan)")  # fmt: skip
+    return RobotIo(
+        go=(int(go[0]), int(go[1])) if len(go) == 2 else (0, 1),
+        done=r.integer(t, "done", f"{key}.done", lo=0, hi=65535),
+        go_inputs=(int(ins[0]), int(ins[1])) if len(ins) == 2 else d.go_inputs,
+        go_kind=kind,
+        done_output=r.integer(t, "done_output", f"{key}.done_output", d.done_output, lo=1, hi=8),
+        scan_period_s=r.number(
+            t, "scan_period_s", f"{key}.scan_period_s", d.scan_period_s, 0.0005, 1.0
+        ),
     )
 
 
@@ -243,6 +281,8 @@ def _kinematics(r: Reader, t: Any, key: str) -> Kinematics:
             "joint_speed",
             "joint_accel",
             "linear_accel",
+            "angular_speed",
+            "angular_accel",
         },
     )
     d = Kinematics()
@@ -263,6 +303,12 @@ def _kinematics(r: Reader, t: Any, key: str) -> Kinematics:
         linear_accel=r.number(
             t, "linear_accel", f"{key}.linear_accel", d.linear_accel, positive=True
         ),
+        angular_speed=r.number(
+            t, "angular_speed", f"{key}.angular_speed", d.angular_speed, positive=True
+        ),
+        angular_accel=r.number(
+            t, "angular_accel", f"{key}.angular_accel", d.angular_accel, positive=True
+        ),
     )
     for i, (lo, hi) in enumerate(zip(k.joint_min, k.joint_max, strict=True)):
         if lo >= hi:  # NaN compares false: a bad entry was reported already
@@ -275,7 +321,7 @@ def _kinematics(r: Reader, t: Any, key: str) -> Kinematics:
 
 def _sim(r: Reader, t: Any, key: str, kin: Kinematics) -> SimRobot:
     allowed = {"home", "capacity", "jog_mmps", "jog_degps", "scan_period_s", "scan_jitter_s",
-               "fast_go_latency_s", "go_input", "done_output"}  # fmt: skip
+               "fast_go_latency_s"}  # fmt: skip
     t = r.table(t, key, allowed)
     d = SimRobot()
     s = SimRobot(
@@ -283,8 +329,9 @@ def _sim(r: Reader, t: Any, key: str, kin: Kinematics) -> SimRobot:
         capacity=r.integer(t, "capacity", f"{key}.capacity", d.capacity, lo=2, hi=999_999),
         jog_mmps=r.number(t, "jog_mmps", f"{key}.jog_mmps", d.jog_mmps, positive=True),
         jog_degps=r.number(t, "jog_degps", f"{key}.jog_degps", d.jog_degps, positive=True),
-        scan_period_s=r.number(
-            t, "scan_period_s", f"{key}.scan_period_s", d.scan_period_s, 0.0, 1.0
+        scan_period_s=(
+            r.number(t, "scan_period_s", f"{key}.scan_period_s", 0.016, 0.0, 1.0)
+            if "scan_period_s" in t else None
         ),
         scan_jitter_s=r.number(
             t, "scan_jitter_s", f"{key}.scan_jitter_s", d.scan_jitter_s, 0.0, 1.0
@@ -292,8 +339,6 @@ def _sim(r: Reader, t: Any, key: str, kin: Kinematics) -> SimRobot:
         fast_go_latency_s=r.number(
             t, "fast_go_latency_s", f"{key}.fast_go_latency_s", d.fast_go_latency_s, 0.0, 1.0
         ),
-        go_input=r.integer(t, "go_input", f"{key}.go_input", d.go_input, lo=1001, hi=1012),
-        done_output=r.integer(t, "done_output", f"{key}.done_output", d.done_output, lo=1, hi=8),
     )
     for i, v in enumerate(s.home):
         if not kin.joint_min[i] <= v <= kin.joint_max[i] and math.isfinite(v):

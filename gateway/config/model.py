@@ -8,7 +8,10 @@ is its pose in that frame, so the second robot's base is the paper's (X', Y', Z'
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Any
+
+from protocol.vplusconfig import FAST_GO_LATENCY_S
 
 
 @dataclass(frozen=True)
@@ -32,15 +35,37 @@ class Kinematics:
     joint_max: tuple[float, float, float, float] = (105.0, 150.0, 210.0, 360.0)
     joint_speed: tuple[float, float, float, float] = (386.0, 720.0, 1100.0, 1200.0)
     joint_accel: tuple[float, float, float, float] = (2000.0, 4000.0, 4000.0, 6000.0)
-    linear_accel: float = 5000.0
+    linear_accel: float = 5000.0  # mm/s^2, straight-line moves
+    angular_speed: float = 360.0  # deg/s, the tool's yaw in straight-line moves
+    angular_accel: float = 3000.0  # deg/s^2
+
+
+class GoKind(StrEnum):
+    """What the controller inputs the go lines are wired to (PROTOCOL.md 6.5)."""
+
+    FAST = "fast"  # fast inputs (XDIO 1001-1004): INT.EVENT wakes the motion task in 2 ms
+    REGULAR = "regular"  # any other input: polled once per I/O scan
 
 
 @dataclass(frozen=True)
 class RobotIo:
-    """This robot's lines on the cell's I/O module (numbers from 0, the module's own)."""
+    """This robot's handshake lines: module numbers from 0 (the module's own), controller
+    numbers as V+ names them (XDIO inputs 1001-1012, outputs 1-8)."""
 
-    go: int  # module output wired to the controller's go input
+    go: tuple[int, int]  # module outputs of go line A (rises on odd releases) and B (even)
     done: int  # module input wired from the controller's done output
+    go_inputs: tuple[int, int] = (1001, 1002)  # the controller inputs A and B drive
+    go_kind: GoKind = GoKind.FAST
+    done_output: int = 1  # the controller output wired back as the done line
+    # The controller's I/O scan: a CX scans every 16 ms, an EX every 1 ms [SC]. A regular
+    # go input is seen at a scan; every done output reaches the wire at one.
+    scan_period_s: float = 0.016
+
+    @property
+    def reaction_s(self) -> float:
+        """The longest a release takes to start this robot's motion, after the module
+        write: an INT.EVENT's latency, or up to one scan when the input is polled."""
+        return FAST_GO_LATENCY_S if self.go_kind is GoKind.FAST else self.scan_period_s
 
 
 @dataclass(frozen=True)
@@ -63,11 +88,9 @@ class SimRobot:
     capacity: int = 2000
     jog_mmps: float = 250.0
     jog_degps: float = 60.0
-    scan_period_s: float = 0.016
+    scan_period_s: float | None = None  # None: the robot's io.scan_period_s (or 16 ms)
     scan_jitter_s: float = 0.0
     fast_go_latency_s: float = 0.002  # go on a fast input (INT.EVENT); 0: the scan applies
-    go_input: int = 1001  # the controller's XDIO input wired to the go line (1001-1012)
-    done_output: int = 1  # the controller's XDIO output wired back as the done line (1-8)
 
 
 @dataclass(frozen=True)
@@ -106,11 +129,22 @@ class CellConfig:
     link: LinkSettings = field(default_factory=LinkSettings)
     io: IoConfig | None = None
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
-    expected_skew_ms: float = 2.0  # start skew of the go line: a CX fast input, INT.EVENT
     # How far a controller's reported pose at a segment's end may be from the planned
     # point (mm, and degrees of yaw) before the run faults there.
     pose_tolerance_mm: float = 0.5
     source: str = "<memory>"
+
+    @property
+    def expected_skew_s(self) -> float:
+        """The largest start skew one release can give two robots: each starts within its
+        reaction time of the one module write (PROTOCOL.md 6.5), so two start at most the
+        longest reaction apart. A cell without handshake lines: that of fast inputs."""
+        wired = [r.io.reaction_s for r in self.robots if r.io is not None]
+        return max(wired, default=FAST_GO_LATENCY_S)
+
+    @property
+    def expected_skew_ms(self) -> float:
+        return self.expected_skew_s * 1000.0
 
     def robot(self, name: str) -> RobotConfig:
         for r in self.robots:

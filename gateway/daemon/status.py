@@ -99,6 +99,7 @@ async def line_levels(cfg: CellConfig, io: IoBackend | None, iomap: IoMap | None
     out = {}
     for r in cfg.robots:
         if r.io is not None:
-            out[r.name] = {"go": go[r.io.go - mp.go_first],
+            a, b = mp.go_offset[r.name]
+            out[r.name] = {"go_a": go[a], "go_b": go[b],
                            "done": done[mp.done_offset[r.name]]}  # fmt: skip
     return out

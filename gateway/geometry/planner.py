@@ -41,7 +41,8 @@ from enum import StrEnum
 import numpy as np
 from numpy.typing import NDArray
 
-from gateway.config import CellConfig
+from gateway.config import CellConfig, RobotConfig
+from gateway.geometry import profile
 from gateway.geometry.frames import rot, to_cell, to_robot
 from gateway.geometry.kinematics import (
     ScaraModel,
@@ -54,9 +55,13 @@ from protocol.errors import CellsyncError
 
 Array = NDArray[np.float64]
 
-# A trapezoidal profile peaks above its average speed: 4/3 with quarter-length ramps; 1.5
-# leaves margin for a controller's own ramp shape.
-PEAK_FACTOR = 1.5
+# Every segment runs rest to rest as one profile: each controller is sent a speed high
+# enough that its own profile for the segment is a triangle (accelerate, then brake), and
+# DURATION slows it in time to the segment's duration, shape kept (gateway/geometry/
+# profile.py). Every robot then follows the same normalised profile, so the grasps move in
+# step, and the triangle's peak speed is twice its average: the factor joint speeds are
+# paced with, plus 10 % because the controller samples the line more finely than the plan.
+PEAK_FACTOR = 2.2
 # What a plan may take, checked from the move's numbers before anything is allocated: a
 # 300,000-segment plan of 2 robots and 8 samples a segment peaks near 800 MB (about 140
 # bytes per sample per robot, measured), so 2 GiB holds some 700,000 segments at the
@@ -164,7 +169,12 @@ class RobotPlan:
     lefty: bool
     points: Array  # (n + 1, 4) tool poses in the robot's frame
     joints: Array  # (n + 1, 4)
-    speeds: Array  # (n,) mm/s over each segment
+    speeds: Array  # (n,) mm/s over each segment (its average)
+
+    @property
+    def peak_speeds(self) -> Array:
+        """(n,) mm/s at the middle of each segment: the triangle's peak."""
+        return 2.0 * self.speeds
 
 
 @dataclass(frozen=True)
@@ -180,8 +190,8 @@ class Plan:
 
     @property
     def max_grasp_speed(self) -> float:
-        """The fastest any grasp moves in any segment, mm/s."""
-        return max(float(r.speeds.max()) for r in self.robots) if self.segments else 0.0
+        """The fastest any grasp moves, mm/s: the peak of its fastest segment."""
+        return max(float(r.peak_speeds.max()) for r in self.robots) if self.segments else 0.0
 
     @property
     def skew_budget_s(self) -> float:
@@ -355,8 +365,13 @@ def plan(cell: CellConfig, req: CarryRequest) -> Plan:
         dq = np.abs(np.diff(q, axis=0)).reshape(npts - 1, m_sub, 4).max(axis=1)
         t_joint = (PEAK_FACTOR * m_sub * dq / np.asarray(model.qdot_max)).max(axis=1)
         seg = np.diff(pts, axis=0)
-        t_lin = np.linalg.norm(seg[:, :3], axis=1) / s.speed_mmps
-        t_yaw = np.abs(seg[:, 3]) / s.angular_degps
+        length = np.linalg.norm(seg[:, :3], axis=1)
+        turn = np.abs(seg[:, 3])
+        _check_turns(turn, robot, move_of_segment)
+        # The triangle's peak is the plan's speed, and its accelerations the arm's.
+        k = robot.kinematics
+        t_lin = profile.triangle_time(length, s.speed_mmps, k.linear_accel)
+        t_yaw = profile.triangle_time(turn, s.angular_degps, k.angular_accel)
         per_robot_min_time[gi] = np.maximum.reduce([t_joint, t_lin, t_yaw])
         cell_xy[gi] = to_cell(base, pts)[:, :2]
         mid = (pts[:-1] + pts[1:]) / 2.0
@@ -399,6 +414,21 @@ def plan(cell: CellConfig, req: CarryRequest) -> Plan:
         segments_per_move=tuple(counts), linkage_error_mm=worst, limit_margin=worst_limit,
         singularity_margin_deg=worst_sing, linkage_tolerance_mm=s.linkage_tolerance_mm,
     )  # fmt: skip
+
+
+def _check_turns(turn: Array, robot: RobotConfig, move_of_segment: NDArray[np.int64]) -> None:
+    """A segment's turn must leave the controller's yaw profile a triangle (the shape every
+    robot shares): below omega^2 / alpha of its own yaw speed and acceleration."""
+    k = robot.kinematics
+    most = profile.TRIANGLE_MARGIN * k.angular_speed**2 / k.angular_accel
+    over = np.flatnonzero(turn >= most)
+    if over.size:
+        i = int(over[0])
+        raise PlanError(
+            f"segment {i + 1} turns the tool {turn[i]:.3f} deg: at most {most:.3f} deg keeps "
+            f"the controller's yaw profile a triangle: lower plan.max_segment_deg",
+            int(move_of_segment[i]), i + 1, robot.name,
+        )  # fmt: skip
 
 
 def _cuts(req: CarryRequest, body: Array, theta0: float, origin0: Array, delta_chord: float

@@ -30,7 +30,7 @@ from drivers.errors import LinkError
 from drivers.io.base import IoBackend
 from drivers.link import ControllerLink
 from gateway.config import CellConfig
-from gateway.geometry import movefile
+from gateway.geometry import movefile, profile
 from gateway.geometry.frames import pose_error, to_cell
 from gateway.geometry.planner import CarryRequest, Plan, PlanError, plan
 from gateway.run import clocks, metrics, recovery
@@ -286,12 +286,13 @@ class Carry:
             # Every point line built and validated before the first is sent, off the loop
             # (a long carry has hundreds of thousands): the links and the API go on meanwhile.
             downloads = await asyncio.to_thread(
-                _downloads, the_plan, planned, durations, cell.links, ctl_run
+                _downloads, the_plan, planned, durations, cell.links, ctl_run,
+                {r.name: r.kinematics.linear_accel for r in self.cfg.robots},
             )
             for rp in the_plan.robots:
                 await downloads[rp.robot].open()
-            for name, link in cell.links.items():
-                offsets[name] = (await clocks.offset(link))[0]
+            found = await asyncio.gather(*(clocks.offset(link) for link in cell.links.values()))
+            offsets = {name: est for name, (est, _) in zip(cell.links, found, strict=True)}
             trigger = Trigger.TIMED if timed else Trigger.IO
             for link in cell.links.values():
                 await link.ok(m.Arm, run=ctl_run, trigger=trigger,
@@ -454,14 +455,18 @@ class Carry:
 
 def _downloads(the_plan: Plan, planned: Mapping[str, NDArray[np.float64]],
                durations: NDArray[np.float64], links: Mapping[str, ControllerLink], run: int,
-               ) -> dict[str, PointDownload]:  # fmt: skip
-    """Each robot's point list: its planned points with the segments' durations only
-    (every controller runs each segment in exactly its duration with the same profile,
-    so the grasps move in step). Pure: builds and validates, sends nothing."""
+               accels: Mapping[str, float]) -> dict[str, PointDownload]:  # fmt: skip
+    """Each robot's point list: its planned points, each segment's duration, and a speed
+    that makes the controller's own profile a triangle, which the duration then slows
+    (gateway/geometry/profile.py): every controller runs each segment in exactly its
+    duration with the same profile, so the grasps move in step. Pure: builds and
+    validates, sends nothing."""
     out = {}
     for rp in the_plan.robots:
         pts = planned[rp.robot]
-        path = PointPath(pts, np.zeros(len(pts)), np.concatenate(([0.0], durations)))
+        lengths = np.linalg.norm(np.diff(pts[:, :3], axis=0), axis=1)
+        speeds = np.concatenate(([0.0], profile.command_speed(lengths, accels[rp.robot])))
+        path = PointPath(pts, speeds, np.concatenate(([0.0], durations)))
         config = ArmConfig.LEFTY if rp.lefty else ArmConfig.RIGHTY
         out[rp.robot] = PointDownload(links[rp.robot], run, path, config)
     return out

@@ -11,9 +11,16 @@ from gateway.config import CellConfig
 from protocol.errors import CellsyncError
 
 
+def parity(k: int) -> bool:
+    return k % 2 == 1
+
+
 @dataclass(frozen=True)
 class IoMap:
-    """Which module lines are whose: go outputs form one contiguous range."""
+    """Which module lines are whose: go outputs form one contiguous range, written in one
+    request; each robot has two go lines, A and B, at complementary levels (PROTOCOL.md
+    6.5): A shows the parity of the released unit k, B its complement, so every release
+    is a rising edge on exactly one line of each robot (A for odd k, B for even k)."""
 
     robots: tuple[str, ...]
     go_first: int
@@ -21,20 +28,37 @@ class IoMap:
     done_first: int
     done_count: int
     done_offset: Mapping[str, int]  # robot -> index in a read of the done range
+    go_offset: Mapping[str, tuple[int, int]]  # robot -> (A, B) indices in the go range
+
+    def go_levels(self, k: int) -> list[bool]:
+        """The go range's levels that release unit k (k = 0: before the first release)."""
+        levels = [False] * self.go_count
+        for a, b in self.go_offset.values():
+            levels[a], levels[b] = parity(k), not parity(k)
+        return levels
+
+    def released(self, levels: tuple[bool, ...] | list[bool], robot: str) -> int | None:
+        """The parity a robot's go lines show (1 odd, 0 even), None when A and B agree
+        (a line not written by this scheme, or a broken one)."""
+        a, b = self.go_offset[robot]
+        if levels[a] == levels[b]:
+            return None
+        return 1 if levels[a] else 0
 
     @classmethod
     def from_config(cls, cfg: CellConfig) -> IoMap:
         wired = [(r.name, r.io) for r in cfg.robots if r.io is not None]
         if not wired or len(wired) != len(cfg.robots):
             raise CellsyncError(f"{cfg.source}: every robot needs io = {{ go, done }}")
-        gos = [io.go for _, io in wired]
+        gos = [n for _, io in wired for n in io.go]
         dones = [io.done for _, io in wired]
-        first = min(dones)
+        first, go_first = min(dones), min(gos)
         return cls(
             robots=tuple(name for name, _ in wired),
-            go_first=min(gos), go_count=len(gos),
+            go_first=go_first, go_count=max(gos) - go_first + 1,
             done_first=first, done_count=max(dones) - first + 1,
             done_offset={name: io.done - first for name, io in wired},
+            go_offset={name: (io.go[0] - go_first, io.go[1] - go_first) for name, io in wired},
         )  # fmt: skip
 
 
@@ -45,5 +69,5 @@ def make_io(cfg: CellConfig) -> IoBackend:
     params = dict(cfg.io.params)
     if cfg.io.backend == "serial-gpio":
         # A GPIO pin is an output only when told: the go lines are this module's outputs.
-        params.setdefault("outputs", [r.io.go for r in cfg.robots if r.io is not None])
+        params.setdefault("outputs", [n for r in cfg.robots if r.io is not None for n in r.io.go])
     return make_backend(cfg.io.backend, **params)

@@ -47,7 +47,7 @@ from drivers.errors import IoError, IoTimeout
 from drivers.io.base import IoBackend
 from drivers.link import ControllerLink, LinkState
 from gateway.geometry.frames import pose_error
-from gateway.run.iomap import IoMap
+from gateway.run.iomap import IoMap, parity
 from gateway.run.vocabulary import DoneVia
 from protocol import messages as m
 from protocol.errors import CellsyncError
@@ -69,10 +69,6 @@ class LockstepFault(CellsyncError):
         self.reason = reason
         who = f"{robot}: " if robot else ""
         super().__init__(f"segment {segment}: {who}{reason}; no robot will be released again")
-
-
-def parity(k: int) -> bool:
-    return k % 2 == 1
 
 
 @dataclass
@@ -182,9 +178,7 @@ class Lockstep:
         for seen in self.dones.values():
             seen.clear()
         try:
-            await self.io.write_outputs(
-                self.map.go_first, [parity(before)] * self.map.go_count, self.io_timeout
-            )
+            await self.io.write_outputs(self.map.go_first, self.map.go_levels(before), self.io_timeout)
         except IoError as exc:
             raise self._stop(first, f"I/O module: {exc}") from None
 
@@ -239,9 +233,7 @@ class Lockstep:
         # arrive before the module's acknowledgement of the write does.
         self.released = k
         try:
-            await self.io.write_outputs(
-                self.map.go_first, [parity(k)] * self.map.go_count, self.io_timeout
-            )
+            await self.io.write_outputs(self.map.go_first, self.map.go_levels(k), self.io_timeout)
         except IoError as exc:
             raise self._stop(k, f"I/O module: go write failed: {exc}") from None
         rec.go_acked_at = clock()  # (a TCP DONE that beat it is in done_at already: rec is current)

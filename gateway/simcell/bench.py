@@ -33,7 +33,7 @@ from gateway.config import CellConfig
 from gateway.config.packaged import CARRY, DEMO_CARRY, example_text, with_settings
 from gateway.run.cell import Cell
 from gateway.run.iomap import IoMap, make_io
-from gateway.run.lockstep import Lockstep, parity
+from gateway.run.lockstep import Lockstep
 from gateway.run.vocabulary import CarryMode
 from gateway.simcell.wiring import SimulatedCell
 from protocol import messages as m
@@ -118,7 +118,7 @@ async def bench_io(cfg: CellConfig, samples: int) -> dict[str, Any]:
     async with _idle_cell(cfg) as (_, io):
         writes, reads = [], []
         for i in range(samples):
-            level = [parity(i)] * iomap.go_count
+            level = iomap.go_levels(i)
             t0 = time.perf_counter()
             await io.write_outputs(iomap.go_first, level, timeout)
             t1 = time.perf_counter()
@@ -126,7 +126,7 @@ async def bench_io(cfg: CellConfig, samples: int) -> dict[str, Any]:
             t2 = time.perf_counter()
             writes.append(t1 - t0)
             reads.append(t2 - t1)
-        await io.write_outputs(iomap.go_first, [False] * iomap.go_count, timeout)
+        await io.write_outputs(iomap.go_first, iomap.go_levels(0), timeout)
     w50, w99 = percentiles_us(writes)
     r50, r99 = percentiles_us(reads)
     return {
@@ -151,7 +151,7 @@ async def bench_sync(cfg: CellConfig, segments: int) -> dict[str, Any]:
             raw = []
             for _ in range(min(segments, 2000)):
                 t0 = time.perf_counter()
-                await io.write_outputs(iomap.go_first, [False] * iomap.go_count, timeout)
+                await io.write_outputs(iomap.go_first, iomap.go_levels(0), timeout)
                 await io.read_inputs(iomap.done_first, iomap.done_count, timeout)
                 raw.append(time.perf_counter() - t0)
             for name, link in cell.links.items():

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from gateway.config import CellConfig
+from gateway.config import CellConfig, GoKind, RobotConfig
 from protocol.vplusconfig import configure, program_files
 from sim_controller.vplus.check import Problem, check_texts
 
@@ -32,7 +32,7 @@ def settings(cfg: CellConfig, robot: str) -> dict[str, str | float | int]:
     out: dict[str, str | float | int] = {
         "robot": r.name, "port": r.port, "capacity": r.sim.capacity,
         "jog_mmps": r.sim.jog_mmps, "jog_degps": r.sim.jog_degps,
-        "go_input": r.sim.go_input, "done_output": r.sim.done_output,
+        **_lines(r),
         "joint1_degps": k.joint_speed[0], "joint2_degps": k.joint_speed[1],
         "joint3_mmps": k.joint_speed[2], "joint4_degps": k.joint_speed[3],
     }  # fmt: skip
@@ -40,6 +40,16 @@ def settings(cfg: CellConfig, robot: str) -> dict[str, str | float | int]:
         out[f"joint{i + 1}_min"] = k.joint_min[i]
         out[f"joint{i + 1}_max"] = k.joint_max[i]
     return out
+
+
+def _lines(r: RobotConfig) -> dict[str, str | float | int]:
+    """The handshake lines' settings; a robot without them keeps the programs' defaults."""
+    if r.io is None:
+        return {}
+    return {
+        "go_a": r.io.go_inputs[0], "go_b": r.io.go_inputs[1],
+        "go_fast": -1 if r.io.go_kind is GoKind.FAST else 0, "done_output": r.io.done_output,
+    }  # fmt: skip
 
 
 def export(cfg: CellConfig, robot: str) -> tuple[str, list[Problem]]:

@@ -14,7 +14,7 @@ from types import TracebackType
 from typing import Any
 
 from drivers.io.memory import MemoryModule
-from gateway.config import CellConfig, IoConfig, RobotConfig
+from gateway.config import CellConfig, GoKind, IoConfig, RobotConfig, RobotIo
 from sim_controller import (
     ArmGeometry,
     ArmSpec,
@@ -29,6 +29,13 @@ from sim_controller.modbus_server import ModbusModuleServer
 from sim_controller.ptys import NullModem
 
 
+def scan_period(robot: RobotConfig) -> float:
+    """The simulated controller's I/O scan: its own setting, else the cell's figure."""
+    if robot.sim.scan_period_s is not None:
+        return robot.sim.scan_period_s
+    return robot.io.scan_period_s if robot.io is not None else 0.016
+
+
 def controller_spec(
     robot: RobotConfig,
     *,
@@ -38,21 +45,23 @@ def controller_spec(
     controller: str = Implementation.VPLUS,
 ) -> SimControllerSpec:
     k = robot.kinematics
+    io = robot.io or RobotIo(go=(0, 1), done=0)
     geometry = ArmGeometry(
         a1=k.a1, a2=k.a2, z_top=k.z_top, tool_x=k.tool_x, tool_y=k.tool_y,
         q_min=k.joint_min, q_max=k.joint_max,
     )  # fmt: skip
     arm = ArmSpec(
         geometry=geometry, joint_speed=k.joint_speed, joint_accel=k.joint_accel,
-        linear_accel=k.linear_accel, home=robot.sim.home,
+        linear_accel=k.linear_accel, angular_speed=k.angular_speed,
+        angular_accel=k.angular_accel, home=robot.sim.home,
     )  # fmt: skip
     program = ProgramSpec(
         robot=robot.name, capacity=robot.sim.capacity, jog_mmps=robot.sim.jog_mmps,
         jog_degps=robot.sim.jog_degps,
-        scan_period=robot.sim.scan_period_s if scan_s is None else scan_s,
+        scan_period=scan_period(robot) if scan_s is None else scan_s,
         scan_jitter=robot.sim.scan_jitter_s if scan_s is None else 0.0,
-        fast_latency=robot.sim.fast_go_latency_s, seed=seed, go_input=robot.sim.go_input,
-        done_output=robot.sim.done_output,
+        fast_latency=robot.sim.fast_go_latency_s, seed=seed, go_inputs=io.go_inputs,
+        go_fast=io.go_kind is GoKind.FAST, done_output=io.done_output,
     )  # fmt: skip
     return SimControllerSpec(
         program=program, arm=arm, host=robot.host, port=0 if ephemeral else robot.port,
@@ -95,7 +104,7 @@ class SimulatedCell:
         return self
 
     async def _start_io(self, io: IoConfig) -> None:
-        lines = [n for r in self.source.robots if r.io for n in (r.io.go, r.io.done)]
+        lines = [n for r in self.source.robots if r.io for n in (*r.io.go, r.io.done)]
         self.module = module = SimIoModule(size=max(16, max(lines, default=0) + 1))
         for r in self.source.robots:
             if r.io is not None:

@@ -141,7 +141,10 @@ class Robot:
             else:
                 speed = value / 100.0 * facts.MAX_CARTESIAN_MMPS
             pose = (target.x, target.y, target.z, yaw_of_roll(target.roll))
-            return arm.move_linear(pose, speed, duration, start_at, rotation).t_end
+            # A motion starts at the tick its instruction ran in (the slice's instant), as
+            # TIMER reads it, however late the simulator ran that slice.
+            begin = self.hw.machine.now if start_at is None else start_at
+            return arm.move_linear(pose, speed, duration, begin, rotation).t_end
         # Joint-interpolated: SPEED is a percent of each joint's maximum [RG speed_i]; a
         # SPEED in MMPS applies to straight lines only, so the ALWAYS percent is used.
         pct = (
@@ -230,7 +233,9 @@ class Hardware:
             del hist[: len(hist) - 64]
         task = self._int_events.get(n)
         if task is not None and on:  # a positive transition only [REL]
-            delay = self._rng.uniform(0.0, self.fast_latency)
+            # [SC]'s "at most 2 ms" is the whole response: the interrupt's delay and the
+            # wait for the task's next slice (the machine runs it at a slice boundary).
+            delay = self._rng.uniform(0.0, max(0.0, self.fast_latency - self.machine.slice))
             self.machine.loop.call_at(now + delay, self._raise_event, task)
         if self.scan > 0:
             self.machine.poke(at=self.machine.next_cycle(now))

@@ -225,8 +225,9 @@ class Machine:
         return self.origin + n * self.cycle
 
     def timer(self) -> float:
-        """Seconds since boot, as TIMER reads them (the slice's instant)."""
-        return self.now - self.boot
+        """Seconds since the first slice, as TIMER reads them: the slice's instant, so a
+        whole number of milliseconds (TIMER's resolution) on a CX's 1 ms slices."""
+        return self.now - self.origin
 
     # ---------------------------------------------------------------- running
 
