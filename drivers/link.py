@@ -37,8 +37,11 @@ log = structlog.get_logger("link")
 R = TypeVar("R", bound=Message)
 
 READ_CHUNK = 65536
-# Four pings per read timeout: one lost or late ping never trips the controller's timeout.
-HEARTBEATS_PER_TIMEOUT = 4
+# Ten pings per read timeout. A link whose delay rises by D in one step leaves the
+# controller a gap of D plus one interval without a line: at a tenth of the timeout, a
+# delay of up to 0.9 of the read timeout (800 ms at 1 s) is a pause, not a lost session.
+# Several lost or late pings in a row still never trip the controller's timeout.
+HEARTBEATS_PER_TIMEOUT = 10
 # close() cancels the supervisor again this often until it has ended (see close()).
 CLOSE_RETRY_S = 0.05
 # Sequence numbers wrap within the protocol's SEQ range; 0 is reserved for "no request".

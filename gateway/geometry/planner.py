@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
 import numpy as np
@@ -43,6 +43,7 @@ from numpy.typing import NDArray
 
 from gateway.config import CellConfig, RobotConfig
 from gateway.geometry import profile
+from gateway.geometry import strain as strain_mod
 from gateway.geometry.frames import rot, to_cell, to_robot
 from gateway.geometry.kinematics import (
     ScaraModel,
@@ -72,6 +73,11 @@ MAX_PLAN_BYTES = 2 * 2**30
 # A point line carries a duration of 0.001 to 3600 s (protocol/messages.py, PT).
 DURATION_STEP_S = 0.001
 MAX_DURATION_S = 3600.0
+# The speed cap (plan): lowered in proportion to the strain's excess, with this margin, at
+# most this many times; below this speed a carry is no longer useful.
+CAP_MARGIN = 0.95
+CAP_STEPS = 6
+MIN_USEFUL_SPEED_MMPS = 1.0
 
 
 class PlanError(CellsyncError):
@@ -187,6 +193,10 @@ class Plan:
     limit_margin: tuple[float, str, int]  # (margin, robot, joint 1-4) closest to a limit
     singularity_margin_deg: float  # smallest |q2| anywhere
     linkage_tolerance_mm: float = 0.05
+    assumed_skew_s: float = 0.0  # the start skew the speed was chosen for (the cell's)
+    expected_strain_mm: float = 0.0  # the worst strain expected at that skew
+    requested_speed_mmps: float = 0.0  # the move file's speed
+    speed_mmps: float = 0.0  # the speed planned (lower where the strain needed it)
 
     @property
     def max_grasp_speed(self) -> float:
@@ -224,6 +234,11 @@ class Plan:
             "singularity_margin_deg": round(self.singularity_margin_deg, 3),
             "max_grasp_speed_mmps": round(self.max_grasp_speed, 3),
             "timed_skew_budget_ms": round(self.skew_budget_s * 1000.0, 3),
+            "assumed_skew_ms": round(self.assumed_skew_s * 1000.0, 3),
+            "expected_strain_mm": round(self.expected_strain_mm, 4),
+            "speed_mmps": round(self.speed_mmps, 3),
+            "requested_speed_mmps": round(self.requested_speed_mmps, 3),
+            "speed_capped": self.speed_mmps < self.requested_speed_mmps,
         }
 
 
@@ -287,7 +302,52 @@ def _check_request(cell: CellConfig, req: CarryRequest) -> None:
 
 
 def plan(cell: CellConfig, req: CarryRequest) -> Plan:
-    """Plan and validate completely; raises PlanError naming the move, point and robot."""
+    """Plan and validate completely, at a speed that keeps the object's strain within the
+    linkage tolerance with the cell's expected start skew; raises PlanError naming the
+    move, point and robot.
+
+    The skew comes from the cell's go lines (CellConfig.expected_skew_s: 2 ms on fast
+    inputs, a scan on regular ones). The strain it causes grows with the grasps' speed
+    (about v * skew, gateway/geometry/strain.py), so where the requested speed strains
+    the object too much, the speed is lowered until the expected strain fits (the
+    chord error of rotations stays: it does not depend on the speed)."""
+    skew = cell.expected_skew_s
+    s = req.settings
+    result = _plan_at(cell, req)
+    strain = _expected_strain(cell, req, result, skew)
+    speed = s.speed_mmps
+    for _ in range(CAP_STEPS):
+        if strain <= s.linkage_tolerance_mm:
+            break
+        room = s.linkage_tolerance_mm - result.linkage_error_mm
+        speed *= CAP_MARGIN * room / (strain - result.linkage_error_mm)
+        if speed < MIN_USEFUL_SPEED_MMPS:
+            break
+        result = _plan_at(cell, replace(req, settings=replace(s, speed_mmps=speed)))
+        strain = _expected_strain(cell, req, result, skew)
+    if strain > s.linkage_tolerance_mm:
+        raise PlanError(
+            f"no useful speed keeps the object's strain within the linkage tolerance "
+            f"{s.linkage_tolerance_mm:g} mm: with the cell's expected start skew of "
+            f"{skew * 1000:g} ms it would be {strain:.4f} mm even at "
+            f"{max(speed, MIN_USEFUL_SPEED_MMPS):.2f} mm/s; put the go lines on fast inputs "
+            "(go_kind = \"fast\"), or widen plan.linkage_tolerance_mm"
+        )
+    return replace(result, assumed_skew_s=skew, expected_strain_mm=strain,
+                   requested_speed_mmps=s.speed_mmps, speed_mmps=speed)  # fmt: skip
+
+
+def _expected_strain(cell: CellConfig, req: CarryRequest, result: Plan, skew: float) -> float:
+    pts = np.stack([to_cell(cell.robot(rp.robot).base, rp.points)[:, :2] for rp in result.robots])
+    pairs = {
+        (a, b): float(np.linalg.norm(pts[a, 0] - pts[b, 0]))
+        for a in range(len(result.robots)) for b in range(a + 1, len(result.robots))
+    }  # fmt: skip
+    return strain_mod.expected_strain(pts, result.durations, pairs, skew)
+
+
+def _plan_at(cell: CellConfig, req: CarryRequest) -> Plan:
+    """One plan at the request's speed, validated completely."""
     _check_request(cell, req)
     s = req.settings
     robots = [cell.robot(g.robot) for g in req.grasps]

@@ -19,7 +19,7 @@ import asyncio
 import contextlib
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import structlog
@@ -31,6 +31,7 @@ from drivers.io.base import IoBackend
 from drivers.link import ControllerLink
 from gateway.config import CellConfig
 from gateway.geometry import movefile, profile
+from gateway.geometry import strain as strain_mod
 from gateway.geometry.frames import pose_error, to_cell
 from gateway.geometry.planner import CarryRequest, Plan, PlanError, plan
 from gateway.run import clocks, metrics, recovery
@@ -107,6 +108,7 @@ class Carry:
         # test hooks: called with (unit, engine) before a unit is released
         self.before_unit: BeforeUnit | None = None
         self.last_skew_ms: float | None = None
+        self._track = _Track(np.zeros((0, 1, 2)), np.zeros(0), {})  # set by each run
 
     def stop(self, reason: str = "stopped by the operator") -> None:
         """Stop at the next segment (or block) boundary: the unit in progress finishes on
@@ -274,6 +276,7 @@ class Carry:
             block=block, planned=planned, pose_tolerance_mm=self.cfg.pose_tolerance_mm,
         )  # fmt: skip
         engine.last_segment = n
+        self._track = _Track.of(self.cfg, iomap.robots, planned, durations)
         self.journal.set_controller_run(jid, ctl_run)
         recorded: set[int] = set()
         confirmed: list[tuple[int, SegmentRecord]] = []  # done on every robot, not journalled yet
@@ -344,7 +347,7 @@ class Carry:
                            "eta_s": round(elapsed / done * (n - done), 2),
                            "skew_ms": skew})  # fmt: skip
             # the last unit's reports (its line may have come first): every pose checked
-            await engine.settle(self.options.line_lag_s)
+            await engine.settle(self.cfg.link.read_timeout_s + self.options.line_lag_s)
         except LockstepFault as exc:
             outcome, fault_text = Outcome.FAULT, str(exc)
             fault_segment = start + min(exc.segment * block, n)
@@ -419,10 +422,13 @@ class Carry:
             )
             if d is not None:
                 starts.append(d.started - offsets.get(name, 0.0))
-        skew = (
-            (max(starts) - min(starts)) * 1000.0 if len(starts) == len(engine.map.robots) else None
-        )
-        self.journal.completed(jid, start + s, skew, rows)
+        whole = len(starts) == len(engine.map.robots)
+        skew = (max(starts) - min(starts)) * 1000.0 if whole else None
+        strain = self._track.strain(s, starts) if whole else None
+        unit = -(-s // engine.block)
+        first_of_unit = (unit - 1) * engine.block + 1 == s
+        pause = rec.pause_s * 1000.0 if first_of_unit else 0.0
+        self.journal.completed(jid, start + s, skew, rows, strain, round(pause, 3))
         return skew
 
     def _record_partial(self, jid: int, start: int, engine: Lockstep, recorded: set[int]) -> None:
@@ -448,9 +454,45 @@ class Carry:
         n = the_plan.segments - start
         pose_segments = {min(k, n) for k in range(block, n + block, block)} if timed else None
         checkpoints = set(range(block, n, block)) if timed else set()
-        return metrics.compute(engine.dones, offsets, bases, pairs,
-                               float(the_plan.durations[start:].sum()), pose_segments,
-                               checkpoints)  # fmt: skip
+        out = metrics.compute(engine.dones, offsets, bases, pairs,
+                              float(the_plan.durations[start:].sum()), pose_segments,
+                              checkpoints)  # fmt: skip
+        out.update(metrics.strain(self._track.strains))
+        out.update(pauses=engine.pauses, pause_ms_max=round(engine.pause_max_s * 1000.0, 1),
+                   audits=engine.audits, speed_mmps=round(the_plan.speed_mmps, 3),
+                   expected_strain_mm=round(the_plan.expected_strain_mm, 4),
+                   assumed_skew_ms=round(the_plan.assumed_skew_s * 1000.0, 3))  # fmt: skip
+        return out
+
+
+@dataclass
+class _Track:
+    """What the strain of each segment is computed from: every robot's planned points in
+    the cell frame (in the engine's robot order), the durations, the grasps' distances."""
+
+    points: NDArray[np.float64]  # (robots, n + 1, 2)
+    durations: NDArray[np.float64]  # (n,)
+    pairs: dict[tuple[int, int], float]
+    strains: dict[int, float] = field(default_factory=dict)  # segment -> mm
+
+    @classmethod
+    def of(cls, cfg: CellConfig, robots: Sequence[str], planned: Mapping[str, NDArray[np.float64]],
+           durations: NDArray[np.float64]) -> _Track:  # fmt: skip
+        pts = np.stack([to_cell(cfg.robot(r).base, planned[r])[:, :2] for r in robots])
+        pairs = {
+            (a, b): float(np.linalg.norm(pts[a, 0] - pts[b, 0]))
+            for a in range(len(robots)) for b in range(a + 1, len(robots))
+        }  # fmt: skip
+        return cls(pts, durations, pairs)
+
+    def strain(self, s: int, starts: Sequence[float]) -> float:
+        """Segment s's strain from each robot's start of it (the gateway's clock)."""
+        value = float(strain_mod.segment_strain(
+            self.points[:, s - 1 : s + 1], np.asarray(starts, dtype=float)[:, None],
+            self.durations[s - 1 : s], self.pairs,
+        )[0])  # fmt: skip
+        self.strains[s] = value
+        return round(value, 5)
 
 
 def _downloads(the_plan: Plan, planned: Mapping[str, NDArray[np.float64]],

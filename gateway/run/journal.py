@@ -60,6 +60,8 @@ CREATE TABLE IF NOT EXISTS segments (
     released_at REAL NOT NULL,
     completed_at REAL,
     skew_ms REAL,
+    strain_mm REAL,                  -- the grasps' worst distance error during it
+    pause_ms REAL,                   -- its release waited this long for a slow link
     PRIMARY KEY (run_id, segment)
 );
 CREATE TABLE IF NOT EXISTS robot_segments (
@@ -151,6 +153,12 @@ class Journal:
             self._db.execute("PRAGMA synchronous=NORMAL")
             self._db.execute("PRAGMA foreign_keys=ON")
             self._db.executescript(SCHEMA)
+            # Columns added since the first schema: a journal written before them gains
+            # them (empty for its old rows).
+            have = {row[1] for row in self._db.execute("PRAGMA table_info(segments)")}
+            for column in ("strain_mm", "pause_ms"):
+                if column not in have:
+                    self._db.execute(f"ALTER TABLE segments ADD COLUMN {column} REAL")
 
     @classmethod
     def in_dir(cls, state_dir: str | Path | None = None) -> Journal:
@@ -206,14 +214,14 @@ class Journal:
 
     def completed(
         self, run_id: int, segment: int, skew_ms: float | None,
-        robots: list[RobotDone],
+        robots: list[RobotDone], strain_mm: float | None = None, pause_ms: float | None = None,
     ) -> None:  # fmt: skip
         """Segment done on every robot."""
         with self._failing("completed"), self._db:
             self._db.execute(
-                "UPDATE segments SET completed_at = ?, skew_ms = ? "
+                "UPDATE segments SET completed_at = ?, skew_ms = ?, strain_mm = ?, pause_ms = ? "
                 "WHERE run_id = ? AND segment = ?",
-                (time.time(), skew_ms, run_id, segment),
+                (time.time(), skew_ms, strain_mm, pause_ms, run_id, segment),
             )
             self._db.executemany(
                 "INSERT INTO robot_segments (run_id, segment, robot, done_at, via, ctl_started, "
@@ -270,13 +278,21 @@ class Journal:
     def segments(self, run_id: int) -> list[dict[str, float | None]]:
         with self._failing("segments"):
             cur = self._db.execute(
-                "SELECT segment, released_at, completed_at, skew_ms FROM segments WHERE run_id = ? "
-                "ORDER BY segment", (run_id,),
+                "SELECT segment, released_at, completed_at, skew_ms, strain_mm, pause_ms "
+                "FROM segments WHERE run_id = ? ORDER BY segment", (run_id,),
             )  # fmt: skip
-            return [
-                dict(zip(("segment", "released_at", "completed_at", "skew_ms"), r, strict=True))
-                for r in cur
-            ]
+            keys = ("segment", "released_at", "completed_at", "skew_ms", "strain_mm", "pause_ms")
+            return [dict(zip(keys, r, strict=True)) for r in cur]
+
+    def robot_segments(self, run_id: int) -> list[dict[str, Any]]:
+        """Every robot's row of every segment of a run, in segment order."""
+        with self._failing("robot segments"):
+            cur = self._db.execute(
+                "SELECT segment, robot, done_at, via, ctl_started, ctl_ended FROM robot_segments "
+                "WHERE run_id = ? ORDER BY segment, robot", (run_id,),
+            )  # fmt: skip
+            keys = ("segment", "robot", "done_at", "via", "ctl_started", "ctl_ended")
+            return [dict(zip(keys, r, strict=True)) for r in cur]
 
     def last_completed(self, run_id: int) -> dict[str, int]:
         """Per robot, the last segment the journal knows it completed (0: none)."""

@@ -1,25 +1,42 @@
 """The lockstep segment handshake: every robot starts segment k together and no robot
 starts k+1 before every robot has finished k.
 
-Two-phase and level-based (PROTOCOL.md 6.5). Segment k is released by setting all go
-lines to the parity of k (on for odd k), in ONE write of a contiguous output range, so
-every controller sees the change in the same module update. Each controller, after its
-BREAK, sets its done line to the parity of k and reports DONE over TCP. No pulse can be
-missed, and a restarted gateway reads from the lines where each robot stands.
+Level-based, every release an edge (PROTOCOL.md 6.5). Each robot has two go lines, A and
+B, at complementary levels: releasing segment k sets A to the parity of k (on for odd k)
+and B to its complement, for every robot in ONE write of a contiguous output range, so
+every controller sees the change in the same module update and every release is a rising
+edge on one line of each robot (A for odd k, B for even k), which a fast input turns into
+an INT.EVENT within 2 ms. Each controller, after its BREAK, sets its done line to the
+parity of k and reports DONE over TCP. A restarted gateway reads from the lines where
+each robot stands.
 
 A robot's done for segment k is taken from whichever comes first: its done line or its
 TCP DONE. TCP is the authority; the line is its cross-check. The engine counts the
 line's transitions, so its count can only ever be behind the real one: a line that lags
 (the controller publishes its output at its next scan) or aliases (two segments done
-within one scan flip it twice in one update) delays what the line confirms, and TCP
-confirms instead; it can never confirm a segment that did not run. A stuck line is one
-that has not changed at all for the lag while TCP counted on. Lines are read as
-transitions, never as bare levels:
-with two levels, a line that lags behind a TCP DONE for k still shows parity(k-1), which
-equals parity(k+1), and a bare level would "confirm" k+1 before it ran. So a line
-confirms segment j only by changing after it was seen confirming j-1. A change with no
-segment released is a fault (a wrong-parity line), and so is a line that does not follow
-its robot's TCP DONE within LINE_LAG_S (a stuck line).
+within one scan flip it twice in one update, or not at all as the engine reads it)
+delays what the line confirms, and TCP confirms instead; it can never confirm a segment
+that did not run. Lines are read as transitions, never as bare levels while a robot may
+be moving: with two levels, a line that lags behind a TCP DONE for k still shows
+parity(k-1), which equals parity(k+1), and a bare level would "confirm" k+1 before it ran.
+A change with no segment released is a fault (a wrong-parity line).
+
+Where a line's level is definite, it is checked as a level: when every robot has
+reported segment j and stands still, each done line must show parity(j) within the line
+lag (a scan to publish it, and the module). That audit runs before a release at least
+every AUDIT_PERIOD_S, and at the end of the run; a line that fails it is stuck (or wired
+to something else). Segments shorter than the scan cannot fault it: a robot at rest has
+published its level, whatever happened between.
+
+A slow link is a pause, not a fault. Nothing is released before every robot's TCP DONE
+of the previous segment is in (its pose is checked first): while a link is alive the
+engine waits for the report, and the run goes on when it comes (``pauses``). A link
+silent past its read timeout ends its session (drivers/link.py), and the engine faults
+naming it and the silence. A line ahead of its controller's reports is only a fault on
+evidence: the controller answered a PING the engine sent after the line had shown the
+segment done for the line lag, and its DONE had not come before that answer (TCP keeps
+order, and a controller sends a DONE before its done output can change): its done input
+is not that controller's output.
 
 On any fault (a missed deadline, a module error, a FAULT or lost session on a link, a
 stale or out-of-order DONE) no robot is released again: the engine raises LockstepFault
@@ -58,6 +75,13 @@ log = structlog.get_logger("lockstep")
 # two CX scans (16 ms each) of the controller publishing its output, one module update,
 # and margin for a loaded PC.
 LINE_LAG_S = 0.25
+# The lines are audited at rest (every robot still, its level definite) before a release
+# at least this often: a stuck line is found within this plus the line lag. An audit costs
+# a scan at most (the done output published), some 1 % of the run at this period.
+AUDIT_PERIOD_S = 1.0
+# A release held longer than this for a robot's TCP DONE (its line already showed it) is
+# counted as a pause: a slow link. Shorter waits are the normal race of line and report.
+PAUSE_MIN_S = 0.01
 
 
 class LockstepFault(CellsyncError):
@@ -82,6 +106,8 @@ class SegmentRecord:
     done_via: dict[str, DoneVia] = field(default_factory=dict)
     controller_times: dict[str, tuple[float, float]] = field(default_factory=dict)
     reads: int = 0  # done-input reads made while waiting
+    pause_s: float = 0.0  # how long its release waited for the previous segment's reports
+    audited: bool = False  # the lines were audited at rest before its release
 
     @property
     def handshake_s(self) -> float:
@@ -96,6 +122,7 @@ class _Robot:
     tcp_times: dict[int, float] = field(default_factory=dict)  # unit -> its TCP DONE's time
     line_level: bool | None = None  # the line's last level read
     line_changed_at: float = 0.0  # when that level was first read
+    probe: asyncio.Task[None] | None = None  # a PING asking whether the line is ahead
 
     @property
     def done(self) -> int:
@@ -152,11 +179,20 @@ class Lockstep:
         self._current: SegmentRecord | None = None
         self._by_segment: dict[int, SegmentRecord] = {}
         self._undo: list[Callable[[], None]] = []
+        self.pauses = 0  # releases held for a slow link's reports (longer than PAUSE_MIN_S)
+        self.pause_max_s = 0.0
+        self.audits = 0
+        self._audited_at = -float("inf")
+        self.audit_period = AUDIT_PERIOD_S
         for name, link in self.links.items():
             self._undo.append(link.add_listener(functools.partial(self._on_message, name)))
             self._undo.append(link.add_state_listener(functools.partial(self._on_link, name)))
 
     def close(self) -> None:
+        for st in self._robots.values():
+            if st.probe is not None:
+                st.probe.cancel()
+                st.probe = None
         for undo in self._undo:
             with contextlib.suppress(ValueError):
                 undo()
@@ -219,11 +255,15 @@ class Lockstep:
             if st.done < self.released:
                 raise self._stop(k, f"not done with segment {self.released}", name)
         self._check_links(k)  # a FAULT or a lost link already seen: release nothing
-        await self._tcp_within_one(k)
+        paused = await self._reports_in(k)
         self._check_links(k)  # a report that came in meanwhile, checked
+        audited = False
+        if self.links and k > 1 and self.clock() - self._audited_at >= self.audit_period:
+            await self.audit(k, k - 1)
+            audited = True
         if self.before_release is not None:
             self.before_release(k)  # the journal: released, before the go line changes
-        rec = SegmentRecord(segment=k)
+        rec = SegmentRecord(segment=k, pause_s=paused, audited=audited)
         self._current = rec
         self._by_segment[k] = rec
         clock = self.clock
@@ -263,31 +303,103 @@ class Lockstep:
         self.records.append(rec)
         return rec
 
-    async def _tcp_within_one(self, k: int) -> None:
-        """Nothing is released before every robot's TCP DONE of the previous segment is in:
-        its report (pose, times) is checked before the robots go on, and a line ahead of
-        its controller's reports is miswired (wrong input, a go output read back) and must
-        not release anything else. Wait up to the line lag for them."""
+    async def _reports_in(self, k: int) -> float:
+        """Nothing is released before every robot's TCP DONE of the previous segment is
+        in: its report (pose, times) is checked before the robots go on. While a link is
+        alive its report is waited for, however slow (a pause, counted); a link that falls
+        silent ends its session, which faults here. Returns how long it waited."""
         if not self.links:
-            return
-        limit = self.clock() + self.line_lag
+            return 0.0
+        t0 = self.clock()
         while True:
             behind = self._reports_behind(k - 1)
             if not behind:
-                return
+                break
             self._check_links(k)
-            left = limit - self.clock()
-            if left <= 0:
-                st = self._robots[behind[0]]
-                raise self._stop(
-                    k,
-                    f"done line ahead of the controller: the line shows segment {st.line_seen}, "
-                    f"the controller reported {st.tcp_done} (miswired done input?)",
-                    behind[0],
-                )
+            for name in behind:
+                self._probe_if_ahead(name, k - 1)
             self._wake.clear()
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._wake.wait(), left)
+                await asyncio.wait_for(self._wake.wait(), self.line_lag)  # a report, or look again
+        waited = self.clock() - t0
+        if waited > PAUSE_MIN_S:
+            self.pauses += 1
+            self.pause_max_s = max(self.pause_max_s, waited)
+            log.info("release paused for a report", segment=k, ms=round(waited * 1000, 1),
+                     robots=[n for n in self.links if n in self._robots])  # fmt: skip
+        return waited
+
+    def _probe_if_ahead(self, robot: str, unit: int) -> None:
+        """A line that has shown ``unit`` done for the line lag without its controller's
+        report: ask the controller (a PING). TCP keeps order and a controller sends its
+        DONE before its done output changes, so a PONG that comes back before the DONE is
+        evidence that the line is not this controller's (a miswired done input)."""
+        st = self._robots[robot]
+        link = self.links.get(robot)
+        if link is None or st.probe is not None or st.line_seen < unit:
+            return
+        rec = self._by_segment.get(unit)
+        shown = rec.done_at.get(robot) if rec is not None else None
+        if shown is None or self.clock() - shown < self.line_lag:
+            return
+        st.probe = asyncio.get_running_loop().create_task(self._probe(robot, link, unit, shown))
+
+    async def _probe(self, robot: str, link: ControllerLink, unit: int, shown: float) -> None:
+        st = self._robots[robot]
+        sent = self.clock()
+        try:
+            await link.ping()
+        except CellsyncError:
+            return  # no answer: no evidence (a slow link; a silent one ends its session)
+        finally:
+            st.probe = None
+        if st.tcp_done < unit and self._link_problem is None:
+            self._link_problem = (
+                robot,
+                f"done line ahead of the controller: the line showed segment {unit} done "
+                f"{1000 * (sent - shown):.0f} ms before a PING that the controller answered "
+                f"without reporting it (it last reported segment {st.tcp_done}): the done "
+                "input is not this controller's output",
+            )
+        self._wake.set()
+
+    async def audit(self, k: int, reported: int) -> None:
+        """Every robot has reported unit ``reported`` and stands still: each done line must
+        show its parity within the line lag (the controller publishes it at its next
+        scan). A line that does not is stuck, or wired to something else; the fault names
+        unit k. A line that does is definite: its count catches up (it may have missed
+        flips of short segments)."""
+        want = parity(reported)
+        limit = self.clock() + self.line_lag
+        while True:
+            try:
+                levels = await self._read()
+            except IoError as exc:
+                raise self._stop(k, f"I/O module: {exc}") from None
+            wrong = [n for n in self.map.robots if levels[self.map.done_offset[n]] != want]
+            if not wrong:
+                break
+            if self.clock() >= limit:
+                name = wrong[0]
+                st = self._robots[name]
+                raise self._stop(
+                    k,
+                    f"done line stuck: the controller reported segment {reported} done "
+                    f"{1000 * (self.clock() - st.tcp_at):.0f} ms ago and stands still, and its "
+                    f"done line still shows segment {reported - 1}'s parity after "
+                    f"{self.line_lag * 1000:g} ms",
+                    name,
+                )
+            if self.poll_interval > 0:
+                await asyncio.sleep(self.poll_interval)  # pacing between polls
+        now = self.clock()
+        for name in self.map.robots:
+            st = self._robots[name]
+            if st.line_level != want:
+                st.line_level, st.line_changed_at = want, now
+            st.line_seen = max(st.line_seen, reported)
+        self._audited_at = now
+        self.audits += 1
 
     # ---------------------------------------------------------------- evidence
 
@@ -314,23 +426,6 @@ class Lockstep:
                 st.line_seen = nxt
                 if nxt == k and name not in rec.done_at:
                     rec.done_at[name], rec.done_via[name] = now, DoneVia.LINE
-            # Stuck: the line owes a change (its count trails TCP's), and it has neither
-            # changed nor followed the first report it owes for the line lag. Both clocks
-            # matter: the first owed report's age alone would call a line stuck whose count
-            # fell behind for good (two flips inside one scan show as none) although it
-            # moves; the time since its last change alone would call a slow but healthy line
-            # stuck (an input filter) before it could show the first report it owes.
-            still = now - st.line_changed_at > self.line_lag
-            first = st.tcp_times.get(st.line_seen + 1, now)
-            behind = st.tcp_done > st.line_seen and now - first > self.line_lag
-            if still and behind:
-                raise self._stop(
-                    k,
-                    f"done line stuck: unchanged for {1000 * (now - st.line_changed_at):.0f} ms "
-                    f"while the controller reported segment {st.tcp_done} done over TCP; the "
-                    f"line still shows segment {st.line_seen}",
-                    name,
-                )
 
     def _unit_end(self, unit: int) -> int:
         """The last segment of a unit (a segment, or a TIMED block)."""
@@ -392,7 +487,9 @@ class Lockstep:
 
     async def settle(self, timeout_s: float) -> None:
         """After the last unit: wait for every robot's DONE of it (its line may have
-        confirmed it first), so that every segment's report has been checked."""
+        confirmed it first), so that every segment's report has been checked, then audit
+        the lines at rest. ``timeout_s``: at least the links' read timeout (a slow link's
+        report is waited for; a silent one ends its session first)."""
         limit = self.clock() + timeout_s
         last = self.released
         while True:
@@ -404,13 +501,18 @@ class Lockstep:
             if left <= 0:
                 why = f"no DONE report of segment {last} within {timeout_s * 1000:g} ms"
                 raise self._stop(last, why, behind[0])
+            for name in behind:
+                self._probe_if_ahead(name, last)
             self._wake.clear()
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._wake.wait(), left)
+                await asyncio.wait_for(self._wake.wait(), min(left, self.line_lag))
+        if last > 0 and self.links:
+            await self.audit(last, last)
 
     def _on_link(self, robot: str, state: LinkState) -> None:
         if state is not LinkState.READY and self._link_problem is None:
-            self._link_problem = (robot, f"link {state.value}")
+            why = self.links[robot].last_error if robot in self.links else None
+            self._link_problem = (robot, f"link {state.value}" + (f": {why}" if why else ""))
         self._wake.set()
 
     def _check_links(self, k: int) -> None:

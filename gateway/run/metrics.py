@@ -6,7 +6,9 @@
   own clock (no offset needed);
 - total time (first start to last end) against the plan's minimum (the sum of durations);
 - the grasp-distance error from the reported positions: every pair of robots' reported
-  tool positions, in the cell frame, against the object's distance for that pair.
+  tool positions, in the cell frame, against the object's distance for that pair (at
+  segment ends, where the robots stand still);
+- the strain: the same error during motion (``strain``).
 """
 
 from __future__ import annotations
@@ -22,8 +24,18 @@ from gateway.run.vocabulary import Metrics
 from protocol import messages as m
 
 
-def _pct(values: Sequence[float], q: float) -> float | None:
-    return round(float(np.percentile(values, q)), 3) if len(values) else None
+def strain(per_segment: Mapping[int, float]) -> Metrics:
+    """The object's strain over a run: per segment the worst grasp-distance error during
+    its motion (gateway/geometry/strain.py), from each robot's reported start."""
+    values = list(per_segment.values())
+    return {
+        "strain_mm_p50": _pct(values, 50, 4), "strain_mm_p99": _pct(values, 99, 4),
+        "strain_mm_max": round(max(values), 4) if values else None,
+    }  # fmt: skip
+
+
+def _pct(values: Sequence[float], q: float, digits: int = 3) -> float | None:
+    return round(float(np.percentile(values, q)), digits) if len(values) else None
 
 
 def compute(

@@ -1,0 +1,106 @@
+"""The object's strain: how far the grasps' distance strays from the object's during
+motion. Pure numpy.
+
+A rigid object held at two grasps is strained by the difference between the grasps'
+distance and its own. At segment ends both robots stand still where the plan put them;
+during a segment each grasp follows its own straight line with the shared profile
+(gateway/geometry/profile.py) from its own start instant, so a start skew dt moves one
+grasp ahead of the other by about v * dt along its path (1.6 mm at 100 mm/s and 16 ms).
+
+``tracks`` gives where each grasp is at any instant from its segments' start times and
+durations; ``segment_strain`` samples each segment's window (from the first robot's start
+to the last one's end) and takes the worst pair of grasps there. The same function
+measures a run (start times from the controllers' DONE reports, on the gateway's clock)
+and predicts a plan (start times offset by the cell's expected skew).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gateway.geometry.profile import progress
+
+Array = NDArray[np.float64]
+
+# Samples in each segment's window: a segment's strain is smooth in time (it follows the
+# profile), so 64 samples put the worst one within (1/64)^2 of its peak, far below the
+# resolution of the start times it comes from.
+SAMPLES_PER_SEGMENT = 64
+CHUNK = 8192  # segments sampled at once (64 samples each: some 50 MB for two robots)
+
+
+def tracks(points: Array, starts: Array, durations: Array, times: Array) -> Array:
+    """Each robot's grasp (x, y) at ``times``.
+
+    points: (robots, n + 1, 2) the plan's points in the cell frame; starts: (robots, n) each
+    robot's start of each segment; durations: (n,); times: any shape. Returns
+    (robots, *times.shape, 2). A robot rests at point 0 before its first start and at
+    each segment's end until its next start."""
+    r, n1, _ = points.shape
+    flat = times.reshape(-1)
+    out = np.empty((r, flat.size, 2))
+    for i in range(r):
+        j = np.searchsorted(starts[i], flat, side="right") - 1  # the latest segment started
+        before = j < 0
+        j = np.clip(j, 0, n1 - 2)
+        tau = (flat - starts[i][j]) / durations[j]
+        s = progress(tau)
+        s[before] = 0.0
+        a, b = points[i, j], points[i, j + 1]
+        out[i] = a + s[:, None] * (b - a)
+    return out.reshape(r, *times.shape, 2)
+
+
+def segment_strain(
+    points: Array, starts: Array, durations: Array, pair_lengths: dict[tuple[int, int], float]
+) -> Array:
+    """(n,) the worst | |g_a - g_b| - L_ab | over each segment's window and every pair."""
+    n = durations.shape[0]
+    if n > CHUNK:  # bounded memory: a chunk's samples, not the run's
+        parts = []
+        for k in range(0, n, CHUNK):
+            sl = slice(k, min(k + CHUNK, n))
+            pts = points[:, k : sl.stop + 1]
+            parts.append(segment_strain(pts, starts[:, sl], durations[sl], pair_lengths))
+        return np.concatenate(parts)
+    if n == 0:
+        return np.zeros(0)
+    lo = starts.min(axis=0)
+    hi = (starts + durations[None, :]).max(axis=0)
+    frac = np.linspace(0.0, 1.0, SAMPLES_PER_SEGMENT)
+    times = lo[:, None] + frac[None, :] * (hi - lo)[:, None]  # (n, samples)
+    at = tracks(points, starts, durations, times)  # (robots, n, samples, 2)
+    worst = np.zeros(n)
+    for (a, b), length in pair_lengths.items():
+        gap = np.linalg.norm(at[a] - at[b], axis=-1)
+        worst = np.maximum(worst, np.abs(gap - length).max(axis=1))
+    return worst
+
+
+def lockstep_starts(durations: Array, skews: Array) -> Array:
+    """(robots, n) start times of a lockstep run: every robot starts segment k once every
+    robot has ended k-1, robot i ``skews[i]`` s after the first."""
+    skews = np.asarray(skews, dtype=float)
+    lag = skews - skews.min()
+    step = durations + lag.max()  # a segment ends when its last robot does
+    first = np.concatenate(([0.0], np.cumsum(step)[:-1]))
+    return first[None, :] + lag[:, None]
+
+
+def expected_strain(
+    points: Array, durations: Array, pair_lengths: dict[tuple[int, int], float], skew_s: float
+) -> float:
+    """The worst strain of a plan whose robots start each segment up to ``skew_s`` apart:
+    each robot in turn late by the skew (the others on time)."""
+    r = points.shape[0]
+    worst = float(segment_strain(points, lockstep_starts(durations, np.zeros(r)),
+                                 durations, pair_lengths).max(initial=0.0))  # fmt: skip
+    if skew_s > 0:
+        for i in range(r):
+            skews = np.zeros(r)
+            skews[i] = skew_s
+            starts = lockstep_starts(durations, skews)
+            worst = max(worst, float(segment_strain(points, starts, durations,
+                                                    pair_lengths).max(initial=0.0)))  # fmt: skip
+    return worst
