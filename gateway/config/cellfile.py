@@ -242,7 +242,7 @@ def _robot_io(r: Reader, t: Any, key: str) -> RobotIo | None:
     ins = r.vector(t, "go_inputs", f"{key}.go_inputs", 2, d.go_inputs)
     named = r.choice(t, "go_kind", f"{key}.go_kind", tuple(GoKind), d.go_kind.value)
     kind = GoKind(named) if named in tuple(GoKind) else d.go_kind
-    bad = [v for v in ins if v not in XDIO_INPUTS]
+    bad = [int(v) if float(v).is_integer() else v for v in ins if v not in XDIO_INPUTS]
     if not all(math.isfinite(v) for v in ins):
         pass  # reported by the reader
     elif bad:
@@ -255,9 +255,9 @@ def _robot_io(r: Reader, t: Any, key: str) -> RobotIo | None:
                "1001-1004 are fast inputs (INT.EVENT); wire the go lines there, or say "
                "go_kind = \"regular\" (polled once per scan)")  # fmt: skip
     return RobotIo(
-        go=(int(go[0]), int(go[1])) if len(go) == 2 else (0, 1),
+        go=(int(go[0]), int(go[1])) if all(map(math.isfinite, go)) else (0, 1),
         done=r.integer(t, "done", f"{key}.done", lo=0, hi=65535),
-        go_inputs=(int(ins[0]), int(ins[1])) if len(ins) == 2 else d.go_inputs,
+        go_inputs=(int(ins[0]), int(ins[1])) if all(map(math.isfinite, ins)) else d.go_inputs,
         go_kind=kind,
         done_output=r.integer(t, "done_output", f"{key}.done_output", d.done_output, lo=1, hi=8),
         scan_period_s=r.number(

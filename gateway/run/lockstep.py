@@ -23,9 +23,10 @@ A change with no segment released is a fault (a wrong-parity line).
 
 Where a line's level is definite, it is checked as a level: when every robot has
 reported segment j and stands still, each done line must show parity(j) within the line
-lag (a scan to publish it, and the module). That audit runs before a release at least
-every AUDIT_PERIOD_S, and at the end of the run; a line that fails it is stuck (or wired
-to something else). Segments shorter than the scan cannot fault it: a robot at rest has
+lag (a scan to publish it, and the module). That audit runs before a release about every
+AUDIT_PERIOD_S, each time at the other level than the last (a line stuck at either level
+fails within two), and at the end of the run; a line that fails it is stuck (or wired to
+something else). Segments shorter than the scan cannot fault it: a robot at rest has
 published its level, whatever happened between.
 
 A slow link is a pause, not a fault. Nothing is released before every robot's TCP DONE
@@ -76,8 +77,9 @@ log = structlog.get_logger("lockstep")
 # and margin for a loaded PC.
 LINE_LAG_S = 0.25
 # The lines are audited at rest (every robot still, its level definite) before a release
-# at least this often: a stuck line is found within this plus the line lag. An audit costs
-# a scan at most (the done output published), some 1 % of the run at this period.
+# about this often, each audit at the other level than the last: a stuck line is found
+# within two of these, a segment and the line lag. An audit costs a scan at most (the done output
+# published), some 1 % of the run at this period.
 AUDIT_PERIOD_S = 1.0
 # A release held longer than this for a robot's TCP DONE (its line already showed it) is
 # counted as a pause: a slow link. Shorter waits are the normal race of line and report.
@@ -183,6 +185,7 @@ class Lockstep:
         self.pause_max_s = 0.0
         self.audits = 0
         self._audited_at = -float("inf")
+        self._audited_level: bool | None = None
         self.audit_period = AUDIT_PERIOD_S
         for name, link in self.links.items():
             self._undo.append(link.add_listener(functools.partial(self._on_message, name)))
@@ -232,6 +235,8 @@ class Lockstep:
                 raise self._stop(first, f"I/O module: {exc}") from None
             wrong = [n for n in self.map.robots if levels[self.map.done_offset[n]] != want]
             if not wrong:
+                # an audit at rest: every line definite
+                self._audited_at, self._audited_level = self.clock(), want
                 return
             if self.clock() >= limit:
                 raise self._stop(
@@ -258,7 +263,10 @@ class Lockstep:
         paused = await self._reports_in(k)
         self._check_links(k)  # a report that came in meanwhile, checked
         audited = False
-        if self.links and k > 1 and self.clock() - self._audited_at >= self.audit_period:
+        # Due once a period has passed, at a level unlike the last audit's: a line stuck
+        # at either level fails the next audit, whatever the rhythm of the segments.
+        due = self.clock() - self._audited_at >= self.audit_period
+        if self.links and k > 1 and due and parity(k - 1) != self._audited_level:
             await self.audit(k, k - 1)
             audited = True
         if self.before_release is not None:
@@ -398,7 +406,7 @@ class Lockstep:
             if st.line_level != want:
                 st.line_level, st.line_changed_at = want, now
             st.line_seen = max(st.line_seen, reported)
-        self._audited_at = now
+        self._audited_at, self._audited_level = now, want
         self.audits += 1
 
     # ---------------------------------------------------------------- evidence
@@ -496,7 +504,7 @@ class Lockstep:
             self._check_links(last)
             behind = self._reports_behind(last)
             if not behind:
-                return
+                break
             left = limit - self.clock()
             if left <= 0:
                 why = f"no DONE report of segment {last} within {timeout_s * 1000:g} ms"

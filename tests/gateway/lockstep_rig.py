@@ -110,8 +110,8 @@ async def rig(request: pytest.FixtureRequest) -> AsyncIterator[Rig]:
     cfg = sim_config(
         scan_s=scan, jitter_s=scan / 8, io=replace(IO_BACKENDS[backend], timeout_s=0.2)
     )
-    if backend == "serial-gpio":  # one pin is one line: go on 0-1, done on 2-3
-        robots = tuple(replace(r, io=replace(r.io, done=r.io.done + 2)) for r in cfg.robots if r.io)
+    if backend == "serial-gpio":  # one pin is one line: go on 0-3, done on 4-5
+        robots = tuple(replace(r, io=replace(r.io, done=r.io.done + 4)) for r in cfg.robots if r.io)
         cfg = replace(cfg, robots=robots)
     async with SimulatedCell(cfg, ephemeral=True, controller=RIG_CONTROLLER) as sim:
         live = sim.config()

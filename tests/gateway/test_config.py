@@ -127,8 +127,8 @@ def test_an_unreadable_file_is_a_config_error(tmp_path: Path) -> None:
 
 
 IO_GOOD = (
-    GOOD.replace("port = 5000", "port = 5000\nio = { go = 0, done = 0 }").replace(
-        "port = 5001", "port = 5001\nio = { go = 1, done = 1 }"
+    GOOD.replace("port = 5000", "port = 5000\nio = { go = [0, 1], done = 0 }").replace(
+        "port = 5001", "port = 5001\nio = { go = [2, 3], done = 1 }"
     )
     + '\n[io]\nbackend = "modbus-tcp"\nhost = "127.0.0.1"\nport = 502\n'
 )
@@ -139,7 +139,21 @@ def test_an_io_map_loads_with_its_backend_parameters() -> None:
     assert cfg.io is not None
     assert (cfg.io.backend, cfg.io.params) == ("modbus-tcp", {"host": "127.0.0.1", "port": 502})
     assert cfg.io.timeout_s == 0.05
-    assert cfg.robot("r2").io == config.RobotIo(go=1, done=1)
+    assert cfg.robot("r2").io == config.RobotIo(go=(2, 3), done=1)
+    io = cfg.robot("r1").io
+    assert io is not None
+    assert (io.go_inputs, io.go_kind, io.done_output, io.scan_period_s) == (
+        (1001, 1002), config.GoKind.FAST, 1, 0.016)  # fmt: skip
+
+
+def test_the_expected_skew_follows_the_go_lines_kind_and_the_scan() -> None:
+    fast = config.loads(IO_GOOD)
+    assert fast.expected_skew_s == 0.002  # INT.EVENT on a fast input [SC]
+    regular = config.loads(IO_GOOD.replace(
+        "io = { go = [2, 3], done = 1 }",
+        'io = { go = [2, 3], done = 1, go_inputs = [1005, 1006], go_kind = "regular", '
+        "scan_period_s = 0.008 }"))  # fmt: skip
+    assert regular.expected_skew_s == 0.008  # polled: up to one scan of the slower robot
 
 
 @pytest.mark.parametrize(
@@ -153,27 +167,63 @@ def test_an_io_map_loads_with_its_backend_parameters() -> None:
         (("port = 502", 'port = "x"'), "io.port: must be an integer"),
         (("port = 502", "port = 502\nbaud = 9600"), "io.baud: unknown key"),
         (
-            ("io = { go = 1, done = 1 }", "io = { go = 2, done = 1 }"),
-            "go outputs [0, 2] must be contiguous",
+            ("io = { go = [2, 3], done = 1 }", "io = { go = [3, 4], done = 1 }"),
+            "go outputs [0, 1, 3, 4] must be contiguous",
         ),
         (
-            ("io = { go = 1, done = 1 }", "io = { go = 0, done = 1 }"),
-            "two robots share a go output",
+            ("io = { go = [2, 3], done = 1 }", "io = { go = [1, 2], done = 1 }"),
+            "a go output is used twice: [0, 1, 1, 2]",
         ),
         (
-            ("io = { go = 1, done = 1 }", "io = { go = 1, done = 0 }"),
+            ("io = { go = [2, 3], done = 1 }", "io = { go = [2, 3], done = 0 }"),
             "two robots share a done input",
         ),
         (
-            ("io = { go = 1, done = 1 }", ""),
-            "every robot needs io = { go = N, done = N }: missing on robot[1]",
+            ("io = { go = [2, 3], done = 1 }", ""),
+            "every robot needs io = { go = [A, B], done = N }: missing on robot[1]",
         ),
         (("port = 502", "port = 502\ntimeout_ms = 0"), "io.timeout_ms: must be within 1..10000"),
+        (
+            ("io = { go = [2, 3], done = 1 }", "io = { go = 2, done = 1 }"),
+            "robot[1].io.go: takes the module outputs of both go lines, [A, B]",
+        ),
+        (
+            ("io = { go = [2, 3], done = 1 }", "io = { go = [2, 2], done = 1 }"),
+            "robot[1].io.go: go lines A and B need two outputs, both are 2",
+        ),
+        (
+            ("io = { go = [2, 3], done = 1 }", "io = { go = [2, 3], done = 1, go_inputs = [1001, 1001] }"),
+            "robot[1].io.go_inputs: go lines A and B need two inputs, both are 1001",
+        ),
+        (
+            ("io = { go = [2, 3], done = 1 }", "io = { go = [2, 3], done = 1, go_inputs = [1001, 1013] }"),
+            "robot[1].io.go_inputs: [1013] are not controller inputs (XDIO 1001-1012)",
+        ),
+        (
+            ("io = { go = [2, 3], done = 1 }", 'io = { go = [2, 3], done = 1, go_kind = "slow" }'),
+            "robot[1].io.go_kind: must be one of fast, regular",
+        ),
+        (
+            ("io = { go = [2, 3], done = 1 }", "io = { go = [2, 3], done = 1, done_output = 9 }"),
+            "robot[1].io.done_output: must be within 1..8",
+        ),
     ],
 )
 def test_each_io_problem_names_its_key(edit: tuple[str, str], expected: str) -> None:
     text = IO_GOOD.replace(edit[0], edit[1], 1)
     assert any(expected in p for p in _problems(text)), _problems(text)
+
+
+@pytest.mark.parametrize("inputs", [[1001, 1005], [1005, 1004], [1006, 1007]])
+def test_a_fast_input_claim_on_a_regular_input_is_refused(inputs: list[int]) -> None:
+    slow = next(n for n in inputs if n > 1004)
+    text = IO_GOOD.replace("io = { go = [2, 3], done = 1 }",
+                           f"io = {{ go = [2, 3], done = 1, go_inputs = {inputs} }}")  # fmt: skip
+    problems = _problems(text)
+    assert any(f'robot[1].io.go_kind: "fast" is false for input {slow}: only XDIO 1001-1004'
+               in p for p in problems), problems  # fmt: skip
+    said_regular = text.replace(f"go_inputs = {inputs}", f'go_inputs = {inputs}, go_kind = "regular"')
+    assert config.loads(said_regular).robot("r2").io is not None
 
 
 def test_gpio_pins_cannot_be_both_go_and_done() -> None:

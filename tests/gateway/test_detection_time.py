@@ -6,8 +6,10 @@ events themselves (a fault raised, a message heard), never on a sleep.
 The bounds:
 - a missed deadline: the step polls the module continuously (poll_interval 0) and reads
   are cut at the deadline, so the fault follows the deadline within one module read;
-- a stuck line (gateway/run/lockstep.py): a done line that has not followed its robot's
-  TCP DONE for LINE_LAG is stuck, found at the next read after that;
+- a stuck line (gateway/run/lockstep.py): the lines are audited at rest before a release
+  about every AUDIT_PERIOD, alternately at each level; a line that does not show its
+  robot's level within the line lag of an audit is stuck: found within two periods, a
+  segment and the lag;
 - a silent link (drivers/link.py): checked every read_timeout / HEARTBEATS_PER_TIMEOUT;
   silent when nothing has arrived for read_timeout. With heartbeats answered until the
   silence began, it is found between read_timeout - interval and read_timeout + interval
@@ -23,7 +25,7 @@ import pytest
 from drivers.link import HEARTBEATS_PER_TIMEOUT
 from gateway.run.lockstep import LockstepFault
 from protocol import messages as m
-from tests.gateway.lockstep_rig import DEADLINE, SEGMENTS, Rig
+from tests.gateway.lockstep_rig import DEADLINE, Rig
 
 # What a loaded two-core machine may add to a bound: scheduling and event-loop latency
 # (the suite runs beside the simulated controllers' interpreters on the same cores).
@@ -43,9 +45,11 @@ async def test_a_missed_deadline_is_found_within_one_read_of_it(rig: Rig) -> Non
     assert elapsed <= deadline + MARGIN_S, elapsed
 
 
-async def test_a_stuck_done_line_is_found_within_the_line_lag(rig: Rig) -> None:
-    lag = rig.engine.line_lag
-    await rig.arm(durations={(r, k): 0.15 for r in ("r1", "r2") for k in range(2, SEGMENTS + 1)})
+async def test_a_stuck_done_line_is_found_within_an_audit_period_and_the_lag(rig: Rig) -> None:
+    lag, period, segment, n = rig.engine.line_lag, 0.3, 0.15, 12
+    await rig.arm(durations={(r, k): segment for r in ("r1", "r2") for k in range(2, n + 1)},
+                  segments=n)  # fmt: skip
+    rig.engine.audit_period = period
     heard: dict[int, float] = {}
     rig.cell.links["r1"].add_listener(
         lambda msg: heard.setdefault(msg.segment, time.perf_counter())
@@ -55,19 +59,21 @@ async def test_a_stuck_done_line_is_found_within_the_line_lag(rig: Rig) -> None:
     assert rig.sim.module is not None
     line = rig.cfg.robot("r1").io
     assert line is not None
+    stuck = time.perf_counter()
     rig.sim.module.stick_input(line.done, True)  # stays at segment 1's level from now on
 
     async def the_rest() -> None:
-        for k in range(2, SEGMENTS + 1):
+        for k in range(2, n + 1):
             await rig.engine.step(k, DEADLINE)
 
     with pytest.raises(LockstepFault, match="done line stuck") as info:
         await the_rest()
     found = time.perf_counter()
     assert info.value.robot == "r1"
-    # the first report the line did not follow: segment 2's
-    late = found - heard[2]
-    assert lag <= late <= lag + rig.engine.io_timeout + MARGIN_S, late
+    reported = int(info.value.reason.split("reported segment ")[1].split()[0])
+    assert lag <= found - heard[reported]  # the audit gives the line its lag
+    # audits alternate their level: the stuck level fails the first or the second one
+    assert found - stuck <= 2 * period + segment + lag + MARGIN_S, found - stuck
 
 
 async def test_a_silent_link_is_found_within_its_read_timeout(rig: Rig) -> None:

@@ -88,15 +88,21 @@ async def run_until_fault(rig: Rig, first: int) -> LockstepFault:
 
 
 async def test_a_stuck_done_line_is_found_and_named(rig: Rig) -> None:
-    # Segments of 0.15 s: longer than the engine's line lag (0.1 s), so a line that
-    # does not follow its robot's TCP DONE shows while the engine polls.
+    # Segments of 0.15 s and an audit at least every 0.2 s: a line that does not show its
+    # robot's level at rest is found at the next audit.
     await rig.arm(durations={(r, k): 0.15 for r in ("r1", "r2") for k in range(2, SEGMENTS + 1)})
+    rig.engine.audit_period = 0.2
     await rig.engine.step(1, DEADLINE)
     assert rig.sim.module is not None
     r2_done = rig.cfg.robot("r2").io
     assert r2_done is not None
     rig.sim.module.stick_input(r2_done.done, True)  # stuck at segment 1's level
-    fault = await run_until_fault(rig, 2)
+    try:
+        fault = await run_until_fault(rig, 2)
+    except AssertionError:  # the audits fell on the stuck level: the one at the end finds it
+        with pytest.raises(LockstepFault) as info:
+            await rig.engine.settle(1.0)
+        fault = info.value
     assert fault.robot == "r2"
     assert "done line stuck" in fault.reason
     assert_held_after(rig, fault, await rig.held())

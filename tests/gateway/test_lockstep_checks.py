@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import asyncio
 import math
+import re
 import time
 from collections.abc import Callable
 
+import numpy as np
 import pytest
 
 from drivers.link import ControllerLink, LinkState
@@ -165,7 +167,9 @@ async def test_a_lost_link_stops_the_next_release(rig: Rig) -> None:
     fault = await refused(rig, 2)
     assert (fault.segment, fault.robot) == (2, "r2")
     assert fault.reason.startswith("link ")
-    assert fault.reason.removeprefix("link ") in {s.value for s in LinkState} - {"ready"}
+    state_name, why = fault.reason.removeprefix("link ").split(": ", 1)
+    assert state_name in {s.value for s in LinkState} - {"ready"}
+    assert why == link.last_error  # the link's own account of the loss
 
 
 async def test_the_first_link_problem_is_the_one_reported(rig: Rig) -> None:
@@ -180,9 +184,11 @@ async def test_the_first_link_problem_is_the_one_reported(rig: Rig) -> None:
     assert fault.reason == "controller FAULT 51: power off"
 
 
-async def test_a_done_line_ahead_of_its_controller_stops_the_next_release(rig: Rig) -> None:
+async def test_a_silent_controller_with_its_line_ahead_is_a_silent_link(rig: Rig) -> None:
     """r2's network task hangs after ARM: its done line confirms segment 1 (the step
-    completes on it), but no TCP DONE follows within the line lag."""
+    completes on it) and no TCP DONE follows. The release of segment 2 waits (a slow link
+    is a pause) until the link's own read timeout ends the session: the fault names the
+    silence, never the wiring."""
     await rig.arm()
     rig.ctl("r2").set_silent(True)
     try:
@@ -192,10 +198,32 @@ async def test_a_done_line_ahead_of_its_controller_stops_the_next_release(rig: R
     finally:
         rig.ctl("r2").set_silent(False)
     assert (fault.segment, fault.robot) == (2, "r2")
-    assert fault.reason == (
-        "done line ahead of the controller: the line shows segment 1, the controller "
-        "reported 0 (miswired done input?)"
+    assert fault.reason.startswith("link backoff: no valid line from the controller for 1 s"), (
+        fault.reason
     )
+
+
+async def test_a_line_ahead_of_a_controller_that_answers_is_miswired(rig: Rig) -> None:
+    """r2's controller answers everything but never sends its DONEs (as if the line came
+    from another controller): the line confirms segment 1, the engine asks r2 with a PING
+    once the line has shown it for the line lag, and the PONG comes back first."""
+    await rig.arm()
+    ctl = rig.ctl("r2")
+    ctl.net.out_tap = lambda data: b"" if data.startswith(b"DONE ") else data
+    try:
+        rec = await rig.engine.step(1, DEADLINE)
+        assert rec.done_via["r2"] is DoneVia.LINE
+        fault = await refused(rig, 2)
+    finally:
+        ctl.net.out_tap = None
+    assert (fault.segment, fault.robot) == (2, "r2")
+    assert fault.reason.startswith("done line ahead of the controller: the line showed segment 1 done ")
+    assert fault.reason.endswith(
+        "ms before a PING that the controller answered without reporting it (it last "
+        "reported segment 0): the done input is not this controller's output"
+    )
+    shown_ms = int(fault.reason.split("segment 1 done ")[1].split(" ms")[0])
+    assert shown_ms >= 1000 * rig.engine.line_lag - 1
 
 
 async def fault_while_the_release_waits(rig: Rig, line: str) -> LockstepFault:
@@ -248,9 +276,9 @@ async def test_before_release_sees_the_go_lines_unchanged(rig: Rig) -> None:
     w = writes(rig)
     await rig.engine.step(1, DEADLINE)
     await rig.engine.step(2, DEADLINE)
-    n = rig.engine.map.go_count
-    assert seen == [(1, w, [False] * n), (2, w + 1, [True] * n)]
-    assert go_levels(rig) == [False] * n
+    mp = rig.engine.map
+    assert seen == [(1, w, mp.go_levels(0)), (2, w + 1, mp.go_levels(1))]
+    assert go_levels(rig) == mp.go_levels(2)
 
 
 # ---------------------------------------------------------------- while a segment runs
@@ -304,29 +332,70 @@ async def test_a_done_line_alone_completes_a_segment(rig: Rig) -> None:
     assert rec.done_at["r1"] >= rec.go_acked_at >= rec.go_at
 
 
-async def test_a_stuck_line_reports_what_tcp_and_the_line_show(rig: Rig) -> None:
-    await rig.arm(durations={(r, k): 0.15 for r in ("r1", "r2") for k in range(2, SEGMENTS + 1)})
-    t0 = time.perf_counter()  # the line's last change comes after this, in segment 1
+async def test_a_stuck_line_is_found_by_the_audit_at_rest(rig: Rig) -> None:
+    """The lines are audited before every release here (period 0): r1's line stuck at
+    segment 1's level passes segment 2 (TCP completes it), and the audit before the
+    release of 3 finds r1 still, reported done with 2, its line showing segment 1."""
+    await rig.arm()
+    rig.engine.audit_period = 0.0
     await rig.engine.step(1, DEADLINE)
     assert rig.sim.module is not None
     line = rig.cfg.robot("r1").io
     assert line is not None
     rig.sim.module.stick_input(line.done, True)  # stays at segment 1's level
-    fault = None
-    for k in range(2, SEGMENTS + 1):
-        try:
-            await rig.engine.step(k, DEADLINE)
-        except LockstepFault as exc:
-            fault = exc
-            break
-    assert fault is not None and fault.robot == "r1"
-    found = time.perf_counter()
-    reported = int(fault.reason.split("reported segment ")[1].split()[0])
-    unchanged = int(fault.reason.split("unchanged for ")[1].split()[0])
-    assert reported >= 2 and unchanged > 100  # the line lag is 100 ms
-    assert unchanged <= 1000 * (found - t0) + 1  # no longer than since before segment 1
-    assert fault.reason.endswith("done over TCP; the line still shows segment 1")
-    assert fault.segment == reported or fault.segment == reported + 1
+    rec = await rig.engine.step(2, DEADLINE)
+    assert rec.done_via["r1"] is DoneVia.TCP
+    t0 = time.perf_counter()
+    fault = await refused(rig, 3)
+    took = time.perf_counter() - t0
+    assert (fault.segment, fault.robot) == (3, "r1")
+    assert re.fullmatch(
+        r"done line stuck: the controller reported segment 2 done \d+ ms ago and stands "
+        r"still, and its done line still shows segment 1's parity after 100 ms",
+        fault.reason,
+    ), fault.reason
+    assert rig.engine.line_lag <= took < rig.engine.line_lag + 0.25
+
+
+async def test_the_audit_runs_at_least_every_period(rig: Rig) -> None:
+    """Segments of 0.1 s, audits every 0.3 s: of the releases after the first, about one in
+    three is audited, never two periods apart."""
+    n = SEGMENTS
+    await rig.arm(durations={(r, k): 0.1 for r in ("r1", "r2") for k in range(1, n + 1)})
+    rig.engine.audit_period = 0.3
+    recs = [await rig.engine.step(k, DEADLINE) for k in range(1, n + 1)]
+    audited = [r.go_at for r in recs if r.audited]
+    assert audited and rig.engine.audits == len(audited)
+    gaps = np.diff([recs[0].go_at, *audited])
+    assert (gaps < 2 * 0.3 + 0.2).all(), gaps
+    await rig.engine.settle(1.0)
+    assert rig.engine.audits == len(audited) + 1  # and once at the end
+
+
+async def test_segments_shorter_than_the_scan_never_look_stuck(rig: Rig) -> None:
+    """r1's line shows no change at all for eight segments (every change missed, as
+    segments inside one scan are), longer than the line lag: no fault, and the audit at
+    rest brings its count back to TCP's."""
+    n = 10
+    rig.new_engine(line_lag_s=0.1)
+    await rig.arm(durations={(r, k): 0.05 for r in ("r1", "r2") for k in range(1, n + 1)},
+                  segments=n)  # fmt: skip
+    assert rig.sim.module is not None
+    line = rig.cfg.robot("r1").io
+    assert line is not None
+    await rig.engine.step(1, DEADLINE)
+    rig.sim.module.miss_changes(line.done, 8)  # segments 2 to 9: the line never changes
+    t0 = time.perf_counter()
+    for k in range(2, 10):
+        await rig.engine.step(k, DEADLINE)
+    assert time.perf_counter() - t0 > rig.engine.line_lag  # unchanged longer than the lag
+    st = rig.engine._robots["r1"]
+    assert (st.tcp_done, st.line_seen) == (9, 1)
+    await rig.engine.audit(10, 9)  # at rest: the level is definite (parity of 9)
+    assert st.line_seen == 9
+    await rig.engine.step(10, DEADLINE)
+    await rig.engine.settle(1.0)
+    assert rig.engine.fault is None
 
 
 # ---------------------------------------------------------------- DONE reports
@@ -421,7 +490,9 @@ async def test_prepare_sets_the_go_lines_to_the_parity_before_the_first_segment(
     rig: Rig, first: int, level: bool
 ) -> None:
     await rig.engine.prepare(first)
-    assert go_levels(rig) == [level] * rig.engine.map.go_count
+    levels = go_levels(rig)
+    for a, b in rig.engine.map.go_offset.values():  # A the parity before first, B its complement
+        assert (levels[a], levels[b]) == (level, not level)
     assert rig.engine.released == first - 1
 
 
@@ -529,7 +600,7 @@ async def after_the_go_write(rig: Rig, k: int) -> None:
     before the engine's next read can: that read is the next request."""
     assert rig.sim.module is not None
     await rig.sim.module.wait_requests(rig.sim.module.requests + 1, timeout=5)
-    assert go_levels(rig) == [parity(k)] * rig.engine.map.go_count
+    assert go_levels(rig) == rig.engine.map.go_levels(k)
 
 
 async def test_a_module_that_falls_silent_after_the_go_write_is_a_module_fault(rig: Rig) -> None:
@@ -646,27 +717,10 @@ async def test_a_line_that_trails_its_reports_but_moves_is_not_stuck(rig: Rig) -
     assert ahead >= 2  # the case the two-ahead rule is about, met and passed
 
 
-async def test_a_stuck_line_one_report_behind_is_found_by_the_time_rule(rig: Rig) -> None:
-    """Segments of 0.3 s, line lag 0.1 s: the line stuck after segment 1 is one report
-    behind when segment 2's DONE is 0.1 s old, long before segment 3's DONE: the fault
-    names segment 2's report, during segment 3."""
-    await rig.arm(durations={(r, k): 0.3 for r in ("r1", "r2") for k in range(2, SEGMENTS + 1)})
-    await rig.engine.step(1, DEADLINE)
-    assert rig.sim.module is not None
-    line = rig.cfg.robot("r1").io
-    assert line is not None
-    rig.sim.module.stick_input(line.done, True)
-    await rig.engine.step(2, DEADLINE)  # TCP completes it
-    fault = await refused_during(rig, 3)
-    assert fault.robot == "r1"
-    assert "reported segment 2 done over TCP; the line still shows segment 1" in fault.reason
-
-
 async def test_a_line_whose_count_fell_behind_but_moves_is_not_stuck(rig: Rig) -> None:
     """Four times, two of r1's line changes never show (two segments inside one scan):
-    its count ends eight behind TCP's, so the first report it owes is some 0.45 s old, past
-    the line lag (0.3 s); but the line keeps changing (every segment of 55 to 70 ms, with
-    gaps of three segments where changes were missed, inside the lag): not stuck."""
+    its count ends eight behind TCP's, the first report it owes some 0.45 s old, past the
+    line lag (0.3 s): not stuck (a count behind is a line that lags or aliases)."""
     n = 14
     rig.new_engine(line_lag_s=0.3)
     await rig.arm(durations={(r, k): 0.05 for r in ("r1", "r2") for k in range(1, n + 1)},
@@ -683,12 +737,12 @@ async def test_a_line_whose_count_fell_behind_but_moves_is_not_stuck(rig: Rig) -
         if st.tcp_done > st.line_seen:
             owed = st.tcp_times[st.line_seen + 1]
             oldest_owed = max(oldest_owed, rig.engine.clock() - owed)
-    await rig.engine.settle(1.0)
     st = rig.engine._robots["r1"]
-    assert rig.engine.fault is None
     assert (st.tcp_done, st.line_seen) == (n, n - 8)
-    assert oldest_owed > 0.3  # the owed report did age past the lag: only the moving line
-    # (changed within the lag) kept it from being called stuck
+    assert oldest_owed > 0.3  # the owed report did age past the lag, and nothing faulted
+    await rig.engine.settle(1.0)
+    assert rig.engine.fault is None
+    assert st.line_seen == n  # the audit at the end, at rest: the count caught up
 
 
 async def refused_during(rig: Rig, k: int) -> LockstepFault:
