@@ -15,6 +15,7 @@ from gateway.errors import ConfigError
 from gateway.geometry import movefile
 from gateway.geometry.frames import to_cell
 from gateway.geometry.kinematics import ScaraModel
+from gateway.geometry.profile import triangle_time
 from gateway.geometry.planner import PEAK_FACTOR, About, CarryRequest, Move, PlanError, plan
 
 CELL = config.load_default_sim()
@@ -85,7 +86,13 @@ def test_the_robot_that_needs_longest_sets_every_segments_duration() -> None:
     r1, r2 = result.robots
     assert np.allclose(r1.speeds, 0.0)
     lengths = np.linalg.norm(np.diff(r2.points[:, :3], axis=0), axis=1)
-    need = np.maximum(lengths / REQ.settings.speed_mmps, np.abs(np.diff(r1.points[:, 3])) / 45.0)
+    k = CELL.robot("r1").kinematics
+    # rest to rest, a triangle each (gateway/geometry/profile.py): its peak at the speed
+    # caps, its acceleration at the arm's
+    need = np.maximum(
+        triangle_time(lengths, REQ.settings.speed_mmps, k.linear_accel),
+        triangle_time(np.abs(np.diff(r1.points[:, 3])), 45.0, k.angular_accel),
+    )
     # the time needed, up to the point line's 1 ms grid: what is planned is what is sent
     assert (result.durations >= need - 1e-12).all() and (result.durations - need < 0.001).all()
     assert result.durations * 1000 == pytest.approx(np.round(result.durations * 1000), abs=1e-9)
@@ -104,7 +111,7 @@ def test_three_robots_hold_one_object_rigidly() -> None:
     text = (Path(config.__file__).parent / "examples" / "sim-cell.toml").read_text()
     three = config.loads(text + '\n[[robot]]\nname = "r3"\nhost = "127.0.0.1"\nport = 47103\n'
                          'arm = "lefty"\nbase = { x = 450.0, y = 700.0, alpha = -90.0 }\n'
-                         'io = { go = 2, done = 2 }\n')  # fmt: skip
+                         'io = { go = [4, 5], done = 2 }\n')  # fmt: skip
     from gateway.geometry.frames import to_robot
 
     g3 = to_robot(three.robot("r3").base, np.array([475.0, 300.0, 300.0, 0.0]))
@@ -231,6 +238,6 @@ def test_a_plan_too_big_to_make_is_refused_before_anything_is_allocated(
 
 
 def test_a_segment_longer_than_a_point_line_carries_is_refused() -> None:
-    slow = with_moves(Move("translate", by=(0.0, 20.0, 0.0)), speed_mmps=0.001)  # 5 mm: 5000 s
-    with pytest.raises(PlanError, match=r"segment 1 would last 5000 s, longer than a point line"):
+    slow = with_moves(Move("translate", by=(0.0, 20.0, 0.0)), speed_mmps=0.001)  # 5 mm: 10000 s
+    with pytest.raises(PlanError, match=r"segment 1 would last 10000 s, longer than a point line"):
         plan(CELL, slow)

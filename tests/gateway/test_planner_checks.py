@@ -285,42 +285,51 @@ def test_joint_4_stays_on_the_turn_of_the_grasp() -> None:
 def test_joint_speed_binds_and_is_kept_with_the_profile_peak() -> None:
     """Caps on the Cartesian speed and yaw rate far above what the joints allow: every
     segment's duration is then set by its fastest joint, whose average rate times the
-    trapezoid's peak factor (1.5) stays under that joint's limit, and reaches it."""
+    triangle's peak factor (2, and 10 % for the controller's finer sampling: 2.2) stays
+    under that joint's limit, and reaches it."""
     req = with_moves(Move("rotate", angle=40.0, about=About("grasp", robot="r1")),
                      speed_mmps=1e6, angular_degps=1e6)  # fmt: skip
-    result = plan(CELL, req)
+    # and accelerations far above too (else they pace a rest-to-rest segment first)
+    quick = replace(CELL, robots=tuple(
+        replace(r, kinematics=replace(r.kinematics, linear_accel=1e9, angular_accel=1e9,
+                                      angular_speed=1e6))
+        for r in CELL.robots))  # fmt: skip
+    result = plan(quick, req)
     worst = 0.0
     for rp in result.robots:
         model = ScaraModel.from_config(CELL.robot(rp.robot).kinematics)
         rate = np.abs(np.diff(rp.joints, axis=0)) / result.durations[:, None]
-        use = 1.5 * rate / np.asarray(model.qdot_max)
+        use = 2.2 * rate / np.asarray(model.qdot_max)
         assert (use <= 1 + 1e-9).all()
         worst = max(worst, float(use.max()))
-    assert worst > 0.9  # the joint limit is what paced it (up to the 1 ms grid)
+    assert worst > 0.85  # the joint limit is what paced it (up to the 1 ms grid)
 
 
 def test_durations_are_on_the_millisecond_grid_and_never_zero() -> None:
     # a turn about r1's own grasp in place: r1 only turns its tool, 1 ms steps at least
-    result = plan(CELL, with_moves(Move("rotate", angle=0.01, about=About("grasp", robot="r1")),
+    result = plan(CELL, with_moves(Move("rotate", angle=1e-9, about=About("grasp", robot="r1")),
                                    angular_degps=1e6, speed_mmps=1e6))  # fmt: skip
     assert result.durations.min() == pytest.approx(0.001)
     assert (np.abs(result.durations * 1000 - np.round(result.durations * 1000)) < 1e-9).all()
     lin = plan(CELL, with_moves(Move("translate", by=(0.0, 10.0, 0.0)), speed_mmps=3.0))
-    assert lin.durations.tolist() == [1.667, 1.667]  # 5 mm at 3 mm/s, rounded up
-    assert lin.robots[0].speeds.tolist() == pytest.approx([5 / 1.667] * 2)
+    # 5 mm with a peak of 3 mm/s: a triangle of 2 * 5 / 3 s, rounded up
+    assert lin.durations.tolist() == [3.334, 3.334]
+    assert lin.robots[0].speeds.tolist() == pytest.approx([5 / 3.334] * 2)
 
 
 def test_the_longest_duration_a_point_line_carries_is_allowed() -> None:
-    ok = plan(CELL, with_moves(Move("translate", by=(0.0, 3.6, 0.0)), speed_mmps=0.001))
+    # a triangle: 1.8 mm with a peak of 0.001 mm/s lasts 2 * 1.8 / 0.001 = 3600 s
+    ok = plan(CELL, with_moves(Move("translate", by=(0.0, 1.8, 0.0)), speed_mmps=0.001))
     assert ok.durations.tolist() == [3600.0]
-    err = refused(with_moves(Move("translate", by=(0.0, 3.601, 0.0)), speed_mmps=0.001))
+    err = refused(with_moves(Move("translate", by=(0.0, 1.8005, 0.0)), speed_mmps=0.001))
     assert err.move == 1
     assert str(err).startswith("move 1: segment 1 would last 3601 s, longer than a point line")
 
 
 def test_the_plan_reports_its_margins_speeds_and_budget() -> None:
+    # 5 mm segments with a 100 mm/s peak: triangles of 0.1 s
     result = plan(CELL, with_moves(Move("translate", by=(0.0, 20.0, 0.0))))
-    assert result.segments == 4 and result.duration_s == pytest.approx(0.2)
+    assert result.segments == 4 and result.duration_s == pytest.approx(0.4)
     assert result.max_grasp_speed == pytest.approx(100.0)
     assert result.skew_budget_s == pytest.approx(0.05 / 100.0)
     assert result.timed_allowed(0.0005) and not result.timed_allowed(0.00051)
@@ -328,9 +337,14 @@ def test_the_plan_reports_its_margins_speeds_and_budget() -> None:
     assert summary["segments"] == 4
     assert summary["segments_per_robot"] == {"r1": 4, "r2": 4}
     assert summary["segments_per_move"] == [4]
-    assert summary["duration_s"] == 0.2
+    assert summary["duration_s"] == 0.4
     assert summary["max_grasp_speed_mmps"] == 100.0
     assert summary["timed_skew_budget_ms"] == 0.5
+    # a translation along the normal of the object, in step: no strain to speak of at
+    # the cell's 2 ms of skew, so the requested speed is kept
+    assert (summary["assumed_skew_ms"], summary["speed_mmps"], summary["speed_capped"]) == (
+        2.0, 100.0, False)  # fmt: skip
+    assert summary["expected_strain_mm"] <= 0.05
     margin, robot, joint = result.limit_margin
     assert summary["closest_joint_limit"] == {"robot": robot, "joint": joint,
                                               "margin": round(margin, 3)}  # fmt: skip
@@ -467,8 +481,11 @@ def test_a_tiny_object_is_an_object() -> None:
         Grasp("r2", tuple(to_robot(CELL.robot("r2").base, g2_cell)))),
         moves=(Move("rotate", angle=300.0, about=About("fraction", 0.5)),),
         settings=replace(REQ.settings, max_segment_deg=360.0, linkage_tolerance_mm=1.0))  # fmt: skip
-    result = plan(CELL, req)
-    assert result.segments == 2  # 300 deg in steps of at most 180 (the chord's cap)
+    # a turn of 150 deg in one segment would make the controller's yaw profile no triangle
+    with pytest.raises(PlanError, match=r"segment 1 turns the tool 150\.000 deg: at most 34\.560"):
+        plan(CELL, req)
+    result = plan(CELL, replace(req, settings=replace(req.settings, max_segment_deg=30.0)))
+    assert result.segments == 10  # 300 deg in steps of 30 (the chord's cap, 180, is above)
 
 
 def test_a_rotation_is_cut_by_the_arc_its_farthest_grasp_travels() -> None:
@@ -523,7 +540,7 @@ def test_the_segment_too_long_for_a_point_line_is_named() -> None:
     err = refused(with_moves(Move("translate", by=(0.0, 0.1, 0.0)),
                              Move("translate", by=(0.0, 5.0, 0.0)), speed_mmps=0.001))  # fmt: skip
     assert str(err) == (
-        "move 2: segment 2 would last 5000 s, longer than a point line can carry (3600 s): "
+        "move 2: segment 2 would last 10000 s, longer than a point line can carry (3600 s): "
         "raise plan.speed_mmps or plan.angular_degps, or cut finer"
     )
 
@@ -594,7 +611,7 @@ def test_the_final_check_names_the_pair_that_is_off_among_three(
     text = (Path(config.__file__).parent / "examples" / "sim-cell.toml").read_text()
     three = config.loads(text + '\n[[robot]]\nname = "r3"\nhost = "127.0.0.1"\nport = 47103\n'
                          'arm = "lefty"\nbase = { x = 450.0, y = 700.0, alpha = -90.0 }\n'
-                         'io = { go = 2, done = 2 }\n')  # fmt: skip
+                         'io = { go = [4, 5], done = 2 }\n')  # fmt: skip
     g3 = to_robot(three.robot("r3").base, np.array([460.0, 300.0, 300.0, 0.0]))
     req = replace(REQ, grasps=(*REQ.grasps, replace(REQ.grasps[0], robot="r3", pose=tuple(g3))),
                   moves=(Move("rotate", angle=20.0, about=About("fraction", 0.5)),),

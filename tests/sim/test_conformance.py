@@ -129,8 +129,10 @@ async def _timed_dones(impl: Implementation) -> list[tuple[str, ...]]:
         for _ in range(5):
             await asyncio.wait_for(reader.readline(), 3)
         out = []
-        for level in (True, False):  # block 1 (odd: go high), block 2 (go low)
-            ctl.signals.signal(ctl.spec.program.go_input, level)
+        a, b = ctl.spec.program.go_inputs
+        for level in (True, False):  # block 1 (odd: A rises), block 2 (B rises)
+            ctl.signals.signal(a, level)
+            ctl.signals.signal(b, not level)
             for _ in range(3):
                 f = (await asyncio.wait_for(reader.readline(), 3)).decode().split()
                 t0, t1 = float(f[3]), float(f[4])

@@ -142,6 +142,13 @@ async def test_a_joint_jog_never_exceeds_its_cap_in_deg_per_s(start: Start, whic
         assert peak <= 60.0 + 1e-6
 
 
+def release(ctl: VplusController, unit: int) -> None:
+    """Go lines A and B to release ``unit`` (PROTOCOL.md 6.5): A its parity, B the other."""
+    a, b = ctl.spec.program.go_inputs
+    ctl.signals.signal(a, unit % 2 == 1)
+    ctl.signals.signal(b, unit % 2 == 0)
+
+
 async def _timed_run(client: Client, n: int, block: int) -> None:
     assert await client.ask(f"RUN 2 9 {n} LEFTY") == "OK 2"
     client.send(*points(9, n, speed=0.0, duration=0.1))
@@ -155,7 +162,7 @@ async def test_stop_inside_a_timed_block_starts_no_more_of_it(start: Start, whic
     ctl, client = await start(which)
     await session(client)
     await _timed_run(client, 12, 10)
-    ctl.signals.signal(ctl.spec.program.go_input, True)  # release block 1 (segments 1-10)
+    release(ctl, 1)  # block 1 (segments 1-10)
     await ctl.wait_until(lambda: ctl.hw.robot.motions >= 2, timeout=3)
     assert await client.ask("STOP 6") == "OK 6"
     at_stop = ctl.hw.robot.motions
@@ -172,7 +179,7 @@ async def test_a_block_of_20_reports_every_done_in_order(start: Start, which: st
     ctl, client = await start(which)
     await session(client)
     await _timed_run(client, 21, 20)
-    ctl.signals.signal(ctl.spec.program.go_input, True)
+    release(ctl, 1)
     dones: list[int] = []
     loop = asyncio.get_running_loop()
     end = loop.time() + 6.0  # the block takes 2 s
@@ -286,7 +293,7 @@ async def test_a_done_leaves_at_once_not_a_cycle_later() -> None:
         late = []
         for _ in range(3):
             done = (await client.line()).split()
-            late.append(loop.time() - (ctl.machine.boot + float(done[4])))
+            late.append(loop.time() - (ctl.machine.origin + float(done[4])))
         writer.close()
     finally:
         await ctl.close()

@@ -1,0 +1,126 @@
+"""The go lines on the interpreted V+ programs (PROTOCOL.md 6.5): every release a rising
+edge on line A (odd units) or B (even units). On fast inputs the motion task waits for
+the edge's INT.EVENT and starts within 2 ms of it; a falling edge releases nothing; the server task wakes the waiting motion task when the run
+ends, the e-stop opens or power goes off. On regular inputs the level is polled once per
+cycle (the CX's 16 ms)."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator, Awaitable, Callable
+
+import pytest
+
+from sim_controller import ProgramSpec, SimControllerSpec
+from sim_controller.vplus.controller import VplusController
+from tests.sim.test_vplus_programs import Client, points, session
+
+CYCLE = 0.016
+SIM_LATE_S = 0.002  # how late the simulator's event-loop timers may fire here
+Armed = Callable[..., Awaitable[tuple[VplusController, Client]]]
+
+
+@pytest.fixture
+async def armed() -> AsyncIterator[Armed]:
+    made: list[tuple[VplusController, Client]] = []
+
+    async def go(fast: bool = True, inputs: tuple[int, int] = (1001, 1002),
+                 n: int = 4) -> tuple[VplusController, Client]:  # fmt: skip
+        spec = SimControllerSpec(program=ProgramSpec(
+            scan_period=CYCLE, go_inputs=inputs, go_fast=fast, fast_latency=0.002))  # fmt: skip
+        ctl = VplusController(spec)
+        await ctl.start()
+        r, w = await asyncio.open_connection("127.0.0.1", ctl.port)
+        client = Client(r, w)
+        made.append((ctl, client))
+        await session(client)
+        assert await client.ask(f"RUN 2 5 {n + 1} LEFTY") == "OK 2"
+        client.send(*points(5, n + 1, speed=200.0, duration=0.05))
+        assert (await client.ask("VERIFY 3 5")).startswith(f"LOADED 3 5 {n + 1} ")
+        a, b = inputs
+        ctl.signals.signal(a, False)  # the levels before segment 1: A off, B on
+        ctl.signals.signal(b, True)
+        assert await client.ask("ARM 4 5 IO 0.5 1") == "OK 4"
+        assert await client.ask("START 5 5") == "OK 5"
+        return ctl, client
+
+    yield go
+    for ctl, client in made:
+        client.writer.close()
+        await ctl.close()
+
+
+def release(ctl: VplusController, k: int) -> float:
+    """The module's write for segment k: A := parity(k), B := its complement. Its time."""
+    a, b = ctl.spec.program.go_inputs
+    now = asyncio.get_running_loop().time()
+    ctl.signals.signal(a, k % 2 == 1)
+    ctl.signals.signal(b, k % 2 == 0)
+    return now
+
+
+async def started(ctl: VplusController, count: int) -> float:
+    """When the arm began its count-th motion (the slice instant the MOVES ran in)."""
+    await ctl.wait_until(lambda: ctl.hw.robot.motions >= count, timeout=2)
+    return ctl.hw.robot.starts[count - 1]
+
+
+async def test_on_fast_inputs_each_release_starts_within_two_ms(armed: Armed) -> None:
+    ctl, client = await armed(fast=True)
+    lags = []
+    for k in range(1, 5):
+        at = release(ctl, k)
+        lags.append(await started(ctl, k) - at)
+        assert (await client.line()).startswith(f"DONE 5 {k} ")
+    # [SC]: at most 2 ms, whatever the 16 ms scan; and the simulator's own timers, which
+    # fire a little late on a loaded machine
+    assert max(lags) <= 0.002 + SIM_LATE_S, lags
+
+
+async def test_on_regular_inputs_a_release_waits_for_the_scan(armed: Armed) -> None:
+    ctl, client = await armed(fast=False, inputs=(1005, 1006))
+    lags = []
+    for k in range(1, 5):
+        at = release(ctl, k)
+        start = await started(ctl, k)
+        lags.append(start - at)
+        # seen at a cycle's start: the scan (UG p.50)
+        assert ctl.machine.next_cycle(start - 1e-6) == pytest.approx(start, abs=1e-6)
+        assert (await client.line()).startswith(f"DONE 5 {k} ")
+    assert max(lags) <= CYCLE + SIM_LATE_S, lags
+
+
+async def test_a_falling_edge_releases_nothing(armed: Armed) -> None:
+    ctl, client = await armed(fast=True)
+    a, b = ctl.spec.program.go_inputs
+    release(ctl, 1)
+    await started(ctl, 1)
+    assert (await client.line()).startswith("DONE 5 1 ")
+    ctl.signals.signal(a, False)  # half of segment 2's write: A falls, and no event [REL]
+    await asyncio.sleep(3 * CYCLE)  # three cycles in which nothing may start
+    assert ctl.hw.robot.motions == 1
+    ctl.signals.signal(b, True)  # B rises: segment 2
+    await started(ctl, 2)
+    assert (await client.line()).startswith("DONE 5 2 ")
+
+
+async def test_an_estop_while_waiting_for_a_go_edge_latches_fault_50(armed: Armed) -> None:
+    ctl, client = await armed(fast=True)
+    await asyncio.sleep(2 * CYCLE)  # the motion task is in its wait for the edge
+    ctl.set_estop(True)
+    line = await client.line(timeout=1.0)
+    assert line.startswith("FAULT 50 "), line
+    assert "e-stop" in line
+    assert ctl.program.fault == 50
+
+
+async def test_a_stop_while_waiting_for_a_go_edge_frees_the_motion_task(armed: Armed) -> None:
+    ctl, client = await armed(fast=True)
+    await asyncio.sleep(2 * CYCLE)
+    assert await client.ask("STOP 6") == "OK 6"
+    # the motion task is out of its wait: a jog runs
+    assert (await client.ask("JOGJ 7 1 1.0 10.0")).startswith("OK 7")
+    await ctl.wait_until(lambda: ctl.hw.robot.motions >= 1, timeout=1)
+    release(ctl, 1)  # and the ended run's go line releases nothing
+    await asyncio.sleep(3 * CYCLE)
+    assert ctl.hw.robot.motions == 1
