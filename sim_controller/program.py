@@ -101,6 +101,8 @@ class ControllerProgram:
         self.misreport_mm = 0.0  # fault hook: DONE reports x this far from where the arm is
         self._motion_timer: asyncio.TimerHandle | None = None
         self._scan_timer: asyncio.TimerHandle | None = None
+        self._done_timer: asyncio.TimerHandle | None = None
+        self._done_level = False
         self._segment_started = 0.0
         self._block_start: float | None = None  # controller time a TIMED block began
         self._segment_end = 0.0  # loop time the current segment's motion ends
@@ -490,11 +492,18 @@ class ControllerProgram:
         return tick + self._rng.uniform(0.0, self.spec.scan_jitter)
 
     def _publish_done(self, level: bool) -> None:
-        """SIGNAL the done output: it reaches the wire at the next I/O scan."""
+        """SIGNAL the done output: it reaches the wire at the next I/O scan, the last
+        level set before it winning (timers due together need not run in order)."""
         if self.spec.scan_period <= 0.0:
             self.signals.signal(self.spec.done_output, level)
-        else:
-            self._loop.call_at(self._next_scan(), self.signals.signal, self.spec.done_output, level)
+            return
+        self._done_level = level
+        if self._done_timer is None:
+            self._done_timer = self._loop.call_at(self._next_scan(), self._done_published)
+
+    def _done_published(self) -> None:
+        self._done_timer = None
+        self.signals.signal(self.spec.done_output, self._done_level)
 
     def _scan(self) -> None:
         """Sample the go input at the next scan instant (PROTOCOL.md 6.5): regular inputs

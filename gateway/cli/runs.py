@@ -99,7 +99,7 @@ def _standalone(args: argparse.Namespace, params: dict[str, Any]) -> int:
         journal.close()
         code = ApiCode.FAILED if isinstance(exc, JournalFailed) else ApiCode.REFUSED
         return fail(args, code, str(exc), run_start=True)
-    options = CarryOptions(mode=mode, block=args.block, expected_skew_ms=cfg.expected_skew_ms)
+    options = CarryOptions(mode=mode, block=args.block)
     view = reporter(args.json)
     runner = Carry(cfg, journal, cell_text=text, options=options, emit=view)
     try:

@@ -58,6 +58,12 @@ def register(cmds: Commands) -> None:
                             json_help)  # fmt: skip
     file_arg(b_carry, "--move", help="move file (default: the demo's bar, finely cut)")
     _controller_arg(b_carry)
+    b_soak = bench.command("soak", _bench_soak, "back-to-back carries of segments shorter "
+                           "than the scan, on the simulated cell: faults (target 0)", json_help)  # fmt: skip
+    b_soak.add_argument("--runs", type=int, default=20, help="carries (default 20)")
+    b_soak.add_argument("--segments", type=int, default=2500,
+                        help="segments per carry, at least (default 2500)")  # fmt: skip
+    _controller_arg(b_soak)
     vplus_help = "the V+ interpreter: its speed, one segment-loop pass, bench carry on it"
     b_vplus = bench.command("vplus", _bench_vplus, vplus_help, json_help)
     b_vplus.add_argument("--seconds", type=float, default=5.0,
@@ -146,6 +152,17 @@ def _bench_daemon(args: argparse.Namespace) -> int:
 
     print_json(asyncio.run(bench.bench_daemon(args.seconds)))
     return ExitCode.OK
+
+
+def _bench_soak(args: argparse.Namespace) -> int:
+    from gateway.simcell import bench
+
+    if args.runs < 1 or args.segments < 2:
+        print_json({"ok": False, "error": "--runs must be at least 1, --segments at least 2"})
+        return ExitCode.BAD_INPUT
+    result = asyncio.run(bench.bench_soak(args.runs, args.segments, args.controller))
+    print_json(result)
+    return ExitCode.OK if result["faults"] == 0 else ExitCode.FAILED
 
 
 def _bench_carry(args: argparse.Namespace) -> int:

@@ -8,18 +8,30 @@ from gateway.config.model import (
     BasePose,
     CellConfig,
     DaemonConfig,
+    GoKind,
     IoConfig,
     Kinematics,
     LinkSettings,
     RobotConfig,
-    GoKind,
     RobotIo,
     SimRobot,
 )  # fmt: skip
 from gateway.config.packaged import load_cell, load_default_sim, sim_text_with_ports
 
 __all__ = [
-    "BasePose", "CellConfig", "DaemonConfig", "IoConfig", "Kinematics", "LinkSettings",
-    "GoKind", "RobotConfig", "RobotIo", "SimRobot", "load", "load_cell", "load_default_sim", "loads",
+    "BasePose",
+    "CellConfig",
+    "DaemonConfig",
+    "GoKind",
+    "IoConfig",
+    "Kinematics",
+    "LinkSettings",
+    "RobotConfig",
+    "RobotIo",
+    "SimRobot",
+    "load",
+    "load_cell",
+    "load_default_sim",
+    "loads",
     "sim_text_with_ports",
 ]  # fmt: skip

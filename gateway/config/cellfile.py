@@ -18,11 +18,11 @@ from gateway.config.model import (
     BasePose,
     CellConfig,
     DaemonConfig,
+    GoKind,
     IoConfig,
     Kinematics,
     LinkSettings,
     RobotConfig,
-    GoKind,
     RobotIo,
     SimRobot,
 )  # fmt: skip
@@ -43,9 +43,7 @@ def loads(text: str, source: str = "<string>") -> CellConfig:
 
 def _cell(r: Reader, doc: dict[str, Any], source: str) -> CellConfig | None:
     top = r.table(doc, "", {"cell", "link", "robot", "io", "daemon"})
-    cell = r.table(
-        r.get(top, "cell", "cell", {}), "cell", {"name", "pose_tolerance_mm"}
-    )
+    cell = r.table(r.get(top, "cell", "cell", {}), "cell", {"name", "pose_tolerance_mm"})
     name = r.string(cell, "name", "cell.name")
     pose_tol = r.number(cell, "pose_tolerance_mm", "cell.pose_tolerance_mm", 0.5, 0.001, 100.0)
     lk = r.table(
@@ -331,7 +329,8 @@ def _sim(r: Reader, t: Any, key: str, kin: Kinematics) -> SimRobot:
         jog_degps=r.number(t, "jog_degps", f"{key}.jog_degps", d.jog_degps, positive=True),
         scan_period_s=(
             r.number(t, "scan_period_s", f"{key}.scan_period_s", 0.016, 0.0, 1.0)
-            if "scan_period_s" in t else None
+            if "scan_period_s" in t
+            else None
         ),
         scan_jitter_s=r.number(
             t, "scan_jitter_s", f"{key}.scan_jitter_s", d.scan_jitter_s, 0.0, 1.0

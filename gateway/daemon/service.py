@@ -443,8 +443,7 @@ class Daemon:
             self.privilege.release(grant)
             raise ApiError(ApiCode.UNAVAILABLE, f"no run can start: {exc}") from None
         try:
-            options = CarryOptions(mode=CarryMode(mode), block=block,
-                                   expected_skew_ms=self.cfg.expected_skew_ms)  # fmt: skip
+            options = CarryOptions(mode=CarryMode(mode), block=block)
             who = PEER.get() or "the daemon"
             who = who if started_by == "run" else f"{who}, {started_by}"
             carry = Carry(self.cfg, journal, cell_text=self.cell_text, options=options,

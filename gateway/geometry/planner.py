@@ -331,7 +331,7 @@ def plan(cell: CellConfig, req: CarryRequest) -> Plan:
             f"{s.linkage_tolerance_mm:g} mm: with the cell's expected start skew of "
             f"{skew * 1000:g} ms it would be {strain:.4f} mm even at "
             f"{max(speed, MIN_USEFUL_SPEED_MMPS):.2f} mm/s; put the go lines on fast inputs "
-            "(go_kind = \"fast\"), or widen plan.linkage_tolerance_mm"
+            '(go_kind = "fast"), or widen plan.linkage_tolerance_mm'
         )
     return replace(result, assumed_skew_s=skew, expected_strain_mm=strain,
                    requested_speed_mmps=s.speed_mmps, speed_mmps=speed)  # fmt: skip

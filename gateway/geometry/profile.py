@@ -49,4 +49,5 @@ def progress(tau: ArrayLike) -> Array:
     """s(tau): the fraction of a segment covered at the fraction tau of its duration
     (clipped: 0 before the start, 1 after the end)."""
     t = np.clip(np.asarray(tau, dtype=float), 0.0, 1.0)
-    return np.where(t <= 0.5, 2.0 * t * t, 1.0 - 2.0 * (1.0 - t) ** 2)
+    out: Array = np.where(t <= 0.5, 2.0 * t * t, 1.0 - 2.0 * (1.0 - t) ** 2)
+    return out

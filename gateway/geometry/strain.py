@@ -85,7 +85,8 @@ def lockstep_starts(durations: Array, skews: Array) -> Array:
     lag = skews - skews.min()
     step = durations + lag.max()  # a segment ends when its last robot does
     first = np.concatenate(([0.0], np.cumsum(step)[:-1]))
-    return first[None, :] + lag[:, None]
+    out: Array = first[None, :] + lag[:, None]
+    return out
 
 
 def expected_strain(

@@ -67,10 +67,6 @@ class CarryOptions:
     block: int = 20  # segments per checkpoint in timed mode
     start_tolerance_mm: float = START_TOLERANCE_MM
     line_lag_s: float = 0.25
-    # The block-start skew timed mode must expect: a fast input with INT.EVENT on a CX
-    # reacts within 2 ms. check_timed=False only for measurements (bench carry).
-    expected_skew_ms: float = 2.0
-    check_timed: bool = True
 
     def __post_init__(self) -> None:  # a mode given by its name is the member (or refused)
         object.__setattr__(self, "mode", CarryMode(self.mode))
@@ -214,20 +210,9 @@ class Carry:
             result = plan(self.cfg, replace(req, grasps=grasps))
         except PlanError as exc:
             raise CarryRefused(f"the plan is not valid: {exc}") from exc
-        o = self.options
-        if (
-            o.mode is CarryMode.TIMED
-            and o.check_timed
-            and not result.timed_allowed(o.expected_skew_ms / 1000)
-        ):
-            shift = result.max_grasp_speed * o.expected_skew_ms / 1000
-            raise CarryRefused(
-                f"timed mode: at {result.max_grasp_speed:.1f} mm/s a start skew of "
-                f"{o.expected_skew_ms:g} ms moves the grasps {shift:.3f} mm apart, over the "
-                f"linkage tolerance of {result.linkage_tolerance_mm:g} mm (the skew budget is "
-                f"{result.skew_budget_s * 1000:.3f} ms): run it in lockstep, slow the move "
-                "down, or widen the tolerance"
-            )
+        # The plan's speed keeps the expected strain within the linkage tolerance at the
+        # cell's start skew (planner.plan): in timed mode a block's start skew lasts the
+        # block, in lockstep a segment; both are within the same bound.
         return result
 
     def _at_point(self, the_plan: Plan, states: dict[str, m.State], j: int, what: str) -> None:
@@ -289,7 +274,12 @@ class Carry:
             # Every point line built and validated before the first is sent, off the loop
             # (a long carry has hundreds of thousands): the links and the API go on meanwhile.
             downloads = await asyncio.to_thread(
-                _downloads, the_plan, planned, durations, cell.links, ctl_run,
+                _downloads,
+                the_plan,
+                planned,
+                durations,
+                cell.links,
+                ctl_run,
                 {r.name: r.kinematics.linear_accel for r in self.cfg.robots},
             )
             for rp in the_plan.robots:

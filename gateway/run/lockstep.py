@@ -217,7 +217,8 @@ class Lockstep:
         for seen in self.dones.values():
             seen.clear()
         try:
-            await self.io.write_outputs(self.map.go_first, self.map.go_levels(before), self.io_timeout)
+            levels = self.map.go_levels(before)
+            await self.io.write_outputs(self.map.go_first, levels, self.io_timeout)
         except IoError as exc:
             raise self._stop(first, f"I/O module: {exc}") from None
 

@@ -29,7 +29,7 @@ import numpy as np
 from drivers.download import PathPoint, PointDownload
 from drivers.io.base import IoBackend
 from gateway import config as config_mod
-from gateway.config import CellConfig
+from gateway.config import CellConfig, GoKind
 from gateway.config.packaged import CARRY, DEMO_CARRY, example_text, with_settings
 from gateway.run.cell import Cell
 from gateway.run.iomap import IoMap, make_io
@@ -218,12 +218,32 @@ def bench_plan(cell: CellConfig, segments: int, repeat: int) -> dict[str, Any]:
     }  # fmt: skip
 
 
+CARRY_KEYS = ("segments", "skew_ms_p50", "skew_ms_p99", "gap_ms_p50", "gap_ms_p99",
+              "checkpoint_gap_ms_p99", "strain_mm_p50", "strain_mm_p99", "strain_mm_max",
+              "pauses", "pause_ms_max", "total_s", "min_total_s", "grasp_error_mm_max",
+              "speed_mmps", "assumed_skew_ms", "expected_strain_mm")  # fmt: skip
+
+
+def with_go_kind(cfg: CellConfig, kind: GoKind) -> CellConfig:
+    """The cell with every robot's go lines on inputs of ``kind``: fast ones (1001, 1002)
+    or regular ones (1005, 1006), the scan unchanged."""
+    inputs = (1001, 1002) if kind is GoKind.FAST else (1005, 1006)
+    robots = tuple(
+        replace(r, io=replace(r.io, go_kind=kind, go_inputs=inputs)) if r.io else r
+        for r in cfg.robots
+    )
+    return replace(cfg, robots=robots)
+
+
 async def bench_carry(
     cfg: CellConfig | None, cell_text: str, move: str | None, controller: str = "vplus"
 ) -> dict[str, Any]:
-    """The same carry in lockstep and in timed mode: metrics from the controllers' own
-    timestamps. Without a cell file: the packaged simulated cell (CX scan, 16 ms) and the
-    demo's bar, cut into 1.5 mm segments for the statistics."""
+    """The same carry in lockstep and in timed mode, per go-line kind (fast inputs with
+    INT.EVENT, regular inputs polled at the scan): skew, idle gap, strain, pauses and total
+    time, from the controllers' own timestamps. The planner chooses the speed for each
+    kind's skew (a regular input's is a whole scan: slower). Without a cell file: the
+    packaged simulated cell (a CX's 16 ms scan) and the demo's bar, cut into 1.5 mm
+    segments for the statistics; with one, that cell as it is."""
     from gateway.run.carry import Carry, CarryOptions
     from gateway.run.journal import Journal
 
@@ -234,30 +254,106 @@ async def bench_carry(
         journal = Journal.in_dir(state)
         try:
             for mode in CarryMode:
-                # a measurement: timed mode runs even where the plan's skew budget is small
-                options = CarryOptions(mode=mode, block=20, check_timed=False)
+                options = CarryOptions(mode=mode, block=20)
+                out[mode] = {}
                 if cfg is not None:
                     result = await Carry(cfg, journal, cell_text=cell_text, options=options).run(
                         move
                     )
-                    scan = None
-                else:
-                    base = config_mod.load_default_sim()
+                    out[mode]["cell"] = {k: result.metrics.get(k) for k in CARRY_KEYS}
+                    continue
+                for kind in GoKind:
+                    base = with_go_kind(config_mod.load_default_sim(), kind)
                     async with SimulatedCell(base, ephemeral=True, controller=controller) as sim:
                         carry = Carry(sim.config(), journal, cell_text=cell_text, options=options)
                         result = await carry.run(move)
-                    scan = base.robots[0].sim.scan_period_s * 1000.0
-                keys = ("segments", "skew_ms_p50", "skew_ms_p99", "gap_ms_p50", "gap_ms_p99",
-                        "checkpoint_gap_ms_p99", "total_s", "min_total_s",
-                        "grasp_error_mm_max")  # fmt: skip
-                out[mode] = {"scan_ms": scan, **{k: result.metrics[k] for k in keys}}
-                if cfg is None:
-                    out[mode]["controller"] = controller
-                if mode == "timed":
-                    out[mode]["block"] = options.block
+                    io = base.robots[0].io
+                    scan = io.scan_period_s * 1000.0 if io is not None else None
+                    row = {"go_kind": kind.value, "scan_ms": scan, "controller": controller,
+                           **{k: result.metrics.get(k) for k in CARRY_KEYS}}  # fmt: skip
+                    if mode == "timed":
+                        row["block"] = options.block
+                    out[mode][kind.value] = row
         finally:
             journal.close()
     return out
+
+
+async def bench_soak(runs: int, segments: int, controller: str = "vplus") -> dict[str, Any]:
+    """``runs`` back-to-back lockstep carries on the simulated cell (V+ programs, a CX's
+    16 ms scan, fast inputs), each of at least ``segments`` segments shorter than the scan
+    period: a bar turned back and forth in steps of 0.02 deg, some 0.05 mm at each grasp.
+    Faults, with their messages; and the figures of the runs."""
+    from gateway.run.carry import Carry, CarryOptions
+    from gateway.run.errors import CarryFault
+
+    from gateway.run.journal import Journal
+
+    base = config_mod.load_default_sim()
+    move = soak_move(segments)
+    faults: list[str] = []
+    figures: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as state:
+        journal = Journal.in_dir(state)
+        try:
+            async with SimulatedCell(base, ephemeral=True, controller=controller) as sim:
+                cfg = sim.config()
+                for _ in range(runs):
+                    carry = Carry(cfg, journal, cell_text="", options=CarryOptions())
+                    try:
+                        result = await carry.run(move)
+                    except CarryFault as exc:
+                        faults.append(str(exc))
+                        await _recover(cfg)
+                        continue
+                    figures.append(result.metrics)
+        finally:
+            journal.close()
+    done = [f for f in figures if f.get("segments")]
+
+    def worst(key: str) -> float | None:
+        vals = [f[key] for f in done if f.get(key) is not None]
+        return max(vals) if vals else None
+
+    scan = base.robots[0].io.scan_period_s if base.robots[0].io else None
+    return {
+        "runs": runs, "faults": len(faults), "fault_messages": faults[:5],
+        "segments_per_run": min((f["segments"] for f in done), default=0),
+        "segment_duration_ms": round(1000 * soak_duration(base, move), 3),
+        "scan_ms": scan * 1000 if scan else None,
+        "skew_ms_p99_max": worst("skew_ms_p99"), "gap_ms_p99_max": worst("gap_ms_p99"),
+        "strain_mm_max": worst("strain_mm_max"), "audits_per_run": worst("audits"),
+        "seconds": round(time.perf_counter() - t0, 1), "controller": controller,
+    }  # fmt: skip
+
+
+def soak_move(segments: int) -> str:
+    """The demo's bar, turned by 0.02 deg steps (some 0.05 mm at its 250 mm grasps) back
+    and forth, ``segments`` segments or more: every segment shorter than a CX's scan."""
+    text = example_text(DEMO_CARRY).split("[[move]]")[0]
+    text = text.replace("max_segment_deg = 1.0", "max_segment_deg = 0.02")
+    half = -(-segments // 2)
+    angle = half * 0.02
+    for a in (angle, -angle):
+        text += f'\n[[move]]\ntype = "rotate"\nangle = {a:.4f}\nabout = {{ fraction = 0.5 }}\n'
+    return text
+
+
+def soak_duration(cfg: CellConfig, move: str) -> float:
+    from gateway.geometry import movefile
+    from gateway.geometry.planner import plan
+
+    return float(plan(cfg, movefile.loads(move)).durations.max())
+
+
+async def _recover(cfg: CellConfig) -> None:
+    """After a soak run's fault: clear latched faults, so that the next run can start."""
+    async with Cell(cfg) as cell:
+        for link in cell.links.values():
+            st = await link.get_state()
+            if st.state_flags & StateFlag.FAULT:
+                await link.ok(m.Reset)
 
 
 async def bench_daemon(seconds: float) -> dict[str, Any]:

@@ -87,7 +87,7 @@ async def carry_on_vplus() -> dict[str, Any]:
         journal = Journal.in_dir(state)
         try:
             for mode in CarryMode:
-                options = CarryOptions(mode=mode, block=20, check_timed=False)
+                options = CarryOptions(mode=mode, block=20)
                 async with SimulatedCell(base, ephemeral=True) as sim:
                     ctls = sim.controllers.controllers
                     machines = [c.machine for c in ctls]  # type: ignore[union-attr]

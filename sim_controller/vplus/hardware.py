@@ -209,6 +209,8 @@ class Hardware:
         self._timers: dict[int, float] = {}
         self._history: dict[int, list[tuple[float, bool]]] = {}
         self._int_events: dict[int, int] = {}  # fast input -> task armed on it
+        self._outputs: dict[int, bool] = {}  # output -> level of its last SIGNAL
+        self._publish_at: dict[int, float] = {}  # output -> the scan that publishes it
         self._rng = random.Random(seed)
         self.typed: list[str] = []
         signals.watch(self._on_signal)
@@ -276,9 +278,21 @@ class Hardware:
             raise VplusRuntimeError(facts.ILLEGAL_VALUE, f"*Illegal value*: {n} is an input")
         if self.scan <= 0:
             self.signals.signal(n, on)
-        else:  # the output reaches the wire at the next scan
-            m = self.machine
-            m.loop.call_at(m.next_cycle(m.now), self.signals.signal, n, on)
+            return
+        # The output image reaches the wire at the next scan: the last SIGNAL before it
+        # wins (two within one cycle publish only the second; timers due at the same
+        # instant need not run in the order they were set).
+        m = self.machine
+        self._outputs[n] = on
+        at = m.next_cycle(m.now)
+        if self._publish_at.get(n) != at:
+            self._publish_at[n] = at
+            m.loop.call_at(at, self._publish, n, at)
+
+    def _publish(self, n: int, at: float) -> None:
+        if self._publish_at.get(n) == at:
+            del self._publish_at[n]
+        self.signals.signal(n, self._outputs[n])
 
     # ---------------------------------------------------------------- the arm
 

@@ -14,6 +14,7 @@ import pytest
 
 from drivers.link import ControllerLink, LinkConfig
 from gateway import config as config_mod
+from gateway.config.packaged import DEMO_CARRY, example_text
 from protocol import messages as m
 from tests.support import CLI, cellsync, edited, spawn_cellsync
 from tests.support import env as child_env
@@ -230,15 +231,32 @@ async def test_run_carry_runs_and_lists_refuses_and_shows(tmp_path: Path) -> Non
     assert missing.returncode == 2 and "no run 999" in missing.stderr
 
 
-def test_bench_carry_prints_both_modes() -> None:
-    proc = run("bench", "carry", "--json", timeout=120)
+def test_bench_carry_prints_both_modes_for_each_go_line_kind(tmp_path: Path) -> None:
+    short = tmp_path / "short.toml"  # the demo's bar, one short lift: a few seconds a run
+    short.write_text(example_text(DEMO_CARRY).split("[[move]]")[0]
+                     + '[[move]]\ntype = "translate"\nby = [0.0, 0.0, 6.0]\n')  # fmt: skip
+    proc = run("bench", "carry", "--json", "--move", str(short), timeout=180)
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     for mode in ("lockstep", "timed"):
-        for key in ("scan_ms", "segments", "skew_ms_p50", "skew_ms_p99", "gap_ms_p50",
-                    "gap_ms_p99", "total_s", "min_total_s", "grasp_error_mm_max"):  # fmt: skip
-            assert key in out[mode]
-        assert out[mode]["segments"] > 0
+        for kind in ("fast", "regular"):
+            row = out[mode][kind]
+            for key in ("scan_ms", "segments", "skew_ms_p50", "skew_ms_p99", "gap_ms_p50",
+                        "gap_ms_p99", "strain_mm_p99", "strain_mm_max", "total_s",
+                        "min_total_s", "speed_mmps", "assumed_skew_ms"):  # fmt: skip
+                assert key in row, key
+            assert row["segments"] > 0 and row["go_kind"] == kind
+        assert out[mode]["fast"]["assumed_skew_ms"] == 2.0
+        assert out[mode]["regular"]["assumed_skew_ms"] == out[mode]["regular"]["scan_ms"]
+
+
+def test_bench_soak_runs_short_segments_without_a_fault() -> None:
+    proc = run("bench", "soak", "--json", "--runs", "2", "--segments", "120", timeout=180)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    out = json.loads(proc.stdout)
+    assert (out["runs"], out["faults"]) == (2, 0)
+    assert out["segments_per_run"] >= 120
+    assert out["segment_duration_ms"] < out["scan_ms"]  # every segment shorter than a scan
 
 
 def test_bench_vplus_prints_the_interpreters_figures() -> None:

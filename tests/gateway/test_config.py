@@ -192,11 +192,17 @@ def test_the_expected_skew_follows_the_go_lines_kind_and_the_scan() -> None:
             "robot[1].io.go: go lines A and B need two outputs, both are 2",
         ),
         (
-            ("io = { go = [2, 3], done = 1 }", "io = { go = [2, 3], done = 1, go_inputs = [1001, 1001] }"),
+            (
+                "io = { go = [2, 3], done = 1 }",
+                "io = { go = [2, 3], done = 1, go_inputs = [1001, 1001] }",
+            ),
             "robot[1].io.go_inputs: go lines A and B need two inputs, both are 1001",
         ),
         (
-            ("io = { go = [2, 3], done = 1 }", "io = { go = [2, 3], done = 1, go_inputs = [1001, 1013] }"),
+            (
+                "io = { go = [2, 3], done = 1 }",
+                "io = { go = [2, 3], done = 1, go_inputs = [1001, 1013] }",
+            ),
             "robot[1].io.go_inputs: [1013] are not controller inputs (XDIO 1001-1012)",
         ),
         (
@@ -222,7 +228,9 @@ def test_a_fast_input_claim_on_a_regular_input_is_refused(inputs: list[int]) -> 
     problems = _problems(text)
     assert any(f'robot[1].io.go_kind: "fast" is false for input {slow}: only XDIO 1001-1004'
                in p for p in problems), problems  # fmt: skip
-    said_regular = text.replace(f"go_inputs = {inputs}", f'go_inputs = {inputs}, go_kind = "regular"')
+    said_regular = text.replace(
+        f"go_inputs = {inputs}", f'go_inputs = {inputs}, go_kind = "regular"'
+    )
     assert config.loads(said_regular).robot("r2").io is not None
 
 

@@ -217,7 +217,9 @@ async def test_a_line_ahead_of_a_controller_that_answers_is_miswired(rig: Rig) -
     finally:
         ctl.net.out_tap = None
     assert (fault.segment, fault.robot) == (2, "r2")
-    assert fault.reason.startswith("done line ahead of the controller: the line showed segment 1 done ")
+    assert fault.reason.startswith(
+        "done line ahead of the controller: the line showed segment 1 done "
+    )
     assert fault.reason.endswith(
         "ms before a PING that the controller answered without reporting it (it last "
         "reported segment 0): the done input is not this controller's output"

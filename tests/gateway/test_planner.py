@@ -15,8 +15,8 @@ from gateway.errors import ConfigError
 from gateway.geometry import movefile
 from gateway.geometry.frames import to_cell
 from gateway.geometry.kinematics import ScaraModel
-from gateway.geometry.profile import triangle_time
 from gateway.geometry.planner import PEAK_FACTOR, About, CarryRequest, Move, PlanError, plan
+from gateway.geometry.profile import triangle_time
 
 CELL = config.load_default_sim()
 EXAMPLE = Path(config.__file__).parent / "examples" / "carry.toml"

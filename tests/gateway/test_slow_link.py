@@ -24,7 +24,9 @@ from tests.support import sim_config
 
 # The demo's bar, turned by 6 degrees about its middle and back: 12 short segments, so
 # that a pause at every release stays a few seconds even at 800 ms.
-MOVE = example_text(DEMO_CARRY).split("[[move]]")[0] + """
+MOVE = (
+    example_text(DEMO_CARRY).split("[[move]]")[0]
+    + """
 [[move]]
 type = "rotate"
 angle = 6.0
@@ -35,6 +37,7 @@ type = "rotate"
 angle = -6.0
 about = { fraction = 0.5 }
 """
+)
 _, CELL_TEXT = load_cell(None)
 SLOW = "r2"
 DELAY_FROM = 3  # the delay starts before this segment is released

@@ -42,7 +42,9 @@ async def test_strain_from_reports_matches_the_arms_sampled_every_ms(tmp_path: P
         sampler = asyncio.get_running_loop().create_task(sample())
         journal = Journal(tmp_path / "j.sqlite3")
         try:
-            result = await Carry(cfg, journal, cell_text=CELL_TEXT, options=CarryOptions()).run(MOVE)
+            result = await Carry(cfg, journal, cell_text=CELL_TEXT, options=CarryOptions()).run(
+                MOVE
+            )
         finally:
             running = False
             await sampler
@@ -62,11 +64,15 @@ async def test_strain_from_reports_matches_the_arms_sampled_every_ms(tmp_path: P
         starts[names.index(r["robot"]), r["segment"] - 1] = r["ctl_started"] - exact[r["robot"]]
     model = strain.segment_strain(pts, starts, the_plan.durations, {(0, 1): length})
     t = np.array([s[0] for s in samples])
-    at = {nm: np.array([to_cell(bases[nm], np.array(s[1][nm]))[:2] for s in samples]) for nm in names}
+    at = {
+        nm: np.array([to_cell(bases[nm], np.array(s[1][nm]))[:2] for s in samples]) for nm in names
+    }
     measured_all = np.abs(np.linalg.norm(at["r1"] - at["r2"], axis=1) - length)
     lo = starts.min(axis=0)
     hi = (starts + the_plan.durations).max(axis=0)
-    measured = np.array([measured_all[(t >= a) & (t <= b)].max() for a, b in zip(lo, hi, strict=True)])
+    measured = np.array(
+        [measured_all[(t >= a) & (t <= b)].max() for a, b in zip(lo, hi, strict=True)]
+    )
     assert len(measured) == n and result.metrics["segments"] == n
     assert np.abs(model - measured).max() <= AGREE_MM, np.abs(model - measured).max()
     # The journal's strain used the estimated offsets: within the same bound plus what
@@ -84,7 +90,7 @@ def test_the_planner_caps_the_speed_for_a_regular_inputs_skew() -> None:
     assert (p_fast.assumed_skew_s, p_reg.assumed_skew_s) == (0.002, 0.016)
     assert p_fast.speed_mmps == req.settings.speed_mmps  # 2 ms: the requested speed fits
     assert p_reg.speed_mmps < req.settings.speed_mmps / 4  # a scan of skew: slowed down
-    for p, cell in ((p_fast, fast), (p_reg, regular)):
+    for p in (p_fast, p_reg):
         assert p.expected_strain_mm <= req.settings.linkage_tolerance_mm
         assert p.summary()["speed_capped"] is (p is p_reg)
 
