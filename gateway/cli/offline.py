@@ -4,10 +4,11 @@ files, computes, prints; nothing is sent to any controller."""
 from __future__ import annotations
 
 import argparse
+import sys
 from typing import Any
 
 from gateway import config as config_mod
-from gateway.cli.args import Commands, config_arg, file_arg
+from gateway.cli.args import Commands, config_arg, file_arg, state_arg
 from gateway.cli.output import ExitCode, print_json, print_record
 
 
@@ -18,10 +19,13 @@ def register(cmds: Commands) -> None:
     plan = cmds.command("plan", _plan, "plan and validate a cooperative carry (move file)")
     file_arg(plan, "file")
     config_arg(plan)
-    plot = cmds.command("plot", _plot, "draw a plan's top view (SVG or PNG)")
-    file_arg(plot, "file")
+    plot = cmds.command("plot", _plot, "draw a plan's top view, or a journalled run's "
+                        "figures per segment: plot FILE, plot run ID (SVG or PNG)")  # fmt: skip
+    file_arg(plot, "file", help="a move file, or 'run' followed by a run id")
+    plot.add_argument("run_id", nargs="?", type=int, help="with 'run': the run's id")
     file_arg(plot, "-o", "--output", required=True, help="plan.svg or plan.png")
     config_arg(plot)
+    state_arg(plot)
     cal = cmds.command("calibrate", _calibrate, "robot 2's base from points touched by both "
                        "robots")  # fmt: skip
     file_arg(cal, "file", help="points file: [[point]] r1 = [x, y, z], r2 = [x, y, z]")
@@ -42,7 +46,51 @@ def _plan(args: argparse.Namespace) -> int:
 
 
 def _plot(args: argparse.Namespace) -> int:
+    if args.file == "run":
+        return _plot_run(args)
+    if args.run_id is not None:
+        print(f"cellsync: plot {args.file}: a run id goes with 'plot run ID'", file=sys.stderr)
+        return ExitCode.BAD_INPUT
     return _planned(args, plot_to=args.output)
+
+
+def _plot_run(args: argparse.Namespace) -> int:
+    from gateway.run.journal import Journal, JournalError, JournalFailed
+    from gateway.run.plotrun import plot_run
+    from protocol.errors import CellsyncError
+
+    if args.run_id is None:
+        print("cellsync: plot run needs a run id", file=sys.stderr)
+        return ExitCode.BAD_INPUT
+    try:
+        journal = Journal.in_dir(args.state_dir)
+    except JournalFailed as exc:
+        print(f"cellsync: {exc}", file=sys.stderr)
+        return ExitCode.FAILED
+    try:
+        tolerance = _tolerance(journal, args.run_id)
+        out = plot_run(journal, args.run_id, args.output, tolerance)
+    except JournalError as exc:
+        print(f"cellsync: {exc}", file=sys.stderr)
+        return ExitCode.FAILED if isinstance(exc, JournalFailed) else ExitCode.BAD_INPUT
+    except CellsyncError as exc:
+        print(f"cellsync: {exc}", file=sys.stderr)
+        return ExitCode.BAD_INPUT
+    finally:
+        journal.close()
+    print_record(args, {"ok": True, "run": args.run_id, "plot": str(out)})
+    return ExitCode.OK
+
+
+def _tolerance(journal: Any, run_id: int) -> float | None:
+    """The run's linkage tolerance, from the move file it was planned from."""
+    from gateway.geometry import movefile
+    from protocol.errors import CellsyncError
+
+    try:
+        return movefile.loads(journal.run(run_id).move_file).settings.linkage_tolerance_mm
+    except CellsyncError:  # a move file this version cannot read: no tolerance line
+        return None
 
 
 def _planned(args: argparse.Namespace, plot_to: str | None) -> int:

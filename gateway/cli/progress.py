@@ -29,14 +29,16 @@ class JsonEvents:
 
 
 class ProgressBar:
-    """Segments done of total, rate, time left and the current start skew."""
+    """Segments done of total, rate, time left, the current start skew and strain, and
+    the pauses a slow link caused."""
 
     def __init__(self) -> None:
         self.console = Console(stderr=False)
         self.progress = Progress(
             TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
             TextColumn("{task.fields[rate]} seg/s"), TimeRemainingColumn(),
-            TextColumn("skew {task.fields[skew]} ms"), console=self.console,
+            TextColumn("skew {task.fields[skew]} ms"), TextColumn("strain {task.fields[strain]} mm"),
+            TextColumn("pauses {task.fields[pauses]}"), console=self.console,
         )  # fmt: skip
         self.task: Any = None
 
@@ -44,13 +46,15 @@ class ProgressBar:
         kind = event.get("event")
         if kind == "start":
             self.task = self.progress.add_task(
-                f"run {event['run']} ({event['mode']})", total=event["segments"], rate="-", skew="-"
+                f"run {event['run']} ({event['mode']})", total=event["segments"], rate="-", skew="-",
+                strain="-", pauses=0,
             )
         elif kind == "segment" and self.task is not None:
-            skew = event.get("skew_ms")
+            skew, strain = event.get("skew_ms"), event.get("strain_mm")
             self.progress.update(
                 self.task, completed=event["done"], rate=event.get("rate") or "-",
-                skew="-" if skew is None else skew,
+                skew="-" if skew is None else skew, strain="-" if strain is None else strain,
+                pauses=event.get("pauses", 0),
             )  # fmt: skip
         elif kind == "fault":
             self.console.print(f"[bold red]FAULT[/] run {event['run']}: {event['reason']}")
@@ -62,8 +66,10 @@ class ProgressBar:
         elif kind == "done":
             self.console.print(
                 f"run {event['run']} done: skew p99 {event.get('skew_ms_p99')} ms, gap p99 "
-                f"{event.get('gap_ms_p99')} ms, grasp error {event.get('grasp_error_mm_max')} mm, "
-                f"{event.get('total_s')} s of a minimum {event.get('min_total_s')} s"
+                f"{event.get('gap_ms_p99')} ms, strain p99 {event.get('strain_mm_p99')} mm "
+                f"(max {event.get('strain_mm_max')}), {event.get('pauses')} pauses (longest "
+                f"{event.get('pause_ms_max')} ms), {event.get('total_s')} s of a minimum "
+                f"{event.get('min_total_s')} s"
             )
 
     def __enter__(self) -> ProgressBar:

@@ -98,7 +98,8 @@ def _demo(args: argparse.Namespace) -> int:
             print(f"      final joints {r.final_joints}")
         if carried.get("ok"):
             print(f"  carry: {carried['segments']} segments in lockstep; start skew p50/p99 "
-                  f"{carried['skew_ms_p50']}/{carried['skew_ms_p99']} ms, idle gap p99 "
+                  f"{carried['skew_ms_p50']}/{carried['skew_ms_p99']} ms, strain p99/max "
+                  f"{carried['strain_mm_p99']}/{carried['strain_mm_max']} mm, idle gap p99 "
                   f"{carried['gap_ms_p99']} ms, grasp-distance error max "
                   f"{carried['grasp_error_mm_max']} mm, {carried['total_s']} s "
                   f"(plan minimum {carried['min_total_s']} s)")  # fmt: skip

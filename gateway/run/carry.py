@@ -335,7 +335,8 @@ class Carry:
                            "of": the_plan.segments, "done": done, "total": n,
                            "rate": round(done / elapsed, 2) if elapsed > 0 else None,
                            "eta_s": round(elapsed / done * (n - done), 2),
-                           "skew_ms": skew})  # fmt: skip
+                           "skew_ms": skew, "strain_mm": self._last_strain(),
+                           "pauses": engine.pauses})  # fmt: skip
             # the last unit's reports (its line may have come first): every pose checked
             await engine.settle(self.cfg.link.read_timeout_s + self.options.line_lag_s)
         except LockstepFault as exc:
@@ -420,6 +421,10 @@ class Carry:
         pause = rec.pause_s * 1000.0 if first_of_unit else 0.0
         self.journal.completed(jid, start + s, skew, rows, strain, round(pause, 3))
         return skew
+
+    def _last_strain(self) -> float | None:
+        strains = self._track.strains
+        return round(strains[max(strains)], 4) if strains else None
 
     def _record_partial(self, jid: int, start: int, engine: Lockstep, recorded: set[int]) -> None:
         """After a fault: every segment a robot reported done that is not yet recorded."""

@@ -154,7 +154,9 @@ async def _carry(sim: SimulatedCell, cell_text: str) -> dict[str, Any]:
         finally:
             journal.close()
     keys = ("segments", "skew_ms_p50", "skew_ms_p99", "gap_ms_p50", "gap_ms_p99",
-            "grasp_error_mm_max", "total_s", "min_total_s")  # fmt: skip
+            "strain_mm_p50", "strain_mm_p99", "strain_mm_max", "pauses", "pause_ms_max",
+            "grasp_error_mm_max", "total_s", "min_total_s", "speed_mmps",
+            "assumed_skew_ms")  # fmt: skip
     return {"ok": True, **{k: result.metrics[k] for k in keys}}
 
 

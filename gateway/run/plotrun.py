@@ -1,0 +1,89 @@
+"""`cellsync plot run ID`: a journalled run, segment by segment (SVG or PNG).
+
+Four panels over the segment number: the start skew (ms), each robot's idle gap before the
+segment (its start minus its previous end, on its own clock), the object's strain (mm,
+with the plan's linkage tolerance and the strain the plan expected), and the pauses a slow
+link caused (ms the release waited for a report). Everything comes from the journal: the
+segments table and each robot's controller times. matplotlib is the `plot` extra,
+imported only here, only when asked.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from gateway.run.journal import Journal
+from protocol.errors import CellsyncError
+
+COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:purple")
+
+
+def series(journal: Journal, run_id: int) -> dict[str, Any]:
+    """The per-segment figures of a run, as plotted (also for tests and --json)."""
+    row = journal.run(run_id)
+    segs = journal.segments(run_id)
+    robots: dict[str, dict[int, tuple[float, float]]] = {}
+    for r in journal.robot_segments(run_id):
+        if r["ctl_started"] is not None and r["ctl_ended"] is not None:
+            robots.setdefault(r["robot"], {})[r["segment"]] = (r["ctl_started"], r["ctl_ended"])
+    gaps = {
+        name: {s: (t[0] - times[s - 1][1]) * 1000.0 for s, t in times.items() if s - 1 in times}
+        for name, times in robots.items()
+    }
+    metrics = row.metrics or {}
+    return {
+        "run": run_id, "outcome": row.outcome, "mode": row.mode,
+        "segment": [s["segment"] for s in segs],
+        "skew_ms": [s["skew_ms"] for s in segs],
+        "strain_mm": [s["strain_mm"] for s in segs],
+        "pause_ms": [s["pause_ms"] for s in segs],
+        "gap_ms": {n: sorted(g.items()) for n, g in gaps.items()},
+        "expected_strain_mm": metrics.get("expected_strain_mm"),
+    }  # fmt: skip
+
+
+def plot_run(journal: Journal, run_id: int, out: str | Path, tolerance_mm: float | None) -> Path:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")  # no display: files only
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise CellsyncError("plotting needs matplotlib: pip install 'cellsync[plot]'") from None
+    path = Path(out)
+    if path.suffix.lower() not in (".svg", ".png"):
+        raise CellsyncError(f"{path}: the plot is written as .svg or .png")
+    data = series(journal, run_id)
+    if not data["segment"]:
+        raise CellsyncError(f"run {run_id} has no segments in the journal")
+    seg = data["segment"]
+
+    def clean(values: list[float | None]) -> list[float]:
+        return [float("nan") if v is None else v for v in values]
+
+    fig, (a_skew, a_gap, a_strain, a_pause) = plt.subplots(4, 1, figsize=(10, 9), sharex=True)
+    a_skew.plot(seg, clean(data["skew_ms"]), ".", ms=3)
+    a_skew.set_ylabel("start skew (ms)")
+    for i, (name, pts) in enumerate(sorted(data["gap_ms"].items())):
+        if pts:
+            xs, ys = zip(*pts, strict=True)
+            a_gap.plot(xs, ys, ".", ms=3, color=COLOURS[i % len(COLOURS)], label=name)
+    a_gap.set_ylabel("idle gap (ms)")
+    a_gap.legend(loc="upper right")
+    a_strain.plot(seg, clean(data["strain_mm"]), ".", ms=3, color="tab:red")
+    if tolerance_mm is not None:
+        a_strain.axhline(tolerance_mm, color="k", lw=0.8, ls="--", label="linkage tolerance")
+    if data["expected_strain_mm"] is not None:
+        a_strain.axhline(data["expected_strain_mm"], color="tab:gray", lw=0.8, ls=":",
+                         label="expected (plan)")  # fmt: skip
+    a_strain.set_ylabel("strain (mm)")
+    a_strain.legend(loc="upper right")
+    a_pause.bar(seg, clean(data["pause_ms"]), width=1.0, color="tab:purple")
+    a_pause.set_ylabel("pause (ms)")
+    a_pause.set_xlabel("segment")
+    fig.suptitle(f"run {run_id} ({data['mode']}, {data['outcome']})")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
