@@ -37,7 +37,8 @@ class ProgressBar:
         self.progress = Progress(
             TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
             TextColumn("{task.fields[rate]} seg/s"), TimeRemainingColumn(),
-            TextColumn("skew {task.fields[skew]} ms"), TextColumn("strain {task.fields[strain]} mm"),
+            TextColumn("skew {task.fields[skew]} ms"),
+            TextColumn("strain {task.fields[strain]} mm"),
             TextColumn("pauses {task.fields[pauses]}"), console=self.console,
         )  # fmt: skip
         self.task: Any = None
@@ -46,8 +47,12 @@ class ProgressBar:
         kind = event.get("event")
         if kind == "start":
             self.task = self.progress.add_task(
-                f"run {event['run']} ({event['mode']})", total=event["segments"], rate="-", skew="-",
-                strain="-", pauses=0,
+                f"run {event['run']} ({event['mode']})",
+                total=event["segments"],
+                rate="-",
+                skew="-",
+                strain="-",
+                pauses=0,
             )
         elif kind == "segment" and self.task is not None:
             skew, strain = event.get("skew_ms"), event.get("strain_mm")

@@ -58,8 +58,8 @@ def register(cmds: Commands) -> None:
                             json_help)  # fmt: skip
     file_arg(b_carry, "--move", help="move file (default: the demo's bar, finely cut)")
     _controller_arg(b_carry)
-    b_soak = bench.command("soak", _bench_soak, "back-to-back carries of segments shorter "
-                           "than the scan, on the simulated cell: faults (target 0)", json_help)  # fmt: skip
+    soak_help = "back-to-back carries of segments shorter than the scan: faults (target 0)"
+    b_soak = bench.command("soak", _bench_soak, soak_help, json_help)
     b_soak.add_argument("--runs", type=int, default=20, help="carries (default 20)")
     b_soak.add_argument("--segments", type=int, default=2500,
                         help="segments per carry, at least (default 2500)")  # fmt: skip

@@ -286,7 +286,6 @@ async def bench_soak(runs: int, segments: int, controller: str = "vplus") -> dic
     Faults, with their messages; and the figures of the runs."""
     from gateway.run.carry import Carry, CarryOptions
     from gateway.run.errors import CarryFault
-
     from gateway.run.journal import Journal
 
     base = config_mod.load_default_sim()

@@ -92,13 +92,14 @@ async def test_status_shows_lines_caps_privilege_and_the_run(served: Served) -> 
     st = json.loads(out.stdout)
     assert st["privilege"] is None and st["run"] is None
     for r in st["robots"]:
-        assert r["lines"] == {"go": False, "done": False}
+        assert r["lines"] == {"go_a": False, "go_b": False, "done": False}
         assert r["jog_caps"] == {"mmps": 250.0, "degps": 60.0}
-    # the go line as the module holds it, whoever wrote it
-    served.sim.module.write_outputs(1, [True])
+    # the go lines as the module holds them, whoever wrote them: r2's B is output 3
+    served.sim.module.write_outputs(3, [True])
     st = json.loads((await cli(served, "status", "--json")).stdout)
-    assert {r["name"]: r["lines"]["go"] for r in st["robots"]} == {"r1": False, "r2": True}
-    served.sim.module.write_outputs(1, [False])
+    assert {r["name"]: (r["lines"]["go_a"], r["lines"]["go_b"]) for r in st["robots"]} == {
+        "r1": (False, False), "r2": (False, True)}  # fmt: skip
+    served.sim.module.write_outputs(3, [False])
     text = await cli(served, "status")
     assert text.returncode == 0 and "privilege: free" in text.stdout and "r2" in text.stdout
 

@@ -42,6 +42,10 @@ async def test_a_run_is_plotted_from_the_journal(tmp_path: Path) -> None:
         assert json.loads(proc.stdout) == {"ok": True, "run": result.run_id, "plot": str(out)}
         assert out.stat().st_size > 1000
     assert b"strain (mm)" in (tmp_path / "run.svg").read_bytes()
+    shown = json.loads(cellsync("runs", "show", str(result.run_id), "--state-dir",
+                                str(tmp_path), "--json").stdout)  # fmt: skip
+    for key in ("strain_mm_p50", "strain_mm_p99", "strain_mm_max", "pauses", "pause_ms_max"):
+        assert shown["metrics"][key] == result.metrics[key]
 
 
 def test_plot_run_names_what_is_wrong(tmp_path: Path) -> None:
