@@ -76,7 +76,7 @@ MAX_DURATION_S = 3600.0
 # The speed cap (plan): lowered in proportion to the strain's excess, with this margin, at
 # most this many times; below this speed a carry is no longer useful.
 CAP_MARGIN = 0.95
-CAP_STEPS = 6
+CAP_STEPS = 12
 MIN_USEFUL_SPEED_MMPS = 1.0
 
 
@@ -320,7 +320,8 @@ def plan(cell: CellConfig, req: CarryRequest) -> Plan:
         if strain <= s.linkage_tolerance_mm:
             break
         room = s.linkage_tolerance_mm - result.linkage_error_mm
-        speed *= CAP_MARGIN * room / (strain - result.linkage_error_mm)
+        # about in proportion (the strain is about speed times skew), by at least the margin
+        speed *= min(CAP_MARGIN, CAP_MARGIN * room / (strain - result.linkage_error_mm))
         if speed < MIN_USEFUL_SPEED_MMPS:
             break
         result = _plan_at(cell, replace(req, settings=replace(s, speed_mmps=speed)))

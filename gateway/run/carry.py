@@ -298,10 +298,34 @@ class Carry:
             t_begin = time.perf_counter()
 
             def journal_release(unit: int) -> None:  # after the engine's checks, before the write
-                for s in range((unit - 1) * block + 1, min(unit * block, n) + 1):
-                    self.journal.released(jid, start + s)
+                with self.journal.transaction():  # a block's segments: one commit
+                    for s in range((unit - 1) * block + 1, min(unit * block, n) + 1):
+                        self.journal.released(jid, start + s)
+
+            def journal_completed() -> None:
+                # Journalled once every robot's DONE (its own times and pose) is in: a line
+                # often confirms a segment before its DONE arrives, during the next one.
+                # Called right after each go write (the robots move meanwhile: none of it
+                # delays a release) and after the last unit.
+                ready = []
+                while confirmed and all(
+                    confirmed[0][0] in engine.dones[r] for r in engine.map.robots
+                ):
+                    ready.append(confirmed.pop(0))
+                if not ready:
+                    return
+                # their strains in one computation (a TIMED block's segments together, so
+                # a robot already in the next one while the other ends its own counts)
+                self._track.compute([s for s, _ in ready], engine, offsets)
+                with self.journal.transaction():
+                    for s, srec in ready:
+                        skew = self._record(jid, start, s, engine, srec, offsets)
+                        recorded.add(s)
+                        if skew is not None:
+                            self.last_skew_ms = skew
 
             engine.before_release = journal_release
+            engine.after_release = lambda unit: journal_completed()
             for j in range(1, units + 1):
                 segs = range((j - 1) * block + 1, min(j * block, n) + 1)
                 if self._stop_reason is not None:
@@ -315,16 +339,6 @@ class Carry:
                 deadline = float(durations[segs.start - 1 : segs.stop - 1].sum()) * DEADLINE_FACTOR
                 rec = await engine.step(j, deadline + DEADLINE_MARGIN_S)
                 confirmed.extend((s, rec) for s in segs)
-                # Journalled once every robot's DONE (its own times and pose) is in: a line
-                # often confirms a segment before its DONE arrives, during the next one.
-                while confirmed and all(
-                    confirmed[0][0] in engine.dones[r] for r in engine.map.robots
-                ):
-                    s, srec = confirmed.pop(0)
-                    skew = self._record(jid, start, s, engine, srec, offsets)
-                    recorded.add(s)
-                    if skew is not None:
-                        self.last_skew_ms = skew
                 for dl in downloads.values():
                     if not dl.complete:
                         await dl.top_up(segs.stop - 1)
@@ -339,6 +353,7 @@ class Carry:
                            "pauses": engine.pauses})  # fmt: skip
             # the last unit's reports (its line may have come first): every pose checked
             await engine.settle(self.cfg.link.read_timeout_s + self.options.line_lag_s)
+            journal_completed()
         except LockstepFault as exc:
             outcome, fault_text = Outcome.FAULT, str(exc)
             fault_segment = start + min(exc.segment * block, n)
@@ -416,6 +431,7 @@ class Carry:
         whole = len(starts) == len(engine.map.robots)
         skew = (max(starts) - min(starts)) * 1000.0 if whole else None
         strain = self._track.strain(s, starts) if whole else None
+        strain = round(strain, 5) if strain is not None else None
         unit = -(-s // engine.block)
         first_of_unit = (unit - 1) * engine.block + 1 == s
         pause = rec.pause_s * 1000.0 if first_of_unit else 0.0
@@ -454,7 +470,7 @@ class Carry:
                               checkpoints)  # fmt: skip
         out.update(metrics.strain(self._track.strains))
         out.update(pauses=engine.pauses, pause_ms_max=round(engine.pause_max_s * 1000.0, 1),
-                   audits=engine.audits, speed_mmps=round(the_plan.speed_mmps, 3),
+                   audits=engine.audits, audit_holds=engine.audit_holds, speed_mmps=round(the_plan.speed_mmps, 3),
                    expected_strain_mm=round(the_plan.expected_strain_mm, 4),
                    assumed_skew_ms=round(the_plan.assumed_skew_s * 1000.0, 3))  # fmt: skip
         return out
@@ -480,14 +496,30 @@ class _Track:
         }  # fmt: skip
         return cls(pts, durations, pairs)
 
+    def compute(self, segments: Sequence[int], engine: Lockstep,
+                offsets: Mapping[str, float]) -> None:  # fmt: skip
+        """The strains of consecutive segments whose every DONE is in, in one computation
+        over their motion together, from each robot's reported starts (gateway clock)."""
+        lo, hi = segments[0], segments[-1]
+        starts = np.array([
+            [engine.dones[r][s].started - offsets.get(r, 0.0) for s in range(lo, hi + 1)]
+            for r in engine.map.robots
+        ])  # fmt: skip
+        values = strain_mod.segment_strain(
+            self.points[:, lo - 1 : hi + 1], starts, self.durations[lo - 1 : hi], self.pairs
+        )
+        for s, v in zip(range(lo, hi + 1), values, strict=True):
+            self.strains[s] = float(v)
+
     def strain(self, s: int, starts: Sequence[float]) -> float:
-        """Segment s's strain from each robot's start of it (the gateway's clock)."""
-        value = float(strain_mod.segment_strain(
-            self.points[:, s - 1 : s + 1], np.asarray(starts, dtype=float)[:, None],
-            self.durations[s - 1 : s], self.pairs,
-        )[0])  # fmt: skip
-        self.strains[s] = value
-        return round(value, 5)
+        """Segment s's strain: computed with its neighbours (compute), or alone from each
+        robot's start of it (the gateway's clock)."""
+        if s not in self.strains:
+            self.strains[s] = float(strain_mod.segment_strain(
+                self.points[:, s - 1 : s + 1], np.asarray(starts, dtype=float)[:, None],
+                self.durations[s - 1 : s], self.pairs,
+            )[0])  # fmt: skip
+        return self.strains[s]
 
 
 def _downloads(the_plan: Plan, planned: Mapping[str, NDArray[np.float64]],

@@ -5,11 +5,14 @@ has 1 ms resolution, and the simulated V+ reads the instant of the 1 ms slice th
 task runs in. The reading happened before the PONG left, so before the gateway received
 it at t1: each round trip gives a lower bound, ``pong - t1 <= offset``, that holds
 whatever the tick and however late the controller answered. The bound is tight when the
-tick came just before the reply left; over many round trips at unrelated phases the
-largest bound approaches the offset from below, to within the reply's one-way trip
-(about half the shortest round trip, which is added back). The midpoint of one round
-trip, the usual estimate, is off by up to a whole tick here: a millisecond, the size of
-the skews being measured.
+reply left just after the tick it read; over many round trips at unrelated phases the
+largest bound approaches the offset from below, to within the controller's shortest time
+from its tick to the reply reaching the gateway (about a slice on the simulated V+, which
+reads a request at the start of its next cycle). That remainder is alike for two
+controllers running the same programs, so the skew between them, what the offsets are
+for, keeps little of it. The midpoint of a round trip, the usual estimate, assumes a
+reply halfway: a V+ server task that reads requests once per 16 ms cycle answers late in
+the round trip, and the midpoint is then off by up to 8 ms.
 """
 
 from __future__ import annotations
@@ -31,4 +34,4 @@ async def offset(link: ControllerLink, samples: int = OFFSET_SAMPLES) -> tuple[f
         t1 = time.perf_counter()
         bound = max(bound, pong.time - t1)
         rtt = min(rtt, t1 - t0)
-    return bound + rtt / 2.0, rtt
+    return bound, rtt

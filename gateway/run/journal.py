@@ -178,7 +178,34 @@ class Journal:
         except (sqlite3.Error, OSError) as exc:
             raise JournalFailed(f"the journal {self.path} failed ({what}): {exc}") from exc
 
+    @contextlib.contextmanager
+    def _rolled_back_on_error(self, own: bool) -> Iterator[None]:
+        try:
+            yield
+        except BaseException:
+            if own and self._db.in_transaction:
+                with contextlib.suppress(sqlite3.Error):
+                    self._db.execute("ROLLBACK")
+            raise
+
+    @contextlib.contextmanager
+    def transaction(self) -> Iterator[None]:
+        """Several writes as one transaction: one commit (a TIMED block's segments)."""
+        with self._failing("transaction"):
+            self._db.execute("BEGIN")
+        try:
+            yield
+        except BaseException:
+            if self._db.in_transaction:
+                with contextlib.suppress(sqlite3.Error):
+                    self._db.execute("ROLLBACK")
+            raise
+        with self._failing("commit"):
+            self._db.execute("COMMIT")
+
     def _tx(self, sql: str, args: tuple[object, ...]) -> sqlite3.Cursor:
+        if self._db.in_transaction:  # part of the caller's (transaction())
+            return self._db.execute(sql, args)
         with self._db:  # one transaction
             return self._db.execute(sql, args)
 
@@ -216,8 +243,12 @@ class Journal:
         self, run_id: int, segment: int, skew_ms: float | None,
         robots: list[RobotDone], strain_mm: float | None = None, pause_ms: float | None = None,
     ) -> None:  # fmt: skip
-        """Segment done on every robot."""
-        with self._failing("completed"), self._db:
+        """Segment done on every robot: its row and every robot's, in one transaction
+        (the caller's, when it has one open)."""
+        own = not self._db.in_transaction
+        with self._failing("completed"), self._rolled_back_on_error(own):
+            if own:
+                self._db.execute("BEGIN")
             self._db.execute(
                 "UPDATE segments SET completed_at = ?, skew_ms = ?, strain_mm = ?, pause_ms = ? "
                 "WHERE run_id = ? AND segment = ?",
@@ -229,6 +260,8 @@ class Journal:
                 [(run_id, segment, r, at, via, t0, t1, *(pose or (None,) * 4))
                  for r, at, via, t0, t1, pose in robots],
             )  # fmt: skip
+            if own:
+                self._db.execute("COMMIT")
 
     def robot_done(
         self, run_id: int, segment: int, robot: str, ctl: tuple[float, float] | None,

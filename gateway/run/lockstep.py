@@ -21,11 +21,14 @@ be moving: with two levels, a line that lags behind a TCP DONE for k still shows
 parity(k-1), which equals parity(k+1), and a bare level would "confirm" k+1 before it ran.
 A change with no segment released is a fault (a wrong-parity line).
 
-Where a line's level is definite, it is checked as a level: when every robot has
-reported segment j and stands still, each done line must show parity(j) within the line
-lag (a scan to publish it, and the module). That audit runs before a release about every
-AUDIT_PERIOD_S, each time at the other level than the last (a line stuck at either level
-fails within two), and at the end of the run; a line that fails it is stuck (or wired to
+Every AUDIT_PERIOD_S the lines are audited. A line whose count has followed its robot's
+reports to within one segment is alive: that passes, with no hold. A line further behind
+(stuck, or skipping the changes of segments shorter than the scan) is checked as a level
+where its level is definite: every robot has reported segment j and stands still, so each
+done line must show parity(j) within the line lag (a scan to publish it, and the module).
+That audit at rest holds the release until the line shows it (a scan at most), each time
+at the other level than the last (a line stuck at either level fails within two), and
+runs once more at the end of the run; a line that fails it is stuck (or wired to
 something else). Segments shorter than the scan cannot fault it: a robot at rest has
 published its level, whatever happened between.
 
@@ -176,6 +179,9 @@ class Lockstep:
         self._link_problem: tuple[str, str] | None = None
         # called with each unit just before its go write (the journal records the release)
         self.before_release: Callable[[int], None] | None = None
+        # called with each unit right after its go write was answered, while the robots
+        # move (the journal records what completed before it, off the release's path)
+        self.after_release: Callable[[int], None] | None = None
         # the unit a bad report concerns: the fault names it, not the unit being released
         self._problem_unit: int | None = None
         self._current: SegmentRecord | None = None
@@ -183,7 +189,8 @@ class Lockstep:
         self._undo: list[Callable[[], None]] = []
         self.pauses = 0  # releases held for a slow link's reports (longer than PAUSE_MIN_S)
         self.pause_max_s = 0.0
-        self.audits = 0
+        self.audits = 0  # audits of the lines, before releases and at the end
+        self.audit_holds = 0  # of them, those at rest that held a release
         self._audited_at = -float("inf")
         self._audited_level: bool | None = None
         self.audit_period = AUDIT_PERIOD_S
@@ -264,12 +271,20 @@ class Lockstep:
         paused = await self._reports_in(k)
         self._check_links(k)  # a report that came in meanwhile, checked
         audited = False
-        # Due once a period has passed, at a level unlike the last audit's: a line stuck
-        # at either level fails the next audit, whatever the rhythm of the segments.
-        due = self.clock() - self._audited_at >= self.audit_period
-        if self.links and k > 1 and due and parity(k - 1) != self._audited_level:
-            await self.audit(k, k - 1)
-            audited = True
+        if self.links and k > 2 and self.clock() - self._audited_at >= self.audit_period:
+            if all(st.line_seen >= k - 2 for st in self._robots.values()):
+                # Every line has followed its reports to within one segment (its count
+                # can only lag): it is alive, and that is the audit, with no hold.
+                self._audited_at = self.clock()
+                self.audits += 1
+                audited = True
+            elif parity(k - 1) != self._audited_level:
+                # A line behind (stuck, or short segments skipping its changes): audit it
+                # at rest, at the other level than the last audit at rest (a line stuck at
+                # either level fails within two).
+                await self.audit(k, k - 1)
+                self.audit_holds += 1
+                audited = True
         if self.before_release is not None:
             self.before_release(k)  # the journal: released, before the go line changes
         rec = SegmentRecord(segment=k, pause_s=paused, audited=audited)
@@ -286,6 +301,8 @@ class Lockstep:
         except IoError as exc:
             raise self._stop(k, f"I/O module: go write failed: {exc}") from None
         rec.go_acked_at = clock()  # (a TCP DONE that beat it is in done_at already: rec is current)
+        if self.after_release is not None:
+            self.after_release(k)
         while len(rec.done_at) < len(self._robots):
             self._check_links(k)
             now = clock()

@@ -289,6 +289,11 @@ async def bench_soak(runs: int, segments: int, controller: str = "vplus") -> dic
     from gateway.run.journal import Journal
 
     base = config_mod.load_default_sim()
+    # The simulated module answers from this process's own loop, beside two interpreted
+    # controllers for many minutes: a garbage collection pause can exceed a real module's
+    # 50 ms. Its deadline here is the tests' (0.5 s); the soak is about the handshake.
+    assert base.io is not None
+    base = replace(base, io=replace(base.io, timeout_s=SOAK_IO_TIMEOUT_S))
     move = soak_move(segments)
     faults: list[str] = []
     figures: list[dict[str, Any]] = []
@@ -325,6 +330,9 @@ async def bench_soak(runs: int, segments: int, controller: str = "vplus") -> dic
         "strain_mm_max": worst("strain_mm_max"), "audits_per_run": worst("audits"),
         "seconds": round(time.perf_counter() - t0, 1), "controller": controller,
     }  # fmt: skip
+
+
+SOAK_IO_TIMEOUT_S = 0.5
 
 
 def soak_move(segments: int) -> str:

@@ -59,7 +59,7 @@ def test_segments_record_release_then_each_robots_completion(journal: Journal) -
     journal.released(rid, 1)
     assert journal.segments(rid) == [
         {"segment": 1, "released_at": pytest.approx(journal.segments(rid)[0]["released_at"]),
-         "completed_at": None, "skew_ms": None}
+         "completed_at": None, "skew_ms": None, "strain_mm": None, "pause_ms": None}
     ]  # fmt: skip
     journal.completed(rid, 1, 0.8, [RobotDone("r1", 1.0, DoneVia.LINE, 10.0, 10.5, POSE),
                                     RobotDone("r2", 1.1, DoneVia.TCP, 11.0, 11.5, POSE)])  # fmt: skip

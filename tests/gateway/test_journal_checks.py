@@ -16,6 +16,7 @@ import pytest
 
 from gateway.run import journal as journal_module
 from gateway.run.journal import (
+    SCHEMA,
     Journal,
     JournalError,
     JournalFailed,
@@ -80,9 +81,11 @@ def test_a_completion_records_every_robot_column(journal: Journal) -> None:
     journal.released(rid, 1)
     t = time.time()
     journal.completed(rid, 1, 1.25, [RobotDone("r1", 3.5, DoneVia.LINE, 10.0, 10.5, POSE),
-                                     RobotDone("r2", 3.75, DoneVia.TCP, None, None, None)])  # fmt: skip
+                                     RobotDone("r2", 3.75, DoneVia.TCP, None, None, None)],
+                      0.0125, 300.5)  # fmt: skip
     (seg,) = rows(journal, "SELECT * FROM segments")
     assert seg["skew_ms"] == 1.25 and seg["run_id"] == rid and seg["segment"] == 1
+    assert (seg["strain_mm"], seg["pause_ms"]) == (0.0125, 300.5)
     assert t <= seg["completed_at"] <= time.time()  # type: ignore[operator]
     assert seg["released_at"] <= seg["completed_at"]  # type: ignore[operator]
     got = rows(journal, "SELECT * FROM robot_segments ORDER BY robot")
@@ -161,7 +164,8 @@ def test_segments_read_back_in_order_of_their_number(journal: Journal) -> None:
     journal.released(other, 7)
     got = journal.segments(rid)
     assert [s["segment"] for s in got] == [1, 2, 3]
-    assert set(got[0]) == {"segment", "released_at", "completed_at", "skew_ms"}
+    assert set(got[0]) == {"segment", "released_at", "completed_at", "skew_ms", "strain_mm",
+                           "pause_ms"}  # fmt: skip
 
 
 def test_the_last_completed_segment_is_each_robots_highest(journal: Journal) -> None:
@@ -318,5 +322,50 @@ def test_the_journal_makes_its_directories(tmp_path: Path) -> None:
     j = Journal(tmp_path / "a" / "b" / "journal.sqlite3")
     try:
         assert j.path.exists()
+    finally:
+        j.close()
+
+
+def test_a_transaction_commits_its_writes_at_once_or_none(journal: Journal) -> None:
+    rid = start(journal)
+    journal.released(rid, 1)
+    journal.released(rid, 2)
+    done = [RobotDone("r1", 1.0, DoneVia.TCP, 1.0, 2.0, POSE)]
+    with journal.transaction():
+        journal.completed(rid, 1, 0.5, done)
+        other = sqlite3.connect(journal.path)  # another reader sees nothing yet
+        assert other.execute("SELECT COUNT(*) FROM robot_segments").fetchone() == (0,)
+        journal.completed(rid, 2, 0.5, done)
+    assert other.execute("SELECT COUNT(*) FROM robot_segments").fetchone() == (2,)
+    journal.released(rid, 3)
+    with pytest.raises(RuntimeError), journal.transaction():
+        journal.completed(rid, 3, 0.5, done)
+        journal.released(rid, 4)
+        raise RuntimeError("between two writes")
+    assert other.execute("SELECT completed_at FROM segments WHERE segment = 3").fetchone() == (
+        None,)  # fmt: skip
+    assert other.execute("SELECT COUNT(*) FROM segments WHERE segment = 4").fetchone() == (0,)
+    with journal.transaction():  # releases too: one commit for a block's
+        journal.released(rid, 4)
+        journal.released(rid, 5)
+        assert other.execute("SELECT COUNT(*) FROM segments").fetchone() == (3,)
+    assert other.execute("SELECT COUNT(*) FROM segments").fetchone() == (5,)
+    other.close()
+
+
+def test_a_journal_from_before_the_strain_columns_gains_them(tmp_path: Path) -> None:
+    path = tmp_path / "old.sqlite3"
+    with sqlite3.connect(path) as db:
+        db.executescript(SCHEMA.replace(
+            "    strain_mm REAL,                  -- the grasps' worst distance error during it\n"
+            "    pause_ms REAL,                   -- its release waited this long for a slow link\n",
+            ""))  # fmt: skip
+        assert "strain_mm" not in {r[1] for r in db.execute("PRAGMA table_info(segments)")}
+    j = Journal(path)
+    try:
+        rid = start(j)
+        j.released(rid, 1)
+        j.completed(rid, 1, 0.5, [], 0.01, 0.0)
+        assert j.segments(rid)[0]["strain_mm"] == 0.01
     finally:
         j.close()

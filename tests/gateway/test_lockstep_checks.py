@@ -335,28 +335,35 @@ async def test_a_done_line_alone_completes_a_segment(rig: Rig) -> None:
 
 
 async def test_a_stuck_line_is_found_by_the_audit_at_rest(rig: Rig) -> None:
-    """The lines are audited before every release here (period 0): r1's line stuck at
-    segment 1's level passes segment 2 (TCP completes it), and the audit before the
-    release of 3 finds r1 still, reported done with 2, its line showing segment 1."""
-    await rig.arm()
+    """Audits at every release here (period 0): r1's line stuck at segment 1's level
+    passes while its count is within one segment of TCP's; then it is audited at rest,
+    at alternating levels, and the audit at an even segment (the other level) finds r1
+    still, reported done, its line showing the segment before."""
+    n = 8
+    await rig.arm(segments=n)
     rig.engine.audit_period = 0.0
     await rig.engine.step(1, DEADLINE)
     assert rig.sim.module is not None
     line = rig.cfg.robot("r1").io
     assert line is not None
     rig.sim.module.stick_input(line.done, True)  # stays at segment 1's level
-    rec = await rig.engine.step(2, DEADLINE)
-    assert rec.done_via["r1"] is DoneVia.TCP
-    t0 = time.perf_counter()
-    fault = await refused(rig, 3)
-    took = time.perf_counter() - t0
-    assert (fault.segment, fault.robot) == (3, "r1")
-    assert re.fullmatch(
-        r"done line stuck: the controller reported segment 2 done \d+ ms ago and stands "
-        r"still, and its done line still shows segment 1's parity after 100 ms",
+    fault = None
+    for k in range(2, n + 1):
+        try:
+            await rig.engine.step(k, DEADLINE)
+        except LockstepFault as exc:
+            fault = exc
+            break
+    assert fault is not None and fault.robot == "r1"
+    m = re.fullmatch(
+        r"done line stuck: the controller reported segment (\d+) done \d+ ms ago and stands "
+        r"still, and its done line still shows segment (\d+)'s parity after 100 ms",
         fault.reason,
-    ), fault.reason
-    assert rig.engine.line_lag <= took < rig.engine.line_lag + 0.25
+    )
+    assert m is not None, fault.reason
+    reported, shown = int(m[1]), int(m[2])
+    assert reported % 2 == 0 and shown == reported - 1  # the other level than the stuck one
+    assert fault.segment == reported + 1 <= 7  # within two audits at rest
 
 
 async def test_the_audit_runs_at_least_every_period(rig: Rig) -> None:
