@@ -470,7 +470,8 @@ class Carry:
                               checkpoints)  # fmt: skip
         out.update(metrics.strain(self._track.strains))
         out.update(pauses=engine.pauses, pause_ms_max=round(engine.pause_max_s * 1000.0, 1),
-                   audits=engine.audits, audit_holds=engine.audit_holds, speed_mmps=round(the_plan.speed_mmps, 3),
+                   audits=engine.audits, audit_holds=engine.audit_holds,
+                   speed_mmps=round(the_plan.speed_mmps, 3),
                    expected_strain_mm=round(the_plan.expected_strain_mm, 4),
                    assumed_skew_ms=round(the_plan.assumed_skew_s * 1000.0, 3))  # fmt: skip
         return out

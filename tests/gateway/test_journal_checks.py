@@ -338,10 +338,15 @@ def test_a_transaction_commits_its_writes_at_once_or_none(journal: Journal) -> N
         journal.completed(rid, 2, 0.5, done)
     assert other.execute("SELECT COUNT(*) FROM robot_segments").fetchone() == (2,)
     journal.released(rid, 3)
-    with pytest.raises(RuntimeError), journal.transaction():
-        journal.completed(rid, 3, 0.5, done)
-        journal.released(rid, 4)
-        raise RuntimeError("between two writes")
+
+    def interrupted() -> None:
+        with journal.transaction():
+            journal.completed(rid, 3, 0.5, done)
+            journal.released(rid, 4)
+            raise RuntimeError("between two writes")
+
+    with pytest.raises(RuntimeError):
+        interrupted()
     assert other.execute("SELECT completed_at FROM segments WHERE segment = 3").fetchone() == (
         None,)  # fmt: skip
     assert other.execute("SELECT COUNT(*) FROM segments WHERE segment = 4").fetchone() == (0,)
