@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from gateway import config
 from tests.support import cellsync
 
 SHIPPED = sorted(str(p) for p in Path("protocol/vplus").glob("*.v2"))
@@ -57,6 +58,22 @@ def test_export_fills_one_robots_configuration_from_the_cell_file(tmp_path: Path
     assert cellsync("vplus", "check", str(target)).returncode == 0
     bad = cellsync("vplus", "export", "--robot", "r9", "-o", str(tmp_path / "x.v2"))
     assert bad.returncode != 0 and "r9" in bad.stdout + bad.stderr
+
+
+def test_export_writes_the_go_lines_and_their_kind(tmp_path: Path) -> None:
+    sim = (Path(config.__file__).parent / "examples" / "sim-cell.toml").read_text()
+    regular = tmp_path / "regular.toml"
+    regular.write_text(sim.replace('go_inputs = [1001, 1002], go_kind = "fast"',
+                                   'go_inputs = [1005, 1007], go_kind = "regular"'))  # fmt: skip
+    for cell, want in ((None, ("1001", "1002", "-1")), (regular, ("1005", "1007", "0"))):
+        target = tmp_path / "r1.v2"
+        args = ["vplus", "export", "--robot", "r1", "-o", str(target)]
+        out = cellsync(*args, *(["--config", str(cell)] if cell else []))
+        assert out.returncode == 0, out.stdout + out.stderr
+        text = target.read_text()
+        a, b, fast = want
+        assert f"cs.go.a = {a} " in text and f"cs.go.b = {b} " in text
+        assert f"cs.go.fast = {fast} " in text and "cs.done.out = 1 " in text
 
 
 def test_constructs_of_public_v_plus_code_parse_and_check() -> None:
