@@ -17,10 +17,10 @@ from gateway.errors import ConfigError
 
 EXAMPLES = Path(config.__file__).parent / "examples"
 # Keys the cell file knows, so that fuzzed edits reach the checks and not only "unknown key"
-KEYS = ["name", "expected_skew_ms", "pose_tolerance_mm", "read_timeout_s", "backend", "host",
+KEYS = ["name", "go_kind", "go_inputs", "pose_tolerance_mm", "read_timeout_s", "backend", "host",
         "port", "timeout_ms", "device_id", "base", "arm", "io", "go", "done", "home",
         "capacity", "scan_period_s", "a1", "joint_min", "joint_max", "group", "listen",
-        "token_file"]  # fmt: skip
+        "token_file", "done_output", "angular_accel"]  # fmt: skip
 
 GOOD = """
 [cell]
