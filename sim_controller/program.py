@@ -105,6 +105,7 @@ class ControllerProgram:
         self._done_level = False
         self._segment_started = 0.0
         self._block_start: float | None = None  # controller time a TIMED block began
+        self._block_t = 0.0  # the computed start of the block's current segment
         self._segment_end = 0.0  # loop time the current segment's motion ends
         self._rng = random.Random(spec.seed)
         # Separate controllers scan at unrelated instants: each its own phase.
@@ -421,19 +422,22 @@ class ControllerProgram:
         if run.trigger is Trigger.TIMED:
             # as cs.block reports a block (PROTOCOL.md 6.7): at its end, a DONE per segment,
             # times from the block's start and the durations, the pose after the block
+            # A DONE per segment as it ends (cs.block): times from the block's start and
+            # the durations; inside the block the point it went to, at its end the pose.
             if self._block_start is None:
-                self._block_start = self._segment_started
+                self._block_start = self._block_t = self._segment_started
+            dur = run.points[k].duration if k in run.points else 0.0
+            pt = run.points.get(k)
+            x, y, z, yaw = (p[0] + self.misreport_mm, p[1], p[2], p[3]) if block_end or pt is None \
+                else (pt.x, pt.y, pt.z, pt.yaw)  # fmt: skip
+            self._emit(m.Done(
+                run=run.run_id, segment=k, started=round(self._block_t, 4),
+                ended=round(self._block_t + dur, 4), x=x, y=y, z=z, yaw=yaw,
+            ))  # fmt: skip
+            self._block_t += dur
             if block_end:
-                t = self._block_start
                 first = (_unit(run, k) - 1) * run.block + 1
                 for s in range(first, k + 1):
-                    dur = run.points[s].duration if s in run.points else 0.0
-                    self._emit(m.Done(
-                        run=run.run_id, segment=s, started=round(t, 4),
-                        ended=round(t + dur, 4), x=p[0] + self.misreport_mm, y=p[1], z=p[2],
-                        yaw=p[3],
-                    ))  # fmt: skip
-                    t += dur
                     run.points.pop(s - 1, None)  # the block's slots are free once it ends
                 self._block_start = None
         else:

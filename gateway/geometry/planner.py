@@ -320,7 +320,10 @@ def plan(cell: CellConfig, req: CarryRequest) -> Plan:
         if strain <= s.linkage_tolerance_mm:
             break
         room = s.linkage_tolerance_mm - result.linkage_error_mm
-        # about in proportion (the strain is about speed times skew), by at least the margin
+        # From the speed the grasps actually reach (accelerations may hold them below the
+        # requested one), about in proportion (the strain is about speed times skew), by
+        # at least the margin.
+        speed = min(speed, result.max_grasp_speed)
         speed *= min(CAP_MARGIN, CAP_MARGIN * room / (strain - result.linkage_error_mm))
         if speed < MIN_USEFUL_SPEED_MMPS:
             break

@@ -259,6 +259,7 @@ class Carry:
             io, iomap, run_id=ctl_run, links=cell.links, io_timeout_s=self.cfg.io.timeout_s,
             poll_interval_s=self.cfg.io.poll_interval_s, line_lag_s=self.options.line_lag_s,
             block=block, planned=planned, pose_tolerance_mm=self.cfg.pose_tolerance_mm,
+            scan_s=max(r.io.scan_period_s for r in self.cfg.robots if r.io is not None),
         )  # fmt: skip
         engine.last_segment = n
         self._track = _Track.of(self.cfg, iomap.robots, planned, durations)

@@ -30,7 +30,10 @@ That audit at rest holds the release until the line shows it (a scan at most), e
 at the other level than the last (a line stuck at either level fails within two), and
 runs once more at the end of the run; a line that fails it is stuck (or wired to
 something else). Segments shorter than the scan cannot fault it: a robot at rest has
-published its level, whatever happened between.
+published its level, whatever happened between. With the controllers' scan known, an
+audit also faults a line that fell two behind over units each longer than two scans: a
+line skips a change only when two dones fall within one scan, so that one is stuck at
+whichever level.
 
 A slow link is a pause, not a fault. Nothing is released before every robot's TCP DONE
 of the previous segment is in (its pose is checked first): while a link is alive the
@@ -87,6 +90,9 @@ AUDIT_PERIOD_S = 1.0
 # A release held longer than this for a robot's TCP DONE (its line already showed it) is
 # counted as a pause: a slow link. Shorter waits are the normal race of line and report.
 PAUSE_MIN_S = 0.01
+# Beyond two scans, what a unit must last for its done line's change to be sure to show:
+# the module's update and the engine's polls between them.
+ALIAS_MARGIN_S = 0.01
 
 
 class LockstepFault(CellsyncError):
@@ -149,6 +155,7 @@ class Lockstep:
         clock: Callable[[], float] = time.perf_counter,
         planned: Mapping[str, NDArray[np.float64]] | None = None,
         pose_tolerance_mm: float | None = None,
+        scan_s: float | None = None,
     ) -> None:
         self.io = io
         self.map = iomap
@@ -194,6 +201,10 @@ class Lockstep:
         self._audited_at = -float("inf")
         self._audited_level: bool | None = None
         self.audit_period = AUDIT_PERIOD_S
+        # The controllers' slowest I/O scan (None: unknown). A line can skip a change only
+        # when two dones fall within one scan: with the scan known, a line that fell two
+        # behind over units each longer than two scans did not skip them; it is stuck.
+        self.scan = scan_s
         for name, link in self.links.items():
             self._undo.append(link.add_listener(functools.partial(self._on_message, name)))
             self._undo.append(link.add_state_listener(functools.partial(self._on_link, name)))
@@ -418,6 +429,8 @@ class Lockstep:
                 )
             if self.poll_interval > 0:
                 await asyncio.sleep(self.poll_interval)  # pacing between polls
+        if self.scan is not None:
+            self._no_skipping(k, reported)
         now = self.clock()
         for name in self.map.robots:
             st = self._robots[name]
@@ -452,6 +465,35 @@ class Lockstep:
                 st.line_seen = nxt
                 if nxt == k and name not in rec.done_at:
                     rec.done_at[name], rec.done_via[name] = now, DoneVia.LINE
+
+    def _no_skipping(self, k: int, reported: int) -> None:
+        """A line whose count is two or more behind, where every unit it missed lasted
+        longer than two scans (reported start to end): it cannot have skipped them."""
+        assert self.scan is not None
+        least = 2.0 * self.scan + ALIAS_MARGIN_S
+        for name in self.map.robots:
+            st = self._robots[name]
+            if st.line_seen >= reported - 1:
+                continue
+            units = range(st.line_seen + 1, reported + 1)
+            spans = [self._unit_span(name, u) for u in units]
+            if all(sp is not None and sp > least for sp in spans):
+                shortest = min(sp for sp in spans if sp is not None)
+                raise self._stop(
+                    k,
+                    f"done line stuck: it has not followed segments {units.start} to "
+                    f"{units.stop - 1}, each at least {1000 * shortest:.0f} ms long, more than "
+                    f"two scans of {1000 * self.scan:g} ms (a line cannot skip those)",
+                    name,
+                )
+
+    def _unit_span(self, robot: str, unit: int) -> float | None:
+        """How long a unit lasted on a robot, by its reports (None: not reported)."""
+        seen = self.dones[robot]
+        first, last = (unit - 1) * self.block + 1, self._unit_end(unit)
+        if first not in seen or last not in seen:
+            return None
+        return seen[last].ended - seen[first].started
 
     def _unit_end(self, unit: int) -> int:
         """The last segment of a unit (a segment, or a TIMED block)."""

@@ -860,3 +860,42 @@ async def test_with_lines_alone_the_pause_between_polls_paces_the_step(rig: Rig)
     assert rec.done_via == {"r1": DoneVia.LINE, "r2": DoneVia.LINE}
     assert 2 <= rec.reads <= 3
     assert took < 0.3 * (rec.reads - 1) + 0.25
+
+
+async def test_a_line_two_behind_over_segments_longer_than_two_scans_is_stuck(rig: Rig) -> None:
+    """The scan known (16 ms): r1's line stuck at segment 1's level is audited at rest
+    before segment 4 at the level it is stuck at, and passes the level; but it has not
+    followed segments 2 and 3, each 100 ms, far more than two scans: a line cannot skip
+    those, so it is stuck (at whichever level)."""
+    rig.new_engine(scan_s=0.016)
+    await rig.arm(durations={(r, k): 0.1 for r in ("r1", "r2") for k in range(1, SEGMENTS + 1)})
+    rig.engine.audit_period = 0.0
+    await rig.engine.step(1, DEADLINE)
+    assert rig.sim.module is not None
+    line = rig.cfg.robot("r1").io
+    assert line is not None
+    rig.sim.module.stick_input(line.done, True)
+    for k in (2, 3):
+        await rig.engine.step(k, DEADLINE)
+    fault = await refused(rig, 4)
+    assert (fault.segment, fault.robot) == (4, "r1")
+    assert re.fullmatch(
+        r"done line stuck: it has not followed segments 2 to 3, each at least \d+ ms long, "
+        r"more than two scans of 16 ms \(a line cannot skip those\)",
+        fault.reason,
+    ), fault.reason
+
+
+async def test_without_the_scan_a_line_two_behind_is_resynchronised(rig: Rig) -> None:
+    """The same stuck line, the scan unknown: the audit at the stuck level passes and the
+    count catches up (the next audit, at the other level, finds it)."""
+    await rig.arm(durations={(r, k): 0.1 for r in ("r1", "r2") for k in range(1, SEGMENTS + 1)})
+    rig.engine.audit_period = 0.0
+    await rig.engine.step(1, DEADLINE)
+    assert rig.sim.module is not None
+    line = rig.cfg.robot("r1").io
+    assert line is not None
+    rig.sim.module.stick_input(line.done, True)
+    for k in (2, 3, 4):
+        await rig.engine.step(k, DEADLINE)
+    assert rig.engine._robots["r1"].line_seen == 3  # resynchronised by the audit before 4

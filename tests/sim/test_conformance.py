@@ -146,7 +146,9 @@ async def test_both_controllers_report_a_timed_block_alike() -> None:
     vplus = await _timed_dones(Implementation.VPLUS)
     assert vplus == model
     assert [d[2] for d in vplus] == ["1", "2", "3", "4", "5", "6"]
-    assert len({d[5] for d in vplus[:3]}) == 1  # the pose after the block, for each of it
+    # inside the block each DONE carries the point it went to (points 1, 2: y 273, 271), the
+    # block's last the pose after it (point 3: y 269)
+    assert [d[5] for d in vplus[:3]] == ["273.000", "271.000", "269.000"]
 
 
 async def _estop_story(impl: Implementation) -> list[tuple[str, ...]]:

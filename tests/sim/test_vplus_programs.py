@@ -164,7 +164,11 @@ async def test_stop_inside_a_timed_block_starts_no_more_of_it(start: Start, whic
     await _timed_run(client, 12, 10)
     release(ctl, 1)  # block 1 (segments 1-10)
     await ctl.wait_until(lambda: ctl.hw.robot.motions >= 2, timeout=3)
-    assert await client.ask("STOP 6") == "OK 6"
+    client.send("STOP 6")
+    reply = await client.line()
+    while reply.startswith("DONE "):  # the block's segments report as they end
+        reply = await client.line()
+    assert reply == "OK 6"
     at_stop = ctl.hw.robot.motions
     await ctl.wait_until(lambda: not ctl.arm.moving() and ctl.program.run is not None, 2)
     await asyncio.sleep(0.4)  # four segments' time: any further motion would have begun
