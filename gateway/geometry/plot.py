@@ -8,6 +8,7 @@ an optional extra (`pip install cellsync[plot]`), imported only here, only when 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -20,18 +21,26 @@ from protocol.errors import CellsyncError
 COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:purple")
 
 
-def plot(cell: CellConfig, plan: Plan, out: str | Path, title: str = "") -> Path:
+def pyplot(out: str | Path) -> tuple[Any, Path]:
+    """matplotlib's pyplot, without a display, and the output path checked: the `plot`
+    extra is imported only here, only when a plot is asked for."""
     try:
         import matplotlib
 
         matplotlib.use("Agg")  # no display: files only
         import matplotlib.pyplot as plt
-        from matplotlib.patches import Circle
     except ImportError:
         raise CellsyncError("plotting needs matplotlib: pip install 'cellsync[plot]'") from None
     path = Path(out)
     if path.suffix.lower() not in (".svg", ".png"):
         raise CellsyncError(f"{path}: the plot is written as .svg or .png")
+    return plt, path
+
+
+def plot(cell: CellConfig, plan: Plan, out: str | Path, title: str = "") -> Path:
+    plt, path = pyplot(out)
+    from matplotlib.patches import Circle
+
     fig, ax = plt.subplots(figsize=(9, 7))
     for i, rp in enumerate(plan.robots):
         colour = COLOURS[i % len(COLOURS)]

@@ -13,6 +13,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from gateway.geometry.plot import pyplot
 from gateway.run.journal import Journal
 from protocol.errors import CellsyncError
 
@@ -44,16 +45,7 @@ def series(journal: Journal, run_id: int) -> dict[str, Any]:
 
 
 def plot_run(journal: Journal, run_id: int, out: str | Path, tolerance_mm: float | None) -> Path:
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")  # no display: files only
-        import matplotlib.pyplot as plt
-    except ImportError:
-        raise CellsyncError("plotting needs matplotlib: pip install 'cellsync[plot]'") from None
-    path = Path(out)
-    if path.suffix.lower() not in (".svg", ".png"):
-        raise CellsyncError(f"{path}: the plot is written as .svg or .png")
+    plt, path = pyplot(out)
     data = series(journal, run_id)
     if not data["segment"]:
         raise CellsyncError(f"run {run_id} has no segments in the journal")
