@@ -104,9 +104,14 @@ async def test_a_falling_edge_releases_nothing(armed: Armed) -> None:
     assert (await client.line()).startswith("DONE 5 2 ")
 
 
+async def waiting_for_the_edge(ctl: VplusController) -> None:
+    """Until the motion task is in its wait for segment 1's edge (cs.go sets cs.waitgo)."""
+    await ctl.wait_until(lambda: ctl.machine.globals.get("cs.waitgo", 0) == 1, timeout=2)
+
+
 async def test_an_estop_while_waiting_for_a_go_edge_latches_fault_50(armed: Armed) -> None:
     ctl, client = await armed(fast=True)
-    await asyncio.sleep(2 * CYCLE)  # the motion task is in its wait for the edge
+    await waiting_for_the_edge(ctl)
     ctl.set_estop(True)
     line = await client.line(timeout=1.0)
     assert line.startswith("FAULT 50 "), line
@@ -116,7 +121,7 @@ async def test_an_estop_while_waiting_for_a_go_edge_latches_fault_50(armed: Arme
 
 async def test_a_stop_while_waiting_for_a_go_edge_frees_the_motion_task(armed: Armed) -> None:
     ctl, client = await armed(fast=True)
-    await asyncio.sleep(2 * CYCLE)
+    await waiting_for_the_edge(ctl)
     assert await client.ask("STOP 6") == "OK 6"
     # the motion task is out of its wait: a jog runs
     assert (await client.ask("JOGJ 7 1 1.0 10.0")).startswith("OK 7")
