@@ -142,10 +142,6 @@ class CellConfig:
         wired = [r.io.reaction_s for r in self.robots if r.io is not None]
         return max(wired, default=FAST_GO_LATENCY_S)
 
-    @property
-    def expected_skew_ms(self) -> float:
-        return self.expected_skew_s * 1000.0
-
     def robot(self, name: str) -> RobotConfig:
         for r in self.robots:
             if r.name == name:

@@ -37,14 +37,6 @@ class IoMap:
             levels[a], levels[b] = parity(k), not parity(k)
         return levels
 
-    def released(self, levels: tuple[bool, ...] | list[bool], robot: str) -> int | None:
-        """The parity a robot's go lines show (1 odd, 0 even), None when A and B agree
-        (a line not written by this scheme, or a broken one)."""
-        a, b = self.go_offset[robot]
-        if levels[a] == levels[b]:
-            return None
-        return 1 if levels[a] else 0
-
     @classmethod
     def from_config(cls, cfg: CellConfig) -> IoMap:
         wired = [(r.name, r.io) for r in cfg.robots if r.io is not None]

@@ -246,24 +246,29 @@ class Lockstep:
         lag). A line that does not is stuck, or wired to something else."""
         first = self.released + 1
         want = parity(self.released)
+        wrong = await self._lines_not_showing(want, first)
+        if wrong:
+            raise self._stop(
+                first,
+                f"done line shows segment {first}'s parity before it was released "
+                "(stuck line, or a controller ahead of the gateway)",
+                wrong[0],
+            )
+        # an audit at rest: every line definite
+        self._audited_at, self._audited_level = self.clock(), want
+
+    async def _lines_not_showing(self, want: bool, k: int) -> list[str]:
+        """Read the done lines until every one shows ``want`` or the line lag has passed
+        (the controllers publish at their next scan): the robots whose line does not."""
         limit = self.clock() + self.line_lag
         while True:
             try:
                 levels = await self._read()
             except IoError as exc:
-                raise self._stop(first, f"I/O module: {exc}") from None
+                raise self._stop(k, f"I/O module: {exc}") from None
             wrong = [n for n in self.map.robots if levels[self.map.done_offset[n]] != want]
-            if not wrong:
-                # an audit at rest: every line definite
-                self._audited_at, self._audited_level = self.clock(), want
-                return
-            if self.clock() >= limit:
-                raise self._stop(
-                    first,
-                    f"done line shows segment {first}'s parity before it was released "
-                    "(stuck line, or a controller ahead of the gateway)",
-                    wrong[0],
-                )
+            if not wrong or self.clock() >= limit:
+                return wrong
             if self.poll_interval > 0:
                 await asyncio.sleep(self.poll_interval)  # pacing between polls
 
@@ -407,28 +412,17 @@ class Lockstep:
         unit k. A line that does is definite: its count catches up (it may have missed
         flips of short segments)."""
         want = parity(reported)
-        limit = self.clock() + self.line_lag
-        while True:
-            try:
-                levels = await self._read()
-            except IoError as exc:
-                raise self._stop(k, f"I/O module: {exc}") from None
-            wrong = [n for n in self.map.robots if levels[self.map.done_offset[n]] != want]
-            if not wrong:
-                break
-            if self.clock() >= limit:
-                name = wrong[0]
-                st = self._robots[name]
-                raise self._stop(
-                    k,
-                    f"done line stuck: the controller reported segment {reported} done "
-                    f"{1000 * (self.clock() - st.tcp_at):.0f} ms ago and stands still, and its "
-                    f"done line still shows segment {reported - 1}'s parity after "
-                    f"{self.line_lag * 1000:g} ms",
-                    name,
-                )
-            if self.poll_interval > 0:
-                await asyncio.sleep(self.poll_interval)  # pacing between polls
+        wrong = await self._lines_not_showing(want, k)
+        if wrong:
+            st = self._robots[wrong[0]]
+            raise self._stop(
+                k,
+                f"done line stuck: the controller reported segment {reported} done "
+                f"{1000 * (self.clock() - st.tcp_at):.0f} ms ago and stands still, and its "
+                f"done line still shows segment {reported - 1}'s parity after "
+                f"{self.line_lag * 1000:g} ms",
+                wrong[0],
+            )
         if self.scan is not None:
             self._no_skipping(k, reported)
         now = self.clock()
