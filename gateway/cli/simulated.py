@@ -71,6 +71,9 @@ def register(cmds: Commands) -> None:
     b_daemon = bench.command("daemon", _bench_daemon, "the daemon's start-up, memory, idle CPU "
                              "and stop time", json_help)  # fmt: skip
     b_daemon.add_argument("--seconds", type=float, default=30.0)
+    geo_help = "segment-to-segment distance against coal on adversarial pairs"
+    b_geo = bench.command("geometry", _bench_geometry, geo_help, json_help)
+    b_geo.add_argument("--pairs", type=int, default=100_000, help="segment pairs (default 100,000)")
     for b in (b_io, b_sync, b_plan, b_carry, b_daemon):
         config_arg(b, BENCH_CONFIG_HELP)
 
@@ -145,6 +148,16 @@ def _bench_plan(args: argparse.Namespace) -> int:
     from gateway.simcell import bench
 
     print_json(bench.bench_plan(config_mod.load_cell(args.config)[0], args.segments, args.repeat))
+    return ExitCode.OK
+
+
+def _bench_geometry(args: argparse.Namespace) -> int:
+    from gateway.simcell.geobench import bench_geometry
+
+    if args.pairs < 100:
+        print_json({"ok": False, "error": f"--pairs must be at least 100, got {args.pairs}"})
+        return ExitCode.BAD_INPUT
+    print_json(bench_geometry(args.pairs))
     return ExitCode.OK
 
 

@@ -6,6 +6,7 @@ The bottom of the gateway's layers (with gateway.errors): it imports no other la
 from gateway.config.cellfile import load, loads
 from gateway.config.model import (
     BasePose,
+    Body,
     CellConfig,
     DaemonConfig,
     GoKind,
@@ -20,6 +21,7 @@ from gateway.config.packaged import load_cell, load_default_sim, sim_text_with_p
 
 __all__ = [
     "BasePose",
+    "Body",
     "CellConfig",
     "DaemonConfig",
     "GoKind",

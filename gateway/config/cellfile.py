@@ -16,6 +16,7 @@ from drivers.errors import UnknownBackend
 from drivers.io import BACKENDS, backend_params
 from gateway.config.model import (
     BasePose,
+    Body,
     CellConfig,
     DaemonConfig,
     GoKind,
@@ -200,7 +201,7 @@ def _is_kind(v: Any, kind: type) -> bool:
 
 
 def _robot(r: Reader, t: Any, key: str) -> RobotConfig:
-    t = r.table(t, key, {"name", "host", "port", "base", "arm", "kinematics", "sim", "io"})
+    t = r.table(t, key, {"name", "host", "port", "base", "arm", "kinematics", "body", "sim", "io"})
     name = r.string(t, "name", f"{key}.name")
     if name and not _NAME_RE.match(name):
         r.fail(f"{key}.name", f"{name!r}: a letter, then up to 14 letters, digits, '.', '_' or '-'")
@@ -215,10 +216,19 @@ def _robot(r: Reader, t: Any, key: str) -> RobotConfig:
     )
     arm = r.choice(t, "arm", f"{key}.arm", ("lefty", "righty"), "lefty")
     kin = _kinematics(r, r.get(t, "kinematics", f"{key}.kinematics", {}), f"{key}.kinematics")
+    body = _body(r, r.get(t, "body", f"{key}.body", {}), f"{key}.body")
     sim = _sim(r, r.get(t, "sim", f"{key}.sim", {}), f"{key}.sim", kin)
     io = _robot_io(r, t["io"], f"{key}.io") if "io" in t else None
     return RobotConfig(
-        name=name, host=host, port=port, base=base, arm=arm, kinematics=kin, sim=sim, io=io
+        name=name,
+        host=host,
+        port=port,
+        base=base,
+        arm=arm,
+        kinematics=kin,
+        body=body,
+        sim=sim,
+        io=io,
     )
 
 
@@ -262,6 +272,17 @@ def _robot_io(r: Reader, t: Any, key: str) -> RobotIo | None:
             t, "scan_period_s", f"{key}.scan_period_s", d.scan_period_s, 0.0005, 1.0
         ),
     )
+
+
+def _body(r: Reader, t: Any, key: str) -> Body:
+    d = Body()
+    t = r.table(t, key, set(vars(d)))
+    # Heights may be any finite value; sizes, the deceleration and the reaction are > 0.
+    vals = {
+        f: r.number(t, f, f"{key}.{f}", getattr(d, f), positive=not f.endswith("_z"))
+        for f in vars(d)
+    }
+    return Body(**vals)
 
 
 def _kinematics(r: Reader, t: Any, key: str) -> Kinematics:

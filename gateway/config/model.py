@@ -94,6 +94,27 @@ class SimRobot:
 
 
 @dataclass(frozen=True)
+class Body:
+    """The robot's volume as capsules (gateway/geometry/capsules.py), and how it stops.
+
+    Every figure is an estimate from the Cobra s600's outline, not a datasheet: measure
+    each robot with its tooling and set them in the cell file (`[robot.body]`). Heights
+    are mm above the robot's base plane; radii include the cable loom.
+    """
+
+    link1_radius: float = 85.0  # the inner link's half-width, J1 to J2
+    link1_z: float = 300.0
+    link2_radius: float = 65.0  # the outer link's half-width, J2 to the quill
+    link2_z: float = 400.0
+    quill_radius: float = 20.0  # the quill: the flange up to quill_top above it
+    quill_top: float = 250.0
+    tool_radius: float = 40.0  # the gripper and what it holds, from flange to tool point
+    tool_length: float = 80.0  # how far below the flange the tool reaches
+    braking_decel: float = 5000.0  # mm/s^2 at the tool in a controlled stop
+    reaction_s: float = 0.016  # the controller's reaction to a stop: one trajectory cycle
+
+
+@dataclass(frozen=True)
 class RobotConfig:
     name: str
     host: str
@@ -101,6 +122,7 @@ class RobotConfig:
     base: BasePose = field(default_factory=BasePose)
     arm: str = "lefty"  # the arm configuration runs use: lefty or righty
     kinematics: Kinematics = field(default_factory=Kinematics)
+    body: Body = field(default_factory=Body)
     sim: SimRobot = field(default_factory=SimRobot)
     io: RobotIo | None = None  # None: this robot has no handshake lines
 

@@ -20,7 +20,8 @@ EXAMPLES = Path(config.__file__).parent / "examples"
 KEYS = ["name", "go_kind", "go_inputs", "pose_tolerance_mm", "read_timeout_s", "backend", "host",
         "port", "timeout_ms", "device_id", "base", "arm", "io", "go", "done", "home",
         "capacity", "scan_period_s", "a1", "joint_min", "joint_max", "group", "listen",
-        "token_file", "done_output", "angular_accel"]  # fmt: skip
+        "token_file", "done_output", "angular_accel", "body", "link2_radius",
+        "braking_decel", "link1_z"]  # fmt: skip
 
 GOOD = """
 [cell]
@@ -49,6 +50,19 @@ def test_defaults_are_the_cobra_s600_figures() -> None:
     assert (r2.kinematics.a1, r2.kinematics.a2) == (325.0, 275.0)
     assert r2.kinematics.joint_max == (105.0, 150.0, 210.0, 360.0)
     assert (r2.base.x, r2.base.y, r2.base.alpha) == (900.0, 0.0, 180.0)
+
+
+def test_the_body_is_read_and_every_bad_size_named() -> None:
+    text = GOOD.replace("port = 5001", "port = 5001\nbody = { link2_radius = 70.0, link1_z = -5.0 }")
+    body = config.loads(text).robot("r2").body
+    assert (body.link2_radius, body.link1_z, body.link1_radius) == (70.0, -5.0, 85.0)
+    bad = GOOD.replace(
+        "port = 5001", "port = 5001\nbody = { tool_radius = -1.0, braking_decel = 0, bogus = 1 }"
+    )
+    problems = _problems(bad)
+    assert any("robot[1].body.tool_radius" in p for p in problems), problems
+    assert any("robot[1].body.braking_decel" in p for p in problems), problems
+    assert any("bogus" in p for p in problems), problems
 
 
 def test_the_pose_tolerance_is_read_from_the_cell_section() -> None:
