@@ -53,7 +53,9 @@ def test_defaults_are_the_cobra_s600_figures() -> None:
 
 
 def test_the_body_is_read_and_every_bad_size_named() -> None:
-    text = GOOD.replace("port = 5001", "port = 5001\nbody = { link2_radius = 70.0, link1_z = -5.0 }")
+    text = GOOD.replace(
+        "port = 5001", "port = 5001\nbody = { link2_radius = 70.0, link1_z = -5.0 }"
+    )
     body = config.loads(text).robot("r2").body
     assert (body.link2_radius, body.link1_z, body.link1_radius) == (70.0, -5.0, 85.0)
     bad = GOOD.replace(
