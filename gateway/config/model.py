@@ -99,7 +99,8 @@ class Body:
 
     Every figure is an estimate from the Cobra s600's outline, not a datasheet: measure
     each robot with its tooling and set them in the cell file (`[robot.body]`). Heights
-    are mm above the robot's base plane; radii include the cable loom.
+    are mm above the robot's base plane; radii include the cable loom. Braking uses the
+    kinematics' joint_accel as each joint's deceleration (gateway/geometry/clearance.py).
     """
 
     link1_radius: float = 85.0  # the inner link's half-width, J1 to J2
@@ -110,8 +111,8 @@ class Body:
     quill_top: float = 250.0
     tool_radius: float = 40.0  # the gripper and what it holds, from flange to tool point
     tool_length: float = 80.0  # how far below the flange the tool reaches
-    braking_decel: float = 5000.0  # mm/s^2 at the tool in a controlled stop
-    reaction_s: float = 0.016  # the controller's reaction to a stop: one trajectory cycle
+    tracking_mm: float = 2.0  # off the planned path while moving: servo error, blends
+    reaction_s: float = 0.016  # from a stop's cause to braking: one trajectory cycle
 
 
 @dataclass(frozen=True)

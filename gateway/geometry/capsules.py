@@ -79,22 +79,39 @@ def capsule_axes(model: ScaraModel, body: Body, base: BasePose, q: ArrayLike) ->
 
 
 def lever_arms(model: ScaraModel, body: Body) -> Array:
-    """For each revolute joint (J1, J2, J4), the farthest any point of the robot's
-    capsule axes is from that joint's axis (mm): a joint turning by dq radians moves no
-    axis point further than dq times it."""
+    """How far any axis point of each part is from each joint's axis (mm): (PARTS, 4).
+
+    Column j is joint j's lever: a revolute joint turning by dq radians moves no point of
+    the part further than dq times it; column 2 (the quill, J3) is 1 for the parts it
+    carries: it moves them by dq mm. J1 carries everything, J2 the outer link and what it
+    holds, J4 only the tool (the quill's axis is J4's own axis).
+    """
     tool = float(np.hypot(model.tool_x, model.tool_y))
-    return np.array([model.a1 + model.a2 + tool, model.a2 + tool, tool])
+    reach = model.a1 + model.a2
+    return np.array(
+        [
+            [model.a1, 0.0, 0.0, 0.0],  # LINK1
+            [reach, model.a2, 0.0, 0.0],  # LINK2
+            [reach, model.a2, 1.0, 0.0],  # QUILL
+            [reach + tool, model.a2 + tool, 1.0, tool],  # TOOL
+        ]
+    )
 
 
-def motion_bound(model: ScaraModel, body: Body, dq: ArrayLike) -> Array:
-    """The farthest any axis point moves over a joint-linear motion by dq (..., 4), mm.
+def part_motion_bounds(model: ScaraModel, body: Body, dq: ArrayLike) -> Array:
+    """The farthest any axis point of each part moves over a joint-linear motion by dq
+    (..., 4): shape (..., PARTS), mm.
 
     A point's velocity is the sum of each joint's contribution: |w_j| times its distance
     from joint j's axis for J1, J2 and J4, and the quill's speed for J3. Integrated over
-    the motion this is at most sum_j |dq_j| R_j + |dq_3|, whatever the timing law, as long
-    as each joint moves monotonically (true of a joint-linear motion).
+    the motion this is at most sum_j |dq_j| R_j, whatever the timing law, as long as each
+    joint moves monotonically (true of a joint-linear motion).
     """
     step: Array = np.abs(np.asarray(dq, dtype=float))
-    arms = lever_arms(model, body)
-    rot = np.radians(np.stack([step[..., 0], step[..., 1], step[..., 3]], -1))
-    return np.asarray(rot @ arms + step[..., 2])
+    scale = np.array([np.pi / 180.0, np.pi / 180.0, 1.0, np.pi / 180.0])
+    return np.asarray((step * scale) @ lever_arms(model, body).T)
+
+
+def motion_bound(model: ScaraModel, body: Body, dq: ArrayLike) -> Array:
+    """The farthest any axis point of the robot moves over a motion by dq (..., 4), mm."""
+    return np.asarray(part_motion_bounds(model, body, dq).max(axis=-1))

@@ -1,49 +1,61 @@
 """Clearance between two robots over whole segments of motion, and the clearance safety
 needs. Pure numpy, vectorized.
 
-**Swept gap, by bounded sampling.** A robot's path is joint waypoints Q[0..n]; segment i
-is the joint-linear motion Q[i] -> Q[i+1] (gateway/geometry/capsules.py). Each segment is
-sampled at m + 1 evenly spaced joint vectors. Any instant of the segment is within half a
-sub-step of a sample, and over half a sub-step no point of the robot moves further than
-h_i = motion_bound(dQ_i / (2 m)) (the lever-arm bound, whatever the timing law). So for
-every instant of segment i of robot a and every instant of segment j of robot b,
+**The swept gap, bounded.** A robot's path is joint waypoints Q[0..n]; segment i is the
+joint-linear motion Q[i] -> Q[i + 1] (gateway/geometry/capsules.py). Over any part of a
+segment, a sub-interval of length 1 / 2^L of it, no axis point of part p moves further from
+its place at the sub-interval's middle than h = part_motion_bounds(dQ_i)[p] / 2^(L + 1)
+(the lever-arm bound, whatever the timing law). So for two sub-intervals, one of each
+robot, and parts p, p':
 
-    distance(robot a, robot b) >= min over sample pairs of the capsule gap - h_a,i - h_b,j
+    least gap over them >= gap at the two middles - h_p - h_p'          (a lower bound)
+    least gap over them <= gap at the two middles                       (an upper bound)
 
-where a capsule gap is axis distance (gateway/geometry/segdist.py) minus both radii. This
-`gap` is conservative (never above the truth) and within h_a + h_b of it; m is chosen so
-that h is at most SAMPLE_BOUND_MM. Pairs whose bounding spheres are further apart than the
-clearance need no sampling: their gap is only bounded below ("clear").
+where a gap is the axes' distance (gateway/geometry/segdist.py) minus both radii.
+`conflict_map` refines by halving: a pair whose lower bound clears the threshold is clear,
+a pair whose upper bound does not is a conflict for certain, and the rest are halved
+until every h is at most SAMPLE_BOUND_MM, after which the lower bound decides (a
+conflict unless clear). The answer is therefore never "clear" for segments that come
+within the threshold, and "conflict" only for segments that come within the threshold
+plus 2 SAMPLE_BOUND_MM.
 
-**The clearance safety needs** (`required_clearance`). A decision to let a robot move is
-taken on information that is late by the reaction time: the I/O scan, the link delay
-(p99) and the controller's own reaction. Until a stop takes hold the other robot can
-cover v t_react, and then brakes over v^2 / (2 a). Both robots may move toward each other,
-so the clearance is the sum of both robots' distances. The capsules' radii are not in it:
-the gap is measured between surfaces.
+**The clearance safety needs.** The threshold for segment i of a and j of b is
+margin_a[i] + margin_b[j]: each robot's stopping margin at the speed it moves there,
+
+    margin = tracking + v (reaction) + braking(v),
+
+- tracking: how far a moving robot is off its planned path (servo error, blends);
+- v: the fastest any point of the robot moves in that segment, mm/s;
+- reaction: from a stop's cause to braking. For cellsync's own protocol it is the
+  controller's reaction alone: no decision there rests on where the other robot was seen
+  (a robot moves only in segments granted against the other's plan, PROTOCOL.md
+  section 8), so a late report delays motion and never makes it unsafe. A policy that
+  decides from positions (the paper's, a zone lock's clear-of-zone line) acts on
+  positions late by the I/O scan and the link's p99 delay too, and adds them;
+- braking(v): each joint decelerating at its joint_accel from its speed in the segment
+  turns by w^2 / (2 a); the robot's points move by at most the lever-arm bound of that.
+  A controlled stop stays on the path; the margin covers a stop that does not.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gateway.config import BasePose, Body
-from gateway.geometry.capsules import PARTS, capsule_axes, motion_bound, radii
+from gateway.geometry.capsules import PARTS, capsule_axes, part_motion_bounds, radii
 from gateway.geometry.kinematics import ScaraModel
 from gateway.geometry.segdist import segment_distance_soa
 
 Array = NDArray[np.float64]
 
-# The most any point of a robot moves between an instant and its nearest sample (mm): the
-# sampled gap's conservatism. 1 mm is well under any clearance worth running with.
+# Refinement stops when no point moves more than this within a sub-interval (mm): the
+# most by which the map is more cautious than the geometry.
 SAMPLE_BOUND_MM = 1.0
-# No segment is sampled finer than this (a very long segment is a planning error, and the
-# sampling would not be bounded in memory otherwise).
-MAX_SAMPLES = 64
+# Halvings at most (a 4 deg segment of an s600 needs about 6 to reach 1 mm).
+MAX_LEVELS = 12
 
 
 @dataclass(frozen=True)
@@ -53,166 +65,162 @@ class Mover:
     model: ScaraModel
     body: Body
     base: BasePose
+    joint_accel: tuple[float, float, float, float] = (2000.0, 4000.0, 4000.0, 6000.0)
 
 
 @dataclass(frozen=True)
 class Sweep:
-    """A path's segments, sampled: `axes` (n, m + 1, PARTS, 2, 3), `slack` (n,) mm."""
+    """A path's segments: start joints q (n, 4), step dq (n, 4), each part's motion bound
+    over the whole segment (n, PARTS), and each segment's stopping margin (n,), mm."""
 
-    axes: Array
-    slack: Array
-    radii: Array
+    mover: Mover
+    q: Array
+    dq: Array
+    bounds: Array
+    margin: Array
 
     @property
     def segments(self) -> int:
-        return int(self.axes.shape[0])
+        return int(self.q.shape[0])
+
+    def axes(self, seg: NDArray[np.intp], frac: Array) -> Array:
+        """Capsule axes of segment seg at fraction frac of it: (k, PARTS, 2, 3)."""
+        q = self.q[seg] + frac[:, None] * self.dq[seg]
+        m = self.mover
+        return capsule_axes(m.model, m.body, m.base, q)
 
 
-def sweep(mover: Mover, q: ArrayLike) -> Sweep:
-    """Sample every segment of the joint path q (n + 1, 4) finely enough for SAMPLE_BOUND_MM."""
+def sweep(mover: Mover, q: ArrayLike, margin: ArrayLike | float = 0.0) -> Sweep:
+    """The joint path q (n + 1, 4) as n segments, each with its stopping margin (mm)."""
     q = np.asarray(q, dtype=float)
     if q.ndim != 2 or q.shape[1] != 4 or q.shape[0] < 2:
         raise ValueError(f"a path is (n + 1, 4) joint waypoints with n >= 1, got {q.shape}")
     dq = np.diff(q, axis=0)
-    whole = motion_bound(mover.model, mover.body, dq)
-    m = int(min(MAX_SAMPLES, max(1, math.ceil(float(whole.max()) / (2 * SAMPLE_BOUND_MM)))))
-    frac = np.linspace(0.0, 1.0, m + 1)
-    samples = q[:-1, None, :] + frac[None, :, None] * dq[:, None, :]
-    axes = capsule_axes(mover.model, mover.body, mover.base, samples)
-    return Sweep(axes=axes, slack=whole / (2 * m), radii=radii(mover.body))
+    n = dq.shape[0]
+    return Sweep(
+        mover=mover,
+        q=q[:-1].copy(),
+        dq=dq,
+        bounds=part_motion_bounds(mover.model, mover.body, dq),
+        margin=np.broadcast_to(np.asarray(margin, dtype=float), (n,)).copy(),
+    )
 
 
-def at_rest(mover: Mover, q: ArrayLike) -> Sweep:
+def at_rest(mover: Mover, q: ArrayLike, margin: float = 0.0) -> Sweep:
     """A robot standing still at q (4,): one segment of zero length."""
     q = np.asarray(q, dtype=float).reshape(1, 4)
-    return sweep(mover, np.vstack([q, q]))
+    return sweep(mover, np.vstack([q, q]), margin)
 
 
-def conflict_map(a: Sweep, b: Sweep, clearance: float) -> NDArray[np.bool_]:
-    """Whether segment i of a and segment j of b may come within `clearance` (n_a, n_b).
-
-    Decided in three steps, each only for the pairs the one before left open:
-    bounding spheres further apart than the clearance are clear; a pair of segment ends
-    (both robots at a sample) closer than it is a conflict for certain; the rest get the
-    full sampled gap minus both slacks (conservative: a conflict unless it is clear).
-    """
+def conflict_map(a: Sweep, b: Sweep, extra: float = 0.0) -> NDArray[np.bool_]:
+    """Whether segment i of a and segment j of b may come within their threshold,
+    a.margin[i] + b.margin[j] + extra (mm): (n_a, n_b). See the module docstring."""
     out = np.zeros((a.segments, b.segments), dtype=bool)
-    ca, ra = _spheres(a)
-    cb, rb = _spheres(b)
-    centre = np.linalg.norm(ca[:, None, :] - cb[None, :, :], axis=-1)
-    near = np.argwhere(centre - ra[:, None] - rb[None, :] < clearance)
-    if near.size == 0:
-        return out
-    ta, tb = _Table(a), _Table(b)
-    ends_a = np.array([0, a.axes.shape[1] - 1])
-    ends_b = np.array([0, b.axes.shape[1] - 1])
-    g = _min_gap(ta, tb, near, ends_a, ends_b)
-    hit = g < clearance
-    out[near[hit, 0], near[hit, 1]] = True
-    rest = near[~hit]
-    if rest.size:
-        full = _min_gap(ta, tb, rest, np.arange(a.axes.shape[1]), np.arange(b.axes.shape[1]))
-        full -= a.slack[rest[:, 0]] + b.slack[rest[:, 1]]
-        bad = full < clearance
-        out[rest[bad, 0], rest[bad, 1]] = True
+    ia, ib = (g.ravel() for g in np.meshgrid(np.arange(a.segments), np.arange(b.segments),
+                                             indexing="ij"))  # fmt: skip
+    sa = np.zeros(ia.size, dtype=np.int64)  # sub-interval index at this level
+    sb = np.zeros(ib.size, dtype=np.int64)
+    ra, rb = radii(a.mover.body), radii(b.mover.body)
+    for level in range(MAX_LEVELS + 1):
+        if ia.size == 0:
+            break
+        scale = 0.5 ** (level + 1)
+        width = 2.0**level
+        axa = a.axes(ia, (sa + 0.5) / width)
+        axb = b.axes(ib, (sb + 0.5) / width)
+        gap = _part_gaps(axa, axb) - ra[None, :, None] - rb[None, None, :]
+        ha = a.bounds[ia] * scale  # (k, PARTS)
+        hb = b.bounds[ib] * scale
+        threshold = a.margin[ia] + b.margin[ib] + extra
+        upper = gap.min(axis=(1, 2))
+        lower = (gap - ha[:, :, None] - hb[:, None, :]).min(axis=(1, 2))
+        certain = upper < threshold
+        out[ia[certain], ib[certain]] = True
+        finest = max(float(ha.max(initial=0.0)), float(hb.max(initial=0.0))) <= SAMPLE_BOUND_MM
+        open_ = ~certain & (lower < threshold) & ~out[ia, ib]
+        if finest or level == MAX_LEVELS:
+            out[ia[open_], ib[open_]] = True
+            break
+        ia, ib, sa, sb = ia[open_], ib[open_], sa[open_], sb[open_]
+        # Halve both sub-intervals: four children each.
+        ca = np.array([0, 0, 1, 1])
+        cb = np.array([0, 1, 0, 1])
+        ia, ib = np.repeat(ia, 4), np.repeat(ib, 4)
+        sa = (np.repeat(sa, 4) * 2) + np.tile(ca, sa.size)
+        sb = (np.repeat(sb, 4) * 2) + np.tile(cb, sb.size)
     return out
 
 
-def min_gap(a: Sweep, b: Sweep) -> float:
-    """The smallest surface gap over all sample pairs of all segment pairs (mm), minus the
-    slack: a lower bound on the two paths' gap, for reports and benches."""
-    near = np.argwhere(np.ones((a.segments, b.segments), dtype=bool))
-    full = _min_gap(
-        _Table(a), _Table(b), near, np.arange(a.axes.shape[1]), np.arange(b.axes.shape[1])
+def gaps_at(axes_a: Array, axes_b: Array, body_a: Body, body_b: Body) -> Array:
+    """The surface gap of two robots at matching instants: axes (k, PARTS, 2, 3) -> (k,)."""
+    gap = _part_gaps(axes_a, axes_b) - radii(body_a)[None, :, None] - radii(body_b)[None, None, :]
+    return np.asarray(gap.min(axis=(1, 2)))
+
+
+def _part_gaps(axa: Array, axb: Array) -> Array:
+    """Axis distance of every part of a to every part of b: (k, PARTS, PARTS)."""
+    k = axa.shape[0]
+    ea = np.broadcast_to(axa[:, :, None], (k, PARTS, PARTS, 2, 3)).reshape(-1, 2, 3)
+    eb = np.broadcast_to(axb[:, None, :], (k, PARTS, PARTS, 2, 3)).reshape(-1, 2, 3)
+    d = segment_distance_soa(
+        np.ascontiguousarray(ea[:, 0].T),
+        np.ascontiguousarray(ea[:, 1].T),
+        np.ascontiguousarray(eb[:, 0].T),
+        np.ascontiguousarray(eb[:, 1].T),
     )
-    full -= a.slack[near[:, 0]] + b.slack[near[:, 1]]
-    return float(full.min())
+    return d.reshape(k, PARTS, PARTS)
 
 
-class _Table:
-    """A sweep's capsule axes flattened to (3, n * k * PARTS) arrays, for gathering."""
-
-    def __init__(self, s: Sweep) -> None:
-        flat = s.axes.reshape(-1, 2, 3)
-        self.p0 = np.ascontiguousarray(flat[:, 0].T)
-        self.p1 = np.ascontiguousarray(flat[:, 1].T)
-        self.k = s.axes.shape[1]
-        self.radii = s.radii
+# --- the clearance safety needs ----------------------------------------------------------
 
 
-# Segment pairs per gathered batch: bounds the temporaries (16 part pairs per sample pair).
-_BATCH_PAIRS = 1 << 15
-
-
-def _min_gap(a: _Table, b: _Table, pairs: NDArray[np.intp], ka: NDArray[np.intp],
-             kb: NDArray[np.intp]) -> Array:  # fmt: skip
-    """For each (segment of a, segment of b) pair: the least capsule gap over samples ka of
-    a's segment, kb of b's, and every part pair (mm)."""
-    parts = np.arange(PARTS)
-    # Offsets inside one segment pair's block: (sample a, sample b, part a, part b).
-    sa, sb, qa, qb = np.meshgrid(ka, kb, parts, parts, indexing="ij")
-    off_a = (sa * PARTS + qa).ravel()
-    off_b = (sb * PARTS + qb).ravel()
-    rad = (a.radii[qa] + b.radii[qb]).ravel()
-    per = off_a.size
-    out = np.empty(len(pairs))
-    step = max(1, _BATCH_PAIRS // max(1, per // 16))
-    for lo in range(0, len(pairs), step):
-        chunk = pairs[lo : lo + step]
-        ia = (chunk[:, 0, None] * (a.k * PARTS) + off_a[None, :]).ravel()
-        ib = (chunk[:, 1, None] * (b.k * PARTS) + off_b[None, :]).ravel()
-        d = segment_distance_soa(a.p0[:, ia], a.p1[:, ia], b.p0[:, ib], b.p1[:, ib])
-        d = d.reshape(len(chunk), per) - rad[None, :]
-        out[lo : lo + step] = d.min(axis=1)
-    return out
-
-
-def _spheres(s: Sweep) -> tuple[Array, Array]:
-    """A ball around each segment's whole swept volume: (centres (n, 3), radii (n,))."""
-    pts = s.axes.reshape(s.segments, -1, 3)
-    centre = 0.5 * (pts.min(axis=1) + pts.max(axis=1))
-    reach = np.linalg.norm(pts - centre[:, None, :], axis=-1).max(axis=1)
-    return centre, reach + float(s.radii.max()) + s.slack
+def stop_margins(mover: Mover, dq: ArrayLike, duration: ArrayLike, reaction_s: float) -> Array:
+    """Each segment's stopping margin (module docstring), mm: dq (n, 4), duration (n,)."""
+    dq = np.abs(np.asarray(dq, dtype=float))
+    dur = np.asarray(duration, dtype=float)
+    rate = dq / np.where(dur > 0, dur, np.inf)[:, None]  # deg/s (mm/s for J3)
+    speed = part_motion_bounds(mover.model, mover.body, rate).max(axis=-1)  # mm/s
+    turn = rate * rate / (2.0 * np.asarray(mover.joint_accel))
+    braking = part_motion_bounds(mover.model, mover.body, turn).max(axis=-1)
+    return np.asarray(mover.body.tracking_mm + speed * reaction_s + braking)
 
 
 @dataclass(frozen=True)
 class Clearance:
-    """The surface gap the shared workspace keeps, and what it is made of (mm, s)."""
+    """What the margins of one robot's path are made of, at its fastest segment (mm, s)."""
 
-    total_mm: float
-    per_robot_mm: tuple[float, float]
-    reaction_s: tuple[float, float]
-    speed_mmps: tuple[float, float]
-    braking_mm: tuple[float, float]
+    robot: str
+    speed_mmps: float
+    reaction_s: float
+    reaction_mm: float
+    braking_mm: float
+    tracking_mm: float
+    margin_mm: float
 
     def summary(self) -> dict[str, object]:
         return {
-            "clearance_mm": round(self.total_mm, 3),
-            "reaction_ms": [round(t * 1000, 3) for t in self.reaction_s],
-            "speed_mmps": [round(v, 3) for v in self.speed_mmps],
-            "braking_mm": [round(b, 3) for b in self.braking_mm],
-            "per_robot_mm": [round(p, 3) for p in self.per_robot_mm],
+            "robot": self.robot,
+            "speed_mmps": round(self.speed_mmps, 1),
+            "reaction_ms": round(self.reaction_s * 1000, 3),
+            "reaction_mm": round(self.reaction_mm, 3),
+            "braking_mm": round(self.braking_mm, 3),
+            "tracking_mm": round(self.tracking_mm, 3),
+            "margin_mm": round(self.margin_mm, 3),
         }
 
 
-def required_clearance(
-    speeds_mmps: tuple[float, float],
-    scan_s: tuple[float, float],
-    link_p99_s: float,
-    bodies: tuple[Body, Body],
+def clearance_summary(
+    robot: str, mover: Mover, dq: ArrayLike, duration: ArrayLike, reaction_s: float
 ) -> Clearance:
-    """Reaction distance plus braking distance, for both robots (module docstring)."""
-    react = tuple(
-        scan + link_p99_s + body.reaction_s for scan, body in zip(scan_s, bodies, strict=True)
-    )
-    brake = tuple(
-        v * v / (2 * body.braking_decel) for v, body in zip(speeds_mmps, bodies, strict=True)
-    )
-    per = tuple(v * t + d for v, t, d in zip(speeds_mmps, react, brake, strict=True))
-    return Clearance(
-        total_mm=float(sum(per)),
-        per_robot_mm=(per[0], per[1]),
-        reaction_s=(react[0], react[1]),
-        speed_mmps=speeds_mmps,
-        braking_mm=(brake[0], brake[1]),
-    )
+    """The margin of the path's fastest segment, with its parts."""
+    dq = np.abs(np.asarray(dq, dtype=float))
+    dur = np.asarray(duration, dtype=float)
+    rate = dq / np.where(dur > 0, dur, np.inf)[:, None]
+    speed = part_motion_bounds(mover.model, mover.body, rate).max(axis=-1)
+    k = int(np.argmax(speed)) if speed.size else 0
+    turn = rate[k] * rate[k] / (2.0 * np.asarray(mover.joint_accel))
+    braking = float(part_motion_bounds(mover.model, mover.body, turn).max())
+    v = float(speed[k]) if speed.size else 0.0
+    track = mover.body.tracking_mm
+    return Clearance(robot, v, reaction_s, v * reaction_s, braking, track,
+                     track + v * reaction_s + braking)  # fmt: skip

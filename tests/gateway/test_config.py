@@ -21,7 +21,7 @@ KEYS = ["name", "go_kind", "go_inputs", "pose_tolerance_mm", "read_timeout_s", "
         "port", "timeout_ms", "device_id", "base", "arm", "io", "go", "done", "home",
         "capacity", "scan_period_s", "a1", "joint_min", "joint_max", "group", "listen",
         "token_file", "done_output", "angular_accel", "body", "link2_radius",
-        "braking_decel", "link1_z"]  # fmt: skip
+        "tracking_mm", "link1_z"]  # fmt: skip
 
 GOOD = """
 [cell]
@@ -59,11 +59,11 @@ def test_the_body_is_read_and_every_bad_size_named() -> None:
     body = config.loads(text).robot("r2").body
     assert (body.link2_radius, body.link1_z, body.link1_radius) == (70.0, -5.0, 85.0)
     bad = GOOD.replace(
-        "port = 5001", "port = 5001\nbody = { tool_radius = -1.0, braking_decel = 0, bogus = 1 }"
+        "port = 5001", "port = 5001\nbody = { tool_radius = -1.0, reaction_s = 0, bogus = 1 }"
     )
     problems = _problems(bad)
     assert any("robot[1].body.tool_radius" in p for p in problems), problems
-    assert any("robot[1].body.braking_decel" in p for p in problems), problems
+    assert any("robot[1].body.reaction_s" in p for p in problems), problems
     assert any("bogus" in p for p in problems), problems
 
 
