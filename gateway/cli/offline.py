@@ -16,13 +16,17 @@ def register(cmds: Commands) -> None:
     cfg = cmds.group("config", "configuration tools", metavar="ACTION")
     check = cfg.command("check", _config_check, "validate a cell file completely")
     file_arg(check, "file")
-    plan = cmds.command("plan", _plan, "plan and validate a cooperative carry (move file)")
+    plan = cmds.command("plan", _plan, "plan and validate a cooperative carry (move file) or "
+                        "a shared-workspace task (task file)")  # fmt: skip
     file_arg(plan, "file")
     config_arg(plan)
-    plot = cmds.command("plot", _plot, "draw a plan's top view, or a journalled run's "
-                        "figures per segment: plot FILE, plot run ID (SVG or PNG)")  # fmt: skip
-    file_arg(plot, "file", help="a move file, or 'run' followed by a run id")
-    plot.add_argument("run_id", nargs="?", type=int, help="with 'run': the run's id")
+    plot = cmds.command("plot", _plot, "draw a plan's top view, a journalled run's figures "
+                        "per segment, or a workspace task's paths and conflict map: plot FILE, "
+                        "plot run ID, plot workspace TASK (SVG or PNG)")  # fmt: skip
+    file_arg(plot, "file", help="a move file, 'run' followed by a run id, or 'workspace' "
+             "followed by a task file")  # fmt: skip
+    plot.add_argument("run_id", nargs="?", metavar="ID|TASK",
+                      help="with 'run': the run's id; with 'workspace': the task file")  # fmt: skip
     file_arg(plot, "-o", "--output", required=True, help="plan.svg or plan.png")
     config_arg(plot)
     state_arg(plot)
@@ -47,11 +51,39 @@ def _plan(args: argparse.Namespace) -> int:
 
 def _plot(args: argparse.Namespace) -> int:
     if args.file == "run":
+        try:
+            args.run_id = None if args.run_id is None else int(args.run_id)
+        except ValueError:
+            print(f"cellsync: plot run: {args.run_id!r} is not a run id", file=sys.stderr)
+            return ExitCode.BAD_INPUT
         return _plot_run(args)
+    if args.file == "workspace":
+        return _plot_workspace(args)
     if args.run_id is not None:
         print(f"cellsync: plot {args.file}: a run id goes with 'plot run ID'", file=sys.stderr)
         return ExitCode.BAD_INPUT
     return _planned(args, plot_to=args.output)
+
+
+def _plot_workspace(args: argparse.Namespace) -> int:
+    from gateway.geometry import taskfile
+    from gateway.geometry.plotworkspace import plot_workspace
+    from gateway.geometry.task import TaskError
+    from gateway.geometry.workspace import plan_workspace
+
+    if args.run_id is None:
+        print("cellsync: plot workspace needs a task file", file=sys.stderr)
+        return ExitCode.BAD_INPUT
+    cell = config_mod.load_cell(args.config)[0]
+    task = taskfile.load(args.run_id)
+    try:
+        plan = plan_workspace(cell, task)
+    except TaskError as exc:
+        print(f"cellsync: {exc}", file=sys.stderr)
+        return ExitCode.BAD_INPUT
+    out = plot_workspace(plan, args.output)
+    print_record(args, {"ok": True, "task": task.name, "plot": str(out)})
+    return ExitCode.OK
 
 
 def _plot_run(args: argparse.Namespace) -> int:
@@ -99,6 +131,8 @@ def _planned(args: argparse.Namespace, plot_to: str | None) -> int:
     from gateway.geometry import movefile, planner
 
     cell = config_mod.load_cell(args.config)[0]
+    if _is_task_file(args.file):
+        return _planned_task(args, cell)
     req = movefile.load(args.file)
     try:
         result = planner.plan(cell, req)
@@ -117,6 +151,31 @@ def _planned(args: argparse.Namespace, plot_to: str | None) -> int:
             plot(cell, result, plot_to, f"{req.name}: {result.segments} segments")
         )
     print_record(args, summary)
+    return ExitCode.OK
+
+
+def _is_task_file(path: str) -> bool:
+    from gateway.config.tomlreader import read_toml
+    from gateway.geometry.taskfile import is_task
+
+    return is_task(read_toml(path))
+
+
+def _planned_task(args: argparse.Namespace, cell: config_mod.CellConfig) -> int:
+    from gateway.geometry import taskfile
+    from gateway.geometry.task import TaskError
+    from gateway.geometry.workspace import plan_workspace
+
+    task = taskfile.load(args.file)
+    try:
+        plan = plan_workspace(cell, task)
+    except TaskError as exc:
+        if args.json:
+            print_json({"ok": False, "error": str(exc), "problems": exc.problems})
+        else:
+            print(f"cellsync: {exc}", file=sys.stderr)
+        return ExitCode.BAD_INPUT
+    print_record(args, {"ok": True, **plan.summary()})
     return ExitCode.OK
 
 

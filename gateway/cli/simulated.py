@@ -74,6 +74,14 @@ def register(cmds: Commands) -> None:
     geo_help = "segment-to-segment distance against coal on adversarial pairs"
     b_geo = bench.command("geometry", _bench_geometry, geo_help, json_help)
     b_geo.add_argument("--pairs", type=int, default=100_000, help="segment pairs (default 100,000)")
+    ws_help = ("the shared workspace: sequential, zone lock, the paper's magnet, cellsync and "
+               "the no-interference bound, on a virtual clock")  # fmt: skip
+    b_ws = bench.command("workspace", _bench_workspace, ws_help, json_help)
+    b_ws.add_argument("--cycles", type=int, default=6, help="jobs per robot (default 6)")
+    b_ws.add_argument("--trials", type=int, default=0,
+                      help="instead: this many random trials of cellsync's policy with "
+                      "faults injected (collisions and deadlocks, target 0)")  # fmt: skip
+    b_ws.add_argument("--seed", type=int, default=0)
     for b in (b_io, b_sync, b_plan, b_carry, b_daemon):
         config_arg(b, BENCH_CONFIG_HELP)
 
@@ -158,6 +166,22 @@ def _bench_geometry(args: argparse.Namespace) -> int:
         print_json({"ok": False, "error": f"--pairs must be at least 100, got {args.pairs}"})
         return ExitCode.BAD_INPUT
     print_json(bench_geometry(args.pairs))
+    return ExitCode.OK
+
+
+def _bench_workspace(args: argparse.Namespace) -> int:
+    from gateway.simcell import wsbench
+
+    if args.cycles < 1 or args.trials < 0:
+        print_json({"ok": False, "error": "--cycles must be at least 1, --trials at least 0"})
+        return ExitCode.BAD_INPUT
+    cell = config_mod.load_cell(None)[0]
+    if args.trials:
+        result = wsbench.bench_trials(cell, args.trials, args.seed)
+        print_json(result)
+        bad = result["collisions"] or result["deadlocks"] or result["invariant_violations"]
+        return ExitCode.FAILED if bad else ExitCode.OK
+    print_json(wsbench.bench_workspace(cell, args.cycles, args.seed))
     return ExitCode.OK
 
 

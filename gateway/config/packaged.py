@@ -19,6 +19,7 @@ from gateway.config.tomlreader import read_text
 SIM_CELL = "sim-cell.toml"  # the simulated cell: the default of demo, sim and the benches
 DEMO_CARRY = "demo-carry.toml"  # the demo's bar: a translation, a rotation, a composed move
 CARRY = "carry.toml"  # the example move file
+WORKSPACE = "workspace.toml"  # the example shared-workspace task
 
 
 def example_text(name: str) -> str:

@@ -112,9 +112,11 @@ def at_rest(mover: Mover, q: ArrayLike, margin: float = 0.0) -> Sweep:
     return sweep(mover, np.vstack([q, q]), margin)
 
 
-def conflict_map(a: Sweep, b: Sweep, extra: float = 0.0) -> NDArray[np.bool_]:
+def conflict_map(a: Sweep, b: Sweep, extra: float = 0.0, floor: float = 0.0
+                 ) -> NDArray[np.bool_]:  # fmt: skip
     """Whether segment i of a and segment j of b may come within their threshold,
-    a.margin[i] + b.margin[j] + extra (mm): (n_a, n_b). See the module docstring."""
+    max(a.margin[i] + b.margin[j] + extra, floor) (mm): (n_a, n_b). See the module
+    docstring."""
     out = np.zeros((a.segments, b.segments), dtype=bool)
     ia, ib = (g.ravel() for g in np.meshgrid(np.arange(a.segments), np.arange(b.segments),
                                              indexing="ij"))  # fmt: skip
@@ -126,12 +128,12 @@ def conflict_map(a: Sweep, b: Sweep, extra: float = 0.0) -> NDArray[np.bool_]:
             break
         scale = 0.5 ** (level + 1)
         width = 2.0**level
-        axa = a.axes(ia, (sa + 0.5) / width)
-        axb = b.axes(ib, (sb + 0.5) / width)
+        axa = a.axes(ia, np.asarray((sa + 0.5) / width, dtype=np.float64))
+        axb = b.axes(ib, np.asarray((sb + 0.5) / width, dtype=np.float64))
         gap = _part_gaps(axa, axb) - ra[None, :, None] - rb[None, None, :]
         ha = a.bounds[ia] * scale  # (k, PARTS)
         hb = b.bounds[ib] * scale
-        threshold = a.margin[ia] + b.margin[ib] + extra
+        threshold = np.maximum(a.margin[ia] + b.margin[ib] + extra, floor)
         upper = gap.min(axis=(1, 2))
         lower = (gap - ha[:, :, None] - hb[:, None, :]).min(axis=(1, 2))
         certain = upper < threshold

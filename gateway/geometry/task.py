@@ -1,14 +1,17 @@
 """A workspace task: two robots working independently in one space, planned into paths.
 
 Each robot repeats a job `cycles` times: from above its own stack, down to pick (dwell), up,
-across to above a fixture, down to place (dwell), up; and back above its stack at the end.
+across to above a fixture, down to place (dwell), up, and back above its stack, where it
+is parked between jobs.
 Fixtures are named and may be shared. Poses are in the cell frame (mm, degrees); the robot
 works in its `arm` configuration from the cell file.
 
 Every motion between two of those waypoints is joint-linear (V+ MOVE between precision
 points; the vertical ones change J3 alone), cut into segments no joint of which moves more
 than `max_segment_deg` (mm for J3): the unit at which the privilege protocol decides
-(PROTOCOL.md, section 8). A dwell is a segment that stays put. Pure numpy, no I/O.
+(PROTOCOL.md, section 8). A dwell is a segment that stays put; so are the first and the
+last segment of a path (no time): the coordination diagram then has a cell for "standing
+at the start" and one for "parked at the end". Pure numpy, no I/O.
 """
 
 from __future__ import annotations
@@ -111,14 +114,13 @@ def waypoints(task: WorkspaceTask, job: RobotJob) -> list[_Waypoint]:
         pick = _lower(job.stack, c * job.stack_pitch_mm)
         fx = task.fixture(job.fixtures[c % len(job.fixtures)])
         out += [
-            _Waypoint(_above(pick, up), f"cycle {c + 1}: above stack"),
             _Waypoint(pick, f"cycle {c + 1}: pick", job.dwell_s),
             _Waypoint(_above(pick, up), f"cycle {c + 1}: lift"),
             _Waypoint(_above(fx.pose, up), f"cycle {c + 1}: above {fx.name}"),
             _Waypoint(fx.pose, f"cycle {c + 1}: place on {fx.name}", job.dwell_s),
             _Waypoint(_above(fx.pose, up), f"cycle {c + 1}: clear of {fx.name}"),
+            _Waypoint(_above(job.stack, up), f"cycle {c + 1}: back above stack"),
         ]
-    out.append(_Waypoint(_above(job.stack, up), "end"))
     return out
 
 
@@ -162,10 +164,11 @@ def _path(robot: RobotConfig, task: WorkspaceTask, job: RobotJob) -> RobotPath:
     wps = waypoints(task, job)
     cell_poses = np.array([w.pose for w in wps])
     q_wp = inverse(model, to_robot(robot.base, cell_poses), robot.arm == "lefty")
-    qs: list[Array] = [q_wp[0]]
-    durations: list[float] = []
-    dwell: list[bool] = []
-    step: list[str] = []
+    # The start: a segment of no motion and no time.
+    qs: list[Array] = [q_wp[0], q_wp[0].copy()]
+    durations: list[float] = [0.0]
+    dwell: list[bool] = [True]
+    step: list[str] = ["start"]
     speeds = np.array(robot.kinematics.joint_speed) * task.settings.speed_fraction
     fastest = 0.0
     for w, q0, q1 in zip(wps[1:], q_wp[:-1], q_wp[1:], strict=True):
@@ -184,6 +187,10 @@ def _path(robot: RobotConfig, task: WorkspaceTask, job: RobotJob) -> RobotPath:
             durations.append(w.dwell_s)
             dwell.append(True)
             step.append(w.step)
+    qs.append(qs[-1].copy())  # parked at the end: no motion, no time
+    durations.append(0.0)
+    dwell.append(True)
+    step.append("end")
     return RobotPath(
         robot=robot.name,
         q=np.array(qs),

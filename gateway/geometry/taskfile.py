@@ -89,9 +89,7 @@ def _task(r: Reader, doc: dict[str, Any], source: str) -> WorkspaceTask | None:
         r.fail("robot", f"a workspace task has a job for each of two robots, got {len(raw_jobs)}")
     for i, j in enumerate(raw_jobs[:2]):
         key = f"robot[{i}]"
-        j = r.table(
-            j, key, {"name", "stack", "stack_pitch_mm", "fixtures", "dwell_s", "start_s"}
-        )
+        j = r.table(j, key, {"name", "stack", "stack_pitch_mm", "fixtures", "dwell_s", "start_s"})
         names = r.get(j, "fixtures", f"{key}.fixtures")
         if not isinstance(names, list) or not names or not all(isinstance(x, str) for x in names):
             r.fail(f"{key}.fixtures", "must be a non-empty list of fixture names")
@@ -104,8 +102,9 @@ def _task(r: Reader, doc: dict[str, Any], source: str) -> WorkspaceTask | None:
                 robot=r.string(j, "name", f"{key}.name"),
                 stack=_pose(r, j, "stack", f"{key}.stack"),
                 fixtures=tuple(names),
-                stack_pitch_mm=r.number(j, "stack_pitch_mm", f"{key}.stack_pitch_mm", 0.0, 0.0,
-                                        50.0),  # fmt: skip
+                stack_pitch_mm=r.number(
+                    j, "stack_pitch_mm", f"{key}.stack_pitch_mm", 0.0, 0.0, 50.0
+                ),
                 dwell_s=r.number(j, "dwell_s", f"{key}.dwell_s", 0.3, 0.0, 60.0),
                 start_s=r.number(j, "start_s", f"{key}.start_s", 0.0, 0.0, 3600.0),
             )

@@ -132,9 +132,10 @@ class Supervisor:
         for r, p in zip(self.robots, progress, strict=True):
             r.progress = r.upto = p
             r.retreat_to = None
-        if not self.conflict[self.robots[0].lo, self.robots[1].lo] and self.viable[
-            self.robots[0].lo, self.robots[1].lo
-        ]:
+        if (
+            not self.conflict[self.robots[0].lo, self.robots[1].lo]
+            and self.viable[self.robots[0].lo, self.robots[1].lo]
+        ):
             return self._grant()
         return self._magnet()
 
@@ -173,7 +174,8 @@ class Supervisor:
     def restore(self, key: tuple[object, ...]) -> None:
         """Back to a state `key` returned (the exhaustive search explores from it)."""
         robots, privileged = key
-        assert isinstance(robots, tuple) and isinstance(privileged, int)
+        assert isinstance(robots, tuple)
+        assert isinstance(privileged, int)
         for r, (p, u, t, f, w) in zip(self.robots, robots, strict=True):
             r.progress, r.upto, r.retreat_to, r.retreat_from, r.waited_overtakes = p, u, t, f, w
         self.privileged = privileged
@@ -220,12 +222,15 @@ class Supervisor:
             if not self.viable[corner]:
                 break
             # The waiting, privileged other robot's next step is protected.
-            if o.waiting and self.privileged == 1 - x and o.upto < o.n:
-                if row[o.upto] and self._step_viable(1 - x):
-                    break
+            protected = o.waiting and self.privileged == 1 - x and o.upto < o.n
+            if protected and row[o.upto] and self._step_viable(1 - x):
+                break
             if o.waiting and o.upto < o.n and row[o.upto]:
-                o.waited_overtakes += 1
-                self.overtakes[1 - x] += 1
+                # A new pass through the waiting robot's next step (not the same one going on).
+                prev = (self.conflict[s - 1] if x == 0 else self.conflict[:, s - 1]) if s else None
+                if prev is None or not prev[o.upto]:
+                    o.waited_overtakes += 1
+                    self.overtakes[1 - x] += 1
                 self.privileged = 1 - x
             r.upto += 1
             granted = True
@@ -272,7 +277,7 @@ class Supervisor:
         r, o = self.robots[x], self.robots[1 - x]
         grid = self.conflict if x == 0 else self.conflict.T
         ok = self.viable if x == 0 else self.viable.T
-        clear = ~grid[:, o.lo : o.hi + 1].any(axis=1)  # x's segments the other leaves free
+        clear = np.asarray(~grid[:, o.lo : o.hi + 1].any(axis=1), dtype=bool)  # free of other
         top = min(r.progress, r.n) - 1  # the last segment it ran: where the way back starts
         for t in range(top, -1, -1):
             # Broken variant: the way back is not checked against where the other stands.

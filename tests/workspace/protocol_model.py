@@ -108,9 +108,7 @@ class Model:
         return all(self.conflict[i, j] for i in a for j in b)
 
     def finished(self, s: State) -> bool:
-        return all(
-            c[0] == self.n[x] and c[1] == 0 and not s.to_gw[x] for x, c in enumerate(s.ctrl)
-        )
+        return all(c[0] == self.n[x] and c[1] == 0 and not s.to_gw[x] for x, c in enumerate(s.ctrl))
 
     def steps(self, s: State) -> list[tuple[str, State]]:
         out: list[tuple[str, State]] = []
@@ -118,7 +116,7 @@ class Model:
             out += self._controller(s, x)
             if s.ctrl[x][4] != s.priv_set[x]:
                 out.append((f"r{x + 1} sees PRIV {'on' if s.priv_set[x] else 'off'}",
-                            _with_ctrl(s, x, s.ctrl[x][:4] + (s.priv_set[x],))))  # fmt: skip
+                            _with_ctrl(s, x, (*s.ctrl[x][:4], s.priv_set[x]))))  # fmt: skip
             if not s.crashed and s.to_gw[x]:
                 out.append(self._gateway(s, x))
         if self.crash and not s.crashed:
@@ -182,7 +180,7 @@ class Model:
 
     # --- the search -----------------------------------------------------------------
 
-    def explore(self, limit: int = 2_000_000) -> Result:
+    def explore(self, limit: int = 2_000_000, stop_at_first: bool = False) -> Result:
         init = self.initial()
         parent: dict[State, tuple[State, str] | None] = {init: None}
         edges: dict[State, list[State]] = {}
@@ -200,17 +198,19 @@ class Model:
                 res.collision = _trace(parent, s)
             if over > 1 and res.unbounded_wait is None:
                 res.unbounded_wait = _trace(parent, s)
+            if stop_at_first and not res.ok:
+                return res
             nxt = self.steps(s)
             res.transitions += len(nxt)
-            moving = [t for what, t in nxt if "PRIV" not in what or not s.crashed]
             if not nxt and not s.crashed and not self.finished(s) and res.deadlock is None:
                 res.deadlock = _trace(parent, s)
+                if stop_at_first:
+                    return res
             edges[s] = [t for _, t in nxt]
             for what, t in nxt:
                 if t not in parent:
                     parent[t] = (s, what)
                     todo.append(t)
-            del moving
         # Livelock: every crash-free state can still reach a finished state.
         back: dict[State, list[State]] = {}
         for s, ts in edges.items():

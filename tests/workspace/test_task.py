@@ -1,0 +1,123 @@
+"""The workspace task: the file's validation, the planner's refusals, `cellsync plan`,
+`cellsync plot workspace` and the benches' commands (issue 13, items 2, 5, 7)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gateway.config import load_cell
+from gateway.errors import ConfigError
+from gateway.geometry import taskfile
+from gateway.geometry.coordination import viable
+from gateway.geometry.task import TaskError, plan_paths
+from gateway.geometry.workspace import plan_workspace
+from gateway.simcell import wsbench
+from tests.support import cellsync
+
+EXAMPLE = Path(taskfile.__file__).parents[1] / "config" / "examples" / "workspace.toml"
+CELL = load_cell(None)[0]
+
+
+def test_the_example_plans_with_a_clearance_per_robot() -> None:
+    plan = plan_workspace(CELL, taskfile.load(EXAMPLE))
+    s = plan.summary()
+    assert s["segments"][0] > 100 and 0 < s["conflicting_fraction"] < 1
+    for c in s["clearance"]:
+        # margin = tracking + reaction distance + braking, at the fastest segment
+        assert c["margin_mm"] == pytest.approx(
+            c["tracking_mm"] + c["reaction_mm"] + c["braking_mm"], abs=0.01
+        )
+        assert c["reaction_mm"] == pytest.approx(
+            c["speed_mmps"] * c["reaction_ms"] / 1000, rel=1e-3
+        )
+    # a decision on positions needs more: the scan and the link come on top
+    assert all(
+        p > c["margin_mm"]
+        for p, c in zip(s["position_based_margin_mm"], s["clearance"], strict=True)
+    )
+    # every path starts and ends with a segment of no motion and no time
+    for p in plan.paths:
+        assert p.duration[0] == 0.0 and p.duration[-1] == 0.0
+        assert np.array_equal(p.q[0], p.q[1]) and np.array_equal(p.q[-1], p.q[-2])
+
+
+def test_every_problem_of_a_task_file_is_named() -> None:
+    bad = EXAMPLE.read_text().replace('fixtures = ["f2"]', 'fixtures = ["nowhere"]')
+    bad = bad.replace("cycles = 2", "cycles = 0").replace("dwell_s = 0.3\n", "dwel = 1\n", 1)
+    with pytest.raises(ConfigError) as e:
+        taskfile.loads(bad)
+    text = str(e.value)
+    assert "task.cycles" in text and "nowhere" in text and "dwel" in text
+
+
+def test_an_unreachable_pose_is_refused_naming_the_robot_and_step() -> None:
+    bad = EXAMPLE.read_text().replace("[575.0, 100.0, 250.0, 90.0]", "[1575.0, 100.0, 250.0, 90.0]")
+    with pytest.raises(
+        TaskError, match=r"robot\[1\] \(r2\), cycle 1: above f2: .*outside the reach"
+    ):
+        plan_paths(CELL, taskfile.loads(bad))
+
+
+def test_a_task_no_schedule_can_finish_is_refused_naming_the_blocking_steps() -> None:
+    # The demo cell's arms have their elbows inward: with one shared fixture, each robot's
+    # transit sweeps over the other parked at its stack.
+    with pytest.raises(TaskError, match=r"no schedule lets both robots finish: r2's 'cycle 1"):
+        plan_workspace(CELL, wsbench.variant_task("B", 1))
+    # the bench's cell (elbows outward) plans it
+    plan = plan_workspace(wsbench.bench_cell(CELL), wsbench.variant_task("B", 1))
+    assert plan.viable[0, 0]
+
+
+def test_the_clearance_floor_is_a_floor() -> None:
+    task = taskfile.load(EXAMPLE)
+    base = plan_workspace(CELL, task)
+    wide = dataclasses.replace(
+        task, settings=dataclasses.replace(task.settings, clearance_mm=120.0)
+    )
+    more = plan_workspace(CELL, wide)
+    assert more.conflict.sum() > base.conflict.sum()
+    assert (more.conflict | ~base.conflict).all()  # every conflict stays one
+    assert viable(more.conflict)[0, 0]
+
+
+def test_plan_prints_a_task_and_refuses_a_bad_one(tmp_path: Path) -> None:
+    proc = cellsync("plan", str(EXAMPLE), "--json")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["ok"] and out["task"] == "two fixtures" and len(out["clearance"]) == 2
+    bad = tmp_path / "b.toml"
+    bad.write_text(EXAMPLE.read_text().replace("[325.0, 100.0", "[2325.0, 100.0"))
+    proc = cellsync("plan", str(bad), "--json")
+    assert proc.returncode == 2
+    assert "outside the reach" in json.loads(proc.stdout)["error"]
+
+
+def test_plot_workspace_draws_the_paths_and_the_conflict_map(tmp_path: Path) -> None:
+    out = tmp_path / "ws.svg"
+    proc = cellsync("plot", "workspace", str(EXAMPLE), "-o", str(out))
+    assert proc.returncode == 0, proc.stderr
+    svg = out.read_text()
+    assert "conflict map" in svg and "r1 tool path" in svg
+    proc = cellsync("plot", "workspace", "-o", str(out))
+    assert proc.returncode == 2 and "needs a task file" in proc.stderr
+
+
+def test_bench_geometry_settles_every_disagreement_with_exact_arithmetic() -> None:
+    proc = cellsync("bench", "geometry", "--pairs", "3000", "--json")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert set(out) >= {"pairs_per_s", "reference_pairs_per_s", "ratio", "max_abs_error_mm"}
+    assert out["coal_wrong"] == out["disagreements"]  # where they differ, coal is wrong
+
+
+def test_bench_workspace_trials_find_no_collision_and_no_deadlock() -> None:
+    proc = cellsync("bench", "workspace", "--trials", "24", "--json")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["trials"] == 24
+    assert out["collisions"] == 0 and out["deadlocks"] == 0 and out["invariant_violations"] == 0
