@@ -13,9 +13,9 @@ robot, and parts p, p':
 
 where a gap is the axes' distance (gateway/geometry/segdist.py) minus both radii.
 `conflict_map` refines by halving: a pair whose lower bound clears the threshold is clear,
-a pair whose upper bound does not is a conflict for certain, and the rest are halved
-until every h is at most SAMPLE_BOUND_MM, after which the lower bound decides (a
-conflict unless clear). The answer is therefore never "clear" for segments that come
+a pair whose upper bound does not is a conflict for certain, and the rest are halved (the
+sub-interval of the robot that moves more in it) until every h is at most
+SAMPLE_BOUND_MM, after which the lower bound decides (a conflict unless clear). The answer is therefore never "clear" for segments that come
 within the threshold, and "conflict" only for segments that come within the threshold
 plus 2 SAMPLE_BOUND_MM.
 
@@ -112,6 +112,11 @@ def at_rest(mover: Mover, q: ArrayLike, margin: float = 0.0) -> Sweep:
     return sweep(mover, np.vstack([q, q]), margin)
 
 
+# Segment pairs refined together: bounds the temporaries (a few hundred bytes per pair
+# and level) whatever the paths' lengths.
+PAIRS_PER_BATCH = 4096
+
+
 def conflict_map(a: Sweep, b: Sweep, extra: float = 0.0, floor: float = 0.0
                  ) -> NDArray[np.bool_]:  # fmt: skip
     """Whether segment i of a and segment j of b may come within their threshold,
@@ -120,37 +125,54 @@ def conflict_map(a: Sweep, b: Sweep, extra: float = 0.0, floor: float = 0.0
     out = np.zeros((a.segments, b.segments), dtype=bool)
     ia, ib = (g.ravel() for g in np.meshgrid(np.arange(a.segments), np.arange(b.segments),
                                              indexing="ij"))  # fmt: skip
-    sa = np.zeros(ia.size, dtype=np.int64)  # sub-interval index at this level
+    for lo in range(0, ia.size, PAIRS_PER_BATCH):
+        _refine(a, b, ia[lo : lo + PAIRS_PER_BATCH], ib[lo : lo + PAIRS_PER_BATCH], extra,
+                floor, out)  # fmt: skip
+    return out
+
+
+def _refine(a: Sweep, b: Sweep, ia: NDArray[np.intp], ib: NDArray[np.intp], extra: float,
+            floor: float, out: NDArray[np.bool_]) -> None:  # fmt: skip
+    """Decide the pairs (ia, ib) into `out`, halving the sub-interval of whichever robot
+    moves more in it (its part bound is the larger) until each pair is decided."""
+    la = np.zeros(ia.size, dtype=np.int64)  # halvings of a's sub-interval so far
+    lb = np.zeros(ib.size, dtype=np.int64)
+    sa = np.zeros(ia.size, dtype=np.int64)  # which sub-interval, at that level
     sb = np.zeros(ib.size, dtype=np.int64)
     ra, rb = radii(a.mover.body), radii(b.mover.body)
-    for level in range(MAX_LEVELS + 1):
+    for _ in range(2 * MAX_LEVELS + 1):
         if ia.size == 0:
-            break
-        scale = 0.5 ** (level + 1)
-        width = 2.0**level
-        axa = a.axes(ia, np.asarray((sa + 0.5) / width, dtype=np.float64))
-        axb = b.axes(ib, np.asarray((sb + 0.5) / width, dtype=np.float64))
+            return
+        wa, wb = 2.0**la, 2.0**lb
+        axa = a.axes(ia, np.asarray((sa + 0.5) / wa, dtype=np.float64))
+        axb = b.axes(ib, np.asarray((sb + 0.5) / wb, dtype=np.float64))
         gap = _part_gaps(axa, axb) - ra[None, :, None] - rb[None, None, :]
-        ha = a.bounds[ia] * scale  # (k, PARTS)
-        hb = b.bounds[ib] * scale
+        ha = a.bounds[ia] / (2.0 * wa[:, None])  # (k, PARTS): half a sub-interval's motion
+        hb = b.bounds[ib] / (2.0 * wb[:, None])
         threshold = np.maximum(a.margin[ia] + b.margin[ib] + extra, floor)
         upper = gap.min(axis=(1, 2))
         lower = (gap - ha[:, :, None] - hb[:, None, :]).min(axis=(1, 2))
         certain = upper < threshold
         out[ia[certain], ib[certain]] = True
-        finest = max(float(ha.max(initial=0.0)), float(hb.max(initial=0.0))) <= SAMPLE_BOUND_MM
+        ma, mb = ha.max(axis=1), hb.max(axis=1)
+        finest = np.maximum(ma, mb) <= SAMPLE_BOUND_MM
+        deep = (la >= MAX_LEVELS) & (lb >= MAX_LEVELS)
         open_ = ~certain & (lower < threshold) & ~out[ia, ib]
-        if finest or level == MAX_LEVELS:
-            out[ia[open_], ib[open_]] = True
-            break
-        ia, ib, sa, sb = ia[open_], ib[open_], sa[open_], sb[open_]
-        # Halve both sub-intervals: four children each.
-        ca = np.array([0, 0, 1, 1])
-        cb = np.array([0, 1, 0, 1])
-        ia, ib = np.repeat(ia, 4), np.repeat(ib, 4)
-        sa = (np.repeat(sa, 4) * 2) + np.tile(ca, sa.size)
-        sb = (np.repeat(sb, 4) * 2) + np.tile(cb, sb.size)
-    return out
+        stop = open_ & (finest | deep)
+        out[ia[stop], ib[stop]] = True  # at the finest: a conflict unless clear
+        keep = open_ & ~stop
+        ia, ib, la, lb, sa, sb = ia[keep], ib[keep], la[keep], lb[keep], sa[keep], sb[keep]
+        split_a = (ma[keep] >= mb[keep]) & (la < MAX_LEVELS) | (lb >= MAX_LEVELS)
+        # Two children each: the halves of the split robot's sub-interval.
+        ia, ib = np.repeat(ia, 2), np.repeat(ib, 2)
+        half = np.tile(np.array([0, 1]), keep.sum())
+        sa2, sb2 = np.repeat(sa, 2), np.repeat(sb, 2)
+        la2, lb2 = np.repeat(la, 2), np.repeat(lb, 2)
+        split2 = np.repeat(split_a, 2)
+        sa = np.where(split2, sa2 * 2 + half, sa2)
+        sb = np.where(split2, sb2, sb2 * 2 + half)
+        la = np.where(split2, la2 + 1, la2)
+        lb = np.where(split2, lb2, lb2 + 1)
 
 
 def gaps_at(axes_a: Array, axes_b: Array, body_a: Body, body_b: Body) -> Array:

@@ -14,8 +14,9 @@ from gateway.geometry.capsules import PARTS, Part, capsule_axes, motion_bound, r
 from gateway.geometry.clearance import (
     SAMPLE_BOUND_MM,
     Mover,
+    clearance_summary,
     conflict_map,
-    required_clearance,
+    stop_margins,
     sweep,
 )
 from gateway.geometry.frames import points_to_cell, to_cell
@@ -144,12 +145,18 @@ def test_eq9_passes_crossing_links_that_cellsync_refuses() -> None:
     assert not eq9_clear(np.array([e2, mid]), r1_links, two_l=100.0)
 
 
-def test_required_clearance_is_reaction_plus_braking_for_both() -> None:
-    bodies = (Body(braking_decel=4000.0, reaction_s=0.016), Body(braking_decel=8000.0))
-    c = required_clearance((400.0, 200.0), (0.016, 0.001), 0.003, bodies)
-    # r1: 400 mm/s over 16 + 3 + 16 ms, then 400^2 / (2 * 4000)
-    assert c.per_robot_mm[0] == pytest.approx(400 * 0.035 + 20.0)
-    # r2: 200 mm/s over 1 + 3 + 16 ms, then 200^2 / (2 * 8000)
-    assert c.per_robot_mm[1] == pytest.approx(200 * 0.020 + 2.5)
-    assert c.total_mm == pytest.approx(sum(c.per_robot_mm))
-    assert required_clearance((0.0, 0.0), (0.016, 0.016), 0.003, bodies).total_mm == 0.0
+def test_the_stopping_margin_is_tracking_plus_reaction_plus_braking() -> None:
+    """J1 alone turning 6 deg in 0.05 s (120 deg/s) with the tool 30 mm off the flange:
+    the farthest point is a1 + a2 + 31.6 mm from J1."""
+    mover = Mover(MODEL, Body(tracking_mm=1.5, reaction_s=0.02), BasePose(),
+                  joint_accel=(2000.0, 4000.0, 4000.0, 6000.0))  # fmt: skip
+    dq = np.array([[6.0, 0.0, 0.0, 0.0]])
+    lever = 325.0 + 275.0 + float(np.hypot(30.0, -10.0))
+    speed = np.radians(120.0) * lever  # mm/s
+    braking = np.radians(120.0**2 / (2 * 2000.0)) * lever
+    want = 1.5 + speed * 0.02 + braking
+    assert stop_margins(mover, dq, np.array([0.05]), 0.02)[0] == pytest.approx(want)
+    c = clearance_summary("r1", mover, dq, np.array([0.05]), 0.02)
+    assert (c.speed_mmps, c.braking_mm, c.margin_mm) == pytest.approx((speed, braking, want))
+    # standing still, only the tracking margin is left; a zero-time segment does not move
+    assert stop_margins(mover, np.zeros((1, 4)), np.array([0.0]), 0.02)[0] == 1.5
