@@ -40,6 +40,7 @@ class Trigger(StrEnum):
     NET = "NET"  # a GO line for that segment arrives on this session
     FREE = "FREE"  # no handshake: segments run back to back once started
     TIMED = "TIMED"  # blocks of segments run back to back; the go input releases each block
+    LIMIT = "LIMIT"  # segments run while within the gateway's LIMIT (the shared workspace)
 
 
 class ArmConfig(StrEnum):
@@ -226,7 +227,7 @@ class Arm(Message):
     SENDER = Role.GATEWAY
     seq: int = _f(SEQ)
     run: int = _f(RUN)
-    trigger: Trigger = _f(Word(5, ("IO", "NET", "FREE", "TIMED")))
+    trigger: Trigger = _f(Word(5, ("IO", "NET", "FREE", "TIMED", "LIMIT")))
     tolerance: float = _f(Real(0.001, 100.0, 3))
     block: int = _f(Int(1, 999_999))
 
@@ -252,6 +253,28 @@ class Go(Message):
     seq: int = _f(SEQ)
     run: int = _f(RUN)
     segment: int = _f(SEGMENT)
+
+
+@dataclass(frozen=True, slots=True)
+class Limit(Message):
+    """A LIMIT run may run its segments up to and including ``last`` (PROTOCOL.md 6.8)."""
+
+    VERB = "LIMIT"
+    SENDER = Role.GATEWAY
+    seq: int = _f(SEQ)
+    run: int = _f(RUN)
+    last: int = _f(SEGMENT)
+
+
+@dataclass(frozen=True, slots=True)
+class Retreat(Message):
+    """The magnet: run back along the run's path to point ``to`` (PROTOCOL.md 6.8)."""
+
+    VERB = "RETREAT"
+    SENDER = Role.GATEWAY
+    seq: int = _f(SEQ)
+    run: int = _f(RUN)
+    to: int = _f(INDEX)
 
 
 @dataclass(frozen=True, slots=True)
@@ -448,6 +471,21 @@ class Done(Message):
 
 
 @dataclass(frozen=True, slots=True)
+class Back(Message):
+    """Unsolicited: a RETREAT has ended, the robot at point ``to`` (after BREAK)."""
+
+    VERB = "BACK"
+    SENDER = Role.CONTROLLER
+    run: int = _f(RUN)
+    to: int = _f(INDEX)
+    ended: float = _f(STAMP)
+    x: float = _f(MM)
+    y: float = _f(MM)
+    z: float = _f(MM)
+    yaw: float = _f(DEG)
+
+
+@dataclass(frozen=True, slots=True)
 class Fault(Message):
     """Unsolicited: motion stopped for a reason the gateway did not ask for."""
 
@@ -469,11 +507,11 @@ class Closing(Message):
 
 
 GATEWAY_MESSAGES: tuple[type[Message], ...] = (
-    Hello, Ping, GetState, RunOpen, Point, Verify, Arm, Start, Go, Abort, Stop, Reset,
-    JogJoint, JogWorld, JogVelocity, Bye,
+    Hello, Ping, GetState, RunOpen, Point, Verify, Arm, Start, Go, Limit, Retreat, Abort,
+    Stop, Reset, JogJoint, JogWorld, JogVelocity, Bye,
 )  # fmt: skip
 CONTROLLER_MESSAGES: tuple[type[Message], ...] = (
-    Welcome, Ok, Err, Pong, State, Loaded, Done, Fault, Closing,
+    Welcome, Ok, Err, Pong, State, Loaded, Done, Back, Fault, Closing,
 )  # fmt: skip
 ALL_MESSAGES = GATEWAY_MESSAGES + CONTROLLER_MESSAGES
 

@@ -38,6 +38,7 @@ SETTINGS = {
     "go_b": "cs.go.b",
     "go_fast": "cs.go.fast",
     "done_output": "cs.done.out",
+    "priv_input": "cs.priv.in",
     "joint1_degps": "cs.jmax[1]",
     "joint2_degps": "cs.jmax[2]",
     "joint3_mmps": "cs.jmax[3]",

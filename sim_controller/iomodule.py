@@ -28,6 +28,7 @@ class Wire:
     robot: str
     go_outputs: tuple[int, int]
     done_input: int
+    priv_output: int | None = None  # module output of the privilege line, if wired
 
 
 class SimIoModule:
@@ -48,9 +49,10 @@ class SimIoModule:
         self._request_waiters: list[tuple[int, asyncio.Future[None]]] = []
 
     def attach(
-        self, controller: AnyController, go_outputs: tuple[int, int], done_input: int
-    ) -> None:
-        wire = Wire(controller.name, go_outputs, done_input)
+        self, controller: AnyController, go_outputs: tuple[int, int], done_input: int,
+        priv_output: int | None = None,
+    ) -> None:  # fmt: skip
+        wire = Wire(controller.name, go_outputs, done_input, priv_output)
         self._wires.append((wire, controller))
         spec = controller.spec.program
 
@@ -70,6 +72,8 @@ class SimIoModule:
         self.inputs[done_input] = controller.signals.sig(spec.done_output)
         for out, inp in zip(go_outputs, spec.go_inputs, strict=True):
             controller.signals.signal(inp, self.outputs[out])
+        if priv_output is not None and spec.priv_input:
+            controller.signals.signal(spec.priv_input, self.outputs[priv_output])
 
     # ---------------------------------------------------------------- the module's I/O
 
@@ -96,7 +100,10 @@ class SimIoModule:
         # Each line's change reaches its input in the order of the lines; a controller sees
         # both in the same instant (one module update).
         for wire, ctl in self._wires:
-            for out, inp in zip(wire.go_outputs, ctl.spec.program.go_inputs, strict=True):
+            pairs = list(zip(wire.go_outputs, ctl.spec.program.go_inputs, strict=True))
+            if wire.priv_output is not None and ctl.spec.program.priv_input:
+                pairs.append((wire.priv_output, ctl.spec.program.priv_input))
+            for out, inp in pairs:
                 if first <= out < first + count:
                     ctl.signals.signal(inp, self.outputs[out])
 

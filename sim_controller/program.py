@@ -42,6 +42,7 @@ class ProgramSpec:
     go_inputs: tuple[int, int] = (1001, 1002)
     go_fast: bool = True
     done_output: int = 1  # XDIO output wired back as the done line
+    priv_input: int = 0  # XDIO input of the privilege line (PROTOCOL.md 6.8), 0 none wired
     scan_period: float = 0.0  # I/O scan, s (CX 0.016, EX 0.001, 0 = react at once)
     scan_jitter: float = 0.0  # s: each scan instant lands up to this much late
     # A CX's fast inputs (1001-1004) with INT.EVENT react within 2 ms, whatever the scan

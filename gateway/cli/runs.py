@@ -21,11 +21,18 @@ MODES = [str(mode) for mode in CarryMode]
 
 
 def register(cmds: Commands) -> None:
-    run = cmds.group("run", "run a cooperative carry, or resume one")
+    run = cmds.group("run", "run a cooperative carry or a shared-workspace task, resume a carry, "
+                     "bring the robots to a start")  # fmt: skip
     carry = run.command("carry", _carry, "plan, check and carry an object (move file)")
     file_arg(carry, "file")
     carry.add_argument("--mode", choices=MODES, default=CarryMode.LOCKSTEP.value)
     carry.add_argument("--block", type=int, default=20, help="segments per checkpoint (timed)")
+    ws = run.command("workspace", _workspace, "two robots working in one shared space (task "
+                     "file), under the supervisor")  # fmt: skip
+    file_arg(ws, "file")
+    approach = run.command("approach", _approach, "each robot to the start of a task or a plan "
+                           "(task or move file), through the same interlock")  # fmt: skip
+    file_arg(approach, "file")
     stop = run.command("stop", _stop, "stop the run at its next segment boundary")
     resume = run.command("resume", _resume, "continue a run that stopped on a fault")
     resume.add_argument("id", type=int)
@@ -34,9 +41,9 @@ def register(cmds: Commands) -> None:
     runs = cmds.command("runs", _runs, "the run journal")
     runs.add_argument("action", nargs="?", choices=["list", "show"], default="list")
     runs.add_argument("id", nargs="?", type=int)
-    for p in (carry, resume, stop):
+    for p in (carry, resume, stop, ws, approach):
         daemon_args(p)
-    for p in (carry, resume, runs):
+    for p in (carry, resume, runs, ws, approach):
         config_arg(p)
         state_arg(p)
 
@@ -62,6 +69,93 @@ def _start(args: argparse.Namespace, method: str, params: dict[str, Any]) -> int
             params["mode"] = args.mode
         return follow(args, ep, method, params)
     return _standalone(args, params)
+
+
+def _workspace(args: argparse.Namespace) -> int:
+    return _coordinated(args, approach=False)
+
+
+def _approach(args: argparse.Namespace) -> int:
+    return _coordinated(args, approach=True)
+
+
+def _coordinated(args: argparse.Namespace, approach: bool) -> int:
+    """A workspace run (or an approach), standalone: the daemon does not run them yet."""
+    from gateway.config import load_cell
+    from gateway.geometry import taskfile
+    from gateway.geometry.task import TaskError
+    from gateway.geometry.workspace import plan_workspace
+    from gateway.run.journal import Journal, JournalFailed
+    from gateway.run.workspace import WorkspaceRefused, WorkspaceRun
+
+    ep = endpoint_or_fail(args)
+    if isinstance(ep, ExitCode):
+        return ep
+    if daemon_running(ep):
+        return fail(args, ApiCode.REFUSED, "the daemon holds the links and does not run "
+                    "workspace tasks yet: stop it (systemctl stop cellsync) and run this again",
+                    run_start=True)  # fmt: skip
+    cfg, cell_text = load_cell(args.config)
+    with open(args.file, encoding="utf-8") as f:
+        text = f.read()
+    try:
+        plan: Any = None
+        if not approach:
+            plan = plan_workspace(cfg, taskfile.loads(text, args.file))
+        journal = Journal.in_dir(args.state_dir)
+    except TaskError as exc:
+        return fail(args, ApiCode.REFUSED, str(exc), run_start=True)
+    except JournalFailed as exc:
+        return fail(args, ApiCode.FAILED, f"no run can start: {exc}")
+
+    def emit(event: dict[str, Any]) -> None:
+        if args.json:
+            print_json(event)
+        elif event.get("event") in ("start", "retreat", "done", "fault"):
+            print(" ".join(f"{k}={v}" for k, v in event.items()), flush=True)
+
+    async def go() -> Any:
+        from gateway.run.cell import Cell
+
+        async with Cell(cfg) as cell:
+            the_plan = plan or await _approach_plan(cfg, cell, text, args.file)
+            runner = WorkspaceRun(cfg, cell_text, text, the_plan, journal, emit=emit)
+            return await runner.run(cell)
+
+    try:
+        result = asyncio.run(go())
+    except (TaskError, WorkspaceRefused) as exc:
+        return fail(args, ApiCode.REFUSED, str(exc), run_start=True)
+    except LinkError as exc:
+        return fail(args, ApiCode.UNREACHABLE, str(exc))
+    finally:
+        with contextlib.suppress(JournalFailed):
+            journal.close()
+    if result.outcome.value != "done":
+        return fail(args, ApiCode.FAULT, result.fault or "fault", run=result.run_id)
+    return ExitCode.OK
+
+
+async def _approach_plan(cfg: Any, cell: Any, text: str, source: str) -> Any:
+    """Where each robot stands (GETSTATE), and where the file's plan or task starts."""
+    import numpy as np
+
+    from gateway.config.tomlreader import parse_toml
+    from gateway.geometry import movefile, planner, taskfile
+    from gateway.geometry.approach import plan_approach
+    from gateway.geometry.task import plan_paths
+
+    here = {}
+    for name, link in cell.links.items():
+        st = await link.get_state()
+        here[name] = np.array(st.joints)
+    if taskfile.is_task(parse_toml(text, source)):
+        paths = plan_paths(cfg, taskfile.loads(text, source))
+        start = {p.robot: p.q[0] for p in paths}
+    else:
+        the_plan = planner.plan(cfg, movefile.loads(text, source))
+        start = {rp.robot: rp.joints[0] for rp in the_plan.robots}
+    return plan_approach(cfg, here, start, source)
 
 
 def _stop(args: argparse.Namespace) -> int:

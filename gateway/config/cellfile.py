@@ -233,7 +233,8 @@ def _robot(r: Reader, t: Any, key: str) -> RobotConfig:
 
 
 def _robot_io(r: Reader, t: Any, key: str) -> RobotIo | None:
-    t = r.table(t, key, {"go", "done", "go_inputs", "go_kind", "done_output", "scan_period_s"})
+    t = r.table(t, key, {"go", "done", "go_inputs", "go_kind", "done_output", "scan_period_s",
+                         "priv", "priv_input"})  # fmt: skip
     d = RobotIo(go=(0, 1), done=0)
     raw = t.get("go")
     if isinstance(raw, int) and not isinstance(raw, bool):
@@ -262,7 +263,22 @@ def _robot_io(r: Reader, t: Any, key: str) -> RobotIo | None:
         r.fail(f"{key}.go_kind", f"\"fast\" is false for input {slow[0]}: only XDIO "
                "1001-1004 are fast inputs (INT.EVENT); wire the go lines there, or say "
                "go_kind = \"regular\" (polled once per scan)")  # fmt: skip
+    priv = r.integer(t, "priv", f"{key}.priv", None, lo=0, hi=65535) if "priv" in t else None
+    priv_in = (
+        r.integer(t, "priv_input", f"{key}.priv_input", None, lo=1001, hi=1012)
+        if "priv_input" in t
+        else None
+    )
+    if (priv is None) != (priv_in is None):
+        r.fail(f"{key}.priv", "the privilege line needs both ends: priv (the module output) "
+               "and priv_input (the controller input it drives)")  # fmt: skip
+    elif priv is not None and priv in go:
+        r.fail(f"{key}.priv", f"module output {priv} is already a go line")
+    elif priv_in is not None and priv_in in ins:
+        r.fail(f"{key}.priv_input", f"input {priv_in} is already a go input")
     return RobotIo(
+        priv=priv,
+        priv_input=priv_in,
         go=(int(go[0]), int(go[1])) if all(map(math.isfinite, go)) else (0, 1),
         done=r.integer(t, "done", f"{key}.done", lo=0, hi=65535),
         go_inputs=(int(ins[0]), int(ins[1])) if all(map(math.isfinite, ins)) else d.go_inputs,

@@ -57,6 +57,11 @@ class RobotIo:
     go_inputs: tuple[int, int] = (1001, 1002)  # the controller inputs A and B drive
     go_kind: GoKind = GoKind.FAST
     done_output: int = 1  # the controller output wired back as the done line
+    # The privilege line of the shared workspace (PROTOCOL.md 6.8): the module output that
+    # drives it, and the controller input it drives. None: not wired (workspace runs then
+    # rest on the LIMIT grants and the read timeout alone).
+    priv: int | None = None
+    priv_input: int | None = None
     # The controller's I/O scan: a CX scans every 16 ms, an EX every 1 ms [SC]. A regular
     # go input is seen at a scan; every done output reaches the wire at one.
     scan_period_s: float = 0.016

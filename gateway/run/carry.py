@@ -146,6 +146,9 @@ class Carry:
         row = self.journal.run(run_id)
         if row.outcome is Outcome.DONE:
             raise CarryRefused(f"run {run_id} is done: nothing to resume")
+        if row.kind != "carry":
+            raise CarryRefused(f"run {run_id} is a {row.kind} run: run its task again "
+                               "(run approach brings the robots to its start)")  # fmt: skip
         if row.cell_file != self.cell_text:
             raise CarryRefused(f"the cell configuration changed since run {run_id}: plan it anew")
         req = movefile.loads(row.move_file, f"<move file of run {run_id}>")

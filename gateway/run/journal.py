@@ -35,7 +35,7 @@ from protocol.errors import CellsyncError
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS runs (
     id INTEGER PRIMARY KEY,
-    kind TEXT NOT NULL,              -- carry
+    kind TEXT NOT NULL,              -- carry | workspace
     mode TEXT NOT NULL,              -- lockstep | timed
     plan_hash TEXT NOT NULL,
     config_hash TEXT NOT NULL,
@@ -74,6 +74,13 @@ CREATE TABLE IF NOT EXISTS robot_segments (
     ctl_ended REAL,
     x REAL, y REAL, z REAL, yaw REAL,
     PRIMARY KEY (run_id, segment, robot)
+);
+CREATE TABLE IF NOT EXISTS grants (  -- workspace runs: who held what (PROTOCOL.md 11)
+    run_id INTEGER NOT NULL REFERENCES runs(id),
+    robot TEXT NOT NULL,
+    at REAL NOT NULL,
+    what TEXT NOT NULL,              -- limit (to segment) | retreat (to point) | back (at point)
+    segment INTEGER NOT NULL
 );
 """
 
@@ -214,14 +221,14 @@ class Journal:
     def start_run(
         self, *, mode: CarryMode, move_file: str, cell_file: str, segments: int, first_segment: int,
         controller_run: int, min_total_s: float, hints: dict[str, float],
-        resumed_from: int | None = None, started_by: str | None = None,
+        resumed_from: int | None = None, started_by: str | None = None, kind: str = "carry",
     ) -> int:  # fmt: skip
         with self._failing("start run"):
             cur = self._tx(
                 "INSERT INTO runs (kind, mode, plan_hash, config_hash, move_file, cell_file, "
                 "started_by, started_at, segments, first_segment, resumed_from, controller_run, "
-                "min_total_s, hints) VALUES ('carry', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (mode, digest(move_file), digest(cell_file), move_file, cell_file,
+                "min_total_s, hints) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (kind, mode, digest(move_file), digest(cell_file), move_file, cell_file,
                  started_by or _who(), time.time(), segments, first_segment, resumed_from,
                  controller_run, min_total_s, json.dumps(hints)),
             )  # fmt: skip
@@ -276,6 +283,20 @@ class Journal:
                 "ctl_ended, x, y, z, yaw) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (run_id, segment, robot, via, t0, t1, *(pose or (None,) * 4)),
             )
+
+    def grant(self, run_id: int, robot: str, what: str, segment: int) -> None:
+        """A workspace run's grant, as sent (limit, retreat) or as reported (back)."""
+        with self._failing("grant"):
+            self._tx("INSERT INTO grants (run_id, robot, at, what, segment) VALUES (?, ?, ?, ?, ?)",
+                     (run_id, robot, time.time(), what, segment))  # fmt: skip
+
+    def grants(self, run_id: int) -> list[tuple[str, str, int]]:
+        """(robot, what, segment) of a workspace run's grants, in order."""
+        with self._failing("grants"):
+            cur = self._db.execute(
+                "SELECT robot, what, segment FROM grants WHERE run_id = ? ORDER BY rowid", (run_id,)
+            )
+            return [(str(r), str(w), int(k)) for r, w, k in cur.fetchall()]
 
     def end_run(
         self, run_id: int, outcome: Outcome, fault: str | None, metrics: Metrics | None

@@ -12,6 +12,7 @@ from enum import StrEnum
 class CarryMode(StrEnum):
     LOCKSTEP = "lockstep"  # every segment released by the go lines; the robots stop at each point
     TIMED = "timed"  # blocks of equal-duration segments back to back, a handshake per block
+    WORKSPACE = "workspace"  # a shared-workspace run (kind workspace): LIMIT grants per robot
 
 
 class Outcome(StrEnum):

@@ -49,6 +49,7 @@ def _lines(r: RobotConfig) -> dict[str, str | float | int]:
     return {
         "go_a": r.io.go_inputs[0], "go_b": r.io.go_inputs[1],
         "go_fast": -1 if r.io.go_kind is GoKind.FAST else 0, "done_output": r.io.done_output,
+        "priv_input": r.io.priv_input or 0,
     }  # fmt: skip
 
 

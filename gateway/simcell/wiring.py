@@ -62,6 +62,7 @@ def controller_spec(
         scan_jitter=robot.sim.scan_jitter_s if scan_s is None else 0.0,
         fast_latency=robot.sim.fast_go_latency_s, seed=seed, go_inputs=io.go_inputs,
         go_fast=io.go_kind is GoKind.FAST, done_output=io.done_output,
+        priv_input=io.priv_input or 0,
     )  # fmt: skip
     return SimControllerSpec(
         program=program, arm=arm, host=robot.host, port=0 if ephemeral else robot.port,
@@ -104,11 +105,12 @@ class SimulatedCell:
         return self
 
     async def _start_io(self, io: IoConfig) -> None:
-        lines = [n for r in self.source.robots if r.io for n in (*r.io.go, r.io.done)]
+        lines = [n for r in self.source.robots if r.io
+                 for n in (*r.io.go, r.io.done, r.io.priv or 0)]  # fmt: skip
         self.module = module = SimIoModule(size=max(16, max(lines, default=0) + 1))
         for r in self.source.robots:
             if r.io is not None:
-                module.attach(self.controllers[r.name], r.io.go, r.io.done)
+                module.attach(self.controllers[r.name], r.io.go, r.io.done, r.io.priv)
         params = dict(io.params)
         if io.backend == "modbus-tcp":
             port = 0 if self.ephemeral else int(params.get("port", 502))

@@ -48,6 +48,7 @@ def settings(spec: SimControllerSpec, vplus_port: int) -> dict[str, str | float 
         "robot": p.robot, "model": p.model, "port": vplus_port, "capacity": p.capacity,
         "jog_mmps": p.jog_mmps, "jog_degps": p.jog_degps, "go_a": p.go_inputs[0],
         "go_b": p.go_inputs[1], "go_fast": -1 if p.go_fast else 0, "done_output": p.done_output,
+        "priv_input": p.priv_input,
         "joint1_degps": arm.joint_speed[0],
         "joint2_degps": arm.joint_speed[1], "joint3_mmps": arm.joint_speed[2],
         "joint4_degps": arm.joint_speed[3],

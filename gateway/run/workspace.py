@@ -1,0 +1,300 @@
+"""`cellsync run workspace TASK`: two robots working in one space, under the supervisor.
+
+Orchestration only (the geometry is gateway/geometry/workspace.py, the decisions
+gateway/run/supervisor.py). In order, each step only once the one before succeeded:
+
+1. the plan, validated completely (before anything is sent): reachability, a schedule
+   that lets both finish, each path within its controller's point buffer;
+2. the journal's run row (kind workspace, the task text and the cell file);
+3. each controller's point list (RUN, PT, VERIFY), then ARM LIMIT (which checks that the
+   robot stands at its path's start) and START;
+4. the privilege lines on (where wired), then the supervisor's grants: every DONE and
+   BACK goes to it, every LIMIT and RETREAT it decides goes to the controller and into the
+   journal (who held what);
+5. every DONE checked against the plan: its segment is the next one of that robot, its pose
+   the planned point within the cell's pose tolerance. A run ends `done` only when both
+   robots reported their last segment, each at its planned end.
+
+Any fault (a FAULT, a lost link, a pose off the plan, a report out of order, a robot
+silent for STALL_S) stops both robots at once (ABORT: each is inside its reservation,
+which never conflicts with the other's), drops the privilege lines, and ends the run
+`fault`, naming the cause. Nothing resumes by itself.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+import structlog
+from numpy.typing import NDArray
+
+from drivers.download import PointDownload, PointPath
+from drivers.errors import LinkError
+from drivers.io import IoBackend
+from drivers.link import ControllerLink, LinkState
+from gateway.config import CellConfig
+from gateway.geometry.kinematics import ScaraModel, forward
+from gateway.geometry.task import RobotPath
+from gateway.run.cell import Cell
+from gateway.run.iomap import make_io
+from gateway.run.journal import Journal
+from gateway.run.supervisor import Command, Limit, Retreat, Supervisor, SupervisorError
+from gateway.run.vocabulary import CarryMode, DoneVia, Outcome
+from protocol import messages as m
+from protocol.errors import CellsyncError
+
+log = structlog.get_logger("cellsync.workspace")
+
+
+class Coordinated(Protocol):
+    """What a workspace run executes: two paths and their conflict map (a task's plan,
+    gateway/geometry/workspace.py, or an approach's, gateway/geometry/approach.py)."""
+
+    @property
+    def paths(self) -> tuple[RobotPath, RobotPath]: ...
+
+    @property
+    def conflict(self) -> NDArray[np.bool_]: ...
+
+
+# Motion granted ahead of a robot's last report (gateway/simcell/wsbench.py gives the
+# reason: three grant latencies, so a robot in free space never stops for a grant).
+LOOKAHEAD_S = 0.1
+# A path's first and last segments have no motion and no time (the diagram's "standing at
+# the start" and "parked at the end"); a PT line needs a duration: this one.
+REST_SEGMENT_S = 0.001
+# A robot that reports nothing for this long while it has a grant to run is stalled.
+STALL_S = 10.0
+START_TOLERANCE_MM = 0.5
+
+
+class WorkspaceRefused(CellsyncError):
+    """The run was refused before anything moved."""
+
+
+@dataclass
+class WorkspaceResult:
+    run_id: int
+    outcome: Outcome
+    fault: str | None
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+    def as_json(self) -> dict[str, Any]:
+        return {"run": self.run_id, "outcome": self.outcome.value, "fault": self.fault,
+                **self.metrics}  # fmt: skip
+
+
+class WorkspaceRun:
+    def __init__(
+        self, cfg: CellConfig, cell_text: str, task_text: str, plan: Coordinated,
+        journal: Journal, emit: Callable[[dict[str, Any]], None] | None = None,
+        started_by: str | None = None, stall_s: float = STALL_S,
+    ) -> None:  # fmt: skip
+        self.stall_s = stall_s
+        self.cfg = cfg
+        self.cell_text = cell_text
+        self.task_text = task_text
+        self.plan = plan
+        self.journal = journal
+        self.emit = emit or (lambda _: None)
+        self.started_by = started_by
+        self.robots = [p.robot for p in plan.paths]
+
+    async def run(self, cell: Cell | None = None, io: IoBackend | None = None) -> WorkspaceResult:
+        own_cell = cell is None
+        cell = cell or Cell(self.cfg)
+        own_io = io is None and self.cfg.io is not None
+        io = io if io is not None else (make_io(self.cfg) if self.cfg.io is not None else None)
+        try:
+            if own_cell:
+                await cell.connect()
+            if own_io and io is not None:
+                await io.open()
+            return await self._run(cell, io)
+        finally:
+            if own_io and io is not None:
+                await io.close()
+            if own_cell:
+                await cell.close()
+
+    # ---------------------------------------------------------------- the run
+
+    async def _run(self, cell: Cell, io: IoBackend | None) -> WorkspaceResult:
+        links = [cell.links[r] for r in self.robots]
+        for link, p in zip(links, self.plan.paths, strict=True):
+            cap = link.welcome.capacity if link.welcome is not None else 0
+            if p.segments + 1 > cap:
+                raise WorkspaceRefused(
+                    f"{p.robot}: the path has {p.segments + 1} points, its controller holds "
+                    f"{cap}: a workspace run must fit the point buffer (a retreat goes back "
+                    "over points already passed); fewer cycles per run"
+                )
+        paths = self.plan.paths
+        jid = self.journal.start_run(
+            mode=CarryMode.WORKSPACE, move_file=self.task_text, cell_file=self.cell_text,
+            segments=max(p.segments for p in paths), first_segment=1, controller_run=0,
+            min_total_s=max(float(p.duration.sum()) for p in paths), hints={},
+            started_by=self.started_by, kind="workspace",
+        )  # fmt: skip
+        ctl_run = jid % 999_999 + 1
+        self.journal.set_controller_run(jid, ctl_run)
+        points = [self._points(p.robot, p.q) for p in paths]
+        events: asyncio.Queue[tuple[int, Any]] = asyncio.Queue()
+        self._links = links
+        undo = []
+        for x, link in enumerate(links):
+            undo.append(link.add_listener(_forward(events, x)))
+            undo.append(link.add_state_listener(_forward(events, x)))
+        sup = Supervisor(self.plan.conflict, (paths[0].duration, paths[1].duration), LOOKAHEAD_S)
+        progress = [0, 0]
+        t_begin = time.monotonic()
+        outcome, fault = Outcome.DONE, None
+        grants = [0, 0]
+        try:
+            for link, p, pts in zip(links, paths, points, strict=True):
+                durations = np.concatenate(([0.0], np.where(p.duration > 0, p.duration,
+                                                            REST_SEGMENT_S)))  # fmt: skip
+                config = m.ArmConfig.LEFTY if self.cfg.robot(p.robot).arm == "lefty" else (
+                    m.ArmConfig.RIGHTY)  # fmt: skip
+                path = PointPath(pts, np.zeros(len(pts)), durations)
+                await PointDownload(link, ctl_run, path, config).open()
+            for link in links:
+                await link.ok(m.Arm, run=ctl_run, trigger=m.Trigger.LIMIT,
+                              tolerance=START_TOLERANCE_MM, block=1)  # fmt: skip
+            for link in links:
+                await link.ok(m.Start, run=ctl_run)
+            await self._privilege(io, True)
+            self.emit({"event": "start", "run": jid, "segments": [p.segments for p in paths],
+                       "kind": "workspace"})  # fmt: skip
+            await self._send(links, ctl_run, jid, sup.start(), grants)
+            while not all(progress[x] >= paths[x].segments for x in (0, 1)):
+                try:
+                    x, msg = await asyncio.wait_for(events.get(), self.stall_s)
+                except TimeoutError:
+                    raise _Fault(
+                        f"no report from either robot for {self.stall_s:g} s: "
+                        f"segments done {progress}"
+                    ) from None
+                cmds = self._on_event(x, msg, ctl_run, jid, sup, progress, points)
+                await self._send(links, ctl_run, jid, cmds, grants)
+        except _Fault as exc:
+            outcome, fault = Outcome.FAULT, str(exc)
+        except (LinkError, CellsyncError, SupervisorError) as exc:
+            outcome, fault = Outcome.FAULT, f"{type(exc).__name__}: {exc}"
+        finally:
+            for u in undo:
+                u()
+            if outcome is not Outcome.DONE:
+                await self._stop_both(links, ctl_run)
+            await self._privilege(io, False)
+        metrics: dict[str, Any] = {
+            "total_s": round(time.monotonic() - t_begin, 3),
+            "alone_s": [round(float(p.duration.sum()), 3) for p in paths],
+            "segments_done": list(progress),
+            "grants": grants,
+            "retreats": list(sup.retreats),
+            "overtakes": list(sup.overtakes),
+        }
+        self.journal.end_run(jid, outcome, fault, {k: v for k, v in metrics.items()
+                                                   if isinstance(v, int | float)})  # fmt: skip
+        self.emit({"event": "done" if outcome is Outcome.DONE else "fault", "run": jid,
+                   "fault": fault, **metrics})  # fmt: skip
+        return WorkspaceResult(jid, outcome, fault, metrics)
+
+    def _on_event(self, x: int, msg: Any, ctl_run: int, jid: int, sup: Supervisor,
+                  progress: list[int], points: list[np.ndarray]) -> list[Command]:  # fmt: skip
+        name = self.robots[x]
+        if isinstance(msg, m.Fault):
+            raise _Fault(f"{name}: controller fault {msg.code}: {msg.text}")
+        if isinstance(msg, m.Done) and msg.run == ctl_run:
+            seg = msg.segment - 1  # the protocol counts from 1, the plan from 0
+            if seg != progress[x]:
+                raise _Fault(f"{name}: DONE for segment {msg.segment}, expected "
+                             f"{progress[x] + 1}")  # fmt: skip
+            self._check_pose(name, (msg.x, msg.y, msg.z, msg.yaw), points[x][seg + 1],
+                             f"segment {msg.segment}")  # fmt: skip
+            progress[x] = seg + 1
+            self.journal.robot_done(jid, msg.segment, name, (msg.started, msg.ended),
+                                    (msg.x, msg.y, msg.z, msg.yaw), via=DoneVia.TCP)  # fmt: skip
+            self.emit({"event": "segment", "robot": name, "segment": msg.segment})
+            return sup.done(x, seg)
+        if isinstance(msg, m.Back) and msg.run == ctl_run:
+            self._check_pose(name, (msg.x, msg.y, msg.z, msg.yaw), points[x][msg.to],
+                             f"point {msg.to} (a retreat's end)")  # fmt: skip
+            progress[x] = msg.to
+            self.journal.grant(jid, name, "back", msg.to)
+            return sup.retreated(x, msg.to)
+        if isinstance(msg, LinkState) and msg in (LinkState.BACKOFF, LinkState.CLOSED):
+            raise _Fault(f"{name}: link {msg.value}: {self._links_error(x)}")
+        return []
+
+    def _links_error(self, x: int) -> str:
+        return str(self._links[x].last_error or "the session ended")
+
+    def _check_pose(self, robot: str, pose: tuple[float, float, float, float],
+                    planned: np.ndarray, what: str) -> None:  # fmt: skip
+        d = float(np.linalg.norm(np.asarray(pose[:3]) - planned[:3]))
+        turn = abs((pose[3] - planned[3] + 180.0) % 360.0 - 180.0)
+        tol = self.cfg.pose_tolerance_mm
+        if d > tol or turn > tol:
+            raise _Fault(f"{robot}: at {what} it stands {d:.3f} mm and {turn:.3f} deg from the "
+                         f"plan (tolerance {tol:g})")  # fmt: skip
+
+    async def _send(self, links: list[ControllerLink], ctl_run: int, jid: int,
+                    cmds: list[Command], grants: list[int]) -> None:  # fmt: skip
+        for c in cmds:
+            name = self.robots[c.robot]
+            if isinstance(c, Limit):
+                await links[c.robot].ok(m.Limit, run=ctl_run, last=c.last + 1)
+                self.journal.grant(jid, name, "limit", c.last + 1)
+            elif isinstance(c, Retreat):
+                await links[c.robot].ok(m.Retreat, run=ctl_run, to=c.to)
+                self.journal.grant(jid, name, "retreat", c.to)
+                self.emit({"event": "retreat", "robot": name, "to": c.to})
+            grants[c.robot] += 1
+
+    async def _privilege(self, io: IoBackend | None, on: bool) -> None:
+        """Both robots' privilege lines, where wired (PROTOCOL.md 6.8)."""
+        if io is None or self.cfg.io is None:
+            return
+        for r in self.robots:
+            rio = self.cfg.robot(r).io
+            if rio is not None and rio.priv is not None:
+                try:
+                    await io.write_outputs(rio.priv, [on], self.cfg.io.timeout_s)
+                except CellsyncError as exc:
+                    if on:
+                        raise
+                    log.warning("privilege line not cleared", robot=r, error=str(exc))
+
+    async def _stop_both(self, links: list[ControllerLink], ctl_run: int) -> None:
+        async def stop(link: ControllerLink) -> None:
+            try:
+                await link.ok(m.Abort, run=ctl_run)
+            except CellsyncError as exc:
+                log.warning("abort failed", robot=link.robot, error=str(exc))
+
+        await asyncio.gather(*(stop(link) for link in links))
+
+    def _points(self, robot: str, q: np.ndarray) -> np.ndarray:
+        """The path's points as the controller takes them: tool poses in its own frame."""
+        r = self.cfg.robot(robot)
+        return np.asarray(forward(ScaraModel.from_config(r.kinematics), q), dtype=float)
+
+
+class _Fault(Exception):
+    pass
+
+
+def _forward(events: asyncio.Queue[tuple[int, Any]], x: int) -> Callable[[Any], None]:
+    """A link listener that queues what it hears, tagged with the robot's index."""
+
+    def put(item: Any) -> None:
+        events.put_nowait((x, item))
+
+    return put

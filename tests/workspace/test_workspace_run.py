@@ -1,0 +1,270 @@
+"""`run workspace` on the simulated cell: the V+ programs, interpreted, run a LIMIT run
+each, under the supervisor, over real TCP and a real Modbus module (issue 13, items 5, 6).
+Both arms are sampled every millisecond and the gap between their capsules computed at
+every sample: the independent record of what happened."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+
+from gateway.config import CellConfig, load_cell
+from gateway.geometry import taskfile
+from gateway.geometry.capsules import capsule_axes
+from gateway.geometry.clearance import gaps_at
+from gateway.geometry.kinematics import ScaraModel
+from gateway.geometry.workspace import WorkspacePlan, plan_workspace
+from gateway.run.journal import Journal
+from gateway.run.vocabulary import Outcome
+from gateway.run.workspace import WorkspaceRun
+from gateway.simcell.wiring import SimulatedCell
+from tests.support import sim_config
+
+EXAMPLE = Path(taskfile.__file__).parents[1] / "config" / "examples" / "workspace.toml"
+TASK_TEXT = EXAMPLE.read_text().replace("cycles = 2", "cycles = 1")
+_, CELL_TEXT = load_cell(None)
+
+
+def _at_start(cfg: CellConfig, plan: WorkspacePlan) -> CellConfig:
+    """The cell with each simulated arm standing at its path's start."""
+    homes = {p.robot: tuple(float(v) for v in p.q[0]) for p in plan.paths}
+    robots = tuple(
+        dataclasses.replace(r, sim=dataclasses.replace(r.sim, home=homes[r.name]))
+        for r in cfg.robots
+    )
+    return dataclasses.replace(cfg, robots=robots)
+
+
+async def _sampled(cfg0: CellConfig, plan: WorkspacePlan, tmp_path: Path, **kw: object
+                   ) -> tuple[object, list[tuple[float, dict[str, tuple[float, ...]]]], Journal]:  # fmt: skip
+    async with SimulatedCell(_at_start(cfg0, plan), ephemeral=True) as sim:
+        cfg = sim.config()
+        ctls = {c.name: c for c in sim.controllers.controllers}
+        samples: list[tuple[float, dict[str, tuple[float, ...]]]] = []
+        running = True
+
+        async def sample() -> None:
+            while running:
+                samples.append((time.perf_counter(), {n: c.arm.joints() for n, c in ctls.items()}))
+                await asyncio.sleep(0.001)
+
+        sampler = asyncio.get_running_loop().create_task(sample())
+        journal = Journal(tmp_path / "j.sqlite3")
+        try:
+            result = await WorkspaceRun(cfg, CELL_TEXT, TASK_TEXT, plan, journal).run()
+        finally:
+            running = False
+            await sampler
+    return result, samples, journal
+
+
+def _gaps(cfg: CellConfig, samples: list[tuple[float, dict[str, tuple[float, ...]]]]) -> np.ndarray:
+    axes = []
+    for name in ("r1", "r2"):
+        r = cfg.robot(name)
+        q = np.array([s[1][name] for s in samples])
+        axes.append(capsule_axes(ScaraModel.from_config(r.kinematics), r.body, r.base, q))
+    return gaps_at(axes[0], axes[1], cfg.robot("r1").body, cfg.robot("r2").body)
+
+
+async def test_a_workspace_run_ends_done_checked_and_never_brings_the_arms_together(
+    tmp_path: Path,
+) -> None:
+    cfg0 = sim_config(io_timeout_s=0.5)
+    plan = plan_workspace(cfg0, taskfile.loads(TASK_TEXT))
+    result, samples, journal = await _sampled(cfg0, plan, tmp_path)
+    assert result.outcome is Outcome.DONE, result.fault
+    assert result.metrics["segments_done"] == [p.segments for p in plan.paths]
+    rows = journal.robot_segments(result.run_id)
+    for p in plan.paths:
+        done = sorted(r["segment"] for r in rows if r["robot"] == p.robot)
+        assert done == list(range(1, p.segments + 1))  # every segment, each once
+    grants = journal.grants(result.run_id)
+    assert {g[0] for g in grants} == {"r1", "r2"} and all(g[1] == "limit" for g in grants)
+    journal.close()
+    # The arms, sampled every ms: never closer than the margins' floor (each robot's
+    # tracking margin) while the run went on; the paths do share space.
+    gaps = _gaps(cfg0, samples)
+    assert plan.conflict.any()
+    assert gaps.min() > 0.0, gaps.min()
+
+
+async def _faulted(tmp_path: Path, act: str) -> None:
+    """Run the task and, once r1 has done 20 segments, do `act` to the cell; sample the
+    arms every ms until both stand still after the run ended."""
+    cfg0 = sim_config(io_timeout_s=0.5)
+    plan = plan_workspace(cfg0, taskfile.loads(TASK_TEXT))
+    async with SimulatedCell(_at_start(cfg0, plan), ephemeral=True) as sim:
+        cfg = sim.config()
+        ctls = {c.name: c for c in sim.controllers.controllers}
+        samples: list[tuple[float, dict[str, tuple[float, ...]]]] = []
+        running = True
+        reached = asyncio.Event()
+
+        def seen(ev: dict[str, object]) -> None:
+            if ev.get("event") == "segment" and ev["robot"] == "r1" and ev["segment"] == 20:
+                reached.set()
+
+        async def sample() -> None:
+            while running:
+                samples.append((time.perf_counter(), {n: c.arm.joints() for n, c in ctls.items()}))
+                await asyncio.sleep(0.001)
+
+        sampler = asyncio.get_running_loop().create_task(sample())
+        journal = Journal(tmp_path / "j.sqlite3")
+        run = WorkspaceRun(cfg, CELL_TEXT, TASK_TEXT, plan, journal, emit=seen, stall_s=2.0)
+        task = asyncio.get_running_loop().create_task(run.run())
+        await asyncio.wait_for(reached.wait(), 30)
+        assert sim.module is not None
+        priv2 = cfg.robot("r2").io.priv  # type: ignore[union-attr]
+        if act == "estop":
+            ctls["r2"].set_estop(True)
+        elif act == "priv stuck off":
+            sim.module.write_outputs(priv2, [False])
+        elif act == "gateway killed":
+            task.cancel()
+        try:
+            result = await task
+        except asyncio.CancelledError:
+            result = None
+        # until both arms stand still
+        while any(c.arm.moving() for c in ctls.values()):
+            await asyncio.sleep(0.01)
+        running = False
+        await sampler
+        if act == "estop":
+            ctls["r2"].set_estop(False)
+        states = {n: c for n, c in ctls.items()}
+        return result, samples, journal, plan, states, cfg
+
+
+async def test_an_estop_on_one_robot_stops_both_and_the_journal_says_who_held_what(
+    tmp_path: Path,
+) -> None:
+    result, samples, journal, plan, _, cfg = await _faulted(tmp_path, "estop")
+    assert result.outcome is Outcome.FAULT
+    assert "r2" in result.fault and "50" in result.fault, result.fault
+    grants = journal.grants(result.run_id)
+    assert any(g[0] == "r2" for g in grants) and any(g[0] == "r1" for g in grants)
+    row = journal.run(result.run_id)
+    assert row.outcome is Outcome.FAULT and row.kind == "workspace"
+    journal.close()
+    assert _gaps(cfg, samples).min() > 0.0
+
+
+async def test_a_privilege_line_stuck_off_holds_its_robot_and_the_run_faults(
+    tmp_path: Path,
+) -> None:
+    result, samples, journal, plan, _, cfg = await _faulted(tmp_path, "priv stuck off")
+    assert result.outcome is Outcome.FAULT
+    assert "no report" in result.fault, result.fault
+    done = result.metrics["segments_done"]
+    assert done[1] < plan.paths[1].segments  # r2 was held where its line went off
+    journal.close()
+    assert _gaps(cfg, samples).min() > 0.0
+
+
+async def test_the_gateway_killed_mid_run_leaves_both_stopped_within_their_grants(
+    tmp_path: Path,
+) -> None:
+    """SIGKILL the `run workspace` process mid-run: nothing of it runs again, the privilege
+    lines stay as they were (on: what a stuck-on line would do). Each controller stops on
+    its own (the read timeout), within the limit it was last granted, and the two arms,
+    sampled every ms, never meet."""
+    import json
+    import signal
+
+    from gateway import config as config_mod
+    from tests.support import spawn_cellsync
+
+    task = tmp_path / "task.toml"
+    task.write_text(TASK_TEXT)
+    cfg0 = sim_config(io_timeout_s=0.5)
+    plan = plan_workspace(cfg0, taskfile.loads(TASK_TEXT))
+    async with SimulatedCell(_at_start(cfg0, plan), ephemeral=True) as sim:
+        ctls = {c.name: c for c in sim.controllers.controllers}
+        cell_file = tmp_path / "cell.toml"
+        cell_file.write_text(config_mod.sim_text_with_ports(sim.config()))
+        samples: list[tuple[float, dict[str, tuple[float, ...]]]] = []
+        running = True
+
+        async def sample() -> None:
+            while running:
+                samples.append((time.perf_counter(), {n: c.arm.joints() for n, c in ctls.items()}))
+                await asyncio.sleep(0.001)
+
+        sampler = asyncio.get_running_loop().create_task(sample())
+        proc = await spawn_cellsync(
+            "run", "workspace", str(task), "--config", str(cell_file), "--state-dir",
+            str(tmp_path / "state"), "--runtime-dir", str(tmp_path / "rt"), "--json",
+            stdout=asyncio.subprocess.PIPE,
+        )  # fmt: skip
+        assert proc.stdout is not None
+        while True:  # until r1 has done 20 segments
+            line = await asyncio.wait_for(proc.stdout.readline(), 30)
+            assert line, "the run ended before it was killed"
+            ev = json.loads(line)
+            if ev.get("event") == "segment" and ev["robot"] == "r1" and ev["segment"] == 20:
+                break
+        proc.send_signal(signal.SIGKILL)
+        await proc.wait()
+        # Each controller stops on its own: its read timeout ends the session and the run.
+        for c in ctls.values():
+            await c.wait_until(lambda c=c: c.machine.globals.get("run.phase", 0) == 4, timeout=5)
+        while any(c.arm.moving() for c in ctls.values()):
+            await asyncio.sleep(0.01)
+        running = False
+        await sampler
+        done = {n: int(c.machine.globals.get("run.done", 0)) for n, c in ctls.items()}
+    journal = Journal(tmp_path / "state" / "journal.sqlite3")
+    run_id = journal.runs()[0].id
+    assert journal.run(run_id).outcome is Outcome.RUNNING  # nothing ended it: it was killed
+    last: dict[str, int] = {}
+    for robot, what, seg in journal.grants(run_id):
+        if what == "limit":
+            last[robot] = seg
+    journal.close()
+    for name in ("r1", "r2"):
+        assert 0 < done[name] <= last[name], (name, done[name], last[name])
+    assert _gaps(cfg0, samples).min() > 0.0
+
+
+async def test_run_approach_then_run_workspace_from_the_command_line(tmp_path: Path) -> None:
+    """The robots stand at the simulator's homes, not at the task's start: `run workspace`
+    refuses (ARM: not at point 0), `run approach` brings both there through the interlock,
+    and then `run workspace` runs the task to `done`."""
+    import json
+
+    from gateway import config as config_mod
+    from tests.support import spawn_cellsync
+
+    task = tmp_path / "task.toml"
+    task.write_text(TASK_TEXT)
+    cfg0 = sim_config(io_timeout_s=0.5)
+    async with SimulatedCell(cfg0, ephemeral=True) as sim:
+        cell_file = tmp_path / "cell.toml"
+        cell_file.write_text(config_mod.sim_text_with_ports(sim.config()))
+        common = ["--config", str(cell_file), "--state-dir", str(tmp_path / "state"), "--json",
+                  "--runtime-dir", str(tmp_path / "rt")]  # fmt: skip
+
+        async def cli(*args: str) -> tuple[int, list[dict[str, object]]]:
+            proc = await spawn_cellsync(*args, *common, stdout=asyncio.subprocess.PIPE)
+            out, _ = await proc.communicate()
+            assert proc.returncode is not None
+            return proc.returncode, [json.loads(x) for x in out.decode().splitlines() if x]
+
+        code, lines = await cli("run", "workspace", str(task))
+        assert code != 0 and "point 0" in json.dumps(lines[-1]), lines[-1:]
+        code, lines = await cli("run", "approach", str(task))
+        assert code == 0, lines[-1:]
+        assert lines[-1]["event"] == "done"
+        code, lines = await cli("run", "workspace", str(task))
+        assert code == 0, lines[-1:]
+        done = lines[-1]
+        plan = plan_workspace(cfg0, taskfile.loads(TASK_TEXT))
+        assert done["event"] == "done"
+        assert done["segments_done"] == [p.segments for p in plan.paths]
