@@ -15,9 +15,9 @@ where a gap is the axes' distance (gateway/geometry/segdist.py) minus both radii
 `conflict_map` refines by halving: a pair whose lower bound clears the threshold is clear,
 a pair whose upper bound does not is a conflict for certain, and the rest are halved (the
 sub-interval of the robot that moves more in it) until every h is at most
-SAMPLE_BOUND_MM, after which the lower bound decides (a conflict unless clear). The answer is therefore never "clear" for segments that come
-within the threshold, and "conflict" only for segments that come within the threshold
-plus 2 SAMPLE_BOUND_MM.
+SAMPLE_BOUND_MM, after which the lower bound decides (a conflict unless clear). The answer
+is therefore never "clear" for segments that come within the threshold, and "conflict"
+only for segments that come within the threshold plus 2 SAMPLE_BOUND_MM.
 
 **The clearance safety needs.** The threshold for segment i of a and j of b is
 margin_a[i] + margin_b[j]: each robot's stopping margin at the speed it moves there,

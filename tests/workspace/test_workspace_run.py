@@ -131,9 +131,8 @@ async def _faulted(tmp_path: Path, act: str) -> None:
             result = await task
         except asyncio.CancelledError:
             result = None
-        # until both arms stand still
-        while any(c.arm.moving() for c in ctls.values()):
-            await asyncio.sleep(0.01)
+        for c in ctls.values():  # until both arms stand still
+            await c.wait_until(lambda c=c: not c.arm.moving(), timeout=5)
         running = False
         await sampler
         if act == "estop":
@@ -145,7 +144,7 @@ async def _faulted(tmp_path: Path, act: str) -> None:
 async def test_an_estop_on_one_robot_stops_both_and_the_journal_says_who_held_what(
     tmp_path: Path,
 ) -> None:
-    result, samples, journal, plan, _, cfg = await _faulted(tmp_path, "estop")
+    result, samples, journal, _, _, cfg = await _faulted(tmp_path, "estop")
     assert result.outcome is Outcome.FAULT
     assert "r2" in result.fault and "50" in result.fault, result.fault
     grants = journal.grants(result.run_id)
@@ -215,8 +214,8 @@ async def test_the_gateway_killed_mid_run_leaves_both_stopped_within_their_grant
         # Each controller stops on its own: its read timeout ends the session and the run.
         for c in ctls.values():
             await c.wait_until(lambda c=c: c.machine.globals.get("run.phase", 0) == 4, timeout=5)
-        while any(c.arm.moving() for c in ctls.values()):
-            await asyncio.sleep(0.01)
+        for c in ctls.values():
+            await c.wait_until(lambda c=c: not c.arm.moving(), timeout=5)
         running = False
         await sampler
         done = {n: int(c.machine.globals.get("run.done", 0)) for n, c in ctls.items()}
