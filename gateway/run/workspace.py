@@ -34,7 +34,7 @@ import structlog
 from numpy.typing import NDArray
 
 from drivers.download import PointDownload, PointPath
-from drivers.errors import LinkError
+from drivers.errors import ControllerRefused, LinkError
 from drivers.io import IoBackend
 from drivers.link import ControllerLink, LinkState
 from gateway.config import CellConfig
@@ -249,14 +249,30 @@ class WorkspaceRun:
                     cmds: list[Command], grants: list[int]) -> None:  # fmt: skip
         for c in cmds:
             name = self.robots[c.robot]
-            if isinstance(c, Limit):
-                await links[c.robot].ok(m.Limit, run=ctl_run, last=c.last + 1)
-                self.journal.grant(jid, name, "limit", c.last + 1)
-            elif isinstance(c, Retreat):
-                await links[c.robot].ok(m.Retreat, run=ctl_run, to=c.to)
-                self.journal.grant(jid, name, "retreat", c.to)
-                self.emit({"event": "retreat", "robot": name, "to": c.to})
+            try:
+                if isinstance(c, Limit):
+                    await links[c.robot].ok(m.Limit, run=ctl_run, last=c.last + 1)
+                    self.journal.grant(jid, name, "limit", c.last + 1)
+                elif isinstance(c, Retreat):
+                    await links[c.robot].ok(m.Retreat, run=ctl_run, to=c.to)
+                    self.journal.grant(jid, name, "retreat", c.to)
+                    self.emit({"event": "retreat", "robot": name, "to": c.to})
+            except ControllerRefused as exc:
+                # A grant refused because the controller's run has ended: the cause is its
+                # latched fault (its FAULT line may still be on the way). Name that.
+                raise _Fault(await self._why_refused(links[c.robot], name, exc)) from None
             grants[c.robot] += 1
+
+    async def _why_refused(self, link: ControllerLink, name: str, exc: ControllerRefused
+                           ) -> str:  # fmt: skip
+        try:
+            st = await link.get_state()
+        except CellsyncError:
+            return str(exc)
+        if st.error:
+            return (f"{name}: controller fault {st.error} (its run ended; a grant was "
+                    f"refused: {exc.text})")  # fmt: skip
+        return str(exc)
 
     async def _privilege(self, io: IoBackend | None, on: bool) -> None:
         """Both robots' privilege lines, where wired (PROTOCOL.md 6.8)."""

@@ -294,7 +294,7 @@ def test_bash_completion_completes_commands_and_options() -> None:
 
     assert complete("st") == ["status", "stop"]
     assert complete("jog", "r1", "--fr") == ["--frame"]
-    assert set(complete("run", "")) == {"carry", "resume", "stop"}
+    assert set(complete("run", "")) == {"carry", "resume", "stop", "workspace", "approach"}
     zsh = run("completion", "zsh", "--json")
     assert zsh.returncode == 0 and json.loads(zsh.stdout)["script"].startswith("#compdef cellsync")
 

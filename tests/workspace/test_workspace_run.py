@@ -25,7 +25,12 @@ from gateway.simcell.wiring import SimulatedCell
 from tests.support import sim_config
 
 EXAMPLE = Path(taskfile.__file__).parents[1] / "config" / "examples" / "workspace.toml"
-TASK_TEXT = EXAMPLE.read_text().replace("cycles = 2", "cycles = 1")
+# One cycle, in 8 degree segments: half the segments of the example, the same sharing.
+TASK_TEXT = (
+    EXAMPLE.read_text()
+    .replace("cycles = 2", "cycles = 1")
+    .replace("max_segment_deg = 4.0", "max_segment_deg = 8.0")
+)
 _, CELL_TEXT = load_cell(None)
 
 
@@ -94,7 +99,7 @@ async def test_a_workspace_run_ends_done_checked_and_never_brings_the_arms_toget
 
 
 async def _faulted(tmp_path: Path, act: str) -> None:
-    """Run the task and, once r1 has done 20 segments, do `act` to the cell; sample the
+    """Run the task and, once r1 has done 12 segments, do `act` to the cell; sample the
     arms every ms until both stand still after the run ended."""
     cfg0 = sim_config(io_timeout_s=0.5)
     plan = plan_workspace(cfg0, taskfile.loads(TASK_TEXT))
@@ -106,7 +111,7 @@ async def _faulted(tmp_path: Path, act: str) -> None:
         reached = asyncio.Event()
 
         def seen(ev: dict[str, object]) -> None:
-            if ev.get("event") == "segment" and ev["robot"] == "r1" and ev["segment"] == 20:
+            if ev.get("event") == "segment" and ev["robot"] == "r1" and ev["segment"] == 12:
                 reached.set()
 
         async def sample() -> None:
@@ -203,11 +208,11 @@ async def test_the_gateway_killed_mid_run_leaves_both_stopped_within_their_grant
             stdout=asyncio.subprocess.PIPE,
         )  # fmt: skip
         assert proc.stdout is not None
-        while True:  # until r1 has done 20 segments
+        while True:  # until r1 has done 12 segments
             line = await asyncio.wait_for(proc.stdout.readline(), 30)
             assert line, "the run ended before it was killed"
             ev = json.loads(line)
-            if ev.get("event") == "segment" and ev["robot"] == "r1" and ev["segment"] == 20:
+            if ev.get("event") == "segment" and ev["robot"] == "r1" and ev["segment"] == 12:
                 break
         proc.send_signal(signal.SIGKILL)
         await proc.wait()
