@@ -101,9 +101,18 @@ class RunResult:
     retreats: int
 
 
+# A run not over after this many times both robots' motion, one after the other (plus the
+# start phases and a margin), never will: its policy deadlocked or livelocked.
+GIVE_UP_FACTOR = 4.0
+
+
 def simulate(paths: tuple[RobotPath, RobotPath], policy: Policy, timing: Timing,
-             seed: int = 0, max_s: float = 3600.0) -> RunResult:  # fmt: skip
-    """Run both paths under the policy on a virtual clock."""
+             seed: int = 0, max_s: float | None = None) -> RunResult:  # fmt: skip
+    """Run both paths under the policy on a virtual clock, until both finish, nothing is
+    left to happen (a deadlock), or max_s (a livelock)."""
+    if max_s is None:
+        alone = sum(float(p.duration.sum()) + p.start_s for p in paths)
+        max_s = GIVE_UP_FACTOR * alone + 30.0
     rng = np.random.default_rng(seed)
     arms = [_Arm(p.segments, p.duration, p.start_s) for p in paths]
     heap: list[tuple[float, int, str, Any]] = []
