@@ -202,7 +202,9 @@ class Model:
                 return res
             nxt = self.steps(s)
             res.transitions += len(nxt)
-            if not nxt and not s.crashed and not self.finished(s) and res.deadlock is None:
+            # A crash is always possible; a state where nothing else is, is stuck.
+            moves = [t for what, t in nxt if not what.startswith("gateway crashes")]
+            if not moves and not s.crashed and not self.finished(s) and res.deadlock is None:
                 res.deadlock = _trace(parent, s)
                 if stop_at_first:
                     return res

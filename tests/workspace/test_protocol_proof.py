@@ -110,3 +110,23 @@ def test_broken_retreat_into_the_other_robots_reach_yields_a_collision_trace() -
     assert res.collision is not None
     assert any("RETREAT" in s for s in res.collision)
     PROOF_LINES.append("  trace: " + "; ".join(res.collision))
+
+
+def test_without_the_viability_check_the_concave_corner_deadlocks() -> None:
+    """Break only the corner check: grants against the other's reservation alone walk
+    both robots into the corner of an L (each one's next step conflicts with where the
+    other stands), and they wait there for ever."""
+    c = np.zeros((5, 5), dtype=bool)
+    c[2, 1] = c[1, 2] = c[2, 2] = True
+    durations = (np.full(5, 0.05), np.full(5, 0.05))
+    short = 0.04  # under one segment of lookahead: each robot reserves two segments
+    res = Model(c, durations, short).explore()
+    _assert_proved(res)
+    PROOF_LINES.append(f"L corner (5 x 5): {res.states} states, {res.transitions} transitions: ok")
+    model = Model(c, durations, short)
+    model.sup.viable[:] = True  # every cell "viable": the corner check can never refuse
+    res = model.explore(stop_at_first=True)
+    assert res.deadlock is not None
+    assert res.deadlock[-1].startswith("gateway reads")  # the last report, then nothing
+    PROOF_LINES.append("broken: no viability check, L corner: COUNTEREXAMPLE (deadlock)")
+    PROOF_LINES.append("  trace: " + "; ".join(res.deadlock))
