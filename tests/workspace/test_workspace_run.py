@@ -6,6 +6,7 @@ every sample: the independent record of what happened."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import time
 from pathlib import Path
@@ -22,6 +23,7 @@ from gateway.run.journal import Journal
 from gateway.run.vocabulary import Outcome
 from gateway.run.workspace import WorkspaceRun
 from gateway.simcell.wiring import SimulatedCell
+from sim_controller.netdelay import DelayProxy
 from tests.support import sim_config
 
 EXAMPLE = Path(taskfile.__file__).parents[1] / "config" / "examples" / "workspace.toml"
@@ -103,8 +105,14 @@ async def _faulted(tmp_path: Path, act: str) -> None:
     arms every ms until both stand still after the run ended."""
     cfg0 = sim_config(io_timeout_s=0.5)
     plan = plan_workspace(cfg0, taskfile.loads(TASK_TEXT))
-    async with SimulatedCell(_at_start(cfg0, plan), ephemeral=True) as sim:
+    async with contextlib.AsyncExitStack() as stack:
+        sim = await stack.enter_async_context(SimulatedCell(_at_start(cfg0, plan), ephemeral=True))
         cfg = sim.config()
+        target = cfg.robot("r2")  # r2's link goes through a proxy that can go silent
+        proxy = await stack.enter_async_context(DelayProxy(target.host, target.port))
+        cfg = dataclasses.replace(cfg, robots=tuple(
+            dataclasses.replace(r, port=proxy.port) if r.name == "r2" else r for r in cfg.robots
+        ))  # fmt: skip
         ctls = {c.name: c for c in sim.controllers.controllers}
         samples: list[tuple[float, dict[str, tuple[float, ...]]]] = []
         running = True
@@ -130,6 +138,8 @@ async def _faulted(tmp_path: Path, act: str) -> None:
             ctls["r2"].set_estop(True)
         elif act == "priv stuck off":
             sim.module.write_outputs(priv2, [False])
+        elif act == "link lost":
+            proxy.stall()
         elif act == "gateway killed":
             task.cancel()
         try:
@@ -156,6 +166,14 @@ async def test_an_estop_on_one_robot_stops_both_and_the_journal_says_who_held_wh
     assert any(g[0] == "r2" for g in grants) and any(g[0] == "r1" for g in grants)
     row = journal.run(result.run_id)
     assert row.outcome is Outcome.FAULT and row.kind == "workspace"
+    journal.close()
+    assert _gaps(cfg, samples).min() > 0.0
+
+
+async def test_a_lost_link_stops_both_and_names_the_link(tmp_path: Path) -> None:
+    result, samples, journal, _, _, cfg = await _faulted(tmp_path, "link lost")
+    assert result.outcome is Outcome.FAULT
+    assert "r2: link" in result.fault and "no valid line" in result.fault, result.fault
     journal.close()
     assert _gaps(cfg, samples).min() > 0.0
 
