@@ -283,7 +283,19 @@ class ControllerProgram:
                 sum_a=run.sum_a, sum_b=run.sum_b,
             ))  # fmt: skip
 
+    def _on_Limit(self, msg: m.Limit, raw: bytes) -> None:
+        self._err(msg.seq, ErrorCode.NOT_ARMED, "run is not running on LIMIT trigger")
+
+    def _on_Retreat(self, msg: m.Retreat, raw: bytes) -> None:
+        self._err(msg.seq, ErrorCode.NOT_ARMED, "run is not running on LIMIT trigger")
+
     def _on_Arm(self, msg: m.Arm, raw: bytes) -> None:
+        if msg.trigger == Trigger.LIMIT:
+            # The shared workspace's LIMIT runs (PROTOCOL.md 6.8) exist in the V+ programs
+            # only; this model of them refuses, naming the controller that runs them.
+            self._err(msg.seq, ErrorCode.SYNTAX, "trigger LIMIT: run the V+ programs "
+                      "(controller vplus)")  # fmt: skip
+            return
         run = self.run
         if run is None or run.run_id != msg.run or run.phase is RunPhase.ENDED:
             self._err(msg.seq, ErrorCode.RUN_ID, f"run {msg.run} is not open")

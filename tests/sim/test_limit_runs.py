@@ -1,0 +1,133 @@
+"""LIMIT runs on the interpreted V+ programs (PROTOCOL.md 6.8): segments run while within
+the gateway's LIMIT and the privilege input is on, and not one beyond; a RETREAT runs back
+over the path to its point and reports BACK there; every refusal by its code."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator, Awaitable, Callable
+
+import pytest
+
+from sim_controller import ProgramSpec, SimControllerSpec
+from sim_controller.vplus.controller import VplusController
+from tests.sim.test_vplus_programs import HOME, Client, points, session
+
+PRIV = 1003
+N = 8  # points 0..N-1: segments 1..N-1, each 2 mm along -y in 0.05 s
+Started = Callable[..., Awaitable[tuple[VplusController, Client]]]
+
+
+@pytest.fixture
+async def started() -> AsyncIterator[Started]:
+    made: list[tuple[VplusController, Client]] = []
+
+    async def go(
+        priv: int = PRIV, count: int = N, arm: bool = True
+    ) -> tuple[VplusController, Client]:
+        spec = SimControllerSpec(program=ProgramSpec(scan_period=0.016, priv_input=priv))
+        ctl = VplusController(spec)
+        await ctl.start()
+        r, w = await asyncio.open_connection("127.0.0.1", ctl.port)
+        client = Client(r, w)
+        made.append((ctl, client))
+        await session(client)
+        assert await client.ask(f"RUN 2 5 {count} LEFTY") == "OK 2"
+        client.send(*points(5, count, speed=0.0, duration=0.05))
+        assert (await client.ask("VERIFY 3 5")).startswith(f"LOADED 3 5 {count} ")
+        if arm:
+            assert await client.ask("ARM 4 5 LIMIT 0.5 1") == "OK 4"
+            assert await client.ask("START 5 5") == "OK 5"
+        return ctl, client
+
+    yield go
+    for ctl, client in made:
+        client.writer.close()
+        await ctl.close()
+
+
+async def _reports(client: Client, n: int) -> list[list[str]]:
+    out = []
+    while len(out) < n:
+        line = await client.line(timeout=3.0)
+        if line.startswith(("DONE", "BACK")):
+            out.append(line.split())
+    return out
+
+
+async def test_segments_run_up_to_the_limit_and_not_one_beyond(started: Started) -> None:
+    ctl, client = await started()
+    ctl.signals.signal(PRIV, True)
+    assert await client.ask("LIMIT 6 5 3") == "OK 6"
+    done = await _reports(client, 3)
+    assert [int(d[2]) for d in done] == [1, 2, 3]
+    await ctl.wait_until(lambda: not ctl.arm.moving(), timeout=2)
+    # at point 3, within 0.5 mm, and it stays there: segment 4 is not granted
+    assert ctl.arm.pose()[1] == pytest.approx(HOME[1] - 6.0, abs=0.5)
+    assert ctl.machine.globals["run.done"] == 3
+    assert (await client.ask("GETSTATE 7")).split()[-1] == "3"  # STATE's segment field
+    assert await client.ask("LIMIT 8 5 7") == "OK 8"
+    done = await _reports(client, 4)
+    assert [int(d[2]) for d in done] == [4, 5, 6, 7]
+    assert ctl.machine.globals["run.phase"] == 4  # the last segment ended the run
+
+
+async def test_the_privilege_input_off_holds_the_robot_at_a_boundary(started: Started) -> None:
+    ctl, client = await started()
+    ctl.signals.signal(PRIV, False)
+    assert await client.ask("LIMIT 6 5 7") == "OK 6"
+    before = ctl.arm.pose()
+    t0 = ctl.machine.now  # 0.3 s of the controller's own time: about 19 cycles
+    await ctl.wait_until(lambda: ctl.machine.now >= t0 + 0.3, timeout=3)
+    assert ctl.machine.globals["run.done"] == 0  # the line is off: nothing started
+    assert ctl.arm.pose() == before
+    ctl.signals.signal(PRIV, True)
+    done = await _reports(client, 7)
+    assert [int(d[2]) for d in done] == list(range(1, 8))
+
+
+async def test_a_retreat_runs_back_over_the_path_and_reports_back(started: Started) -> None:
+    ctl, client = await started()
+    ctl.signals.signal(PRIV, True)
+    assert await client.ask("LIMIT 6 5 5") == "OK 6"
+    await _reports(client, 5)
+    await ctl.wait_until(lambda: not ctl.arm.moving(), timeout=2)
+    assert await client.ask("RETREAT 7 5 2") == "OK 7"
+    (back,) = await _reports(client, 1)
+    assert back[:3] == ["BACK", "5", "2"]
+    assert float(back[5]) == pytest.approx(HOME[1] - 4.0, abs=0.5)  # point 2's y
+    assert ctl.arm.pose()[1] == pytest.approx(HOME[1] - 4.0, abs=0.5)
+    assert ctl.machine.globals["run.done"] == 2
+    # its limit is now where it stands: forward again only on a new LIMIT
+    assert (await client.ask("LIMIT 8 5 1")).startswith("ERR 8 32")
+    assert await client.ask("LIMIT 9 5 4") == "OK 9"
+    done = await _reports(client, 2)
+    assert [int(d[2]) for d in done] == [3, 4]
+
+
+async def test_limit_and_retreat_refusals(started: Started) -> None:
+    ctl, client = await started(arm=False)
+    assert (await client.ask("LIMIT 6 5 3")).startswith("ERR 6 35")  # not running
+    assert (await client.ask("ARM 7 5 LIMIT 0.5 1")) == "OK 7"
+    assert (await client.ask("START 8 5")) == "OK 8"
+    assert (await client.ask("LIMIT 9 5 99")).startswith("ERR 9 12")  # beyond the run
+    assert (await client.ask("LIMIT 10 4 3")).startswith("ERR 10 31")  # another run
+    assert (await client.ask("RETREAT 11 5 0")).startswith("ERR 11 32")  # nothing to go back
+    assert (await client.ask("LIMIT 12 5")).startswith("ERR 12 10")  # a field missing
+
+
+async def test_a_limit_run_must_fit_the_point_buffer() -> None:
+    spec = SimControllerSpec(program=ProgramSpec(scan_period=0.016, capacity=4))
+    ctl = VplusController(spec)
+    await ctl.start()
+    try:
+        r, w = await asyncio.open_connection("127.0.0.1", ctl.port)
+        client = Client(r, w)
+        await session(client)
+        assert await client.ask("RUN 2 5 6 LEFTY") == "OK 2"
+        client.send(*points(5, 4, speed=0.0, duration=0.05))
+        assert (await client.ask("VERIFY 3 5")).startswith("LOADED 3 5 4 ")
+        assert (await client.ask("ARM 4 5 LIMIT 0.5 1")).startswith("ERR 4 12")
+        w.close()
+    finally:
+        await ctl.close()
