@@ -106,7 +106,7 @@ async def test_a_retreat_runs_back_over_the_path_and_reports_back(started: Start
 
 
 async def test_limit_and_retreat_refusals(started: Started) -> None:
-    ctl, client = await started(arm=False)
+    _, client = await started(arm=False)
     assert (await client.ask("LIMIT 6 5 3")).startswith("ERR 6 35")  # not running
     assert (await client.ask("ARM 7 5 LIMIT 0.5 1")) == "OK 7"
     assert (await client.ask("START 8 5")) == "OK 8"
