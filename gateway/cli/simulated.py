@@ -75,9 +75,13 @@ def register(cmds: Commands) -> None:
     b_geo = bench.command("geometry", _bench_geometry, geo_help, json_help)
     b_geo.add_argument("--pairs", type=int, default=100_000, help="segment pairs (default 100,000)")
     ws_help = ("the shared workspace: sequential, zone lock, the paper's magnet, cellsync and "
-               "the no-interference bound, on a virtual clock")  # fmt: skip
+               "the no-interference bound, on the simulated cell (or a virtual clock)")  # fmt: skip
     b_ws = bench.command("workspace", _bench_workspace, ws_help, json_help)
-    b_ws.add_argument("--cycles", type=int, default=6, help="jobs per robot (default 6)")
+    b_ws.add_argument("--cycles", type=int, help="jobs per robot (default 1 on the simulated "
+                      "cell, 6 on the virtual clock)")  # fmt: skip
+    b_ws.add_argument("--virtual", action="store_true",
+                      help="on a virtual clock: the same policies and checker, simulated arms "
+                      "that blend, no V+ interpreter (fast)")  # fmt: skip
     b_ws.add_argument("--trials", type=int, default=0,
                       help="instead: this many random trials of cellsync's policy with "
                       "faults injected (collisions and deadlocks, target 0)")  # fmt: skip
@@ -172,16 +176,19 @@ def _bench_geometry(args: argparse.Namespace) -> int:
 def _bench_workspace(args: argparse.Namespace) -> int:
     from gateway.simcell import wsbench
 
-    if args.cycles < 1 or args.trials < 0:
+    if (args.cycles is not None and args.cycles < 1) or args.trials < 0:
         print_json({"ok": False, "error": "--cycles must be at least 1, --trials at least 0"})
         return ExitCode.BAD_INPUT
-    cell = config_mod.load_cell(None)[0]
+    cell, text = config_mod.load_cell(None)
     if args.trials:
         result = wsbench.bench_trials(cell, args.trials, args.seed)
         print_json(result)
         bad = result["collisions"] or result["deadlocks"] or result["invariant_violations"]
         return ExitCode.FAILED if bad else ExitCode.OK
-    print_json(wsbench.bench_workspace(cell, args.cycles, args.seed))
+    if args.virtual:
+        print_json(wsbench.bench_workspace(cell, args.cycles or 6, args.seed))
+    else:
+        print_json(wsbench.bench_workspace_cell(cell, text, args.cycles or 1, args.seed))
     return ExitCode.OK
 
 

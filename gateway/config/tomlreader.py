@@ -155,6 +155,18 @@ class Reader:
         return v
 
 
+def table_list(r: Reader, top: dict[str, Any], key: str, required: bool = True) -> list[Any]:
+    """An array of tables ([[key]]): a problem if it is missing (unless not required) or is
+    anything else."""
+    v = r.get(top, key, key, ... if required else None)
+    if v is None:
+        return []
+    if not isinstance(v, list):
+        r.fail(key, f"must be a list of [[{key}]] tables")
+        return []
+    return v
+
+
 def _kind(v: Any) -> str:
     if isinstance(v, dict):
         return "a table"

@@ -33,7 +33,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from gateway.config.tomlreader import Reader, read
+from gateway.config.tomlreader import Reader, read, table_list
 from gateway.geometry.planner import (
     About,
     CarryRequest,
@@ -59,7 +59,7 @@ def _request(r: Reader, doc: dict[str, Any]) -> CarryRequest:
     name = r.string(obj, "name", "object.name", "object")
     length = r.number(obj, "grasp_length", "object.grasp_length")
     grasps = []
-    for i, g in enumerate(_list(r, top, "grasp")):
+    for i, g in enumerate(table_list(r, top, "grasp")):
         key = f"grasp[{i}]"
         g = r.table(g, key, {"robot", "pose", "q4"})
         q4 = r.number(g, "q4", f"{key}.q4", None) if "q4" in g else None
@@ -76,21 +76,11 @@ def _request(r: Reader, doc: dict[str, Any]) -> CarryRequest:
         else:
             values[k] = r.number(pl, k, f"plan.{k}", v, positive=True)
     settings = PlanSettings(**values)
-    moves = [_move(r, m, f"move[{i}]") for i, m in enumerate(_list(r, top, "move"))]
+    moves = [_move(r, m, f"move[{i}]") for i, m in enumerate(table_list(r, top, "move"))]
     if "move" in top and not moves:
         r.fail("move", "the move list is empty")
     return CarryRequest(name=name, grasp_length=length, grasps=tuple(grasps), moves=tuple(moves),
                         settings=settings)  # fmt: skip
-
-
-def _list(r: Reader, top: dict[str, Any], key: str) -> list[Any]:
-    v = r.get(top, key, key)
-    if v is None:
-        return []
-    if not isinstance(v, list):
-        r.fail(key, f"must be a list of [[{key}]] tables")
-        return []
-    return v
 
 
 def _move(r: Reader, t: Any, key: str) -> Move:

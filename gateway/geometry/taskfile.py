@@ -30,7 +30,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from gateway.config.tomlreader import Reader, read
+from gateway.config.tomlreader import Reader, read, table_list
 from gateway.geometry.task import Fixture, RobotJob, TaskSettings, WorkspaceTask
 
 _NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-.")
@@ -74,7 +74,7 @@ def _task(r: Reader, doc: dict[str, Any], source: str) -> WorkspaceTask | None:
         ),
     )
     fixtures: list[Fixture] = []
-    for i, f in enumerate(_list(r, top, "fixture")):
+    for i, f in enumerate(table_list(r, top, "fixture", required=False)):
         key = f"fixture[{i}]"
         f = r.table(f, key, {"name", "pose"})
         fname = r.string(f, "name", f"{key}.name")
@@ -84,7 +84,7 @@ def _task(r: Reader, doc: dict[str, Any], source: str) -> WorkspaceTask | None:
             r.fail(f"{key}.name", f"a second fixture named {fname!r}")
         fixtures.append(Fixture(fname, _pose(r, f, "pose", f"{key}.pose")))
     jobs: list[RobotJob] = []
-    raw_jobs = _list(r, top, "robot")
+    raw_jobs = table_list(r, top, "robot")
     if len(raw_jobs) != 2:
         r.fail("robot", f"a workspace task has a job for each of two robots, got {len(raw_jobs)}")
     for i, j in enumerate(raw_jobs[:2]):
@@ -122,13 +122,3 @@ def _pose(r: Reader, t: dict[str, Any], k: str, path: str) -> tuple[float, float
     if all(math.isfinite(x) for x in v) and not -360.0 <= v[3] <= 360.0:
         r.fail(f"{path}[3]", f"yaw {v[3]:g} is outside -360..360 degrees")
     return (v[0], v[1], v[2], v[3])
-
-
-def _list(r: Reader, top: dict[str, Any], key: str) -> list[Any]:
-    v = r.get(top, key, key, None)
-    if v is None:
-        return []
-    if not isinstance(v, list):
-        r.fail(key, f"must be a list of [[{key}]] tables")
-        return []
-    return v

@@ -89,12 +89,31 @@ class WorkspaceResult:
                 **self.metrics}  # fmt: skip
 
 
+class Arbiter(Protocol):
+    """Who decides the grants: the Supervisor (cellsync's policy), or, in the benches, a
+    baseline policy with the same interface (gateway/simcell/wspolicies.py)."""
+
+    def start(self) -> list[Command]: ...
+
+    def done(self, robot: int, segment: int) -> list[Command]: ...
+
+    def retreated(self, robot: int, segment: int) -> list[Command]: ...
+
+    @property
+    def retreats(self) -> list[int] | int: ...
+
+    @property
+    def overtakes(self) -> list[int] | int: ...
+
+
 class WorkspaceRun:
     def __init__(
         self, cfg: CellConfig, cell_text: str, task_text: str, plan: Coordinated,
         journal: Journal, emit: Callable[[dict[str, Any]], None] | None = None,
         started_by: str | None = None, stall_s: float = STALL_S,
+        arbiter: Arbiter | None = None,
     ) -> None:  # fmt: skip
+        self.arbiter = arbiter
         self.stall_s = stall_s
         self.cfg = cfg
         self.cell_text = cell_text
@@ -150,7 +169,9 @@ class WorkspaceRun:
         for x, link in enumerate(links):
             undo.append(link.add_listener(_forward(events, x)))
             undo.append(link.add_state_listener(_forward(events, x)))
-        sup = Supervisor(self.plan.conflict, (paths[0].duration, paths[1].duration), LOOKAHEAD_S)
+        sup: Arbiter = self.arbiter or Supervisor(
+            self.plan.conflict, (paths[0].duration, paths[1].duration), LOOKAHEAD_S
+        )
         progress = [0, 0]
         t_begin = time.monotonic()
         outcome, fault = Outcome.DONE, None
@@ -197,8 +218,8 @@ class WorkspaceRun:
             "alone_s": [round(float(p.duration.sum()), 3) for p in paths],
             "segments_done": list(progress),
             "grants": grants,
-            "retreats": list(sup.retreats),
-            "overtakes": list(sup.overtakes),
+            "retreats": _counts(sup.retreats),
+            "overtakes": _counts(sup.overtakes),
         }
         self.journal.end_run(jid, outcome, fault, {k: v for k, v in metrics.items()
                                                    if isinstance(v, int | float)})  # fmt: skip
@@ -206,7 +227,7 @@ class WorkspaceRun:
                    "fault": fault, **metrics})  # fmt: skip
         return WorkspaceResult(jid, outcome, fault, metrics)
 
-    def _on_event(self, x: int, msg: Any, ctl_run: int, jid: int, sup: Supervisor,
+    def _on_event(self, x: int, msg: Any, ctl_run: int, jid: int, sup: Arbiter,
                   progress: list[int], points: list[np.ndarray]) -> list[Command]:  # fmt: skip
         name = self.robots[x]
         if isinstance(msg, m.Fault):
@@ -305,6 +326,10 @@ class WorkspaceRun:
 
 class _Fault(Exception):
     pass
+
+
+def _counts(v: list[int] | int) -> list[int] | int:
+    return list(v) if isinstance(v, list) else int(v)
 
 
 def _forward(events: asyncio.Queue[tuple[int, Any]], x: int) -> Callable[[Any], None]:

@@ -533,3 +533,125 @@ def bench_trials(cell0: CellConfig, trials: int, seed: int = 0, pool: int = 8) -
         "plan_s": round(plan_s, 1),
         "seconds": round(time.perf_counter() - t0, 1),
     }
+
+
+# --- the same policies on the simulated cell ------------------------------------------------
+
+# A policy's run on the simulated cell that is not over after this many times its robots'
+# planned motion (the simulated arms run each MOVE rest to rest, about four times the
+# planned, blended time) has livelocked: counted as a deadlock.
+CELL_GIVE_UP_FACTOR = 8.0
+
+
+async def _cell_run(cell0: CellConfig, cell_text: str, pl: Planned, name: str, task_text: str,
+                    journal_dir: str) -> dict[str, Any]:  # fmt: skip
+    """One policy's run of the planned task on a simulated cell (the V+ programs,
+    interpreted, over TCP and Modbus), both arms sampled every ms."""
+    import asyncio
+    from pathlib import Path
+
+    from gateway.run.journal import Journal
+    from gateway.run.workspace import WorkspaceRun
+    from gateway.simcell.wiring import SimulatedCell
+
+    homes = {p.robot: (float(p.q[0][0]), float(p.q[0][1]), float(p.q[0][2]), float(p.q[0][3]))
+             for p in pl.paths}  # fmt: skip
+    robots = tuple(dataclasses.replace(r, sim=dataclasses.replace(r.sim, home=homes[r.name]))
+                   for r in cell0.robots)  # fmt: skip
+    cfg0 = dataclasses.replace(cell0, robots=robots)
+    async with SimulatedCell(cfg0, ephemeral=True) as sim:
+        cfg = sim.config()
+        ctls = {c.name: c for c in sim.controllers.controllers}
+        t_sample: list[float] = []
+        q_sample: dict[str, list[tuple[float, ...]]] = {n: [] for n in ctls}
+        running = True
+
+        async def sample() -> None:
+            while running:
+                t_sample.append(time.perf_counter())
+                for n, c in ctls.items():
+                    q_sample[n].append(c.arm.joints())
+                await asyncio.sleep(CHECK_DT_S)  # the sampling period itself
+
+        sampler = asyncio.get_running_loop().create_task(sample())
+        journal = Journal(Path(journal_dir) / f"{name.replace(' ', '-')}.sqlite3")
+        arbiter = None if name == "cellsync" else make_policy(name, pl)
+        runner = WorkspaceRun(cfg, cell_text, task_text, pl, journal, arbiter=arbiter,
+                              stall_s=5.0)  # fmt: skip
+        cap = CELL_GIVE_UP_FACTOR * sum(float(p.duration.sum()) for p in pl.paths) + 30.0
+        t0 = time.perf_counter()
+        deadlock, result = False, None
+        try:
+            result = await asyncio.wait_for(runner.run(), cap)
+        except TimeoutError:
+            deadlock = True
+        finally:
+            running = False
+            await sampler
+            journal.close()
+        total = time.perf_counter() - t0
+    if result is not None and result.outcome.value != "done":
+        deadlock = "no report" in (result.fault or "")
+    axes = []
+    for p in pl.paths:
+        r = cfg0.robot(p.robot)
+        q = np.array(q_sample[p.robot])
+        axes.append(capsule_axes(ScaraModel.from_config(r.kinematics), r.body, r.base, q))
+    gap = gaps_at(axes[0], axes[1], cfg0.robot(pl.paths[0].robot).body,
+                  cfg0.robot(pl.paths[1].robot).body)  # fmt: skip
+    near = np.flatnonzero(gap < NEAR_MM)
+    if near.size:
+        gap[near] = _coal_gaps(axes[0][near], axes[1][near], cfg0.robot(pl.paths[0].robot),
+                               cfg0.robot(pl.paths[1].robot))  # fmt: skip
+    hit = gap < 0.0
+    collisions = int(np.count_nonzero(hit[1:] & ~hit[:-1]) + int(hit[0])) if hit.size else 0
+    cycles = sum(len(_job_ends(p)) for p in pl.paths)
+    ok = result is not None and result.outcome.value == "done"
+    return {
+        "policy": name,
+        "outcome": "deadlock" if deadlock else (result.outcome.value if result else "?"),
+        "fault": None if result is None else result.fault,
+        "assemblies_per_h": round(cycles / total * 3600.0, 1) if ok else 0.0,
+        "total_s": round(total, 3),
+        "retreats": None if result is None else result.metrics.get("retreats"),
+        "min_clearance_mm": round(float(gap.min()), 2) if gap.size else None,
+        "collisions": collisions if name != "bound" else None,
+        "bound_collisions": collisions if name == "bound" else None,
+        "deadlocks": int(deadlock),
+    }
+
+
+def bench_workspace_cell(cell0: CellConfig, cell_text: str, cycles: int = 1,
+                         seed: int = 0) -> dict[str, Any]:  # fmt: skip
+    """Every policy and variant on the simulated cell, one after the other."""
+    import asyncio
+    import tempfile
+
+    cell = bench_cell(cell0)
+    timing = Timing()
+    rng = np.random.default_rng(seed)
+    out: dict[str, Any] = {"on": "simulated cell (V+ programs, interpreted)",
+                           "cycles_per_robot": cycles, "variants": {}}  # fmt: skip
+    with tempfile.TemporaryDirectory() as d:
+        for v in ("A", "B", "C"):
+            while True:
+                task = variant_task(v, cycles, rng if v == "C" else None)
+                try:
+                    pl = plan_variant(cell, task, timing)
+                    break
+                except TaskError:
+                    if v != "C":
+                        raise
+            rows = {}
+            for name in POLICIES:
+                rows[name] = asyncio.run(_cell_run(cell, cell_text, pl, name, "", d))
+            zl = rows["zone lock"]["assemblies_per_h"] or math.nan
+            bound = rows["bound"]["assemblies_per_h"] or math.nan
+            cs = rows["cellsync"]["assemblies_per_h"]
+            out["variants"][v] = {
+                "segments": [p.segments for p in pl.paths],
+                "policies": rows,
+                "cellsync_vs_zone_lock": round(cs / zl, 3),
+                "cellsync_vs_bound": round(cs / bound, 3),
+            }
+    return out

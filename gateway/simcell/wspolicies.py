@@ -45,6 +45,17 @@ class Policy:
     def retreats(self) -> int:
         return 0
 
+    # The live runner's interface (gateway/run/workspace.py: Arbiter).
+    def done(self, robot: int, segment: int) -> list[Command]:
+        return self.report(robot, "done", segment)
+
+    def retreated(self, robot: int, segment: int) -> list[Command]:
+        return self.report(robot, "back", segment)
+
+    @property
+    def overtakes(self) -> list[int]:
+        return [0, 0]
+
 
 class Cellsync(Policy):
     name = "cellsync"

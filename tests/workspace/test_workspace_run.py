@@ -10,6 +10,7 @@ import contextlib
 import dataclasses
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -36,6 +37,34 @@ TASK_TEXT = (
 _, CELL_TEXT = load_cell(None)
 
 
+class ArmSampler:
+    """Both simulated arms' joints every millisecond (the sampling period itself), from
+    `async with` to its end: the independent record of what the arms did."""
+
+    def __init__(self, sim: SimulatedCell) -> None:
+        self.ctls = {c.name: c for c in sim.controllers.controllers}
+        self.samples: list[tuple[float, dict[str, tuple[float, ...]]]] = []
+        self._running = False
+        self._task: asyncio.Task[None] | None = None
+
+    async def _run(self) -> None:
+        while self._running:
+            self.samples.append(
+                (time.perf_counter(), {n: c.arm.joints() for n, c in self.ctls.items()})
+            )
+            await asyncio.sleep(0.001)
+
+    async def __aenter__(self) -> ArmSampler:
+        self._running = True
+        self._task = asyncio.get_running_loop().create_task(self._run())
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        self._running = False
+        assert self._task is not None
+        await self._task
+
+
 def _at_start(cfg: CellConfig, plan: WorkspacePlan) -> CellConfig:
     """The cell with each simulated arm standing at its path's start."""
     homes = {p.robot: tuple(float(v) for v in p.q[0]) for p in plan.paths}
@@ -49,24 +78,10 @@ def _at_start(cfg: CellConfig, plan: WorkspacePlan) -> CellConfig:
 async def _sampled(cfg0: CellConfig, plan: WorkspacePlan, tmp_path: Path, **kw: object
                    ) -> tuple[object, list[tuple[float, dict[str, tuple[float, ...]]]], Journal]:  # fmt: skip
     async with SimulatedCell(_at_start(cfg0, plan), ephemeral=True) as sim:
-        cfg = sim.config()
-        ctls = {c.name: c for c in sim.controllers.controllers}
-        samples: list[tuple[float, dict[str, tuple[float, ...]]]] = []
-        running = True
-
-        async def sample() -> None:
-            while running:
-                samples.append((time.perf_counter(), {n: c.arm.joints() for n, c in ctls.items()}))
-                await asyncio.sleep(0.001)
-
-        sampler = asyncio.get_running_loop().create_task(sample())
         journal = Journal(tmp_path / "j.sqlite3")
-        try:
-            result = await WorkspaceRun(cfg, CELL_TEXT, TASK_TEXT, plan, journal).run()
-        finally:
-            running = False
-            await sampler
-    return result, samples, journal
+        async with ArmSampler(sim) as arms:
+            result = await WorkspaceRun(sim.config(), CELL_TEXT, TASK_TEXT, plan, journal).run()
+    return result, arms.samples, journal
 
 
 def _gaps(cfg: CellConfig, samples: list[tuple[float, dict[str, tuple[float, ...]]]]) -> np.ndarray:
@@ -93,14 +108,14 @@ async def test_a_workspace_run_ends_done_checked_and_never_brings_the_arms_toget
     grants = journal.grants(result.run_id)
     assert {g[0] for g in grants} == {"r1", "r2"} and all(g[1] == "limit" for g in grants)
     journal.close()
-    # The arms, sampled every ms: never closer than the margins' floor (each robot's
-    # tracking margin) while the run went on; the paths do share space.
+    # The arms, sampled every ms, never touched while the run went on; and the paths do
+    # share space (the supervisor had something to keep apart).
     gaps = _gaps(cfg0, samples)
     assert plan.conflict.any()
     assert gaps.min() > 0.0, gaps.min()
 
 
-async def _faulted(tmp_path: Path, act: str) -> None:
+async def _faulted(tmp_path: Path, act: str) -> Any:
     """Run the task and, once r1 has done 12 segments, do `act` to the cell; sample the
     arms every ms until both stand still after the run ended."""
     cfg0 = sim_config(io_timeout_s=0.5)
@@ -114,20 +129,13 @@ async def _faulted(tmp_path: Path, act: str) -> None:
             dataclasses.replace(r, port=proxy.port) if r.name == "r2" else r for r in cfg.robots
         ))  # fmt: skip
         ctls = {c.name: c for c in sim.controllers.controllers}
-        samples: list[tuple[float, dict[str, tuple[float, ...]]]] = []
-        running = True
         reached = asyncio.Event()
 
         def seen(ev: dict[str, object]) -> None:
             if ev.get("event") == "segment" and ev["robot"] == "r1" and ev["segment"] == 12:
                 reached.set()
 
-        async def sample() -> None:
-            while running:
-                samples.append((time.perf_counter(), {n: c.arm.joints() for n, c in ctls.items()}))
-                await asyncio.sleep(0.001)
-
-        sampler = asyncio.get_running_loop().create_task(sample())
+        arms = await stack.enter_async_context(ArmSampler(sim))
         journal = Journal(tmp_path / "j.sqlite3")
         run = WorkspaceRun(cfg, CELL_TEXT, TASK_TEXT, plan, journal, emit=seen, stall_s=2.0)
         task = asyncio.get_running_loop().create_task(run.run())
@@ -140,20 +148,12 @@ async def _faulted(tmp_path: Path, act: str) -> None:
             sim.module.write_outputs(priv2, [False])
         elif act == "link lost":
             proxy.stall()
-        elif act == "gateway killed":
-            task.cancel()
-        try:
-            result = await task
-        except asyncio.CancelledError:
-            result = None
+        result = await task
         for c in ctls.values():  # until both arms stand still
             await c.wait_until(lambda c=c: not c.arm.moving(), timeout=5)
-        running = False
-        await sampler
         if act == "estop":
             ctls["r2"].set_estop(False)
-        states = {n: c for n, c in ctls.items()}
-        return result, samples, journal, plan, states, cfg
+    return result, arms.samples, journal, plan, ctls, cfg
 
 
 async def test_an_estop_on_one_robot_stops_both_and_the_journal_says_who_held_what(
@@ -211,36 +211,25 @@ async def test_the_gateway_killed_mid_run_leaves_both_stopped_within_their_grant
         ctls = {c.name: c for c in sim.controllers.controllers}
         cell_file = tmp_path / "cell.toml"
         cell_file.write_text(config_mod.sim_text_with_ports(sim.config()))
-        samples: list[tuple[float, dict[str, tuple[float, ...]]]] = []
-        running = True
-
-        async def sample() -> None:
-            while running:
-                samples.append((time.perf_counter(), {n: c.arm.joints() for n, c in ctls.items()}))
-                await asyncio.sleep(0.001)
-
-        sampler = asyncio.get_running_loop().create_task(sample())
-        proc = await spawn_cellsync(
-            "run", "workspace", str(task), "--config", str(cell_file), "--state-dir",
-            str(tmp_path / "state"), "--runtime-dir", str(tmp_path / "rt"), "--json",
-            stdout=asyncio.subprocess.PIPE,
-        )  # fmt: skip
-        assert proc.stdout is not None
-        while True:  # until r1 has done 12 segments
-            line = await asyncio.wait_for(proc.stdout.readline(), 30)
-            assert line, "the run ended before it was killed"
-            ev = json.loads(line)
-            if ev.get("event") == "segment" and ev["robot"] == "r1" and ev["segment"] == 12:
-                break
-        proc.send_signal(signal.SIGKILL)
-        await proc.wait()
-        # Each controller stops on its own: its read timeout ends the session and the run.
-        for c in ctls.values():
-            await c.wait_until(lambda c=c: c.machine.globals.get("run.phase", 0) == 4, timeout=5)
-        for c in ctls.values():
-            await c.wait_until(lambda c=c: not c.arm.moving(), timeout=5)
-        running = False
-        await sampler
+        async with ArmSampler(sim) as arms:
+            proc = await spawn_cellsync(
+                "run", "workspace", str(task), "--config", str(cell_file), "--state-dir",
+                str(tmp_path / "state"), "--runtime-dir", str(tmp_path / "rt"), "--json",
+                stdout=asyncio.subprocess.PIPE,
+            )  # fmt: skip
+            assert proc.stdout is not None
+            while True:  # until r1 has done 12 segments
+                line = await asyncio.wait_for(proc.stdout.readline(), 30)
+                assert line, "the run ended before it was killed"
+                ev = json.loads(line)
+                if ev.get("event") == "segment" and ev["robot"] == "r1" and ev["segment"] == 12:
+                    break
+            proc.send_signal(signal.SIGKILL)
+            await proc.wait()
+            # Each controller stops on its own: its read timeout ends the session and run.
+            for c in ctls.values():
+                await c.wait_until(lambda c=c: c.machine.globals.get("run.phase", 0) == 4, 5)
+                await c.wait_until(lambda c=c: not c.arm.moving(), timeout=5)
         done = {n: int(c.machine.globals.get("run.done", 0)) for n, c in ctls.items()}
     journal = Journal(tmp_path / "state" / "journal.sqlite3")
     run_id = journal.runs()[0].id
@@ -252,7 +241,7 @@ async def test_the_gateway_killed_mid_run_leaves_both_stopped_within_their_grant
     journal.close()
     for name in ("r1", "r2"):
         assert 0 < done[name] <= last[name], (name, done[name], last[name])
-    assert _gaps(cfg0, samples).min() > 0.0
+    assert _gaps(cfg0, arms.samples).min() > 0.0
 
 
 async def test_run_approach_then_run_workspace_from_the_command_line(tmp_path: Path) -> None:
