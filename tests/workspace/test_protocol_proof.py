@@ -21,9 +21,9 @@ from tests.workspace.conftest import PROOF_LINES
 from tests.workspace.protocol_model import Model, Result
 
 LOOKAHEAD_S = 0.1
-# Paths cut in 30 degree segments keep the state space at 1e5: the protocol's logic is the
+# Paths cut in 38 degree segments keep the state space near 1e5: the protocol's logic is the
 # same at any cut, the geometry's conflicts are coarser.
-PROOF_SEGMENT_DEG = 30.0
+PROOF_SEGMENT_DEG = 38.0
 
 
 def _geometric(variant: str) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:

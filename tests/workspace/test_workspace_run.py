@@ -137,7 +137,7 @@ async def _faulted(tmp_path: Path, act: str) -> Any:
 
         arms = await stack.enter_async_context(ArmSampler(sim))
         journal = Journal(tmp_path / "j.sqlite3")
-        run = WorkspaceRun(cfg, CELL_TEXT, TASK_TEXT, plan, journal, emit=seen, stall_s=2.0)
+        run = WorkspaceRun(cfg, CELL_TEXT, TASK_TEXT, plan, journal, emit=seen, stall_s=1.0)
         task = asyncio.get_running_loop().create_task(run.run())
         await asyncio.wait_for(reached.wait(), 30)
         assert sim.module is not None
