@@ -106,12 +106,6 @@ def sweep(mover: Mover, q: ArrayLike, margin: ArrayLike | float = 0.0) -> Sweep:
     )
 
 
-def at_rest(mover: Mover, q: ArrayLike, margin: float = 0.0) -> Sweep:
-    """A robot standing still at q (4,): one segment of zero length."""
-    q = np.asarray(q, dtype=float).reshape(1, 4)
-    return sweep(mover, np.vstack([q, q]), margin)
-
-
 # Segment pairs refined together: bounds the temporaries (a few hundred bytes per pair
 # and level) whatever the paths' lengths.
 PAIRS_PER_BATCH = 4096

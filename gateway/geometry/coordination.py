@@ -16,8 +16,6 @@ a viable cell is viable again, and free.
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 from numpy.typing import NDArray
 
@@ -43,28 +41,3 @@ def viable(conflict: Bools) -> Bools:
         out[i] = row & (next_goal < next_block)
         below = out[i]
     return out
-
-
-def reachable_with_retreat(conflict: Bools, start: tuple[int, int]) -> list[tuple[int, int]] | None:
-    """A shortest path of free cells from `start` to the last cell, each robot stepping
-    forward or back along its own path; None if there is none."""
-    free = ~np.asarray(conflict, dtype=bool)
-    n_a, n_b = free.shape
-    goal = (n_a - 1, n_b - 1)
-    if not free[start]:
-        return None
-    prev: dict[tuple[int, int], tuple[int, int] | None] = {start: None}
-    todo = deque([start])
-    while todo:
-        cell = todo.popleft()
-        if cell == goal:
-            path = [cell]
-            while (p := prev[path[-1]]) is not None:
-                path.append(p)
-            return path[::-1]
-        i, j = cell
-        for nxt in ((i + 1, j), (i, j + 1), (i - 1, j), (i, j - 1)):
-            if 0 <= nxt[0] < n_a and 0 <= nxt[1] < n_b and free[nxt] and nxt not in prev:
-                prev[nxt] = cell
-                todo.append(nxt)
-    return None

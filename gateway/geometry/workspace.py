@@ -30,7 +30,6 @@ from gateway.geometry.clearance import (
 from gateway.geometry.coordination import viable
 from gateway.geometry.kinematics import ScaraModel
 from gateway.geometry.task import RobotPath, TaskError, WorkspaceTask, plan_paths
-from gateway.geometry.zones import Zones, zones
 
 # A link delay the cell's network keeps 99 % of the time, one way (s). Only the
 # position-based figure printed beside cellsync's uses it (clearance.py).
@@ -44,7 +43,6 @@ class WorkspacePlan:
     sweeps: tuple[Sweep, Sweep]
     conflict: NDArray[np.bool_]
     viable: NDArray[np.bool_]
-    zones: Zones
     clearance: tuple[Clearance, Clearance]
     position_based: tuple[Clearance, Clearance]
 
@@ -57,7 +55,6 @@ class WorkspacePlan:
             "alone_s": [round(float(a.duration.sum()), 3), round(float(b.duration.sum()), 3)],
             "conflicting_pairs": int(self.conflict.sum()),
             "conflicting_fraction": round(float(self.conflict.mean()), 4),
-            "zones": self.zones.count,
             "clearance": [c.summary() for c in self.clearance],
             "clearance_floor_mm": self.task.settings.clearance_mm,
             "position_based_margin_mm": [round(c.margin_mm, 3) for c in self.position_based],
@@ -87,7 +84,7 @@ def plan_workspace(cell: CellConfig, task: WorkspaceTask) -> WorkspacePlan:
     floor = task.settings.clearance_mm or 0.0
     conflict = conflict_map(sweeps[0], sweeps[1], floor=floor)
     ok = viable(conflict)
-    plan = WorkspacePlan(task, paths, (sweeps[0], sweeps[1]), conflict, ok, zones(conflict),
+    plan = WorkspacePlan(task, paths, (sweeps[0], sweeps[1]), conflict, ok,
                          (clear[0], clear[1]), (late[0], late[1]))  # fmt: skip
     _check_schedule(plan)
     return plan

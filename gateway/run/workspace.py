@@ -84,10 +84,6 @@ class WorkspaceResult:
     fault: str | None
     metrics: dict[str, Any] = field(default_factory=dict)
 
-    def as_json(self) -> dict[str, Any]:
-        return {"run": self.run_id, "outcome": self.outcome.value, "fault": self.fault,
-                **self.metrics}  # fmt: skip
-
 
 class Arbiter(Protocol):
     """Who decides the grants: the Supervisor (cellsync's policy), or, in the benches, a

@@ -252,12 +252,20 @@ class Check:
 
 def check(cell: CellConfig, paths: tuple[RobotPath, RobotPath], run: RunResult,
           dt: float = CHECK_DT_S, use_coal: bool = True) -> Check:  # fmt: skip
+    """The executed trajectories, sampled every dt, through `measure`."""
     t = np.arange(0.0, run.makespan_s + dt, dt)
+    q = [joints_at(p, log, t) for p, log in zip(paths, run.logs, strict=True)]
+    return measure(cell, paths, (q[0], q[1]), use_coal)
+
+
+def measure(cell: CellConfig, paths: tuple[RobotPath, RobotPath], q: tuple[Array, Array],
+            use_coal: bool = True) -> Check:  # fmt: skip
+    """The independent checker: both robots' joints at matching instants (k, 4) each; the
+    capsule gap at every instant by numpy, by coal where it is under NEAR_MM; collisions
+    are the runs of instants with a negative gap."""
     robots = [cell.robot(p.robot) for p in paths]
-    axes = []
-    for r, p, log in zip(robots, paths, run.logs, strict=True):
-        q = joints_at(p, log, t)
-        axes.append(capsule_axes(ScaraModel.from_config(r.kinematics), r.body, r.base, q))
+    axes = [capsule_axes(ScaraModel.from_config(r.kinematics), r.body, r.base, qr)
+            for r, qr in zip(robots, q, strict=True)]  # fmt: skip
     gap = gaps_at(axes[0], axes[1], robots[0].body, robots[1].body)
     near = np.flatnonzero(gap < NEAR_MM)
     if use_coal and near.size:
@@ -592,19 +600,8 @@ async def _cell_run(cell0: CellConfig, cell_text: str, pl: Planned, name: str, t
         total = time.perf_counter() - t0
     if result is not None and result.outcome.value != "done":
         deadlock = "no report" in (result.fault or "")
-    axes = []
-    for p in pl.paths:
-        r = cfg0.robot(p.robot)
-        q = np.array(q_sample[p.robot])
-        axes.append(capsule_axes(ScaraModel.from_config(r.kinematics), r.body, r.base, q))
-    gap = gaps_at(axes[0], axes[1], cfg0.robot(pl.paths[0].robot).body,
-                  cfg0.robot(pl.paths[1].robot).body)  # fmt: skip
-    near = np.flatnonzero(gap < NEAR_MM)
-    if near.size:
-        gap[near] = _coal_gaps(axes[0][near], axes[1][near], cfg0.robot(pl.paths[0].robot),
-                               cfg0.robot(pl.paths[1].robot))  # fmt: skip
-    hit = gap < 0.0
-    collisions = int(np.count_nonzero(hit[1:] & ~hit[:-1]) + int(hit[0])) if hit.size else 0
+    qa, qb = (np.array(q_sample[p.robot]) for p in pl.paths)
+    chk = measure(cfg0, pl.paths, (qa, qb))
     cycles = sum(len(_job_ends(p)) for p in pl.paths)
     ok = result is not None and result.outcome.value == "done"
     return {
@@ -614,9 +611,9 @@ async def _cell_run(cell0: CellConfig, cell_text: str, pl: Planned, name: str, t
         "assemblies_per_h": round(cycles / total * 3600.0, 1) if ok else 0.0,
         "total_s": round(total, 3),
         "retreats": None if result is None else result.metrics.get("retreats"),
-        "min_clearance_mm": round(float(gap.min()), 2) if gap.size else None,
-        "collisions": collisions if name != "bound" else None,
-        "bound_collisions": collisions if name == "bound" else None,
+        "min_clearance_mm": round(chk.min_gap_mm, 2),
+        "collisions": chk.collisions if name != "bound" else None,
+        "bound_collisions": chk.collisions if name == "bound" else None,
         "deadlocks": int(deadlock),
     }
 
