@@ -3,6 +3,7 @@ no process a test started outlives the suite."""
 
 from __future__ import annotations
 
+import asyncio
 import os
 import uuid
 from collections.abc import AsyncIterator, Iterator
@@ -12,7 +13,7 @@ from typing import Any
 import pytest
 
 from drivers.link import ControllerLink, LinkConfig
-from sim_controller import ProgramSpec, SimController, SimControllerSpec
+from sim_controller import ProgramSpec, SimController, SimControllerSpec, virtual
 
 # Every process the suite starts inherits this mark in its environment, so the check below
 # finds the ones still alive at the end, even those whose parent died (reparented to init).
@@ -21,6 +22,24 @@ SESSION_MARK = "CELLSYNC_TEST_SESSION"
 
 def pytest_configure(config: pytest.Config) -> None:
     os.environ.setdefault(SESSION_MARK, uuid.uuid4().hex)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """A test of the daemon (the ``served`` fixture: `cellsync serve` as a subprocess) is
+    on real time, whatever its file."""
+    for item in items:
+        if "served" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.realtime)
+
+
+def pytest_asyncio_loop_factories(config: pytest.Config, item: pytest.Item) -> dict[str, object]:
+    """Every async test runs on the virtual clock with the in-memory network
+    (sim_controller/virtual.py): the same interleaving on every run, at the speed of its
+    computation. A test marked ``realtime`` talks to a peer the clock cannot wait for (a
+    subprocess, a pty, a real socket's kernel queue) and runs on a real loop."""
+    if item.get_closest_marker("realtime") is not None:
+        return {"real": asyncio.new_event_loop}
+    return {"virtual": virtual.new_loop}
 
 
 def marked_processes(mark: str) -> list[tuple[int, str]]:

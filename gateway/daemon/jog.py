@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import time
+import math
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -37,6 +37,7 @@ from gateway.daemon.privilege import Grant, Holder, Privilege, PrivilegeBusy
 from gateway.errors import ApiCode, ApiError
 from gateway.geometry.frames import tool_to_base
 from gateway.geometry.kinematics import ScaraModel, joint_step_problem, pose_step_problem
+from gateway.run import clocks
 from protocol import messages as m
 from protocol.errors import CellsyncError, ProtocolError
 
@@ -157,7 +158,7 @@ class Jogger:
             grant = self.privilege.acquire(Holder.JOG, (robot,), detail)
         except PrivilegeBusy as exc:
             raise ApiError(ApiCode.BUSY, str(exc)) from None
-        self._last_command[robot] = time.monotonic()
+        self._last_command[robot] = clocks.now()
         try:
             await link.ok(cls, **fields)
         except CellsyncError as exc:
@@ -177,7 +178,7 @@ class Jogger:
         ttl = HOLD_TTL_MS / 1000.0
         while True:
             await asyncio.sleep(JOG_WATCH_S)  # the poll period of a jogged robot
-            recent = time.monotonic() - self._last_command.get(robot, 0.0) < ttl
+            recent = clocks.now() - self._last_command.get(robot, -math.inf) < ttl
             try:
                 moving = bool((await link.get_state()).state_flags & m.StateFlag.MOVING)
             except CellsyncError:

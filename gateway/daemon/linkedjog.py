@@ -16,7 +16,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import time
 from collections.abc import Awaitable, Callable
 from dataclasses import replace
 from pathlib import Path
@@ -32,6 +31,7 @@ from gateway.daemon.params import number, positive, vector
 from gateway.errors import ApiCode, ApiError, ConfigError
 from gateway.geometry.linkedmove import HOLD_AHEAD_S, linked_move, object_of
 from gateway.geometry.planner import CarryRequest, PlanError, plan
+from gateway.run import clocks
 from protocol.errors import CellsyncError
 
 log = structlog.get_logger("linkedjog")
@@ -85,7 +85,7 @@ class LinkedJogger:
         if not any(v):
             raise ApiError(ApiCode.BAD_REQUEST, "v: a velocity, not all zero")
         self._check_caps(math.hypot(v[0], v[1], v[2]), abs(v[3]))
-        now = time.monotonic()
+        now = clocks.now()
         running = self.runs.run_in_progress()
         if self._hold is not None and running == self._hold[1]:
             if v == self._hold[0]:
@@ -96,7 +96,7 @@ class LinkedJogger:
         obj, poses, q4 = await self._here(params)
         move = self._plan_ahead(obj, poses, q4, v)
         result = await self.start_run(move, "linked jog (hold)")
-        self._lease = time.monotonic() + HOLD_TTL_MS / 1000.0  # from the start, not the ask
+        self._lease = clocks.now() + HOLD_TTL_MS / 1000.0  # from the start, not the ask
         self._hold = (v, int(result["run"]))
         if self._watcher is None or self._watcher.done():
             self._watcher = asyncio.create_task(self._watch(), name="linked-hold")
@@ -126,7 +126,7 @@ class LinkedJogger:
             run = self.runs.run_in_progress()
             if run != self._hold[1]:
                 break  # it ended by itself (its end, a fault, a stop)
-            if time.monotonic() > self._lease:
+            if clocks.now() > self._lease:
                 self.runs.stop_run("the key was let go")
                 break
         self._hold = None

@@ -36,7 +36,7 @@ from gateway.daemon.status import cell_status
 from gateway.daemon.taught import TaughtPositions
 from gateway.errors import ApiCode, ApiError, ConfigError
 from gateway.geometry.kinematics import ScaraModel
-from gateway.run import recovery
+from gateway.run import clocks, recovery
 from gateway.run.cell import Cell
 from gateway.run.iomap import IoMap, make_io
 from gateway.run.journal import Journal, JournalFailed, default_state_dir
@@ -132,7 +132,7 @@ class Daemon:
         models = {r.name: ScaraModel.from_config(r.kinematics) for r in cfg.robots}
         self.jogger = Jogger(self.cell.links, self.privilege, self.api.publish, models)
         self.notify = notifier or Notifier()
-        self.started = time.monotonic()
+        self.started = clocks.now()
         self.ready = asyncio.Event()
         self._lag_max = 0.0  # the loop's longest lag since the last ping
         self._prober: asyncio.Task[None] | None = None
@@ -233,7 +233,7 @@ class Daemon:
         self.ready.set()
         self.notify.send(READY=1, STATUS=self._summary())
         self.api.publish({"event": "ready"})
-        log.info("ready", seconds=round(time.monotonic() - self.started, 3))
+        log.info("ready", seconds=round(clocks.now() - self.started, 3))
 
     async def _reconcile(self) -> None:
         """Runs left running by a gateway that died get their end, from the controllers'
@@ -289,7 +289,7 @@ class Daemon:
     async def _ping(self, params: dict[str, Any]) -> dict[str, Any]:
         """Alive; and the longest the event loop was held since the previous ping."""
         lag, self._lag_max = self._lag_max, 0.0
-        return {"ready": self.ready.is_set(), "uptime_s": round(time.monotonic() - self.started, 3),
+        return {"ready": self.ready.is_set(), "uptime_s": round(clocks.now() - self.started, 3),
                 "loop_lag_ms_max": round(lag * 1000.0, 3)}  # fmt: skip
 
     def _probe_lag(self) -> None:

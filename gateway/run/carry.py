@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
@@ -309,7 +308,7 @@ class Carry:
                 await link.ok(m.Start, run=ctl_run)
             self.emit({"event": RunEvent.START, "run": jid, "segments": n, "first": start + 1,
                        "of": the_plan.segments, "mode": self.options.mode})  # fmt: skip
-            t_begin = time.perf_counter()
+            t_begin = clocks.now()
 
             def journal_release(unit: int) -> None:  # after the engine's checks, before the write
                 with self.journal.transaction():  # a block's segments: one commit
@@ -357,7 +356,7 @@ class Carry:
                     if not dl.complete:
                         await dl.top_up(segs.stop - 1)
                 done = segs.stop - 1
-                elapsed = time.perf_counter() - t_begin
+                elapsed = clocks.now() - t_begin
                 skew = None if self.last_skew_ms is None else round(self.last_skew_ms, 3)
                 self.emit({"event": RunEvent.SEGMENT, "run": jid, "segment": start + done,
                            "of": the_plan.segments, "done": done, "total": n,
@@ -409,11 +408,11 @@ class Carry:
         """After a fault: let a robot that is moving finish its segment (it stops at a
         boundary), then end every controller's run, so that no later change of the go
         line can move anything: nothing resumes by itself."""
-        limit = time.monotonic() + float(the_plan.durations.max()) * 2 + HOLD_MARGIN_S
+        limit = clocks.now() + float(the_plan.durations.max()) * 2 + HOLD_MARGIN_S
         for name, link in cell.links.items():
             with contextlib.suppress(CellsyncError):
                 st = await link.get_state()
-                while st.state_flags & StateFlag.MOVING and time.monotonic() < limit:
+                while st.state_flags & StateFlag.MOVING and clocks.now() < limit:
                     await asyncio.sleep(HOLD_POLL_S)  # polling a moving arm, bounded
                     st = await link.get_state()
                 if st.run == ctl_run and st.state_flags & (StateFlag.ARMED | StateFlag.RUNNING):

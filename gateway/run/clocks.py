@@ -17,11 +17,20 @@ the round trip, and the midpoint is then off by up to 8 ms.
 
 from __future__ import annotations
 
-import time
+import asyncio
 
 from drivers.link import ControllerLink
 
 OFFSET_SAMPLES = 24
+
+
+def now() -> float:
+    """The gateway's control clock, in seconds: the running event loop's. On a real loop
+    that is time.monotonic(); in the test suite and the simulating benchmarks it is the
+    virtual clock of the whole in-process cell (sim_controller/virtual.py), so every
+    deadline, timeout and measured interval of the gateway is on the cell's one clock.
+    Wall-clock time (time.time()) is kept for what people read: the journal's dates."""
+    return asyncio.get_running_loop().time()
 
 
 async def offset(link: ControllerLink, samples: int = OFFSET_SAMPLES) -> tuple[float, float]:
@@ -29,9 +38,9 @@ async def offset(link: ControllerLink, samples: int = OFFSET_SAMPLES) -> tuple[f
     bound = -float("inf")
     rtt = float("inf")
     for _ in range(samples):
-        t0 = time.perf_counter()
+        t0 = now()
         pong = await link.ping()
-        t1 = time.perf_counter()
+        t1 = now()
         bound = max(bound, pong.time - t1)
         rtt = min(rtt, t1 - t0)
     return bound, rtt

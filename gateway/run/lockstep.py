@@ -60,7 +60,6 @@ import asyncio
 import collections
 import contextlib
 import functools
-import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
@@ -72,6 +71,7 @@ from drivers.errors import IoError, IoTimeout
 from drivers.io.base import IoBackend
 from drivers.link import ControllerLink, LinkState
 from gateway.geometry.frames import pose_error
+from gateway.run.clocks import now
 from gateway.run.iomap import IoMap, parity
 from gateway.run.vocabulary import DoneVia
 from protocol import messages as m
@@ -153,7 +153,7 @@ class Lockstep:
         poll_interval_s: float = 0.0,
         line_lag_s: float = LINE_LAG_S,
         block: int = 1,
-        clock: Callable[[], float] = time.perf_counter,
+        clock: Callable[[], float] = now,
         planned: Mapping[str, NDArray[np.float64]] | None = None,
         pose_tolerance_mm: float | None = None,
         scan_s: float | None = None,

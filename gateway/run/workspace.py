@@ -30,7 +30,6 @@ the task's own (the journal and the events count in the task's numbering).
 from __future__ import annotations
 
 import asyncio
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -46,6 +45,7 @@ from drivers.link import ControllerLink, LinkState
 from gateway.config import CellConfig
 from gateway.geometry.kinematics import ScaraModel, forward
 from gateway.geometry.task import RobotPath
+from gateway.run import clocks
 from gateway.run.cell import Cell
 from gateway.run.iomap import make_io
 from gateway.run.journal import Journal
@@ -203,7 +203,7 @@ class WorkspaceRun:
             self.plan.conflict, (paths[0].duration, paths[1].duration), LOOKAHEAD_S
         )
         progress = [0, 0]
-        t_begin = time.monotonic()
+        t_begin = clocks.now()
         outcome, fault = Outcome.DONE, None
         grants = [0, 0]
         self._granted = [0, 0]  # per robot: the segments its limit lets it complete
@@ -259,7 +259,7 @@ class WorkspaceRun:
                 await self._stop_both(links, ctl_run)  # ends their controllers' runs
             await self._privilege(io, False)
             metrics: dict[str, Any] = {
-                "total_s": round(time.monotonic() - t_begin, 3),
+                "total_s": round(clocks.now() - t_begin, 3),
                 "alone_s": [round(float(p.duration.sum()), 3) for p in paths],
                 "segments_done": self._numbered(progress),
                 "grants": grants,

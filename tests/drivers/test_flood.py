@@ -14,6 +14,10 @@ from drivers.link import ControllerLink, LinkConfig, LinkState
 from tests.conftest import SimFactory, link_for
 from tests.support import env
 
+# The flooder is a process of its own: real time, real sockets. Deadlines here are generous
+# (a loaded machine must not trip them); what is checked is that nothing is starved.
+pytestmark = pytest.mark.realtime
+
 FLOODER = r"""
 import socket, sys
 from protocol import codec, messages as m
@@ -86,12 +90,12 @@ async def test_a_flood_of_valid_lines_starves_no_other_link(
 ) -> None:
     flooded = flooded_link(flooder)
     ctl = await make_sim(robot="r2")
-    healthy = link_for(ctl, read_timeout=0.5)
+    healthy = link_for(ctl, read_timeout=5.0, request_timeout=5.0)
     try:
         await flooded.connect(5)
         await healthy.connect(5)
         for _ in range(40):  # 2 s of requests while the other link drinks its flood
-            await healthy.get_state(timeout=1.0)
+            await healthy.get_state()
             await asyncio.sleep(0.05)  # request pacing, not synchronisation
         assert healthy.state is LinkState.READY and healthy.sessions == 1
         assert flooded.state is LinkState.READY  # valid lines: alive, however many

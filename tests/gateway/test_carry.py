@@ -327,6 +327,7 @@ async def test_resume_refuses_while_a_fault_is_latched(rig: Rig) -> None:
 # ------------------------------------------------------------------ the gateway killed
 
 
+@pytest.mark.realtime  # the gateway is a subprocess, SIGKILLed
 @pytest.mark.parametrize("kill_at", SEEDED)
 async def test_the_gateway_killed_mid_run_leaves_a_consistent_journal_and_resumes(
     rig: Rig, kill_at: int

@@ -19,6 +19,9 @@ from protocol import messages as m
 from tests.support import CLI, cellsync, edited, spawn_cellsync
 from tests.support import env as child_env
 
+# The command as a user runs it: subprocesses on real time against real sockets.
+pytestmark = pytest.mark.realtime
+
 run = cellsync  # `cellsync ARGS...` to its end
 
 

@@ -14,6 +14,9 @@ import pytest
 from tests.gateway.conftest import Served, ask_as_nobody
 from tests.support import cellsync, cellsync_async, spawn_cellsync
 
+# The daemon is a subprocess: real time, real sockets (no timing is asserted).
+pytestmark = pytest.mark.realtime
+
 
 async def test_ready_status_and_a_clean_stop_on_sigterm(served: Served) -> None:
     ready = await served.datagram()

@@ -29,6 +29,9 @@ from sim_controller.program import RunPhase
 from tests.gateway.conftest import Served, ask_as_nobody, serving
 from tests.support import cellsync, cellsync_async, edited, spawn_cellsync
 
+# The daemon is a subprocess: real time, real sockets (no timing is asserted).
+pytestmark = pytest.mark.realtime
+
 DEMO = "gateway/config/examples/demo-carry.toml"
 
 

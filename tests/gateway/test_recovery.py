@@ -15,6 +15,9 @@ from gateway.simcell.wiring import SimulatedCell
 from protocol.messages import ErrorCode, StateFlag
 from tests.support import cellsync_async, sim_config
 
+# The commands run as subprocesses: real time, real sockets.
+pytestmark = pytest.mark.realtime
+
 
 @pytest.fixture
 async def cell(tmp_path: Path) -> AsyncIterator[tuple[SimulatedCell, list[str]]]:

@@ -20,6 +20,9 @@ from tests.gateway.conftest import serving
 from tests.support import sim_config, spawn_cellsync
 from tests.workspace.arms import TASK_TEXT, ArmSampler, gaps
 
+# The daemon is a subprocess: real time, real sockets (no timing is asserted).
+pytestmark = pytest.mark.realtime
+
 
 async def test_a_workspace_task_runs_stops_and_resumes_through_the_daemon(tmp_path: Path) -> None:
     task = tmp_path / "task.toml"

@@ -11,6 +11,8 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 from gateway.config import CellConfig
 from gateway.geometry import taskfile
 from gateway.geometry.workspace import WorkspacePlan, plan_workspace
@@ -131,6 +133,7 @@ async def test_a_privilege_line_stuck_off_holds_its_robot_and_the_run_faults(
     assert gaps(cfg, samples).min() > 0.0
 
 
+@pytest.mark.realtime  # the gateway is a subprocess, SIGKILLed
 async def test_the_gateway_killed_mid_run_leaves_both_stopped_within_their_grants(
     tmp_path: Path,
 ) -> None:
@@ -212,6 +215,7 @@ async def test_the_gateway_killed_mid_run_leaves_both_stopped_within_their_grant
     assert gaps(cfg0, arms.samples).min() > 0.0
 
 
+@pytest.mark.realtime  # the command runs as a subprocess
 async def test_run_approach_then_run_workspace_from_the_command_line(tmp_path: Path) -> None:
     """The robots stand at the simulator's homes, not at the task's start: `run workspace`
     refuses (ARM: not at point 0), `run approach` brings both there through the interlock,
