@@ -23,8 +23,15 @@ from drivers.link import ControllerLink
 from gateway.config import CellConfig, GoKind, IoConfig, RobotConfig, RobotIo, load_default_sim
 from protocol import messages as m
 from protocol.messages import ArmConfig, Trigger
+from sim_controller.virtual import VirtualLoop
 
 CLI = [sys.executable, "-m", "gateway.cli"]
+
+
+def on_virtual_clock() -> bool:
+    """The running test is on the virtual clock (tests/conftest.py), where durations are
+    exact: a test that runs on both clocks asserts them only there."""
+    return isinstance(asyncio.get_running_loop(), VirtualLoop)
 
 
 def env(extra: dict[str, str] | None = None) -> dict[str, str]:

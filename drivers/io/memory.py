@@ -53,10 +53,17 @@ class MemoryModule:
 class MemoryIo(IoBackend):
     name = "memory"
 
-    def __init__(self, module: str = "default", size: int = 32) -> None:
+    def __init__(self, module: str = "default", size: int = 32, round_trip_ms: float = 0.5) -> None:
+        """``round_trip_ms``: how long each call takes, as a real module's request and
+        answer do (the simulated module's on loopback: `cellsync bench io`). Not zero by
+        default: a caller that polls back to back (the lockstep engine) would otherwise
+        spin a core, and on a virtual clock never let time move."""
         super().__init__()
+        if not 0 <= round_trip_ms <= 1000:
+            raise ValueError(f"round_trip_ms {round_trip_ms} outside 0..1000")
         self.module_name = module
         self._size = size
+        self._round_trip_s = round_trip_ms / 1000.0
         self._module: MemoryModule | None = None
 
     @property
@@ -81,19 +88,22 @@ class MemoryIo(IoBackend):
             )
         return mod
 
+    async def _round_trip(self) -> None:
+        # The answer comes a round trip later (at least a yield): a caller polling in a
+        # loop must not starve the rest of the process (a dry run's simulated controllers).
+        await asyncio.sleep(self._round_trip_s)
+
     async def read_inputs(self, first: int, count: int, timeout: float) -> tuple[bool, ...]:
         mod = self._check(first, count, "inputs")
-        # Yield once, as a round trip to a real module would: a caller polling in a loop
-        # must not starve the rest of the process (a dry run's simulated controllers).
-        await asyncio.sleep(0)
-        return tuple(mod.inputs[first : first + count])
+        await self._round_trip()
+        return tuple(mod.inputs[first : first + count])  # as the module holds them now
 
     async def read_outputs(self, first: int, count: int, timeout: float) -> tuple[bool, ...]:
         mod = self._check(first, count, "outputs")
-        await asyncio.sleep(0)
+        await self._round_trip()
         return tuple(mod.outputs[first : first + count])
 
     async def write_outputs(self, first: int, values: Sequence[bool], timeout: float) -> None:
         mod = self._check(first, len(values), "outputs")
         mod.set_outputs(first, values)
-        await asyncio.sleep(0)
+        await self._round_trip()

@@ -85,7 +85,9 @@ log = structlog.get_logger("lockstep")
 LINE_LAG_S = 0.25
 # The lines are audited at rest (every robot still, its level definite) before a release
 # about this often, each audit at the other level than the last: a stuck line is found
-# within two of these, a segment and the line lag. An audit costs a scan at most (the done output
+# within two of these (each ending at the next segment boundary, so each with one
+# segment's handshake) and the line lag (tests/gateway/test_detection_time.py measures it
+# on the virtual clock). An audit costs a scan at most (the done output
 # published), some 1 % of the run at this period.
 AUDIT_PERIOD_S = 1.0
 # A release held longer than this for a robot's TCP DONE (its line already showed it) is

@@ -39,6 +39,12 @@ IO_BACKENDS = {
     "modbus-rtu": IoConfig("modbus-rtu", {"device": "/dev/null"}),
     "serial-gpio": IoConfig("serial-gpio", {"device": "/dev/null"}),
 }
+# Behind ptys: their tests run on real time (tests/conftest.py), with deadlines a loaded
+# machine keeps; every other backend runs on the virtual clock with the figures below.
+SERIAL_BACKENDS = ("modbus-rtu", "serial-gpio")
+SERIAL_IO_TIMEOUT = 5.0
+SERIAL_LINE_LAG = 2.0
+SERIAL_DEADLINE = 20.0
 
 
 @dataclass
@@ -107,8 +113,10 @@ class Rig:
 @pytest.fixture
 async def rig(request: pytest.FixtureRequest) -> AsyncIterator[Rig]:
     backend, scan = getattr(request, "param", ("modbus-tcp", 0.0))
+    serial = backend in SERIAL_BACKENDS
+    io_timeout, line_lag = (SERIAL_IO_TIMEOUT, SERIAL_LINE_LAG) if serial else (0.2, 0.1)
     cfg = sim_config(
-        scan_s=scan, jitter_s=scan / 8, io=replace(IO_BACKENDS[backend], timeout_s=0.2)
+        scan_s=scan, jitter_s=scan / 8, io=replace(IO_BACKENDS[backend], timeout_s=io_timeout)
     )
     if backend == "serial-gpio":  # one pin is one line: go on 0-3, done on 4-5
         robots = tuple(replace(r, io=replace(r.io, done=r.io.done + 4)) for r in cfg.robots if r.io)
@@ -120,7 +128,7 @@ async def rig(request: pytest.FixtureRequest) -> AsyncIterator[Rig]:
             io = make_io(live)
             await io.open()
             engine = Lockstep(io, IoMap.from_config(live), run_id=RUN, links=cell.links,
-                              io_timeout_s=0.2, line_lag_s=0.1)  # fmt: skip
+                              io_timeout_s=io_timeout, line_lag_s=line_lag)  # fmt: skip
             try:
                 yield Rig(sim, cell, io, engine, live)
             finally:

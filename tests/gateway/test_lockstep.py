@@ -16,18 +16,32 @@ from tests.gateway.lockstep_rig import (
     IO_BACKENDS,
     RUN,
     SEGMENTS,
+    SERIAL_BACKENDS,
+    SERIAL_DEADLINE,
     Rig,
     assert_held_after,
     expect_no_more_release,
 )
 
+NETWORKED = [b for b in IO_BACKENDS if b not in SERIAL_BACKENDS]
 
-@pytest.mark.parametrize(
-    "rig", [(b, 0.0) for b in IO_BACKENDS], indirect=True, ids=list(IO_BACKENDS)
-)
+
+@pytest.mark.parametrize("rig", [(b, 0.0) for b in NETWORKED], indirect=True, ids=NETWORKED)
 async def test_a_full_run_in_lockstep_over_every_backend(rig: Rig) -> None:
+    await full_run(rig, DEADLINE)
+
+
+@pytest.mark.realtime  # ptys
+@pytest.mark.parametrize(
+    "rig", [(b, 0.0) for b in SERIAL_BACKENDS], indirect=True, ids=list(SERIAL_BACKENDS)
+)
+async def test_a_full_run_in_lockstep_over_a_serial_backend(rig: Rig) -> None:
+    await full_run(rig, SERIAL_DEADLINE)
+
+
+async def full_run(rig: Rig, deadline: float) -> None:
     await rig.arm()
-    records = [await rig.engine.step(k, DEADLINE) for k in range(1, SEGMENTS + 1)]
+    records = [await rig.engine.step(k, deadline) for k in range(1, SEGMENTS + 1)]
     assert [r.segment for r in records] == list(range(1, SEGMENTS + 1))
     for r in records:
         assert set(r.done_at) == {"r1", "r2"}

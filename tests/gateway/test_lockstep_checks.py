@@ -11,7 +11,6 @@ from __future__ import annotations
 import asyncio
 import math
 import re
-import time
 from collections.abc import Callable
 
 import numpy as np
@@ -394,10 +393,12 @@ async def test_segments_shorter_than_the_scan_never_look_stuck(rig: Rig) -> None
     assert line is not None
     await rig.engine.step(1, DEADLINE)
     rig.sim.module.miss_changes(line.done, 8)  # segments 2 to 9: the line never changes
-    t0 = time.perf_counter()
+    t0 = asyncio.get_running_loop().time()
     for k in range(2, 10):
         await rig.engine.step(k, DEADLINE)
-    assert time.perf_counter() - t0 > rig.engine.line_lag  # unchanged longer than the lag
+    assert (
+        asyncio.get_running_loop().time() - t0 > rig.engine.line_lag
+    )  # unchanged longer than the lag
     st = rig.engine._robots["r1"]
     assert (st.tcp_done, st.line_seen) == (9, 1)
     await rig.engine.audit(10, 9)  # at rest: the level is definite (parity of 9)
@@ -580,9 +581,9 @@ async def test_a_tcp_done_ends_the_pause_between_polls(rig: Rig) -> None:
     segment completes long before one pause has passed, after a few reads."""
     rig.new_engine(poll_interval_s=2.0)
     await rig.arm()
-    t0 = time.perf_counter()
+    t0 = asyncio.get_running_loop().time()
     rec = await rig.engine.step(1, 5.0)
-    assert time.perf_counter() - t0 < 1.0
+    assert asyncio.get_running_loop().time() - t0 < 0.1  # a 4 mm segment, not a 2 s pause
     assert 1 <= rec.reads <= 2
     assert set(rec.done_via.values()) <= {DoneVia.TCP, DoneVia.LINE}
 
@@ -634,7 +635,10 @@ async def test_a_module_that_goes_away_after_the_go_write_is_a_module_fault(rig:
     await rig.arm(durations={("r1", 1): 2.0, ("r2", 1): 2.0})
     assert rig.sim._server is not None
     step = asyncio.ensure_future(rig.engine.step(1, 10.0))
-    await after_the_go_write(rig, 1)
+    assert rig.sim.module is not None
+    # the write, then the engine's first read, which it sends only once the write was
+    # answered: the module goes away with the go write done
+    await rig.sim.module.wait_requests(rig.sim.module.requests + 2, timeout=5)
     await rig.sim._server.close()
     with pytest.raises(LockstepFault) as info:
         await step
@@ -675,9 +679,9 @@ async def test_a_tcp_done_alone_completes_a_segment(rig: Rig) -> None:
     line = rig.cfg.robot("r1").io
     assert line is not None
     rig.sim.module.stick_input(line.done, False)
-    t0 = time.perf_counter()
+    t0 = asyncio.get_running_loop().time()
     rec = await rig.engine.step(1, DEADLINE)
-    assert time.perf_counter() - t0 < 0.5
+    assert asyncio.get_running_loop().time() - t0 < 0.1  # a 4 mm segment: no audit hold
     assert rec.done_via["r1"] is DoneVia.TCP
 
 
@@ -803,11 +807,12 @@ async def test_prepare_gives_up_on_a_silent_module_at_its_timeout(rig: Rig) -> N
     assert rig.sim.module is not None
     rig.sim.module.set_silent(True)
     try:
-        t0 = time.perf_counter()
+        t0 = asyncio.get_running_loop().time()
         async with asyncio.timeout(3.0):
             with pytest.raises(LockstepFault, match=r"^segment 1: I/O module: "):
                 await rig.engine.prepare(1)
-        assert time.perf_counter() - t0 < rig.engine.io_timeout + 0.25
+        elapsed = asyncio.get_running_loop().time() - t0
+        assert elapsed == pytest.approx(rig.engine.io_timeout, abs=1e-9)  # the module's deadline
     finally:
         rig.sim.module.set_silent(False)
 
@@ -819,7 +824,7 @@ async def test_a_read_that_hangs_is_cut_at_the_segments_deadline(rig: Rig) -> No
     rig.new_engine(io_timeout_s=1.0)
     await rig.arm(durations={("r1", 1): 3.0, ("r2", 1): 3.0})
     assert rig.sim.module is not None
-    t0 = time.perf_counter()
+    t0 = asyncio.get_running_loop().time()
     step = asyncio.ensure_future(rig.engine.step(1, 0.6))
     await after_the_go_write(rig, 1)
     rig.sim.module.set_silent(True)
@@ -830,7 +835,8 @@ async def test_a_read_that_hangs_is_cut_at_the_segments_deadline(rig: Rig) -> No
     finally:
         rig.sim.module.set_silent(False)
     assert info.value.reason == "no done within 600 ms"
-    assert time.perf_counter() - t0 < 0.6 + 0.25
+    # at the segment's deadline, not the read's (1 s)
+    assert asyncio.get_running_loop().time() - t0 == pytest.approx(0.6, abs=1e-9)
 
 
 async def test_each_read_of_the_done_lines_is_counted(rig: Rig) -> None:
@@ -850,16 +856,17 @@ async def test_with_lines_alone_the_pause_between_polls_paces_the_step(rig: Rig)
     for name in ("r1", "r2"):
         rig.ctl(name).set_silent(True)
     try:
-        t0 = time.perf_counter()
+        t0 = asyncio.get_running_loop().time()
         async with asyncio.timeout(3.0):
             rec = await rig.engine.step(1, DEADLINE)
-        took = time.perf_counter() - t0
+        took = asyncio.get_running_loop().time() - t0
     finally:
         for name in ("r1", "r2"):
             rig.ctl(name).set_silent(False)
     assert rec.done_via == {"r1": DoneVia.LINE, "r2": DoneVia.LINE}
     assert 2 <= rec.reads <= 3
-    assert took < 0.3 * (rec.reads - 1) + 0.25
+    # the pauses, the last read (0.5 ms) and the controllers' reaction (a 1 ms slice)
+    assert took <= 0.3 * (rec.reads - 1) + 0.002, took
 
 
 async def test_a_line_two_behind_over_segments_longer_than_two_scans_is_stuck(rig: Rig) -> None:

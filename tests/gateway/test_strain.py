@@ -5,7 +5,6 @@ programs with a CX's 16 ms scan; and the planner's speed cap for the cell's skew
 from __future__ import annotations
 
 import asyncio
-import time
 from pathlib import Path
 
 import numpy as np
@@ -34,9 +33,11 @@ async def test_strain_from_reports_matches_the_arms_sampled_every_ms(tmp_path: P
         samples: list[tuple[float, dict[str, tuple[float, ...]]]] = []
         running = True
 
+        loop = asyncio.get_running_loop()
+
         async def sample() -> None:
             while running:
-                samples.append((time.perf_counter(), {n: c.arm.pose() for n, c in ctls.items()}))
+                samples.append((loop.time(), {n: c.arm.pose() for n, c in ctls.items()}))
                 await asyncio.sleep(0.001)  # the sampling period itself
 
         sampler = asyncio.get_running_loop().create_task(sample())

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-import time
 from pathlib import Path
 
 import numpy as np
@@ -39,10 +38,9 @@ class ArmSampler:
         self._task: asyncio.Task[None] | None = None
 
     async def _run(self) -> None:
+        loop = asyncio.get_running_loop()
         while self._running:
-            self.samples.append(
-                (time.perf_counter(), {n: c.arm.joints() for n, c in self.ctls.items()})
-            )
+            self.samples.append((loop.time(), {n: c.arm.joints() for n, c in self.ctls.items()}))
             await asyncio.sleep(0.001)
 
     async def __aenter__(self) -> ArmSampler:
