@@ -4,7 +4,8 @@ One client at a time (V+ ``/CLIENTS 1``): a second connection is told CLOSING an
 so a half-open old session keeps the robot until its read timeout stops it. The read
 timeout comes from HELLO; before HELLO a connection gets PRE_HELLO_TIMEOUT.
 
-Fault hooks for tests: drop_connection, set_silent, set_reply_delay, inject_raw, set_estop,
+Fault hooks for tests: drop_connection, set_silent, set_reply_delay, tap_outgoing, inject_raw,
+set_estop,
 stall_next_segment, misreport_pose.
 """
 
@@ -57,6 +58,7 @@ class PythonController:
         self._speaking = asyncio.Event()
         self._speaking.set()
         self._reply_delay = 0.0
+        self._out_tap: Callable[[bytes], bytes] | None = None
         self._waits = Waiters()
         self.sessions_served = 0
         self.lines_received = 0
@@ -125,6 +127,11 @@ class PythonController:
             self._silent.clear()
             self._speaking.set()
 
+    def tap_outgoing(self, tap: Callable[[bytes], bytes] | None) -> None:
+        """Every line the controller sends passes ``tap`` first, which returns what leaves
+        (b"": nothing); None removes it. A controller that answers but drops its DONEs."""
+        self._out_tap = tap
+
     def set_reply_delay(self, seconds: float) -> None:
         """Every line the controller sends leaves this much later (a loaded controller)."""
         self._reply_delay = seconds
@@ -181,6 +188,10 @@ class PythonController:
         def send(msg: Message) -> None:
             if self._speaking.is_set():
                 data = conn.send(msg)
+                if self._out_tap is not None:
+                    data = self._out_tap(data)
+                    if not data:
+                        return
                 if self._reply_delay > 0:
                     self._loop.call_later(self._reply_delay, _write, writer, data)
                 else:

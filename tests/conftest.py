@@ -21,7 +21,12 @@ SESSION_MARK = "CELLSYNC_TEST_SESSION"
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    os.environ.setdefault(SESSION_MARK, uuid.uuid4().hex)
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        # Each worker checks its own children: a mark of its own, not the controller's,
+        # which every worker inherits (another worker's live children are not leaks).
+        os.environ[SESSION_MARK] = uuid.uuid4().hex
+    else:
+        os.environ.setdefault(SESSION_MARK, uuid.uuid4().hex)
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
@@ -37,7 +42,9 @@ def pytest_asyncio_loop_factories(config: pytest.Config, item: pytest.Item) -> d
     (sim_controller/virtual.py): the same interleaving on every run, at the speed of its
     computation. A test marked ``realtime`` talks to a peer the clock cannot wait for (a
     subprocess, a pty, a real socket's kernel queue) and runs on a real loop."""
-    if item.get_closest_marker("realtime") is not None:
+    if item.get_closest_marker("realtime") is not None or "served" in getattr(
+        item, "fixturenames", ()
+    ):
         return {"real": asyncio.new_event_loop}
     return {"virtual": virtual.new_loop}
 

@@ -31,6 +31,15 @@ def _controller_arg(p: argparse.ArgumentParser) -> None:
                    help=CONTROLLER_HELP)  # fmt: skip
 
 
+def _clock_arg(p: argparse.ArgumentParser, default: str) -> None:
+    from gateway.simcell.clock import Clock
+
+    p.add_argument("--clock", choices=[c.value for c in Clock], default=default,
+                   help="the simulated cell's clock: virtual (its own time, the same on every "
+                   "run, as fast as computed) or real (the machine's, its load included); "
+                   f"default {default}")  # fmt: skip
+
+
 def register(cmds: Commands) -> None:
     demo = cmds.command("demo", _demo, "run the demo on an in-process simulated cell")
     config_arg(demo)
@@ -58,12 +67,14 @@ def register(cmds: Commands) -> None:
                             json_help)  # fmt: skip
     file_arg(b_carry, "--move", help="move file (default: the demo's bar, finely cut)")
     _controller_arg(b_carry)
+    _clock_arg(b_carry, "real")
     soak_help = "back-to-back carries of segments shorter than the scan: faults (target 0)"
     b_soak = bench.command("soak", _bench_soak, soak_help, json_help)
     b_soak.add_argument("--runs", type=int, default=20, help="carries (default 20)")
     b_soak.add_argument("--segments", type=int, default=2500,
                         help="segments per carry, at least (default 2500)")  # fmt: skip
     _controller_arg(b_soak)
+    _clock_arg(b_soak, "virtual")
     vplus_help = "the V+ interpreter: its speed, one segment-loop pass, bench carry on it"
     b_vplus = bench.command("vplus", _bench_vplus, vplus_help, json_help)
     b_vplus.add_argument("--seconds", type=float, default=5.0,
@@ -81,10 +92,12 @@ def register(cmds: Commands) -> None:
                "the no-interference bound, on the simulated cell (or a virtual clock)")  # fmt: skip
     b_ws = bench.command("workspace", _bench_workspace, ws_help, json_help)
     b_ws.add_argument("--cycles", type=int, help="jobs per robot (default 3 on the simulated "
-                      "cell, about 13 minutes; 6 on the virtual clock; 4 per layout)")  # fmt: skip
-    b_ws.add_argument("--virtual", action="store_true",
-                      help="on a virtual clock: the same policies and checker, simulated arms "
-                      "that blend, no V+ interpreter (fast)")  # fmt: skip
+                      "cell; 6 with --model; 4 per layout)")  # fmt: skip
+    b_ws.add_argument("--model", "--virtual", dest="virtual", action="store_true",
+                      help="instead of the simulated cell: the policies' model on its own event "
+                      "clock, the same policies and checker, simulated arms that blend, no V+ "
+                      "interpreter (fast)")  # fmt: skip
+    _clock_arg(b_ws, "virtual")
     b_ws.add_argument("--layout", metavar="SPREAD,STACK_Y,FIXTURE_Y",
                       help="the stacks at x = 450 -/+ SPREAD, y = STACK_Y, the fixtures at y = "
                       "FIXTURE_Y (mm; default 170,450,100)")  # fmt: skip
@@ -186,6 +199,7 @@ def _bench_geometry(args: argparse.Namespace) -> int:
 
 def _bench_workspace(args: argparse.Namespace) -> int:
     from gateway.simcell import wsbench
+    from gateway.simcell.clock import Clock
 
     if (args.cycles is not None and args.cycles < 1) or args.trials < 0:
         print_json({"ok": False, "error": "--cycles must be at least 1, --trials at least 0"})
@@ -216,7 +230,7 @@ def _bench_workspace(args: argparse.Namespace) -> int:
         # Three cycles: with one, a rate is mostly the start and the end (both robots
         # leave and park together); three show the rhythm, in real time on the V+ cell.
         print_json(wsbench.bench_workspace_cell(cell, text, args.cycles or 3, args.seed, layout,
-                                                variants))  # fmt: skip
+                                                variants, Clock(args.clock)))  # fmt: skip
     return ExitCode.OK
 
 
@@ -233,11 +247,14 @@ def _bench_daemon(args: argparse.Namespace) -> int:
 
 def _bench_soak(args: argparse.Namespace) -> int:
     from gateway.simcell import bench
+    from gateway.simcell.clock import Clock, run_on
 
     if args.runs < 1 or args.segments < 2:
         print_json({"ok": False, "error": "--runs must be at least 1, --segments at least 2"})
         return ExitCode.BAD_INPUT
-    result = asyncio.run(bench.bench_soak(args.runs, args.segments, args.controller))
+    clock = Clock(args.clock)
+    result = run_on(clock, bench.bench_soak(args.runs, args.segments, args.controller))
+    result["clock"] = clock.value
     print_json(result)
     return ExitCode.OK if result["faults"] == 0 else ExitCode.FAILED
 
@@ -245,16 +262,24 @@ def _bench_soak(args: argparse.Namespace) -> int:
 def _bench_carry(args: argparse.Namespace) -> int:
     from gateway.run.errors import CarryFault, CarryRefused
     from gateway.simcell import bench
+    from gateway.simcell.clock import Clock, run_on
 
     cell_cfg, text = config_mod.load_cell(args.config)
     move = None
     if args.move:
         with open(args.move, encoding="utf-8") as f:
             move = f.read()
+    clock = Clock(args.clock)
+    if args.config and clock is Clock.VIRTUAL:
+        print_json({"ok": False, "error": "--clock virtual runs the simulated cell: a real cell "
+                    "(--config) is on real time"})  # fmt: skip
+        return ExitCode.BAD_INPUT
     try:
-        result = asyncio.run(
-            bench.bench_carry(cell_cfg if args.config else None, text, move, args.controller)
+        result = run_on(
+            clock,
+            bench.bench_carry(cell_cfg if args.config else None, text, move, args.controller),
         )
+        result["clock"] = clock.value
     except (CarryFault, CarryRefused) as exc:
         print_json({"ok": False, "error": str(exc)})
         return ExitCode.FAILED
@@ -294,8 +319,8 @@ def _bench_cell(args: argparse.Namespace, measure: Any) -> int:
             result: dict[str, Any] = await measure(cfg)
             return result
         async with bench.simulated_cell_process(scan_ms=0.0) as sim_cfg:
-            result = await measure(sim_cfg)
-            return result
+            simulated: dict[str, Any] = await measure(sim_cfg)
+            return simulated
 
     try:
         result = asyncio.run(go())

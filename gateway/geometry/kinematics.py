@@ -121,7 +121,8 @@ def inverse_unchecked(
 def within_limits(model: ScaraModel, q: Array) -> NDArray[np.bool_]:
     """Per joint, whether q lies inside its range (shape of q): the one limit check."""
     lo, hi = np.asarray(model.q_min), np.asarray(model.q_max)
-    return (q >= lo - LIMIT_SLACK) & (q <= hi + LIMIT_SLACK)
+    inside: NDArray[np.bool_] = (q >= lo - LIMIT_SLACK) & (q <= hi + LIMIT_SLACK)
+    return inside
 
 
 def inverse(model: ScaraModel, p: Array, lefty: bool, q4_near: Array | float = 0.0) -> Array:

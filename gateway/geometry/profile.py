@@ -36,13 +36,15 @@ def triangle_time(distance: ArrayLike, peak: float, accel: float) -> Array:
     """The shortest duration of each rest-to-rest segment with the triangle's peak at most
     ``peak`` and its acceleration at most ``accel``."""
     d = np.asarray(distance, dtype=float)
-    return np.maximum(2.0 * d / peak, 2.0 * np.sqrt(d / accel))
+    out: Array = np.maximum(2.0 * d / peak, 2.0 * np.sqrt(d / accel))
+    return out
 
 
 def command_speed(distance: ArrayLike, accel: float) -> Array:
     """The SPEED each segment is sent with: its profile is then a triangle (d < v^2 / a)."""
     d = np.asarray(distance, dtype=float)
-    return np.maximum(COMMAND_FACTOR * np.sqrt(accel * d), 1.0)
+    out: Array = np.maximum(COMMAND_FACTOR * np.sqrt(accel * d), 1.0)
+    return out
 
 
 def progress(tau: ArrayLike) -> Array:

@@ -38,7 +38,7 @@ from gateway.run.cell import Cell
 from gateway.run.errors import CarryFault, CarryRefused
 from gateway.run.iomap import IoMap, make_io
 from gateway.run.journal import Journal, JournalFailed, RobotDone
-from gateway.run.lockstep import Lockstep, LockstepFault, SegmentRecord
+from gateway.run.lockstep import LINE_LAG_S, Lockstep, LockstepFault, SegmentRecord
 from gateway.run.resume import Pose, resume_point
 from gateway.run.vocabulary import (
     CARRY_MODES,
@@ -73,7 +73,7 @@ class CarryOptions:
     mode: CarryMode = CarryMode.LOCKSTEP
     block: int = 20  # segments per checkpoint in timed mode
     start_tolerance_mm: float = START_TOLERANCE_MM
-    line_lag_s: float = 0.25
+    line_lag_s: float = LINE_LAG_S  # the engine's own figure, and its reason
 
     def __post_init__(self) -> None:  # a mode given by its name is the member (or refused)
         object.__setattr__(self, "mode", CarryMode(self.mode))

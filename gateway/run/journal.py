@@ -381,7 +381,7 @@ class Journal:
             marks = ",".join("?" * len(ids))
             cur = self._db.execute(
                 f"SELECT segment, robot FROM robot_segments WHERE run_id IN ({marks}) "
-                "ORDER BY segment",
+                "ORDER BY segment, robot",
                 ids,
             )
             return [(int(s), str(r)) for s, r in cur]

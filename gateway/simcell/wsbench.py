@@ -23,6 +23,7 @@ C: each job's fixture drawn in x 325..575, y 50..250; each robot's dwell in 0.1.
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import heapq
 import math
@@ -47,6 +48,7 @@ from gateway.geometry.task import (
 )
 from gateway.geometry.workspace import plan_workspace
 from gateway.run.supervisor import Command, Limit, Retreat, Supervisor
+from gateway.simcell.clock import Clock, run_on
 from gateway.simcell.wspolicies import (
     Bound,
     Cellsync,
@@ -590,7 +592,6 @@ async def _cell_run(cell0: CellConfig, cell_text: str, pl: Planned, name: str, t
                     journal_dir: str) -> dict[str, Any]:  # fmt: skip
     """One policy's run of the planned task on a simulated cell (the V+ programs,
     interpreted, over TCP and Modbus), both arms sampled every ms."""
-    import asyncio
     from pathlib import Path
 
     from gateway.run.journal import Journal
@@ -609,9 +610,11 @@ async def _cell_run(cell0: CellConfig, cell_text: str, pl: Planned, name: str, t
         q_sample: dict[str, list[tuple[float, ...]]] = {n: [] for n in ctls}
         running = True
 
+        loop = asyncio.get_running_loop()
+
         async def sample() -> None:
             while running:
-                t_sample.append(time.perf_counter())
+                t_sample.append(loop.time())
                 for n, c in ctls.items():
                     q_sample[n].append(c.arm.joints())
                 await asyncio.sleep(CHECK_DT_S)  # the sampling period itself
@@ -622,7 +625,7 @@ async def _cell_run(cell0: CellConfig, cell_text: str, pl: Planned, name: str, t
         runner = WorkspaceRun(cfg, cell_text, task_text, pl, journal, arbiter=arbiter,
                               stall_s=5.0)  # fmt: skip
         cap = CELL_GIVE_UP_FACTOR * sum(float(p.duration.sum()) for p in pl.paths) + 30.0
-        t0 = time.perf_counter()
+        t0 = loop.time()  # the cell's clock: a rate in its own time, on either clock
         deadlock, result = False, None
         try:
             result = await asyncio.wait_for(runner.run(), cap)
@@ -632,7 +635,7 @@ async def _cell_run(cell0: CellConfig, cell_text: str, pl: Planned, name: str, t
             running = False
             await sampler
             journal.close()
-        total = time.perf_counter() - t0
+        total = loop.time() - t0
     if result is not None and result.outcome.value != "done":
         deadlock = "no report" in (result.fault or "")
     qa, qb = (np.array(q_sample[p.robot]) for p in pl.paths)
@@ -654,18 +657,18 @@ async def _cell_run(cell0: CellConfig, cell_text: str, pl: Planned, name: str, t
 
 
 def bench_workspace_cell(cell0: CellConfig, cell_text: str, cycles: int = 1, seed: int = 0,
-                         layout: Layout = LAYOUT, variants: tuple[str, ...] = VARIANTS
-                         ) -> dict[str, Any]:  # fmt: skip
-    """Every policy and variant on the simulated cell, one after the other."""
-    import asyncio
+                         layout: Layout = LAYOUT, variants: tuple[str, ...] = VARIANTS,
+                         clock: Clock = Clock.VIRTUAL) -> dict[str, Any]:  # fmt: skip
+    """Every policy and variant on the simulated cell, one after the other, on ``clock``."""
     import tempfile
 
     cell = bench_cell(cell0)
     timing = Timing()
     rng = np.random.default_rng(seed)
+    t0 = time.perf_counter()
     out: dict[str, Any] = {"on": "simulated cell (V+ programs, interpreted)",
-                           "cycles_per_robot": cycles, "layout": dataclasses.asdict(layout),
-                           "variants": {}}  # fmt: skip
+                           "clock": clock.value, "cycles_per_robot": cycles,
+                           "layout": dataclasses.asdict(layout), "variants": {}}  # fmt: skip
     with tempfile.TemporaryDirectory() as d:
         for v in variants:
             pl, refused, _ = plan_or_refusal(cell, v, cycles, rng, layout, timing)
@@ -674,7 +677,7 @@ def bench_workspace_cell(cell0: CellConfig, cell_text: str, cycles: int = 1, see
                 continue
             rows = {}
             for name in POLICIES:
-                rows[name] = asyncio.run(_cell_run(cell, cell_text, pl, name, "", d))
+                rows[name] = run_on(clock, _cell_run(cell, cell_text, pl, name, "", d))
             zl = rows["zone lock"]["assemblies_per_h"] or math.nan
             bound = rows["bound"]["assemblies_per_h"] or math.nan
             cs = rows["cellsync"]["assemblies_per_h"]
@@ -684,4 +687,5 @@ def bench_workspace_cell(cell0: CellConfig, cell_text: str, cycles: int = 1, see
                 "cellsync_vs_zone_lock": round(cs / zl, 3),
                 "cellsync_vs_bound": round(cs / bound, 3),
             }
+    out["seconds"] = round(time.perf_counter() - t0, 1)  # wall time of the whole bench
     return out

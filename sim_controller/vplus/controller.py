@@ -200,6 +200,10 @@ class VplusController:
     def set_reply_delay(self, seconds: float) -> None:
         self.net.reply_delay = seconds
 
+    def tap_outgoing(self, tap: Callable[[bytes], bytes] | None) -> None:
+        """What the server task writes passes ``tap`` first (b"": nothing leaves)."""
+        self.net.out_tap = tap
+
     def inject_raw(self, data: bytes) -> None:
         self.net.inject(data)
 

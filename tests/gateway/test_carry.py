@@ -70,10 +70,12 @@ class Rig:
 
 @pytest.fixture
 async def rig(tmp_path: Path, request: pytest.FixtureRequest) -> AsyncIterator[Rig]:
-    scan = getattr(request, "param", 0.0)
-    # The simulated module answers from this process's own loop: a deadline of a real
-    # module's 50 ms would be missed by a garbage collection pause of a large test run.
-    async with SimulatedCell(sim_config(scan_s=scan, io_timeout_s=0.5), ephemeral=True) as sim:
+    # (scan, controller): the controllers run the interpreted V+ programs, or (a test on
+    # real time that is about the gateway alone) their Python model, far cheaper in CPU
+    param = getattr(request, "param", 0.0)
+    scan, controller = param if isinstance(param, tuple) else (param, "vplus")
+    cfg = sim_config(scan_s=scan, io_timeout_s=0.5)
+    async with SimulatedCell(cfg, ephemeral=True, controller=controller) as sim:
         journal = Journal(tmp_path / "journal.sqlite3")
         try:
             yield Rig(sim, sim.config(), journal, tmp_path)
@@ -452,31 +454,24 @@ async def test_the_pose_tolerance_is_the_cell_files(rig: Rig) -> None:
         await strict.run(MOVE)
 
 
+@pytest.mark.realtime  # a loop held by work on it shows only on real time
+@pytest.mark.parametrize("rig", [(0.0, "python")], indirect=True, ids=["python-model"])
 async def test_preparing_a_long_carry_never_holds_the_event_loop(rig: Rig) -> None:
     """Planning, checking and building tens of thousands of point lines happen off the
-    loop: it is never held near a controller's read timeout (1 s), so no session drops."""
-    long = with_settings(MOVE, max_segment_mm=0.004, max_segment_deg=0.0005)  # ~70,000 segments
-    loop = asyncio.get_running_loop()
-    worst = 0.0
+    loop: it is never held for a controller's read timeout (1 s), so no session drops. (On
+    the virtual clock work on the loop takes no time: this runs on real time, and asserts
+    the consequence, not a duration; `cellsync bench daemon` reports the loop's lag.)"""
+    # ~17,000 segments: some 3 s of planning and checking, which on the loop would hold it
+    # three read timeouts
+    long = with_settings(MOVE, max_segment_mm=0.016, max_segment_deg=0.002)
     started = asyncio.Event()
-
-    async def probe() -> None:
-        nonlocal worst
-        while not started.is_set():
-            t0 = loop.time()
-            await asyncio.sleep(0.01)  # the probe's period: its overshoot is the loop's lag
-            worst = max(worst, loop.time() - t0 - 0.01)
-
     carry = rig.carry()
     # the first segment, or the run's end if it never got that far (a dropped session)
     carry.emit = lambda event: started.set() if event["event"] != "start" else None
-    probing = asyncio.create_task(probe())
     running = asyncio.create_task(carry.run(long))
     await asyncio.wait_for(started.wait(), 120)
     carry.stop()
     with pytest.raises(CarryFault) as exc:
         await running
-    await probing
-    assert exc.value.outcome == "stopped"
-    assert worst < 0.5, f"the loop was held {worst * 1000:.0f} ms"  # the read timeout: 1 s
+    assert exc.value.outcome == "stopped"  # not a lost session
     assert all(c.sessions_served == 1 for c in rig.sim.controllers.controllers)

@@ -193,6 +193,21 @@ def test_executions_of_a_chain_are_in_segment_order_and_only_the_chain(journal: 
     assert journal.executions(first) == [(1, "r2"), (2, "r1")]
 
 
+def test_executions_are_ordered_by_segment_then_robot_whichever_run_holds_them(
+    journal: Journal,
+) -> None:
+    """A newer run of the chain holding a lower segment (a resume from inside it), and
+    each segment's robots recorded in reverse: the order is the segment's, then the
+    robot's, never the order of the rows."""
+    first = start(journal)
+    journal.robot_done(first, 2, "r2", None, None)
+    journal.robot_done(first, 2, "r1", None, None)
+    second = start(journal, first_segment=1, resumed_from=first)
+    journal.robot_done(second, 1, "r2", None, None)
+    journal.robot_done(second, 1, "r1", None, None)
+    assert journal.executions(second) == [(1, "r1"), (1, "r2"), (2, "r1"), (2, "r2")]
+
+
 def test_a_resumed_run_must_resume_a_run_that_exists(journal: Journal) -> None:
     with pytest.raises(JournalFailed, match="FOREIGN KEY constraint"):
         start(journal, resumed_from=999)

@@ -12,16 +12,22 @@ import asyncio
 import math
 import re
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from drivers.link import ControllerLink, LinkState
-from gateway.run.lockstep import LockstepFault, SegmentRecord, parity
+from gateway.run.carry import CarryOptions
+from gateway.run.iomap import IoMap
+from gateway.run.lockstep import LINE_LAG_S, Lockstep, LockstepFault, SegmentRecord, parity
 from gateway.run.vocabulary import DoneVia
 from protocol import messages as m
+from protocol.errors import CellsyncError
 from protocol.messages import Trigger
+from sim_controller.virtual import LATENCY_S
 from tests.gateway.lockstep_rig import DEADLINE, RUN, SEGMENTS, STEP_MM, Rig
+from tests.support import sim_config
 
 
 def writes(rig: Rig) -> int:
@@ -208,13 +214,13 @@ async def test_a_line_ahead_of_a_controller_that_answers_is_miswired(rig: Rig) -
     once the line has shown it for the line lag, and the PONG comes back first."""
     await rig.arm()
     ctl = rig.ctl("r2")
-    ctl.net.out_tap = lambda data: b"" if data.startswith(b"DONE ") else data
+    ctl.tap_outgoing(lambda data: b"" if data.startswith(b"DONE ") else data)
     try:
         rec = await rig.engine.step(1, DEADLINE)
         assert rec.done_via["r2"] is DoneVia.LINE
         fault = await refused(rig, 2)
     finally:
-        ctl.net.out_tap = None
+        ctl.tap_outgoing(None)
     assert (fault.segment, fault.robot) == (2, "r2")
     assert fault.reason.startswith(
         "done line ahead of the controller: the line showed segment 1 done "
@@ -906,3 +912,99 @@ async def test_without_the_scan_a_line_two_behind_is_resynchronised(rig: Rig) ->
     for k in (2, 3, 4):
         await rig.engine.step(k, DEADLINE)
     assert rig.engine._robots["r1"].line_seen == 3  # resynchronised by the audit before 4
+
+
+# ---------------------------------------------------------------- checks no test reached
+# (found by mutation: each of these changed one line of the engine and no test noticed)
+
+
+def test_an_io_map_alone_refuses_a_cell_where_only_some_robots_are_wired() -> None:
+    """Not only the cell-file loader: the engine's own map refuses partial wiring."""
+    cfg = sim_config()
+    partial = replace(cfg, robots=(cfg.robots[0], replace(cfg.robots[1], io=None)))
+    with pytest.raises(CellsyncError, match=r"every robot needs io = \{ go, done \}"):
+        IoMap.from_config(partial)
+    with pytest.raises(CellsyncError, match="every robot needs io"):
+        IoMap.from_config(replace(cfg, robots=tuple(replace(r, io=None) for r in cfg.robots)))
+
+
+async def test_the_engines_default_line_lag_is_a_quarter_second_and_the_carry_uses_it(
+    rig: Rig,
+) -> None:
+    """An engine built without a line lag gives a stuck line exactly LINE_LAG_S (250 ms)
+    to show its level at an audit; the carry's default is that same figure."""
+    assert CarryOptions().line_lag_s == LINE_LAG_S == 0.25
+    default = Lockstep(rig.io, IoMap.from_config(rig.cfg), run_id=RUN, links=rig.cell.links,
+                       io_timeout_s=0.2)  # fmt: skip
+    rig.engine.close()
+    rig.engine = default
+    await rig.arm()
+    await default.step(1, DEADLINE)
+    await default.settle(1.0)
+    assert rig.sim.module is not None
+    line = rig.cfg.robot("r1").io
+    assert line is not None
+    rig.sim.module.stick_input(line.done, False)  # segment 0's level, not segment 1's
+    loop = asyncio.get_running_loop()
+    t0 = loop.time()
+    with pytest.raises(LockstepFault, match="after 250 ms") as info:
+        await default.audit(2, 1)
+    assert 0.25 <= loop.time() - t0 <= 0.25 + 2 * LATENCY_S + 1e-9  # the lag, then one read
+    assert info.value.robot == "r1"
+
+
+async def test_a_done_of_another_run_for_the_segment_in_motion_stops_the_run(rig: Rig) -> None:
+    """Segment 2 is released and moving when a DONE for segment 2 of another run comes: the
+    right segment, the wrong run, refused for its run alone."""
+    await rig.arm(durations={("r1", 2): 2.0, ("r2", 2): 2.0})
+    await rig.engine.step(1, DEADLINE)
+    step = asyncio.ensure_future(rig.engine.step(2, 10.0))
+    await after_the_go_write(rig, 2)
+    await inject(rig, "r1", done_line(2, run=RUN + 1))
+    with pytest.raises(LockstepFault) as info:
+        await step
+    assert (info.value.segment, info.value.robot) == (2, "r1")
+    assert info.value.reason == (
+        f"DONE run {RUN + 1} segment 2 out of order (expected run {RUN} segment 2, released 2)"
+    )
+
+
+async def test_a_done_that_skips_a_segment_inside_a_released_block_stops_the_run(
+    rig: Rig,
+) -> None:
+    """A TIMED block of 4 (segments 1-4) is released; a DONE for segment 3 arrives before
+    those of 1 and 2: inside what was released, but not the next segment."""
+    rig.new_engine(block=4)
+    await rig.arm(durations={(r, k): 1.0 for r in ("r1", "r2") for k in range(1, 5)},
+                  trigger=Trigger.TIMED, block=4)  # fmt: skip
+    step = asyncio.ensure_future(rig.engine.step(1, 20.0))
+    await after_the_go_write(rig, 1)
+    await inject(rig, "r2", done_line(3))
+    with pytest.raises(LockstepFault) as info:
+        await step
+    assert (info.value.segment, info.value.robot) == (1, "r2")
+    assert info.value.reason == (
+        f"DONE run {RUN} segment 3 out of order (expected run {RUN} segment 1, released 1)"
+    )
+
+
+async def test_the_first_fault_is_kept_whatever_is_called_after_it(rig: Rig) -> None:
+    """After a missed deadline, settle, prepare and confirm_ready each fail for a cause of
+    their own (the module is silent by then): each raises the first fault, unchanged."""
+    await rig.arm(durations={("r1", 1): 3.0, ("r2", 1): 3.0})
+    with pytest.raises(LockstepFault) as info:
+        await rig.engine.step(1, 0.3)
+    first = info.value
+    assert first.reason == "no done within 300 ms"
+    assert rig.sim.module is not None
+    rig.sim.module.set_silent(True)
+    try:
+        calls = {"settle": lambda: rig.engine.settle(0.5), "prepare": lambda: rig.engine.prepare(1),
+                 "confirm_ready": rig.engine.confirm_ready}  # fmt: skip
+        for name, call in calls.items():
+            with pytest.raises(LockstepFault) as later:
+                await call()
+            assert later.value is first, name
+    finally:
+        rig.sim.module.set_silent(False)
+    assert rig.engine.fault is first and str(first).startswith("segment 1: r")

@@ -98,6 +98,20 @@ def test_the_robot_that_needs_longest_sets_every_segments_duration() -> None:
     assert result.durations * 1000 == pytest.approx(np.round(result.durations * 1000), abs=1e-9)
 
 
+def test_a_segment_whose_yaw_rate_is_slowest_takes_the_time_the_yaw_rate_sets() -> None:
+    """A turn about r1's grasp with a low yaw-rate cap: every segment's time is r1's turn at
+    that rate (a triangle, up to the 1 ms grid), longer than r2's swing at the speed cap."""
+    result = plan(CELL, with_moves(Move("rotate", angle=15.0, about=About("grasp", robot="r1")),
+                                   angular_degps=5.0))  # fmt: skip
+    r1, r2 = result.robots
+    k = CELL.robot("r1").kinematics
+    yaw = triangle_time(np.abs(np.diff(r1.points[:, 3])), 5.0, k.angular_accel)
+    lengths = np.linalg.norm(np.diff(r2.points[:, :3], axis=0), axis=1)
+    linear = triangle_time(lengths, REQ.settings.speed_mmps, k.linear_accel)
+    assert (yaw > linear + 0.001).all()  # the yaw rate, not the speed, sets every segment
+    assert np.array_equal(result.durations, np.ceil(yaw * 1000.0 - 1e-6) / 1000.0)
+
+
 def test_joint_speeds_stay_under_their_limits_with_the_peak_margin() -> None:
     result = plan(CELL, with_moves(Move("compose", by=(0.0, 60.0, 0.0), angle=30.0,
                                         about=About("fraction", 0.5)), speed_mmps=2000.0))  # fmt: skip
@@ -159,6 +173,19 @@ def test_bad_input_is_refused_with_the_move_and_point_named(
 ) -> None:
     with pytest.raises(PlanError, match=match):
         plan(CELL, request_)
+
+
+def test_a_point_out_of_range_on_a_move_boundary_names_the_move_that_ends_there() -> None:
+    """Joint 3's range passed by 1 um exactly at the end of move 1, where move 2 begins
+    (every sample before it in range): the error names move 1 and its last point."""
+    k = CELL.robot("r1").kinematics
+    top = k.z_top - k.joint_min[2] - REQ.grasps[0].pose[2]  # the highest r1's grasp may go
+    first = plan(CELL, with_moves(Move("translate", by=(0.0, 0.0, top))))
+    up, down = Move("translate", by=(0.0, 0.0, top + 0.001)), Move("translate", by=(0.0, 0.0, -top))
+    with pytest.raises(PlanError) as info:
+        plan(CELL, with_moves(up, down))
+    assert (info.value.move, info.value.point, info.value.robot) == (1, first.segments, "r1")
+    assert "joint 3 would be -0.001, outside 0..210" in info.value.reason
 
 
 def test_a_straight_segment_that_leaves_the_workspace_between_its_ends_is_found() -> None:

@@ -190,3 +190,29 @@ def test_free_text_anywhere_but_last_is_a_definition_error() -> None:
         codec._spec(_TextMiddle)
     spec = codec._spec(_TextLast)
     assert spec.has_text and spec.names == ("seq", "a", "note")
+
+
+# --- free text ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "line",
+    [b"ERR 5 10 line too long", b"ERR 5 10   line too long", b"ERR 5 10 line too long   ",
+     b"  ERR  5  10   line too long  "],
+    ids=["plain", "padded-before", "padded-after", "padded-everywhere"],
+)  # fmt: skip
+def test_free_text_padded_with_spaces_is_read_without_them(line: bytes) -> None:
+    """Extra spaces before or after free text (V+ pads what it writes) are not part of it;
+    the spaces inside it are."""
+    assert codec.decode(line, CTL) == m.Err(seq=5, code=10, text="line too long")
+    spaced = codec.decode(b"ERR 5 10 two  spaces  inside ", CTL)
+    assert isinstance(spaced, m.Err) and spaced.text == "two  spaces  inside"
+
+
+def test_an_err_with_empty_text_is_exactly_its_verb_seq_and_code() -> None:
+    """No trailing space for the empty text: the line is the fields and LF, nothing else,
+    and it reads back as the same message."""
+    msg = m.Err(seq=3, code=10, text="")
+    assert codec.encode(msg) == b"ERR 3 10\n"
+    assert codec.decode(b"ERR 3 10", CTL) == msg
+    assert codec.decode(b"ERR 3 10   ", CTL) == msg

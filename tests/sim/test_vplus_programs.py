@@ -175,9 +175,10 @@ async def test_stop_inside_a_timed_block_starts_no_more_of_it(start: Start, whic
     if which == "old":
         assert after > at_stop + 1  # the rest of the block went on
     else:
-        # The one MOVE queued behind the braked segment starts in the motion task's next
-        # slice (after the OK left) and is braked there; nothing starts after it.
-        assert after == at_stop + 1
+        # The one MOVE queued behind the braked segment may start in the motion task's
+        # next slice (before or after the OK reaches the client: the network's latency
+        # decides) and is braked there; nothing starts after it.
+        assert at_stop <= after <= at_stop + 1
         await asyncio.sleep(0.4)
         assert ctl.hw.robot.motions == after
         assert not ctl.arm.moving() and ctl.program.run is not None
