@@ -475,3 +475,27 @@ async def test_preparing_a_long_carry_never_holds_the_event_loop(rig: Rig) -> No
         await running
     assert exc.value.outcome == "stopped"  # not a lost session
     assert all(c.sessions_served == 1 for c in rig.sim.controllers.controllers)
+
+
+async def test_a_carry_longer_than_the_controllers_buffer_streams_to_its_last_point(
+    tmp_path: Path,
+) -> None:
+    """Each controller holds 16 points: the carry's download streams as segments complete
+    (top-ups), and its last top-up ends exactly at the last point, which the controllers
+    receive, confirm and run: the run is done with every segment, once each."""
+    base = sim_config(io_timeout_s=0.5)
+    small = tuple(replace(r, sim=replace(r.sim, capacity=16)) for r in base.robots)
+    assert SEGMENTS > 3 * 16
+    async with SimulatedCell(replace(base, robots=small), ephemeral=True) as sim:
+        journal = Journal(tmp_path / "journal.sqlite3")
+        try:
+            carry = Carry(sim.config(), journal, cell_text=CELL_TEXT,
+                          options=CarryOptions(line_lag_s=0.1))  # fmt: skip
+            result = await carry.run(MOVE)
+            assert (result.outcome, result.segments) == ("done", SEGMENTS)
+            assert_once_each(journal, result.run_id)
+            for ctl in sim.controllers.controllers:
+                run = ctl.program.run
+                assert run is not None and run.done_segment == SEGMENTS, ctl.name
+        finally:
+            journal.close()
