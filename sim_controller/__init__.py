@@ -1,7 +1,9 @@
-"""The fake cell: simulated SmartControllers driving simulated Cobra s600 arms in real time.
+"""The fake cell: simulated SmartControllers driving simulated Cobra s600 arms.
 
-It speaks the controller side of protocol/PROTOCOL.md over real TCP, so that the gateway
-connects to it exactly as to hardware. It imports the protocol package only.
+It speaks the controller side of protocol/PROTOCOL.md over TCP, so that the gateway
+connects to it exactly as to hardware, and runs on the event loop's clock: real time on a
+normal loop, the virtual clock on sim_controller/virtual.py's. It imports the protocol
+package only.
 """
 
 from sim_controller.arm import ArmSpec, SimArm

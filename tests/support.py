@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+import re
 import subprocess
 import sys
 import tomllib
@@ -26,6 +27,25 @@ from protocol.messages import ArmConfig, Trigger
 from sim_controller.virtual import VirtualLoop
 
 CLI = [sys.executable, "-m", "gateway.cli"]
+
+
+def killed_on_a_release(run_id: int, k: int, refusal: str) -> bool:
+    """Whether a resume's refusal is the one outcome a gateway killed on real time may
+    leave besides a common boundary: killed as it released segment k+1, one controller saw
+    its go edge before its session's end and began k+1 (braked inside it when the session
+    went), the other saw the end first and stood still (which comes first, a socket's end
+    or the module's write, no cell can order). One segment apart, refused, naming where
+    each robot stands."""
+    return (
+        re.fullmatch(
+            rf"run {run_id}: the robots are not at one plan point \((r1 stands at point {k}, r2 "
+            rf"stands \d+% into segment {k + 1}|r1 stands \d+% into segment {k + 1}, r2 stands "
+            rf"at point {k})\); bring them to the same point \(the end of the segment the first "
+            r"one finished\) before the carry can go on",
+            refusal,
+        )
+        is not None
+    )
 
 
 def on_virtual_clock() -> bool:

@@ -28,7 +28,7 @@ from gateway.run.lockstep import Lockstep
 from gateway.simcell.wiring import SimulatedCell
 from protocol import messages as m
 from protocol.messages import StateFlag
-from tests.support import edited, sim_config, spawn_cellsync
+from tests.support import edited, killed_on_a_release, sim_config, spawn_cellsync
 
 MOVE = example_text(DEMO_CARRY)
 CFG, CELL_TEXT = load_cell(None)
@@ -378,7 +378,15 @@ async def test_the_gateway_killed_mid_run_leaves_a_consistent_journal_and_resume
         carry = Carry(
             rig.cfg, journal, cell_text=cell_file.read_text(), options=CarryOptions(line_lag_s=0.1)
         )
-        result = await carry.resume(row.id)
+        try:
+            result = await carry.resume(row.id)
+        except CarryRefused as exc:  # killed as it released: one segment apart, refused
+            refusal = str(exc)
+        else:
+            refusal = None
+        if refusal is not None:
+            assert killed_on_a_release(row.id, min(at.values()), refusal), refusal
+            return
         assert result.outcome == "done", result
         done = journal.executions(result.run_id)
         assert len(done) == len(set(done)), done
@@ -480,12 +488,12 @@ async def test_preparing_a_long_carry_never_holds_the_event_loop(rig: Rig) -> No
 async def test_a_carry_longer_than_the_controllers_buffer_streams_to_its_last_point(
     tmp_path: Path,
 ) -> None:
-    """Each controller holds 16 points: the carry's download streams as segments complete
+    """Each controller holds 8 points: the carry's download streams as segments complete
     (top-ups), and its last top-up ends exactly at the last point, which the controllers
     receive, confirm and run: the run is done with every segment, once each."""
     base = sim_config(io_timeout_s=0.5)
-    small = tuple(replace(r, sim=replace(r.sim, capacity=16)) for r in base.robots)
-    assert SEGMENTS > 3 * 16
+    small = tuple(replace(r, sim=replace(r.sim, capacity=8)) for r in base.robots)
+    assert SEGMENTS > 3 * 8
     async with SimulatedCell(replace(base, robots=small), ephemeral=True) as sim:
         journal = Journal(tmp_path / "journal.sqlite3")
         try:

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from tests.gateway.conftest import Served, ask_as_nobody
-from tests.support import cellsync, cellsync_async, spawn_cellsync
+from tests.support import cellsync, cellsync_async, killed_on_a_release, spawn_cellsync
 
 # The daemon is a subprocess: real time, real sockets (no timing is asserted).
 pytestmark = pytest.mark.realtime
@@ -271,8 +271,12 @@ async def test_the_daemon_killed_mid_run_and_restarted_resumes_from_the_controll
     cleared = await asyncio.to_thread(served.cli, "reset", "--json")  # the operator clears them
     assert json.loads(cleared.stdout) == {"reset": ["r1", "r2"], "refused": {}}
     resumed = await asyncio.to_thread(served.cli, "run", "resume", str(run_id), "--json")
+    said = json.loads(resumed.stdout.splitlines()[-1])
+    if resumed.returncode == 2:  # killed as it released: one segment apart, refused
+        assert killed_on_a_release(run_id, min(segments.values()), said["error"]), said
+        return
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
-    assert json.loads(resumed.stdout.splitlines()[-1])["event"] == "done"
+    assert said["event"] == "done"
 
 
 async def test_the_watchdog_pings_only_while_the_daemon_is_healthy(
