@@ -57,6 +57,7 @@ This module computes nothing geometric; it orchestrates I/O and links.
 from __future__ import annotations
 
 import asyncio
+import bisect
 import collections
 import contextlib
 import functools
@@ -96,6 +97,9 @@ PAUSE_MIN_S = 0.01
 # Beyond two scans, what a unit must last for its done line's change to be sure to show:
 # the module's update and the engine's polls between them.
 ALIAS_MARGIN_S = 0.01
+# The done-line reads remembered for the skipping check: some seconds of back-to-back reads,
+# more than the units it looks back over.
+READS_KEPT = 4096
 
 
 class LockstepFault(CellsyncError):
@@ -197,7 +201,8 @@ class Lockstep:
         self._current: SegmentRecord | None = None
         self._by_segment: dict[int, SegmentRecord] = {}
         # the line reads whose levels were applied: (sent, answered), for _no_skipping
-        self._reads: collections.deque[tuple[float, float]] = collections.deque(maxlen=4096)
+        # One read at a time, so both times only grow along the list: searched by bisection
+        self._reads: collections.deque[tuple[float, float]] = collections.deque(maxlen=READS_KEPT)
         self._undo: list[Callable[[], None]] = []
         self.pauses = 0  # releases held for a slow link's reports (longer than PAUSE_MIN_S)
         self.pause_max_s = 0.0
@@ -504,7 +509,11 @@ class Lockstep:
         if done_at is None or nxt is None or span is None:
             return False
         start, end = done_at + 2.0 * self.scan + ALIAS_MARGIN_S, nxt.go_at + span
-        return any(start <= sent and answered <= end for sent, answered in self._reads)
+        # the first read sent at or after ``start`` is answered first of those (reads are
+        # one at a time): whether any fits is whether it does
+        reads = self._reads
+        i = bisect.bisect_left(reads, start, key=lambda r: r[0])
+        return i < len(reads) and reads[i][1] <= end
 
     def _unit_span(self, robot: str, unit: int) -> float | None:
         """How long a unit lasted on a robot, by its reports (None: not reported)."""
