@@ -10,7 +10,8 @@ from pathlib import Path
 
 from gateway.cli import logs
 from gateway.cli.args import Commands, dir_arg, file_arg
-from gateway.cli.output import ExitCode
+from gateway.cli.output import ExitCode, fail
+from gateway.errors import ApiCode
 
 
 def register(cmds: Commands) -> None:
@@ -24,6 +25,7 @@ def register(cmds: Commands) -> None:
 
 def _serve(args: argparse.Namespace) -> int:
     from gateway.config import load_cell
+    from gateway.daemon.api import DaemonRunning
     from gateway.daemon.client import runtime_dir
     from gateway.daemon.service import Daemon, check_daemon_config
 
@@ -42,5 +44,8 @@ def _serve(args: argparse.Namespace) -> int:
         daemon = Daemon(cfg, runtime, state_dir=state, cell_text=text)
         await daemon.run(stop)
 
-    asyncio.run(main())
+    try:
+        asyncio.run(main())
+    except DaemonRunning as exc:  # nothing was started: the first daemon goes on as it was
+        return fail(args, ApiCode.BUSY, str(exc))
     return ExitCode.OK

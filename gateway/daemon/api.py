@@ -26,6 +26,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import contextvars
+import fcntl
 import grp
 import hmac
 import json
@@ -40,6 +41,7 @@ from typing import Any
 import structlog
 
 from gateway.errors import ApiCode, ApiError
+from protocol.errors import CellsyncError
 
 log = structlog.get_logger("api")
 
@@ -70,6 +72,16 @@ def peer_credentials(sock: socket.socket) -> tuple[int, int, int]:
     return pid, uid, gid
 
 
+# Held (flock) by the daemon that serves a runtime directory, with its pid inside: a second
+# daemon on the same directory refuses to start, naming the first, instead of taking over
+# (and, on its exit, deleting) the first one's control socket.
+LOCK_FILE = "cellsync.lock"
+
+
+class DaemonRunning(CellsyncError):
+    """Another daemon serves this runtime directory."""
+
+
 class ControlServer:
     def __init__(
         self,
@@ -90,6 +102,7 @@ class ControlServer:
         self._tcp_server: asyncio.Server | None = None
         self._subscribers: set[asyncio.StreamWriter] = set()
         self.refused = 0
+        self._lock_fd: int | None = None
 
     def method(self, name: str, handler: Handler) -> None:
         self.methods[name] = handler
@@ -127,6 +140,7 @@ class ControlServer:
             gid = grp.getgrnam(self.group).gr_gid  # the daemon checked it exists at start-up
         self.dir.mkdir(mode=0o750, parents=True, exist_ok=True)
         os.chmod(self.dir, 0o750)  # the directory guards the socket: no window after bind
+        self._lock()  # before the socket is touched: it may be another daemon's
         with contextlib.suppress(FileNotFoundError):
             self.path.unlink()
         self._server = await asyncio.start_unix_server(
@@ -144,6 +158,21 @@ class ControlServer:
             self._tcp_server = await asyncio.start_server(
                 self._tcp_client, *self.tcp, limit=MAX_REQUEST
             )
+
+    def _lock(self) -> None:
+        fd = os.open(self.dir / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o640)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            held = os.read(fd, 32).decode("ascii", "replace").strip() or "?"
+            os.close(fd)
+            raise DaemonRunning(
+                f"another cellsync daemon (pid {held}) serves {self.dir}: stop it, or give "
+                "this one another --runtime-dir"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self._lock_fd = fd
 
     @property
     def serving(self) -> bool:
@@ -163,8 +192,11 @@ class ControlServer:
                 server.close()
                 await server.wait_closed()
         self._server = self._tcp_server = None
-        with contextlib.suppress(FileNotFoundError):
-            self.path.unlink()
+        if self._lock_fd is not None:
+            with contextlib.suppress(FileNotFoundError):
+                self.path.unlink()
+            os.close(self._lock_fd)  # the lock goes with it (the file stays: no race)
+            self._lock_fd = None
 
     async def _unix_client(
         self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter

@@ -82,6 +82,29 @@ async def test_a_client_of_another_uid_is_refused(served: Served) -> None:
     assert reply["error"]["code"] == "forbidden" and "uid 65534" in reply["error"]["message"]
 
 
+async def test_a_second_daemon_on_the_same_runtime_directory_refuses_naming_the_first(
+    served: Served, tmp_path: Path
+) -> None:
+    """It starts nothing: no link, and the first daemon's socket stays, still answering."""
+    await served.datagram()
+    second = await cellsync_async(
+        "serve", "--config", str(tmp_path / "cell.toml"), "--runtime-dir", str(served.runtime),
+        "--state-dir", str(tmp_path / "state2"), "--json", timeout=30,
+    )  # fmt: skip
+    assert second.returncode == 1, second.stdout + second.stderr
+    said = json.loads(second.stdout.splitlines()[-1])
+    assert said["code"] == "busy"
+    assert said["error"] == (
+        f"another cellsync daemon (pid {served.proc.pid}) serves {served.runtime}: stop it, "
+        "or give this one another --runtime-dir"
+    )
+    assert (served.runtime / "control.sock").exists()
+    status = json.loads((await asyncio.to_thread(served.cli, "status", "--json")).stdout)
+    assert status["ready"] is True
+    for ctl in served.sim.controllers.controllers:
+        assert ctl.sessions_served == 1  # the second never connected
+
+
 def test_the_cli_says_when_no_daemon_runs(tmp_path: Path) -> None:
     out = cellsync("status", "--json", "--runtime-dir", str(tmp_path), timeout=30)
     assert out.returncode == 3
