@@ -10,6 +10,7 @@ from typing import Any
 from gateway import config as config_mod
 from gateway.cli.args import Commands, config_arg, file_arg, state_arg
 from gateway.cli.output import ExitCode, print_json, print_record
+from gateway.errors import ConfigError
 
 
 def register(cmds: Commands) -> None:
@@ -36,7 +37,12 @@ def register(cmds: Commands) -> None:
 
 
 def _config_check(args: argparse.Namespace) -> int:
+    from gateway.daemon.service import read_token_file
+
     cfg = config_mod.load(args.file)
+    _, problems = read_token_file(cfg)  # a token file `serve` would refuse is a problem here
+    if problems:
+        raise ConfigError(cfg.source, problems)
     if args.json:
         print_json({"ok": True, "source": cfg.source, "cell": cfg.name,
                     "robots": [r.name for r in cfg.robots]})  # fmt: skip

@@ -270,7 +270,9 @@ class ControlServer:
         except ValueError as exc:
             return _error(None, ApiCode.BAD_REQUEST, str(exc))
         rid = req.get("id")
-        if req.get("v") != API_VERSION:
+        version = req.get("v")
+        # an integer: JSON's true (Python's True == 1) and 1.0 are not version 1
+        if type(version) is not int or version != API_VERSION:
             return _error(rid, ApiCode.BAD_VERSION, f"this daemon speaks version {API_VERSION}")
         method = req.get("method")
         params = req.get("params", {})

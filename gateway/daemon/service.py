@@ -91,6 +91,17 @@ def check_daemon_config(cfg: CellConfig) -> str:
             grp.getgrnam(d.group)
         except KeyError:
             problems.append(f"daemon.group: no group {d.group!r} on this machine")
+    token, token_problems = read_token_file(cfg)
+    if problems or token_problems:
+        raise ConfigError(cfg.source, problems + token_problems)
+    return token
+
+
+def read_token_file(cfg: CellConfig) -> tuple[str, list[str]]:
+    """The [daemon] token file's token and what is wrong with it (`serve` and `config check`
+    refuse the same file): readable, a regular file, unreadable to others, long enough."""
+    problems: list[str] = []
+    d = cfg.daemon
     token = ""
     if d.token_file is not None:
         try:
@@ -105,9 +116,7 @@ def check_daemon_config(cfg: CellConfig) -> str:
             if len(token) < MIN_TOKEN_CHARS:
                 problems.append(f"daemon.token_file: the token must have at least "
                                 f"{MIN_TOKEN_CHARS} characters, it has {len(token)}")  # fmt: skip
-    if problems:
-        raise ConfigError(cfg.source, problems)
-    return token
+    return token, problems
 
 
 class Daemon:

@@ -77,6 +77,8 @@ async def test_a_request_gets_its_result_with_its_id(server: ControlServer) -> N
         (b"not json\n", ApiCode.BAD_REQUEST, "not JSON"),
         (b"[1, 2]\n", ApiCode.BAD_REQUEST, "a request is a JSON object"),
         (req("echo", v=2), ApiCode.BAD_VERSION, f"speaks version {API_VERSION}"),
+        (b'{"v": true, "id": 1, "method": "echo"}\n', ApiCode.BAD_VERSION, "speaks version 1"),
+        (b'{"v": 1.0, "id": 1, "method": "echo"}\n', ApiCode.BAD_VERSION, "speaks version 1"),
         (req("nothing"), ApiCode.UNKNOWN_METHOD, "known: crash, echo, refuse"),
         (req("echo", [1]), ApiCode.BAD_REQUEST, "params must be an object"),
         (req("refuse"), ApiCode.BUSY, "held by run 3"),

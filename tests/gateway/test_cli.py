@@ -64,6 +64,32 @@ def test_config_check_accepts_the_examples_and_names_problems(tmp_path: Path) ->
     assert proc.returncode == 2 and json.loads(proc.stdout)["ok"] is False
 
 
+@pytest.mark.parametrize(
+    ("token", "mode", "problem"),
+    [(None, 0o600, "cannot read {path}: No such file or directory"),
+     ("a-token-of-twenty-chars", 0o644, "{path} is readable by others (mode 644): chmod o-rwx it"),
+     ("", 0o600, "the token must have at least 16 characters, it has 0"),
+     ("dir", 0o700, "cannot read {path}: Is a directory")],
+    ids=["missing", "readable-by-others", "empty", "a-directory"],
+)  # fmt: skip
+def test_config_check_refuses_a_token_file_that_serve_would(
+    tmp_path: Path, token: str | None, mode: int, problem: str
+) -> None:
+    path = tmp_path / "api-token"
+    if token == "dir":
+        path.mkdir()
+    elif token is not None:
+        path.write_text(token + "\n")
+    if path.exists():
+        path.chmod(mode)
+    cell = tmp_path / "cell.toml"
+    cell.write_text(Path("gateway/config/examples/sim-cell.toml").read_text()
+                    + f'\n[daemon]\nlisten = "127.0.0.1:7420"\ntoken_file = "{path}"\n')  # fmt: skip
+    out = run("config", "check", str(cell), "--json")
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert json.loads(out.stdout)["problems"] == [f"daemon.token_file: {problem.format(path=path)}"]
+
+
 def test_a_bad_demo_config_exits_2_before_anything_starts(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text("[cell]\n")
