@@ -24,6 +24,8 @@ PROTOCOL_VERSION = 1
 # V+ string constants hold at most 128 characters (V+ Language User's Guide v17, p.100),
 # and a controller reads each line into one string, so no line may be longer.
 MAX_LINE = 128
+# The longest segment a point line carries, in s (PT duration; 1 ms resolution).
+MAX_POINT_DURATION_S = 3_600.0
 
 
 class Role(Enum):
@@ -199,7 +201,7 @@ class Point(Message):
     z: float = _f(MM)
     yaw: float = _f(DEG)
     speed: float = _f(SPEED)
-    duration: float = _f(Real(0.0, 3_600.0, 3))
+    duration: float = _f(Real(0.0, MAX_POINT_DURATION_S, 3))
 
     def check(self) -> None:
         if self.index > 0 and self.speed <= 0 and self.duration <= 0:

@@ -53,6 +53,7 @@ from gateway.geometry.kinematics import (
     within_limits,
 )  # fmt: skip
 from protocol.errors import CellsyncError
+from protocol.messages import MAX_POINT_DURATION_S
 
 Array = NDArray[np.float64]
 
@@ -72,7 +73,7 @@ BYTES_PER_SAMPLE = 160
 MAX_PLAN_BYTES = 2 * 2**30
 # A point line carries a duration of 0.001 to 3600 s (protocol/messages.py, PT).
 DURATION_STEP_S = 0.001
-MAX_DURATION_S = 3600.0
+MAX_DURATION_S = MAX_POINT_DURATION_S
 # The speed cap (plan): lowered in proportion to the strain's excess, with this margin, at
 # most this many times; below this speed a carry is no longer useful.
 CAP_MARGIN = 0.95

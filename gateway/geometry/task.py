@@ -27,6 +27,7 @@ from gateway.geometry.capsules import motion_bound
 from gateway.geometry.frames import to_robot
 from gateway.geometry.kinematics import ScaraModel, Unreachable, inverse
 from protocol.errors import CellsyncError
+from protocol.messages import MAX_POINT_DURATION_S
 
 Array = NDArray[np.float64]
 Pose = tuple[float, float, float, float]
@@ -154,6 +155,13 @@ def plan_paths(cell: CellConfig, task: WorkspaceTask) -> tuple[RobotPath, RobotP
             problems.append(f"{key} ({job.robot}), {step}: {e}")
     if not problems and task.jobs[0].robot == task.jobs[1].robot:
         problems.append(f"robot[1].name: both jobs are for {task.jobs[0].robot!r}")
+    for p in paths:  # what plans must download: a point line carries up to an hour
+        longest = float(p.duration.max())
+        if longest > MAX_POINT_DURATION_S:
+            problems.append(
+                f"task.speed_fraction: a segment of {p.robot} would take {longest:.6g} s, longer "
+                f"than a point line can carry ({MAX_POINT_DURATION_S:g} s): raise it"
+            )
     if problems:
         raise TaskError(task.source, problems)
     return paths[0], paths[1]

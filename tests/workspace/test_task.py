@@ -55,6 +55,21 @@ def test_every_problem_of_a_task_file_is_named() -> None:
     assert "task.cycles" in text and "nowhere" in text and "dwel" in text
 
 
+def test_a_speed_no_point_line_can_carry_is_refused_when_planned() -> None:
+    """A task that plans can be downloaded: a speed so low that a segment would outlast
+    what a point line carries (an hour) is refused by the planner, naming the key, not
+    by the first point line of the run."""
+    slow = EXAMPLE.read_text().replace("speed_fraction = 0.3 ", "speed_fraction = 1e-300 ")
+    with pytest.raises(TaskError) as e:
+        plan_paths(CELL, taskfile.loads(slow))
+    assert len(e.value.problems) == 2  # each robot's path
+    assert all(p.startswith("task.speed_fraction: a segment of r") and
+               p.endswith("longer than a point line can carry (3600 s): raise it")
+               for p in e.value.problems)  # fmt: skip
+    fine = EXAMPLE.read_text().replace("speed_fraction = 0.3 ", "speed_fraction = 0.001 ")
+    assert max(float(p.duration.max()) for p in plan_paths(CELL, taskfile.loads(fine))) <= 3600
+
+
 def test_an_unreachable_pose_is_refused_naming_the_robot_and_step() -> None:
     bad = EXAMPLE.read_text().replace("[575.0, 100.0, 250.0, 90.0]", "[1575.0, 100.0, 250.0, 90.0]")
     with pytest.raises(
