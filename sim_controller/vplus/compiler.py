@@ -257,7 +257,10 @@ class Compiler:
             if code is None:
                 raise VplusRuntimeError(facts.UNKNOWN_INSTRUCTION, f"*Program not found* {name}")
             args = tuple(p(f) if p is not None else None for p in passers)
-            f.task.frames.append(code.enter(f.task, args))
+            frames = f.task.frames
+            if len(frames) >= facts.MAX_CALL_DEPTH:
+                raise VplusRuntimeError(facts.TOO_MANY_CALLS, "*Too many subroutine calls*")
+            frames.append(code.enter(f.task, args))
 
         self.emit(op, st.line)
 

@@ -54,6 +54,14 @@ ESTOP = -608
 LOCATION_OUT_OF_RANGE = -1003
 JOINT_LIMIT = -1011  # as cs.merr assumes it (protocol/vplus/README.md)
 NO_ROBOT = -605
+TOO_MANY_CALLS = -414  # its text [UG, "Program Stacks"]; its number NOT CONFIRMED
+
+# A task's program stack: 6 KB by default (STACK monitor command), holding each CALL's
+# caller, step, argument access and AUTO variables; a program that runs out stops with
+# "*Too many subroutine calls*" or "*Not enough stack space*" [UG, "Program Stacks"]. The
+# size of one frame is NOT CONFIRMED: the simulator allows this many nested calls (6 KB at
+# some 60 bytes a frame). The shipped programs nest 6 deep at most.
+MAX_CALL_DEPTH = 100
 
 ERROR_TEXTS = {
     UNDEFINED_VALUE: "*Undefined value*",
@@ -69,6 +77,7 @@ ERROR_TEXTS = {
     LOCATION_OUT_OF_RANGE: "*Location out of range*",
     JOINT_LIMIT: "*Joint limit*",
     NO_ROBOT: "*Robot not attached to this task*",
+    TOO_MANY_CALLS: "*Too many subroutine calls*",
 }
 
 # ---------------------------------------------------------------- the state functions

@@ -453,3 +453,24 @@ async def test_binary_conversions_and_accel(make: Callable[..., Rig]) -> None:
     )
     await rig.run()
     assert (rig.g["n"], rig.g["k"], rig.g["x"]) == (-2.0, 4.0, 1.5) and rig.errors == []
+
+
+async def test_a_program_that_calls_itself_stops_at_the_stack_limit(
+    make: Callable[..., Rig],
+) -> None:
+    """V+ stops a task that runs out of stack with *Too many subroutine calls* [UG, Program
+    Stacks]: a recursion ends there, with its depth bounded, not after a million frames."""
+    rig = make("""\
+.PROGRAM t.main()
+        CALL t.deeper(0)
+.END
+
+.PROGRAM t.deeper(n)
+        depth = n+1
+        CALL t.deeper(n+1)
+.END
+""")
+    await rig.run()
+    assert [str(e) for e in rig.errors] == ["t.v2:7: *Too many subroutine calls* in t.deeper"]
+    assert rig.g["depth"] == facts.MAX_CALL_DEPTH - 1  # t.main plus 99 frames of t.deeper
+    assert rig.machine.tasks[0].frames == []
