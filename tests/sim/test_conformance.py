@@ -53,6 +53,24 @@ SCRIPTS: dict[str, list[str]] = {
              "BYE 8"],
     "jog-then-state": ["HELLO 1 1 2000", "JOGJ 2 1 5 30", "GETSTATE 3", "STOP 4",
                        "RESET 5", "JOGW 6 0 -3 0 0 50", "GETSTATE 7", "BYE 8"],
+    # PROTOCOL.md 10's ranges: every field just outside them refused alike (ERR 10), and
+    # the edges just inside taken
+    "hello-ranges": ["HELLO 1 1 49", "HELLO 2 1 600001", "HELLO 3 1 0", "HELLO 4 1 -1",
+                     "HELLO 5 1 50", "BYE 6"],
+    "hello-top": ["HELLO 1 1 600000", "BYE 2"],
+    "seq-ranges": ["HELLO 1 1 2000", "PING -1", "PING 100000", "PING 999999", "PING 0",
+                   "PING 99999", "BYE 7"],
+    "run-ranges": ["HELLO 1 1 2000", "RUN 2 5 0 LEFTY", "RUN 3 5 1 LEFTY", "RUN 4 5 -1 LEFTY",
+                   "RUN 5 5 1000000 LEFTY", "RUN 6 0 3 LEFTY", "RUN 7 1000000 3 LEFTY",
+                   "RUN 8 999999 999999 LEFTY", "RUN 9 5 2 LEFTY", *pts(5, 2), "VERIFY 10 0",
+                   "VERIFY 11 1000000", "ARM 12 5 NET 0 1", "ARM 13 5 NET 100.001 1",
+                   "ARM 14 5 TIMED 0.5 1000000", "ARM 15 5 NET -0.5 1", "ARM 16 5 NET 0.5 0",
+                   "ARM 17 5 NET 0.5 1", "START 18 5", "GO 19 5 0", "GO 20 5 1000000",
+                   "GO 21 0 1", "LIMIT 22 5 0", "RETREAT 23 5 -1", "ABORT 24 0",
+                   "ABORT 25 5", "BYE 26"],
+    "jog-ranges": ["HELLO 1 1 2000", "JOGW 2 10000 0 0 0 10", "JOGW 3 0 0 0 -10000 10",
+                   "JOGV 4 JOINT 10000 0 0 0 100", "JOGV 5 JOINT 1 0 0 0 0",
+                   "JOGV 6 JOINT 1 0 0 0 2001", "JOGJ 7 0 5 10", "JOGJ 8 1 5 0", "BYE 9"],
 }  # fmt: skip
 
 
