@@ -9,6 +9,9 @@ that collide (check.py), the parser keeps them whole.
 from __future__ import annotations
 
 import functools
+import math
+import re
+import sys
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from importlib import resources
@@ -275,6 +278,7 @@ def _flat(stmts: list[Any]) -> tuple[Stmt, ...]:
 
 
 def _number(text: str) -> float:
+    """A constant's value; ValueError for one no V+ number holds."""
     if text.startswith("^"):
         body = text[1:]
         base = 8
@@ -282,8 +286,16 @@ def _number(text: str) -> float:
             base, body = 16, body[1:]
         elif body[:1] in ("b", "B") and all(c in "01" for c in body[1:]) and len(body) > 1:
             base, body = 2, body[1:]
-        return float(int(body, base))
-    return float(text)
+        if len(body) * math.log2(base) > 1100:  # far past any double, before converting
+            raise ValueError("out of range")
+        try:
+            return float(int(body, base))
+        except OverflowError:
+            raise ValueError("out of range") from None
+    value = float(text)
+    if not math.isfinite(value) or abs(value) > MAX_CONSTANT:
+        raise ValueError("out of range")
+    return value
 
 
 @v_args(meta=True)
@@ -445,7 +457,13 @@ class _ToAst(Transformer[Token, Any]):
         return Unary(meta.line, str(items[0]).upper(), items[1])
 
     def number(self, meta: Any, items: list[Any]) -> Num:
-        return Num(_line(items[0]), _number(str(items[0])))
+        text = str(items[0])
+        try:
+            return Num(_line(items[0]), _number(text))
+        except ValueError:
+            shown = text if len(text) <= 24 else f"{text[:20]}... ({len(text)} characters)"
+            raise VplusSyntaxError(self.file, _line(items[0]), f"constant {shown} is out of "
+                                   "range for any V+ number") from None  # fmt: skip
 
     def string(self, meta: Any, items: list[Any]) -> Str:
         return Str(_line(items[0]), str(items[0])[1:-1])
@@ -483,18 +501,70 @@ def parse(text: str, file: str = "<text>") -> Module:
     return _parse(text, file)
 
 
+# The bounds of a text the parser and the checker take, so that any input ends in an
+# answer, fast (the shipped files: 63 KB in all, blocks 6 deep, expressions of a dozen
+# terms). The checker's own, not V+'s: V+'s limits on a file, a block's depth or a line's
+# terms are NOT CONFIRMED; a controller's program memory is some megabytes.
+MAX_SOURCE_BYTES = 512 * 1024
+MAX_BLOCK_DEPTH = 40  # nested IF, WHILE, DO, FOR, CASE
+MAX_PAREN_DEPTH = 40  # nested parentheses and brackets in one line
+MAX_LINE_TERMS = 200  # operators and commas in one line (an expression's tree depth)
+# The largest constant any V+ number holds: a DOUBLE's (an IEEE double); a REAL holds less.
+MAX_CONSTANT = sys.float_info.max
+_OPENS = re.compile(r"^\s*(?:\d+\s+)?(IF|WHILE|DO|FOR|CASE)\b", re.IGNORECASE)
+_ENDS = re.compile(r"^\s*(?:\d+\s+)?(END|UNTIL)\b", re.IGNORECASE)
+_GOTO_IF = re.compile(r"^\s*(?:\d+\s+)?IF\b.*\bGOTO\b", re.IGNORECASE)
+_STRING = re.compile(r'"[^"]*"')
+_OPERATOR = re.compile(r"[-+*/^<>=,]+|\b(?:AND|OR|XOR|NOT|MOD|BAND|BOR|BXOR|COM)\b", re.IGNORECASE)
+
+
+def _bounds(text: str, file: str) -> None:
+    """Refuse, naming the line, a text past the bounds above: before lark (whose tree
+    transform recurses once per level) sees it."""
+    if len(text.encode("utf-8", "replace")) > MAX_SOURCE_BYTES:
+        raise VplusSyntaxError(file, 0, f"over {MAX_SOURCE_BYTES // 1024} KiB: no program file "
+                               "is that large (split it)")  # fmt: skip
+    depth = 0
+    for n, raw in enumerate(text.splitlines(), 1):
+        line = _STRING.sub('""', raw).split(";", 1)[0]
+        if _OPENS.match(line) and not _GOTO_IF.match(line):
+            depth += 1
+            if depth > MAX_BLOCK_DEPTH:
+                raise VplusSyntaxError(file, n, f"too deeply nested: blocks over "
+                                       f"{MAX_BLOCK_DEPTH} deep")  # fmt: skip
+        elif _ENDS.match(line):
+            depth = max(0, depth - 1)
+        level = most = 0
+        for c in line:
+            if c in "([":
+                level += 1
+                most = max(most, level)
+            elif c in ")]":
+                level -= 1
+        if most > MAX_PAREN_DEPTH:
+            raise VplusSyntaxError(file, n, f"too deeply nested: parentheses over "
+                                   f"{MAX_PAREN_DEPTH} deep")  # fmt: skip
+        terms = len(_OPERATOR.findall(line))
+        if terms > MAX_LINE_TERMS:
+            raise VplusSyntaxError(file, n, f"too deeply nested: an expression of over "
+                                   f"{MAX_LINE_TERMS} operators")  # fmt: skip
+
+
 @functools.lru_cache(maxsize=32)
 def _parse(text: str, file: str) -> Module:
     if not text.endswith("\n"):
         text += "\n"
+    _bounds(text, file)
     try:
         tree = _parser().parse(text)
     except lark.UnexpectedInput as exc:
         raise VplusSyntaxError(file, int(getattr(exc, "line", 0) or 0), _describe(exc)) from None
     try:
         module = _ToAst(file).transform(tree)
-    except lark.exceptions.VisitError as exc:  # pragma: no cover - a transformer bug
-        raise VplusSyntaxError(file, 0, f"internal: {exc.orig_exc}") from None
+    except lark.exceptions.VisitError as exc:
+        if isinstance(exc.orig_exc, VplusSyntaxError):  # a constant out of range
+            raise exc.orig_exc from None
+        raise VplusSyntaxError(file, 0, f"internal: {exc.orig_exc}") from None  # pragma: no cover
     assert isinstance(module, Module)
     return module
 

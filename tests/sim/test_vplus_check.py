@@ -3,9 +3,15 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
+import pytest
+
 from gateway import config
+from sim_controller.vplus import syntax
+from sim_controller.vplus.check import check_texts
+from sim_controller.vplus.errors import VplusSyntaxError
 from tests.support import cellsync
 
 SHIPPED = sorted(str(p) for p in Path("protocol/vplus").glob("*.v2"))
@@ -83,3 +89,51 @@ def test_constructs_of_public_v_plus_code_parse_and_check() -> None:
     assert cellsync("vplus", "check", "--syntax", sample).returncode == 0
     out = cellsync("vplus", "check", sample)
     assert (out.returncode, out.stdout) == (0, "")
+
+
+def _program(body: str) -> str:
+    return ".PROGRAM t.main()\n" + body + ".END\n"
+
+
+DEEP = {
+    "blocks": (_program("IF a THEN\n" * 41 + "b = 1\n" + "END\n" * 41),
+               "t.v2:42: too deeply nested: blocks over 40 deep"),
+    "parentheses": (_program("a = " + "(" * 41 + "1" + ")" * 41 + "\n"),
+                    "t.v2:2: too deeply nested: parentheses over 40 deep"),
+    "a long sum": (_program("a = " + "+".join(["b"] * 202) + "\n"),
+                   "t.v2:2: too deeply nested: an expression of over 200 operators"),
+    "a NOT chain": (_program("a = " + "NOT " * 201 + "b\n"),
+                    "t.v2:2: too deeply nested: an expression of over 200 operators"),
+    "a constant past any double": (_program("a = 1\nb = 1e99999\n"),
+                                   "t.v2:3: constant 1e99999 is out of range for any V+ number"),
+    "a 100,000-digit constant": (_program("b = " + "9" * 100_000 + "\n"),
+                                 "t.v2:2: constant 99999999999999999999... (100000 characters) "
+                                 "is out of range for any V+ number"),
+    "a hexadecimal one": (_program("b = ^H" + "F" * 300 + "\n"),
+                          "t.v2:2: constant ^HFFFFFFFFFFFFFFFFFF... (302 characters) is out "
+                          "of range for any V+ number"),
+    "a file of 600 KiB": (_program("; " + "x" * 600 * 1024 + "\n"),
+                          "t.v2:0: over 512 KiB: no program file is that large (split it)"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", list(DEEP))
+def test_text_past_the_checkers_bounds_is_refused_naming_the_line(name: str) -> None:
+    """Any text ends in an answer, fast: nesting, expressions, constants and sizes past
+    the bounds are one problem each, with its file and line, never a RecursionError or a
+    minute's work (the interpreter loads through the same parser)."""
+    text, problem = DEEP[name]
+    syntax._parse.cache_clear()
+    assert [str(p) for p in check_texts({"t.v2": text})] == [problem]
+    with pytest.raises(VplusSyntaxError, match=re.escape(problem.split(": ", 1)[1])):
+        syntax.parse(text, "t.v2")
+
+
+def test_text_at_the_checkers_bounds_parses_and_checks() -> None:
+    """Every bound at once, just inside: 40 blocks, 40 parentheses, 200 operators, the
+    largest double, in a file under 512 KiB."""
+    inner = "(" * 40 + "+".join(["c"] * 161) + ")" * 40
+    text = _program("c = 1\n" + "IF c THEN\n" * 40 + f"b = {inner}\nd = 1.7976931348623157e308\n"
+                    + "END\n" * 40)  # fmt: skip
+    syntax._parse.cache_clear()
+    assert check_texts({"t.v2": text}) == []
