@@ -153,6 +153,9 @@ def plan_paths(cell: CellConfig, task: WorkspaceTask) -> tuple[RobotPath, RobotP
         except Unreachable as e:
             step = waypoints(task, job)[e.index].step
             problems.append(f"{key} ({job.robot}), {step}: {e}")
+        except TooManySegments as e:
+            problems.append(f"task.max_segment_deg: {job.robot}'s path would be cut into {e} "
+                            "(raise it)")  # fmt: skip
     if not problems and task.jobs[0].robot == task.jobs[1].robot:
         problems.append(f"robot[1].name: both jobs are for {task.jobs[0].robot!r}")
     for p in paths:  # what plans must download: a point line carries up to an hour
@@ -167,11 +170,25 @@ def plan_paths(cell: CellConfig, task: WorkspaceTask) -> tuple[RobotPath, RobotP
     return paths[0], paths[1]
 
 
+# A robot's path is cut into at most this many segments, counted before any is made: the
+# coordination diagram of two paths has their product of cells (gateway/geometry/workspace
+# .py bounds that), and a task with a tiny max_segment_deg must be refused, not computed.
+MAX_PATH_SEGMENTS = 100_000
+
+
+class TooManySegments(ValueError):
+    """A path would be cut into more segments than MAX_PATH_SEGMENTS."""
+
+
 def _path(robot: RobotConfig, task: WorkspaceTask, job: RobotJob) -> RobotPath:
     model = ScaraModel.from_config(robot.kinematics)
     wps = waypoints(task, job)
     cell_poses = np.array([w.pose for w in wps])
     q_wp = inverse(model, to_robot(robot.base, cell_poses), robot.arm == "lefty")
+    legs = np.abs(np.diff(q_wp, axis=0)).max(axis=1)
+    count = float(np.maximum(1, np.ceil(legs / task.settings.max_segment_deg - 1e-9)).sum())
+    if count > MAX_PATH_SEGMENTS:
+        raise TooManySegments(f"{count:.0f} segments, over {MAX_PATH_SEGMENTS:,}")
     # The start: a segment of no motion and no time.
     qs: list[Array] = [q_wp[0], q_wp[0].copy()]
     durations: list[float] = [0.0]

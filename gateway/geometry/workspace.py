@@ -70,8 +70,16 @@ def movers(cell: CellConfig, paths: tuple[RobotPath, RobotPath]) -> tuple[Mover,
     return out[0], out[1]
 
 
+# The coordination diagram's cells (one per pair of segments), checked before any is
+# computed: its maps are several bytes a cell, and planning takes about 5 s per million
+# cells on a cell PC's core. Four million (two paths of 2,000 segments) plan in under a
+# minute in some 100 MB; the reported 74,218 x 74,218 would have asked for 41 GiB.
+MAX_DIAGRAM_CELLS = 4_000_000
+
+
 def plan_workspace(cell: CellConfig, task: WorkspaceTask) -> WorkspacePlan:
     paths = plan_paths(cell, task)
+    check_diagram_size(task.source, paths)
     mv = movers(cell, paths)
     clear, late = [], []
     for m, p in zip(mv, paths, strict=True):
@@ -85,6 +93,16 @@ def plan_workspace(cell: CellConfig, task: WorkspaceTask) -> WorkspacePlan:
                          (clear[0], clear[1]), (late[0], late[1]))  # fmt: skip
     _check_schedule(plan)
     return plan
+
+
+def check_diagram_size(source: str, paths: tuple[RobotPath, RobotPath]) -> None:
+    """Refuse, naming the key, two paths whose diagram would be too large to plan."""
+    a, b = (p.segments for p in paths)
+    if a * b > MAX_DIAGRAM_CELLS:
+        raise TaskError(source, [
+            f"task.max_segment_deg: the paths' coordination diagram would have {a:,} x {b:,} "
+            f"= {a * b:,} cells, over {MAX_DIAGRAM_CELLS:,} (raise it)"
+        ])  # fmt: skip
 
 
 def coordinate(cell: CellConfig, paths: tuple[RobotPath, RobotPath], floor: float = 0.0

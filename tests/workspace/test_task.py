@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -68,6 +69,30 @@ def test_a_speed_no_point_line_can_carry_is_refused_when_planned() -> None:
                for p in e.value.problems)  # fmt: skip
     fine = EXAMPLE.read_text().replace("speed_fraction = 0.3 ", "speed_fraction = 0.001 ")
     assert max(float(p.duration.max()) for p in plan_paths(CELL, taskfile.loads(fine))) <= 3600
+
+
+@pytest.mark.parametrize(
+    ("deg", "problem"),
+    [(1e-5, r"task.max_segment_deg: r1's path would be cut into \d+ segments, over 100,000 "
+            r"\(raise it\)"),
+     (0.01, r"task.max_segment_deg: the paths' coordination diagram would have 74,\d{3} x "
+            r"74,\d{3} = 5,\d{3},\d{3},\d{3} cells, over 4,000,000 \(raise it\)"),
+     (0.2, r"task.max_segment_deg: the paths' coordination diagram would have 3,\d{3} x "
+           r"3,\d{3} = 1\d,\d{3},\d{3} cells, over 4,000,000 \(raise it\)")],
+    ids=["a path too finely cut", "the 41 GiB diagram", "a diagram too large"],
+)  # fmt: skip
+def test_a_task_too_large_to_plan_is_refused_before_anything_is_allocated(
+    deg: float, problem: str
+) -> None:
+    """Counted before made: the segments of each path (a task built in code may pass the
+    file's floor of 0.01 deg), then the diagram's cells (the 41 GiB conflict map of a
+    task cut at 0.01 deg is never asked for)."""
+    task = taskfile.loads(EXAMPLE.read_text())
+    task = dataclasses.replace(task, settings=dataclasses.replace(task.settings,
+                                                                  max_segment_deg=deg))  # fmt: skip
+    with pytest.raises(TaskError) as e:
+        plan_workspace(CELL, task)
+    assert re.fullmatch(problem, e.value.problems[0]), e.value.problems
 
 
 def test_an_unreachable_pose_is_refused_naming_the_robot_and_step() -> None:
