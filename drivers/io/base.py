@@ -17,6 +17,8 @@ from enum import Enum
 from types import TracebackType
 from typing import ClassVar
 
+from drivers.errors import IoError
+
 
 class IoState(Enum):
     """Where a backend's link to its module stands."""
@@ -34,6 +36,13 @@ class IoBackend(abc.ABC):
 
     def __init__(self) -> None:
         self.state = IoState.CLOSED
+        self.last_error: str | None = None  # why the link last failed (status shows it)
+
+    def failed(self, exc: IoError) -> IoError:
+        """Note why the link failed, for whoever shows the module's state; returns ``exc``
+        to raise."""
+        self.last_error = str(exc)
+        return exc
 
     @abc.abstractmethod
     async def open(self) -> None:

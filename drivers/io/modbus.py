@@ -118,9 +118,9 @@ class ModbusIo(IoBackend):
             self.state = IoState.DOWN
             self._next_attempt = loop.time() + self._backoff
             wait, self._backoff = self._backoff, min(self._backoff * 2, BACKOFF_MAX)
-            raise IoUnavailable(
+            raise self.failed(IoUnavailable(
                 self.name, f"cannot connect to {self.describe()} (next try in {wait:g} s)"
-            )
+            ))  # fmt: skip
         self._client = client
         self._backoff = BACKOFF_INITIAL
         self.state = IoState.READY
@@ -163,16 +163,18 @@ class ModbusIo(IoBackend):
                 raise  # our caller is being cancelled
             caller.uncancel()
             self._drop()
-            raise IoUnavailable(self.name, f"{what}: link to {self.describe()} lost") from None
+            raise self.failed(
+                IoUnavailable(self.name, f"{what}: link to {self.describe()} lost")
+            ) from None
         except TimeoutError:
             self._timed_out = True
             self._drop()
-            raise IoTimeout(
+            raise self.failed(IoTimeout(
                 self.name, f"{what}: no answer from {self.describe()} in {timeout * 1000:g} ms"
-            ) from None
+            )) from None  # fmt: skip
         except ModbusException as exc:
             self._drop()
-            raise IoUnavailable(self.name, f"{what}: {exc}") from None
+            raise self.failed(IoUnavailable(self.name, f"{what}: {exc}")) from None
         if reply.isError():
             raise IoRefused(
                 self.name, f"{what}: Modbus exception {getattr(reply, 'exception_code', '?')}"

@@ -69,7 +69,9 @@ class SerialGpioIo(IoBackend):
             port = serial.Serial(self.device, self.baudrate, timeout=0, write_timeout=0)
         except (serial.SerialException, OSError) as exc:
             self.state = IoState.DOWN
-            raise IoUnavailable(self.name, f"cannot open {self.device}: {exc}") from None
+            raise self.failed(
+                IoUnavailable(self.name, f"cannot open {self.device}: {exc}")
+            ) from None
         self._port = port
         self._rx.clear()
         asyncio.get_running_loop().add_reader(port.fileno(), self._on_readable)
@@ -153,12 +155,12 @@ class SerialGpioIo(IoBackend):
                     self._waiter = asyncio.get_running_loop().create_future()  # stale: skip
         except TimeoutError:
             self._drop()  # a late answer must not be read as the next one's
-            raise IoTimeout(
+            raise self.failed(IoTimeout(
                 self.name, f"{text!r}: no answer from {self.device} in {timeout * 1000:g} ms"
-            ) from None
+            )) from None  # fmt: skip
         except (serial.SerialException, OSError) as exc:
             self._drop()
-            raise IoUnavailable(self.name, f"{text!r}: {exc}") from None
+            raise self.failed(IoUnavailable(self.name, f"{text!r}: {exc}")) from None
         finally:
             self._waiter = None
         return lines[1] if len(lines) > 1 else ""

@@ -51,6 +51,10 @@ log = structlog.get_logger("daemon")
 # segment of a carry is well under this) before it cancels it.
 RUN_STOP_S = 10.0
 IO_RETRY_S = 1.0  # between attempts to open the I/O module while it is down
+# The module's state is looked at this often (no I/O while it is up): a module that went
+# down (a missed deadline drops its link; a module restarted) is probed back within it,
+# and within the backend's own bounded backoff after that.
+IO_CHECK_S = 0.5
 MIN_TOKEN_CHARS = 16  # a TCP token shorter than this is guessable: refused at start-up
 # STOP on the way out: a controller on the cell's LAN answers in milliseconds, and one that
 # does not still stops its arm when the session closes right after, so exit never waits
@@ -174,7 +178,7 @@ class Daemon:
         for name, link in self.cell.links.items():
             link.add_state_listener(functools.partial(self._link_changed, name))
             link.start()
-        tasks = [asyncio.create_task(self._open_io(), name="io"),
+        tasks = [asyncio.create_task(self._supervise_io(), name="io"),
                  asyncio.create_task(self._await_ready(), name="ready")]  # fmt: skip
         interval = self.notify.watchdog_interval()
         if interval is not None:
@@ -216,19 +220,46 @@ class Daemon:
 
     # ---------------------------------------------------------------- background tasks
 
-    async def _open_io(self) -> None:
-        if self.io is None:
+    async def _supervise_io(self) -> None:
+        """The I/O module, supervised as a link is: opened, and whenever it is down (a
+        missed deadline drops its link, as a restarted module does) probed until it
+        answers again, while no run uses it. Every change is logged, published, in
+        `status` with its cause, and counted in readiness (a run is refused, naming it)."""
+        io = self.io
+        if io is None:
             return
+        seen: IoState | None = None
         while True:
-            try:
-                await self.io.open()
-            except IoError as exc:
-                log.warning("I/O module not reachable", error=str(exc))
-                await asyncio.sleep(IO_RETRY_S)  # retry pacing while the module is down
-            else:
-                log.info("I/O module open", backend=self.io.name)
-                self._changed.set()
-                return
+            if io.state is IoState.CLOSED:
+                with contextlib.suppress(IoError):  # the backend notes why (last_error)
+                    await io.open()
+            elif io.state is not IoState.READY and not self.runs.running():
+                await self._probe_io(io)
+            if io.state is not seen:
+                self._io_changed(io, seen)
+                seen = io.state
+            # pacing: the state is looked at, not polled (no I/O while the module is up)
+            await asyncio.sleep(IO_CHECK_S if io.state is IoState.READY else IO_RETRY_S)
+
+    async def _probe_io(self, io: IoBackend) -> None:
+        """One read of the done lines: the backend reopens its link for it (within its own
+        bounded backoff), and the read says whether the module answers again."""
+        assert self.iomap is not None
+        assert self.cfg.io is not None
+        # the module's own deadline: one slower than that is not up, whatever it answers
+        with contextlib.suppress(IoError):  # the backend notes why (last_error)
+            await io.read_inputs(self.iomap.done_first, 1, self.cfg.io.timeout_s)
+
+    def _io_changed(self, io: IoBackend, was: IoState | None) -> None:
+        error = None if io.state is IoState.READY else io.last_error
+        if error is None:
+            log.info("I/O module up", backend=io.name, was=was.value if was else None)
+        else:
+            log.warning("I/O module down", backend=io.name, state=io.state.value, error=error)
+        self._changed.set()
+        self.api.publish({"event": "io", "state": io.state.value, "error": error})
+        if self.ready.is_set():
+            self.notify.send(STATUS=self._summary())
 
     def _all_up(self) -> bool:
         links = all(link.state is LinkState.READY for link in self.cell.links.values())
@@ -331,7 +362,7 @@ class Daemon:
             self.cell.links,
             self.io,
             self.iomap,
-            ready=self.ready.is_set(),
+            ready=self.ready.is_set() and self._all_up(),  # now: not only once at start-up
             privilege=privilege,
             run=self.runs.status,
         )

@@ -80,7 +80,11 @@ async def cell_status(
         if name in lines:
             entry["lines"] = lines[name]
         robots.append(entry)
-    io_state = None if io is None else {"backend": io.name, "state": io.state.value}
+    io_state: dict[str, Any] | None = None
+    if io is not None:
+        io_state = {"backend": io.name, "state": io.state.value}
+        if io.state is not IoState.READY:
+            io_state["error"] = io.last_error  # why it is not up, as the backend saw it
     return {"cell": cfg.name, "ready": ready, "robots": robots, "io": io_state,
             "privilege": privilege, "run": run}  # fmt: skip
 

@@ -1,0 +1,99 @@
+"""The daemon keeps the I/O module as it keeps a link: a module that missed its deadline
+(its link dropped) is probed back, shown down with its cause meanwhile, and the cell is
+ready again without a restart. In process, on the virtual clock: every instant exact."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from gateway.config.packaged import DEMO_CARRY, example_text
+from gateway.daemon.client import call, events
+from gateway.daemon.service import Daemon
+from gateway.errors import ApiError
+from gateway.run.journal import Journal
+from gateway.simcell.wiring import SimulatedCell
+from tests.support import sim_config
+
+MOVE = example_text(DEMO_CARRY)
+DEADLINE_S = 0.05  # a real module's deadline
+
+
+@dataclass
+class Served:
+    sim: SimulatedCell
+    daemon: Daemon
+    runtime: Path
+    state: Path
+
+    async def status(self) -> dict[str, Any]:
+        result: dict[str, Any] = await call(self.runtime, "status")
+        return result
+
+    async def run_ends(self) -> tuple[str, str | None]:
+        """Once the daemon's run has ended: its outcome and fault, as journalled."""
+        task = self.daemon.runs.task
+        assert task is not None
+        await asyncio.wait_for(asyncio.shield(task), 60)
+        journal = Journal(self.state / "journal.sqlite3")
+        try:
+            row = journal.runs()[0]
+        finally:
+            journal.close()
+        return row.outcome.value, row.fault
+
+
+@pytest.fixture
+async def served(tmp_path: Path) -> AsyncIterator[Served]:
+    cfg = sim_config(io_timeout_s=DEADLINE_S)
+    async with SimulatedCell(cfg, ephemeral=True) as sim:
+        live = sim.config()
+        daemon = Daemon(live, tmp_path / "run", state_dir=tmp_path / "state")
+        stop = asyncio.Event()
+        task = asyncio.create_task(daemon.run(stop))
+        try:
+            await asyncio.wait_for(daemon.ready.wait(), 10)
+            yield Served(sim, daemon, tmp_path / "run", tmp_path / "state")
+        finally:
+            stop.set()
+            await task
+
+
+async def test_a_module_that_missed_its_deadline_comes_back_and_the_cell_runs_again(
+    served: Served,
+) -> None:
+    module = served.sim.module
+    assert module is not None
+    loop = asyncio.get_running_loop()
+    module.delay = 0.2  # every answer held 200 ms, four times the module's deadline
+    with pytest.raises(ApiError, match=r"segment 1: I/O module: .*: no answer from .* in 50 ms"):
+        await call(served.runtime, "run_carry", {"move": MOVE})  # faults at its first write
+    outcome, fault = await served.run_ends()
+    assert outcome == "fault" and "I/O module" in (fault or ""), fault
+    held_at = loop.time()
+    st = await served.status()
+    assert st["io"]["state"] != "ready" and st["ready"] is False  # not ready while it is down
+    assert "no answer" in (st["io"]["error"] or ""), st["io"]
+    with pytest.raises(ApiError, match=r"not every link is up: r1 ready, r2 ready, io "):
+        await call(served.runtime, "run_carry", {"move": MOVE})  # refused, naming the module
+    await asyncio.sleep(1.0 - (loop.time() - held_at))  # the module is slow for a second
+    stream = events(served.runtime)
+    assert (await anext(stream))["event"] == "subscribed"
+    module.delay = 0.0
+    healthy = loop.time()
+    async with asyncio.timeout(10):
+        async for event in stream:  # the daemon's own word that the module is back
+            if event.get("event") == "io" and event["state"] == "ready":
+                break
+    back_s = loop.time() - healthy
+    # probed each IO_RETRY_S while down (within the backend's own backoff): back within 5 s
+    assert back_s <= 5.0, back_s
+    st = await served.status()
+    assert st["ready"] is True and "error" not in st["io"]
+    await call(served.runtime, "run_carry", {"move": MOVE})  # a new carry runs to its end
+    assert await served.run_ends() == ("done", None)
