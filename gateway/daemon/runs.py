@@ -62,6 +62,10 @@ class Runs:
         self.task: asyncio.Task[None] | None = None
         self.runner: Stoppable | None = None  # for a stop at the next boundary
         self.starting = 0  # run requests being handled now
+        # A run exists from the moment its request is accepted: the requests being
+        # validated or planned, which a stop ends there, and why it did.
+        self._requests: set[asyncio.Task[Any]] = set()
+        self._stopped: str | None = None
 
     def busy(self) -> bool:
         return self.starting > 0 or self.running()
@@ -74,14 +78,47 @@ class Runs:
         return None if self.status is None else int(self.status["run"])
 
     def stop_run(self, reason: str) -> bool:
-        if not self.running() or self.runner is None:
+        """Stop the run: at its next boundary once its runner exists (before its START it
+        then releases nothing), or, while its request is still validated or planned, end
+        it there (nothing was sent to a controller). Whether there was a run to stop."""
+        if self.running() and self.runner is not None:
+            self.runner.stop(reason)
+            return True
+        building = self.task is not None and not self.task.done()
+        if not (self._requests or building):
             return False
-        self.runner.stop(reason)
+        self._stopped = reason
+        for task in self._requests:
+            task.cancel()
+        if building and self.task is not None:
+            self.task.cancel()
         return True
+
+    async def _accepted(self, handle: Awaitable[dict[str, Any]]) -> dict[str, Any]:
+        """A run request, from the moment it is accepted: a stop during its validation or
+        planning ends it there, answered as stopped."""
+        me = asyncio.current_task()
+        assert me is not None
+        if not self._requests and not self.running():
+            self._stopped = None
+        self._requests.add(me)
+        try:
+            return await handle
+        except asyncio.CancelledError:
+            if self._stopped is None:
+                raise  # the daemon is going away, or the client: not a stop
+            me.uncancel()
+            raise ApiError(ApiCode.FAULT, f"{self._stopped} before the run started: nothing "
+                           "was sent to a controller") from None  # fmt: skip
+        finally:
+            self._requests.discard(me)
 
     # ---------------------------------------------------------------- API methods
 
     async def carry(self, params: dict[str, Any]) -> dict[str, Any]:
+        return await self._accepted(self._carry_request(params))
+
+    async def _carry_request(self, params: dict[str, Any]) -> dict[str, Any]:
         move = params.get("move")
         if not isinstance(move, str) or not move:
             raise ApiError(ApiCode.BAD_REQUEST, "move: the move file's text")
@@ -94,6 +131,9 @@ class Runs:
         return await self._carry(params, lambda carry: carry.run(move, self.cell, self.io))
 
     async def resume(self, params: dict[str, Any]) -> dict[str, Any]:
+        return await self._accepted(self._resume_request(params))
+
+    async def _resume_request(self, params: dict[str, Any]) -> dict[str, Any]:
         run_id = req.identifier(params, "run")
         try:
             journal = Journal.in_dir(self.state_dir)
@@ -109,6 +149,9 @@ class Runs:
         return await self._carry(params, lambda carry: carry.resume(run_id, self.cell, self.io))
 
     async def workspace(self, params: dict[str, Any]) -> dict[str, Any]:
+        return await self._accepted(self._workspace_request(params))
+
+    async def _workspace_request(self, params: dict[str, Any]) -> dict[str, Any]:
         from gateway.geometry import taskfile
         from gateway.geometry.task import TaskError
         from gateway.geometry.workspace import plan_workspace
@@ -127,6 +170,9 @@ class Runs:
         return await self._coordinated(text, planned, "run workspace")
 
     async def approach(self, params: dict[str, Any]) -> dict[str, Any]:
+        return await self._accepted(self._approach_request(params))
+
+    async def _approach_request(self, params: dict[str, Any]) -> dict[str, Any]:
         from gateway.run.approachrun import approach_plan, start_joints
 
         text = _text(params, "file", "the task or move file's text")
@@ -143,9 +189,10 @@ class Runs:
         in progress; a workspace run's, what they were granted); it ends "stopped" and can
         be resumed. `stop` is the one that brakes."""
         run = self.run_in_progress()
-        if run is None or not self.stop_run(str(params.get("reason") or "stopped by the operator")):
+        if not self.stop_run(str(params.get("reason") or "stopped by the operator")):
             raise ApiError(ApiCode.NO_RUN, "no run is in progress")
-        return {"run": run, "stopping": True}
+        # a run that had not started yet: no id, ended where it was (validation, planning)
+        return {"run": run, "stopping": True, "started": run is not None}
 
     async def start_linked(self, move: str, started_by: str) -> dict[str, Any]:
         return await self._carry(
@@ -257,6 +304,8 @@ class Runs:
             try:
                 runner = await build(journal, emit, who)
                 self.runner = runner
+                if self._stopped is not None:  # stopped as it was built: release nothing
+                    runner.stop(self._stopped)
                 result = await start(runner)
                 outcome = getattr(result, "outcome", Outcome.DONE)
                 if outcome is not Outcome.DONE and not started.done():  # ended before START
@@ -276,7 +325,11 @@ class Runs:
                 self.runner = None
                 self.privilege.release(grant)
                 if not started.done():
-                    started.set_exception(ApiError(ApiCode.FAILED, "the run did not start"))
+                    started.set_exception(
+                        ApiError(ApiCode.FAULT, f"{self._stopped} before the run started: "
+                                 "nothing was sent to a controller") if self._stopped
+                        else ApiError(ApiCode.FAILED, "the run did not start")
+                    )  # fmt: skip
 
         self.task = asyncio.create_task(body(), name="run")
         return {"run": await started}

@@ -395,5 +395,8 @@ class Daemon:
 
     async def _stop(self, params: dict[str, Any]) -> dict[str, Any]:
         """Stop all motion now (STOP: the arm brakes, a run ends), on every controller that
-        can be reached, or on the ones named."""
-        return dict(await recovery.stop(self.cell.links, req.robots(params, self.cell.links)))
+        can be reached, or on the ones named; a run still being validated or planned ends
+        there too, before anything is sent."""
+        robots = req.robots(params, self.cell.links)
+        self.runs.stop_run("stopped (all motion) by the operator")
+        return dict(await recovery.stop(self.cell.links, robots))

@@ -1,6 +1,7 @@
-"""The daemon keeps the I/O module as it keeps a link: a module that missed its deadline
-(its link dropped) is probed back, shown down with its cause meanwhile, and the cell is
-ready again without a restart. In process, on the virtual clock: every instant exact."""
+"""The daemon in process, on the virtual clock (every instant exact): the I/O module kept as
+a link is (a module that missed its deadline is probed back, shown down with its cause
+meanwhile, and the cell is ready again without a restart), and a run stopped at any
+moment of its start (validation, planning, download, arming, starting) ends there."""
 
 from __future__ import annotations
 
@@ -16,11 +17,23 @@ from gateway.config.packaged import DEMO_CARRY, example_text
 from gateway.daemon.client import call, events
 from gateway.daemon.service import Daemon
 from gateway.errors import ApiError
+from gateway.geometry import taskfile
+from gateway.geometry.workspace import plan_workspace
 from gateway.run.journal import Journal
 from gateway.simcell.wiring import SimulatedCell
 from tests.support import sim_config
+from tests.workspace.arms import at_start
 
 MOVE = example_text(DEMO_CARRY)
+TASK = (Path(__file__).parents[2] / "gateway/config/examples/workspace.toml").read_text()
+
+
+def _done(ctl: Any) -> int:
+    """The segments the controller has counted done in its current run."""
+    run = ctl.program.run
+    return 0 if run is None else int(run.done_segment)
+
+
 DEADLINE_S = 0.05  # a real module's deadline
 
 
@@ -49,8 +62,12 @@ class Served:
 
 
 @pytest.fixture
-async def served(tmp_path: Path) -> AsyncIterator[Served]:
+async def served(tmp_path: Path, request: pytest.FixtureRequest) -> AsyncIterator[Served]:
+    """The daemon on the simulated cell; param "workspace": the arms at the packaged
+    workspace task's start (else where the demo's carry starts)."""
     cfg = sim_config(io_timeout_s=DEADLINE_S)
+    if getattr(request, "param", "carry") == "workspace":
+        cfg = at_start(cfg, plan_workspace(cfg, taskfile.loads(TASK)))
     async with SimulatedCell(cfg, ephemeral=True) as sim:
         live = sim.config()
         daemon = Daemon(live, tmp_path / "run", state_dir=tmp_path / "state")
@@ -97,3 +114,41 @@ async def test_a_module_that_missed_its_deadline_comes_back_and_the_cell_runs_ag
     assert st["ready"] is True and "error" not in st["io"]
     await call(served.runtime, "run_carry", {"move": MOVE})  # a new carry runs to its end
     assert await served.run_ends() == ("done", None)
+
+
+@pytest.mark.parametrize("after_ms", [0, 10, 50, 150, 400])
+@pytest.mark.parametrize("served", ["carry", "workspace"], indirect=True)
+async def test_a_run_stopped_while_it_starts_ends_there_and_nothing_moves_after_the_answer(
+    served: Served, after_ms: int, request: pytest.FixtureRequest
+) -> None:
+    """`run stop` 0 to 400 ms after `run carry` or `run workspace`: answered (never
+    no_run), the run ends stopped (or never starts), and nothing moves after the answer
+    but the segment a robot was in (a carry's robots finish it together)."""
+    ctls = {c.name: c for c in served.sim.controllers.controllers}
+    if request.node.callspec.params["served"] == "workspace":
+        asked = call(served.runtime, "run_workspace", {"task": TASK})
+    else:
+        asked = call(served.runtime, "run_carry", {"move": MOVE})
+    started = asyncio.ensure_future(asked)
+    await asyncio.sleep(after_ms / 1000)
+    answer = await call(served.runtime, "run_stop")
+    assert answer["stopping"] is True
+    at_answer = {n: c.arm.pose() for n, c in ctls.items()}
+    done_at_answer = {n: _done(c) for n, c in ctls.items()}
+    refused: ApiError | None = None
+    try:
+        reply = await started
+    except ApiError as exc:
+        refused = exc
+    if refused is not None:  # stopped before it started: refused as stopped, nothing sent
+        assert answer["started"] is False, answer
+        assert refused.code.value == "fault", refused
+        assert str(refused).startswith("stopped by the operator before the run started"), refused
+        assert {n: c.arm.pose() for n, c in ctls.items()} == at_answer
+        return
+    assert reply["run"] >= 1  # it had reached its START: it releases nothing more
+    outcome, fault = await served.run_ends()
+    assert outcome == "stopped" and fault == "stopped by the operator", (outcome, fault)
+    for name, ctl in ctls.items():  # at most the segment it was in, then still
+        assert _done(ctl) <= done_at_answer[name] + 1, name
+        assert not ctl.arm.moving(), name
