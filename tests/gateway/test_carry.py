@@ -135,7 +135,10 @@ async def test_a_timed_carry_runs_blocks_without_gaps_inside_them(rig: Rig) -> N
     result = await rig.carry(mode="timed", block=10).run(SLOW)
     assert result.outcome == "done"
     assert rig.journal.last_completed(result.run_id) == {"r1": SEGMENTS, "r2": SEGMENTS}
-    assert result.metrics["gap_ms_p99"] < 1.0  # a property of blended blocks, not a benchmark
+    # Inside a block the next segment starts in the slice the last one ended in, or the
+    # next: at most a 1 ms slice (TIMER's resolution), where lockstep's handshake costs
+    # several (a property of blended blocks, not a benchmark)
+    assert result.metrics["gap_ms_p99"] <= 1.0, result.metrics
     assert_once_each(rig.journal, result.run_id)
 
 
