@@ -334,9 +334,15 @@ class Daemon:
 
     def _probe_lag(self) -> None:
         """Probe the loop's lag while a run is being started or runs (the daemon's long
-        work); idle, the probe would cost more CPU than everything else."""
+        work); idle, the probe would cost more CPU than everything else. Its first timer is
+        armed here, before this call returns: work that holds the loop right after (a run's
+        start) is measured, not only what comes once the probe's task first runs."""
         if self._prober is None or self._prober.done():
-            self._prober = asyncio.create_task(self._lag_probe(), name="lag")
+            loop = asyncio.get_running_loop()
+            first: asyncio.Future[float] = loop.create_future()
+            due = loop.time() + LAG_PROBE_S
+            loop.call_at(due, _wake_at, first, due)
+            self._prober = asyncio.create_task(self._lag_probe(first), name="lag")
 
     def _busy(self) -> bool:
         return self.runs.busy()
@@ -344,9 +350,11 @@ class Daemon:
     def _not_ready(self) -> str | None:
         return None if self._all_up() else f"not every link is up: {self._summary()}"
 
-    async def _lag_probe(self) -> None:
-        """How late a short sleep wakes: the longest stretch anything held the loop."""
+    async def _lag_probe(self, first: asyncio.Future[float]) -> None:
+        """How late a short timer fires: the longest stretch anything held the loop."""
         loop = asyncio.get_running_loop()
+        due = await first
+        self._lag_max = max(self._lag_max, loop.time() - due)
         while self._busy():
             t0 = loop.time()
             await asyncio.sleep(LAG_PROBE_S)  # the probe's period: its overshoot is the lag
@@ -400,3 +408,9 @@ class Daemon:
         robots = req.robots(params, self.cell.links)
         self.runs.stop_run("stopped (all motion) by the operator")
         return dict(await recovery.stop(self.cell.links, robots))
+
+
+def _wake_at(fut: asyncio.Future[float], due: float) -> None:
+    """The lag probe's first timer: wakes the probe with the instant it was due."""
+    if not fut.done():
+        fut.set_result(due)

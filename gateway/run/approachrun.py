@@ -4,6 +4,8 @@ run. Used by the command line's standalone run and by the daemon's `run_approach
 
 from __future__ import annotations
 
+import asyncio
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -32,4 +34,5 @@ async def approach_plan(cfg: CellConfig, cell: Cell, start: dict[str, NDArray[np
     for name, link in cell.links.items():
         st = await link.get_state()
         here[name] = np.array(st.joints, dtype=float)
-    return plan_approach(cfg, here, start, source)
+    # its conflict map is numpy work: off the event loop, which keeps serving the links
+    return await asyncio.to_thread(plan_approach, cfg, here, start, source)

@@ -463,9 +463,9 @@ async def resumed_run(
     if row.cell_file != cell_text:
         raise WorkspaceRefused(f"the cell configuration changed since run {run_id}: "
                                "run the task anew")  # fmt: skip
-    try:
+    try:  # planning, here and below, off the event loop: a path of thousands of segments
         task = taskfile.loads(row.move_file, f"<task file of run {run_id}>")
-        paths = plan_paths(cfg, task)
+        paths = await asyncio.to_thread(plan_paths, cfg, task)
     except TaskError as exc:  # the same text and cell planned before: only a changed release
         raise WorkspaceRefused(f"run {run_id}'s task no longer plans: {exc}") from None
     if row.outcome is Outcome.RUNNING:
@@ -487,9 +487,9 @@ async def resumed_run(
         found[p.robot] = list(range(counted + 1, at[p.robot][0] + 1))
     if all(at[p.robot] == (p.segments, 0.0) for p in paths):
         raise WorkspaceRefused(f"run {run_id}: every segment is done")
-    try:
-        plan = plan_rest(cfg, (paths[0], paths[1]), at, joints,
-                         task.settings.clearance_mm or 0.0, run_id)  # fmt: skip
+    try:  # a new conflict map for the rest of both paths: seconds of numpy
+        plan = await asyncio.to_thread(plan_rest, cfg, (paths[0], paths[1]), at, joints,
+                                       task.settings.clearance_mm or 0.0, run_id)  # fmt: skip
     except ResumeRefused as exc:
         raise WorkspaceRefused(str(exc)) from None
     return WorkspaceRun(cfg, cell_text, row.move_file, plan, journal, emit=emit,

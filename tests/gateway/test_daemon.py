@@ -302,6 +302,27 @@ async def test_the_daemon_killed_mid_run_and_restarted_resumes_from_the_controll
     assert said["event"] == "done"
 
 
+async def test_the_lag_probe_sees_the_loop_held_right_after_it_is_armed(tmp_path: Path) -> None:
+    """A run's start arms the probe and may then hold the loop (planning on it): the stall
+    is measured from the moment the probe is armed, not from when its task first runs (a
+    1.5 s stall on a resume was reported as 2 ms). A lower bound: a loaded machine only
+    adds to it."""
+    import time
+
+    from gateway.config import load_cell
+    from gateway.daemon.service import LAG_PROBE_S, Daemon
+
+    cfg, _ = load_cell(None)
+    daemon = Daemon(cfg, tmp_path / "run", state_dir=tmp_path / "state")
+    daemon._probe_lag()
+    time.sleep(0.3)  # noqa: ASYNC251  # the loop held, as work on it would hold it
+    assert daemon._prober is not None
+    await daemon._prober  # nothing is busy: it measures once and ends
+    ping = await daemon._ping({})
+    assert ping["loop_lag_ms_max"] >= 300.0 - 1000 * LAG_PROBE_S, ping  # late past its due
+    await daemon.cell.close()
+
+
 async def test_the_watchdog_pings_only_while_the_daemon_is_healthy(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
