@@ -85,6 +85,9 @@ def register(cmds: Commands) -> None:
     b_daemon.add_argument("--long-segment-mm", type=float, default=0.0009,
                           help="the long carry's segment length (default 0.0009: about "
                           "300,000 segments)")  # fmt: skip
+    b_daemon.add_argument("--resume-segment-deg", type=float, default=0.7,
+                          help="the resumed workspace task's max_segment_deg (default 0.7: "
+                          "about 1,000 segments a robot)")  # fmt: skip
     geo_help = "segment-to-segment distance against coal on adversarial pairs"
     b_geo = bench.command("geometry", _bench_geometry, geo_help, json_help)
     b_geo.add_argument("--pairs", type=int, default=100_000, help="segment pairs (default 100,000)")
@@ -241,7 +244,12 @@ def _bench_daemon(args: argparse.Namespace) -> int:
         print_json({"ok": False, "error": "--long-segment-mm must be above 0 and at most 10, "
                     f"got {args.long_segment_mm}"})  # fmt: skip
         return ExitCode.BAD_INPUT
-    print_json(asyncio.run(bench.bench_daemon(args.seconds, args.long_segment_mm)))
+    if not 0.01 <= args.resume_segment_deg <= 30.0:
+        print_json({"ok": False, "error": "--resume-segment-deg must be within 0.01..30, "
+                    f"got {args.resume_segment_deg}"})  # fmt: skip
+        return ExitCode.BAD_INPUT
+    print_json(asyncio.run(bench.bench_daemon(args.seconds, args.long_segment_mm,
+                                              args.resume_segment_deg)))  # fmt: skip
     return ExitCode.OK
 
 

@@ -363,7 +363,8 @@ async def _recover(cfg: CellConfig) -> None:
                 await link.ok(m.Reset)
 
 
-async def bench_daemon(seconds: float, long_segment_mm: float = LONG_SEGMENT_MM) -> dict[str, Any]:
+async def bench_daemon(seconds: float, long_segment_mm: float = LONG_SEGMENT_MM,
+                       resume_segment_deg: float = 0.7) -> dict[str, Any]:  # fmt: skip
     """`cellsync serve` connected to a simulated cell (a child process each) for
     ``seconds``: start-up to READY=1, then its resident memory and its CPU while idle.
     Then SIGTERM to exit, with every controller answering and with one that is connected
@@ -378,8 +379,92 @@ async def bench_daemon(seconds: float, long_segment_mm: float = LONG_SEGMENT_MM)
         "idle_cpu_percent": round(100.0 * (cpu1 - cpu0) / (w1 - w0), 2), "seconds": seconds,
         "stop_s_all_answering": round(await _stop_time(silent=None), 3),
         "stop_s": round(await _stop_time(silent="r2"), 3),
-        **await _long_carry(long_segment_mm),
+        **_worst_lag(await _long_carry(long_segment_mm),
+                     await _workspace_resume(resume_segment_deg)),
     }  # fmt: skip
+
+
+def _worst_lag(*parts: dict[str, Any]) -> dict[str, Any]:
+    """The parts' figures side by side; ``loop_lag_ms_max`` and ``links_dropped`` over all."""
+    out: dict[str, Any] = {}
+    for part in parts:
+        out.update({k: v for k, v in part.items() if k not in ("loop_lag_ms_max", "links_dropped")})
+    out["loop_lag_ms_max"] = max(p["loop_lag_ms_max"] for p in parts)
+    out["links_dropped"] = sum(p["links_dropped"] for p in parts)
+    return out
+
+
+# The workspace run the daemon resumes is stopped after this many segments.
+RESUME_AFTER_SEGMENTS = 20
+PING_PERIOD_S = 0.05
+
+
+async def _workspace_resume(segment_deg: float) -> dict[str, Any]:
+    """The daemon runs a workspace task of 1,000+ segments a robot, stops it, and resumes
+    it (a new conflict map for the rest of both paths) while a client pings it every 50 ms:
+    the longest round trip a ping saw (``resume_ping_ms_max``) beside the daemon's own
+    probe, and the sessions dropped meanwhile."""
+    import re
+
+    from gateway.config.packaged import WORKSPACE
+    from gateway.daemon.client import Endpoint, call, events
+    from gateway.geometry import taskfile
+    from gateway.geometry.workspace import plan_workspace
+
+    task = re.sub(r"max_segment_deg = [0-9.]+", f"max_segment_deg = {segment_deg}",
+                  example_text(WORKSPACE))  # fmt: skip
+    base = config_mod.load_default_sim()
+    plan = await asyncio.to_thread(plan_workspace, base, taskfile.loads(task))
+    homes = {p.robot: (float(p.q[0][0]), float(p.q[0][1]), float(p.q[0][2]), float(p.q[0][3]))
+             for p in plan.paths}  # fmt: skip
+    base = replace(base, robots=tuple(replace(r, sim=replace(r.sim, home=homes[r.name]))
+                                      for r in base.robots))  # fmt: skip
+    async with SimulatedCell(base, ephemeral=True) as sim, _daemon(sim.config()) as (proc, _):
+        ep = Endpoint.unix(proc.runtime)
+        await call(ep, "ping")
+        before = await _sessions(ep)
+        stream = events(ep)
+        await anext(stream)
+
+        async def until_stopped(run: int, stop_after: int) -> None:
+            async with asyncio.timeout(300):
+                async for event in stream:
+                    if event.get("run") != run:
+                        continue
+                    if event["event"] == "run.segment" and event["done"] >= stop_after:
+                        await call(ep, "run_stop")
+                    elif event["event"] in ("run.stopped", "run.fault", "run.done"):
+                        return
+
+        first = (await call(ep, "run_workspace", {"task": task}, timeout=300))["run"]
+        await until_stopped(first, RESUME_AFTER_SEGMENTS)
+        rtts: list[float] = []
+        lags: list[float] = []
+
+        async def ping() -> None:
+            while True:
+                t0 = time.perf_counter()
+                lags.append(float((await call(ep, "ping", timeout=30))["loop_lag_ms_max"]))
+                rtts.append((time.perf_counter() - t0) * 1000.0)
+                await asyncio.sleep(PING_PERIOD_S)  # the sampling period
+
+        pinger = asyncio.create_task(ping())
+        t0 = time.perf_counter()
+        try:
+            resumed = (await call(ep, "run_resume", {"run": first}, timeout=300))["run"]
+            started_s = time.perf_counter() - t0
+            await until_stopped(resumed, 0)  # stopped at its first report
+        finally:
+            pinger.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await pinger
+            await stream.aclose()
+        lags.append(float((await call(ep, "ping"))["loop_lag_ms_max"]))
+        dropped = await _sessions(ep) - before
+    return {"workspace_resume": {"segments": [p.segments for p in plan.paths],
+                                 "resume_started_s": round(started_s, 3),
+                                 "resume_ping_ms_max": round(max(rtts, default=0.0), 2)},
+            "loop_lag_ms_max": round(max(lags), 2), "links_dropped": dropped}  # fmt: skip
 
 
 async def _long_carry(segment_mm: float) -> dict[str, Any]:

@@ -302,11 +302,12 @@ def test_bench_vplus_prints_the_interpreters_figures() -> None:
 def test_bench_daemon_prints_its_figures() -> None:
     # The long carry cut coarser (about 270 segments): its download is the bench's cost.
     proc = run("bench", "daemon", "--json", "--seconds", "1", "--long-segment-mm", "1",
-               timeout=60)  # fmt: skip
+               "--resume-segment-deg", "4", timeout=120)  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     assert out["ready_s"] > 0 and out["rss_mb"] > 0 and out["idle_cpu_percent"] >= 0
     assert out["long_carry"]["segments_run"] >= 200 and out["links_dropped"] == 0
+    assert out["workspace_resume"]["resume_ping_ms_max"] > 0
 
 
 def test_bash_completion_completes_commands_and_options() -> None:
