@@ -117,16 +117,24 @@ async def test_a_module_that_missed_its_deadline_comes_back_and_the_cell_runs_ag
 
 
 @pytest.mark.parametrize("after_ms", [0, 10, 50, 150, 400])
-@pytest.mark.parametrize("served", ["carry", "workspace"], indirect=True)
+@pytest.mark.parametrize("served", ["carry", "workspace", "resume"], indirect=True)
 async def test_a_run_stopped_while_it_starts_ends_there_and_nothing_moves_after_the_answer(
     served: Served, after_ms: int, request: pytest.FixtureRequest
 ) -> None:
-    """`run stop` 0 to 400 ms after `run carry` or `run workspace`: answered (never
-    no_run), the run ends stopped (or never starts), and nothing moves after the answer
-    but the segment a robot was in (a carry's robots finish it together)."""
+    """`run stop` 0 to 400 ms after `run carry`, `run workspace` or `run resume` (of a carry
+    stopped 1 s in): answered (never no_run), the run ends stopped (or never starts), and
+    nothing moves after the answer but the segment a robot was in (a carry's robots finish
+    it together)."""
     ctls = {c.name: c for c in served.sim.controllers.controllers}
-    if request.node.callspec.params["served"] == "workspace":
+    kind = request.node.callspec.params["served"]
+    if kind == "workspace":
         asked = call(served.runtime, "run_workspace", {"task": TASK})
+    elif kind == "resume":
+        first = (await call(served.runtime, "run_carry", {"move": MOVE}))["run"]
+        await asyncio.sleep(1.0)  # a second of the carry: then it is stopped
+        await call(served.runtime, "run_stop")
+        assert await served.run_ends() == ("stopped", "stopped by the operator")
+        asked = call(served.runtime, "run_resume", {"run": first})
     else:
         asked = call(served.runtime, "run_carry", {"move": MOVE})
     started = asyncio.ensure_future(asked)
