@@ -301,8 +301,8 @@ def test_bench_vplus_prints_the_interpreters_figures() -> None:
 
 def test_bench_daemon_prints_its_figures() -> None:
     # The long carry cut coarser (about 270 segments): its download is the bench's cost.
-    proc = run("bench", "daemon", "--json", "--seconds", "1", "--long-segment-mm", "1",
-               "--resume-segment-deg", "4", timeout=120)  # fmt: skip
+    proc = run("bench", "daemon", "--json", "--seconds", "0.5", "--long-segment-mm", "1",
+               "--resume-segment-deg", "8", timeout=120)  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     assert out["ready_s"] > 0 and out["rss_mb"] > 0 and out["idle_cpu_percent"] >= 0
