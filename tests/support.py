@@ -30,18 +30,21 @@ CLI = [sys.executable, "-m", "gateway.cli"]
 
 
 def killed_on_a_release(run_id: int, k: int, refusal: str) -> bool:
-    """Whether a resume's refusal is the one outcome a gateway killed on real time may
-    leave besides a common boundary: killed as it released segment k+1, one controller saw
-    its go edge before its session's end and began k+1 (braked inside it when the session
-    went), the other saw the end first and stood still (which comes first, a socket's end
-    or the module's write, no cell can order). One segment apart, refused, naming where
-    each robot stands."""
+    """Whether a resume's refusal is an outcome a gateway killed on real time may leave
+    besides a common boundary: killed as it released segment k+1, one controller saw its
+    go edge before its session's end and began k+1 (braked inside it), the other saw the
+    end first and stood still; or killed inside k+1, each controller braked when it saw
+    its own session end, at its own fraction of the segment (which comes first, a socket's
+    end or the module's write, and when each controller notices, no cell can order). The
+    robots are apart, and the resume refuses, naming where each stands."""
+    inside = rf"stands \d+% into segment {k + 1}"
+    at = rf"stands at point {k}"
+    where = rf"r1 {at}, r2 {inside}|r1 {inside}, r2 {at}|r1 {inside}, r2 {inside}"
     return (
         re.fullmatch(
-            rf"run {run_id}: the robots are not at one plan point \((r1 stands at point {k}, r2 "
-            rf"stands \d+% into segment {k + 1}|r1 stands \d+% into segment {k + 1}, r2 stands "
-            rf"at point {k})\); bring them to the same point \(the end of the segment the first "
-            r"one finished\) before the carry can go on",
+            rf"run {run_id}: the robots are not at one plan point \(({where})\); bring them to "
+            r"the same point \(the end of the segment the first one finished\) before the carry "
+            r"can go on",
             refusal,
         )
         is not None

@@ -44,6 +44,7 @@ def register(cmds: Commands) -> None:
     demo = cmds.command("demo", _demo, "run the demo on an in-process simulated cell")
     config_arg(demo)
     _controller_arg(demo)
+    _clock_arg(demo, "virtual")
     sim = cmds.command("sim", _sim, "serve a simulated cell until stopped",
                        json_help="say where it listens as one JSON line")  # fmt: skip
     config_arg(sim)
@@ -118,19 +119,27 @@ def register(cmds: Commands) -> None:
 
 
 def _demo(args: argparse.Namespace) -> int:
+    from gateway.simcell.clock import Clock, run_on
     from gateway.simcell.demo import run_demo
 
     cfg, text = config_mod.load_cell(args.config)
-    reports, carried = asyncio.run(run_demo(cfg, text, controller=args.controller))
+    # The cell's own clock by default: the same figures on every run, whatever the load on
+    # this machine (--clock real: the machine's time, its load included).
+    clock = Clock(args.clock)
+    reports, carried = run_on(clock, run_demo(cfg, text, controller=args.controller))
     ok = all(r.connected and r.moved for r in reports) and carried.get("ok", False)
     if args.json:
         out: dict[str, Any] = {"cell": cfg.name, "ok": ok, "controller": args.controller,
+                               "clock": clock.value,
                                "robots": [r.as_json() for r in reports]}  # fmt: skip
         out["carry"] = carried
         print_json(out)
     else:
         what = "the V+ programs, interpreted" if args.controller == "vplus" else "Python model"
-        print(f"cellsync demo on the simulated cell {cfg.name!r} (controllers: {what})")
+        print(
+            f"cellsync demo on the simulated cell {cfg.name!r} (controllers: {what}; "
+            f"{clock.value} clock)"
+        )
         for r in reports:
             state = "ok" if r.connected and r.moved else f"FAILED: {r.error}"
             print(
