@@ -21,7 +21,7 @@ from gateway.geometry import taskfile
 from gateway.geometry.workspace import plan_workspace
 from gateway.run.journal import Journal
 from gateway.simcell.wiring import SimulatedCell
-from tests.support import sim_config
+from tests.support import on_virtual_clock, sim_config
 from tests.workspace.arms import at_start
 
 MOVE = example_text(DEMO_CARRY)
@@ -38,7 +38,7 @@ DEADLINE_S = 0.05  # a real module's deadline
 
 
 @dataclass
-class Served:
+class InProcess:
     sim: SimulatedCell
     daemon: Daemon
     runtime: Path
@@ -61,10 +61,13 @@ class Served:
         return row.outcome.value, row.fault
 
 
+# Not named "served": that fixture (tests/gateway/conftest.py) is the daemon as a
+# subprocess, and a test using it runs on real time.
 @pytest.fixture
-async def served(tmp_path: Path, request: pytest.FixtureRequest) -> AsyncIterator[Served]:
+async def daemon_cell(tmp_path: Path, request: pytest.FixtureRequest) -> AsyncIterator[InProcess]:
     """The daemon on the simulated cell; param "workspace": the arms at the packaged
     workspace task's start (else where the demo's carry starts)."""
+    assert on_virtual_clock(), "these tests assert instants of the virtual clock"
     cfg = sim_config(io_timeout_s=DEADLINE_S)
     if getattr(request, "param", "carry") == "workspace":
         cfg = at_start(cfg, plan_workspace(cfg, taskfile.loads(TASK)))
@@ -75,31 +78,31 @@ async def served(tmp_path: Path, request: pytest.FixtureRequest) -> AsyncIterato
         task = asyncio.create_task(daemon.run(stop))
         try:
             await asyncio.wait_for(daemon.ready.wait(), 10)
-            yield Served(sim, daemon, tmp_path / "run", tmp_path / "state")
+            yield InProcess(sim, daemon, tmp_path / "run", tmp_path / "state")
         finally:
             stop.set()
             await task
 
 
 async def test_a_module_that_missed_its_deadline_comes_back_and_the_cell_runs_again(
-    served: Served,
+    daemon_cell: InProcess,
 ) -> None:
-    module = served.sim.module
+    module = daemon_cell.sim.module
     assert module is not None
     loop = asyncio.get_running_loop()
     module.delay = 0.2  # every answer held 200 ms, four times the module's deadline
     with pytest.raises(ApiError, match=r"segment 1: I/O module: .*: no answer from .* in 50 ms"):
-        await call(served.runtime, "run_carry", {"move": MOVE})  # faults at its first write
-    outcome, fault = await served.run_ends()
+        await call(daemon_cell.runtime, "run_carry", {"move": MOVE})  # faults at its first write
+    outcome, fault = await daemon_cell.run_ends()
     assert outcome == "fault" and "I/O module" in (fault or ""), fault
     held_at = loop.time()
-    st = await served.status()
+    st = await daemon_cell.status()
     assert st["io"]["state"] != "ready" and st["ready"] is False  # not ready while it is down
     assert "no answer" in (st["io"]["error"] or ""), st["io"]
     with pytest.raises(ApiError, match=r"not every link is up: r1 ready, r2 ready, io "):
-        await call(served.runtime, "run_carry", {"move": MOVE})  # refused, naming the module
+        await call(daemon_cell.runtime, "run_carry", {"move": MOVE})  # refused, naming the module
     await asyncio.sleep(1.0 - (loop.time() - held_at))  # the module is slow for a second
-    stream = events(served.runtime)
+    stream = events(daemon_cell.runtime)
     assert (await anext(stream))["event"] == "subscribed"
     module.delay = 0.0
     healthy = loop.time()
@@ -110,36 +113,36 @@ async def test_a_module_that_missed_its_deadline_comes_back_and_the_cell_runs_ag
     back_s = loop.time() - healthy
     # probed each IO_RETRY_S while down (within the backend's own backoff): back within 5 s
     assert back_s <= 5.0, back_s
-    st = await served.status()
+    st = await daemon_cell.status()
     assert st["ready"] is True and "error" not in st["io"]
-    await call(served.runtime, "run_carry", {"move": MOVE})  # a new carry runs to its end
-    assert await served.run_ends() == ("done", None)
+    await call(daemon_cell.runtime, "run_carry", {"move": MOVE})  # a new carry runs to its end
+    assert await daemon_cell.run_ends() == ("done", None)
 
 
 @pytest.mark.parametrize("after_ms", [0, 10, 50, 150, 400])
-@pytest.mark.parametrize("served", ["carry", "workspace", "resume"], indirect=True)
+@pytest.mark.parametrize("daemon_cell", ["carry", "workspace", "resume"], indirect=True)
 async def test_a_run_stopped_while_it_starts_ends_there_and_nothing_moves_after_the_answer(
-    served: Served, after_ms: int, request: pytest.FixtureRequest
+    daemon_cell: InProcess, after_ms: int, request: pytest.FixtureRequest
 ) -> None:
     """`run stop` 0 to 400 ms after `run carry`, `run workspace` or `run resume` (of a carry
     stopped 1 s in): answered (never no_run), the run ends stopped (or never starts), and
     nothing moves after the answer but the segment a robot was in (a carry's robots finish
     it together)."""
-    ctls = {c.name: c for c in served.sim.controllers.controllers}
-    kind = request.node.callspec.params["served"]
+    ctls = {c.name: c for c in daemon_cell.sim.controllers.controllers}
+    kind = request.node.callspec.params["daemon_cell"]
     if kind == "workspace":
-        asked = call(served.runtime, "run_workspace", {"task": TASK})
+        asked = call(daemon_cell.runtime, "run_workspace", {"task": TASK})
     elif kind == "resume":
-        first = (await call(served.runtime, "run_carry", {"move": MOVE}))["run"]
+        first = (await call(daemon_cell.runtime, "run_carry", {"move": MOVE}))["run"]
         await asyncio.sleep(1.0)  # a second of the carry: then it is stopped
-        await call(served.runtime, "run_stop")
-        assert await served.run_ends() == ("stopped", "stopped by the operator")
-        asked = call(served.runtime, "run_resume", {"run": first})
+        await call(daemon_cell.runtime, "run_stop")
+        assert await daemon_cell.run_ends() == ("stopped", "stopped by the operator")
+        asked = call(daemon_cell.runtime, "run_resume", {"run": first})
     else:
-        asked = call(served.runtime, "run_carry", {"move": MOVE})
+        asked = call(daemon_cell.runtime, "run_carry", {"move": MOVE})
     started = asyncio.ensure_future(asked)
     await asyncio.sleep(after_ms / 1000)
-    answer = await call(served.runtime, "run_stop")
+    answer = await call(daemon_cell.runtime, "run_stop")
     assert answer["stopping"] is True
     at_answer = {n: c.arm.pose() for n, c in ctls.items()}
     done_at_answer = {n: _done(c) for n, c in ctls.items()}
@@ -155,7 +158,7 @@ async def test_a_run_stopped_while_it_starts_ends_there_and_nothing_moves_after_
         assert {n: c.arm.pose() for n, c in ctls.items()} == at_answer
         return
     assert reply["run"] >= 1  # it had reached its START: it releases nothing more
-    outcome, fault = await served.run_ends()
+    outcome, fault = await daemon_cell.run_ends()
     assert outcome == "stopped" and fault == "stopped by the operator", (outcome, fault)
     for name, ctl in ctls.items():  # at most the segment it was in, then still
         assert _done(ctl) <= done_at_answer[name] + 1, name
