@@ -221,7 +221,7 @@ class MemoryNetwork:
             raise ConnectionRefusedError(errno.ECONNREFUSED,
                                          f"Connect call failed ({host!r}, {port})")  # fmt: skip
         self.connections += 1
-        client_port = self._free_port_for_client()
+        client_port = next(self._ephemeral)  # the counter's ports are never a listener's
         client_proto = factory()
         server_proto = server._factory()
         client = MemoryTransport(self.loop, client_proto, ("127.0.0.1", client_port),
@@ -232,9 +232,6 @@ class MemoryNetwork:
         server_proto.connection_made(served)
         client_proto.connection_made(client)
         return client, client_proto
-
-    def _free_port_for_client(self) -> int:
-        return next(self._ephemeral)
 
 
 class MemoryTransport(asyncio.Transport):

@@ -455,9 +455,7 @@ async def _workspace_resume(segment_deg: float) -> dict[str, Any]:
             started_s = time.perf_counter() - t0
             await until_stopped(resumed, 0)  # stopped at its first report
         finally:
-            pinger.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await pinger
+            await _cancelled(pinger)
             await stream.aclose()
         lags.append(float((await call(ep, "ping"))["loop_lag_ms_max"]))
         dropped = await _sessions(ep) - before
@@ -510,15 +508,20 @@ async def _long_carry(segment_mm: float) -> dict[str, Any]:
                     elif event["event"] in ("run.stopped", "run.fault", "run.done"):
                         break
         finally:
-            sampler.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await sampler
+            await _cancelled(sampler)
             await stream.aclose()
         lags.append(float((await call(ep, "ping"))["loop_lag_ms_max"]))
         dropped = await _sessions(ep) - before
     return {"long_carry": {"segments": segments, "run_started_s": round(started_s, 3),
                            "segments_run": done}, "loop_lag_ms_max": round(max(lags), 2),
             "links_dropped": dropped}  # fmt: skip
+
+
+async def _cancelled(task: asyncio.Task[None]) -> None:
+    """A sampling task, cancelled and ended."""
+    task.cancel()
+    with contextlib.suppress(asyncio.CancelledError):
+        await task
 
 
 async def _sessions(ep: Any) -> int:
