@@ -27,9 +27,16 @@ from gateway.daemon import params as req
 from gateway.daemon.api import PEER
 from gateway.daemon.privilege import Holder, Privilege, PrivilegeBusy
 from gateway.errors import ApiCode, ApiError, ConfigError
+from gateway.geometry import movefile, taskfile
+from gateway.geometry.task import TaskError
+from gateway.geometry.workspace import plan_workspace
+from gateway.run.approachrun import approach_plan, start_joints
+from gateway.run.carry import Carry, CarryOptions
 from gateway.run.cell import Cell
+from gateway.run.errors import CarryFault, CarryRefused
 from gateway.run.journal import Journal, JournalFailed
 from gateway.run.vocabulary import CARRY_MODES, CarryMode, Outcome, RunEvent
+from gateway.run.workspace import WorkspaceRefused, WorkspaceRun, resumed_run
 from protocol import codec
 from protocol import messages as m
 from protocol.errors import CellsyncError
@@ -122,10 +129,8 @@ class Runs:
         move = params.get("move")
         if not isinstance(move, str) or not move:
             raise ApiError(ApiCode.BAD_REQUEST, "move: the move file's text")
-        from gateway.geometry import movefile
-
-        try:
-            movefile.loads(move, "<move file>")  # every problem named, before anything else
+        try:  # every problem named, before anything else; off the loop (a file may be long)
+            await asyncio.to_thread(movefile.loads, move, "<move file>")
         except ConfigError as exc:
             raise ApiError(ApiCode.BAD_REQUEST, str(exc)) from None
         return await self._carry(params, lambda carry: carry.run(move, self.cell, self.io))
@@ -152,9 +157,6 @@ class Runs:
         return await self._accepted(self._workspace_request(params))
 
     async def _workspace_request(self, params: dict[str, Any]) -> dict[str, Any]:
-        from gateway.geometry import taskfile
-        from gateway.geometry.task import TaskError
-        from gateway.geometry.workspace import plan_workspace
 
         text = _text(params, "task", "the task file's text")
         try:  # validated completely (reachability, a schedule, the buffer) off the loop
@@ -173,7 +175,6 @@ class Runs:
         return await self._accepted(self._approach_request(params))
 
     async def _approach_request(self, params: dict[str, Any]) -> dict[str, Any]:
-        from gateway.run.approachrun import approach_plan, start_joints
 
         text = _text(params, "file", "the task or move file's text")
         try:
@@ -204,7 +205,6 @@ class Runs:
 
     async def _carry(self, params: dict[str, Any], start: Callable[[Any], Awaitable[Any]],
                      started_by: str = "run") -> dict[str, Any]:  # fmt: skip
-        from gateway.run.carry import Carry, CarryOptions
 
         mode = params.get("mode", CarryMode.LOCKSTEP)
         block = params.get("block", 20)
@@ -230,7 +230,6 @@ class Runs:
                            started_by: str) -> dict[str, Any]:  # fmt: skip
         """A workspace run (a task's, or an approach's: its plan needs where the robots
         stand, so it is made once the privilege is held)."""
-        from gateway.run.workspace import WorkspaceRun
 
         async def build(journal: Journal, emit: Callable[[dict[str, Any]], None],
                         who: str) -> Any:  # fmt: skip
@@ -241,7 +240,6 @@ class Runs:
         return await self._launch(started_by, build, self._run_workspace)
 
     async def _workspace_resume(self, run_id: int) -> dict[str, Any]:
-        from gateway.run.workspace import resumed_run
 
         async def build(journal: Journal, emit: Callable[[dict[str, Any]], None],
                         who: str) -> Any:  # fmt: skip
@@ -337,10 +335,6 @@ class Runs:
 
 def _api_error(exc: Exception) -> ApiError:
     """How a run that did not start is answered."""
-    from gateway.geometry.task import TaskError
-    from gateway.run.errors import CarryFault, CarryRefused
-    from gateway.run.workspace import WorkspaceRefused
-
     if isinstance(exc, ApiError):
         return exc
     if isinstance(exc, CarryRefused | WorkspaceRefused | TaskError):

@@ -137,7 +137,7 @@ class Carry:
     async def run(
         self, move_text: str, cell: Cell | None = None, io: IoBackend | None = None
     ) -> CarryResult:
-        req = movefile.loads(move_text, "<move file>")
+        req = await asyncio.to_thread(movefile.loads, move_text, "<move file>")  # off the loop
         async with self._connected(cell, io) as (cell, io):
             states = await self._states(cell)
             hints = {g.robot: states[g.robot].j4 for g in req.grasps}
@@ -161,7 +161,8 @@ class Carry:
                                "(run approach brings the robots to its start)")  # fmt: skip
         if row.cell_file != self.cell_text:
             raise CarryRefused(f"the cell configuration changed since run {run_id}: plan it anew")
-        req = movefile.loads(row.move_file, f"<move file of run {run_id}>")
+        req = await asyncio.to_thread(movefile.loads, row.move_file,
+                                      f"<move file of run {run_id}>")  # fmt: skip
         the_plan = await asyncio.to_thread(self._plan, req, row.hints)  # off the event loop
         async with self._connected(cell, io) as (cell, io):
             if row.outcome is Outcome.RUNNING:
@@ -279,7 +280,8 @@ class Carry:
             scan_s=max(r.io.scan_period_s for r in self.cfg.robots if r.io is not None),
         )  # fmt: skip
         engine.last_segment = n
-        self._track = _Track.of(self.cfg, iomap.robots, planned, durations)
+        # the cell-frame track of every point: hundreds of thousands in a long carry, off the loop
+        self._track = await asyncio.to_thread(_Track.of, self.cfg, iomap.robots, planned, durations)
         self.journal.set_controller_run(jid, ctl_run)
         recorded: set[int] = set()
         confirmed: list[tuple[int, SegmentRecord]] = []  # done on every robot, not journalled yet

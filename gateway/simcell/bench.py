@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import os
 import re
 import socket
@@ -403,7 +404,8 @@ async def _workspace_resume(segment_deg: float) -> dict[str, Any]:
     """The daemon runs a workspace task of 1,000+ segments a robot, stops it, and resumes
     it (a new conflict map for the rest of both paths) while a client pings it every 50 ms:
     the longest round trip a ping saw (``resume_ping_ms_max``) beside the daemon's own
-    probe, and the sessions dropped meanwhile."""
+    probe, and the sessions dropped meanwhile. The pings come from a process of their own
+    (the bench's process runs the simulated cell)."""
     import re
 
     from gateway.config.packaged import WORKSPACE
@@ -438,38 +440,28 @@ async def _workspace_resume(segment_deg: float) -> dict[str, Any]:
 
         first = (await call(ep, "run_workspace", {"task": task}, timeout=300))["run"]
         await until_stopped(first, RESUME_AFTER_SEGMENTS)
-        rtts: list[float] = []
-        lags: list[float] = []
-
-        async def ping() -> None:
-            while True:
-                t0 = time.perf_counter()
-                lags.append(float((await call(ep, "ping", timeout=30))["loop_lag_ms_max"]))
-                rtts.append((time.perf_counter() - t0) * 1000.0)
-                await asyncio.sleep(PING_PERIOD_S)  # the sampling period
-
-        pinger = asyncio.create_task(ping())
-        t0 = time.perf_counter()
         try:
-            resumed = (await call(ep, "run_resume", {"run": first}, timeout=300))["run"]
-            started_s = time.perf_counter() - t0
-            await until_stopped(resumed, 0)  # stopped at its first report
+            async with _pinged(proc.runtime, PING_PERIOD_S) as pings:
+                t0 = time.perf_counter()
+                resumed = (await call(ep, "run_resume", {"run": first}, timeout=300))["run"]
+                started_s = time.perf_counter() - t0
+                await until_stopped(resumed, 0)  # stopped at its first report
         finally:
-            await _cancelled(pinger)
             await stream.aclose()
-        lags.append(float((await call(ep, "ping"))["loop_lag_ms_max"]))
+        lag = max(pings["lag_ms_max"], float((await call(ep, "ping"))["loop_lag_ms_max"]))
         dropped = await _sessions(ep) - before
     return {"workspace_resume": {"segments": [p.segments for p in plan.paths],
                                  "resume_started_s": round(started_s, 3),
-                                 "resume_ping_ms_max": round(max(rtts, default=0.0), 2)},
-            "loop_lag_ms_max": round(max(lags), 2), "links_dropped": dropped}  # fmt: skip
+                                 "resume_ping_ms_max": pings["rtt_ms_max"],
+                                 "pings": pings["pings"]},
+            "loop_lag_ms_max": round(lag, 2), "links_dropped": dropped}  # fmt: skip
 
 
 async def _long_carry(segment_mm: float) -> dict[str, Any]:
     """The daemon plans, validates and starts a carry of about 300,000 segments (the demo's
-    bar, finely cut; ``segment_mm`` coarser cuts it into fewer) while its loop's lag is
-    sampled every 100 ms; then it is stopped at a boundary. ``links_dropped``: sessions the
-    controllers' read timeouts ended meanwhile."""
+    bar, finely cut; ``segment_mm`` coarser cuts it into fewer) while a client pings it every
+    100 ms (``ping_ms_max``, beside the daemon's own probe); then it is stopped at a
+    boundary. ``links_dropped``: sessions the controllers' read timeouts ended meanwhile."""
     from gateway.daemon.client import Endpoint, call, events
 
     scale = segment_mm / LONG_SEGMENT_MM
@@ -480,48 +472,56 @@ async def _long_carry(segment_mm: float) -> dict[str, Any]:
         ep = Endpoint.unix(proc.runtime)
         await call(ep, "ping")  # the lag of start-up is not this measurement
         before = await _sessions(ep)
-        lags: list[float] = []
-
-        async def sample() -> None:
-            while True:
-                lags.append(float((await call(ep, "ping", timeout=10))["loop_lag_ms_max"]))
-                await asyncio.sleep(LAG_SAMPLE_S)  # the sampling period
-
         stream = events(ep)
         await anext(stream)  # subscribed before the run starts: no event missed
-        sampler = asyncio.create_task(sample())
-        t0 = time.perf_counter()
         try:
-            run = (await call(ep, "run_carry", {"move": move}, timeout=300))["run"]
-            started_s = time.perf_counter() - t0
-            segments, done = 0, 0
-            async with asyncio.timeout(120):
-                async for event in stream:
-                    if event.get("run") != run:
-                        continue
-                    if event["event"] == "run.start":
-                        segments = int(event["of"])
-                    elif event["event"] == "run.segment":
-                        done = int(event["done"])
-                        if done >= LONG_SEGMENTS_RUN:
-                            await call(ep, "run_stop")
-                    elif event["event"] in ("run.stopped", "run.fault", "run.done"):
-                        break
+            async with _pinged(proc.runtime, LAG_SAMPLE_S) as pings:
+                t0 = time.perf_counter()
+                run = (await call(ep, "run_carry", {"move": move}, timeout=300))["run"]
+                started_s = time.perf_counter() - t0
+                segments, done = 0, 0
+                async with asyncio.timeout(120):
+                    async for event in stream:
+                        if event.get("run") != run:
+                            continue
+                        if event["event"] == "run.start":
+                            segments = int(event["of"])
+                        elif event["event"] == "run.segment":
+                            done = int(event["done"])
+                            if done >= LONG_SEGMENTS_RUN:
+                                await call(ep, "run_stop")
+                        elif event["event"] in ("run.stopped", "run.fault", "run.done"):
+                            break
         finally:
-            await _cancelled(sampler)
             await stream.aclose()
-        lags.append(float((await call(ep, "ping"))["loop_lag_ms_max"]))
+        lag = max(pings["lag_ms_max"], float((await call(ep, "ping"))["loop_lag_ms_max"]))
         dropped = await _sessions(ep) - before
     return {"long_carry": {"segments": segments, "run_started_s": round(started_s, 3),
-                           "segments_run": done}, "loop_lag_ms_max": round(max(lags), 2),
+                           "segments_run": done, "ping_ms_max": pings["rtt_ms_max"],
+                           "pings": pings["pings"]},
+            "loop_lag_ms_max": round(lag, 2),
             "links_dropped": dropped}  # fmt: skip
 
 
-async def _cancelled(task: asyncio.Task[None]) -> None:
-    """A sampling task, cancelled and ended."""
-    task.cancel()
-    with contextlib.suppress(asyncio.CancelledError):
-        await task
+@contextlib.asynccontextmanager
+async def _pinged(runtime: Path, period_s: float) -> AsyncIterator[dict[str, Any]]:
+    """A ping every ``period_s`` from a process of its own (gateway.simcell.pinger) while
+    the block runs; on the way out the dict holds its figures (``pings``, ``rtt_ms_max``,
+    ``lag_ms_max``)."""
+    found: dict[str, Any] = {}
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "gateway.simcell.pinger", str(runtime / "control.sock"),
+        str(period_s), stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE,
+    )  # fmt: skip
+    assert proc.stdout is not None
+    try:
+        await proc.stdout.readline()  # its first ping answered: it samples from here on
+        yield found
+    finally:
+        out, _ = await proc.communicate(b"")  # its stdin closed: the pinger's signal to report
+        if proc.returncode != 0 or not out:
+            raise CellsyncError(f"the pinger ended with {proc.returncode} and no figures")
+        found.update(json.loads(out))
 
 
 async def _sessions(ep: Any) -> int:

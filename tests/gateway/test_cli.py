@@ -309,7 +309,9 @@ def test_bench_daemon_prints_its_figures() -> None:
     out = json.loads(proc.stdout)
     assert out["ready_s"] > 0 and out["rss_mb"] > 0 and out["idle_cpu_percent"] >= 0
     assert out["long_carry"]["segments_run"] >= 200 and out["links_dropped"] == 0
-    assert out["workspace_resume"]["resume_ping_ms_max"] > 0
+    # the client's pings, from a process of their own, answered all along both runs
+    for part, rtt in (("long_carry", "ping_ms_max"), ("workspace_resume", "resume_ping_ms_max")):
+        assert out[part]["pings"] >= 1 and out[part][rtt] > 0, out[part]
 
 
 def test_bash_completion_completes_commands_and_options() -> None:

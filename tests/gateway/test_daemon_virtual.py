@@ -6,7 +6,10 @@ moment of its start (validation, planning, download, arming, starting) ends ther
 from __future__ import annotations
 
 import asyncio
-from collections.abc import AsyncIterator
+import subprocess
+import sys
+import threading
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -17,8 +20,9 @@ from gateway.config.packaged import DEMO_CARRY, example_text
 from gateway.daemon.client import call, events
 from gateway.daemon.service import Daemon
 from gateway.errors import ApiError
-from gateway.geometry import taskfile
+from gateway.geometry import movefile, taskfile
 from gateway.geometry.workspace import plan_workspace
+from gateway.run import carry as carry_mod
 from gateway.run.journal import Journal
 from gateway.simcell.wiring import SimulatedCell
 from tests.support import on_virtual_clock, sim_config
@@ -163,3 +167,40 @@ async def test_a_run_stopped_while_it_starts_ends_there_and_nothing_moves_after_
     for name, ctl in ctls.items():  # at most the segment it was in, then still
         assert _done(ctl) <= done_at_answer[name] + 1, name
         assert not ctl.arm.moving(), name
+
+
+async def test_a_carrys_computations_run_off_the_event_loop(
+    daemon_cell: InProcess, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The steps whose cost grows with the move (its parse, its plan, the cell-frame track
+    the strain is computed on; hundreds of thousands of points in a long carry) run on a
+    worker thread: on the loop they delayed every ping and link by tens of ms (bench daemon).
+    Each is the real function, recorded as it runs."""
+    loop_thread = threading.get_ident()
+    threads: dict[str, set[int]] = {}
+
+    def recorded(name: str, real: Callable[..., Any]) -> Callable[..., Any]:
+        def spy(*args: Any, **kwargs: Any) -> Any:
+            threads.setdefault(name, set()).add(threading.get_ident())
+            return real(*args, **kwargs)
+
+        return spy
+
+    monkeypatch.setattr(carry_mod._Track, "of", recorded("track", carry_mod._Track.of))
+    monkeypatch.setattr(carry_mod.Carry, "_plan", recorded("plan", carry_mod.Carry._plan))
+    monkeypatch.setattr(movefile, "loads", recorded("parse", movefile.loads))
+    await call(daemon_cell.runtime, "run_carry", {"move": MOVE})
+    assert await daemon_cell.run_ends() == ("done", None)
+    assert set(threads) == {"track", "plan", "parse"}, threads
+    assert all(loop_thread not in ids for ids in threads.values()), threads
+
+
+def test_the_daemon_imports_its_runs_before_it_is_ready() -> None:
+    """A run's modules (planner, strain, workspace) imported by the first request cost the
+    loop some 40 ms; the daemon's own import brings them in, before READY=1."""
+    probe = ("import sys, gateway.daemon.service; "
+             "print(' '.join(m for m in ('gateway.run.carry', 'gateway.run.workspace', "
+             "'gateway.geometry.planner', 'gateway.geometry.workspace', "
+             "'gateway.run.approachrun') if m not in sys.modules))")  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "", f"imported only when a run is asked for: {out.stdout}"
