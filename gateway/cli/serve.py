@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import signal
 import sys
 from pathlib import Path
@@ -45,6 +46,10 @@ def _serve(args: argparse.Namespace) -> int:
         state = Path(args.state_dir) if args.state_dir else None
         runtime = Path(runtime_dir(args.runtime_dir))
         daemon = Daemon(cfg, runtime, state_dir=state, cell_text=text)
+        # Everything made so far (modules, classes, the config) lives as long as the
+        # daemon: out of the collector's sight, a full collection walks only what runs
+        # make, and no longer holds the loop (and with it every link) for 20-30 ms.
+        gc.freeze()
         await daemon.run(stop)
 
     try:

@@ -318,7 +318,6 @@ class Runs:
                 if not started.done():
                     started.set_exception(error)
             finally:
-                journal.close()
                 self.status = None
                 self.runner = None
                 self.privilege.release(grant)
@@ -328,6 +327,9 @@ class Runs:
                                  "nothing was sent to a controller") if self._stopped
                         else ApiError(ApiCode.FAILED, "the run did not start")
                     )  # fmt: skip
+                # Last, and off the loop: the close checkpoints the journal's log into the
+                # database and syncs it (some 20 ms), which on the loop delayed the links.
+                await asyncio.to_thread(journal.close)
 
         self.task = asyncio.create_task(body(), name="run")
         return {"run": await started}

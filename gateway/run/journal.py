@@ -162,8 +162,10 @@ class Journal:
     def _open(self) -> None:
         with self._failing("open"):
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            # One connection, used from the event loop's thread only.
-            self._db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=True)
+            # One connection, used from one thread at a time: the event loop's, and a
+            # worker's for the close (its checkpoint syncs the disk; the daemon's runs close
+            # theirs off the loop, once nothing else uses them).
+            self._db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
             self._db.execute("PRAGMA journal_mode=WAL")
             # NORMAL in WAL mode: a committed transaction survives a crash of the process
             # (kill -9); only a power loss can lose the last ones, never consistency.
