@@ -43,14 +43,16 @@ from drivers.errors import ControllerRefused, LinkError
 from drivers.io import IoBackend
 from drivers.link import ControllerLink, LinkState
 from gateway.config import CellConfig
+from gateway.geometry import taskfile
 from gateway.geometry.kinematics import ScaraModel, forward
-from gateway.geometry.task import RobotPath
-from gateway.run import clocks
+from gateway.geometry.task import RobotPath, TaskError, plan_paths
+from gateway.run import clocks, recovery
 from gateway.run.cell import Cell
 from gateway.run.iomap import make_io
 from gateway.run.journal import Journal
 from gateway.run.supervisor import Command, Limit, Retreat, Supervisor, SupervisorError
 from gateway.run.vocabulary import SLOW_TEXT, CarryMode, DoneVia, Outcome, RunEvent
+from gateway.run.wsresume import ResumeRefused, locate, plan_rest
 from protocol import messages as m
 from protocol.errors import CellsyncError
 from protocol.messages import StateFlag
@@ -454,11 +456,6 @@ async def resumed_run(
 ) -> WorkspaceRun:  # fmt: skip
     """The run that goes on with workspace run ``run_id`` from where each robot stands
     (gateway/run/wsresume.py); refused (WorkspaceRefused) with why, before anything moves."""
-    from gateway.geometry import taskfile
-    from gateway.geometry.task import TaskError, plan_paths
-    from gateway.run import recovery
-    from gateway.run.wsresume import ResumeRefused, locate, plan_rest
-
     row = journal.run(run_id)
     if row.kind != "workspace":
         raise WorkspaceRefused(f"run {run_id} is a {row.kind} run, not a workspace run")
@@ -468,7 +465,8 @@ async def resumed_run(
         raise WorkspaceRefused(f"the cell configuration changed since run {run_id}: "
                                "run the task anew")  # fmt: skip
     try:  # planning, here and below, off the event loop: a path of thousands of segments
-        task = taskfile.loads(row.move_file, f"<task file of run {run_id}>")
+        task = await asyncio.to_thread(taskfile.loads, row.move_file,
+                                       f"<task file of run {run_id}>")  # fmt: skip
         paths = await asyncio.to_thread(plan_paths, cfg, task)
     except TaskError as exc:  # the same text and cell planned before: only a changed release
         raise WorkspaceRefused(f"run {run_id}'s task no longer plans: {exc}") from None
@@ -486,7 +484,8 @@ async def resumed_run(
         counted = row.offset(p.robot) + (st.segment if own else 0)
         counted = counted if own else known.get(p.robot, counted)
         model = ScaraModel.from_config(cfg.robot(p.robot).kinematics)
-        at[p.robot] = locate(model, p.q, st.joints, st.pose, counted, START_TOLERANCE_MM)
+        at[p.robot] = await asyncio.to_thread(locate, model, p.q, st.joints, st.pose, counted,
+                                              START_TOLERANCE_MM)  # fmt: skip
         joints[p.robot] = st.joints
         found[p.robot] = list(range(counted + 1, at[p.robot][0] + 1))
     if all(at[p.robot] == (p.segments, 0.0) for p in paths):
