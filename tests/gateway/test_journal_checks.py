@@ -315,9 +315,13 @@ def test_each_failing_step_names_itself(
     assert "no such table" in str(info.value)
 
 
-def test_closing_from_another_thread_fails_naming_the_step(journal: Journal) -> None:
+def test_a_journal_closes_from_a_worker_thread_with_every_row_kept(journal: Journal) -> None:
+    """The daemon closes a run's journal off the event loop (the close checkpoints the log
+    and syncs the disk): closed from another thread, nothing it committed is lost, and a
+    use after the close fails naming the step."""
     import threading
 
+    rid = start(journal)
     got: list[BaseException] = []
 
     def close() -> None:
@@ -329,8 +333,10 @@ def test_closing_from_another_thread_fails_naming_the_step(journal: Journal) -> 
     t = threading.Thread(target=close)
     t.start()
     t.join()
-    assert len(got) == 1 and isinstance(got[0], JournalFailed)
-    assert str(got[0]).startswith(f"the journal {journal.path} failed (close): ")
+    assert got == []
+    assert [r["id"] for r in rows(journal, "SELECT id FROM runs")] == [rid]
+    with pytest.raises(JournalFailed, match=r"failed \(runs\): "):
+        journal.runs()
 
 
 def test_the_journal_makes_its_directories(tmp_path: Path) -> None:
