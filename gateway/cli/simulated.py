@@ -107,6 +107,12 @@ def register(cmds: Commands) -> None:
     b_daemon.add_argument("--resume-segment-deg", type=float, default=0.7,
                           help="the resumed workspace task's max_segment_deg (default 0.7: "
                           "about 1,000 segments a robot)")  # fmt: skip
+    b_daemon.add_argument("--segments-run", type=int, default=200,
+                          help="segments the long carry runs before it is stopped "
+                          "(default 200)")  # fmt: skip
+    b_daemon.add_argument("--resume-after", type=int, default=20,
+                          help="segments the workspace run runs before it is stopped and "
+                          "resumed (default 20)")  # fmt: skip
     geo_help = "segment-to-segment distance against coal on adversarial pairs"
     b_geo = bench.command("geometry", _bench_geometry, geo_help, json_help)
     b_geo.add_argument("--pairs", type=int, default=100_000, help="segment pairs (default 100,000)")
@@ -275,8 +281,14 @@ def _bench_daemon(args: argparse.Namespace) -> int:
         print_json({"ok": False, "error": "--resume-segment-deg must be within 0.01..30, "
                     f"got {args.resume_segment_deg}"})  # fmt: skip
         return ExitCode.BAD_INPUT
-    print_json(asyncio.run(bench.bench_daemon(args.seconds, args.long_segment_mm,
-                                              args.resume_segment_deg)))  # fmt: skip
+    for name, value in (("--segments-run", args.segments_run),
+                        ("--resume-after", args.resume_after)):  # fmt: skip
+        if not 1 <= value <= 10_000:
+            print_json({"ok": False, "error": f"{name} must be within 1..10000, got {value}"})
+            return ExitCode.BAD_INPUT
+    figures = bench.bench_daemon(args.seconds, args.long_segment_mm, args.resume_segment_deg,
+                                 args.segments_run, args.resume_after)  # fmt: skip
+    print_json(asyncio.run(figures))
     return ExitCode.OK
 
 

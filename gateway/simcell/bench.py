@@ -51,6 +51,8 @@ DAEMON_READY_TIMEOUT_S = 30.0  # both links and the I/O module up, on a loaded m
 LONG_SEGMENT_MM = 0.0009
 LONG_SEGMENT_DEG = 0.00012
 LONG_SEGMENTS_RUN = 200
+# The workspace run the daemon resumes is stopped after this many segments.
+RESUME_AFTER_SEGMENTS = 20
 LAG_SAMPLE_S = 0.1
 
 
@@ -365,7 +367,9 @@ async def _recover(cfg: CellConfig) -> None:
 
 
 async def bench_daemon(seconds: float, long_segment_mm: float = LONG_SEGMENT_MM,
-                       resume_segment_deg: float = 0.7) -> dict[str, Any]:  # fmt: skip
+                       resume_segment_deg: float = 0.7,
+                       segments_run: int = LONG_SEGMENTS_RUN,
+                       resume_after: int = RESUME_AFTER_SEGMENTS) -> dict[str, Any]:  # fmt: skip
     """`cellsync serve` connected to a simulated cell (a child process each) for
     ``seconds``: start-up to READY=1, then its resident memory and its CPU while idle.
     Then SIGTERM to exit, with every controller answering and with one that is connected
@@ -380,8 +384,8 @@ async def bench_daemon(seconds: float, long_segment_mm: float = LONG_SEGMENT_MM,
         "idle_cpu_percent": round(100.0 * (cpu1 - cpu0) / (w1 - w0), 2), "seconds": seconds,
         "stop_s_all_answering": round(await _stop_time(silent=None), 3),
         "stop_s": round(await _stop_time(silent="r2"), 3),
-        **_worst_lag(await _long_carry(long_segment_mm),
-                     await _workspace_resume(resume_segment_deg)),
+        **_worst_lag(await _long_carry(long_segment_mm, segments_run),
+                     await _workspace_resume(resume_segment_deg, resume_after)),
     }  # fmt: skip
 
 
@@ -395,12 +399,12 @@ def _worst_lag(*parts: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-# The workspace run the daemon resumes is stopped after this many segments.
-RESUME_AFTER_SEGMENTS = 20
 PING_PERIOD_S = 0.05
 
 
-async def _workspace_resume(segment_deg: float) -> dict[str, Any]:
+async def _workspace_resume(
+    segment_deg: float, resume_after: int = RESUME_AFTER_SEGMENTS
+) -> dict[str, Any]:
     """The daemon runs a workspace task of 1,000+ segments a robot, stops it, and resumes
     it (a new conflict map for the rest of both paths) while a client pings it every 50 ms:
     the longest round trip a ping saw (``resume_ping_ms_max``) beside the daemon's own
@@ -439,7 +443,7 @@ async def _workspace_resume(segment_deg: float) -> dict[str, Any]:
                         return
 
         first = (await call(ep, "run_workspace", {"task": task}, timeout=300))["run"]
-        await until_stopped(first, RESUME_AFTER_SEGMENTS)
+        await until_stopped(first, resume_after)
         try:
             async with _pinged(proc.runtime, PING_PERIOD_S) as pings:
                 t0 = time.perf_counter()
@@ -457,11 +461,12 @@ async def _workspace_resume(segment_deg: float) -> dict[str, Any]:
             "loop_lag_ms_max": round(lag, 2), "links_dropped": dropped}  # fmt: skip
 
 
-async def _long_carry(segment_mm: float) -> dict[str, Any]:
+async def _long_carry(segment_mm: float, segments_run: int = LONG_SEGMENTS_RUN) -> dict[str, Any]:
     """The daemon plans, validates and starts a carry of about 300,000 segments (the demo's
     bar, finely cut; ``segment_mm`` coarser cuts it into fewer) while a client pings it every
-    100 ms (``ping_ms_max``, beside the daemon's own probe); then it is stopped at a
-    boundary. ``links_dropped``: sessions the controllers' read timeouts ended meanwhile."""
+    100 ms (``ping_ms_max``, beside the daemon's own probe); then, ``segments_run`` segments
+    in, it is stopped at a boundary (``ended``: how the run ended). ``links_dropped``:
+    sessions the controllers' read timeouts ended meanwhile."""
     from gateway.daemon.client import Endpoint, call, events
 
     scale = segment_mm / LONG_SEGMENT_MM
@@ -479,7 +484,7 @@ async def _long_carry(segment_mm: float) -> dict[str, Any]:
                 t0 = time.perf_counter()
                 run = (await call(ep, "run_carry", {"move": move}, timeout=300))["run"]
                 started_s = time.perf_counter() - t0
-                segments, done = 0, 0
+                segments, done, ended = 0, 0, "running"
                 async with asyncio.timeout(120):
                     async for event in stream:
                         if event.get("run") != run:
@@ -488,16 +493,18 @@ async def _long_carry(segment_mm: float) -> dict[str, Any]:
                             segments = int(event["of"])
                         elif event["event"] == "run.segment":
                             done = int(event["done"])
-                            if done >= LONG_SEGMENTS_RUN:
+                            if done >= segments_run:
                                 await call(ep, "run_stop")
                         elif event["event"] in ("run.stopped", "run.fault", "run.done"):
+                            ended = event["event"].removeprefix("run.")
                             break
         finally:
             await stream.aclose()
         lag = max(pings["lag_ms_max"], float((await call(ep, "ping"))["loop_lag_ms_max"]))
         dropped = await _sessions(ep) - before
     return {"long_carry": {"segments": segments, "run_started_s": round(started_s, 3),
-                           "segments_run": done, "ping_ms_max": pings["rtt_ms_max"],
+                           "segments_run": done, "ended": ended,
+                           "ping_ms_max": pings["rtt_ms_max"],
                            "pings": pings["pings"]},
             "loop_lag_ms_max": round(lag, 2),
             "links_dropped": dropped}  # fmt: skip
