@@ -17,7 +17,7 @@ from typing import Any
 from sim_controller.vplus import facts, library
 from sim_controller.vplus import syntax as s
 from sim_controller.vplus.errors import VplusLoadError, VplusRuntimeError
-from sim_controller.vplus.machine import Code, Frame, Machine, Ref
+from sim_controller.vplus.machine import Code, Frame, Ref
 from sim_controller.vplus.ops import Ev, Op
 from sim_controller.vplus.values import PPoint, Trans, boolean, checked_string, single, truth
 
@@ -54,13 +54,12 @@ def _double(name: str, v: Any) -> Any:
 class Scope:
     """Where a program's names live."""
 
-    def __init__(self, machine: Machine, prog: s.Program) -> None:
-        self.machine = machine
+    def __init__(self, double_globals: frozenset[str], prog: s.Program) -> None:
         self.auto: set[str] = {p.var.name for p in prog.params}
         self.params = set(self.auto)
         self.local: set[str] = set()
         # names declared DOUBLE: reals kept in double precision, not single [UG p.100]
-        self.doubles: set[str] = set(machine.double_globals)
+        self.doubles: set[str] = set(double_globals)
         for st in s.walk(prog.body):
             if isinstance(st, s.Decl):
                 names = {v.name for v, _ in st.items}
@@ -76,8 +75,11 @@ class Scope:
             return _frame_vars
         if name in self.local:
             return _frame_locals
-        g = self.machine.globals
-        return lambda f: g
+        return _machine_globals
+
+
+def _machine_globals(f: Frame) -> dict[str, Any]:
+    return f.task.machine.globals
 
 
 def _frame_vars(f: Frame) -> dict[str, Any]:
@@ -89,11 +91,10 @@ def _frame_locals(f: Frame) -> dict[str, Any]:
 
 
 class Compiler:
-    def __init__(self, machine: Machine, prog: s.Program) -> None:
+    def __init__(self, double_globals: frozenset[str], prog: s.Program) -> None:
         self.lib = library
-        self.machine = machine
         self.prog = prog
-        self.scope = Scope(machine, prog)
+        self.scope = Scope(double_globals, prog)
         self.code = Code(prog.name, prog.file, prog.params)
         self.labels: dict[int, int] = {}
         # (op index, label, line, the op that jumps to the label's index)
@@ -259,12 +260,11 @@ class Compiler:
             self.patch(at, _jump(self.here()))
 
     def st_CallStmt(self, st: s.CallStmt) -> None:
-        machine = self.machine
         name = st.program
         passers = [self.passer(a) for a in st.args]
 
         def op(f: Frame) -> None:
-            code = machine.programs.get(name)
+            code = f.task.machine.programs.get(name)
             if code is None:
                 raise VplusRuntimeError(facts.UNKNOWN_INSTRUCTION, f"*Program not found* {name}")
             args = tuple(p(f) if p is not None else None for p in passers)
@@ -411,18 +411,24 @@ class Compiler:
         key = self.key(target.index)
         vname = target.var.name
         if self._is_global(vname):
-            readers = self.machine.array_readers.setdefault(vname, set())
+            one = self.expr(target.index[0]) if len(target.index) == 1 else None
 
             def set_global_el(f: Frame, v: Any) -> None:
-                arr = array(f, True)
-                k = key(f)
-                if k not in arr and readers - {f.task.number}:
-                    # "extending a global array from one task while another task reads it
-                    # can crash the system" [UG p.105]: the simulator stops the writer
-                    raise VplusRuntimeError(
-                        facts.ARRAY_INDEX,
-                        f"*Array extended while another task uses it* {vname}[{k}]",
-                    )
+                # the common case (a global array that exists, one index) inline: a
+                # controller's start sizes six 2,000-point arrays element by element
+                arr = f.task.machine.globals.get(vname)
+                if arr.__class__ is not dict:
+                    arr = array(f, True)  # made, found through a reference, or an error
+                k = _index(one(f)) if one is not None else key(f)
+                if k not in arr:
+                    readers = f.task.machine.array_readers.get(vname)
+                    if readers and (len(readers) > 1 or f.task.number not in readers):
+                        # "extending a global array from one task while another task reads
+                        # it can crash the system" [UG p.105]: the simulator stops the writer
+                        raise VplusRuntimeError(
+                            facts.ARRAY_INDEX,
+                            f"*Array extended while another task uses it* {vname}[{k}]",
+                        )
                 arr[k] = coerce(vname, v)
 
             return set_global_el
@@ -499,13 +505,14 @@ class Compiler:
         array = self.array(e.var)
         key = self.key(e.index)
         name = e.var.name
-        # a global array's readers, for the extension check in store()
-        readers = (
-            self.machine.array_readers.setdefault(name, set()) if self._is_global(name) else None
-        )
+        # a global array's readers (each machine's own), for the extension check in store()
+        is_global = self._is_global(name)
 
         def read(f: Frame) -> Any:
-            if readers is not None:
+            if is_global:
+                readers = f.task.machine.array_readers.get(name)
+                if readers is None:
+                    readers = f.task.machine.array_readers[name] = set()
                 readers.add(f.task.number)
             k = key(f)
             try:
@@ -720,5 +727,7 @@ _FAST: dict[str, Callable[[float, float], float]] = {
 }
 
 
-def compile_program(machine: Machine, prog: s.Program) -> Code:
-    return Compiler(machine, prog).compile()
+def compile_program(double_globals: frozenset[str], prog: s.Program) -> Code:
+    """``prog`` compiled: code that finds its machine through each frame's task (never
+    bound to one), so that every machine loading the same programs can share it."""
+    return Compiler(double_globals, prog).compile()

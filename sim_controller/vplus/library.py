@@ -101,11 +101,11 @@ def _need(c: Builder, st: s.Instr, ok: bool, what: str) -> None:
 
 def i_wait(c: Builder, st: s.Instr) -> Op:
     terms = _terms(st)
-    m = c.machine
     if not terms:
         # "A WAIT program instruction with no argument suspends a task until the start
         # of the next major cycle (slice 0)." [UG p.50]
         def bare(f: Frame) -> Block:
+            m = f.task.machine
             return Block(until=m.next_cycle(m.now), retry=False)
 
         return bare
@@ -116,6 +116,7 @@ def i_wait(c: Builder, st: s.Instr) -> Op:
     def until(f: Frame) -> Block | None:
         if truth(cond(f)):
             return None
+        m = f.task.machine
         return Block(until=m.now + m.slice, retry=True)
 
     return until
@@ -126,10 +127,10 @@ def i_wait_event(c: Builder, st: s.Instr) -> Op:
     timeout_item = items[1]
     timeout = c.expr(timeout_item.terms[0]) if timeout_item and timeout_item.terms else None
     h = c.hidden()
-    m = c.machine
 
     def op(f: Frame) -> Block | None:
         task = f.task
+        m = task.machine
         if task.events:
             if not m.readings.event_persists:  # else it stays set until a CLEAR.EVENT
                 task.events = 0
@@ -234,12 +235,11 @@ def i_halt(c: Builder, st: s.Instr) -> Op:
 
 
 def i_release(c: Builder, st: s.Instr) -> Op:
-    m = c.machine
-
     def op(f: Frame) -> Block | None:
         # RELEASE to anyone [UG p.50]: another task that is ready runs now (this one gets
         # the CPU again in a later slice); with none ready this task goes on
         me = f.task
+        m = me.machine
         if any(t is not me and t.state is TaskState.READY and not t.suspended for t in m.tasks):
             return Block(until=m.now + m.slice, retry=False)
         return None

@@ -7,13 +7,14 @@ twice, or a GOTO to a missing label, is refused too.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 from sim_controller.vplus import syntax as s
 from sim_controller.vplus.compiler import compile_program
 from sim_controller.vplus.errors import VplusLoadError
-from sim_controller.vplus.machine import Machine
+from sim_controller.vplus.machine import Code, Machine
 
 # V+ reserved words: its instruction, function and keyword names cannot name variables
 # [UG p.99]. This is the part of the list that programs are likely to collide with (from
@@ -60,8 +61,33 @@ def reserved_problems(prog: s.Program) -> Iterator[tuple[int, str]]:
             yield line, f"'{name}' is a reserved word and cannot name a variable"
 
 
+# Compiled program sets by the modules they came from (held here, so that their ids stay
+# theirs): a simulated cell starts controllers on the same programs again and again, and
+# compiling them costs some 30 ms a controller. The code is shared: it finds its machine
+# through each frame's task (compiler.compile_program).
+_COMPILED: OrderedDict[tuple[int, ...], tuple[tuple[s.Module, ...], frozenset[str],
+                                              dict[str, Code]]] = OrderedDict()  # fmt: skip
+COMPILED_SETS_KEPT = 16  # a test session's few distinct configurations, and then some
+
+
 def load(machine: Machine, modules: Iterable[s.Module]) -> None:
     """Compile every program of ``modules`` into ``machine``; refuse the lot on a problem."""
+    mods = tuple(modules)
+    key = tuple(id(mod) for mod in mods)
+    hit = _COMPILED.get(key)
+    if hit is None:
+        doubles, compiled = _compile(mods)
+        _COMPILED[key] = (mods, doubles, compiled)
+        while len(_COMPILED) > COMPILED_SETS_KEPT:
+            _COMPILED.popitem(last=False)
+    else:
+        _COMPILED.move_to_end(key)
+        _, doubles, compiled = hit
+    machine.double_globals |= doubles
+    machine.programs.update(compiled)
+
+
+def _compile(modules: tuple[s.Module, ...]) -> tuple[frozenset[str], dict[str, Code]]:
     programs: dict[str, s.Program] = {}
     for mod in modules:
         for prog in mod.programs:
@@ -75,9 +101,10 @@ def load(machine: Machine, modules: Iterable[s.Module]) -> None:
             for line, problem in reserved_problems(prog):
                 raise VplusLoadError(prog.file, line, problem)
             programs[prog.name] = prog
+    doubles: set[str] = set()
     for prog in programs.values():  # a GLOBAL DOUBLE is double in every program
         for st in s.walk(prog.body):
             if isinstance(st, s.Decl) and st.scope == "global" and st.type == "double":
-                machine.double_globals |= {v.name for v, _ in st.items}
-    for name, prog in programs.items():
-        machine.programs[name] = compile_program(machine, prog)
+                doubles |= {v.name for v, _ in st.items}
+    frozen = frozenset(doubles)
+    return frozen, {name: compile_program(frozen, prog) for name, prog in programs.items()}

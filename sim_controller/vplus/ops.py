@@ -11,14 +11,13 @@ from collections.abc import Callable
 from typing import Any, Protocol
 
 from sim_controller.vplus import syntax as s
-from sim_controller.vplus.machine import Block, Frame, Machine, Ref
+from sim_controller.vplus.machine import Block, Frame, Ref
 
 Ev = Callable[[Frame], Any]
 Op = Callable[[Frame], Block | None]
 
 
 class Builder(Protocol):
-    machine: Machine
     prog: s.Program
 
     def expr(self, e: s.Expr | s.Format | None) -> Ev: ...
