@@ -12,9 +12,11 @@ import os
 import re
 import subprocess
 import sys
+import tempfile
 import tomllib
 from collections.abc import Callable
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import tomli_w
@@ -62,9 +64,19 @@ def on_virtual_clock() -> bool:
     return isinstance(asyncio.get_running_loop(), VirtualLoop)
 
 
+# Where the children the tests start (the CLI, the daemon, the simulator: some 300 a run)
+# keep their bytecode: each would otherwise compile every module it imports again where
+# PYTHONDONTWRITEBYTECODE is set (common in containers), a quarter of the suite's CPU.
+# Outside the checkout, so that the tests write nothing into it; kept between runs.
+CHILD_PYCACHE = Path(tempfile.gettempdir()) / f"cellsync-tests-pycache-{os.getuid()}"
+
+
 def env(extra: dict[str, str] | None = None) -> dict[str, str]:
-    """The environment of a child: this one's (the session mark too), unbuffered."""
-    return {**os.environ, "PYTHONUNBUFFERED": "1", **(extra or {})}
+    """The environment of a child: this one's (the session mark too), unbuffered, its
+    bytecode cached (CHILD_PYCACHE)."""
+    own = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    return {**own, "PYTHONUNBUFFERED": "1", "PYTHONPYCACHEPREFIX": str(CHILD_PYCACHE),
+            **(extra or {})}  # fmt: skip
 
 
 def cellsync(*args: str, timeout: float = 60, extra_env: dict[str, str] | None = None,
