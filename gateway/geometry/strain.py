@@ -89,19 +89,53 @@ def lockstep_starts(durations: Array, skews: Array) -> Array:
     return out
 
 
+def lockstep_strain(
+    points: Array, durations: Array, pair_lengths: dict[tuple[int, int], float], skews: Array
+) -> Array:
+    """(n,) what segment_strain gives for ``lockstep_starts(durations, skews)``, without the
+    search for each sample's segment (what a plan's prediction costs: bench plan).
+
+    In a lockstep run robot i starts segment k ``lag_i`` after the segment's first start
+    and every robot has ended k-1 by then, so inside k's window (its first start to its
+    last end, ``lag_max + d_k`` long) each robot is on segment k: at its start point until
+    it starts, at its end point once it has ended. At the window's fraction f robot i is
+    at the fraction ``tau = (f (lag_max + d_k) - lag_i) / d_k`` of its segment (clipped to
+    0..1 by the profile): the same samples as segment_strain, no absolute time needed."""
+    n = durations.shape[0]
+    if n == 0:
+        return np.zeros(0)
+    lag = np.asarray(skews, dtype=float) - float(np.min(skews))
+    frac = np.linspace(0.0, 1.0, SAMPLES_PER_SEGMENT)
+    worst = np.zeros(n)
+    for k in range(0, n, CHUNK):  # bounded memory, as segment_strain
+        sl = slice(k, min(k + CHUNK, n))
+        d = durations[sl][:, None]
+        window = frac[None, :] * (lag.max() + d)  # (m, samples), from the first start
+        at = []  # each robot's x and y at each sample, (m, samples) each
+        for i in range(points.shape[0]):
+            a = points[i, sl]
+            step = points[i, sl.start + 1 : sl.stop + 1] - a
+            s = progress((window - lag[i]) / d)
+            at.append((a[:, 0:1] + s * step[:, 0:1], a[:, 1:2] + s * step[:, 1:2]))
+        part = worst[sl]
+        for (ia, ib), length in pair_lengths.items():
+            gap = np.hypot(at[ia][0] - at[ib][0], at[ia][1] - at[ib][1])
+            gap -= length
+            np.maximum(part, np.abs(gap, out=gap).max(axis=1), out=part)
+    return worst
+
+
 def expected_strain(
     points: Array, durations: Array, pair_lengths: dict[tuple[int, int], float], skew_s: float
 ) -> float:
     """The worst strain of a plan whose robots start each segment up to ``skew_s`` apart:
     each robot in turn late by the skew (the others on time)."""
     r = points.shape[0]
-    worst = float(segment_strain(points, lockstep_starts(durations, np.zeros(r)),
-                                 durations, pair_lengths).max(initial=0.0))  # fmt: skip
+    cases = [np.zeros(r)]
     if skew_s > 0:
         for i in range(r):
             skews = np.zeros(r)
             skews[i] = skew_s
-            starts = lockstep_starts(durations, skews)
-            worst = max(worst, float(segment_strain(points, starts, durations,
-                                                    pair_lengths).max(initial=0.0)))  # fmt: skip
-    return worst
+            cases.append(skews)
+    return max(float(lockstep_strain(points, durations, pair_lengths, skews).max(initial=0.0))
+               for skews in cases)  # fmt: skip

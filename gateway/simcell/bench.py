@@ -213,12 +213,36 @@ def bench_plan(cell: CellConfig, segments: int, repeat: int) -> dict[str, Any]:
         result = planner.plan(cell, req)
         times.append(time.perf_counter() - t0)
     p50 = float(np.median(times))
+    ref = _reference_ms(cell, result, repeat)
     return {
         "segments": result.segments, "robots": len(result.robots), "repeat": repeat,
         "plan_ms_p50": round(p50 * 1000, 2), "plan_ms_max": round(max(times) * 1000, 2),
+        "reference_ms_p50": round(ref, 2), "plan_vs_reference": round(p50 * 1000 / ref, 2),
         "segments_per_s": round(result.segments / p50),
         "linkage_error_mm_max": round(result.linkage_error_mm, 6),
     }  # fmt: skip
+
+
+def _reference_ms(cell: CellConfig, result: Any, repeat: int) -> float:
+    """The floor a plan is compared with (p50, ms): the same points, given in the cell
+    frame, through a plain vectorised IK and FK of every robot, checked against the
+    joint limits only."""
+    from gateway.geometry.frames import to_cell, to_robot
+    from gateway.geometry.kinematics import ScaraModel, forward, inverse_unchecked
+
+    robots = [(cell.robot(rp.robot), rp) for rp in result.robots]
+    work = [(ScaraModel.from_config(r.kinematics), r.base, to_cell(r.base, rp.points), rp.lefty)
+            for r, rp in robots]  # fmt: skip
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for model, base, poses, lefty in work:
+            q, _, ok = inverse_unchecked(model, to_robot(base, poses), lefty)
+            forward(model, q)
+            if not ok.all():
+                raise CellsyncError("the reference found a point the plan reached out of reach")
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times)) * 1000.0
 
 
 CARRY_KEYS = ("segments", "skew_ms_p50", "skew_ms_p99", "gap_ms_p50", "gap_ms_p99",

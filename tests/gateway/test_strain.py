@@ -105,3 +105,26 @@ def test_a_plan_that_no_useful_speed_can_keep_within_tolerance_says_so() -> None
     slow_scan = sim_config(scan_s=0.5, go_kind=GoKind.REGULAR)  # half a second of skew
     with pytest.raises(PlanError, match=r"no useful speed keeps the object's strain within"):
         plan(slow_scan, movefile.loads(MOVE))
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_a_lockstep_plans_strain_in_closed_form_is_the_sampled_models(seed: int) -> None:
+    """The planner's prediction (lockstep_strain: each robot on its own segment inside the
+    segment's window, no search) against the general model the runs are measured with
+    (segment_strain over lockstep_starts): random plans of two or three robots, random
+    durations (some shorter than the skews), random skews, some robots on time; equal to
+    1e-6 mm for every segment. Also across a chunk boundary."""
+    rng = np.random.default_rng(seed)
+    n = 9000 if seed == 0 else int(rng.integers(1, 400))  # seed 0: more than one CHUNK
+    robots = 2 + seed % 2
+    pts = np.cumsum(rng.normal(0.0, 3.0, (robots, n + 1, 2)), axis=1)
+    pts += rng.normal(0.0, 300.0, (robots, 1, 2))
+    durations = rng.uniform(0.002, 0.4, n)
+    pairs = {(a, b): float(np.linalg.norm(pts[a, 0] - pts[b, 0]) + rng.normal(0.0, 0.5))
+             for a in range(robots) for b in range(a + 1, robots)}  # fmt: skip
+    for skews in (np.zeros(robots), rng.uniform(0.0, 0.03, robots) * (rng.random(robots) < 0.7)):
+        sampled = strain.segment_strain(pts, strain.lockstep_starts(durations, skews),
+                                        durations, pairs)  # fmt: skip
+        closed = strain.lockstep_strain(pts, durations, pairs, skews)
+        assert closed.shape == (n,)
+        assert np.abs(closed - sampled).max() <= 1e-6
