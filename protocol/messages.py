@@ -12,6 +12,7 @@ fields whose names end in ``_ms``).
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum, IntEnum, IntFlag, StrEnum
 from typing import Any, ClassVar
@@ -129,21 +130,37 @@ class Message:
     SENDER: ClassVar[Role]
 
     def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):  # type: ignore[arg-type]
-            kind: FieldKind = f.metadata["kind"]
-            value = getattr(self, f.name)
+        for name, kind, on_grid in _field_checks(type(self)):
+            value = getattr(self, name)
             if isinstance(value, Enum):
                 value = value.value
             try:
                 kind.check(value)
             except ValueError as exc:
-                raise ProtocolError(f"{self.VERB} field {f.name}: {exc}") from None
-            if isinstance(kind, Real):  # held as the wire carries it: what is built is sent
-                object.__setattr__(self, f.name, kind.on_grid(value))
+                raise ProtocolError(f"{self.VERB} field {name}: {exc}") from None
+            if on_grid is not None:  # a real, held as the wire carries it: what is built is sent
+                object.__setattr__(self, name, on_grid(value))
         self.check()
 
     def check(self) -> None:
         """Checks between fields; raise ProtocolError. Fields are already valid."""
+
+
+_Check = tuple[str, FieldKind, Callable[[Any], Any] | None]
+_FIELD_CHECKS: dict[type[Message], tuple[_Check, ...]] = {}
+
+
+def _field_checks(cls: type[Message]) -> tuple[_Check, ...]:
+    """Each field of a message class: its name, its kind, and for a real the rounding that
+    keeps it on the wire's grid. Found once per class: every message built (a heartbeat's
+    PING, each point of a download) looks them up."""
+    found = _FIELD_CHECKS.get(cls)
+    if found is None:
+        kinds = [(f.name, f.metadata["kind"]) for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
+        found = _FIELD_CHECKS[cls] = tuple(
+            (name, kind, kind.on_grid if isinstance(kind, Real) else None) for name, kind in kinds
+        )
+    return found
 
 
 # --------------------------------------------------------------------------- gateway ->
