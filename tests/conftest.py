@@ -4,6 +4,7 @@ no process a test started outlives the suite."""
 from __future__ import annotations
 
 import asyncio
+import gc
 import os
 import uuid
 from collections.abc import AsyncIterator, Iterator
@@ -54,6 +55,23 @@ def pytest_asyncio_loop_factories(config: pytest.Config, item: pytest.Item) -> d
     ):
         return {"real": asyncio.new_event_loop}
     return {"virtual": virtual.new_loop}
+
+
+@pytest.fixture(autouse=True)
+def real_time_peers_not_stalled_by_the_collector(request: pytest.FixtureRequest) -> Iterator[None]:
+    """A ``realtime`` test's in-process peers (a simulated cell, a module) run on the wall
+    clock: what the worker holds when it starts (modules, the compiled V+ programs the
+    earlier tests left cached) is kept out of the collector's sight meanwhile, so that a
+    full collection (100 ms and more over a simulated cell) does not stall them past the
+    deadlines the gateway keeps. Given back to the collector after the test."""
+    if request.node.get_closest_marker("realtime") is None:
+        yield
+        return
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 
 def marked_processes(mark: str) -> list[tuple[int, str]]:

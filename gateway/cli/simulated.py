@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import gc
 import signal
 from typing import Any
 
@@ -209,6 +210,11 @@ def _sim(args: argparse.Namespace) -> int:
             else:
                 for line in cell.describe():
                     print(line, flush=True)
+            # The cell as built (its compiled V+ programs: closures by the ten thousand)
+            # lives as long as the process: out of the collector's sight, a full
+            # collection no longer stops the simulated controllers and the module for
+            # 100 ms and more, past a real module's 50 ms deadline.
+            gc.freeze()
             await stop.wait()
 
     with contextlib.suppress(KeyboardInterrupt):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import json
 import shutil
 import socket
@@ -76,9 +77,15 @@ async def serving(tmp_path: Path, extra: str = "") -> AsyncIterator[Served]:
                 stdout=out.fileno(), extra_env={"NOTIFY_SOCKET": str(tmp_path / "notify")},
             )  # fmt: skip
         s = Served(sim, proc, notify, runtime, tmp_path / "state", log)
+        # The simulated cell runs on real time in this process: what exists now (its
+        # compiled programs, the collected tests) kept out of the collector's sight, so
+        # that a full collection (over 100 ms here) does not stall the controllers and
+        # the module the daemon is timing; given back to it after the test.
+        gc.freeze()
         try:
             yield s
         finally:
+            gc.unfreeze()
             # s.proc, not proc: a test may have replaced the daemon (a restart)
             if s.proc.returncode is None:
                 s.proc.kill()
