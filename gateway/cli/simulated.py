@@ -102,18 +102,18 @@ def register(cmds: Commands) -> None:
     b_daemon = bench.command("daemon", _bench_daemon, "the daemon's start-up, memory, idle CPU "
                              "and stop time", json_help)  # fmt: skip
     b_daemon.add_argument("--seconds", type=float, default=30.0)
-    b_daemon.add_argument("--long-segment-mm", type=float, default=0.0009,
-                          help="the long carry's segment length (default 0.0009: about "
-                          "300,000 segments)")  # fmt: skip
-    b_daemon.add_argument("--resume-segment-deg", type=float, default=0.7,
-                          help="the resumed workspace task's max_segment_deg (default 0.7: "
-                          "about 1,000 segments a robot)")  # fmt: skip
-    b_daemon.add_argument("--segments-run", type=int, default=200,
-                          help="segments the long carry runs before it is stopped "
-                          "(default 200)")  # fmt: skip
-    b_daemon.add_argument("--resume-after", type=int, default=20,
-                          help="segments the workspace run runs before it is stopped and "
-                          "resumed (default 20)")  # fmt: skip
+    for flag, kind, default, what in (
+        ("--long-segment-mm", float, 0.0009,
+         "the long carry's segment length (default 0.0009: about 300,000 segments)"),
+        ("--resume-segment-deg", float, 0.7,
+         "the resumed workspace task's max_segment_deg (default 0.7: about 1,000 segments "
+         "a robot)"),
+        ("--segments-run", int, 200,
+         "segments the long carry runs before it is stopped (default 200)"),
+        ("--resume-after", int, 20,
+         "segments the workspace run runs before it is stopped and resumed (default 20)"),
+    ):  # fmt: skip
+        b_daemon.add_argument(flag, type=kind, default=default, help=what)
     geo_help = "segment-to-segment distance against coal on adversarial pairs"
     b_geo = bench.command("geometry", _bench_geometry, geo_help, json_help)
     b_geo.add_argument("--pairs", type=int, default=100_000, help="segment pairs (default 100,000)")
