@@ -157,7 +157,6 @@ class Runs:
         return await self._accepted(self._workspace_request(params))
 
     async def _workspace_request(self, params: dict[str, Any]) -> dict[str, Any]:
-
         text = _text(params, "task", "the task file's text")
         try:  # validated completely (reachability, a schedule, the buffer) off the loop
             plan = await asyncio.to_thread(
@@ -175,7 +174,6 @@ class Runs:
         return await self._accepted(self._approach_request(params))
 
     async def _approach_request(self, params: dict[str, Any]) -> dict[str, Any]:
-
         text = _text(params, "file", "the task or move file's text")
         try:
             start = await asyncio.to_thread(start_joints, self.cfg, text, "<file>")
@@ -205,7 +203,6 @@ class Runs:
 
     async def _carry(self, params: dict[str, Any], start: Callable[[Any], Awaitable[Any]],
                      started_by: str = "run") -> dict[str, Any]:  # fmt: skip
-
         mode = params.get("mode", CarryMode.LOCKSTEP)
         block = params.get("block", 20)
         most = codec.field_kinds(m.Arm)["block"].hi  # type: ignore[attr-defined]
@@ -240,7 +237,6 @@ class Runs:
         return await self._launch(started_by, build, self._run_workspace)
 
     async def _workspace_resume(self, run_id: int) -> dict[str, Any]:
-
         async def build(journal: Journal, emit: Callable[[dict[str, Any]], None],
                         who: str) -> Any:  # fmt: skip
             return await resumed_run(self.cfg, self.cell_text, journal, run_id, self.cell,
