@@ -12,14 +12,19 @@ from enum import StrEnum
 from protocol.errors import CellsyncError
 
 
-class ConfigError(CellsyncError):
-    """A configuration file is not valid. ``problems`` lists every one, each naming its key."""
+class LocatedError(CellsyncError):
+    """A file with problems: ``source`` names the file, ``problems`` lists every one, each
+    naming its key (a cell file, a move file, a task file)."""
 
     def __init__(self, source: str, problems: list[str]) -> None:
         self.source = source
         self.problems = problems
         lines = "\n".join(f"  - {p}" for p in problems)
         super().__init__(f"{source}: {len(problems)} problem(s)\n{lines}")
+
+
+class ConfigError(LocatedError):
+    """A configuration file is not valid."""
 
 
 class ApiCode(StrEnum):

@@ -10,6 +10,8 @@ from typing import Any, TextIO
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+from gateway.run.vocabulary import CarryMode, RunEvent
+
 
 class JsonEvents:
     def __init__(self, out: TextIO | None = None) -> None:
@@ -45,7 +47,7 @@ class ProgressBar:
 
     def __call__(self, event: dict[str, Any]) -> None:
         kind = event.get("event")
-        if kind == "start":
+        if kind == RunEvent.START:
             self.task = self.progress.add_task(
                 f"run {event['run']} ({event['mode']})",
                 total=event["segments"],
@@ -54,27 +56,27 @@ class ProgressBar:
                 strain="-",
                 pauses=0,
             )
-        elif kind == "segment" and self.task is not None:
+        elif kind == RunEvent.SEGMENT and self.task is not None:
             skew, strain = event.get("skew_ms"), event.get("strain_mm")
             self.progress.update(
                 self.task, completed=event["done"], rate=event.get("rate") or "-",
                 skew="-" if skew is None else skew, strain="-" if strain is None else strain,
                 pauses=event.get("pauses", 0),
             )  # fmt: skip
-        elif kind == "fault":
+        elif kind == RunEvent.FAULT:
             self.console.print(f"[bold red]FAULT[/] run {event['run']}: {event['reason']}")
-        elif kind in ("stopped", "aborted"):
+        elif kind in (RunEvent.STOPPED, RunEvent.ABORTED):
             self.console.print(
-                f"[bold yellow]{kind.upper()}[/] run {event['run']}: {event['reason']}; "
+                f"[bold yellow]{str(kind).upper()}[/] run {event['run']}: {event['reason']}; "
                 f"`cellsync run resume {event['run']}` goes on from there"
             )
-        elif kind == "done" and event.get("mode") == "workspace":
+        elif kind == RunEvent.DONE and event.get("mode") == CarryMode.WORKSPACE:
             self.console.print(
                 f"run {event['run']} done: {event.get('total_s')} s (each robot alone "
                 f"{event.get('alone_s')} s), {event.get('grants')} grants, "
                 f"{event.get('retreats')} retreats, {event.get('overtakes')} overtakes"
             )
-        elif kind == "done":
+        elif kind == RunEvent.DONE:
             self.console.print(
                 f"run {event['run']} done: skew p99 {event.get('skew_ms_p99')} ms, gap p99 "
                 f"{event.get('gap_ms_p99')} ms, strain p99 {event.get('strain_mm_p99')} mm "

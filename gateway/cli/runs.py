@@ -15,7 +15,7 @@ from gateway.cli.args import Commands, config_arg, daemon_args, file_arg, state_
 from gateway.cli.connect import ask, daemon_running, endpoint_or_fail, follow
 from gateway.cli.output import ExitCode, fail, print_json, print_record
 from gateway.errors import ApiCode
-from gateway.run.vocabulary import CARRY_MODES, CarryMode
+from gateway.run.vocabulary import CARRY_MODES, CarryMode, Outcome, RunKind
 from protocol.errors import CellsyncError
 
 MODES = [str(mode) for mode in CARRY_MODES]  # a workspace run has none
@@ -146,7 +146,7 @@ def _standalone_workspace(args: argparse.Namespace, cfg: Any, build: Any) -> int
     finally:
         with contextlib.suppress(JournalFailed):
             journal.close()
-    if result.outcome.value != "done":
+    if result.outcome is not Outcome.DONE:
         return fail(args, ApiCode.FAULT, result.fault or "fault", run=result.run_id)
     return ExitCode.OK
 
@@ -180,7 +180,7 @@ def _standalone(args: argparse.Namespace, params: dict[str, Any]) -> int:
         journal = Journal.in_dir(args.state_dir)
     except JournalFailed as exc:
         return fail(args, ApiCode.FAILED, f"no run can start: {exc}")
-    if "run" in params and _kind(journal, params["run"]) == "workspace":
+    if "run" in params and _kind(journal, params["run"]) is RunKind.WORKSPACE:
         journal.close()
         return _resume_workspace(args, cfg, text, params["run"])
     try:
@@ -212,9 +212,9 @@ def _standalone(args: argparse.Namespace, params: dict[str, Any]) -> int:
     return ExitCode.OK
 
 
-def _kind(journal: Any, run_id: int) -> str | None:
+def _kind(journal: Any, run_id: int) -> RunKind | None:
     try:
-        return str(journal.run(run_id).kind)
+        return RunKind(journal.run(run_id).kind)
     except CellsyncError:  # no such run: the carry's resume says so
         return None
 

@@ -27,9 +27,21 @@ CONTROLLER_HELP = (
 )
 
 
+CONTROLLERS = ("vplus", "python")  # Implementation's values (test_cli checks they agree)
+
+
 def _controller_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--controller", choices=("vplus", "python"), default="vplus",
+    # The names of sim_controller's Implementation (read here without importing the
+    # simulator: every command would pay for it); each handler reads the member.
+    p.add_argument("--controller", choices=CONTROLLERS, default=CONTROLLERS[0],
                    help=CONTROLLER_HELP)  # fmt: skip
+
+
+def _controller(args: argparse.Namespace) -> Any:
+    """The --controller given, as sim_controller's Implementation member."""
+    from gateway.simcell.wiring import Implementation
+
+    return Implementation(args.controller)
 
 
 def _clock_arg(p: argparse.ArgumentParser, default: str) -> None:
@@ -146,12 +158,14 @@ def register(cmds: Commands) -> None:
 def _demo(args: argparse.Namespace) -> int:
     from gateway.simcell.clock import Clock, run_on
     from gateway.simcell.demo import run_demo
+    from gateway.simcell.wiring import Implementation
 
     cfg, text = config_mod.load_cell(args.config)
+    controller = Implementation(args.controller)
     # The cell's own clock by default: the same figures on every run, whatever the load on
     # this machine (--clock real: the machine's time, its load included).
     clock = Clock(args.clock)
-    reports, carried = run_on(clock, run_demo(cfg, text, controller=args.controller))
+    reports, carried = run_on(clock, run_demo(cfg, text, controller=controller))
     ok = all(r.connected and r.moved for r in reports) and carried.get("ok", False)
     if args.json:
         out: dict[str, Any] = {"cell": cfg.name, "ok": ok, "controller": args.controller,
@@ -160,7 +174,8 @@ def _demo(args: argparse.Namespace) -> int:
         out["carry"] = carried
         print_json(out)
     else:
-        what = "the V+ programs, interpreted" if args.controller == "vplus" else "Python model"
+        interpreted = controller is Implementation.VPLUS
+        what = "the V+ programs, interpreted" if interpreted else "Python model"
         print(
             f"cellsync demo on the simulated cell {cfg.name!r} (controllers: {what}; "
             f"{clock.value} clock)"
@@ -198,7 +213,7 @@ def _sim(args: argparse.Namespace) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
         async with SimulatedCell(
-            cfg, ephemeral=args.ephemeral, scan_s=scan, controller=args.controller
+            cfg, ephemeral=args.ephemeral, scan_s=scan, controller=_controller(args)
         ) as cell:
             if args.json:
                 live = cell.config()
@@ -306,7 +321,7 @@ def _bench_soak(args: argparse.Namespace) -> int:
         print_json({"ok": False, "error": "--runs must be at least 1, --segments at least 2"})
         return ExitCode.BAD_INPUT
     clock = Clock(args.clock)
-    result = run_on(clock, bench.bench_soak(args.runs, args.segments, args.controller))
+    result = run_on(clock, bench.bench_soak(args.runs, args.segments, _controller(args)))
     result["clock"] = clock.value
     print_json(result)
     return ExitCode.OK if result["faults"] == 0 else ExitCode.FAILED
@@ -331,7 +346,7 @@ def _bench_carry(args: argparse.Namespace) -> int:
         with _readings(args):
             result = run_on(
                 clock,
-                bench.bench_carry(cell_cfg if args.config else None, text, move, args.controller),
+                bench.bench_carry(cell_cfg if args.config else None, text, move, _controller(args)),
             )
         result["clock"] = clock.value
         result["reading"] = args.reading

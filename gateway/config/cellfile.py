@@ -28,6 +28,7 @@ from gateway.config.model import (
     SimRobot,
 )  # fmt: skip
 from gateway.config.tomlreader import Reader, read
+from protocol.messages import ArmConfig
 from protocol.vplusconfig import FAST_INPUTS, XDIO_INPUTS
 
 # V+ keeps 15 significant characters of a name; the protocol carries robot names as words.
@@ -228,7 +229,7 @@ def _robot(r: Reader, t: Any, key: str) -> RobotConfig:
         z=r.number(b, "z", f"{key}.base.z", 0.0),
         alpha=r.number(b, "alpha", f"{key}.base.alpha", 0.0, -360.0, 360.0),
     )
-    arm = r.choice(t, "arm", f"{key}.arm", ("lefty", "righty"), "lefty")
+    arm = ArmConfig(r.choice(t, "arm", f"{key}.arm", ("lefty", "righty"), "lefty").upper())
     kin = _kinematics(r, r.get(t, "kinematics", f"{key}.kinematics", {}), f"{key}.kinematics")
     body = _body(r, r.get(t, "body", f"{key}.body", {}), f"{key}.body")
     sim = _sim(r, r.get(t, "sim", f"{key}.sim", {}), f"{key}.sim", kin)

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
 
+from protocol.messages import ArmConfig
 from protocol.vplusconfig import FAST_GO_LATENCY_S
 
 
@@ -126,11 +127,16 @@ class RobotConfig:
     host: str
     port: int
     base: BasePose = field(default_factory=BasePose)
-    arm: str = "lefty"  # the arm configuration runs use: lefty or righty
+    # the arm configuration runs use (the cell file's "lefty" or "righty")
+    arm: ArmConfig = ArmConfig.LEFTY
     kinematics: Kinematics = field(default_factory=Kinematics)
     body: Body = field(default_factory=Body)
     sim: SimRobot = field(default_factory=SimRobot)
     io: RobotIo | None = None  # None: this robot has no handshake lines
+
+    @property
+    def lefty(self) -> bool:
+        return self.arm is ArmConfig.LEFTY
 
 
 @dataclass(frozen=True)

@@ -35,7 +35,7 @@ from gateway.run.carry import Carry, CarryOptions
 from gateway.run.cell import Cell
 from gateway.run.errors import CarryFault, CarryRefused
 from gateway.run.journal import Journal, JournalFailed
-from gateway.run.vocabulary import CARRY_MODES, CarryMode, Outcome, RunEvent
+from gateway.run.vocabulary import CARRY_MODES, CarryMode, Outcome, RunEvent, RunKind
 from gateway.run.workspace import WorkspaceRefused, WorkspaceRun, resumed_run
 from protocol import codec
 from protocol import messages as m
@@ -149,7 +149,7 @@ class Runs:
         except CellsyncError as exc:  # no such run, or no journal
             code = ApiCode.UNAVAILABLE if isinstance(exc, JournalFailed) else ApiCode.REFUSED
             raise ApiError(code, str(exc)) from None
-        if kind == "workspace":
+        if kind is RunKind.WORKSPACE:
             return await self._workspace_resume(run_id)
         return await self._carry(params, lambda carry: carry.resume(run_id, self.cell, self.io))
 

@@ -415,7 +415,7 @@ def _plan_at(cell: CellConfig, req: CarryRequest) -> Plan:
         xy = pv + np.einsum("nij,nj->ni", R, body[gi] - cb)
         cell_pose = np.column_stack([xy, zz + height[gi], th + psi[gi]])
         pts = to_robot(base, cell_pose)
-        lefty = robot.arm == "lefty"
+        lefty = robot.lefty
         # Straight segments as MOVES runs them: m samples inside each, plus the ends.
         frac = np.arange(1, m_sub + 1) / m_sub
         inner = pts[:-1, None, :] + frac[None, :, None] * (pts[1:] - pts[:-1])[:, None, :]

@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gateway.config import CellConfig, RobotConfig
+from gateway.errors import LocatedError
 from gateway.geometry.capsules import motion_bound
 from gateway.geometry.frames import to_robot
 from gateway.geometry.kinematics import ScaraModel, Unreachable, inverse
@@ -33,13 +34,8 @@ Array = NDArray[np.float64]
 Pose = tuple[float, float, float, float]
 
 
-class TaskError(CellsyncError):
-    """A task that cannot be planned; ``problems`` names each, with its key."""
-
-    def __init__(self, source: str, problems: list[str]) -> None:
-        self.problems = problems
-        lines = "\n".join(f"  - {p}" for p in problems)
-        super().__init__(f"{source}: {len(problems)} problem(s)\n{lines}")
+class TaskError(LocatedError):
+    """A task that cannot be planned."""
 
 
 @dataclass(frozen=True)
@@ -176,7 +172,7 @@ def plan_paths(cell: CellConfig, task: WorkspaceTask) -> tuple[RobotPath, RobotP
 MAX_PATH_SEGMENTS = 100_000
 
 
-class TooManySegments(ValueError):
+class TooManySegments(CellsyncError):
     """A path would be cut into more segments than MAX_PATH_SEGMENTS."""
 
 
@@ -184,7 +180,7 @@ def _path(robot: RobotConfig, task: WorkspaceTask, job: RobotJob) -> RobotPath:
     model = ScaraModel.from_config(robot.kinematics)
     wps = waypoints(task, job)
     cell_poses = np.array([w.pose for w in wps])
-    q_wp = inverse(model, to_robot(robot.base, cell_poses), robot.arm == "lefty")
+    q_wp = inverse(model, to_robot(robot.base, cell_poses), robot.lefty)
     legs = np.abs(np.diff(q_wp, axis=0)).max(axis=1)
     count = float(np.maximum(1, np.ceil(legs / task.settings.max_segment_deg - 1e-9)).sum())
     if count > MAX_PATH_SEGMENTS:

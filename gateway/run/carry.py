@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-from collections.abc import AsyncIterator, Awaitable, Callable, Mapping, Sequence
+from collections.abc import Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -25,7 +25,6 @@ import structlog
 from numpy.typing import NDArray
 
 from drivers.download import PointDownload, PointPath
-from drivers.errors import LinkError
 from drivers.io.base import IoBackend
 from drivers.link import ControllerLink
 from gateway.config import CellConfig
@@ -36,19 +35,20 @@ from gateway.geometry.planner import CarryRequest, Plan, PlanError, plan
 from gateway.run import clocks, metrics, recovery
 from gateway.run.cell import Cell
 from gateway.run.errors import CarryFault, CarryRefused
-from gateway.run.iomap import IoMap, make_io
-from gateway.run.journal import Journal, JournalFailed, RobotDone
+from gateway.run.iomap import IoMap
+from gateway.run.journal import Journal, RobotDone
+from gateway.run.lifecycle import ControllerRun, Ending, Figures, connected, not_ready
 from gateway.run.lockstep import LINE_LAG_S, Lockstep, LockstepFault, SegmentRecord
 from gateway.run.resume import Pose, resume_point
 from gateway.run.vocabulary import (
     CARRY_MODES,
-    SLOW_TEXT,
     CarryMode,
     DoneVia,
     EventData,
     Metrics,
     Outcome,
     RunEvent,
+    RunKind,
 )
 from protocol import messages as m
 from protocol.errors import CellsyncError
@@ -123,22 +123,11 @@ class Carry:
 
     # ---------------------------------------------------------------- entry points
 
-    @contextlib.asynccontextmanager
-    async def _connected(
-        self, cell: Cell | None, io: IoBackend | None
-    ) -> AsyncIterator[tuple[Cell, IoBackend]]:
-        """The daemon's own links and module, or fresh ones for a standalone run."""
-        if cell is not None and io is not None:
-            yield cell, io
-            return
-        async with Cell(self.cfg) as own_cell, make_io(self.cfg) as own_io:
-            yield own_cell, own_io
-
     async def run(
         self, move_text: str, cell: Cell | None = None, io: IoBackend | None = None
     ) -> CarryResult:
         req = await asyncio.to_thread(movefile.loads, move_text, "<move file>")  # off the loop
-        async with self._connected(cell, io) as (cell, io):
+        async with connected(self.cfg, cell, io) as (cell, io):
             states = await self._states(cell)
             hints = {g.robot: states[g.robot].j4 for g in req.grasps}
             the_plan = await asyncio.to_thread(self._plan, req, hints)  # off the event loop
@@ -156,7 +145,7 @@ class Carry:
         row = self.journal.run(run_id)
         if row.outcome is Outcome.DONE:
             raise CarryRefused(f"run {run_id} is done: nothing to resume")
-        if row.kind != "carry":
+        if row.kind is not RunKind.CARRY:
             raise CarryRefused(f"run {run_id} is a {row.kind} run: run its task again "
                                "(run approach brings the robots to its start)")  # fmt: skip
         if row.cell_file != self.cell_text:
@@ -164,7 +153,7 @@ class Carry:
         req = await asyncio.to_thread(movefile.loads, row.move_file,
                                       f"<move file of run {run_id}>")  # fmt: skip
         the_plan = await asyncio.to_thread(self._plan, req, row.hints)  # off the event loop
-        async with self._connected(cell, io) as (cell, io):
+        async with connected(self.cfg, cell, io) as (cell, io):
             if row.outcome is Outcome.RUNNING:
                 # The gateway died during the run and no daemon has reconciled it: first
                 # journal what the controllers completed after the journal last heard.
@@ -203,23 +192,12 @@ class Carry:
     # ---------------------------------------------------------------- checks
 
     async def _states(self, cell: Cell) -> dict[str, m.State]:
-        states = {}
-        for name, link in cell.links.items():
-            st = await link.get_state()
-            flags = st.state_flags
-            if flags & StateFlag.ESTOP:
-                raise CarryRefused(f"{name}: the e-stop is open")
-            if flags & StateFlag.FAULT:
-                raise CarryRefused(f"{name}: latched fault {st.error}: clear it (RESET) first")
-            if not flags & StateFlag.POWER:
-                raise CarryRefused(f"{name}: high power is off")
-            if flags & StateFlag.MANUAL:
-                raise CarryRefused(f"{name}: the pendant is in manual mode")
-            if flags & StateFlag.SLOW:
-                raise CarryRefused(f"{name}: {SLOW_TEXT}")
-            if flags & (StateFlag.ARMED | StateFlag.RUNNING | StateFlag.MOVING):
-                raise CarryRefused(f"{name}: busy (a run is armed or running, or it is moving)")
-            states[name] = st
+        """Every robot's STATE, each ready for a run (or the run is refused naming each
+        one that is not)."""
+        states = {name: await link.get_state() for name, link in cell.links.items()}
+        problems = [p for name, st in states.items() if (p := not_ready(name, st)) is not None]
+        if problems:
+            raise CarryRefused("; ".join(problems))
         return states
 
     def _plan(self, req: CarryRequest, hints: dict[str, float]) -> Plan:
@@ -254,27 +232,27 @@ class Carry:
     # ---------------------------------------------------------------- execution
 
     async def _execute(
-        self, cell: Cell, io: IoBackend, req: CarryRequest, the_plan: Plan, jid: int, start: int,
-        here: Mapping[str, Pose] | None = None, remaining: float = 1.0,
+        self, cell: Cell, io: IoBackend | None, req: CarryRequest, the_plan: Plan, jid: int,
+        start: int, here: Mapping[str, Pose] | None = None, remaining: float = 1.0,
     ) -> CarryResult:  # fmt: skip
         """Segments start+1 .. n. ``here``: the robots stand ``1 - remaining`` of the way
         into segment start+1, at these poses: the first segment then starts there and
         lasts the remaining part of its duration."""
+        assert io is not None  # a carry's cell has a module (checked at init)
+        assert self.cfg.io is not None
         timed = self.options.mode is CarryMode.TIMED
         block = self.options.block if timed else 1
-        ctl_run = jid % 999_999 + 1
         n = the_plan.segments - start  # segments this run executes
         durations = the_plan.durations[start:].copy()
         durations[0] *= remaining
-        units = -(-n // block)
         iomap = IoMap.from_config(self.cfg)
-        assert self.cfg.io is not None
         planned = {rp.robot: rp.points[start:].copy() for rp in the_plan.robots}
         for name, pts in planned.items():
             if here is not None:  # the first segment starts where the robots stand
                 pts[0] = np.asarray(here[name], dtype=float)
+        run = ControllerRun(self.journal, jid, self.options.mode, cell.links, self.emit)
         engine = Lockstep(
-            io, iomap, run_id=ctl_run, links=cell.links, io_timeout_s=self.cfg.io.timeout_s,
+            io, iomap, run_id=run.number, links=cell.links, io_timeout_s=self.cfg.io.timeout_s,
             poll_interval_s=self.cfg.io.poll_interval_s, line_lag_s=self.options.line_lag_s,
             block=block, planned=planned, pose_tolerance_mm=self.cfg.pose_tolerance_mm,
             scan_s=max(r.io.scan_period_s for r in self.cfg.robots if r.io is not None),
@@ -282,136 +260,123 @@ class Carry:
         engine.last_segment = n
         # the cell-frame track of every point: hundreds of thousands in a long carry, off the loop
         self._track = await asyncio.to_thread(_Track.of, self.cfg, iomap.robots, planned, durations)
-        self.journal.set_controller_run(jid, ctl_run)
-        recorded: set[int] = set()
-        confirmed: list[tuple[int, SegmentRecord]] = []  # done on every robot, not journalled yet
-        offsets: dict[str, float] = {}
-        outcome: Outcome = Outcome.DONE
-        fault_text: str | None = None
-        fault_segment: int | None = None
-        try:
-            await engine.prepare(1)
-            # Every point line built and validated before the first is sent, off the loop
-            # (a long carry has hundreds of thousands): the links and the API go on meanwhile.
-            downloads = await asyncio.to_thread(
-                _downloads,
-                the_plan,
-                planned,
-                durations,
-                cell.links,
-                ctl_run,
-                {r.name: r.kinematics.linear_accel for r in self.cfg.robots},
-            )
-            for rp in the_plan.robots:
-                await downloads[rp.robot].open()
-            found = await asyncio.gather(*(clocks.offset(link) for link in cell.links.values()))
-            offsets = {name: est for name, (est, _) in zip(cell.links, found, strict=True)}
-            trigger = Trigger.TIMED if timed else Trigger.IO
-            for link in cell.links.values():
-                await link.ok(m.Arm, run=ctl_run, trigger=trigger,
-                              tolerance=self.options.start_tolerance_mm, block=block)  # fmt: skip
-            await engine.confirm_ready()
-            for link in cell.links.values():
-                await link.ok(m.Start, run=ctl_run)
-            self.emit({"event": RunEvent.START, "run": jid, "segments": n, "first": start + 1,
-                       "of": the_plan.segments, "mode": self.options.mode})  # fmt: skip
-            t_begin = clocks.now()
+        books = _Books(jid, start, n, engine)
 
-            def journal_release(unit: int) -> None:  # after the engine's checks, before the write
-                with self.journal.transaction():  # a block's segments: one commit
-                    for s in range((unit - 1) * block + 1, min(unit * block, n) + 1):
-                        self.journal.released(jid, start + s)
+        async def halt(ending: Ending) -> None:
+            await self._hold(cell, run, the_plan)
 
-            def journal_completed() -> None:
-                # Journalled once every robot's DONE (its own times and pose) is in: a line
-                # often confirms a segment before its DONE arrives, during the next one.
-                # Called right after each go write (the robots move meanwhile: none of it
-                # delays a release) and after the last unit.
-                ready = []
-                while confirmed and all(
-                    confirmed[0][0] in engine.dones[r] for r in engine.map.robots
-                ):
-                    ready.append(confirmed.pop(0))
-                if not ready:
-                    return
-                # their strains in one computation (a TIMED block's segments together, so
-                # a robot already in the next one while the other ends its own counts)
-                self._track.compute([s for s, _ in ready], engine, offsets)
-                with self.journal.transaction():
-                    for s, srec in ready:
-                        skew = self._record(jid, start, s, engine, srec, offsets)
-                        recorded.add(s)
-                        if skew is not None:
-                            self.last_skew_ms = skew
-
-            engine.before_release = journal_release
-            engine.after_release = lambda unit: journal_completed()
-            for j in range(1, units + 1):
-                segs = range((j - 1) * block + 1, min(j * block, n) + 1)
-                if self._stop_reason is not None:
-                    outcome, fault_text = Outcome.STOPPED, self._stop_reason
-                    fault_segment = start + segs.start - 1
-                    break
-                if self.before_unit is not None:
-                    hook = self.before_unit(j, engine)
-                    if hook is not None:
-                        await hook
-                deadline = float(durations[segs.start - 1 : segs.stop - 1].sum()) * DEADLINE_FACTOR
-                rec = await engine.step(j, deadline + DEADLINE_MARGIN_S)
-                confirmed.extend((s, rec) for s in segs)
-                for dl in downloads.values():
-                    if not dl.complete:
-                        await dl.top_up(segs.stop - 1)
-                done = segs.stop - 1
-                elapsed = clocks.now() - t_begin
-                skew = None if self.last_skew_ms is None else round(self.last_skew_ms, 3)
-                self.emit({"event": RunEvent.SEGMENT, "run": jid, "segment": start + done,
-                           "of": the_plan.segments, "done": done, "total": n,
-                           "rate": round(done / elapsed, 2) if elapsed > 0 else None,
-                           "eta_s": round(elapsed / done * (n - done), 2),
-                           "skew_ms": skew, "strain_mm": self._last_strain(),
-                           "pauses": engine.pauses})  # fmt: skip
-            # the last unit's reports (its line may have come first): every pose checked
-            await engine.settle(self.cfg.link.read_timeout_s + self.options.line_lag_s)
-            journal_completed()
-        except LockstepFault as exc:
-            outcome, fault_text = Outcome.FAULT, str(exc)
-            fault_segment = start + min(exc.segment * block, n)
-        except JournalFailed as exc:  # nothing is released that the journal cannot record
-            outcome, fault_text = Outcome.FAULT, f"{exc}: no robot is released again"
-        except (LinkError, CellsyncError) as exc:
-            outcome, fault_text = Outcome.FAULT, f"{type(exc).__name__}: {exc}"
-        except BaseException:
-            outcome, fault_text = Outcome.ABORTED, "the gateway stopped during the run"
-            self.emit({"event": RunEvent.ABORTED, "run": jid, "reason": fault_text})
-            raise
-        finally:
-            if outcome is not Outcome.DONE:
-                await self._hold(cell, ctl_run, the_plan)
+        async def conclude(ending: Ending) -> Figures:
             engine.close()
-            result = await asyncio.to_thread(
-                self._metrics, req, the_plan, engine, offsets, start, timed, block
+            return await asyncio.to_thread(
+                self._metrics, req, the_plan, engine, books.offsets, start, timed, block
             )
-            try:
-                for s, srec in confirmed:  # confirmed by the engine, whatever their DONEs say
-                    self._record(jid, start, s, engine, srec, offsets)
-                    recorded.add(s)
-                self._record_partial(jid, start, engine, recorded)
-                self.journal.end_run(jid, outcome, fault_text, result)
-            except JournalFailed as exc:  # the robots hold; say so, and what was not kept
-                log.error("the journal could not record the run's end", run=jid, error=str(exc))
-                if outcome is Outcome.DONE:
-                    outcome, fault_text = Outcome.FAULT, f"{exc}: the run's end is not journalled"
-                elif str(exc) not in (fault_text or ""):
-                    fault_text = f"{fault_text}; and {exc}"
-        if outcome is not Outcome.DONE:
-            event = RunEvent.STOPPED if outcome is Outcome.STOPPED else RunEvent.FAULT
-            self.emit({"event": event, "run": jid, "reason": fault_text, "segment": fault_segment})
-            raise CarryFault(jid, fault_text or outcome, fault_segment, outcome)
-        self.emit({"event": RunEvent.DONE, "run": jid, **result})
-        return CarryResult(jid, outcome, n, result)
 
-    async def _hold(self, cell: Cell, ctl_run: int, the_plan: Plan) -> None:
+        def record() -> None:
+            for s, srec in books.confirmed:  # confirmed by the engine, whatever their DONEs say
+                self._record(books, s, srec)
+            self._record_partial(books)
+
+        async with run.guarded(halt, conclude, record) as ending:
+            try:
+                await self._prepare(run, engine, cell, the_plan, planned, durations, books)
+                await self._release(run, ending, engine, durations, books, the_plan.segments)
+            except LockstepFault as exc:
+                ending.end(Outcome.FAULT, str(exc), start + min(exc.segment * block, n))
+        if not run.ending.done:
+            ending = run.ending
+            raise CarryFault(jid, ending.reason or ending.outcome, ending.segment, ending.outcome)
+        return CarryResult(jid, Outcome.DONE, n, run.metrics)
+
+    async def _prepare(
+        self, run: ControllerRun, engine: Lockstep, cell: Cell, the_plan: Plan,
+        planned: Mapping[str, NDArray[np.float64]], durations: NDArray[np.float64],
+        books: _Books,
+    ) -> None:  # fmt: skip
+        """The go lines low, every point list downloaded and confirmed, the clocks' offsets,
+        ARM and START of every controller, and the START event."""
+        await engine.prepare(1)
+        # Every point line built and validated before the first is sent, off the loop
+        # (a long carry has hundreds of thousands): the links and the API go on meanwhile.
+        books.downloads = await asyncio.to_thread(
+            _downloads, the_plan, planned, durations, cell.links, run.number,
+            {r.name: r.kinematics.linear_accel for r in self.cfg.robots},
+        )  # fmt: skip
+        for rp in the_plan.robots:
+            await books.downloads[rp.robot].open()
+        found = await asyncio.gather(*(clocks.offset(link) for link in cell.links.values()))
+        books.offsets = {name: est for name, (est, _) in zip(cell.links, found, strict=True)}
+        trigger = Trigger.TIMED if self.options.mode is CarryMode.TIMED else Trigger.IO
+        await run.arm_and_start(trigger, self.options.start_tolerance_mm, engine.block,
+                                armed=engine.confirm_ready)  # fmt: skip
+        self.emit({"event": RunEvent.START, "run": books.jid, "segments": books.n,
+                   "first": books.start + 1, "of": the_plan.segments,
+                   "mode": self.options.mode})  # fmt: skip
+
+    async def _release(
+        self, run: ControllerRun, ending: Ending, engine: Lockstep,
+        durations: NDArray[np.float64], books: _Books, of: int,
+    ) -> None:  # fmt: skip
+        """Release every unit in turn (the engine checks each), journalling as they go;
+        a stop() ends the run at the next unit's boundary."""
+        block, n, start, jid = engine.block, books.n, books.start, books.jid
+
+        def journal_release(unit: int) -> None:  # after the engine's checks, before the write
+            with self.journal.transaction():  # a block's segments: one commit
+                for s in range((unit - 1) * block + 1, min(unit * block, n) + 1):
+                    self.journal.released(jid, start + s)
+
+        engine.before_release = journal_release
+        engine.after_release = lambda unit: self._journal_completed(books)
+        t_begin = clocks.now()
+        for j in range(1, -(-n // block) + 1):
+            segs = range((j - 1) * block + 1, min(j * block, n) + 1)
+            if self._stop_reason is not None:
+                ending.end(Outcome.STOPPED, self._stop_reason, start + segs.start - 1)
+                break  # what was released still settles: its reports and poses checked
+            if self.before_unit is not None:
+                hook = self.before_unit(j, engine)
+                if hook is not None:
+                    await hook
+            deadline = float(durations[segs.start - 1 : segs.stop - 1].sum()) * DEADLINE_FACTOR
+            rec = await engine.step(j, deadline + DEADLINE_MARGIN_S)
+            books.confirmed.extend((s, rec) for s in segs)
+            for dl in books.downloads.values():
+                if not dl.complete:
+                    await dl.top_up(segs.stop - 1)
+            done = segs.stop - 1
+            elapsed = clocks.now() - t_begin
+            skew = None if self.last_skew_ms is None else round(self.last_skew_ms, 3)
+            self.emit({"event": RunEvent.SEGMENT, "run": jid, "segment": start + done,
+                       "of": of, "done": done, "total": n,
+                       "rate": round(done / elapsed, 2) if elapsed > 0 else None,
+                       "eta_s": round(elapsed / done * (n - done), 2),
+                       "skew_ms": skew, "strain_mm": self._last_strain(),
+                       "pauses": engine.pauses})  # fmt: skip
+        # the last unit's reports (its line may have come first): every pose checked
+        await engine.settle(self.cfg.link.read_timeout_s + self.options.line_lag_s)
+        self._journal_completed(books)
+
+    def _journal_completed(self, books: _Books) -> None:
+        """Journal the confirmed segments whose every robot's DONE (its own times and pose)
+        is in: a line often confirms a segment before its DONE arrives, during the next
+        one. Called right after each go write (the robots move meanwhile: none of it delays
+        a release) and after the last unit."""
+        engine, confirmed = books.engine, books.confirmed
+        ready = []
+        while confirmed and all(confirmed[0][0] in engine.dones[r] for r in engine.map.robots):
+            ready.append(confirmed.pop(0))
+        if not ready:
+            return
+        # their strains in one computation (a TIMED block's segments together, so a robot
+        # already in the next one while the other ends its own counts)
+        self._track.compute([s for s, _ in ready], engine, books.offsets)
+        with self.journal.transaction():
+            for s, srec in ready:
+                skew = self._record(books, s, srec)
+                if skew is not None:
+                    self.last_skew_ms = skew
+
+    async def _hold(self, cell: Cell, run: ControllerRun, the_plan: Plan) -> None:
         """After a fault: let a robot that is moving finish its segment (it stops at a
         boundary), then end every controller's run, so that no later change of the go
         line can move anything: nothing resumes by itself."""
@@ -422,21 +387,15 @@ class Carry:
                 while st.state_flags & StateFlag.MOVING and clocks.now() < limit:
                     await asyncio.sleep(HOLD_POLL_S)  # polling a moving arm, bounded
                     st = await link.get_state()
-                if st.run == ctl_run and st.state_flags & (StateFlag.ARMED | StateFlag.RUNNING):
-                    await link.ok(m.Abort, run=ctl_run)
+                if st.run == run.number and st.state_flags & (StateFlag.ARMED | StateFlag.RUNNING):
+                    await link.ok(m.Abort, run=run.number)
                     log.info("run ended on the controller after the fault", robot=name)
 
-    def _record(
-        self,
-        jid: int,
-        start: int,
-        s: int,
-        engine: Lockstep,
-        rec: SegmentRecord,
-        offsets: dict[str, float],
-    ) -> float | None:
+    def _record(self, books: _Books, s: int, rec: SegmentRecord) -> float | None:
         """Journal segment s as done on every robot; its start skew (ms), if every robot's
         DONE is in."""
+        jid, start, engine, offsets = books.jid, books.start, books.engine, books.offsets
+        books.recorded.add(s)
         rows = []
         starts = []
         for name in engine.map.robots:
@@ -462,14 +421,14 @@ class Carry:
         strains = self._track.strains
         return round(strains[max(strains)], 4) if strains else None
 
-    def _record_partial(self, jid: int, start: int, engine: Lockstep, recorded: set[int]) -> None:
+    def _record_partial(self, books: _Books) -> None:
         """After a fault: every segment a robot reported done that is not yet recorded."""
-        for name in engine.map.robots:
-            for s, d in sorted(engine.dones[name].items()):
-                if s not in recorded:
-                    self.journal.robot_done(
-                        jid, start + s, name, (d.started, d.ended), (d.x, d.y, d.z, d.yaw)
-                    )
+        for name in books.engine.map.robots:
+            for s, d in sorted(books.engine.dones[name].items()):
+                if s not in books.recorded:
+                    pose = (d.x, d.y, d.z, d.yaw)
+                    self.journal.robot_done(books.jid, books.start + s, name,
+                                            (d.started, d.ended), pose)  # fmt: skip
 
     def _metrics(
         self, req: CarryRequest, the_plan: Plan, engine: Lockstep, offsets: dict[str, float],
@@ -495,6 +454,22 @@ class Carry:
                    expected_strain_mm=round(the_plan.expected_strain_mm, 4),
                    assumed_skew_ms=round(the_plan.assumed_skew_s * 1000.0, 3))  # fmt: skip
         return out
+
+
+@dataclass
+class _Books:
+    """What one execution keeps while it runs: its journal run, the plan segment before its
+    first, the engine; the downloads, the clocks' offsets, the segments the engine
+    confirmed and not journalled yet, those journalled."""
+
+    jid: int
+    start: int
+    n: int  # segments it executes
+    engine: Lockstep
+    downloads: dict[str, PointDownload] = field(default_factory=dict)
+    offsets: dict[str, float] = field(default_factory=dict)
+    confirmed: list[tuple[int, SegmentRecord]] = field(default_factory=list)
+    recorded: set[int] = field(default_factory=set)
 
 
 @dataclass

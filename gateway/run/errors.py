@@ -10,6 +10,12 @@ class CarryRefused(CellsyncError):
     """Refused before anything moved (bad plan, robots not at the start, a fault)."""
 
 
+class RunFault(CellsyncError):
+    """A fault a run found itself (a pose off the plan, a report out of order, a silent
+    robot, the handshake stopped): its text names the cause whole, so it is journalled as
+    it is (gateway/run/lifecycle.py)."""
+
+
 class CarryFault(CellsyncError):
     """Stopped during the run: no robot released again; ``run_id`` names the journal run,
     ``segment`` the plan segment the fault was found at (None if not in a segment)."""

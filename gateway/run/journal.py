@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from gateway.run.vocabulary import CarryMode, DoneVia, Metrics, Outcome
+from gateway.run.vocabulary import CarryMode, DoneVia, Metrics, Outcome, RunKind
 from protocol.errors import CellsyncError
 
 SCHEMA = """
@@ -111,7 +111,7 @@ def digest(text: str) -> str:
 @dataclass(frozen=True)
 class RunRow:
     id: int
-    kind: str
+    kind: RunKind
     mode: CarryMode
     plan_hash: str
     config_hash: str
@@ -134,7 +134,7 @@ class RunRow:
         """The task or plan segment before this run's segment 1 for ``robot``: what its
         controller counts plus this is the segment in the plan's own numbering (a resumed
         workspace run starts each robot where it stood, so each has its own)."""
-        if self.kind == "workspace":
+        if self.kind is RunKind.WORKSPACE:
             return int(self.hints.get(robot, 0))
         return self.first_segment - 1
 
@@ -233,7 +233,7 @@ class Journal:
     def start_run(
         self, *, mode: CarryMode, move_file: str, cell_file: str, segments: int, first_segment: int,
         controller_run: int, min_total_s: float, hints: dict[str, float],
-        resumed_from: int | None = None, started_by: str | None = None, kind: str = "carry",
+        resumed_from: int | None = None, started_by: str | None = None, kind: RunKind = RunKind.CARRY,
     ) -> int:  # fmt: skip
         with self._failing("start run"):
             cur = self._tx(
@@ -395,6 +395,7 @@ class Journal:
         data["metrics"] = json.loads(data["metrics"]) if data["metrics"] else None
         data["hints"] = json.loads(data["hints"])
         data["mode"], data["outcome"] = CarryMode(data["mode"]), Outcome(data["outcome"])
+        data["kind"] = RunKind(data["kind"])
         return RunRow(**data)
 
 

@@ -76,6 +76,7 @@ from drivers.io.base import IoBackend
 from drivers.link import ControllerLink, LinkState
 from gateway.geometry.frames import pose_error
 from gateway.run.clocks import now
+from gateway.run.errors import RunFault
 from gateway.run.iomap import IoMap, parity
 from gateway.run.vocabulary import DoneVia
 from protocol import messages as m
@@ -111,7 +112,7 @@ GO_PULSE_S = 0.004
 READS_KEPT = 4096
 
 
-class LockstepFault(CellsyncError):
+class LockstepFault(RunFault):
     """The handshake stopped. ``robot`` is None when no single robot is to blame."""
 
     def __init__(self, segment: int, reason: str, robot: str | None = None) -> None:

@@ -35,6 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gateway.geometry.coordination import viable
+from protocol.errors import CellsyncError
 
 ROBOTS = (0, 1)
 
@@ -58,7 +59,7 @@ class Retreat:
 Command = Limit | Retreat
 
 
-class SupervisorError(Exception):
+class SupervisorError(CellsyncError):
     """The robots stand where no schedule lets both finish, even with a retreat."""
 
 

@@ -9,6 +9,13 @@ from __future__ import annotations
 from enum import StrEnum
 
 
+class RunKind(StrEnum):
+    """What a journalled run is (the journal's ``kind``): which runner executes and resumes it."""
+
+    CARRY = "carry"  # a cooperative carry of one object (gateway/run/carry.py)
+    WORKSPACE = "workspace"  # two robots sharing one space (gateway/run/workspace.py)
+
+
 class CarryMode(StrEnum):
     LOCKSTEP = "lockstep"  # every segment released by the go lines; the robots stop at each point
     TIMED = "timed"  # blocks of equal-duration segments back to back, a handshake per block
@@ -38,7 +45,7 @@ class DoneVia(StrEnum):
 
 
 class RunEvent(StrEnum):
-    """The events a carry emits (the daemon publishes each as ``run.<event>``)."""
+    """The events a run emits (the daemon publishes each as ``run.<event>``)."""
 
     START = "start"
     SEGMENT = "segment"
@@ -46,10 +53,17 @@ class RunEvent(StrEnum):
     FAULT = "fault"
     STOPPED = "stopped"
     ABORTED = "aborted"
+    RETREAT = "retreat"  # a workspace run sent a robot back over its path (the supervisor's)
 
     @property
     def ends_run(self) -> bool:
-        return self not in (RunEvent.START, RunEvent.SEGMENT)
+        return self not in (RunEvent.START, RunEvent.SEGMENT, RunEvent.RETREAT)
+
+    @classmethod
+    def ending(cls, outcome: Outcome) -> RunEvent:
+        """The last event of a run that ended so."""
+        return {Outcome.DONE: cls.DONE, Outcome.STOPPED: cls.STOPPED,
+                Outcome.ABORTED: cls.ABORTED}.get(outcome, cls.FAULT)  # fmt: skip
 
 
 # What run events, metrics and journal rows carry: plain JSON values, no nesting.

@@ -48,10 +48,11 @@ from gateway.geometry.kinematics import ScaraModel, forward
 from gateway.geometry.task import RobotPath, TaskError, plan_paths
 from gateway.run import clocks, recovery
 from gateway.run.cell import Cell
-from gateway.run.iomap import make_io
+from gateway.run.errors import RunFault
 from gateway.run.journal import Journal
-from gateway.run.supervisor import Command, Limit, Retreat, Supervisor, SupervisorError
-from gateway.run.vocabulary import SLOW_TEXT, CarryMode, DoneVia, Outcome, RunEvent
+from gateway.run.lifecycle import ControllerRun, Ending, Figures, connected, not_ready
+from gateway.run.supervisor import Command, Limit, Retreat, Supervisor
+from gateway.run.vocabulary import CarryMode, DoneVia, Outcome, RunEvent, RunKind
 from gateway.run.wsresume import ResumeRefused, locate, plan_rest
 from protocol import messages as m
 from protocol.errors import CellsyncError
@@ -147,27 +148,15 @@ class WorkspaceRun:
             self._events.put_nowait((-1, None))  # wakes the run loop
 
     async def run(self, cell: Cell | None = None, io: IoBackend | None = None) -> WorkspaceResult:
-        own_cell = cell is None
-        cell = cell or Cell(self.cfg)
-        own_io = io is None and self.cfg.io is not None
-        io = io if io is not None else (make_io(self.cfg) if self.cfg.io is not None else None)
-        try:
-            if own_cell:
-                await cell.connect()
-            if own_io and io is not None:
-                await io.open()
+        async with connected(self.cfg, cell, io) as (cell, io):
             return await self._run(cell, io)
-        finally:
-            if own_io and io is not None:
-                await io.close()
-            if own_cell:
-                await cell.close()
 
     # ---------------------------------------------------------------- the run
 
     async def _run(self, cell: Cell, io: IoBackend | None) -> WorkspaceResult:
-        links = [cell.links[r] for r in self.robots]
-        for link, p in zip(links, self.plan.paths, strict=True):
+        links = {r: cell.links[r] for r in self.robots}
+        paths = self.plan.paths
+        for link, p in zip(links.values(), paths, strict=True):
             cap = link.welcome.capacity if link.welcome is not None else 0
             if p.segments + 1 > cap:
                 raise WorkspaceRefused(
@@ -175,9 +164,8 @@ class WorkspaceRun:
                     f"{cap}: a workspace run must fit the point buffer (a retreat goes back "
                     "over points already passed); fewer cycles per run"
                 )
-        paths = self.plan.paths
         points = [self._points(p.robot, p.q) for p in paths]
-        await self._check_cell(links, points)
+        await self._check_cell(list(links.values()), points)
         off = self.offsets
         jid = self.journal.start_run(
             mode=CarryMode.WORKSPACE, move_file=self.task_text, cell_file=self.cell_text,
@@ -185,10 +173,9 @@ class WorkspaceRun:
             first_segment=min(off) + 1, controller_run=0,
             min_total_s=max(float(p.duration.sum()) for p in paths),
             hints={p.robot: float(o) for p, o in zip(paths, off, strict=True)},
-            started_by=self.started_by, kind="workspace", resumed_from=self.resumed_from,
+            started_by=self.started_by, kind=RunKind.WORKSPACE, resumed_from=self.resumed_from,
         )  # fmt: skip
-        ctl_run = jid % 999_999 + 1
-        self.journal.set_controller_run(jid, ctl_run)
+        run = ControllerRun(self.journal, jid, CarryMode.WORKSPACE, links, self.emit)
         for robot, segs in self.found.items():  # the journal says how each got where it stands
             for k in segs:
                 self.journal.robot_done(jid, k, robot, None, None, via=DoneVia.FOUND)
@@ -196,9 +183,9 @@ class WorkspaceRun:
         self._events = events
         if self._stop_reason is not None:  # stopped before it started: it ends at once
             events.put_nowait((-1, None))
-        self._links = links
+        self._links = list(links.values())
         undo = []
-        for x, link in enumerate(links):
+        for x, link in enumerate(self._links):
             undo.append(link.add_listener(_forward(events, x)))
             undo.append(link.add_state_listener(_forward(events, x)))
         sup: Arbiter = self.arbiter or Supervisor(
@@ -206,61 +193,23 @@ class WorkspaceRun:
         )
         progress = [0, 0]
         t_begin = clocks.now()
-        outcome, fault = Outcome.DONE, None
         grants = [0, 0]
         self._granted = [0, 0]  # per robot: the segments its limit lets it complete
         self._retreating = [False, False]
-        total = sum(p.segments for p in paths)
-        try:
-            for link, p, pts in zip(links, paths, points, strict=True):
-                durations = np.concatenate(([0.0], np.where(p.duration > 0, p.duration,
-                                                            REST_SEGMENT_S)))  # fmt: skip
-                config = m.ArmConfig.LEFTY if self.cfg.robot(p.robot).arm == "lefty" else (
-                    m.ArmConfig.RIGHTY)  # fmt: skip
-                path = PointPath(pts, np.zeros(len(pts)), durations)
-                await PointDownload(link, ctl_run, path, config).open()
-            for link in links:
-                await link.ok(m.Arm, run=ctl_run, trigger=m.Trigger.LIMIT,
-                              tolerance=START_TOLERANCE_MM, block=1)  # fmt: skip
-            for link in links:
-                await link.ok(m.Start, run=ctl_run)
-            await self._privilege(io, True)
-            self.emit({"event": RunEvent.START, "run": jid, "mode": CarryMode.WORKSPACE,
-                       "segments": total, "first": 1, "of": total,
-                       "resumed_from": self.resumed_from})  # fmt: skip
-            if self._stop_reason is None:  # stopped while it started: nothing is granted
-                await self._send(links, ctl_run, jid, sup.start(), grants)
-            while not all(progress[x] >= paths[x].segments for x in (0, 1)):
-                if self._stop_reason is not None and self._at_grants(progress):
-                    outcome, fault = Outcome.STOPPED, self._stop_reason
-                    break
-                try:
-                    x, msg = await asyncio.wait_for(events.get(), self.stall_s)
-                except TimeoutError:
-                    raise _Fault(
-                        f"no report from either robot for {self.stall_s:g} s: "
-                        f"segments done {self._numbered(progress)}"
-                    ) from None
-                if x < 0:  # stop() woke the loop
-                    continue
-                cmds = self._on_event(x, msg, ctl_run, jid, sup, progress, points, total)
-                if self._stop_reason is None:  # once stopping, nothing more is granted
-                    await self._send(links, ctl_run, jid, cmds, grants)
-        except _Fault as exc:
-            outcome, fault = Outcome.FAULT, str(exc)
-        except (LinkError, CellsyncError, SupervisorError) as exc:
-            outcome, fault = Outcome.FAULT, f"{type(exc).__name__}: {exc}"
-        except BaseException:  # cancelled (a daemon that could not stop the run in time)
-            outcome, fault = Outcome.ABORTED, "the gateway stopped during the run"
-            raise
-        finally:
-            for u in undo:
-                u()
+
+        def unlisten() -> None:
+            while undo:
+                undo.pop()()
             self._events = None
-            if outcome is not Outcome.DONE:  # a stopped run's robots stand still: this
-                await self._stop_both(links, ctl_run)  # ends their controllers' runs
+
+        async def halt(ending: Ending) -> None:
+            unlisten()
+            await run.abort_all()  # a stopped run's robots stand still: this ends their runs
+
+        async def conclude(ending: Ending) -> Figures:
+            unlisten()
             await self._privilege(io, False)
-            metrics: dict[str, Any] = {
+            return {
                 "total_s": round(clocks.now() - t_begin, 3),
                 "alone_s": [round(float(p.duration.sum()), 3) for p in paths],
                 "segments_done": self._numbered(progress),
@@ -268,13 +217,52 @@ class WorkspaceRun:
                 "retreats": _counts(sup.retreats),
                 "overtakes": _counts(sup.overtakes),
             }
-            self.journal.end_run(jid, outcome, fault, {k: v for k, v in metrics.items()
-                                                       if isinstance(v, int | float)})  # fmt: skip
-            event = {Outcome.DONE: RunEvent.DONE, Outcome.STOPPED: RunEvent.STOPPED,
-                     Outcome.ABORTED: RunEvent.ABORTED}.get(outcome, RunEvent.FAULT)  # fmt: skip
-            self.emit({"event": event, "run": jid, "mode": CarryMode.WORKSPACE,
-                       "reason": fault, **metrics})  # fmt: skip
-        return WorkspaceResult(jid, outcome, fault, metrics)
+
+        async with run.guarded(halt, conclude) as ending:
+            await self._download(run, points)
+            await run.arm_and_start(m.Trigger.LIMIT, START_TOLERANCE_MM, 1)
+            await self._privilege(io, True)
+            await self._grant_all(run, ending, sup, progress, points, grants)
+        return WorkspaceResult(jid, run.ending.outcome, run.ending.reason, run.metrics)
+
+    async def _download(self, run: ControllerRun, points: list[np.ndarray]) -> None:
+        """Each controller's point list: a rest segment's duration where the path stands."""
+        for link, p, pts in zip(run.links.values(), self.plan.paths, points, strict=True):
+            rest = np.where(p.duration > 0, p.duration, REST_SEGMENT_S)
+            path = PointPath(pts, np.zeros(len(pts)), np.concatenate(([0.0], rest)))
+            await PointDownload(link, run.number, path, self.cfg.robot(p.robot).arm).open()
+
+    async def _grant_all(
+        self, run: ControllerRun, ending: Ending, sup: Arbiter, progress: list[int],
+        points: list[np.ndarray], grants: list[int],
+    ) -> None:  # fmt: skip
+        """The supervisor's grants, sent as the robots report, until both are done (or a
+        stop() has each stand at its grant)."""
+        paths = self.plan.paths
+        total = sum(p.segments for p in paths)
+        jid, links, events = run.jid, self._links, self._events
+        assert events is not None
+        self.emit({"event": RunEvent.START, "run": jid, "mode": CarryMode.WORKSPACE,
+                   "segments": total, "first": 1, "of": total,
+                   "resumed_from": self.resumed_from})  # fmt: skip
+        if self._stop_reason is None:  # stopped while it started: nothing is granted
+            await self._send(links, run.number, jid, sup.start(), grants)
+        while not all(progress[x] >= paths[x].segments for x in (0, 1)):
+            if self._stop_reason is not None and self._at_grants(progress):
+                ending.end(Outcome.STOPPED, self._stop_reason)
+                return
+            try:
+                x, msg = await asyncio.wait_for(events.get(), self.stall_s)
+            except TimeoutError:
+                raise RunFault(
+                    f"no report from either robot for {self.stall_s:g} s: "
+                    f"segments done {self._numbered(progress)}"
+                ) from None
+            if x < 0:  # stop() woke the loop
+                continue
+            cmds = self._on_event(x, msg, run.number, jid, sup, progress, points, total)
+            if self._stop_reason is None:  # once stopping, nothing more is granted
+                await self._send(links, run.number, jid, cmds, grants)
 
     def _at_grants(self, progress: list[int]) -> bool:
         """Each robot has run out its grant (it stands at a segment's end, where its limit
@@ -294,20 +282,9 @@ class WorkspaceRun:
             st = await link.get_state()
             flags = st.state_flags
             name = p.robot
-            if flags & StateFlag.ESTOP:
-                problems.append(f"{name}: the e-stop is open")
-            elif flags & StateFlag.FAULT:
-                problems.append(f"{name}: latched fault {st.error}: clear it (RESET) first")
-            elif not flags & StateFlag.POWER:
-                problems.append(f"{name}: high power is off")
-            elif flags & StateFlag.MANUAL:
-                problems.append(f"{name}: the pendant is in manual mode")
-            elif flags & StateFlag.SLOW:
-                problems.append(f"{name}: {SLOW_TEXT}")
-            elif flags & (StateFlag.ARMED | StateFlag.RUNNING | StateFlag.MOVING):
-                problems.append(f"{name}: busy (a run is armed or running, or it is moving)")
-            lefty = self.cfg.robot(name).arm == "lefty"
-            if bool(flags & StateFlag.LEFTY) != lefty:
+            if (why := not_ready(name, st)) is not None:
+                problems.append(why)
+            if bool(flags & StateFlag.LEFTY) != self.cfg.robot(name).lefty:
                 problems.append(f"{name}: in the other arm configuration")
             mm = float(np.linalg.norm(np.asarray(st.pose[:3]) - pts[0][:3]))
             turn = abs((st.pose[3] - pts[0][3] + 180.0) % 360.0 - 180.0)
@@ -325,11 +302,11 @@ class WorkspaceRun:
         name = self.robots[x]
         off = self.offsets[x]
         if isinstance(msg, m.Fault):
-            raise _Fault(f"{name}: controller fault {msg.code}: {msg.text}")
+            raise RunFault(f"{name}: controller fault {msg.code}: {msg.text}")
         if isinstance(msg, m.Done) and msg.run == ctl_run:
             seg = msg.segment - 1  # the protocol counts from 1, the plan from 0
             if seg != progress[x]:
-                raise _Fault(f"{name}: DONE for segment {msg.segment}, expected "
+                raise RunFault(f"{name}: DONE for segment {msg.segment}, expected "
                              f"{progress[x] + 1}")  # fmt: skip
             self._check_pose(name, (msg.x, msg.y, msg.z, msg.yaw), points[x][seg + 1],
                              f"segment {msg.segment}")  # fmt: skip
@@ -351,7 +328,7 @@ class WorkspaceRun:
             self.journal.grant(jid, name, "back", off + msg.to)
             return sup.retreated(x, msg.to)
         if isinstance(msg, LinkState) and msg in (LinkState.BACKOFF, LinkState.CLOSED):
-            raise _Fault(f"{name}: link {msg.value}: {self._links_error(x)}")
+            raise RunFault(f"{name}: link {msg.value}: {self._links_error(x)}")
         return []
 
     def _links_error(self, x: int) -> str:
@@ -363,7 +340,7 @@ class WorkspaceRun:
         turn = abs((pose[3] - planned[3] + 180.0) % 360.0 - 180.0)
         tol = self.cfg.pose_tolerance_mm
         if d > tol or turn > tol:
-            raise _Fault(f"{robot}: at {what} it stands {d:.3f} mm and {turn:.3f} deg from the "
+            raise RunFault(f"{robot}: at {what} it stands {d:.3f} mm and {turn:.3f} deg from the "
                          f"plan (tolerance {tol:g})")  # fmt: skip
 
     async def _send(self, links: list[ControllerLink], ctl_run: int, jid: int,
@@ -380,16 +357,16 @@ class WorkspaceRun:
                     await links[c.robot].ok(m.Retreat, run=ctl_run, to=c.to)
                     self._retreating[c.robot] = True
                     self.journal.grant(jid, name, "retreat", off + c.to)
-                    self.emit({"event": "retreat", "run": jid, "robot": name,
+                    self.emit({"event": RunEvent.RETREAT, "run": jid, "robot": name,
                                "to": off + c.to})  # fmt: skip
             except ControllerRefused as exc:
                 # A grant refused because the controller's run has ended: the cause is its
                 # latched fault (its FAULT line may still be on the way). Name that.
-                raise _Fault(await self._why_refused(links[c.robot], name, exc)) from None
+                raise RunFault(await self._why_refused(links[c.robot], name, exc)) from None
             except LinkError as exc:
                 # A grant unanswered: the link went silent. Its read timeout may not have
                 # fired yet; either way the cause is the link, named as its loss is.
-                raise _Fault(f"{name}: link silent: {exc}") from None
+                raise RunFault(f"{name}: link silent: {exc}") from None
             grants[c.robot] += 1
 
     async def _why_refused(self, link: ControllerLink, name: str, exc: ControllerRefused
@@ -417,23 +394,10 @@ class WorkspaceRun:
                         raise
                     log.warning("privilege line not cleared", robot=r, error=str(exc))
 
-    async def _stop_both(self, links: list[ControllerLink], ctl_run: int) -> None:
-        async def stop(link: ControllerLink) -> None:
-            try:
-                await link.ok(m.Abort, run=ctl_run)
-            except CellsyncError as exc:
-                log.warning("abort failed", robot=link.robot, error=str(exc))
-
-        await asyncio.gather(*(stop(link) for link in links))
-
     def _points(self, robot: str, q: np.ndarray) -> np.ndarray:
         """The path's points as the controller takes them: tool poses in its own frame."""
         r = self.cfg.robot(robot)
         return np.asarray(forward(ScaraModel.from_config(r.kinematics), q), dtype=float)
-
-
-class _Fault(Exception):
-    pass
 
 
 def _counts(v: list[int] | int) -> list[int] | int:
@@ -457,7 +421,7 @@ async def resumed_run(
     """The run that goes on with workspace run ``run_id`` from where each robot stands
     (gateway/run/wsresume.py); refused (WorkspaceRefused) with why, before anything moves."""
     row = journal.run(run_id)
-    if row.kind != "workspace":
+    if row.kind is not RunKind.WORKSPACE:
         raise WorkspaceRefused(f"run {run_id} is a {row.kind} run, not a workspace run")
     if row.outcome is Outcome.DONE:
         raise WorkspaceRefused(f"run {run_id} is done: nothing to resume")

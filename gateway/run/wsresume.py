@@ -37,12 +37,13 @@ from gateway.geometry.frames import pose_error
 from gateway.geometry.kinematics import ScaraModel, forward
 from gateway.geometry.task import RobotPath
 from gateway.geometry.workspace import coordinate
+from protocol.errors import CellsyncError
 
 Array = NDArray[np.float64]
 NOWHERE = (-1, 0.0)
 
 
-class ResumeRefused(Exception):
+class ResumeRefused(CellsyncError):
     """Why the run cannot go on from where the robots stand (nothing was moved)."""
 
 

@@ -36,7 +36,7 @@ from gateway.run.cell import Cell
 from gateway.run.iomap import IoMap, make_io
 from gateway.run.lockstep import Lockstep
 from gateway.run.vocabulary import CARRY_MODES
-from gateway.simcell.wiring import SimulatedCell
+from gateway.simcell.wiring import Implementation, SimulatedCell
 from protocol import messages as m
 from protocol.errors import CellsyncError
 from protocol.messages import ArmConfig, StateFlag, Trigger
@@ -263,7 +263,10 @@ def with_go_kind(cfg: CellConfig, kind: GoKind) -> CellConfig:
 
 
 async def bench_carry(
-    cfg: CellConfig | None, cell_text: str, move: str | None, controller: str = "vplus"
+    cfg: CellConfig | None,
+    cell_text: str,
+    move: str | None,
+    controller: Implementation = Implementation.VPLUS,
 ) -> dict[str, Any]:
     """The same carry in lockstep and in timed mode, per go-line kind (fast inputs with
     INT.EVENT, regular inputs polled at the scan): skew, idle gap, strain, pauses and total
@@ -306,7 +309,9 @@ async def bench_carry(
     return out
 
 
-async def bench_soak(runs: int, segments: int, controller: str = "vplus") -> dict[str, Any]:
+async def bench_soak(
+    runs: int, segments: int, controller: Implementation = Implementation.VPLUS
+) -> dict[str, Any]:
     """``runs`` back-to-back lockstep carries on the simulated cell (V+ programs, a CX's
     16 ms scan, fast inputs), each of at least ``segments`` segments shorter than the scan
     period: a bar turned back and forth in steps of 0.02 deg, some 0.05 mm at each grasp.

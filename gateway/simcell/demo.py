@@ -26,7 +26,7 @@ from gateway.config import CellConfig
 from gateway.config.packaged import DEMO_CARRY, example_text
 from gateway.run.cell import Cell
 from gateway.run.journal import Journal
-from gateway.simcell.wiring import SimulatedCell
+from gateway.simcell.wiring import Implementation, SimulatedCell
 from protocol import messages as m
 from protocol.messages import ArmConfig, Trigger
 
@@ -109,7 +109,7 @@ class DoneWatch:
 
 
 async def run_demo(
-    cfg: CellConfig, cell_text: str = "", controller: str = "vplus"
+    cfg: CellConfig, cell_text: str = "", controller: Implementation = Implementation.VPLUS
 ) -> tuple[list[RobotReport], dict[str, Any]]:
     """Move each robot, then carry the demo bar (config/examples/demo-carry.toml) in lockstep."""
     reports = {r.name: RobotReport(r.name) for r in cfg.robots}

@@ -28,6 +28,8 @@ from sim_controller.iomodule import SimIoModule
 from sim_controller.modbus_server import ModbusModuleServer
 from sim_controller.ptys import NullModem
 
+__all__ = ["Implementation", "SimulatedCell", "controller_spec", "scan_period"]
+
 
 def scan_period(robot: RobotConfig) -> float:
     """The simulated controller's I/O scan: its own setting, else the cell's figure."""
@@ -42,7 +44,7 @@ def controller_spec(
     ephemeral: bool = False,
     scan_s: float | None = None,
     seed: int = 0,
-    controller: str = Implementation.VPLUS,
+    controller: Implementation = Implementation.VPLUS,
 ) -> SimControllerSpec:
     k = robot.kinematics
     io = robot.io or RobotIo(go=(0, 1), done=0)
@@ -66,7 +68,7 @@ def controller_spec(
     )  # fmt: skip
     return SimControllerSpec(
         program=program, arm=arm, host=robot.host, port=0 if ephemeral else robot.port,
-        implementation=Implementation(controller),
+        implementation=controller,
     )  # fmt: skip
 
 
@@ -79,7 +81,7 @@ class SimulatedCell:
         *,
         ephemeral: bool = False,
         scan_s: float | None = None,
-        controller: str = Implementation.VPLUS,
+        controller: Implementation = Implementation.VPLUS,
     ) -> None:
         self.source = cfg
         self.ephemeral = ephemeral

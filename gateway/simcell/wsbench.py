@@ -48,6 +48,7 @@ from gateway.geometry.task import (
 )
 from gateway.geometry.workspace import plan_workspace
 from gateway.run.supervisor import Command, Limit, Retreat, Supervisor
+from gateway.run.vocabulary import Outcome
 from gateway.simcell.clock import Clock, run_on
 from gateway.simcell.wspolicies import (
     Bound,
@@ -59,6 +60,7 @@ from gateway.simcell.wspolicies import (
     in_box,
     zone_box,
 )
+from protocol.messages import ArmConfig
 
 Array = NDArray[np.float64]
 
@@ -309,8 +311,8 @@ def bench_cell(cell: CellConfig) -> CellConfig:
     away from the cell's middle. (With the demo's LEFTY and RIGHTY they point inward: an
     elbow sweeps over the other robot's stack, and for a shared fixture no schedule lets
     both finish, which `cellsync plan` says.)"""
-    r1 = dataclasses.replace(cell.robots[0], arm="righty")
-    r2 = dataclasses.replace(cell.robots[1], arm="lefty")
+    r1 = dataclasses.replace(cell.robots[0], arm=ArmConfig.RIGHTY)
+    r2 = dataclasses.replace(cell.robots[1], arm=ArmConfig.LEFTY)
     return dataclasses.replace(cell, robots=(r1, r2))
 
 
@@ -636,12 +638,12 @@ async def _cell_run(cell0: CellConfig, cell_text: str, pl: Planned, name: str, t
             await sampler
             journal.close()
         total = loop.time() - t0
-    if result is not None and result.outcome.value != "done":
+    if result is not None and result.outcome is not Outcome.DONE:
         deadlock = "no report" in (result.fault or "")
     qa, qb = (np.array(q_sample[p.robot]) for p in pl.paths)
     chk = measure(cfg0, pl.paths, (qa, qb))
     cycles = sum(len(_job_ends(p)) for p in pl.paths)
-    ok = result is not None and result.outcome.value == "done"
+    ok = result is not None and result.outcome is Outcome.DONE
     return {
         "policy": name,
         "outcome": "deadlock" if deadlock else (result.outcome.value if result else "?"),
