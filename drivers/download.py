@@ -53,16 +53,27 @@ class PointPath:
 
     @classmethod
     def of(cls, points: Sequence[PathPoint]) -> PointPath:
-        return cls([(p.x, p.y, p.z, p.yaw) for p in points], [p.speed for p in points],
-                   [p.duration for p in points])  # fmt: skip
+        return cls(
+            [(p.x, p.y, p.z, p.yaw) for p in points],
+            [p.speed for p in points],
+            [p.duration for p in points],
+        )
 
     def __len__(self) -> int:
         return len(self.poses)
 
     def message(self, run: int, i: int) -> m.Point:
         x, y, z, yaw = (float(v) for v in self.poses[i])
-        return m.Point(run=run, index=i, x=x, y=y, z=z, yaw=yaw, speed=float(self.speeds[i]),
-                       duration=float(self.durations[i]))  # fmt: skip
+        return m.Point(
+            run=run,
+            index=i,
+            x=x,
+            y=y,
+            z=z,
+            yaw=yaw,
+            speed=float(self.speeds[i]),
+            duration=float(self.durations[i]),
+        )
 
     def check(self, run: int) -> None:
         """Every point as its PT line would be checked when built; ProtocolError for the

@@ -333,8 +333,13 @@ class ControllerLink:
         self._last_rx = loop.time()
         self.sessions += 1
         self.unanswered = False
-        log.info("session open", robot=self.robot, controller=reply.robot, model=reply.model,
-                 capacity=reply.capacity)  # fmt: skip
+        log.info(
+            "session open",
+            robot=self.robot,
+            controller=reply.robot,
+            model=reply.model,
+            capacity=reply.capacity,
+        )
         self._set_state(LinkState.READY)
         return reader
 
@@ -399,8 +404,12 @@ class ControllerLink:
                 entry[1].set_result(msg)
                 return True
             if seq == 0 and isinstance(msg, m.Err):
-                log.error("controller could not parse a line", robot=self.robot,
-                          code=msg.code, text=msg.text)  # fmt: skip
+                log.error(
+                    "controller could not parse a line",
+                    robot=self.robot,
+                    code=msg.code,
+                    text=msg.text,
+                )
                 return True
             self.late_replies += 1
             log.warning("reply to no pending request", robot=self.robot, verb=msg.VERB, seq=seq)
@@ -461,9 +470,13 @@ def _welcome_problem(welcome: m.Welcome, seq: int, cfg: LinkConfig) -> str | Non
     if welcome.seq != seq:
         return f"WELCOME answers request {welcome.seq}, not the HELLO ({seq})"
     if welcome.version != m.PROTOCOL_VERSION:
-        return (f"the controller speaks protocol version {welcome.version}, this gateway "
-                f"version {m.PROTOCOL_VERSION}")  # fmt: skip
+        return (
+            f"the controller speaks protocol version {welcome.version}, this gateway "
+            f"version {m.PROTOCOL_VERSION}"
+        )
     if welcome.robot != cfg.robot:
-        return (f"the controller at {cfg.host}:{cfg.port} is robot {welcome.robot!r}; the cell "
-                f"file names {cfg.robot!r} there")  # fmt: skip
+        return (
+            f"the controller at {cfg.host}:{cfg.port} is robot {welcome.robot!r}; the cell "
+            f"file names {cfg.robot!r} there"
+        )
     return None

@@ -528,12 +528,37 @@ class Closing(Message):
 
 
 GATEWAY_MESSAGES: tuple[type[Message], ...] = (
-    Hello, Ping, GetState, RunOpen, Point, Verify, Arm, Start, Go, Limit, Retreat, Abort,
-    Stop, Reset, JogJoint, JogWorld, JogVelocity, Bye,
-)  # fmt: skip
+    Hello,
+    Ping,
+    GetState,
+    RunOpen,
+    Point,
+    Verify,
+    Arm,
+    Start,
+    Go,
+    Limit,
+    Retreat,
+    Abort,
+    Stop,
+    Reset,
+    JogJoint,
+    JogWorld,
+    JogVelocity,
+    Bye,
+)
 CONTROLLER_MESSAGES: tuple[type[Message], ...] = (
-    Welcome, Ok, Err, Pong, State, Loaded, Done, Back, Fault, Closing,
-)  # fmt: skip
+    Welcome,
+    Ok,
+    Err,
+    Pong,
+    State,
+    Loaded,
+    Done,
+    Back,
+    Fault,
+    Closing,
+)
 ALL_MESSAGES = GATEWAY_MESSAGES + CONTROLLER_MESSAGES
 
 # Replies carry the seq of the request they answer.

@@ -139,8 +139,7 @@ class Blend:
         if t >= self.first.t_end:
             return self.second.joints_at(t)
         a, b, s0 = self.first.joints_at(t), self.second.joints_at(t), self.first.target
-        return (a[0] + b[0] - s0[0], a[1] + b[1] - s0[1], a[2] + b[2] - s0[2],
-                a[3] + b[3] - s0[3])  # fmt: skip
+        return (a[0] + b[0] - s0[0], a[1] + b[1] - s0[1], a[2] + b[2] - s0[2], a[3] + b[3] - s0[3])
 
 
 class SimArm:

@@ -92,9 +92,10 @@ class GpioModuleServer:
             if self.has_all and verb == "readall" and not args:
                 ins = mod.read_inputs(0, self.pins)
                 value = sum(
-                    1 << p for p in range(self.pins)
+                    1 << p
+                    for p in range(self.pins)
                     if (ins[p] if self.iodir >> p & 1 else mod.outputs[p])
-                )  # fmt: skip
+                )
                 return self._hex(value)
             if self.has_all and verb in ("writeall", "iodir", "iomask") and len(args) == 1:
                 value = int(args[0], 16)

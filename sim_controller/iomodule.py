@@ -56,9 +56,12 @@ class SimIoModule:
         self._request_waiters: list[tuple[int, asyncio.Future[None]]] = []
 
     def attach(
-        self, controller: AnyController, go_outputs: tuple[int, int], done_input: int,
+        self,
+        controller: AnyController,
+        go_outputs: tuple[int, int],
+        done_input: int,
         priv_output: int | None = None,
-    ) -> None:  # fmt: skip
+    ) -> None:
         wire = Wire(controller.name, go_outputs, done_input, priv_output)
         self._wires.append((wire, controller))
         spec = controller.spec.program

@@ -31,9 +31,13 @@ def _device(module: SimIoModule, device_id: int) -> SimDevice:
     size = max(16, (module.size + 15) // 16 * 16)
 
     async def action(
-        fc: int, start: int, address: int, count: int, registers: list[int],
+        fc: int,
+        start: int,
+        address: int,
+        count: int,
+        registers: list[int],
         values: list[int] | list[bool] | None,
-    ) -> None:  # fmt: skip
+    ) -> None:
         await module.gate()
         if fc in (FC_WRITE_COIL, FC_WRITE_COILS) and values is not None:
             module.write_outputs(address, [bool(v) for v in values])
@@ -57,9 +61,15 @@ class ModbusModuleServer:
     """Serves a SimIoModule over Modbus TCP (``port``) or RTU (``serial_device``)."""
 
     def __init__(
-        self, module: SimIoModule, *, host: str = "127.0.0.1", port: int = 0,
-        serial_device: str | None = None, baudrate: int = 115_200, device_id: int = 1,
-    ) -> None:  # fmt: skip
+        self,
+        module: SimIoModule,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        serial_device: str | None = None,
+        baudrate: int = 115_200,
+        device_id: int = 1,
+    ) -> None:
         self.module = module
         self._host, self._port = host, port
         self._serial, self._baud = serial_device, baudrate

@@ -152,12 +152,21 @@ class ControllerProgram:
         p = self.arm.pose()
         run = self.run
         return m.State(
-            seq=seq, time=round(self.now(), 3),
-            j1=q[0], j2=q[1], j3=q[2], j4=q[3], x=p[0], y=p[1], z=p[2], yaw=p[3],
-            flags=int(self.flags()), error=int(self.fault),
+            seq=seq,
+            time=round(self.now(), 3),
+            j1=q[0],
+            j2=q[1],
+            j3=q[2],
+            j4=q[3],
+            x=p[0],
+            y=p[1],
+            z=p[2],
+            yaw=p[3],
+            flags=int(self.flags()),
+            error=int(self.fault),
             run=0 if run is None else run.run_id,
             segment=0 if run is None else run.done_segment,
-        )  # fmt: skip
+        )
 
     # ---------------------------------------------------------------- session (srv task)
 
@@ -195,9 +204,13 @@ class ControllerProgram:
                 run.load_error = (ErrorCode.RANGE, _clip(exc.reason))
             return
         # a request whose seq field is a plain integer is answered with it (PROTOCOL.md 2)
-        seq = int(words[1]) if code == ErrorCode.SYNTAX and len(words) > 1 and (
-            words[1].isdigit() and len(words[1]) <= 5
-        ) else 0  # fmt: skip
+        seq = (
+            int(words[1])
+            if code == ErrorCode.SYNTAX
+            and len(words) > 1
+            and (words[1].isdigit() and len(words[1]) <= 5)
+            else 0
+        )
         self._emit(m.Err(seq=seq, code=code, text=_clip(exc.reason)))
 
     def handle(self, msg: Message, raw: bytes) -> None:
@@ -213,10 +226,17 @@ class ControllerProgram:
 
     def _on_Hello(self, msg: m.Hello, raw: bytes) -> None:
         s = self.spec
-        self._emit(m.Welcome(
-            seq=msg.seq, version=m.PROTOCOL_VERSION, robot=s.robot, model=s.model,
-            capacity=s.capacity, jog_mmps=s.jog_mmps, jog_degps=s.jog_degps,
-        ))  # fmt: skip
+        self._emit(
+            m.Welcome(
+                seq=msg.seq,
+                version=m.PROTOCOL_VERSION,
+                robot=s.robot,
+                model=s.model,
+                capacity=s.capacity,
+                jog_mmps=s.jog_mmps,
+                jog_degps=s.jog_degps,
+            )
+        )
 
     def _on_Ping(self, msg: m.Ping, raw: bytes) -> None:
         self._emit(m.Pong(seq=msg.seq, time=round(self.now(), 4)))
@@ -281,10 +301,15 @@ class ControllerProgram:
         elif run.load_error is not None:
             self._err(msg.seq, run.load_error[0], run.load_error[1])
         else:
-            self._emit(m.Loaded(
-                seq=msg.seq, run=run.run_id, count=run.next_index,
-                sum_a=run.sum_a, sum_b=run.sum_b,
-            ))  # fmt: skip
+            self._emit(
+                m.Loaded(
+                    seq=msg.seq,
+                    run=run.run_id,
+                    count=run.next_index,
+                    sum_a=run.sum_a,
+                    sum_b=run.sum_b,
+                )
+            )
 
     def _on_Limit(self, msg: m.Limit, raw: bytes) -> None:
         self._err(msg.seq, ErrorCode.NOT_ARMED, "run is not running on LIMIT trigger")
@@ -296,8 +321,9 @@ class ControllerProgram:
         if msg.trigger == Trigger.LIMIT:
             # The shared workspace's LIMIT runs (PROTOCOL.md 6.8) exist in the V+ programs
             # only; this model of them refuses, naming the controller that runs them.
-            self._err(msg.seq, ErrorCode.SYNTAX, "trigger LIMIT: run the V+ programs "
-                      "(controller vplus)")  # fmt: skip
+            self._err(
+                msg.seq, ErrorCode.SYNTAX, "trigger LIMIT: run the V+ programs (controller vplus)"
+            )
             return
         run = self.run
         if run is None or run.run_id != msg.run or run.phase is RunPhase.ENDED:
@@ -321,15 +347,19 @@ class ControllerProgram:
             self._err(msg.seq, ErrorCode.CONFIG, "arm configuration differs from the run's")
             return
         if self.monitor_speed != 100.0:
-            self._err(msg.seq, ErrorCode.MONITOR_SPEED,
-                      f"monitor speed {self.monitor_speed:.0f} %: runs need 100")  # fmt: skip
+            self._err(
+                msg.seq,
+                ErrorCode.MONITOR_SPEED,
+                f"monitor speed {self.monitor_speed:.0f} %: runs need 100",
+            )
             return
         p0, here = run.points[0], self.arm.pose()
         off = math.dist(here[:3], (p0.x, p0.y, p0.z))
         turn = abs((here[3] - p0.yaw + 180.0) % 360.0 - 180.0)  # the short way round
         if off > msg.tolerance or turn > msg.tolerance:
-            self._err(msg.seq, ErrorCode.NOT_AT_START,
-                      f"{off:.3f} mm and {turn:.3f} deg from point 0")  # fmt: skip
+            self._err(
+                msg.seq, ErrorCode.NOT_AT_START, f"{off:.3f} mm and {turn:.3f} deg from point 0"
+            )
             return
         run.trigger = Trigger(msg.trigger)
         run.block = msg.block
@@ -372,7 +402,7 @@ class ControllerProgram:
                 f"segment {msg.segment}: expected {expected}"
                 + (f" after {run.active_segment} ends" if run.active_segment else ""),
             )
-            return  # fmt: skip
+            return
         self._emit(m.Ok(seq=msg.seq))
         self._start_segment(msg.segment)
 
@@ -448,12 +478,23 @@ class ControllerProgram:
                 self._block_start = self._block_t = self._segment_started
             dur = run.points[k].duration if k in run.points else 0.0
             pt = run.points.get(k)
-            x, y, z, yaw = (p[0] + self.misreport_mm, p[1], p[2], p[3]) if block_end or pt is None \
-                else (pt.x, pt.y, pt.z, pt.yaw)  # fmt: skip
-            self._emit(m.Done(
-                run=run.run_id, segment=k, started=round(self._block_t, 4),
-                ended=round(self._block_t + dur, 4), x=x, y=y, z=z, yaw=yaw,
-            ))  # fmt: skip
+            x, y, z, yaw = (
+                (p[0] + self.misreport_mm, p[1], p[2], p[3])
+                if block_end or pt is None
+                else (pt.x, pt.y, pt.z, pt.yaw)
+            )
+            self._emit(
+                m.Done(
+                    run=run.run_id,
+                    segment=k,
+                    started=round(self._block_t, 4),
+                    ended=round(self._block_t + dur, 4),
+                    x=x,
+                    y=y,
+                    z=z,
+                    yaw=yaw,
+                )
+            )
             self._block_t += dur
             if block_end:
                 first = (_unit(run, k) - 1) * run.block + 1
@@ -461,11 +502,18 @@ class ControllerProgram:
                     run.points.pop(s - 1, None)  # the block's slots are free once it ends
                 self._block_start = None
         else:
-            self._emit(m.Done(
-                run=run.run_id, segment=k, started=round(self._segment_started, 4),
-                ended=round(self._segment_end - self._boot, 4), x=p[0] + self.misreport_mm,
-                y=p[1], z=p[2], yaw=p[3],
-            ))  # fmt: skip
+            self._emit(
+                m.Done(
+                    run=run.run_id,
+                    segment=k,
+                    started=round(self._segment_started, 4),
+                    ended=round(self._segment_end - self._boot, 4),
+                    x=p[0] + self.misreport_mm,
+                    y=p[1],
+                    z=p[2],
+                    yaw=p[3],
+                )
+            )
         if last:
             run.phase = RunPhase.ENDED
         elif run.trigger is Trigger.FREE or not block_end:

@@ -243,13 +243,23 @@ class PythonController:
                 self.lines_received += 1
                 if isinstance(event, m.Hello):
                     if event.version != m.PROTOCOL_VERSION:
-                        send(m.Err(seq=event.seq, code=int(ErrorCode.VERSION),
-                                   text=f"version {event.version} not supported"))  # fmt: skip
+                        send(
+                            m.Err(
+                                seq=event.seq,
+                                code=int(ErrorCode.VERSION),
+                                text=f"version {event.version} not supported",
+                            )
+                        )
                         continue
                     timeout = event.timeout_ms / 1000.0
                 elif conn.state in (SessionState.IDLE, SessionState.HELLO_SENT):
-                    send(m.Err(seq=getattr(event, "seq", 0), code=int(ErrorCode.NO_SESSION),
-                               text="HELLO first"))  # fmt: skip
+                    send(
+                        m.Err(
+                            seq=getattr(event, "seq", 0),
+                            code=int(ErrorCode.NO_SESSION),
+                            text="HELLO first",
+                        )
+                    )
                     continue
                 program.handle(event, conn.last_line)
                 if isinstance(event, m.Bye):

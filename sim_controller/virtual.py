@@ -118,15 +118,21 @@ class VirtualLoop(asyncio.SelectorEventLoop):
     # ---------------------------------------------------------------- the network
 
     async def create_connection(  # type: ignore[override]
-        self, protocol_factory: Callable[[], asyncio.BaseProtocol], host: str | None = None,
-        port: int | None = None, **_: Any,
-    ) -> tuple[asyncio.Transport, asyncio.BaseProtocol]:  # fmt: skip
+        self,
+        protocol_factory: Callable[[], asyncio.BaseProtocol],
+        host: str | None = None,
+        port: int | None = None,
+        **_: Any,
+    ) -> tuple[asyncio.Transport, asyncio.BaseProtocol]:
         return self.network.connect(protocol_factory, host or "127.0.0.1", int(port or 0))
 
     async def create_server(  # type: ignore[override]
-        self, protocol_factory: Callable[[], asyncio.BaseProtocol], host: Any = None,
-        port: int | None = None, **_: Any,
-    ) -> MemoryServer:  # fmt: skip
+        self,
+        protocol_factory: Callable[[], asyncio.BaseProtocol],
+        host: Any = None,
+        port: int | None = None,
+        **_: Any,
+    ) -> MemoryServer:
         return self.network.listen(protocol_factory, str(host or "0.0.0.0"), int(port or 0))
 
     async def subprocess_exec(self, *args: Any, **kwargs: Any) -> Any:
@@ -151,8 +157,13 @@ class _FakeSocket:
 class MemoryServer(asyncio.AbstractServer):
     """A listening port on the in-memory network."""
 
-    def __init__(self, network: MemoryNetwork, factory: Callable[[], asyncio.BaseProtocol],
-                 host: str, port: int) -> None:  # fmt: skip
+    def __init__(
+        self,
+        network: MemoryNetwork,
+        factory: Callable[[], asyncio.BaseProtocol],
+        host: str,
+        port: int,
+    ) -> None:
         self._network = network
         self._factory = factory
         self._serving = True
@@ -204,13 +215,16 @@ class MemoryNetwork:
                 return port
         raise AssertionError("unreachable")  # pragma: no cover
 
-    def listen(self, factory: Callable[[], asyncio.BaseProtocol], host: str,
-               port: int) -> MemoryServer:  # fmt: skip
+    def listen(
+        self, factory: Callable[[], asyncio.BaseProtocol], host: str, port: int
+    ) -> MemoryServer:
         if port == 0:
             port = self._free_port()
         elif port in self._servers:
-            raise OSError(errno.EADDRINUSE, f"[Errno {errno.EADDRINUSE}] address already in "
-                          f"use: ({host!r}, {port})")  # fmt: skip
+            raise OSError(
+                errno.EADDRINUSE,
+                f"[Errno {errno.EADDRINUSE}] address already in use: ({host!r}, {port})",
+            )
         server = MemoryServer(self, factory, host, port)
         self._servers[port] = server
         return server
@@ -219,20 +233,20 @@ class MemoryNetwork:
         if self._servers.get(port) is server:
             del self._servers[port]
 
-    def connect(self, factory: Callable[[], asyncio.BaseProtocol], host: str,
-                port: int) -> tuple[asyncio.Transport, asyncio.BaseProtocol]:  # fmt: skip
+    def connect(
+        self, factory: Callable[[], asyncio.BaseProtocol], host: str, port: int
+    ) -> tuple[asyncio.Transport, asyncio.BaseProtocol]:
         server = self._servers.get(port)
         if server is None or not server.is_serving():
-            raise ConnectionRefusedError(errno.ECONNREFUSED,
-                                         f"Connect call failed ({host!r}, {port})")  # fmt: skip
+            raise ConnectionRefusedError(
+                errno.ECONNREFUSED, f"Connect call failed ({host!r}, {port})"
+            )
         self.connections += 1
         client_port = next(self._ephemeral)  # the counter's ports are never a listener's
         client_proto = factory()
         server_proto = server._factory()
-        client = MemoryTransport(self.loop, client_proto, ("127.0.0.1", client_port),
-                                 (host, port))  # fmt: skip
-        served = MemoryTransport(self.loop, server_proto, (host, port),
-                                 ("127.0.0.1", client_port))  # fmt: skip
+        client = MemoryTransport(self.loop, client_proto, ("127.0.0.1", client_port), (host, port))
+        served = MemoryTransport(self.loop, server_proto, (host, port), ("127.0.0.1", client_port))
         client.peer, served.peer = served, client
         server_proto.connection_made(served)
         client_proto.connection_made(client)
@@ -249,8 +263,13 @@ def _size(deliver: Callable[[], None]) -> int:
 class MemoryTransport(asyncio.Transport):
     """One end of an in-memory TCP connection."""
 
-    def __init__(self, loop: VirtualLoop, protocol: asyncio.BaseProtocol,
-                 local: tuple[str, int], remote: tuple[str, int]) -> None:  # fmt: skip
+    def __init__(
+        self,
+        loop: VirtualLoop,
+        protocol: asyncio.BaseProtocol,
+        local: tuple[str, int],
+        remote: tuple[str, int],
+    ) -> None:
         super().__init__()
         self._loop = loop
         self._protocol = protocol
@@ -437,5 +456,13 @@ def run(main: Any) -> Any:
         return runner.run(main)
 
 
-__all__ = ["LATENCY_S", "START_S", "MemoryNetwork", "MemoryServer", "MemoryTransport",
-           "VirtualLoop", "new_loop", "run"]  # fmt: skip
+__all__ = [
+    "LATENCY_S",
+    "START_S",
+    "MemoryNetwork",
+    "MemoryServer",
+    "MemoryTransport",
+    "VirtualLoop",
+    "new_loop",
+    "run",
+]

@@ -44,8 +44,15 @@ def killed_on_a_release(run_id: int, k: int, refusal: str) -> bool:
     inside = rf"stands \d+% into segment {k + 1}"
     at = rf"stands at point {k}"
     ended = rf"stands at point {k + 1}"  # k+1 ended just as its run did: not counted
-    apart = [(at, inside), (inside, at), (inside, inside), (ended, inside), (inside, ended),
-             (ended, at), (at, ended)]  # fmt: skip
+    apart = [
+        (at, inside),
+        (inside, at),
+        (inside, inside),
+        (ended, inside),
+        (inside, ended),
+        (ended, at),
+        (at, ended),
+    ]
     where = "|".join(rf"r1 {a}, r2 {b}" for a, b in apart)
     return (
         re.fullmatch(
@@ -75,15 +82,29 @@ def env(extra: dict[str, str] | None = None) -> dict[str, str]:
     """The environment of a child: this one's (the session mark too), unbuffered, its
     bytecode cached (CHILD_PYCACHE)."""
     own = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
-    return {**own, "PYTHONUNBUFFERED": "1", "PYTHONPYCACHEPREFIX": str(CHILD_PYCACHE),
-            **(extra or {})}  # fmt: skip
+    return {
+        **own,
+        "PYTHONUNBUFFERED": "1",
+        "PYTHONPYCACHEPREFIX": str(CHILD_PYCACHE),
+        **(extra or {}),
+    }
 
 
-def cellsync(*args: str, timeout: float = 60, extra_env: dict[str, str] | None = None,
-             input: str | None = None) -> subprocess.CompletedProcess[str]:  # fmt: skip
+def cellsync(
+    *args: str,
+    timeout: float = 60,
+    extra_env: dict[str, str] | None = None,
+    input: str | None = None,
+) -> subprocess.CompletedProcess[str]:
     """`cellsync ARGS...` to its end: exit code, stdout and stderr."""
-    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout,
-                          env=env(extra_env), input=input)  # fmt: skip
+    return subprocess.run(
+        [*CLI, *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env(extra_env),
+        input=input,
+    )
 
 
 async def cellsync_async(*args: str, **kw: object) -> subprocess.CompletedProcess[str]:
@@ -91,14 +112,17 @@ async def cellsync_async(*args: str, **kw: object) -> subprocess.CompletedProces
     return await asyncio.to_thread(cellsync, *args, **kw)  # type: ignore[arg-type]
 
 
-async def spawn_cellsync(*args: str, extra_env: dict[str, str] | None = None,
-                         stdin: int | None = None,
-                         stdout: int | None = asyncio.subprocess.DEVNULL,
-                         stderr: int | None = asyncio.subprocess.DEVNULL,
-                         ) -> asyncio.subprocess.Process:  # fmt: skip
+async def spawn_cellsync(
+    *args: str,
+    extra_env: dict[str, str] | None = None,
+    stdin: int | None = None,
+    stdout: int | None = asyncio.subprocess.DEVNULL,
+    stderr: int | None = asyncio.subprocess.DEVNULL,
+) -> asyncio.subprocess.Process:
     """`cellsync ARGS...` started in the background; the caller waits for (or kills) it."""
-    return await asyncio.create_subprocess_exec(*CLI, *args, stdin=stdin, stdout=stdout,
-                                                stderr=stderr, env=env(extra_env))  # fmt: skip
+    return await asyncio.create_subprocess_exec(
+        *CLI, *args, stdin=stdin, stdout=stdout, stderr=stderr, env=env(extra_env)
+    )
 
 
 def edited(toml_text: str, change: Callable[[dict[str, Any]], object]) -> str:
@@ -108,9 +132,13 @@ def edited(toml_text: str, change: Callable[[dict[str, Any]], object]) -> str:
     return tomli_w.dumps(doc)
 
 
-def sim_config(scan_s: float | None = None, jitter_s: float | None = None,
-               io: IoConfig | None = None, io_timeout_s: float | None = None,
-               go_kind: GoKind | None = None) -> CellConfig:  # fmt: skip
+def sim_config(
+    scan_s: float | None = None,
+    jitter_s: float | None = None,
+    io: IoConfig | None = None,
+    io_timeout_s: float | None = None,
+    go_kind: GoKind | None = None,
+) -> CellConfig:
     """The packaged simulated cell, with every robot's I/O scan (and jitter), the kind of
     its go inputs, the I/O module, and its per-request deadline replaced where given. The
     scan given is the cell's figure too (what the planner assumes)."""
@@ -127,30 +155,41 @@ def sim_config(scan_s: float | None = None, jitter_s: float | None = None,
         )
 
     robots = tuple(
-        replace(r, io=lines(r), sim=replace(
-            r.sim,
-            scan_period_s=r.sim.scan_period_s if scan_s is None else scan_s,
-            scan_jitter_s=r.sim.scan_jitter_s if jitter_s is None else jitter_s,
-        ))
+        replace(
+            r,
+            io=lines(r),
+            sim=replace(
+                r.sim,
+                scan_period_s=r.sim.scan_period_s if scan_s is None else scan_s,
+                scan_jitter_s=r.sim.scan_jitter_s if jitter_s is None else jitter_s,
+            ),
+        )
         for r in base.robots
-    )  # fmt: skip
+    )
     module = base.io if io is None else io
     if module is not None and io_timeout_s is not None:
         module = replace(module, timeout_s=io_timeout_s)
     return replace(base, robots=robots, io=module)
 
 
-async def download_and_arm(link: ControllerLink, run_id: int, path: list[PathPoint],
-                           trigger: Trigger, config: ArmConfig = ArmConfig.LEFTY,
-                           tolerance: float = 0.1, block: int = 1) -> None:  # fmt: skip
+async def download_and_arm(
+    link: ControllerLink,
+    run_id: int,
+    path: list[PathPoint],
+    trigger: Trigger,
+    config: ArmConfig = ArmConfig.LEFTY,
+    tolerance: float = 0.1,
+    block: int = 1,
+) -> None:
     """A run's point list downloaded (count and checksum confirmed) and ARMed; START is
     the caller's, once every controller is armed."""
     await PointDownload(link, run_id, path, config).open()
     await link.ok(m.Arm, run=run_id, trigger=trigger, tolerance=tolerance, block=block)
 
 
-async def swallowed_cancellations(start: Callable[[], Any], tries: int, seed: int,
-                                  turns: int) -> int:  # fmt: skip
+async def swallowed_cancellations(
+    start: Callable[[], Any], tries: int, seed: int, turns: int
+) -> int:
     """Start a request ``tries`` times and cancel it after 0..turns-1 turns of the event
     loop: how many times it ended with a value although it was cancelled while running
     (a cancellation swallowed; 0 is right)."""

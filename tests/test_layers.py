@@ -26,8 +26,12 @@ GATEWAY_LAYERS = {
     "simcell": {"errors", "config", "geometry", "run", "daemon"},  # the bench is a client
     "cli": {"errors", "config", "geometry", "run", "daemon", "simcell"},
 }
-TOP_LEVEL = {"protocol": set(), "drivers": {"protocol"}, "sim_controller": {"protocol"},
-             "gateway": {"protocol", "drivers", "sim_controller"}}  # fmt: skip
+TOP_LEVEL = {
+    "protocol": set(),
+    "drivers": {"protocol"},
+    "sim_controller": {"protocol"},
+    "gateway": {"protocol", "drivers", "sim_controller"},
+}
 
 
 def modules() -> dict[str, Path]:

@@ -69,5 +69,11 @@ def make_backend(name: str, **params: Any) -> IoBackend:
 
 
 __all__ = [
-    "BACKENDS", "IoBackend", "IoState", "Param", "backend_class", "backend_params", "make_backend",
-]  # fmt: skip
+    "BACKENDS",
+    "IoBackend",
+    "IoState",
+    "Param",
+    "backend_class",
+    "backend_params",
+    "make_backend",
+]

@@ -118,9 +118,11 @@ class ModbusIo(IoBackend):
             self.state = IoState.DOWN
             self._next_attempt = loop.time() + self._backoff
             wait, self._backoff = self._backoff, min(self._backoff * 2, BACKOFF_MAX)
-            raise self.failed(IoUnavailable(
-                self.name, f"cannot connect to {self.describe()} (next try in {wait:g} s)"
-            ))  # fmt: skip
+            raise self.failed(
+                IoUnavailable(
+                    self.name, f"cannot connect to {self.describe()} (next try in {wait:g} s)"
+                )
+            )
         self._client = client
         self._backoff = BACKOFF_INITIAL
         self.state = IoState.READY
@@ -169,9 +171,11 @@ class ModbusIo(IoBackend):
         except TimeoutError:
             self._timed_out = True
             self._drop()
-            raise self.failed(IoTimeout(
-                self.name, f"{what}: no answer from {self.describe()} in {timeout * 1000:g} ms"
-            )) from None  # fmt: skip
+            raise self.failed(
+                IoTimeout(
+                    self.name, f"{what}: no answer from {self.describe()} in {timeout * 1000:g} ms"
+                )
+            ) from None
         except ModbusException as exc:
             self._drop()
             raise self.failed(IoUnavailable(self.name, f"{what}: {exc}")) from None
@@ -183,18 +187,23 @@ class ModbusIo(IoBackend):
 
     async def read_inputs(self, first: int, count: int, timeout: float) -> tuple[bool, ...]:
         what = f"read inputs {first}..{first + count - 1}"
-        return await self._read_bits(what, "read_discrete_inputs", ReadDiscreteInputsResponse,
-                                     first, count, timeout)  # fmt: skip
+        return await self._read_bits(
+            what, "read_discrete_inputs", ReadDiscreteInputsResponse, first, count, timeout
+        )
 
     async def read_outputs(self, first: int, count: int, timeout: float) -> tuple[bool, ...]:
         what = f"read outputs {first}..{first + count - 1}"
         return await self._read_bits(what, "read_coils", ReadCoilsResponse, first, count, timeout)
 
     async def _read_bits(
-        self, what: str, method: str,
+        self,
+        what: str,
+        method: str,
         answer: type[ReadCoilsResponse] | type[ReadDiscreteInputsResponse],
-        first: int, count: int, timeout: float,
-    ) -> tuple[bool, ...]:  # fmt: skip
+        first: int,
+        count: int,
+        timeout: float,
+    ) -> tuple[bool, ...]:
         reply = await self._call(what, timeout, method, first, count=count)
         # The answer must be an answer to this kind of request, holding every bit asked for.
         if not isinstance(reply, answer) or len(reply.bits) < count:
@@ -230,10 +239,15 @@ class ModbusTcpBase(ModbusIo):
 
     def _make_client(self) -> Client:
         return AsyncModbusTcpClient(
-            self.host, port=self.port, framer=FramerType.SOCKET, timeout=BACKSTOP_TIMEOUT,
-            retries=0, reconnect_delay=0, reconnect_delay_max=0,
+            self.host,
+            port=self.port,
+            framer=FramerType.SOCKET,
+            timeout=BACKSTOP_TIMEOUT,
+            retries=0,
+            reconnect_delay=0,
+            reconnect_delay_max=0,
             trace_connect=self._on_trace_connect,
-        )  # fmt: skip
+        )
 
 
 class ModbusRtuBase(ModbusIo):
@@ -241,9 +255,14 @@ class ModbusRtuBase(ModbusIo):
     quiet_after_timeout = RTU_QUIET_S
 
     def __init__(
-        self, device: str, baudrate: int = 115_200, parity: str = "N", stopbits: int = 1,
-        bytesize: int = 8, device_id: int = 1,
-    ) -> None:  # fmt: skip
+        self,
+        device: str,
+        baudrate: int = 115_200,
+        parity: str = "N",
+        stopbits: int = 1,
+        bytesize: int = 8,
+        device_id: int = 1,
+    ) -> None:
         super().__init__(device_id)
         if parity not in ("N", "E", "O"):
             raise ValueError(f"parity {parity!r}: N, E or O")
@@ -255,8 +274,15 @@ class ModbusRtuBase(ModbusIo):
 
     def _make_client(self) -> Client:
         return AsyncModbusSerialClient(
-            self.device, framer=FramerType.RTU, baudrate=self.baudrate, parity=self.parity,
-            stopbits=self.stopbits, bytesize=self.bytesize, timeout=BACKSTOP_TIMEOUT,
-            retries=0, reconnect_delay=0, reconnect_delay_max=0,
+            self.device,
+            framer=FramerType.RTU,
+            baudrate=self.baudrate,
+            parity=self.parity,
+            stopbits=self.stopbits,
+            bytesize=self.bytesize,
+            timeout=BACKSTOP_TIMEOUT,
+            retries=0,
+            reconnect_delay=0,
+            reconnect_delay_max=0,
             trace_connect=self._on_trace_connect,
-        )  # fmt: skip
+        )

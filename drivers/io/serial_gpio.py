@@ -40,9 +40,13 @@ class SerialGpioIo(IoBackend):
     name = "serial-gpio"
 
     def __init__(
-        self, device: str, baudrate: int = 19_200, pins: int = 8,
-        outputs: Sequence[int] = (), has_all: bool = True,
-    ) -> None:  # fmt: skip
+        self,
+        device: str,
+        baudrate: int = 19_200,
+        pins: int = 8,
+        outputs: Sequence[int] = (),
+        has_all: bool = True,
+    ) -> None:
         super().__init__()
         if pins not in (8, 16, 32, 64):
             raise ValueError(f"pins {pins}: a module has 8, 16, 32 or 64")
@@ -155,9 +159,11 @@ class SerialGpioIo(IoBackend):
                     self._waiter = asyncio.get_running_loop().create_future()  # stale: skip
         except TimeoutError:
             self._drop()  # a late answer must not be read as the next one's
-            raise self.failed(IoTimeout(
-                self.name, f"{text!r}: no answer from {self.device} in {timeout * 1000:g} ms"
-            )) from None  # fmt: skip
+            raise self.failed(
+                IoTimeout(
+                    self.name, f"{text!r}: no answer from {self.device} in {timeout * 1000:g} ms"
+                )
+            ) from None
         except (serial.SerialException, OSError) as exc:
             self._drop()
             raise self.failed(IoUnavailable(self.name, f"{text!r}: {exc}")) from None

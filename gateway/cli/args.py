@@ -21,9 +21,11 @@ class Commands:
     """Where commands are registered: a level of subcommands, and every leaf so far."""
 
     def __init__(
-        self, sub: Any, prefix: str = "cellsync", leaves: dict[str, argparse.ArgumentParser]
-        | None = None,
-    ) -> None:  # fmt: skip
+        self,
+        sub: Any,
+        prefix: str = "cellsync",
+        leaves: dict[str, argparse.ArgumentParser] | None = None,
+    ) -> None:
         self._sub = sub  # argparse's subparsers action (its class is private)
         self.prefix = prefix
         self.leaves: dict[str, argparse.ArgumentParser] = {} if leaves is None else leaves
@@ -55,8 +57,9 @@ def dir_arg(p: argparse.ArgumentParser, *names: str, **kw: Any) -> None:
     setattr(p.add_argument(*names, **kw), "complete", shtab.DIRECTORY)  # noqa: B010
 
 
-def config_arg(p: argparse.ArgumentParser, help: str = "cell file (default: the packaged "
-               "simulated cell)") -> None:  # fmt: skip
+def config_arg(
+    p: argparse.ArgumentParser, help: str = "cell file (default: the packaged simulated cell)"
+) -> None:
     file_arg(p, "--config", help=help)
 
 

@@ -50,8 +50,9 @@ def api_failure(args: argparse.Namespace, exc: ApiError) -> ExitCode:
     return fail(args, exc.code, str(exc))
 
 
-def ask(args: argparse.Namespace, ep: Endpoint, method: str, params: dict[str, Any]
-        ) -> tuple[ExitCode, Any]:  # fmt: skip
+def ask(
+    args: argparse.Namespace, ep: Endpoint, method: str, params: dict[str, Any]
+) -> tuple[ExitCode, Any]:
     """One request: (OK, result), or (exit code, None) with the error reported."""
     try:
         return ExitCode.OK, asyncio.run(call(ep, method, params))
@@ -100,10 +101,12 @@ def follow(args: argparse.Namespace, ep: Endpoint, method: str, params: dict[str
                         return ExitCode.OK if what is RunEvent.DONE else ExitCode.FAILED
             except OSError:  # the connection broke: the same as its end
                 pass
-        gone = (f"the daemon went away during run {run_id}: no segment is released after the "
-                "one in progress, and the robots hold at its end; once the daemon is back, "
-                f"`cellsync runs show {run_id}` says where they stopped and `cellsync run "
-                f"resume {run_id}` goes on")  # fmt: skip
+        gone = (
+            f"the daemon went away during run {run_id}: no segment is released after the "
+            "one in progress, and the robots hold at its end; once the daemon is back, "
+            f"`cellsync runs show {run_id}` says where they stopped and `cellsync run "
+            f"resume {run_id}` goes on"
+        )
         return fail(args, ApiCode.FAILED, gone, run=run_id)
 
     try:

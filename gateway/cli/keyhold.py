@@ -34,13 +34,33 @@ from gateway.daemon.jogcaps import JogCaps, velocity_problem
 from gateway.errors import ApiCode, ApiError
 
 # key -> (axis index, direction). Arrow keys arrive as escape sequences.
-KEYS = {"a": (0, -1), "d": (0, 1), "s": (1, -1), "w": (1, 1), "f": (2, -1), "r": (2, 1),
-        "q": (3, -1), "e": (3, 1)}  # fmt: skip
-ARROWS = {"\x1b[D": "a", "\x1b[C": "d", "\x1b[B": "s", "\x1b[A": "w",
-          "\x1bOD": "a", "\x1bOC": "d", "\x1bOB": "s", "\x1bOA": "w"}  # fmt: skip
+KEYS = {
+    "a": (0, -1),
+    "d": (0, 1),
+    "s": (1, -1),
+    "w": (1, 1),
+    "f": (2, -1),
+    "r": (2, 1),
+    "q": (3, -1),
+    "e": (3, 1),
+}
+ARROWS = {
+    "\x1b[D": "a",
+    "\x1b[C": "d",
+    "\x1b[B": "s",
+    "\x1b[A": "w",
+    "\x1bOD": "a",
+    "\x1bOC": "d",
+    "\x1bOB": "s",
+    "\x1bOA": "w",
+}
 QUIT = ("x", "\x1b", "\x03", "\x04")
-AXES = {"joint": ("j1", "j2", "j3", "j4"), "world": ("x", "y", "z", "yaw"),
-        "tool": ("tool x", "tool y", "z", "yaw"), "cell": ("x", "y", "z", "turn")}  # fmt: skip
+AXES = {
+    "joint": ("j1", "j2", "j3", "j4"),
+    "world": ("x", "y", "z", "yaw"),
+    "tool": ("tool x", "tool y", "z", "yaw"),
+    "cell": ("x", "y", "z", "turn"),
+}
 
 
 def keys_in(data: str) -> list[str]:
@@ -135,16 +155,20 @@ class _Linked:
                 raise
 
 
-async def _keys(sender: _Robot | _Linked, robot: str, frame: str, speed: float,
-                yaw_speed: float) -> int:  # fmt: skip
+async def _keys(
+    sender: _Robot | _Linked, robot: str, frame: str, speed: float, yaw_speed: float
+) -> int:
     loop = asyncio.get_running_loop()
     fd = sys.stdin.fileno()
     saved = termios.tcgetattr(fd)
     reads: asyncio.Queue[str] = asyncio.Queue()
     names = AXES[frame]
-    print(f"{robot}, {frame} frame, {speed:g} {'deg/s' if frame == 'joint' else 'mm/s'}: "
-          f"hold a/d {names[0]}, s/w {names[1]}, f/r {names[2]}, q/e {names[3]}; "
-          "space stops, x quits", flush=True)  # fmt: skip
+    print(
+        f"{robot}, {frame} frame, {speed:g} {'deg/s' if frame == 'joint' else 'mm/s'}: "
+        f"hold a/d {names[0]}, s/w {names[1]}, f/r {names[2]}, q/e {names[3]}; "
+        "space stops, x quits",
+        flush=True,
+    )
     tty.setcbreak(fd)  # keys one by one, no echo; Ctrl-C still signals
     loop.add_reader(fd, lambda: reads.put_nowait(os.read(fd, 64).decode("ascii", "replace")))
     loop.add_signal_handler(signal.SIGINT, lambda: reads.put_nowait("\x03"))

@@ -23,8 +23,12 @@ def build() -> tuple[argparse.ArgumentParser, Commands]:
     cmds = Commands(p.add_subparsers(dest="command", required=True, metavar="COMMAND"))
     for module in (simulated, offline, runs, serve, ops, vplus):
         module.register(cmds)
-    completion = cmds.command("completion", _completion, "print a shell completion script",
-                              json_help='{"shell", "script"} as one object')  # fmt: skip
+    completion = cmds.command(
+        "completion",
+        _completion,
+        "print a shell completion script",
+        json_help='{"shell", "script"} as one object',
+    )
     completion.add_argument("shell", choices=["bash", "zsh", "tcsh"])
     return p, cmds
 

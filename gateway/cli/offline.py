@@ -17,22 +17,35 @@ def register(cmds: Commands) -> None:
     cfg = cmds.group("config", "configuration tools", metavar="ACTION")
     check = cfg.command("check", _config_check, "validate a cell file completely")
     file_arg(check, "file")
-    plan = cmds.command("plan", _plan, "plan and validate a cooperative carry (move file) or "
-                        "a shared-workspace task (task file)")  # fmt: skip
+    plan = cmds.command(
+        "plan",
+        _plan,
+        "plan and validate a cooperative carry (move file) or a shared-workspace task (task file)",
+    )
     file_arg(plan, "file")
     config_arg(plan)
-    plot = cmds.command("plot", _plot, "draw a plan's top view, a journalled run's figures "
-                        "per segment, or a workspace task's paths and conflict map: plot FILE, "
-                        "plot run ID, plot workspace TASK (SVG or PNG)")  # fmt: skip
-    file_arg(plot, "file", help="a move file, 'run' followed by a run id, or 'workspace' "
-             "followed by a task file")  # fmt: skip
-    plot.add_argument("run_id", nargs="?", metavar="ID|TASK",
-                      help="with 'run': the run's id; with 'workspace': the task file")  # fmt: skip
+    plot = cmds.command(
+        "plot",
+        _plot,
+        "draw a plan's top view, a journalled run's figures "
+        "per segment, or a workspace task's paths and conflict map: plot FILE, "
+        "plot run ID, plot workspace TASK (SVG or PNG)",
+    )
+    file_arg(
+        plot,
+        "file",
+        help="a move file, 'run' followed by a run id, or 'workspace' followed by a task file",
+    )
+    plot.add_argument(
+        "run_id",
+        nargs="?",
+        metavar="ID|TASK",
+        help="with 'run': the run's id; with 'workspace': the task file",
+    )
     file_arg(plot, "-o", "--output", required=True, help="plan.svg or plan.png")
     config_arg(plot)
     state_arg(plot)
-    cal = cmds.command("calibrate", _calibrate, "robot 2's base from points touched by both "
-                       "robots")  # fmt: skip
+    cal = cmds.command("calibrate", _calibrate, "robot 2's base from points touched by both robots")
     file_arg(cal, "file", help="points file: [[point]] r1 = [x, y, z], r2 = [x, y, z]")
 
 
@@ -45,8 +58,15 @@ def _config_check(args: argparse.Namespace) -> int:
         raise ConfigError(cfg.source, problems)
     found = config_mod.notes(cfg)
     if args.json:
-        print_json({"ok": True, "source": cfg.source, "cell": cfg.name,
-                    "robots": [r.name for r in cfg.robots], "notes": found})  # fmt: skip
+        print_json(
+            {
+                "ok": True,
+                "source": cfg.source,
+                "cell": cfg.name,
+                "robots": [r.name for r in cfg.robots],
+                "notes": found,
+            }
+        )
     else:
         print(f"{cfg.source}: ok ({cfg.name}, robots {', '.join(r.name for r in cfg.robots)})")
         for note in found:
@@ -147,8 +167,15 @@ def _planned(args: argparse.Namespace, plot_to: str | None) -> int:
         result = planner.plan(cell, req)
     except planner.PlanError as exc:
         if args.json:
-            print_json({"ok": False, "error": str(exc), "move": exc.move, "point": exc.point,
-                        "robot": exc.robot})  # fmt: skip
+            print_json(
+                {
+                    "ok": False,
+                    "error": str(exc),
+                    "move": exc.move,
+                    "point": exc.point,
+                    "robot": exc.robot,
+                }
+            )
         else:
             print(f"cellsync: {args.file}: {exc}", file=sys.stderr)
         return ExitCode.BAD_INPUT

@@ -31,15 +31,17 @@ Standalone = Callable[[Mapping[str, ControllerLink], Sequence[str]], Awaitable[M
 
 
 def register(cmds: Commands) -> None:
-    st = cmds.command("status", _status, "both robots, their links and lines, the privilege, "
-                      "the run")  # fmt: skip
+    st = cmds.command(
+        "status", _status, "both robots, their links and lines, the privilege, the run"
+    )
     st.add_argument("--watch", action="store_true", help="keep showing it, as it changes")
     config_arg(st, STANDALONE_CONFIG)
     stop = cmds.command("stop", _stop, "stop all motion now (the arms brake, a run ends)")
     stop.add_argument("robots", nargs="*", help="default: every robot")
     config_arg(stop, STANDALONE_CONFIG)
-    jog = cmds.command("jog", _jog, "move a robot (steps or hold-to-run), or the carried "
-                       "object (--linked)")  # fmt: skip
+    jog = cmds.command(
+        "jog", _jog, "move a robot (steps or hold-to-run), or the carried object (--linked)"
+    )
     _jog_args(jog)
     reset = cmds.command("reset", _reset, "clear latched faults once their cause is cleared")
     reset.add_argument("robots", nargs="*", help="default: every robot")
@@ -55,8 +57,13 @@ def register(cmds: Commands) -> None:
 def _jog_args(jog: argparse.ArgumentParser) -> None:
     jog.add_argument("robot", nargs="?", help="the robot (none with --linked)")
     how = jog.add_mutually_exclusive_group()
-    how.add_argument("--joint", nargs=2, type=float, metavar=("AXIS", "DELTA"),
-                     help="joint AXIS (1-4) by DELTA deg (mm for joint 3)")  # fmt: skip
+    how.add_argument(
+        "--joint",
+        nargs=2,
+        type=float,
+        metavar=("AXIS", "DELTA"),
+        help="joint AXIS (1-4) by DELTA deg (mm for joint 3)",
+    )
     how.add_argument(
         "--world",
         nargs=4,
@@ -64,8 +71,13 @@ def _jog_args(jog: argparse.ArgumentParser) -> None:
         metavar=("DX", "DY", "DZ", "DYAW"),
         help="the tool in a straight line in the robot's frame, mm and deg",
     )
-    how.add_argument("--tool", nargs=4, type=float, metavar=("DX", "DY", "DZ", "DYAW"),
-                     help="the same along the tool's own x and y (z up)")  # fmt: skip
+    how.add_argument(
+        "--tool",
+        nargs=4,
+        type=float,
+        metavar=("DX", "DY", "DZ", "DYAW"),
+        help="the same along the tool's own x and y (z up)",
+    )
     how.add_argument(
         "--hold",
         action="store_true",
@@ -77,8 +89,12 @@ def _jog_args(jog: argparse.ArgumentParser) -> None:
         help="move the carried object: both robots together, through the planner "
         "(with --by/--angle: a step; with --hold: hold-to-run in the cell frame)",
     )
-    jog.add_argument("--frame", choices=["joint", "world", "tool"], default="world",
-                     help="--hold: the frame the keys move in (default world)")  # fmt: skip
+    jog.add_argument(
+        "--frame",
+        choices=["joint", "world", "tool"],
+        default="world",
+        help="--hold: the frame the keys move in (default world)",
+    )
     jog.add_argument(
         "--speed",
         type=float,
@@ -86,8 +102,13 @@ def _jog_args(jog: argparse.ArgumentParser) -> None:
         help="deg/s or mm/s (default 10); never clamped: over a cap is refused",
     )
     jog.add_argument("--yaw-speed", type=float, default=10.0, help="--hold: deg/s of yaw keys")
-    jog.add_argument("--by", nargs=3, type=float, metavar=("DX", "DY", "DZ"),
-                     help="--linked: move the object by this, mm, cell frame")  # fmt: skip
+    jog.add_argument(
+        "--by",
+        nargs=3,
+        type=float,
+        metavar=("DX", "DY", "DZ"),
+        help="--linked: move the object by this, mm, cell frame",
+    )
     jog.add_argument(
         "--angle",
         type=float,
@@ -168,10 +189,13 @@ def _teach(args: argparse.Namespace) -> int:
             import tomli_w
 
             grasps = [
-                {"robot": robot, "pose": [round(v, 3) for v in rec["pose"]],
-                 "q4": round(rec["joints"][3], 3)}
+                {
+                    "robot": robot,
+                    "pose": [round(v, 3) for v in rec["pose"]],
+                    "q4": round(rec["joints"][3], 3),
+                }
                 for robot, rec in records.items()
-            ]  # fmt: skip
+            ]
             print(tomli_w.dumps({"grasp": grasps}), end="")
         else:
             for key, value in records.items():
@@ -243,8 +267,13 @@ def _linked(args: argparse.Namespace, ep: Endpoint) -> int:
 # ---------------------------------------------------------------- helpers
 
 
-def _request(args: argparse.Namespace, method: str, params: dict[str, Any], show: Show,
-             standalone: Standalone | None = None) -> int:  # fmt: skip
+def _request(
+    args: argparse.Namespace,
+    method: str,
+    params: dict[str, Any],
+    show: Show,
+    standalone: Standalone | None = None,
+) -> int:
     """One request to the daemon; with no daemon running, ``standalone`` (if the command
     has one) acts on the cell in --config directly: recovery must not need the daemon."""
     ep = endpoint_or_fail(args)
@@ -263,8 +292,11 @@ def _on_the_cell(args: argparse.Namespace, action: Standalone, show: Show) -> in
     names = [r.name for r in cfg.robots]
     unknown = [r for r in args.robots if r not in names]
     if unknown:
-        return fail(args, ApiCode.BAD_REQUEST, f"robots: some of {', '.join(names)}, "
-                    f"got {', '.join(unknown)}")  # fmt: skip
+        return fail(
+            args,
+            ApiCode.BAD_REQUEST,
+            f"robots: some of {', '.join(names)}, got {', '.join(unknown)}",
+        )
 
     async def act() -> dict[str, Any]:
         async with recovery.reachable(cfg) as cell:
@@ -278,8 +310,9 @@ def _on_the_cell(args: argparse.Namespace, action: Standalone, show: Show) -> in
     return ExitCode.OK
 
 
-def _one(args: argparse.Namespace, ep: Endpoint, method: str, params: dict[str, Any],
-         show: Show) -> int:  # fmt: skip
+def _one(
+    args: argparse.Namespace, ep: Endpoint, method: str, params: dict[str, Any], show: Show
+) -> int:
     """One request; its result as JSON (--json) or through ``show``."""
     code, result = ask(args, ep, method, params)
     if code is not ExitCode.OK:
@@ -305,21 +338,40 @@ def status_view(st: dict[str, Any]) -> Any:
     run = st.get("run")
     caption = [f"privilege: {grant['detail']}" if grant else "privilege: free"]
     if run:
-        caption.append(f"run {run['run']} ({run['mode']}, {run['by']}): segment "
-                       f"{run['segment']} of {run['of']}")  # fmt: skip
+        caption.append(
+            f"run {run['run']} ({run['mode']}, {run['by']}): segment "
+            f"{run['segment']} of {run['of']}"
+        )
     if st.get("io"):
         caption.append(f"io {st['io']['backend']}: {st['io']['state']}")
     ready = "ready" if st["ready"] else "not ready"
-    t = Table("robot", "link", "mode", "flags", "pose (x y z yaw)", "joints", "go A/B", "done",
-              title=f"cell {st['cell']}: {ready}", caption="; ".join(caption))  # fmt: skip
+    t = Table(
+        "robot",
+        "link",
+        "mode",
+        "flags",
+        "pose (x y z yaw)",
+        "joints",
+        "go A/B",
+        "done",
+        title=f"cell {st['cell']}: {ready}",
+        caption="; ".join(caption),
+    )
     for r in st["robots"]:
         pose = " ".join(f"{v:.2f}" for v in r.get("pose") or [])
         joints = " ".join(f"{v:.2f}" for v in r.get("joints") or [])
         lines = r.get("lines") or {}
         flags = " ".join(r.get("flags") or [])
-        t.add_row(r["name"], r["link"], r.get("mode") or "-", flags, pose, joints,
-                  f"{_level(lines.get('go_a'))}/{_level(lines.get('go_b'))}",
-                  _level(lines.get("done")))  # fmt: skip
+        t.add_row(
+            r["name"],
+            r["link"],
+            r.get("mode") or "-",
+            flags,
+            pose,
+            joints,
+            f"{_level(lines.get('go_a'))}/{_level(lines.get('go_b'))}",
+            _level(lines.get("done")),
+        )
     return t
 
 

@@ -28,8 +28,7 @@ class ExitCode(IntEnum):
 
 
 # The daemon answers these before anything was sent to a controller: bad input.
-_BAD_INPUT = {ApiCode.BAD_REQUEST, ApiCode.BAD_VERSION, ApiCode.UNKNOWN_METHOD,
-              ApiCode.SPEED_CAP}  # fmt: skip
+_BAD_INPUT = {ApiCode.BAD_REQUEST, ApiCode.BAD_VERSION, ApiCode.UNKNOWN_METHOD, ApiCode.SPEED_CAP}
 _UNREACHABLE = {ApiCode.UNAUTHORIZED, ApiCode.UNREACHABLE}
 
 
@@ -69,8 +68,9 @@ def report_error(args: argparse.Namespace, code: ApiCode, text: str, **extra: ob
         print(f"cellsync: {code}: {text}", file=sys.stderr)
 
 
-def fail(args: argparse.Namespace, code: ApiCode, text: str, *, run_start: bool = False,
-         **extra: object) -> ExitCode:  # fmt: skip
+def fail(
+    args: argparse.Namespace, code: ApiCode, text: str, *, run_start: bool = False, **extra: object
+) -> ExitCode:
     """Report an error; its exit code."""
     report_error(args, code, text, **extra)
     return exit_code(code, run_start=run_start)

@@ -37,12 +37,16 @@ class ProgressBar:
     def __init__(self) -> None:
         self.console = Console(stderr=False)
         self.progress = Progress(
-            TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-            TextColumn("{task.fields[rate]} seg/s"), TimeRemainingColumn(),
+            TextColumn("[bold]{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[rate]} seg/s"),
+            TimeRemainingColumn(),
             TextColumn("skew {task.fields[skew]} ms"),
             TextColumn("strain {task.fields[strain]} mm"),
-            TextColumn("pauses {task.fields[pauses]}"), console=self.console,
-        )  # fmt: skip
+            TextColumn("pauses {task.fields[pauses]}"),
+            console=self.console,
+        )
         self.task: Any = None
 
     def __call__(self, event: dict[str, Any]) -> None:
@@ -59,10 +63,13 @@ class ProgressBar:
         elif kind == RunEvent.SEGMENT and self.task is not None:
             skew, strain = event.get("skew_ms"), event.get("strain_mm")
             self.progress.update(
-                self.task, completed=event["done"], rate=event.get("rate") or "-",
-                skew="-" if skew is None else skew, strain="-" if strain is None else strain,
+                self.task,
+                completed=event["done"],
+                rate=event.get("rate") or "-",
+                skew="-" if skew is None else skew,
+                strain="-" if strain is None else strain,
                 pauses=event.get("pauses", 0),
-            )  # fmt: skip
+            )
         elif kind == RunEvent.FAULT:
             self.console.print(f"[bold red]FAULT[/] run {event['run']}: {event['reason']}")
         elif kind in (RunEvent.STOPPED, RunEvent.ABORTED):

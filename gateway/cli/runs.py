@@ -22,21 +22,33 @@ MODES = [str(mode) for mode in CARRY_MODES]  # a workspace run has none
 
 
 def register(cmds: Commands) -> None:
-    run = cmds.group("run", "run a cooperative carry or a shared-workspace task, resume either, "
-                     "bring the robots to a start")  # fmt: skip
+    run = cmds.group(
+        "run",
+        "run a cooperative carry or a shared-workspace task, resume either, "
+        "bring the robots to a start",
+    )
     carry = run.command("carry", _carry, "plan, check and carry an object (move file)")
     file_arg(carry, "file")
     carry.add_argument("--mode", choices=MODES, default=CarryMode.LOCKSTEP.value)
     carry.add_argument("--block", type=int, default=20, help="segments per checkpoint (timed)")
-    ws = run.command("workspace", _workspace, "two robots working in one shared space (task "
-                     "file), under the supervisor")  # fmt: skip
+    ws = run.command(
+        "workspace",
+        _workspace,
+        "two robots working in one shared space (task file), under the supervisor",
+    )
     file_arg(ws, "file")
-    approach = run.command("approach", _approach, "each robot to the start of a task or a plan "
-                           "(task or move file), through the same interlock")  # fmt: skip
+    approach = run.command(
+        "approach",
+        _approach,
+        "each robot to the start of a task or a plan "
+        "(task or move file), through the same interlock",
+    )
     file_arg(approach, "file")
     stop = run.command("stop", _stop, "stop the run at its next segment boundary")
-    resume_help = ("continue a run that stopped on a fault or a stop: a carry, or a workspace "
-                   "run from where each robot stands")  # fmt: skip
+    resume_help = (
+        "continue a run that stopped on a fault or a stop: a carry, or a workspace "
+        "run from where each robot stands"
+    )
     resume = run.command("resume", _resume, resume_help)
     resume.add_argument("id", type=int)
     resume.add_argument("--mode", choices=MODES, help="default: the run's own")
@@ -156,8 +168,11 @@ def _stop(args: argparse.Namespace) -> int:
     if isinstance(ep, ExitCode):
         return ep
     if not daemon_running(ep):
-        return fail(args, ApiCode.UNREACHABLE, "no daemon runs: a standalone run stops with "
-                    "Ctrl-C in its own terminal")  # fmt: skip
+        return fail(
+            args,
+            ApiCode.UNREACHABLE,
+            "no daemon runs: a standalone run stops with Ctrl-C in its own terminal",
+        )
     code, result = ask(args, ep, "run_stop", {})
     if code is not ExitCode.OK:
         return code
@@ -241,8 +256,11 @@ def _runs(args: argparse.Namespace) -> int:
             if args.id is None:
                 raise JournalError("runs show needs a run id")
             row = journal.run(args.id)
-            detail = {**row.as_json(), "segments_recorded": len(journal.segments(row.id)),
-                      "last_completed": journal.last_completed(row.id)}  # fmt: skip
+            detail = {
+                **row.as_json(),
+                "segments_recorded": len(journal.segments(row.id)),
+                "last_completed": journal.last_completed(row.id),
+            }
             print_record(args, detail)
             return ExitCode.OK
         rows = journal.runs()
@@ -254,8 +272,15 @@ def _runs(args: argparse.Namespace) -> int:
 
             table = Table("id", "mode", "outcome", "segments", "from", "started by", "resumed from")
             for r in rows:
-                table.add_row(str(r.id), r.mode, r.outcome, str(r.segments), str(r.first_segment),
-                              r.started_by, str(r.resumed_from or ""))  # fmt: skip
+                table.add_row(
+                    str(r.id),
+                    r.mode,
+                    r.outcome,
+                    str(r.segments),
+                    str(r.first_segment),
+                    r.started_by,
+                    str(r.resumed_from or ""),
+                )
             Console().print(table)
     except JournalError as exc:  # no such run: bad input; a damaged journal: a failure
         print(f"cellsync: {exc}", file=sys.stderr)

@@ -16,15 +16,26 @@ from gateway.errors import ApiCode
 
 
 def register(cmds: Commands) -> None:
-    serve = cmds.command("serve", _serve, "run the daemon (systemd Type=notify)",
-                         json_help="JSON log lines even on a terminal")  # fmt: skip
+    serve = cmds.command(
+        "serve",
+        _serve,
+        "run the daemon (systemd Type=notify)",
+        json_help="JSON log lines even on a terminal",
+    )
     file_arg(serve, "--config", required=True, help="cell file, e.g. /etc/cellsync/cell.toml")
-    dir_arg(serve, "--state-dir", help="journal and taught positions (default: "
-            "$CELLSYNC_STATE_DIR or $STATE_DIRECTORY, else ~/.local/state/cellsync)")  # fmt: skip
-    dir_arg(serve, "--runtime-dir",
-            help="the control socket's directory, one daemon each (default: "
-            "$RUNTIME_DIRECTORY, else /run/cellsync as root, $XDG_RUNTIME_DIR/cellsync "
-            "otherwise)")  # fmt: skip
+    dir_arg(
+        serve,
+        "--state-dir",
+        help="journal and taught positions (default: "
+        "$CELLSYNC_STATE_DIR or $STATE_DIRECTORY, else ~/.local/state/cellsync)",
+    )
+    dir_arg(
+        serve,
+        "--runtime-dir",
+        help="the control socket's directory, one daemon each (default: "
+        "$RUNTIME_DIRECTORY, else /run/cellsync as root, $XDG_RUNTIME_DIR/cellsync "
+        "otherwise)",
+    )
 
 
 def _serve(args: argparse.Namespace) -> int:

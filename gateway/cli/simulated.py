@@ -33,8 +33,9 @@ CONTROLLERS = ("vplus", "python")  # Implementation's values (test_cli checks th
 def _controller_arg(p: argparse.ArgumentParser) -> None:
     # The names of sim_controller's Implementation (read here without importing the
     # simulator: every command would pay for it); each handler reads the member.
-    p.add_argument("--controller", choices=CONTROLLERS, default=CONTROLLERS[0],
-                   help=CONTROLLER_HELP)  # fmt: skip
+    p.add_argument(
+        "--controller", choices=CONTROLLERS, default=CONTROLLERS[0], help=CONTROLLER_HELP
+    )
 
 
 def _controller(args: argparse.Namespace) -> Any:
@@ -47,20 +48,28 @@ def _controller(args: argparse.Namespace) -> Any:
 def _clock_arg(p: argparse.ArgumentParser, default: str) -> None:
     from gateway.simcell.clock import Clock
 
-    p.add_argument("--clock", choices=[c.value for c in Clock], default=default,
-                   help="the simulated cell's clock: virtual (its own time, the same on every "
-                   "run, as fast as computed) or real (the machine's, its load included); "
-                   f"default {default}")  # fmt: skip
+    p.add_argument(
+        "--clock",
+        choices=[c.value for c in Clock],
+        default=default,
+        help="the simulated cell's clock: virtual (its own time, the same on every "
+        "run, as fast as computed) or real (the machine's, its load included); "
+        f"default {default}",
+    )
 
 
 def _reading_arg(p: argparse.ArgumentParser) -> None:
     from gateway.simcell.readings import DEFAULT, NAMES
 
-    p.add_argument("--reading", choices=NAMES, default=DEFAULT,
-                   help="how the simulated V+ controllers read the facts no manual settles "
-                   "(sim_controller/vplus/readings.py): manuals (the best-supported "
-                   "readings, the default), strict (every fact at its hardest for the "
-                   "programs), convenient (the simulator's first rules)")  # fmt: skip
+    p.add_argument(
+        "--reading",
+        choices=NAMES,
+        default=DEFAULT,
+        help="how the simulated V+ controllers read the facts no manual settles "
+        "(sim_controller/vplus/readings.py): manuals (the best-supported "
+        "readings, the default), strict (every fact at its hardest for the "
+        "programs), convenient (the simulator's first rules)",
+    )
 
 
 def _readings(args: argparse.Namespace) -> Any:
@@ -75,27 +84,36 @@ def register(cmds: Commands) -> None:
     config_arg(demo)
     _controller_arg(demo)
     _clock_arg(demo, "virtual")
-    sim = cmds.command("sim", _sim, "serve a simulated cell until stopped",
-                       json_help="say where it listens as one JSON line")  # fmt: skip
+    sim = cmds.command(
+        "sim",
+        _sim,
+        "serve a simulated cell until stopped",
+        json_help="say where it listens as one JSON line",
+    )
     config_arg(sim)
-    sim.add_argument("--ephemeral", action="store_true",
-                     help="bind free ports instead of the configured ones")  # fmt: skip
+    sim.add_argument(
+        "--ephemeral", action="store_true", help="bind free ports instead of the configured ones"
+    )
     sim.add_argument("--scan-ms", type=float, help="every controller's I/O scan period (0: none)")
     _controller_arg(sim)
     bench = cmds.group("bench", "measurements, printed as JSON")
     json_help = "JSON (the only output format)"
-    b_io = bench.command("io", _bench_io, "raw round trips of the configured I/O backend",
-                         json_help)  # fmt: skip
+    b_io = bench.command(
+        "io", _bench_io, "raw round trips of the configured I/O backend", json_help
+    )
     b_io.add_argument("--samples", type=int, default=2000)
-    b_sync = bench.command("sync", _bench_sync, "short segments through the lockstep engine",
-                           json_help)  # fmt: skip
+    b_sync = bench.command(
+        "sync", _bench_sync, "short segments through the lockstep engine", json_help
+    )
     b_sync.add_argument("--segments", type=int, default=1000)
-    b_plan = bench.command("plan", _bench_plan, "plan and validate a 10,000-segment carry",
-                           json_help)  # fmt: skip
+    b_plan = bench.command(
+        "plan", _bench_plan, "plan and validate a 10,000-segment carry", json_help
+    )
     b_plan.add_argument("--segments", type=int, default=10_000)
     b_plan.add_argument("--repeat", type=int, default=11)
-    b_carry = bench.command("carry", _bench_carry, "the same carry in lockstep and timed mode",
-                            json_help)  # fmt: skip
+    b_carry = bench.command(
+        "carry", _bench_carry, "the same carry in lockstep and timed mode", json_help
+    )
     file_arg(b_carry, "--move", help="move file (default: the demo's bar, finely cut)")
     _controller_arg(b_carry)
     _clock_arg(b_carry, "real")
@@ -103,53 +121,96 @@ def register(cmds: Commands) -> None:
     soak_help = "back-to-back carries of segments shorter than the scan: faults (target 0)"
     b_soak = bench.command("soak", _bench_soak, soak_help, json_help)
     b_soak.add_argument("--runs", type=int, default=20, help="carries (default 20)")
-    b_soak.add_argument("--segments", type=int, default=2500,
-                        help="segments per carry, at least (default 2500)")  # fmt: skip
+    b_soak.add_argument(
+        "--segments", type=int, default=2500, help="segments per carry, at least (default 2500)"
+    )
     _controller_arg(b_soak)
     _clock_arg(b_soak, "virtual")
     vplus_help = "the V+ interpreter: its speed, one segment-loop pass, bench carry on it"
     b_vplus = bench.command("vplus", _bench_vplus, vplus_help, json_help)
-    b_vplus.add_argument("--seconds", type=float, default=5.0,
-                         help="how long the statement-rate workload runs")  # fmt: skip
-    b_daemon = bench.command("daemon", _bench_daemon, "the daemon's start-up, memory, idle CPU "
-                             "and stop time", json_help)  # fmt: skip
+    b_vplus.add_argument(
+        "--seconds", type=float, default=5.0, help="how long the statement-rate workload runs"
+    )
+    b_daemon = bench.command(
+        "daemon", _bench_daemon, "the daemon's start-up, memory, idle CPU and stop time", json_help
+    )
     b_daemon.add_argument("--seconds", type=float, default=30.0)
     for flag, kind, default, what in (
-        ("--long-segment-mm", float, 0.0009,
-         "the long carry's segment length (default 0.0009: about 300,000 segments)"),
-        ("--resume-segment-deg", float, 0.7,
-         "the resumed workspace task's max_segment_deg (default 0.7: about 1,000 segments "
-         "a robot)"),
-        ("--segments-run", int, 200,
-         "segments the long carry runs before it is stopped (default 200)"),
-        ("--resume-after", int, 20,
-         "segments the workspace run runs before it is stopped and resumed (default 20)"),
-    ):  # fmt: skip
+        (
+            "--long-segment-mm",
+            float,
+            0.0009,
+            "the long carry's segment length (default 0.0009: about 300,000 segments)",
+        ),
+        (
+            "--resume-segment-deg",
+            float,
+            0.7,
+            "the resumed workspace task's max_segment_deg (default 0.7: about 1,000 segments "
+            "a robot)",
+        ),
+        (
+            "--segments-run",
+            int,
+            200,
+            "segments the long carry runs before it is stopped (default 200)",
+        ),
+        (
+            "--resume-after",
+            int,
+            20,
+            "segments the workspace run runs before it is stopped and resumed (default 20)",
+        ),
+    ):
         b_daemon.add_argument(flag, type=kind, default=default, help=what)
     geo_help = "segment-to-segment distance against coal on adversarial pairs"
     b_geo = bench.command("geometry", _bench_geometry, geo_help, json_help)
     b_geo.add_argument("--pairs", type=int, default=100_000, help="segment pairs (default 100,000)")
-    ws_help = ("the shared workspace: sequential, zone lock, the paper's magnet, cellsync and "
-               "the no-interference bound, on the simulated cell (or a virtual clock)")  # fmt: skip
+    ws_help = (
+        "the shared workspace: sequential, zone lock, the paper's magnet, cellsync and "
+        "the no-interference bound, on the simulated cell (or a virtual clock)"
+    )
     b_ws = bench.command("workspace", _bench_workspace, ws_help, json_help)
-    b_ws.add_argument("--cycles", type=int, help="jobs per robot (default 3 on the simulated "
-                      "cell; 6 with --model; 4 per layout)")  # fmt: skip
-    b_ws.add_argument("--model", "--virtual", dest="virtual", action="store_true",
-                      help="instead of the simulated cell: the policies' model on its own event "
-                      "clock, the same policies and checker, simulated arms that blend, no V+ "
-                      "interpreter (fast)")  # fmt: skip
+    b_ws.add_argument(
+        "--cycles",
+        type=int,
+        help="jobs per robot (default 3 on the simulated cell; 6 with --model; 4 per layout)",
+    )
+    b_ws.add_argument(
+        "--model",
+        "--virtual",
+        dest="virtual",
+        action="store_true",
+        help="instead of the simulated cell: the policies' model on its own event "
+        "clock, the same policies and checker, simulated arms that blend, no V+ "
+        "interpreter (fast)",
+    )
     _clock_arg(b_ws, "virtual")
-    b_ws.add_argument("--layout", metavar="SPREAD,STACK_Y,FIXTURE_Y",
-                      help="the stacks at x = 450 -/+ SPREAD, y = STACK_Y, the fixtures at y = "
-                      "FIXTURE_Y (mm; default 170,450,100)")  # fmt: skip
-    b_ws.add_argument("--variant", action="append", choices=["A", "B", "C"],
-                      help="only this variant (repeatable; default all three)")  # fmt: skip
-    b_ws.add_argument("--layouts", action="store_true",
-                      help="instead: variants A and B on the virtual clock over a grid of 36 "
-                      "layouts (what a zone lock costs depends on the layout)")  # fmt: skip
-    b_ws.add_argument("--trials", type=int, default=0,
-                      help="instead: this many random trials of cellsync's policy with "
-                      "faults injected (collisions and deadlocks, target 0)")  # fmt: skip
+    b_ws.add_argument(
+        "--layout",
+        metavar="SPREAD,STACK_Y,FIXTURE_Y",
+        help="the stacks at x = 450 -/+ SPREAD, y = STACK_Y, the fixtures at y = "
+        "FIXTURE_Y (mm; default 170,450,100)",
+    )
+    b_ws.add_argument(
+        "--variant",
+        action="append",
+        choices=["A", "B", "C"],
+        help="only this variant (repeatable; default all three)",
+    )
+    b_ws.add_argument(
+        "--layouts",
+        action="store_true",
+        help="instead: variants A and B on the virtual clock over a grid of 36 "
+        "layouts (what a zone lock costs depends on the layout)",
+    )
+    b_ws.add_argument(
+        "--trials",
+        type=int,
+        default=0,
+        help="instead: this many random trials of cellsync's policy with "
+        "faults injected (collisions and deadlocks, target 0)",
+    )
     b_ws.add_argument("--seed", type=int, default=0)
     for b in (b_io, b_sync, b_plan, b_carry, b_daemon):
         config_arg(b, BENCH_CONFIG_HELP)
@@ -168,9 +229,13 @@ def _demo(args: argparse.Namespace) -> int:
     reports, carried = run_on(clock, run_demo(cfg, text, controller=controller))
     ok = all(r.connected and r.moved for r in reports) and carried.get("ok", False)
     if args.json:
-        out: dict[str, Any] = {"cell": cfg.name, "ok": ok, "controller": args.controller,
-                               "clock": clock.value,
-                               "robots": [r.as_json() for r in reports]}  # fmt: skip
+        out: dict[str, Any] = {
+            "cell": cfg.name,
+            "ok": ok,
+            "controller": args.controller,
+            "clock": clock.value,
+            "robots": [r.as_json() for r in reports],
+        }
         out["carry"] = carried
         print_json(out)
     else:
@@ -188,12 +253,14 @@ def _demo(args: argparse.Namespace) -> int:
             )
             print(f"      final joints {r.final_joints}")
         if carried.get("ok"):
-            print(f"  carry: {carried['segments']} segments in lockstep; start skew p50/p99 "
-                  f"{carried['skew_ms_p50']}/{carried['skew_ms_p99']} ms, strain p99/max "
-                  f"{carried['strain_mm_p99']}/{carried['strain_mm_max']} mm, idle gap p99 "
-                  f"{carried['gap_ms_p99']} ms, grasp-distance error max "
-                  f"{carried['grasp_error_mm_max']} mm, {carried['total_s']} s "
-                  f"(plan minimum {carried['min_total_s']} s)")  # fmt: skip
+            print(
+                f"  carry: {carried['segments']} segments in lockstep; start skew p50/p99 "
+                f"{carried['skew_ms_p50']}/{carried['skew_ms_p99']} ms, strain p99/max "
+                f"{carried['strain_mm_p99']}/{carried['strain_mm_max']} mm, idle gap p99 "
+                f"{carried['gap_ms_p99']} ms, grasp-distance error max "
+                f"{carried['grasp_error_mm_max']} mm, {carried['total_s']} s "
+                f"(plan minimum {carried['min_total_s']} s)"
+            )
         else:
             print(f"  carry: FAILED: {carried.get('error', 'not run')}")
     if not ok:
@@ -217,11 +284,16 @@ def _sim(args: argparse.Namespace) -> int:
         ) as cell:
             if args.json:
                 live = cell.config()
-                print_json({"cell": live.name, "controller": args.controller,
-                            "io": None if live.io is None else
-                            {"backend": live.io.backend, **live.io.params},
-                            "robots": {r.name: {"host": r.host, "port": r.port}
-                                       for r in live.robots}})  # fmt: skip
+                print_json(
+                    {
+                        "cell": live.name,
+                        "controller": args.controller,
+                        "io": None
+                        if live.io is None
+                        else {"backend": live.io.backend, **live.io.params},
+                        "robots": {r.name: {"host": r.host, "port": r.port} for r in live.robots},
+                    }
+                )
             else:
                 for line in cell.describe():
                     print(line, flush=True)
@@ -272,8 +344,13 @@ def _bench_workspace(args: argparse.Namespace) -> int:
         try:
             spread, stack_y, fixture_y = (float(v) for v in args.layout.split(","))
         except ValueError:
-            print_json({"ok": False, "error": "--layout: three numbers, SPREAD,STACK_Y,"
-                        f"FIXTURE_Y (mm), got {args.layout!r}"})  # fmt: skip
+            print_json(
+                {
+                    "ok": False,
+                    "error": "--layout: three numbers, SPREAD,STACK_Y,"
+                    f"FIXTURE_Y (mm), got {args.layout!r}",
+                }
+            )
             return ExitCode.BAD_INPUT
         layout = wsbench.Layout(spread, stack_y, fixture_y)
     variants = tuple(dict.fromkeys(args.variant or wsbench.VARIANTS))
@@ -286,8 +363,11 @@ def _bench_workspace(args: argparse.Namespace) -> int:
     else:
         # Three cycles: with one, a rate is mostly the start and the end (both robots
         # leave and park together); three show the rhythm, in real time on the V+ cell.
-        print_json(wsbench.bench_workspace_cell(cell, text, args.cycles or 3, args.seed, layout,
-                                                variants, Clock(args.clock)))  # fmt: skip
+        print_json(
+            wsbench.bench_workspace_cell(
+                cell, text, args.cycles or 3, args.seed, layout, variants, Clock(args.clock)
+            )
+        )
     return ExitCode.OK
 
 
@@ -295,20 +375,37 @@ def _bench_daemon(args: argparse.Namespace) -> int:
     from gateway.simcell import bench
 
     if not 0.0 < args.long_segment_mm <= 10.0:
-        print_json({"ok": False, "error": "--long-segment-mm must be above 0 and at most 10, "
-                    f"got {args.long_segment_mm}"})  # fmt: skip
+        print_json(
+            {
+                "ok": False,
+                "error": "--long-segment-mm must be above 0 and at most 10, "
+                f"got {args.long_segment_mm}",
+            }
+        )
         return ExitCode.BAD_INPUT
     if not 0.01 <= args.resume_segment_deg <= 30.0:
-        print_json({"ok": False, "error": "--resume-segment-deg must be within 0.01..30, "
-                    f"got {args.resume_segment_deg}"})  # fmt: skip
+        print_json(
+            {
+                "ok": False,
+                "error": "--resume-segment-deg must be within 0.01..30, "
+                f"got {args.resume_segment_deg}",
+            }
+        )
         return ExitCode.BAD_INPUT
-    for name, value in (("--segments-run", args.segments_run),
-                        ("--resume-after", args.resume_after)):  # fmt: skip
+    for name, value in (
+        ("--segments-run", args.segments_run),
+        ("--resume-after", args.resume_after),
+    ):
         if not 1 <= value <= 10_000:
             print_json({"ok": False, "error": f"{name} must be within 1..10000, got {value}"})
             return ExitCode.BAD_INPUT
-    figures = bench.bench_daemon(args.seconds, args.long_segment_mm, args.resume_segment_deg,
-                                 args.segments_run, args.resume_after)  # fmt: skip
+    figures = bench.bench_daemon(
+        args.seconds,
+        args.long_segment_mm,
+        args.resume_segment_deg,
+        args.segments_run,
+        args.resume_after,
+    )
     print_json(asyncio.run(figures))
     return ExitCode.OK
 
@@ -339,8 +436,13 @@ def _bench_carry(args: argparse.Namespace) -> int:
             move = f.read()
     clock = Clock(args.clock)
     if args.config and clock is Clock.VIRTUAL:
-        print_json({"ok": False, "error": "--clock virtual runs the simulated cell: a real cell "
-                    "(--config) is on real time"})  # fmt: skip
+        print_json(
+            {
+                "ok": False,
+                "error": "--clock virtual runs the simulated cell: a real cell "
+                "(--config) is on real time",
+            }
+        )
         return ExitCode.BAD_INPUT
     try:
         with _readings(args):

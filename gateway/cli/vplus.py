@@ -12,13 +12,22 @@ from gateway.cli.output import ExitCode, print_json
 
 def register(cmds: Commands) -> None:
     group = cmds.group("vplus", "the V+ programs the controllers run")
-    check = group.command("check", _check, "check V+ files without running them",
-                          json_help="the problems as a JSON list")  # fmt: skip
+    check = group.command(
+        "check",
+        _check,
+        "check V+ files without running them",
+        json_help="the problems as a JSON list",
+    )
     check.add_argument("files", nargs="+", type=Path, metavar="FILE")
-    check.add_argument("--syntax", action="store_true",
-                       help="the grammar alone (for programs written by others)")  # fmt: skip
-    export = group.command("export", _export, "write one robot's programs, configured",
-                           json_help="say what was written as JSON")  # fmt: skip
+    check.add_argument(
+        "--syntax", action="store_true", help="the grammar alone (for programs written by others)"
+    )
+    export = group.command(
+        "export",
+        _export,
+        "write one robot's programs, configured",
+        json_help="say what was written as JSON",
+    )
     config_arg(export)
     export.add_argument("--robot", required=True, help="the robot of the cell file")
     export.add_argument("-o", "--output", required=True, type=Path, help="the .v2 file to write")

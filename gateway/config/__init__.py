@@ -16,7 +16,7 @@ from gateway.config.model import (
     RobotConfig,
     RobotIo,
     SimRobot,
-)  # fmt: skip
+)
 from gateway.config.packaged import load_cell, load_default_sim, sim_text_with_ports
 
 __all__ = [
@@ -37,4 +37,4 @@ __all__ = [
     "loads",
     "notes",
     "sim_text_with_ports",
-]  # fmt: skip
+]

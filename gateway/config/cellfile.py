@@ -26,7 +26,7 @@ from gateway.config.model import (
     RobotConfig,
     RobotIo,
     SimRobot,
-)  # fmt: skip
+)
 from gateway.config.tomlreader import Reader, read
 from protocol.messages import ArmConfig
 from protocol.vplusconfig import FAST_INPUTS, XDIO_INPUTS
@@ -110,10 +110,14 @@ def _cell(r: Reader, doc: dict[str, Any], source: str) -> CellConfig | None:
     if r.problems:
         return None
     return CellConfig(
-        name=name, robots=tuple(robots), link=link, io=io, daemon=daemon,
+        name=name,
+        robots=tuple(robots),
+        link=link,
+        io=io,
+        daemon=daemon,
         pose_tolerance_mm=pose_tol,
         source=source,
-    )  # fmt: skip
+    )
 
 
 def _daemon(r: Reader, t: Any) -> DaemonConfig:
@@ -140,12 +144,16 @@ def _loopback(r: Reader, text: str) -> tuple[str, int] | None:
     try:
         addr = ipaddress.ip_address(host)
     except ValueError:
-        r.fail("daemon.listen", f"must be a loopback address and port such as "
-               f"127.0.0.1:7420, got {text!r}")  # fmt: skip
+        r.fail(
+            "daemon.listen",
+            f"must be a loopback address and port such as 127.0.0.1:7420, got {text!r}",
+        )
         return None
     if not addr.is_loopback:
-        r.fail("daemon.listen", f"{host} is not a loopback address: the API is never "
-               "offered on the network")  # fmt: skip
+        r.fail(
+            "daemon.listen",
+            f"{host} is not a loopback address: the API is never offered on the network",
+        )
         return None
     if not (sep and port_text.isdigit() and 1 <= int(port_text) <= 65535):
         r.fail("daemon.listen", f"needs a port within 1..65535, got {text!r}")
@@ -248,13 +256,28 @@ def _robot(r: Reader, t: Any, key: str) -> RobotConfig:
 
 
 def _robot_io(r: Reader, t: Any, key: str) -> RobotIo | None:
-    t = r.table(t, key, {"go", "done", "go_inputs", "go_kind", "done_output", "scan_period_s",
-                         "priv", "priv_input"})  # fmt: skip
+    t = r.table(
+        t,
+        key,
+        {
+            "go",
+            "done",
+            "go_inputs",
+            "go_kind",
+            "done_output",
+            "scan_period_s",
+            "priv",
+            "priv_input",
+        },
+    )
     d = RobotIo(go=(0, 1), done=0)
     raw = t.get("go")
     if isinstance(raw, int) and not isinstance(raw, bool):
-        r.fail(f"{key}.go", "takes the module outputs of both go lines, [A, B]: each release "
-               "is a rising edge on one of them (PROTOCOL.md 6.5)")  # fmt: skip
+        r.fail(
+            f"{key}.go",
+            "takes the module outputs of both go lines, [A, B]: each release "
+            "is a rising edge on one of them (PROTOCOL.md 6.5)",
+        )
         return None
     go = r.vector(t, "go", f"{key}.go", 2)
     if not all(math.isfinite(v) for v in go):
@@ -274,10 +297,13 @@ def _robot_io(r: Reader, t: Any, key: str) -> RobotIo | None:
     elif ins[0] == ins[1]:
         r.fail(f"{key}.go_inputs", f"go lines A and B need two inputs, both are {int(ins[0])}")
     elif kind is GoKind.FAST and ins[0] not in FAST_INPUTS:
-        r.fail(f"{key}.go_kind", f"\"fast\" is false for input {int(ins[0])}: go line A "
-               "(the release pulse, on INT.EVENT) needs a fast input, XDIO 1001-1003 (1004 "
-               "not confirmed); wire it there, or say go_kind = \"regular\" (line B "
-               "polled once per scan)")  # fmt: skip
+        r.fail(
+            f"{key}.go_kind",
+            f'"fast" is false for input {int(ins[0])}: go line A '
+            "(the release pulse, on INT.EVENT) needs a fast input, XDIO 1001-1003 (1004 "
+            'not confirmed); wire it there, or say go_kind = "regular" (line B '
+            "polled once per scan)",
+        )
     priv = r.integer(t, "priv", f"{key}.priv", None, lo=0, hi=65535) if "priv" in t else None
     priv_in = (
         r.integer(t, "priv_input", f"{key}.priv_input", None, lo=1001, hi=1012)
@@ -285,8 +311,11 @@ def _robot_io(r: Reader, t: Any, key: str) -> RobotIo | None:
         else None
     )
     if (priv is None) != (priv_in is None):
-        r.fail(f"{key}.priv", "the privilege line needs both ends: priv (the module output) "
-               "and priv_input (the controller input it drives)")  # fmt: skip
+        r.fail(
+            f"{key}.priv",
+            "the privilege line needs both ends: priv (the module output) "
+            "and priv_input (the controller input it drives)",
+        )
     elif priv is not None and priv in go:
         r.fail(f"{key}.priv", f"module output {priv} is already a go line")
     elif priv_in is not None and priv_in in ins:
@@ -370,8 +399,15 @@ def _kinematics(r: Reader, t: Any, key: str) -> Kinematics:
 
 
 def _sim(r: Reader, t: Any, key: str, kin: Kinematics) -> SimRobot:
-    allowed = {"home", "capacity", "jog_mmps", "jog_degps", "scan_period_s", "scan_jitter_s",
-               "fast_go_latency_s"}  # fmt: skip
+    allowed = {
+        "home",
+        "capacity",
+        "jog_mmps",
+        "jog_degps",
+        "scan_period_s",
+        "scan_jitter_s",
+        "fast_go_latency_s",
+    }
     t = r.table(t, key, allowed)
     d = SimRobot()
     s = SimRobot(

@@ -18,8 +18,11 @@ from gateway.errors import ConfigError
 T = TypeVar("T")
 
 
-def read(source: str | Path, read_doc: Callable[[Reader, dict[str, Any]], T | None],
-         text: str | None = None) -> T:  # fmt: skip
+def read(
+    source: str | Path,
+    read_doc: Callable[[Reader, dict[str, Any]], T | None],
+    text: str | None = None,
+) -> T:
     """A TOML file (or ``text`` under the name ``source``) read by ``read_doc``; ConfigError
     with every problem it found, each naming its key."""
     doc = read_toml(source) if text is None else parse_toml(text, str(source))
@@ -94,16 +97,26 @@ class Reader:
         return v
 
     def number(
-        self, t: dict[str, Any], key: str, path: str, default: Any = ...,
-        lo: float = -math.inf, hi: float = math.inf, positive: bool = False,
-    ) -> float:  # fmt: skip
+        self,
+        t: dict[str, Any],
+        key: str,
+        path: str,
+        default: Any = ...,
+        lo: float = -math.inf,
+        hi: float = math.inf,
+        positive: bool = False,
+    ) -> float:
         v = self.get(t, key, path, default)
         return self.check_number(v, path, lo, hi, positive)
 
     def check_number(
-        self, v: Any, path: str, lo: float = -math.inf, hi: float = math.inf,
+        self,
+        v: Any,
+        path: str,
+        lo: float = -math.inf,
+        hi: float = math.inf,
         positive: bool = False,
-    ) -> float:  # fmt: skip
+    ) -> float:
         if v is None:
             return math.nan
         if isinstance(v, bool) or not isinstance(v, int | float):
@@ -119,9 +132,14 @@ class Reader:
         return f
 
     def integer(
-        self, t: dict[str, Any], key: str, path: str, default: Any = ..., lo: int = 0,
+        self,
+        t: dict[str, Any],
+        key: str,
+        path: str,
+        default: Any = ...,
+        lo: int = 0,
         hi: int = 2**31,
-    ) -> int:  # fmt: skip
+    ) -> int:
         v = self.get(t, key, path, default)
         if v is None:
             return 0
@@ -133,9 +151,14 @@ class Reader:
         return v
 
     def vector(
-        self, t: dict[str, Any], key: str, path: str, n: int, default: Any = ...,
+        self,
+        t: dict[str, Any],
+        key: str,
+        path: str,
+        n: int,
+        default: Any = ...,
         positive: bool = False,
-    ) -> tuple[float, ...]:  # fmt: skip
+    ) -> tuple[float, ...]:
         v = self.get(t, key, path, default)
         if v is None:
             return (math.nan,) * n

@@ -152,8 +152,11 @@ class ControlServer:
                 try:
                     os.chown(path, -1, gid)
                 except PermissionError:  # the daemon's user is not in the group
-                    log.warning("cannot give the control socket to its group",
-                                group=self.group, path=str(path))  # fmt: skip
+                    log.warning(
+                        "cannot give the control socket to its group",
+                        group=self.group,
+                        path=str(path),
+                    )
         if self.tcp is not None:
             self._tcp_server = await asyncio.start_server(
                 self._tcp_client, *self.tcp, limit=MAX_REQUEST
@@ -221,8 +224,13 @@ class ControlServer:
             params = req.get("params")
             auth = req.get("method") == "auth" and isinstance(params, dict)
             token = params.get("token") if auth and isinstance(params, dict) else None
-        except (OSError, ValueError, asyncio.IncompleteReadError, asyncio.LimitOverrunError,
-                TimeoutError):  # fmt: skip
+        except (
+            OSError,
+            ValueError,
+            asyncio.IncompleteReadError,
+            asyncio.LimitOverrunError,
+            TimeoutError,
+        ):
             req, token = {}, None
         if not isinstance(token, str) or not hmac.compare_digest(
             token.encode(), self.token.encode()
@@ -239,8 +247,10 @@ class ControlServer:
             )
             writer.close()
             return
-        await _reply(writer, {"v": API_VERSION, "id": req.get("id"), "ok": True,
-                              "result": {"authorized": True}})  # fmt: skip
+        await _reply(
+            writer,
+            {"v": API_VERSION, "id": req.get("id"), "ok": True, "result": {"authorized": True}},
+        )
         PEER.set(f"tcp {peer[0]}:{peer[1]}" if isinstance(peer, tuple) else "tcp")
         await self._serve(reader, writer)
 

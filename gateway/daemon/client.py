@@ -58,8 +58,9 @@ class Endpoint:
             return await asyncio.open_unix_connection(str(self.path), limit=MAX_REPLY)
         assert self.tcp is not None
         reader, writer = await asyncio.open_connection(*self.tcp, limit=MAX_REPLY)
-        writer.write(line({"v": API_VERSION, "id": 0, "method": "auth",
-                            "params": {"token": self.token}}))  # fmt: skip
+        writer.write(
+            line({"v": API_VERSION, "id": 0, "method": "auth", "params": {"token": self.token}})
+        )
         reply = json.loads(await reader.readline() or b"{}")
         if not reply.get("ok"):
             writer.close()
@@ -90,15 +91,17 @@ class Client:
             self._rw[1].close()
             self._rw = None
 
-    async def call(self, method: str, params: dict[str, Any] | None = None,
-                   timeout: float = 5.0) -> Any:  # fmt: skip
+    async def call(
+        self, method: str, params: dict[str, Any] | None = None, timeout: float = 5.0
+    ) -> Any:
         """One request; raises ApiError with the daemon's error."""
         assert self._rw is not None, "use the client as an async context manager"
         reader, writer = self._rw
         self._id += 1
         async with asyncio.timeout(timeout):
-            writer.write(line({"v": API_VERSION, "id": self._id, "method": method,
-                                "params": params or {}}))  # fmt: skip
+            writer.write(
+                line({"v": API_VERSION, "id": self._id, "method": method, "params": params or {}})
+            )
             answer = await reader.readline()
         if not answer:
             raise ConnectionResetError("the daemon closed the connection")
@@ -125,8 +128,12 @@ async def events(where: str | Path | Endpoint) -> AsyncGenerator[dict[str, Any],
         writer.close()
 
 
-async def call(where: str | Path | Endpoint, method: str, params: dict[str, Any] | None = None,
-               timeout: float = 5.0) -> Any:  # fmt: skip
+async def call(
+    where: str | Path | Endpoint,
+    method: str,
+    params: dict[str, Any] | None = None,
+    timeout: float = 5.0,
+) -> Any:
     """One request to the daemon on a connection of its own; raises ApiError."""
     async with asyncio.timeout(timeout):
         async with Client(where) as client:

@@ -31,7 +31,7 @@ from gateway.daemon.jogcaps import (
     cartesian_problem,
     joint_problem,
     velocity_problem,
-)  # fmt: skip
+)
 from gateway.daemon.params import number, positive, vector
 from gateway.daemon.privilege import Grant, Holder, Privilege, PrivilegeBusy
 from gateway.errors import ApiCode, ApiError
@@ -85,8 +85,9 @@ class Jogger:
             st = await self._state(robot, link)
             _out_of_range(robot, joint_step_problem(model, np.array(st.joints), axis, delta))
             msg: tuple[type[m.Message], dict[str, Any]] = (
-                m.JogJoint, {"axis": axis, "delta": delta, "speed": speed}
-            )  # fmt: skip
+                m.JogJoint,
+                {"axis": axis, "delta": delta, "speed": speed},
+            )
         else:
             by = vector(params, "by", 4)
             _check(robot, cartesian_problem(caps, speed, 0.0))  # the yaw turns at most degps
@@ -94,10 +95,13 @@ class Jogger:
             if mode == "tool":
                 by = tuple(float(v) for v in tool_to_base(st.pose[3], by))
             lefty = bool(st.state_flags & m.StateFlag.LEFTY)
-            _out_of_range(robot, pose_step_problem(model, np.array(st.pose), np.array(by), lefty,
-                                                   st.j4))  # fmt: skip
-            msg = (m.JogWorld, {"dx": by[0], "dy": by[1], "dz": by[2], "dyaw": by[3],
-                                "speed": speed})  # fmt: skip
+            _out_of_range(
+                robot, pose_step_problem(model, np.array(st.pose), np.array(by), lefty, st.j4)
+            )
+            msg = (
+                m.JogWorld,
+                {"dx": by[0], "dy": by[1], "dz": by[2], "dyaw": by[3], "speed": speed},
+            )
         await self._send(robot, link, f"jog {robot} {mode} step", *msg)
         return {"robot": robot, "started": True}
 
@@ -114,8 +118,14 @@ class Jogger:
             yaw = (await self._state(robot, link)).pose[3]
             v = tuple(float(x) for x in tool_to_base(yaw, v))
         jf = m.JogFrame.JOINT if frame == "joint" else m.JogFrame.WORLD
-        fields = {"frame": jf, "v1": v[0], "v2": v[1], "v3": v[2], "v4": v[3],
-                  "ttl_ms": HOLD_TTL_MS}  # fmt: skip
+        fields = {
+            "frame": jf,
+            "v1": v[0],
+            "v2": v[1],
+            "v3": v[2],
+            "v4": v[3],
+            "ttl_ms": HOLD_TTL_MS,
+        }
         await self._send(robot, link, f"jog {robot} {frame} hold", m.JogVelocity, fields)
         return {"robot": robot, "ttl_ms": HOLD_TTL_MS}
 
@@ -146,9 +156,13 @@ class Jogger:
             raise ApiError(ApiCode.REFUSED, f"{robot}: {exc}") from None
 
     async def _send(
-        self, robot: str, link: ControllerLink, detail: str, cls: type[m.Message],
+        self,
+        robot: str,
+        link: ControllerLink,
+        detail: str,
+        cls: type[m.Message],
         fields: dict[str, Any],
-    ) -> None:  # fmt: skip
+    ) -> None:
         try:  # built here first: a value the wire cannot carry is bad input, nothing sent
             build: Callable[..., m.Message] = cls  # every request class takes a seq
             build(seq=0, **fields)

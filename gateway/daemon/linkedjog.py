@@ -132,9 +132,12 @@ class LinkedJogger:
         self._hold = None
 
     def _plan_ahead(
-        self, obj: CarryRequest, poses: dict[str, Any], q4: dict[str, float],
+        self,
+        obj: CarryRequest,
+        poses: dict[str, Any],
+        q4: dict[str, float],
         v: tuple[float, ...],
-    ) -> str:  # fmt: skip
+    ) -> str:
         """The longest look-ahead (of HOLD_AHEAD_S) that plans: moves end at the
         workspace's edge, not inside a refusal."""
         linear = math.hypot(v[0], v[1], v[2])
@@ -191,6 +194,8 @@ class LinkedJogger:
         with contextlib.closing(journal):
             rows = journal.runs(limit=1)
             if not rows:
-                raise ApiError(ApiCode.REFUSED, "no run has carried an object yet: give the object "
-                               "(its move file)")  # fmt: skip
+                raise ApiError(
+                    ApiCode.REFUSED,
+                    "no run has carried an object yet: give the object (its move file)",
+                )
             return journal.run(rows[0].id).move_file, f"<object of run {rows[0].id}>"

@@ -57,6 +57,7 @@ def robots(params: dict[str, Any], known: Collection[str]) -> list[str]:
     if names is None or names == []:
         return list(known)
     if not isinstance(names, list) or not all(isinstance(r, str) and r in known for r in names):
-        raise ApiError(ApiCode.BAD_REQUEST, f"robots: a list of some of {', '.join(known)}, "
-                       f"got {names!r}")  # fmt: skip
+        raise ApiError(
+            ApiCode.BAD_REQUEST, f"robots: a list of some of {', '.join(known)}, got {names!r}"
+        )
     return names

@@ -32,8 +32,12 @@ class Grant:
     since: float = field(default_factory=time.time)
 
     def as_json(self) -> dict[str, object]:
-        return {"holder": self.holder.value, "robots": list(self.robots), "detail": self.detail,
-                "since": round(self.since, 3)}  # fmt: skip
+        return {
+            "holder": self.holder.value,
+            "robots": list(self.robots),
+            "detail": self.detail,
+            "since": round(self.since, 3),
+        }
 
 
 class PrivilegeBusy(CellsyncError):

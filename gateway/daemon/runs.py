@@ -52,10 +52,17 @@ class Stoppable(Protocol):
 
 class Runs:
     def __init__(
-        self, cfg: CellConfig, cell_text: str, cell: Cell, io: IoBackend | None,
-        privilege: Privilege, publish: Callable[[dict[str, Any]], None], state_dir: Path,
-        not_ready: Callable[[], str | None], on_start: Callable[[], None],
-    ) -> None:  # fmt: skip
+        self,
+        cfg: CellConfig,
+        cell_text: str,
+        cell: Cell,
+        io: IoBackend | None,
+        privilege: Privilege,
+        publish: Callable[[dict[str, Any]], None],
+        state_dir: Path,
+        not_ready: Callable[[], str | None],
+        on_start: Callable[[], None],
+    ) -> None:
         self.cfg = cfg
         self.cell_text = cell_text
         self.cell = cell
@@ -115,8 +122,10 @@ class Runs:
             if self._stopped is None:
                 raise  # the daemon is going away, or the client: not a stop
             me.uncancel()
-            raise ApiError(ApiCode.FAULT, f"{self._stopped} before the run started: nothing "
-                           "was sent to a controller") from None  # fmt: skip
+            raise ApiError(
+                ApiCode.FAULT,
+                f"{self._stopped} before the run started: nothing was sent to a controller",
+            ) from None
         finally:
             self._requests.discard(me)
 
@@ -195,14 +204,19 @@ class Runs:
 
     async def start_linked(self, move: str, started_by: str) -> dict[str, Any]:
         return await self._carry(
-            {"mode": CarryMode.LOCKSTEP}, lambda carry: carry.run(move, self.cell, self.io),
+            {"mode": CarryMode.LOCKSTEP},
+            lambda carry: carry.run(move, self.cell, self.io),
             started_by,
-        )  # fmt: skip
+        )
 
     # ---------------------------------------------------------------- starting
 
-    async def _carry(self, params: dict[str, Any], start: Callable[[Any], Awaitable[Any]],
-                     started_by: str = "run") -> dict[str, Any]:  # fmt: skip
+    async def _carry(
+        self,
+        params: dict[str, Any],
+        start: Callable[[Any], Awaitable[Any]],
+        started_by: str = "run",
+    ) -> dict[str, Any]:
         mode = params.get("mode", CarryMode.LOCKSTEP)
         block = params.get("block", 20)
         most = codec.field_kinds(m.Arm)["block"].hi  # type: ignore[attr-defined]
@@ -218,37 +232,45 @@ class Runs:
 
         async def build(journal: Journal, emit: Callable[[dict[str, Any]], None], who: str) -> Any:
             options = CarryOptions(mode=CarryMode(mode), block=block)
-            return Carry(self.cfg, journal, cell_text=self.cell_text, options=options,
-                         emit=emit, started_by=who)  # fmt: skip
+            return Carry(
+                self.cfg,
+                journal,
+                cell_text=self.cell_text,
+                options=options,
+                emit=emit,
+                started_by=who,
+            )
 
         return await self._launch(started_by, build, start)
 
-    async def _coordinated(self, text: str, make_plan: Callable[[], Awaitable[Any]],
-                           started_by: str) -> dict[str, Any]:  # fmt: skip
+    async def _coordinated(
+        self, text: str, make_plan: Callable[[], Awaitable[Any]], started_by: str
+    ) -> dict[str, Any]:
         """A workspace run (a task's, or an approach's: its plan needs where the robots
         stand, so it is made once the privilege is held)."""
 
-        async def build(journal: Journal, emit: Callable[[dict[str, Any]], None],
-                        who: str) -> Any:  # fmt: skip
+        async def build(journal: Journal, emit: Callable[[dict[str, Any]], None], who: str) -> Any:
             plan = await make_plan()
-            return WorkspaceRun(self.cfg, self.cell_text, text, plan, journal, emit=emit,
-                                started_by=who)  # fmt: skip
+            return WorkspaceRun(
+                self.cfg, self.cell_text, text, plan, journal, emit=emit, started_by=who
+            )
 
         return await self._launch(started_by, build, self._run_workspace)
 
     async def _workspace_resume(self, run_id: int) -> dict[str, Any]:
-        async def build(journal: Journal, emit: Callable[[dict[str, Any]], None],
-                        who: str) -> Any:  # fmt: skip
-            return await resumed_run(self.cfg, self.cell_text, journal, run_id, self.cell,
-                                     emit=emit, started_by=who)  # fmt: skip
+        async def build(journal: Journal, emit: Callable[[dict[str, Any]], None], who: str) -> Any:
+            return await resumed_run(
+                self.cfg, self.cell_text, journal, run_id, self.cell, emit=emit, started_by=who
+            )
 
         return await self._launch("run resume", build, self._run_workspace)
 
     async def _run_workspace(self, run: Any) -> Any:
         return await run.run(self.cell, self.io)
 
-    async def _launch(self, started_by: str, build: Callable[..., Any],
-                      start: Callable[[Any], Awaitable[Any]]) -> dict[str, Any]:  # fmt: skip
+    async def _launch(
+        self, started_by: str, build: Callable[..., Any], start: Callable[[Any], Awaitable[Any]]
+    ) -> dict[str, Any]:
         """Start a run in the background; answer once it runs, or with why it did not.
         ``build`` makes the runner (a coroutine: an approach's plan needs the robots'
         positions), ``start`` runs it. The loop's lag is probed meanwhile."""
@@ -259,8 +281,9 @@ class Runs:
         finally:
             self.starting -= 1
 
-    async def _begin(self, started_by: str, build: Callable[..., Any],
-                     start: Callable[[Any], Awaitable[Any]]) -> dict[str, Any]:  # fmt: skip
+    async def _begin(
+        self, started_by: str, build: Callable[..., Any], start: Callable[[Any], Awaitable[Any]]
+    ) -> dict[str, Any]:
         why = self.not_ready()
         if why is not None:
             raise ApiError(ApiCode.UNAVAILABLE, why)
@@ -276,8 +299,13 @@ class Runs:
             if kind == RunEvent.START and not started.done():
                 started.set_result(int(event["run"]))
                 grant = self.privilege.relabel(grant, f"run {event['run']} ({started_by})")
-                self.status = {"run": event["run"], "mode": event["mode"], "by": started_by,
-                               "segment": event["first"] - 1, "of": event["of"]}  # fmt: skip
+                self.status = {
+                    "run": event["run"],
+                    "mode": event["mode"],
+                    "by": started_by,
+                    "segment": event["first"] - 1,
+                    "of": event["of"],
+                }
             elif kind == RunEvent.SEGMENT and self.status is not None:
                 if "robot" in event:  # a workspace run: each robot on its own path
                     self.status.setdefault("robots", {})[event["robot"]] = event["segment"]
@@ -319,10 +347,14 @@ class Runs:
                 self.privilege.release(grant)
                 if not started.done():
                     started.set_exception(
-                        ApiError(ApiCode.FAULT, f"{self._stopped} before the run started: "
-                                 "nothing was sent to a controller") if self._stopped
+                        ApiError(
+                            ApiCode.FAULT,
+                            f"{self._stopped} before the run started: "
+                            "nothing was sent to a controller",
+                        )
+                        if self._stopped
                         else ApiError(ApiCode.FAILED, "the run did not start")
-                    )  # fmt: skip
+                    )
                 # Last, and off the loop: the close checkpoints the journal's log into the
                 # database and syncs it (some 20 ms), which on the loop delayed the links.
                 await asyncio.to_thread(journal.close)

@@ -115,11 +115,15 @@ def read_token_file(cfg: CellConfig) -> tuple[str, list[str]]:
             problems.append(f"daemon.token_file: cannot read {d.token_file}: {exc.strerror}")
         else:
             if st.st_mode & 0o007:
-                problems.append(f"daemon.token_file: {d.token_file} is readable by others "
-                                f"(mode {st.st_mode & 0o777:o}): chmod o-rwx it")  # fmt: skip
+                problems.append(
+                    f"daemon.token_file: {d.token_file} is readable by others "
+                    f"(mode {st.st_mode & 0o777:o}): chmod o-rwx it"
+                )
             if len(token) < MIN_TOKEN_CHARS:
-                problems.append(f"daemon.token_file: the token must have at least "
-                                f"{MIN_TOKEN_CHARS} characters, it has {len(token)}")  # fmt: skip
+                problems.append(
+                    f"daemon.token_file: the token must have at least "
+                    f"{MIN_TOKEN_CHARS} characters, it has {len(token)}"
+                )
     return token, problems
 
 
@@ -160,16 +164,26 @@ class Daemon:
         self.state_dir = state_dir or default_state_dir()
         self.taught = TaughtPositions(self.state_dir / "taught.json")
         self.cell_text = cell_text
-        self.runs = Runs(cfg, cell_text, self.cell, self.io, self.privilege, self.api.publish,
-                         self.state_dir, self._not_ready, self._probe_lag)  # fmt: skip
+        self.runs = Runs(
+            cfg,
+            cell_text,
+            self.cell,
+            self.io,
+            self.privilege,
+            self.api.publish,
+            self.state_dir,
+            self._not_ready,
+            self._probe_lag,
+        )
         self.api.method("run_carry", self.runs.carry)
         self.api.method("run_resume", self.runs.resume)
         self.api.method("run_workspace", self.runs.workspace)
         self.api.method("run_approach", self.runs.approach)
         self.api.method("run_stop", self.runs.stop)
         self.api.method("jog_hold", self.jogger.hold)
-        self.linked = LinkedJogger(cfg, self.cell.links, self.state_dir, self.runs.start_linked,
-                                   self.runs)  # fmt: skip
+        self.linked = LinkedJogger(
+            cfg, self.cell.links, self.state_dir, self.runs.start_linked, self.runs
+        )
         self.api.method("jog_linked", self.linked.step)
         self.api.method("jog_linked_hold", self.linked.hold)
 
@@ -178,13 +192,19 @@ class Daemon:
         for name, link in self.cell.links.items():
             link.add_state_listener(functools.partial(self._link_changed, name))
             link.start()
-        tasks = [asyncio.create_task(self._supervise_io(), name="io"),
-                 asyncio.create_task(self._await_ready(), name="ready")]  # fmt: skip
+        tasks = [
+            asyncio.create_task(self._supervise_io(), name="io"),
+            asyncio.create_task(self._await_ready(), name="ready"),
+        ]
         interval = self.notify.watchdog_interval()
         if interval is not None:
             tasks.append(asyncio.create_task(self._watchdog(interval), name="watchdog"))
-        log.info("serving", socket=str(self.api.path), tcp=self.api.tcp_port,
-                 robots=list(self.cell.links))  # fmt: skip
+        log.info(
+            "serving",
+            socket=str(self.api.path),
+            tcp=self.api.tcp_port,
+            robots=list(self.cell.links),
+        )
         try:
             await stop.wait()
         finally:
@@ -329,8 +349,11 @@ class Daemon:
     async def _ping(self, params: dict[str, Any]) -> dict[str, Any]:
         """Alive; and the longest the event loop was held since the previous ping."""
         lag, self._lag_max = self._lag_max, 0.0
-        return {"ready": self.ready.is_set(), "uptime_s": round(clocks.now() - self.started, 3),
-                "loop_lag_ms_max": round(lag * 1000.0, 3)}  # fmt: skip
+        return {
+            "ready": self.ready.is_set(),
+            "uptime_s": round(clocks.now() - self.started, 3),
+            "loop_lag_ms_max": round(lag * 1000.0, 3),
+        }
 
     def _probe_lag(self) -> None:
         """Probe the loop's lag while a run is being started or runs (the daemon's long

@@ -41,8 +41,12 @@ ROBOT_STATUS_KEYS = (
 def robot_mode(flags: int) -> str:
     """One word for what a controller is doing, most important first."""
     f = m.StateFlag(flags)
-    for flag, word in ((m.StateFlag.ESTOP, "estop"), (m.StateFlag.FAULT, "fault"),
-                       (m.StateFlag.RUNNING, "running"), (m.StateFlag.ARMED, "armed")):  # fmt: skip
+    for flag, word in (
+        (m.StateFlag.ESTOP, "estop"),
+        (m.StateFlag.FAULT, "fault"),
+        (m.StateFlag.RUNNING, "running"),
+        (m.StateFlag.ARMED, "armed"),
+    ):
         if f & flag:
             return word
     if not f & m.StateFlag.POWER:
@@ -51,16 +55,24 @@ def robot_mode(flags: int) -> str:
 
 
 async def cell_status(
-    cfg: CellConfig, links: Mapping[str, ControllerLink], io: IoBackend | None,
-    iomap: IoMap | None, *, ready: bool, privilege: dict[str, object] | None = None,
+    cfg: CellConfig,
+    links: Mapping[str, ControllerLink],
+    io: IoBackend | None,
+    iomap: IoMap | None,
+    *,
+    ready: bool,
+    privilege: dict[str, object] | None = None,
     run: dict[str, Any] | None = None,
-) -> dict[str, Any]:  # fmt: skip
+) -> dict[str, Any]:
     """The status of the cell: {"cell", "ready", "robots", "io", "privilege", "run"}."""
     lines = await line_levels(cfg, io, iomap)
     robots = []
     for name, link in links.items():
-        entry: dict[str, Any] = {"name": name, "link": link.state.value,
-                                 **dict.fromkeys(ROBOT_STATUS_KEYS)}  # fmt: skip
+        entry: dict[str, Any] = {
+            "name": name,
+            "link": link.state.value,
+            **dict.fromkeys(ROBOT_STATUS_KEYS),
+        }
         entry["sessions"] = link.sessions  # sessions opened: one more is a drop
         if link.welcome is not None:
             entry["jog_caps"] = JogCaps.of(link.welcome).as_json()
@@ -73,10 +85,14 @@ async def cell_status(
                 entry["state_error"] = str(exc)
             else:
                 entry.update(
-                    mode=robot_mode(st.state_flags), joints=list(st.joints),
-                    pose=list(st.pose), error=st.error, run=st.run, segment=st.segment,
+                    mode=robot_mode(st.state_flags),
+                    joints=list(st.joints),
+                    pose=list(st.pose),
+                    error=st.error,
+                    run=st.run,
+                    segment=st.segment,
                     flags=[f.name for f in m.StateFlag if st.state_flags & f],
-                )  # fmt: skip
+                )
         if name in lines:
             entry["lines"] = lines[name]
         robots.append(entry)
@@ -85,12 +101,19 @@ async def cell_status(
         io_state = {"backend": io.name, "state": io.state.value}
         if io.state is not IoState.READY:
             io_state["error"] = io.last_error  # why it is not up, as the backend saw it
-    return {"cell": cfg.name, "ready": ready, "robots": robots, "io": io_state,
-            "privilege": privilege, "run": run}  # fmt: skip
+    return {
+        "cell": cfg.name,
+        "ready": ready,
+        "robots": robots,
+        "io": io_state,
+        "privilege": privilege,
+        "run": run,
+    }
 
 
-async def line_levels(cfg: CellConfig, io: IoBackend | None, iomap: IoMap | None
-                      ) -> dict[str, dict[str, bool]]:  # fmt: skip
+async def line_levels(
+    cfg: CellConfig, io: IoBackend | None, iomap: IoMap | None
+) -> dict[str, dict[str, bool]]:
     """Each robot's go output and done input as the module holds them now."""
     if io is None or iomap is None or io.state is not IoState.READY:
         return {}
@@ -104,6 +127,5 @@ async def line_levels(cfg: CellConfig, io: IoBackend | None, iomap: IoMap | None
     for r in cfg.robots:
         if r.io is not None:
             a, b = mp.go_offset[r.name]
-            out[r.name] = {"go_a": go[a], "go_b": go[b],
-                           "done": done[mp.done_offset[r.name]]}  # fmt: skip
+            out[r.name] = {"go_a": go[a], "go_b": go[b], "done": done[mp.done_offset[r.name]]}
     return out

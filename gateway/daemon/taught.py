@@ -23,8 +23,7 @@ class TaughtPositions:
     @staticmethod
     def check_name(name: object) -> str:
         if not (isinstance(name, str) and _NAME.match(name)):
-            raise ApiError(ApiCode.BAD_REQUEST,
-                           f"name: letters, digits, '-' and '_', got {name!r}")  # fmt: skip
+            raise ApiError(ApiCode.BAD_REQUEST, f"name: letters, digits, '-' and '_', got {name!r}")
         return name
 
     def all(self) -> dict[str, Any]:

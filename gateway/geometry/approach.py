@@ -44,23 +44,32 @@ class ApproachPlan:
         }
 
 
-def plan_approach(cell: CellConfig, here: dict[str, Array], start: dict[str, Array],
-                  source: str = "<approach>") -> ApproachPlan:  # fmt: skip
+def plan_approach(
+    cell: CellConfig, here: dict[str, Array], start: dict[str, Array], source: str = "<approach>"
+) -> ApproachPlan:
     """Both robots from their joints `here` to their joints `start` (robot name -> (4,))."""
     names = [r.name for r in cell.robots][:2]
-    paths = tuple(_path(cell, n, np.asarray(here[n], float), np.asarray(start[n], float))
-                  for n in names)  # fmt: skip
+    paths = tuple(
+        _path(cell, n, np.asarray(here[n], float), np.asarray(start[n], float)) for n in names
+    )
     pa, pb = paths[0], paths[1]
     sw, conflict, ok = coordinate(cell, (pa, pb))
     if conflict[0, 0]:
-        raise TaskError(source, [f"{pa.robot} and {pb.robot} stand closer than their clearance "
-                                 "now: jog one of them clear first"])  # fmt: skip
+        raise TaskError(
+            source,
+            [
+                f"{pa.robot} and {pb.robot} stand closer than their clearance "
+                "now: jog one of them clear first"
+            ],
+        )
     if not ok[0, 0]:
         blocked = [p.robot for p, row in ((pb, conflict[0]), (pa, conflict[:, 0])) if row.any()]
         who = blocked[0] if blocked else pa.robot
         other = pb.robot if who == pa.robot else pa.robot
-        why = (f"no order lets both robots reach their starts: {who}'s way crosses where "
-               f"{other} stands; jog {other} clear first")  # fmt: skip
+        why = (
+            f"no order lets both robots reach their starts: {who}'s way crosses where "
+            f"{other} stands; jog {other} clear first"
+        )
         raise TaskError(source, [why])
     return ApproachPlan((pa, pb), sw, conflict, ok)
 
@@ -79,5 +88,10 @@ def _path(cell: CellConfig, robot: str, q0: Array, q1: Array) -> RobotPath:
     qs.append(qs[-1].copy())  # arrived: no motion, no time
     durations.append(0.0)
     steps = ("here", *(["approach"] * n), "start")
-    return RobotPath(robot=robot, q=np.array(qs), duration=np.array(durations),
-                     dwell=np.array([True, *([False] * n), True]), step=steps)  # fmt: skip
+    return RobotPath(
+        robot=robot,
+        q=np.array(qs),
+        duration=np.array(durations),
+        dwell=np.array([True, *([False] * n), True]),
+        step=steps,
+    )

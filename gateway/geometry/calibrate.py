@@ -45,11 +45,15 @@ class Calibration:
 
     def as_json(self) -> dict[str, Any]:
         return {
-            "base": {"x": round(self.x, 4), "y": round(self.y, 4), "z": round(self.z, 4),
-                     "alpha": round(self.alpha, 5)},
+            "base": {
+                "x": round(self.x, 4),
+                "y": round(self.y, 4),
+                "z": round(self.z, 4),
+                "alpha": round(self.alpha, 5),
+            },
             "residuals_mm": [round(r, 4) for r in self.residuals],
             "rms_mm": round(float(np.sqrt(np.mean(np.square(self.residuals)))), 4),
-        }  # fmt: skip
+        }
 
 
 def fit(p1: Array, p2: Array, tolerance_mm: float = DEFAULT_TOLERANCE_MM) -> Calibration:
@@ -76,8 +80,10 @@ def fit(p1: Array, p2: Array, tolerance_mm: float = DEFAULT_TOLERANCE_MM) -> Cal
         raise CalibrationRefused(
             f"the points are (nearly) collinear: {width:.1f} mm across; need {MIN_WIDTH_MM:g}"
         )
-    alpha = math.atan2(float(np.sum(b[:, 0] * a[:, 1] - b[:, 1] * a[:, 0])),
-                       float(np.sum(b[:, 0] * a[:, 0] + b[:, 1] * a[:, 1])))  # fmt: skip
+    alpha = math.atan2(
+        float(np.sum(b[:, 0] * a[:, 1] - b[:, 1] * a[:, 0])),
+        float(np.sum(b[:, 0] * a[:, 0] + b[:, 1] * a[:, 1])),
+    )
     c, s = math.cos(alpha), math.sin(alpha)
     rmat = np.array([[c, -s], [s, c]])
     t = c1 - rmat @ c2

@@ -111,22 +111,30 @@ def sweep(mover: Mover, q: ArrayLike, margin: ArrayLike | float = 0.0) -> Sweep:
 PAIRS_PER_BATCH = 4096
 
 
-def conflict_map(a: Sweep, b: Sweep, extra: float = 0.0, floor: float = 0.0
-                 ) -> NDArray[np.bool_]:  # fmt: skip
+def conflict_map(a: Sweep, b: Sweep, extra: float = 0.0, floor: float = 0.0) -> NDArray[np.bool_]:
     """Whether segment i of a and segment j of b may come within their threshold,
     max(a.margin[i] + b.margin[j] + extra, floor) (mm): (n_a, n_b). See the module
     docstring."""
     out = np.zeros((a.segments, b.segments), dtype=bool)
-    ia, ib = (g.ravel() for g in np.meshgrid(np.arange(a.segments), np.arange(b.segments),
-                                             indexing="ij"))  # fmt: skip
+    ia, ib = (
+        g.ravel() for g in np.meshgrid(np.arange(a.segments), np.arange(b.segments), indexing="ij")
+    )
     for lo in range(0, ia.size, PAIRS_PER_BATCH):
-        _refine(a, b, ia[lo : lo + PAIRS_PER_BATCH], ib[lo : lo + PAIRS_PER_BATCH], extra,
-                floor, out)  # fmt: skip
+        _refine(
+            a, b, ia[lo : lo + PAIRS_PER_BATCH], ib[lo : lo + PAIRS_PER_BATCH], extra, floor, out
+        )
     return out
 
 
-def _refine(a: Sweep, b: Sweep, ia: NDArray[np.intp], ib: NDArray[np.intp], extra: float,
-            floor: float, out: NDArray[np.bool_]) -> None:  # fmt: skip
+def _refine(
+    a: Sweep,
+    b: Sweep,
+    ia: NDArray[np.intp],
+    ib: NDArray[np.intp],
+    extra: float,
+    floor: float,
+    out: NDArray[np.bool_],
+) -> None:
     """Decide the pairs (ia, ib) into `out`, halving the sub-interval of whichever robot
     moves more in it (its part bound is the larger) until each pair is decided."""
     la = np.zeros(ia.size, dtype=np.int64)  # halvings of a's sub-interval so far
@@ -240,5 +248,6 @@ def clearance_summary(
     braking = float(part_motion_bounds(mover.model, mover.body, turn).max())
     v = float(speed[k]) if speed.size else 0.0
     track = mover.body.tracking_mm
-    return Clearance(robot, v, reaction_s, v * reaction_s, braking, track,
-                     track + v * reaction_s + braking)  # fmt: skip
+    return Clearance(
+        robot, v, reaction_s, v * reaction_s, braking, track, track + v * reaction_s + braking
+    )

@@ -170,8 +170,9 @@ def joint_step_problem(model: ScaraModel, q: Array, axis: int, delta: float) -> 
     return f"joint {axis} would be at {moved[j]:.3f}, outside {lo:g}..{hi:g}"
 
 
-def pose_step_problem(model: ScaraModel, pose: Array, by: Array, lefty: bool, q4: float
-                      ) -> str | None:  # fmt: skip
+def pose_step_problem(
+    model: ScaraModel, pose: Array, by: Array, lefty: bool, q4: float
+) -> str | None:
     """Why the tool cannot move from ``pose`` by ``by`` (dx, dy, dz, dyaw, in the robot's
     frame) in this arm configuration, or None: the end of the move must be reachable."""
     target = np.asarray(pose, dtype=float) + np.asarray(by, dtype=float)

@@ -42,7 +42,7 @@ from gateway.geometry.planner import (
     MoveKind,
     PivotKind,
     PlanSettings,
-)  # fmt: skip
+)
 
 
 def load(path: str | Path) -> CarryRequest:
@@ -79,8 +79,9 @@ def _request(r: Reader, doc: dict[str, Any]) -> CarryRequest:
     moves = [_move(r, m, f"move[{i}]") for i, m in enumerate(table_list(r, top, "move"))]
     if "move" in top and not moves:
         r.fail("move", "the move list is empty")
-    return CarryRequest(name=name, grasp_length=length, grasps=tuple(grasps), moves=tuple(moves),
-                        settings=settings)  # fmt: skip
+    return CarryRequest(
+        name=name, grasp_length=length, grasps=tuple(grasps), moves=tuple(moves), settings=settings
+    )
 
 
 def _move(r: Reader, t: Any, key: str) -> Move:

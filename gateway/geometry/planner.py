@@ -51,7 +51,7 @@ from gateway.geometry.kinematics import (
     inverse_unchecked,
     limit_margin,
     within_limits,
-)  # fmt: skip
+)
 from protocol.errors import CellsyncError
 from protocol.messages import MAX_POINT_DURATION_S
 
@@ -338,16 +338,22 @@ def plan(cell: CellConfig, req: CarryRequest) -> Plan:
             f"{max(speed, MIN_USEFUL_SPEED_MMPS):.2f} mm/s; put the go lines on fast inputs "
             '(go_kind = "fast"), or widen plan.linkage_tolerance_mm'
         )
-    return replace(result, assumed_skew_s=skew, expected_strain_mm=strain,
-                   requested_speed_mmps=s.speed_mmps, speed_mmps=speed)  # fmt: skip
+    return replace(
+        result,
+        assumed_skew_s=skew,
+        expected_strain_mm=strain,
+        requested_speed_mmps=s.speed_mmps,
+        speed_mmps=speed,
+    )
 
 
 def _expected_strain(cell: CellConfig, req: CarryRequest, result: Plan, skew: float) -> float:
     pts = np.stack([to_cell(cell.robot(rp.robot).base, rp.points)[:, :2] for rp in result.robots])
     pairs = {
         (a, b): float(np.linalg.norm(pts[a, 0] - pts[b, 0]))
-        for a in range(len(result.robots)) for b in range(a + 1, len(result.robots))
-    }  # fmt: skip
+        for a in range(len(result.robots))
+        for b in range(a + 1, len(result.robots))
+    }
     return strain_mod.expected_strain(pts, result.durations, pairs, skew)
 
 
@@ -449,10 +455,12 @@ def _plan_at(cell: CellConfig, req: CarryRequest) -> Plan:
     durations = np.maximum(np.ceil(durations * 1000.0 - 1e-6) / 1000.0, DURATION_STEP_S)
     longest = int(np.argmax(durations))
     if durations[longest] > MAX_DURATION_S:
-        raise PlanError(f"segment {longest + 1} would last {durations[longest]:.0f} s, longer "
-                        f"than a point line can carry ({MAX_DURATION_S:g} s): raise "
-                        "plan.speed_mmps or plan.angular_degps, or cut finer",
-                        int(move_of_segment[longest]))  # fmt: skip
+        raise PlanError(
+            f"segment {longest + 1} would last {durations[longest]:.0f} s, longer "
+            f"than a point line can carry ({MAX_DURATION_S:g} s): raise "
+            "plan.speed_mmps or plan.angular_degps, or cut finer",
+            int(move_of_segment[longest]),
+        )
     plans = []
     for rp in robot_plans:
         lengths = np.linalg.norm(np.diff(rp.points[:, :3], axis=0), axis=1)
@@ -472,13 +480,19 @@ def _plan_at(cell: CellConfig, req: CarryRequest) -> Plan:
             f"the grasps of {req.grasps[pair_i[pair]].robot} and {req.grasps[pair_j[pair]].robot} "
             f"are {worst:.4f} mm off the object's length{' mid-segment' if at_mid else ''} "
             f"(tolerance {s.linkage_tolerance_mm:g})",
-            move, k,
-        )  # fmt: skip
+            move,
+            k,
+        )
     return Plan(
-        robots=tuple(plans), durations=durations, move_of_segment=move_of_segment,
-        segments_per_move=tuple(counts), linkage_error_mm=worst, limit_margin=worst_limit,
-        singularity_margin_deg=worst_sing, linkage_tolerance_mm=s.linkage_tolerance_mm,
-    )  # fmt: skip
+        robots=tuple(plans),
+        durations=durations,
+        move_of_segment=move_of_segment,
+        segments_per_move=tuple(counts),
+        linkage_error_mm=worst,
+        limit_margin=worst_limit,
+        singularity_margin_deg=worst_sing,
+        linkage_tolerance_mm=s.linkage_tolerance_mm,
+    )
 
 
 def _check_turns(turn: Array, robot: RobotConfig, move_of_segment: NDArray[np.int64]) -> None:
@@ -492,12 +506,15 @@ def _check_turns(turn: Array, robot: RobotConfig, move_of_segment: NDArray[np.in
         raise PlanError(
             f"segment {i + 1} turns the tool {turn[i]:.3f} deg: at most {most:.3f} deg keeps "
             f"the controller's yaw profile a triangle: lower plan.max_segment_deg",
-            int(move_of_segment[i]), i + 1, robot.name,
-        )  # fmt: skip
+            int(move_of_segment[i]),
+            i + 1,
+            robot.name,
+        )
 
 
-def _cuts(req: CarryRequest, body: Array, theta0: float, origin0: Array, delta_chord: float
-          ) -> list[tuple[Array, Array, int]]:  # fmt: skip
+def _cuts(
+    req: CarryRequest, body: Array, theta0: float, origin0: Array, delta_chord: float
+) -> list[tuple[Array, Array, int]]:
     """Each move's pivot (object frame, and cell frame at its start) and how many segments
     it is cut into; PlanError naming the key, before anything large is allocated, when
     the plan would exceed MAX_SEGMENTS or MAX_PLAN_BYTES."""
@@ -513,22 +530,30 @@ def _cuts(req: CarryRequest, body: Array, theta0: float, origin0: Array, delta_c
         by_length, by_angle = length / s.max_segment_mm, abs(mv.angle) / step_deg
         need = max(1.0, by_length, by_angle)
         if not math.isfinite(need) or need > MAX_SEGMENTS:
-            key = ("plan.max_segment_mm" if by_length >= by_angle
-                   else "plan.max_segment_deg (or the linkage tolerance)")  # fmt: skip
-            raise PlanError(f"it would be cut into {need:.3g} segments ({key} over "
-                            f"{length:.6g} mm and {abs(mv.angle):.6g} deg), more than a plan "
-                            f"may have ({MAX_SEGMENTS:,})", i)  # fmt: skip
+            key = (
+                "plan.max_segment_mm"
+                if by_length >= by_angle
+                else "plan.max_segment_deg (or the linkage tolerance)"
+            )
+            raise PlanError(
+                f"it would be cut into {need:.3g} segments ({key} over "
+                f"{length:.6g} mm and {abs(mv.angle):.6g} deg), more than a plan "
+                f"may have ({MAX_SEGMENTS:,})",
+                i,
+            )
         cuts.append((c, c0, max(1, math.ceil(by_length - 1e-9), math.ceil(by_angle - 1e-9))))
         theta += mv.angle
         o = c0 + np.array(mv.by[:2]) - rot(theta) @ c  # the pivot travelled straight
     total = sum(n for _, _, n in cuts)
     estimate = total * (s.samples_per_segment + 1) * len(req.grasps) * BYTES_PER_SAMPLE
     if total > MAX_SEGMENTS or estimate > MAX_PLAN_BYTES:
-        raise PlanError(f"the plan would have {total:,} segments of {s.samples_per_segment} "
-                        f"samples, about {estimate / 2**30:.1f} GiB to plan, over the "
-                        f"{MAX_SEGMENTS:,} segments and {MAX_PLAN_BYTES / 2**30:g} GiB a plan "
-                        "may take: fewer segments (plan.max_segment_mm, plan.max_segment_deg) "
-                        "or samples (plan.samples_per_segment), or a shorter move")  # fmt: skip
+        raise PlanError(
+            f"the plan would have {total:,} segments of {s.samples_per_segment} "
+            f"samples, about {estimate / 2**30:.1f} GiB to plan, over the "
+            f"{MAX_SEGMENTS:,} segments and {MAX_PLAN_BYTES / 2**30:g} GiB a plan "
+            "may take: fewer segments (plan.max_segment_mm, plan.max_segment_deg) "
+            "or samples (plan.samples_per_segment), or a shorter move"
+        )
     return cuts
 
 
@@ -549,9 +574,15 @@ def _pivot_body(mv: Move, body: Array, theta: float, o: Array, req: CarryRequest
 
 
 def _joints(
-    model: ScaraModel, dense: Array, lefty: bool, grasp: Grasp, move_of_segment: NDArray[np.int64],
-    m_sub: int, robot: str, s: PlanSettings,
-) -> Array:  # fmt: skip
+    model: ScaraModel,
+    dense: Array,
+    lefty: bool,
+    grasp: Grasp,
+    move_of_segment: NDArray[np.int64],
+    m_sub: int,
+    robot: str,
+    s: PlanSettings,
+) -> Array:
     """Joints along the dense path, joint 4 continuous; PlanError at the first bad sample."""
     q, reachable, _ = inverse_unchecked(
         model, dense, lefty, grasp.q4 if grasp.q4 is not None else 0.0
@@ -585,6 +616,10 @@ def _joints(
             )
         if where:
             reason = f"{where}, inside the straight line: {reason}"
-        raise PlanError(reason, int(move_of_segment[min(seg, len(move_of_segment) - 1)]),
-                        point if point is not None else seg, robot)  # fmt: skip
+        raise PlanError(
+            reason,
+            int(move_of_segment[min(seg, len(move_of_segment) - 1)]),
+            point if point is not None else seg,
+            robot,
+        )
     return q

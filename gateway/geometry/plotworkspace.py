@@ -36,8 +36,11 @@ def plot_workspace(plan: WorkspacePlan, out: str | Path) -> Path:
             for part in (Part.LINK1, Part.LINK2, Part.TOOL):
                 a, b = axes[part, 0, :2], axes[part, 1, :2]
                 r = float(radii(m.body)[part])
-                top.add_patch(Polygon(_stadium(a, b, r), closed=True, fc=colour, alpha=0.12,
-                                      ec=colour, lw=0.8))  # fmt: skip
+                top.add_patch(
+                    Polygon(
+                        _stadium(a, b, r), closed=True, fc=colour, alpha=0.12, ec=colour, lw=0.8
+                    )
+                )
     for f in plan.task.fixtures:
         top.plot(f.pose[0], f.pose[1], "k+", ms=12)
         top.annotate(f.name, f.pose[:2], textcoords="offset points", xytext=(6, 6))
@@ -50,8 +53,15 @@ def plot_workspace(plan: WorkspacePlan, out: str | Path) -> Path:
     top.set_title(f"{plan.task.name}: top view")
     top.legend(loc="lower left", fontsize=8)
     img = np.where(plan.conflict, 1.0, np.where(plan.viable, 0.0, 0.35))
-    cmap.imshow(img, origin="lower", cmap="Greys", aspect="auto", interpolation="nearest",
-                vmin=0.0, vmax=1.0)  # fmt: skip
+    cmap.imshow(
+        img,
+        origin="lower",
+        cmap="Greys",
+        aspect="auto",
+        interpolation="nearest",
+        vmin=0.0,
+        vmax=1.0,
+    )
     pa, pb = plan.paths
     cmap.set_ylabel(f"{pa.robot} segment")
     cmap.set_xlabel(f"{pb.robot} segment")

@@ -137,5 +137,7 @@ def expected_strain(
             skews = np.zeros(r)
             skews[i] = skew_s
             cases.append(skews)
-    return max(float(lockstep_strain(points, durations, pair_lengths, skews).max(initial=0.0))
-               for skews in cases)  # fmt: skip
+    return max(
+        float(lockstep_strain(points, durations, pair_lengths, skews).max(initial=0.0))
+        for skews in cases
+    )

@@ -150,8 +150,9 @@ def plan_paths(cell: CellConfig, task: WorkspaceTask) -> tuple[RobotPath, RobotP
             step = waypoints(task, job)[e.index].step
             problems.append(f"{key} ({job.robot}), {step}: {e}")
         except TooManySegments as e:
-            problems.append(f"task.max_segment_deg: {job.robot}'s path would be cut into {e} "
-                            "(raise it)")  # fmt: skip
+            problems.append(
+                f"task.max_segment_deg: {job.robot}'s path would be cut into {e} (raise it)"
+            )
     if not problems and task.jobs[0].robot == task.jobs[1].robot:
         problems.append(f"robot[1].name: both jobs are for {task.jobs[0].robot!r}")
     for p in paths:  # what plans must download: a point line carries up to an hour

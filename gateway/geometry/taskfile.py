@@ -112,9 +112,12 @@ def _task(r: Reader, doc: dict[str, Any], source: str) -> WorkspaceTask | None:
     if len(jobs) != 2:
         return None
     return WorkspaceTask(
-        name=name, settings=settings, jobs=(jobs[0], jobs[1]), fixtures=tuple(fixtures),
+        name=name,
+        settings=settings,
+        jobs=(jobs[0], jobs[1]),
+        fixtures=tuple(fixtures),
         source=source,
-    )  # fmt: skip
+    )
 
 
 def _pose(r: Reader, t: dict[str, Any], k: str, path: str) -> tuple[float, float, float, float]:

@@ -65,8 +65,9 @@ def movers(cell: CellConfig, paths: tuple[RobotPath, RobotPath]) -> tuple[Mover,
     out = []
     for p in paths:
         r = cell.robot(p.robot)
-        out.append(Mover(ScaraModel.from_config(r.kinematics), r.body, r.base,
-                         r.kinematics.joint_accel))  # fmt: skip
+        out.append(
+            Mover(ScaraModel.from_config(r.kinematics), r.body, r.base, r.kinematics.joint_accel)
+        )
     return out[0], out[1]
 
 
@@ -86,11 +87,13 @@ def plan_workspace(cell: CellConfig, task: WorkspaceTask) -> WorkspacePlan:
         dq = np.diff(p.q, axis=0)
         clear.append(clearance_summary(p.robot, m, dq, p.duration, m.body.reaction_s))
         scan = _scan_s(cell, p.robot)
-        late.append(clearance_summary(p.robot, m, dq, p.duration,
-                                      m.body.reaction_s + scan + LINK_P99_S))  # fmt: skip
+        late.append(
+            clearance_summary(p.robot, m, dq, p.duration, m.body.reaction_s + scan + LINK_P99_S)
+        )
     sweeps, conflict, ok = coordinate(cell, paths, task.settings.clearance_mm or 0.0)
-    plan = WorkspacePlan(task, paths, sweeps, conflict, ok,
-                         (clear[0], clear[1]), (late[0], late[1]))  # fmt: skip
+    plan = WorkspacePlan(
+        task, paths, sweeps, conflict, ok, (clear[0], clear[1]), (late[0], late[1])
+    )
     _check_schedule(plan)
     return plan
 
@@ -99,21 +102,26 @@ def check_diagram_size(source: str, paths: tuple[RobotPath, RobotPath]) -> None:
     """Refuse, naming the key, two paths whose diagram would be too large to plan."""
     a, b = (p.segments for p in paths)
     if a * b > MAX_DIAGRAM_CELLS:
-        raise TaskError(source, [
-            f"task.max_segment_deg: the paths' coordination diagram would have {a:,} x {b:,} "
-            f"= {a * b:,} cells, over {MAX_DIAGRAM_CELLS:,} (raise it)"
-        ])  # fmt: skip
+        raise TaskError(
+            source,
+            [
+                f"task.max_segment_deg: the paths' coordination diagram would have {a:,} x {b:,} "
+                f"= {a * b:,} cells, over {MAX_DIAGRAM_CELLS:,} (raise it)"
+            ],
+        )
 
 
-def coordinate(cell: CellConfig, paths: tuple[RobotPath, RobotPath], floor: float = 0.0
-               ) -> tuple[tuple[Sweep, Sweep], NDArray[np.bool_], NDArray[np.bool_]]:  # fmt: skip
+def coordinate(
+    cell: CellConfig, paths: tuple[RobotPath, RobotPath], floor: float = 0.0
+) -> tuple[tuple[Sweep, Sweep], NDArray[np.bool_], NDArray[np.bool_]]:
     """Two paths' swept volumes (each segment with its stopping margin), their conflict map
     (``floor``: a clearance no pair may come under, whatever the margins) and its viable
     cells: what the supervisor needs to run them (a task's, an approach's, a resume's)."""
     mv = movers(cell, paths)
-    sw = tuple(sweep(m, p.q, stop_margins(m, np.diff(p.q, axis=0), p.duration,
-                                          m.body.reaction_s))
-               for m, p in zip(mv, paths, strict=True))  # fmt: skip
+    sw = tuple(
+        sweep(m, p.q, stop_margins(m, np.diff(p.q, axis=0), p.duration, m.body.reaction_s))
+        for m, p in zip(mv, paths, strict=True)
+    )
     conflict = conflict_map(sw[0], sw[1], floor=floor)
     return (sw[0], sw[1]), conflict, viable(conflict)
 
@@ -128,8 +136,10 @@ def _check_schedule(plan: WorkspacePlan) -> None:
     c = plan.conflict
     problems = []
     if c[0, 0]:
-        problems.append(f"{a.robot} and {b.robot} standing at their starts are closer than "
-                        "their clearance: start them apart (run approach)")  # fmt: skip
+        problems.append(
+            f"{a.robot} and {b.robot} standing at their starts are closer than "
+            "their clearance: start them apart (run approach)"
+        )
     elif not plan.viable[0, 0]:
         problems.append(
             "no schedule lets both robots finish: "
@@ -137,8 +147,9 @@ def _check_schedule(plan: WorkspacePlan) -> None:
             + ". Move a stack or fixture, or let one robot park elsewhere"
         )
     if c[-1, -1]:
-        problems.append(f"{a.robot} and {b.robot} parked at their ends are closer than their "
-                        "clearance")  # fmt: skip
+        problems.append(
+            f"{a.robot} and {b.robot} parked at their ends are closer than their clearance"
+        )
     if problems:
         raise TaskError(plan.task.source, problems)
 
@@ -149,9 +160,11 @@ def _blockers(plan: WorkspacePlan) -> list[str]:
     c = plan.conflict
     out = []
     for who, other, row, when in (
-        (b, a, c[0], "start"), (b, a, c[-1], "end"), (a, b, c[:, 0], "start"),
+        (b, a, c[0], "start"),
+        (b, a, c[-1], "end"),
+        (a, b, c[:, 0], "start"),
         (a, b, c[:, -1], "end"),
-    ):  # fmt: skip
+    ):
         steps = sorted({who.step[j] for j in np.flatnonzero(row)})
         if steps:
             out.append(f"{who.robot}'s {steps[0]!r} meets {other.robot} parked at its {when}")

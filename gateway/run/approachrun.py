@@ -27,8 +27,9 @@ def start_joints(cfg: CellConfig, text: str, source: str) -> dict[str, NDArray[n
     return {rp.robot: rp.joints[0] for rp in the_plan.robots}
 
 
-async def approach_plan(cfg: CellConfig, cell: Cell, start: dict[str, NDArray[np.float64]],
-                        source: str) -> ApproachPlan:  # fmt: skip
+async def approach_plan(
+    cfg: CellConfig, cell: Cell, start: dict[str, NDArray[np.float64]], source: str
+) -> ApproachPlan:
     """The approach from where each robot stands now to ``start`` (TaskError if none)."""
     here = {}
     for name, link in cell.links.items():

@@ -133,10 +133,16 @@ class Carry:
             the_plan = await asyncio.to_thread(self._plan, req, hints)  # off the event loop
             self._at_point(the_plan, states, 0, "the plan's start")
             jid = self.journal.start_run(
-                mode=self.options.mode, move_file=move_text, cell_file=self.cell_text,
-                segments=the_plan.segments, first_segment=1, controller_run=0,
-                min_total_s=the_plan.duration_s, hints=hints, started_by=self.started_by,
-            )  # fmt: skip
+                mode=self.options.mode,
+                move_file=move_text,
+                cell_file=self.cell_text,
+                segments=the_plan.segments,
+                first_segment=1,
+                controller_run=0,
+                min_total_s=the_plan.duration_s,
+                hints=hints,
+                started_by=self.started_by,
+            )
             return await self._execute(cell, io, req, the_plan, jid, start=0)
 
     async def resume(
@@ -146,12 +152,13 @@ class Carry:
         if row.outcome is Outcome.DONE:
             raise CarryRefused(f"run {run_id} is done: nothing to resume")
         if row.kind is not RunKind.CARRY:
-            raise CarryRefused(f"run {run_id} is a {row.kind} run: run its task again "
-                               "(run approach brings the robots to its start)")  # fmt: skip
+            raise CarryRefused(
+                f"run {run_id} is a {row.kind} run: run its task again "
+                "(run approach brings the robots to its start)"
+            )
         if row.cell_file != self.cell_text:
             raise CarryRefused(f"the cell configuration changed since run {run_id}: plan it anew")
-        req = await asyncio.to_thread(movefile.loads, row.move_file,
-                                      f"<move file of run {run_id}>")  # fmt: skip
+        req = await asyncio.to_thread(movefile.loads, row.move_file, f"<move file of run {run_id}>")
         the_plan = await asyncio.to_thread(self._plan, req, row.hints)  # off the event loop
         async with connected(self.cfg, cell, io) as (cell, io):
             if row.outcome is Outcome.RUNNING:
@@ -171,23 +178,31 @@ class Carry:
                 if row.controller_run and states[rp.robot].run == row.controller_run
                 else known.get(rp.robot, row.first_segment - 1)
                 for rp in the_plan.robots
-            }  # fmt: skip
+            }
             at = resume_point(the_plan, states, counted, self.options.start_tolerance_mm, run_id)
             j = at.point
             if at.fraction == 0.0:
                 self._at_point(the_plan, states, j, f"point {j} of the plan")
             jid = self.journal.start_run(
-                mode=self.options.mode, move_file=row.move_file, cell_file=self.cell_text,
-                segments=the_plan.segments, first_segment=j + 1, controller_run=0,
-                min_total_s=float(the_plan.durations[j:].sum()), hints=row.hints,
-                resumed_from=run_id, started_by=self.started_by,
-            )  # fmt: skip
+                mode=self.options.mode,
+                move_file=row.move_file,
+                cell_file=self.cell_text,
+                segments=the_plan.segments,
+                first_segment=j + 1,
+                controller_run=0,
+                min_total_s=float(the_plan.durations[j:].sum()),
+                hints=row.hints,
+                resumed_from=run_id,
+                started_by=self.started_by,
+            )
             for rp in the_plan.robots:  # the journal says exactly how each got there
                 for k in range(counted[rp.robot] + 1, j + 1):
-                    self.journal.robot_done(jid, k, rp.robot, None, _pose(rp.points[k]),
-                                            via=DoneVia.FOUND)  # fmt: skip
-            return await self._execute(cell, io, req, the_plan, jid, start=j, here=at.here,
-                                       remaining=1.0 - at.fraction)  # fmt: skip
+                    self.journal.robot_done(
+                        jid, k, rp.robot, None, _pose(rp.points[k]), via=DoneVia.FOUND
+                    )
+            return await self._execute(
+                cell, io, req, the_plan, jid, start=j, here=at.here, remaining=1.0 - at.fraction
+            )
 
     # ---------------------------------------------------------------- checks
 
@@ -232,9 +247,16 @@ class Carry:
     # ---------------------------------------------------------------- execution
 
     async def _execute(
-        self, cell: Cell, io: IoBackend | None, req: CarryRequest, the_plan: Plan, jid: int,
-        start: int, here: Mapping[str, Pose] | None = None, remaining: float = 1.0,
-    ) -> CarryResult:  # fmt: skip
+        self,
+        cell: Cell,
+        io: IoBackend | None,
+        req: CarryRequest,
+        the_plan: Plan,
+        jid: int,
+        start: int,
+        here: Mapping[str, Pose] | None = None,
+        remaining: float = 1.0,
+    ) -> CarryResult:
         """Segments start+1 .. n. ``here``: the robots stand ``1 - remaining`` of the way
         into segment start+1, at these poses: the first segment then starts there and
         lasts the remaining part of its duration."""
@@ -252,11 +274,18 @@ class Carry:
                 pts[0] = np.asarray(here[name], dtype=float)
         run = ControllerRun(self.journal, jid, self.options.mode, cell.links, self.emit)
         engine = Lockstep(
-            io, iomap, run_id=run.number, links=cell.links, io_timeout_s=self.cfg.io.timeout_s,
-            poll_interval_s=self.cfg.io.poll_interval_s, line_lag_s=self.options.line_lag_s,
-            block=block, planned=planned, pose_tolerance_mm=self.cfg.pose_tolerance_mm,
+            io,
+            iomap,
+            run_id=run.number,
+            links=cell.links,
+            io_timeout_s=self.cfg.io.timeout_s,
+            poll_interval_s=self.cfg.io.poll_interval_s,
+            line_lag_s=self.options.line_lag_s,
+            block=block,
+            planned=planned,
+            pose_tolerance_mm=self.cfg.pose_tolerance_mm,
             scan_s=max(r.io.scan_period_s for r in self.cfg.robots if r.io is not None),
-        )  # fmt: skip
+        )
         engine.last_segment = n
         # the cell-frame track of every point: hundreds of thousands in a long carry, off the loop
         self._track = await asyncio.to_thread(_Track.of, self.cfg, iomap.robots, planned, durations)
@@ -288,34 +317,57 @@ class Carry:
         return CarryResult(jid, Outcome.DONE, n, run.metrics)
 
     async def _prepare(
-        self, run: ControllerRun, engine: Lockstep, cell: Cell, the_plan: Plan,
-        planned: Mapping[str, NDArray[np.float64]], durations: NDArray[np.float64],
+        self,
+        run: ControllerRun,
+        engine: Lockstep,
+        cell: Cell,
+        the_plan: Plan,
+        planned: Mapping[str, NDArray[np.float64]],
+        durations: NDArray[np.float64],
         books: _Books,
-    ) -> None:  # fmt: skip
+    ) -> None:
         """The go lines low, every point list downloaded and confirmed, the clocks' offsets,
         ARM and START of every controller, and the START event."""
         await engine.prepare(1)
         # Every point line built and validated before the first is sent, off the loop
         # (a long carry has hundreds of thousands): the links and the API go on meanwhile.
         books.downloads = await asyncio.to_thread(
-            _downloads, the_plan, planned, durations, cell.links, run.number,
+            _downloads,
+            the_plan,
+            planned,
+            durations,
+            cell.links,
+            run.number,
             {r.name: r.kinematics.linear_accel for r in self.cfg.robots},
-        )  # fmt: skip
+        )
         for rp in the_plan.robots:
             await books.downloads[rp.robot].open()
         found = await asyncio.gather(*(clocks.offset(link) for link in cell.links.values()))
         books.offsets = {name: est for name, (est, _) in zip(cell.links, found, strict=True)}
         trigger = Trigger.TIMED if self.options.mode is CarryMode.TIMED else Trigger.IO
-        await run.arm_and_start(trigger, self.options.start_tolerance_mm, engine.block,
-                                armed=engine.confirm_ready)  # fmt: skip
-        self.emit({"event": RunEvent.START, "run": books.jid, "segments": books.n,
-                   "first": books.start + 1, "of": the_plan.segments,
-                   "mode": self.options.mode})  # fmt: skip
+        await run.arm_and_start(
+            trigger, self.options.start_tolerance_mm, engine.block, armed=engine.confirm_ready
+        )
+        self.emit(
+            {
+                "event": RunEvent.START,
+                "run": books.jid,
+                "segments": books.n,
+                "first": books.start + 1,
+                "of": the_plan.segments,
+                "mode": self.options.mode,
+            }
+        )
 
     async def _release(
-        self, run: ControllerRun, ending: Ending, engine: Lockstep,
-        durations: NDArray[np.float64], books: _Books, of: int,
-    ) -> None:  # fmt: skip
+        self,
+        run: ControllerRun,
+        ending: Ending,
+        engine: Lockstep,
+        durations: NDArray[np.float64],
+        books: _Books,
+        of: int,
+    ) -> None:
         """Release every unit in turn (the engine checks each), journalling as they go;
         a stop() ends the run at the next unit's boundary."""
         block, n, start, jid = engine.block, books.n, books.start, books.jid
@@ -346,12 +398,21 @@ class Carry:
             done = segs.stop - 1
             elapsed = clocks.now() - t_begin
             skew = None if self.last_skew_ms is None else round(self.last_skew_ms, 3)
-            self.emit({"event": RunEvent.SEGMENT, "run": jid, "segment": start + done,
-                       "of": of, "done": done, "total": n,
-                       "rate": round(done / elapsed, 2) if elapsed > 0 else None,
-                       "eta_s": round(elapsed / done * (n - done), 2),
-                       "skew_ms": skew, "strain_mm": self._last_strain(),
-                       "pauses": engine.pauses})  # fmt: skip
+            self.emit(
+                {
+                    "event": RunEvent.SEGMENT,
+                    "run": jid,
+                    "segment": start + done,
+                    "of": of,
+                    "done": done,
+                    "total": n,
+                    "rate": round(done / elapsed, 2) if elapsed > 0 else None,
+                    "eta_s": round(elapsed / done * (n - done), 2),
+                    "skew_ms": skew,
+                    "strain_mm": self._last_strain(),
+                    "pauses": engine.pauses,
+                }
+            )
         # the last unit's reports (its line may have come first): every pose checked
         await engine.settle(self.cfg.link.read_timeout_s + self.options.line_lag_s)
         self._journal_completed(books)
@@ -427,32 +488,50 @@ class Carry:
             for s, d in sorted(books.engine.dones[name].items()):
                 if s not in books.recorded:
                     pose = (d.x, d.y, d.z, d.yaw)
-                    self.journal.robot_done(books.jid, books.start + s, name,
-                                            (d.started, d.ended), pose)  # fmt: skip
+                    self.journal.robot_done(
+                        books.jid, books.start + s, name, (d.started, d.ended), pose
+                    )
 
     def _metrics(
-        self, req: CarryRequest, the_plan: Plan, engine: Lockstep, offsets: dict[str, float],
-        start: int, timed: bool, block: int,
-    ) -> Metrics:  # fmt: skip
+        self,
+        req: CarryRequest,
+        the_plan: Plan,
+        engine: Lockstep,
+        offsets: dict[str, float],
+        start: int,
+        timed: bool,
+        block: int,
+    ) -> Metrics:
         bases = {r.name: r.base for r in self.cfg.robots}
         names = [g.robot for g in req.grasps]
         first = {rp.robot: to_cell(bases[rp.robot], rp.points[start]) for rp in the_plan.robots}
         pairs = {
             (a, b): float(np.hypot(*(first[a][:2] - first[b][:2])))
-            for i, a in enumerate(names) for b in names[i + 1 :]
-        }  # fmt: skip
+            for i, a in enumerate(names)
+            for b in names[i + 1 :]
+        }
         n = the_plan.segments - start
         pose_segments = {min(k, n) for k in range(block, n + block, block)} if timed else None
         checkpoints = set(range(block, n, block)) if timed else set()
-        out = metrics.compute(engine.dones, offsets, bases, pairs,
-                              float(the_plan.durations[start:].sum()), pose_segments,
-                              checkpoints)  # fmt: skip
+        out = metrics.compute(
+            engine.dones,
+            offsets,
+            bases,
+            pairs,
+            float(the_plan.durations[start:].sum()),
+            pose_segments,
+            checkpoints,
+        )
         out.update(metrics.strain(self._track.strains))
-        out.update(pauses=engine.pauses, pause_ms_max=round(engine.pause_max_s * 1000.0, 1),
-                   audits=engine.audits, audit_holds=engine.audit_holds,
-                   speed_mmps=round(the_plan.speed_mmps, 3),
-                   expected_strain_mm=round(the_plan.expected_strain_mm, 4),
-                   assumed_skew_ms=round(the_plan.assumed_skew_s * 1000.0, 3))  # fmt: skip
+        out.update(
+            pauses=engine.pauses,
+            pause_ms_max=round(engine.pause_max_s * 1000.0, 1),
+            audits=engine.audits,
+            audit_holds=engine.audit_holds,
+            speed_mmps=round(the_plan.speed_mmps, 3),
+            expected_strain_mm=round(the_plan.expected_strain_mm, 4),
+            assumed_skew_ms=round(the_plan.assumed_skew_s * 1000.0, 3),
+        )
         return out
 
 
@@ -483,24 +562,33 @@ class _Track:
     strains: dict[int, float] = field(default_factory=dict)  # segment -> mm
 
     @classmethod
-    def of(cls, cfg: CellConfig, robots: Sequence[str], planned: Mapping[str, NDArray[np.float64]],
-           durations: NDArray[np.float64]) -> _Track:  # fmt: skip
+    def of(
+        cls,
+        cfg: CellConfig,
+        robots: Sequence[str],
+        planned: Mapping[str, NDArray[np.float64]],
+        durations: NDArray[np.float64],
+    ) -> _Track:
         pts = np.stack([to_cell(cfg.robot(r).base, planned[r])[:, :2] for r in robots])
         pairs = {
             (a, b): float(np.linalg.norm(pts[a, 0] - pts[b, 0]))
-            for a in range(len(robots)) for b in range(a + 1, len(robots))
-        }  # fmt: skip
+            for a in range(len(robots))
+            for b in range(a + 1, len(robots))
+        }
         return cls(pts, durations, pairs)
 
-    def compute(self, segments: Sequence[int], engine: Lockstep,
-                offsets: Mapping[str, float]) -> None:  # fmt: skip
+    def compute(
+        self, segments: Sequence[int], engine: Lockstep, offsets: Mapping[str, float]
+    ) -> None:
         """The strains of consecutive segments whose every DONE is in, in one computation
         over their motion together, from each robot's reported starts (gateway clock)."""
         lo, hi = segments[0], segments[-1]
-        starts = np.array([
-            [engine.dones[r][s].started - offsets.get(r, 0.0) for s in range(lo, hi + 1)]
-            for r in engine.map.robots
-        ])  # fmt: skip
+        starts = np.array(
+            [
+                [engine.dones[r][s].started - offsets.get(r, 0.0) for s in range(lo, hi + 1)]
+                for r in engine.map.robots
+            ]
+        )
         values = strain_mod.segment_strain(
             self.points[:, lo - 1 : hi + 1], starts, self.durations[lo - 1 : hi], self.pairs
         )
@@ -511,16 +599,25 @@ class _Track:
         """Segment s's strain: computed with its neighbours (compute), or alone from each
         robot's start of it (the gateway's clock)."""
         if s not in self.strains:
-            self.strains[s] = float(strain_mod.segment_strain(
-                self.points[:, s - 1 : s + 1], np.asarray(starts, dtype=float)[:, None],
-                self.durations[s - 1 : s], self.pairs,
-            )[0])  # fmt: skip
+            self.strains[s] = float(
+                strain_mod.segment_strain(
+                    self.points[:, s - 1 : s + 1],
+                    np.asarray(starts, dtype=float)[:, None],
+                    self.durations[s - 1 : s],
+                    self.pairs,
+                )[0]
+            )
         return self.strains[s]
 
 
-def _downloads(the_plan: Plan, planned: Mapping[str, NDArray[np.float64]],
-               durations: NDArray[np.float64], links: Mapping[str, ControllerLink], run: int,
-               accels: Mapping[str, float]) -> dict[str, PointDownload]:  # fmt: skip
+def _downloads(
+    the_plan: Plan,
+    planned: Mapping[str, NDArray[np.float64]],
+    durations: NDArray[np.float64],
+    links: Mapping[str, ControllerLink],
+    run: int,
+    accels: Mapping[str, float],
+) -> dict[str, PointDownload]:
     """Each robot's point list: its planned points, each segment's duration, and a speed
     that makes the controller's own profile a triangle, which the duration then slows
     (gateway/geometry/profile.py): every controller runs each segment in exactly its

@@ -13,9 +13,13 @@ def link_config(cfg: CellConfig, robot: str) -> LinkConfig:
     r = cfg.robot(robot)
     s = cfg.link
     return LinkConfig(
-        robot=r.name, host=r.host, port=r.port, read_timeout=s.read_timeout_s,
-        connect_timeout=s.connect_timeout_s, request_timeout=s.request_timeout_s,
-    )  # fmt: skip
+        robot=r.name,
+        host=r.host,
+        port=r.port,
+        read_timeout=s.read_timeout_s,
+        connect_timeout=s.connect_timeout_s,
+        request_timeout=s.request_timeout_s,
+    )
 
 
 class Cell:

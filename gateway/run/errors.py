@@ -21,9 +21,12 @@ class CarryFault(CellsyncError):
     ``segment`` the plan segment the fault was found at (None if not in a segment)."""
 
     def __init__(
-        self, run_id: int, reason: str, segment: int | None = None,
+        self,
+        run_id: int,
+        reason: str,
+        segment: int | None = None,
         outcome: Outcome = Outcome.FAULT,
-    ) -> None:  # fmt: skip
+    ) -> None:
         self.run_id = run_id
         self.segment = segment
         self.outcome = outcome  # FAULT, or STOPPED (by stop(): at a boundary, on purpose)

@@ -50,12 +50,14 @@ class IoMap:
         first, go_first = min(dones), min(gos)
         return cls(
             robots=tuple(name for name, _ in wired),
-            go_first=go_first, go_count=max(gos) - go_first + 1,
-            done_first=first, done_count=max(dones) - first + 1,
+            go_first=go_first,
+            go_count=max(gos) - go_first + 1,
+            done_first=first,
+            done_count=max(dones) - first + 1,
             done_offset={name: io.done - first for name, io in wired},
             go_offset={name: (io.go[0] - go_first, io.go[1] - go_first) for name, io in wired},
             pulsed=any(io.go_kind is GoKind.FAST for _, io in wired),
-        )  # fmt: skip
+        )
 
 
 def make_io(cfg: CellConfig) -> IoBackend:

@@ -231,19 +231,42 @@ class Journal:
     # ---------------------------------------------------------------- writing
 
     def start_run(
-        self, *, mode: CarryMode, move_file: str, cell_file: str, segments: int, first_segment: int,
-        controller_run: int, min_total_s: float, hints: dict[str, float],
-        resumed_from: int | None = None, started_by: str | None = None, kind: RunKind = RunKind.CARRY,
-    ) -> int:  # fmt: skip
+        self,
+        *,
+        mode: CarryMode,
+        move_file: str,
+        cell_file: str,
+        segments: int,
+        first_segment: int,
+        controller_run: int,
+        min_total_s: float,
+        hints: dict[str, float],
+        resumed_from: int | None = None,
+        started_by: str | None = None,
+        kind: RunKind = RunKind.CARRY,
+    ) -> int:
         with self._failing("start run"):
             cur = self._tx(
                 "INSERT INTO runs (kind, mode, plan_hash, config_hash, move_file, cell_file, "
                 "started_by, started_at, segments, first_segment, resumed_from, controller_run, "
                 "min_total_s, hints) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (kind, mode, digest(move_file), digest(cell_file), move_file, cell_file,
-                 started_by or _who(), time.time(), segments, first_segment, resumed_from,
-                 controller_run, min_total_s, json.dumps(hints)),
-            )  # fmt: skip
+                (
+                    kind,
+                    mode,
+                    digest(move_file),
+                    digest(cell_file),
+                    move_file,
+                    cell_file,
+                    started_by or _who(),
+                    time.time(),
+                    segments,
+                    first_segment,
+                    resumed_from,
+                    controller_run,
+                    min_total_s,
+                    json.dumps(hints),
+                ),
+            )
             assert cur.lastrowid is not None
             return cur.lastrowid
 
@@ -259,9 +282,14 @@ class Journal:
             )
 
     def completed(
-        self, run_id: int, segment: int, skew_ms: float | None,
-        robots: list[RobotDone], strain_mm: float | None = None, pause_ms: float | None = None,
-    ) -> None:  # fmt: skip
+        self,
+        run_id: int,
+        segment: int,
+        skew_ms: float | None,
+        robots: list[RobotDone],
+        strain_mm: float | None = None,
+        pause_ms: float | None = None,
+    ) -> None:
         """Segment done on every robot: its row and every robot's, in one transaction
         (the caller's, when it has one open)."""
         own = not self._db.in_transaction
@@ -276,16 +304,23 @@ class Journal:
             self._db.executemany(
                 "INSERT INTO robot_segments (run_id, segment, robot, done_at, via, ctl_started, "
                 "ctl_ended, x, y, z, yaw) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                [(run_id, segment, r, at, via, t0, t1, *(pose or (None,) * 4))
-                 for r, at, via, t0, t1, pose in robots],
-            )  # fmt: skip
+                [
+                    (run_id, segment, r, at, via, t0, t1, *(pose or (None,) * 4))
+                    for r, at, via, t0, t1, pose in robots
+                ],
+            )
             if own:
                 self._db.execute("COMMIT")
 
     def robot_done(
-        self, run_id: int, segment: int, robot: str, ctl: tuple[float, float] | None,
-        pose: tuple[float, float, float, float] | None, via: DoneVia = DoneVia.TCP,
-    ) -> None:  # fmt: skip
+        self,
+        run_id: int,
+        segment: int,
+        robot: str,
+        ctl: tuple[float, float] | None,
+        pose: tuple[float, float, float, float] | None,
+        via: DoneVia = DoneVia.TCP,
+    ) -> None:
         """One robot finished a segment the others did not (recorded at a fault), or was
         found at a segment's end when a run resumed (via 'found at resume')."""
         with self._failing("robot done"):
@@ -299,8 +334,10 @@ class Journal:
     def grant(self, run_id: int, robot: str, what: str, segment: int) -> None:
         """A workspace run's grant, as sent (limit, retreat) or as reported (back)."""
         with self._failing("grant"):
-            self._tx("INSERT INTO grants (run_id, robot, at, what, segment) VALUES (?, ?, ?, ?, ?)",
-                     (run_id, robot, time.time(), what, segment))  # fmt: skip
+            self._tx(
+                "INSERT INTO grants (run_id, robot, at, what, segment) VALUES (?, ?, ?, ?, ?)",
+                (run_id, robot, time.time(), what, segment),
+            )
 
     def grants(self, run_id: int) -> list[tuple[str, str, int]]:
         """(robot, what, segment) of a workspace run's grants, in order."""
@@ -324,8 +361,9 @@ class Journal:
     def unfinished(self) -> list[RunRow]:
         """Runs that never ended (the gateway died during them), oldest first."""
         with self._failing("unfinished"):
-            cur = self._db.execute("SELECT * FROM runs WHERE outcome = ? ORDER BY id",
-                                   (Outcome.RUNNING,))  # fmt: skip
+            cur = self._db.execute(
+                "SELECT * FROM runs WHERE outcome = ? ORDER BY id", (Outcome.RUNNING,)
+            )
             return [self._row(r, cur) for r in cur.fetchall()]
 
     def runs(self, limit: int = 50) -> list[RunRow]:
@@ -345,8 +383,9 @@ class Journal:
         with self._failing("segments"):
             cur = self._db.execute(
                 "SELECT segment, released_at, completed_at, skew_ms, strain_mm, pause_ms "
-                "FROM segments WHERE run_id = ? ORDER BY segment", (run_id,),
-            )  # fmt: skip
+                "FROM segments WHERE run_id = ? ORDER BY segment",
+                (run_id,),
+            )
             keys = ("segment", "released_at", "completed_at", "skew_ms", "strain_mm", "pause_ms")
             return [dict(zip(keys, r, strict=True)) for r in cur]
 
@@ -355,8 +394,9 @@ class Journal:
         with self._failing("robot segments"):
             cur = self._db.execute(
                 "SELECT segment, robot, done_at, via, ctl_started, ctl_ended FROM robot_segments "
-                "WHERE run_id = ? ORDER BY segment, robot", (run_id,),
-            )  # fmt: skip
+                "WHERE run_id = ? ORDER BY segment, robot",
+                (run_id,),
+            )
             keys = ("segment", "robot", "done_at", "via", "ctl_started", "ctl_ended")
             return [dict(zip(keys, r, strict=True)) for r in cur]
 

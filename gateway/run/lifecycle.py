@@ -140,8 +140,9 @@ class ControllerRun:
         """ARM every controller, then (once ``armed`` confirms what it checks between, e.g.
         every go line low) START every one: no robot is started before all are armed."""
         for link in self.links.values():
-            await link.ok(m.Arm, run=self.number, trigger=trigger, tolerance=tolerance_mm,
-                          block=block)  # fmt: skip
+            await link.ok(
+                m.Arm, run=self.number, trigger=trigger, tolerance=tolerance_mm, block=block
+            )
         if armed is not None:
             await armed()
         for link in self.links.values():
@@ -185,9 +186,16 @@ class ControllerRun:
                 await halt(ending)
             self.metrics = await conclude(ending)
             self._end_row(record)
-            self.emit({"event": RunEvent.ending(ending.outcome), "run": self.jid,
-                       "mode": self.mode, "reason": ending.reason, "segment": ending.segment,
-                       **self.metrics})  # fmt: skip
+            self.emit(
+                {
+                    "event": RunEvent.ending(ending.outcome),
+                    "run": self.jid,
+                    "mode": self.mode,
+                    "reason": ending.reason,
+                    "segment": ending.segment,
+                    **self.metrics,
+                }
+            )
 
     def _end_row(self, record: Record | None) -> None:
         """The run kind's last rows and the journal row's end; a journal that fails here

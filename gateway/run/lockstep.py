@@ -427,8 +427,12 @@ class Lockstep:
         if waited > PAUSE_MIN_S:
             self.pauses += 1
             self.pause_max_s = max(self.pause_max_s, waited)
-            log.info("release paused for a report", segment=k, ms=round(waited * 1000, 1),
-                     robots=[n for n in self.links if n in self._robots])  # fmt: skip
+            log.info(
+                "release paused for a report",
+                segment=k,
+                ms=round(waited * 1000, 1),
+                robots=[n for n in self.links if n in self._robots],
+            )
         return waited
 
     def _probe_if_ahead(self, robot: str, unit: int) -> None:

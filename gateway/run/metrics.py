@@ -29,9 +29,10 @@ def strain(per_segment: Mapping[int, float]) -> Metrics:
     its motion (gateway/geometry/strain.py), from each robot's reported start."""
     values = list(per_segment.values())
     return {
-        "strain_mm_p50": _pct(values, 50, 4), "strain_mm_p99": _pct(values, 99, 4),
+        "strain_mm_p50": _pct(values, 50, 4),
+        "strain_mm_p99": _pct(values, 99, 4),
         "strain_mm_max": round(max(values), 4) if values else None,
-    }  # fmt: skip
+    }
 
 
 def _pct(values: Sequence[float], q: float, digits: int = 3) -> float | None:
@@ -81,10 +82,13 @@ def compute(
         total = round(last - first, 4)
     return {
         "segments": len(common),
-        "skew_ms_p50": _pct(skews, 50), "skew_ms_p99": _pct(skews, 99),
+        "skew_ms_p50": _pct(skews, 50),
+        "skew_ms_p99": _pct(skews, 99),
         "skew_ms_max": round(max(skews), 3) if skews else None,
-        "gap_ms_p50": _pct(gaps, 50), "gap_ms_p99": _pct(gaps, 99),
+        "gap_ms_p50": _pct(gaps, 50),
+        "gap_ms_p99": _pct(gaps, 99),
         "checkpoint_gap_ms_p99": _pct(held, 99),
-        "total_s": total, "min_total_s": round(min_total_s, 4),
+        "total_s": total,
+        "min_total_s": round(min_total_s, 4),
         "grasp_error_mm_max": round(max(errors), 4) if errors else None,
-    }  # fmt: skip
+    }

@@ -24,9 +24,11 @@ def series(journal: Journal, run_id: int) -> dict[str, Any]:
     """The per-segment figures of a run, as plotted (also for tests and --json)."""
     row = journal.run(run_id)
     if row.kind != "carry":  # skew, gaps and strain are a carry's figures
-        raise CellsyncError(f"run {run_id} is a {row.kind} run: `cellsync runs show "
-                            f"{run_id}` says what it did, `cellsync plot workspace TASK` "
-                            "draws its task")  # fmt: skip
+        raise CellsyncError(
+            f"run {run_id} is a {row.kind} run: `cellsync runs show "
+            f"{run_id}` says what it did, `cellsync plot workspace TASK` "
+            "draws its task"
+        )
     segs = journal.segments(run_id)
     robots: dict[str, dict[int, tuple[float, float]]] = {}
     for r in journal.robot_segments(run_id):
@@ -38,14 +40,16 @@ def series(journal: Journal, run_id: int) -> dict[str, Any]:
     }
     metrics = row.metrics or {}
     return {
-        "run": run_id, "outcome": row.outcome, "mode": row.mode,
+        "run": run_id,
+        "outcome": row.outcome,
+        "mode": row.mode,
         "segment": [s["segment"] for s in segs],
         "skew_ms": [s["skew_ms"] for s in segs],
         "strain_mm": [s["strain_mm"] for s in segs],
         "pause_ms": [s["pause_ms"] for s in segs],
         "gap_ms": {n: sorted(g.items()) for n, g in gaps.items()},
         "expected_strain_mm": metrics.get("expected_strain_mm"),
-    }  # fmt: skip
+    }
 
 
 def plot_run(journal: Journal, run_id: int, out: str | Path, tolerance_mm: float | None) -> Path:
@@ -71,8 +75,9 @@ def plot_run(journal: Journal, run_id: int, out: str | Path, tolerance_mm: float
     if tolerance_mm is not None:
         a_strain.axhline(tolerance_mm, color="k", lw=0.8, ls="--", label="linkage tolerance")
     if data["expected_strain_mm"] is not None:
-        a_strain.axhline(data["expected_strain_mm"], color="tab:gray", lw=0.8, ls=":",
-                         label="expected (plan)")  # fmt: skip
+        a_strain.axhline(
+            data["expected_strain_mm"], color="tab:gray", lw=0.8, ls=":", label="expected (plan)"
+        )
     a_strain.set_ylabel("strain (mm)")
     a_strain.legend(loc="upper right")
     a_pause.bar(seg, clean(data["pause_ms"]), width=1.0, color="tab:purple")

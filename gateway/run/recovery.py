@@ -42,12 +42,15 @@ async def stop(links: Mapping[str, ControllerLink], robots: Sequence[str]) -> di
     """STOP on the named robots: {"stopped": [...], "unreachable": [...]}, in cell order."""
     named = {name: link for name, link in links.items() if name in robots}
     stopped = await stop_all(named)
-    return {"stopped": [n for n in named if n in stopped],
-            "unreachable": [n for n in named if n not in stopped]}  # fmt: skip
+    return {
+        "stopped": [n for n in named if n in stopped],
+        "unreachable": [n for n in named if n not in stopped],
+    }
 
 
-async def reset(links: Mapping[str, ControllerLink], robots: Sequence[str]
-                ) -> dict[str, list[str] | dict[str, str]]:  # fmt: skip
+async def reset(
+    links: Mapping[str, ControllerLink], robots: Sequence[str]
+) -> dict[str, list[str] | dict[str, str]]:
     """RESET on the named robots: {"reset": [...], "refused": {robot: why}}."""
     done: list[str] = []
     refused: dict[str, str] = {}

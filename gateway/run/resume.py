@@ -32,15 +32,19 @@ class ResumePoint:
     here: Mapping[str, Pose] | None  # the robots' poses, when they stand inside the segment
 
 
-def near(pose: Sequence[float] | NDArray[np.float64], point: Sequence[float] | NDArray[np.float64],
-         tol: float) -> bool:  # fmt: skip
+def near(
+    pose: Sequence[float] | NDArray[np.float64],
+    point: Sequence[float] | NDArray[np.float64],
+    tol: float,
+) -> bool:
     """Within ``tol`` mm of the point and ``tol`` degrees of its yaw."""
     mm, deg = pose_error(pose, point)
     return mm <= tol and deg <= tol
 
 
-def locate(points: NDArray[np.float64], pose: Sequence[float], k0: int, tol: float
-           ) -> tuple[int, float]:  # fmt: skip
+def locate(
+    points: NDArray[np.float64], pose: Sequence[float], k0: int, tol: float
+) -> tuple[int, float]:
     """Where a robot stands near plan point k0: (k, 0.0) at point k, (k, f) a fraction f
     into segment k + 1 (both robots stopped together inside it, as when the gateway died
     mid-segment), NOWHERE at neither."""
@@ -71,22 +75,29 @@ def spread(the_plan: Plan, at: Mapping[str, tuple[int, float]], common: float) -
 
 
 def resume_point(
-    the_plan: Plan, states: Mapping[str, m.State], counted: Mapping[str, int], tol: float,
+    the_plan: Plan,
+    states: Mapping[str, m.State],
+    counted: Mapping[str, int],
+    tol: float,
     run_id: int,
-) -> ResumePoint:  # fmt: skip
+) -> ResumePoint:
     """Where run ``run_id`` goes on from, given each robot's state and the last segment
     counted for it (by its controller, or the journal if the controller lost the run)."""
-    at = {rp.robot: locate(rp.points, states[rp.robot].pose, counted[rp.robot], tol)
-          for rp in the_plan.robots}  # fmt: skip
+    at = {
+        rp.robot: locate(rp.points, states[rp.robot].pose, counted[rp.robot], tol)
+        for rp in the_plan.robots
+    }
     points = {k for k, _ in at.values()}
     common = sum(f for _, f in at.values()) / len(at)
     if len(points) != 1 or NOWHERE[0] in points or spread(the_plan, at, common) > tol:
         where = ", ".join(
-            f"{n} is at no plan point or segment" if k < 0
-            else f"{n} stands at point {k}" if f == 0.0
+            f"{n} is at no plan point or segment"
+            if k < 0
+            else f"{n} stands at point {k}"
+            if f == 0.0
             else f"{n} stands {f:.0%} into segment {k + 1}"
             for n, (k, f) in sorted(at.items())
-        )  # fmt: skip
+        )
         raise CarryRefused(
             f"run {run_id}: the robots are not at one plan point ({where}); bring them to the "
             "same point (the end of the segment the first one finished) before the carry "

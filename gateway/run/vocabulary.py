@@ -62,8 +62,11 @@ class RunEvent(StrEnum):
     @classmethod
     def ending(cls, outcome: Outcome) -> RunEvent:
         """The last event of a run that ended so."""
-        return {Outcome.DONE: cls.DONE, Outcome.STOPPED: cls.STOPPED,
-                Outcome.ABORTED: cls.ABORTED}.get(outcome, cls.FAULT)  # fmt: skip
+        return {
+            Outcome.DONE: cls.DONE,
+            Outcome.STOPPED: cls.STOPPED,
+            Outcome.ABORTED: cls.ABORTED,
+        }.get(outcome, cls.FAULT)
 
 
 # What run events, metrics and journal rows carry: plain JSON values, no nesting.
@@ -73,5 +76,7 @@ Metrics = dict[str, float | int | None]  # a run's figures (gateway.run.metrics.
 
 # Why a robot at a reduced monitor speed is refused a run (STATE flag SLOW, ERR 38): the
 # monitor speed scales every motion and DURATION (V+ Reference Guide, DURATION, SPEED).
-SLOW_TEXT = ("the monitor (pendant) speed is below 100 %: it would stretch every segment; "
-             "set it to 100 on the pendant")  # fmt: skip
+SLOW_TEXT = (
+    "the monitor (pendant) speed is below 100 %: it would stretch every segment; "
+    "set it to 100 on the pendant"
+)

@@ -114,13 +114,21 @@ class Arbiter(Protocol):
 
 class WorkspaceRun:
     def __init__(
-        self, cfg: CellConfig, cell_text: str, task_text: str, plan: Coordinated,
-        journal: Journal, emit: Callable[[dict[str, Any]], None] | None = None,
-        started_by: str | None = None, stall_s: float = STALL_S,
-        arbiter: Arbiter | None = None, offsets: tuple[int, int] = (0, 0),
-        resumed_from: int | None = None, found: dict[str, list[int]] | None = None,
+        self,
+        cfg: CellConfig,
+        cell_text: str,
+        task_text: str,
+        plan: Coordinated,
+        journal: Journal,
+        emit: Callable[[dict[str, Any]], None] | None = None,
+        started_by: str | None = None,
+        stall_s: float = STALL_S,
+        arbiter: Arbiter | None = None,
+        offsets: tuple[int, int] = (0, 0),
+        resumed_from: int | None = None,
+        found: dict[str, list[int]] | None = None,
         standing: tuple[bool, bool] = (False, False),
-    ) -> None:  # fmt: skip
+    ) -> None:
         # per robot: its segment 1 is a rest where it stood when the run before ended (that
         # run journalled the segment; this one does not again)
         self.standing = standing
@@ -168,13 +176,18 @@ class WorkspaceRun:
         await self._check_cell(list(links.values()), points)
         off = self.offsets
         jid = self.journal.start_run(
-            mode=CarryMode.WORKSPACE, move_file=self.task_text, cell_file=self.cell_text,
+            mode=CarryMode.WORKSPACE,
+            move_file=self.task_text,
+            cell_file=self.cell_text,
             segments=max(p.segments + o for p, o in zip(paths, off, strict=True)),
-            first_segment=min(off) + 1, controller_run=0,
+            first_segment=min(off) + 1,
+            controller_run=0,
             min_total_s=max(float(p.duration.sum()) for p in paths),
             hints={p.robot: float(o) for p, o in zip(paths, off, strict=True)},
-            started_by=self.started_by, kind=RunKind.WORKSPACE, resumed_from=self.resumed_from,
-        )  # fmt: skip
+            started_by=self.started_by,
+            kind=RunKind.WORKSPACE,
+            resumed_from=self.resumed_from,
+        )
         run = ControllerRun(self.journal, jid, CarryMode.WORKSPACE, links, self.emit)
         for robot, segs in self.found.items():  # the journal says how each got where it stands
             for k in segs:
@@ -233,18 +246,31 @@ class WorkspaceRun:
             await PointDownload(link, run.number, path, self.cfg.robot(p.robot).arm).open()
 
     async def _grant_all(
-        self, run: ControllerRun, ending: Ending, sup: Arbiter, progress: list[int],
-        points: list[np.ndarray], grants: list[int],
-    ) -> None:  # fmt: skip
+        self,
+        run: ControllerRun,
+        ending: Ending,
+        sup: Arbiter,
+        progress: list[int],
+        points: list[np.ndarray],
+        grants: list[int],
+    ) -> None:
         """The supervisor's grants, sent as the robots report, until both are done (or a
         stop() has each stand at its grant)."""
         paths = self.plan.paths
         total = sum(p.segments for p in paths)
         jid, links, events = run.jid, self._links, self._events
         assert events is not None
-        self.emit({"event": RunEvent.START, "run": jid, "mode": CarryMode.WORKSPACE,
-                   "segments": total, "first": 1, "of": total,
-                   "resumed_from": self.resumed_from})  # fmt: skip
+        self.emit(
+            {
+                "event": RunEvent.START,
+                "run": jid,
+                "mode": CarryMode.WORKSPACE,
+                "segments": total,
+                "first": 1,
+                "of": total,
+                "resumed_from": self.resumed_from,
+            }
+        )
         if self._stop_reason is None:  # stopped while it started: nothing is granted
             await self._send(links, run.number, jid, sup.start(), grants)
         while not all(progress[x] >= paths[x].segments for x in (0, 1)):
@@ -289,16 +315,29 @@ class WorkspaceRun:
             mm = float(np.linalg.norm(np.asarray(st.pose[:3]) - pts[0][:3]))
             turn = abs((st.pose[3] - pts[0][3] + 180.0) % 360.0 - 180.0)
             if mm > START_TOLERANCE_MM or turn > START_TOLERANCE_MM:
-                problems.append(f"{name} stands {mm:.3f} mm and {turn:.3f} deg from its path's "
-                                f"start (point 0; tolerance {START_TOLERANCE_MM:g})")  # fmt: skip
+                problems.append(
+                    f"{name} stands {mm:.3f} mm and {turn:.3f} deg from its path's "
+                    f"start (point 0; tolerance {START_TOLERANCE_MM:g})"
+                )
         if problems:
             hint = any("point 0" in p for p in problems)
-            raise WorkspaceRefused("; ".join(problems) + ". Nothing was moved" + (
-                ": `cellsync run approach` brings both to the start" if hint else ""))  # fmt: skip
+            raise WorkspaceRefused(
+                "; ".join(problems)
+                + ". Nothing was moved"
+                + (": `cellsync run approach` brings both to the start" if hint else "")
+            )
 
-    def _on_event(self, x: int, msg: Any, ctl_run: int, jid: int, sup: Arbiter,
-                  progress: list[int], points: list[np.ndarray], total: int
-                  ) -> list[Command]:  # fmt: skip
+    def _on_event(
+        self,
+        x: int,
+        msg: Any,
+        ctl_run: int,
+        jid: int,
+        sup: Arbiter,
+        progress: list[int],
+        points: list[np.ndarray],
+        total: int,
+    ) -> list[Command]:
         name = self.robots[x]
         off = self.offsets[x]
         if isinstance(msg, m.Fault):
@@ -306,22 +345,41 @@ class WorkspaceRun:
         if isinstance(msg, m.Done) and msg.run == ctl_run:
             seg = msg.segment - 1  # the protocol counts from 1, the plan from 0
             if seg != progress[x]:
-                raise RunFault(f"{name}: DONE for segment {msg.segment}, expected "
-                             f"{progress[x] + 1}")  # fmt: skip
-            self._check_pose(name, (msg.x, msg.y, msg.z, msg.yaw), points[x][seg + 1],
-                             f"segment {msg.segment}")  # fmt: skip
+                raise RunFault(
+                    f"{name}: DONE for segment {msg.segment}, expected {progress[x] + 1}"
+                )
+            self._check_pose(
+                name, (msg.x, msg.y, msg.z, msg.yaw), points[x][seg + 1], f"segment {msg.segment}"
+            )
             progress[x] = seg + 1
             if self.standing[x] and msg.segment == 1:
                 return sup.done(x, seg)
-            self.journal.robot_done(jid, off + msg.segment, name, (msg.started, msg.ended),
-                                    (msg.x, msg.y, msg.z, msg.yaw), via=DoneVia.TCP)  # fmt: skip
-            self.emit({"event": RunEvent.SEGMENT, "run": jid, "robot": name,
-                       "segment": off + msg.segment, "done": sum(progress),
-                       "total": total})  # fmt: skip
+            self.journal.robot_done(
+                jid,
+                off + msg.segment,
+                name,
+                (msg.started, msg.ended),
+                (msg.x, msg.y, msg.z, msg.yaw),
+                via=DoneVia.TCP,
+            )
+            self.emit(
+                {
+                    "event": RunEvent.SEGMENT,
+                    "run": jid,
+                    "robot": name,
+                    "segment": off + msg.segment,
+                    "done": sum(progress),
+                    "total": total,
+                }
+            )
             return sup.done(x, seg)
         if isinstance(msg, m.Back) and msg.run == ctl_run:
-            self._check_pose(name, (msg.x, msg.y, msg.z, msg.yaw), points[x][msg.to],
-                             f"point {msg.to} (a retreat's end)")  # fmt: skip
+            self._check_pose(
+                name,
+                (msg.x, msg.y, msg.z, msg.yaw),
+                points[x][msg.to],
+                f"point {msg.to} (a retreat's end)",
+            )
             progress[x] = msg.to
             self._retreating[x] = False
             self._granted[x] = msg.to  # nothing goes forward until the next LIMIT
@@ -334,17 +392,26 @@ class WorkspaceRun:
     def _links_error(self, x: int) -> str:
         return str(self._links[x].last_error or "the session ended")
 
-    def _check_pose(self, robot: str, pose: tuple[float, float, float, float],
-                    planned: np.ndarray, what: str) -> None:  # fmt: skip
+    def _check_pose(
+        self, robot: str, pose: tuple[float, float, float, float], planned: np.ndarray, what: str
+    ) -> None:
         d = float(np.linalg.norm(np.asarray(pose[:3]) - planned[:3]))
         turn = abs((pose[3] - planned[3] + 180.0) % 360.0 - 180.0)
         tol = self.cfg.pose_tolerance_mm
         if d > tol or turn > tol:
-            raise RunFault(f"{robot}: at {what} it stands {d:.3f} mm and {turn:.3f} deg from the "
-                         f"plan (tolerance {tol:g})")  # fmt: skip
+            raise RunFault(
+                f"{robot}: at {what} it stands {d:.3f} mm and {turn:.3f} deg from the "
+                f"plan (tolerance {tol:g})"
+            )
 
-    async def _send(self, links: list[ControllerLink], ctl_run: int, jid: int,
-                    cmds: list[Command], grants: list[int]) -> None:  # fmt: skip
+    async def _send(
+        self,
+        links: list[ControllerLink],
+        ctl_run: int,
+        jid: int,
+        cmds: list[Command],
+        grants: list[int],
+    ) -> None:
         for c in cmds:
             name = self.robots[c.robot]
             try:
@@ -357,8 +424,9 @@ class WorkspaceRun:
                     await links[c.robot].ok(m.Retreat, run=ctl_run, to=c.to)
                     self._retreating[c.robot] = True
                     self.journal.grant(jid, name, "retreat", off + c.to)
-                    self.emit({"event": RunEvent.RETREAT, "run": jid, "robot": name,
-                               "to": off + c.to})  # fmt: skip
+                    self.emit(
+                        {"event": RunEvent.RETREAT, "run": jid, "robot": name, "to": off + c.to}
+                    )
             except ControllerRefused as exc:
                 # A grant refused because the controller's run has ended: the cause is its
                 # latched fault (its FAULT line may still be on the way). Name that.
@@ -369,15 +437,16 @@ class WorkspaceRun:
                 raise RunFault(f"{name}: link silent: {exc}") from None
             grants[c.robot] += 1
 
-    async def _why_refused(self, link: ControllerLink, name: str, exc: ControllerRefused
-                           ) -> str:  # fmt: skip
+    async def _why_refused(self, link: ControllerLink, name: str, exc: ControllerRefused) -> str:
         try:
             st = await link.get_state()
         except CellsyncError:
             return str(exc)
         if st.error:
-            return (f"{name}: controller fault {st.error} (its run ended; a grant was "
-                    f"refused: {exc.text})")  # fmt: skip
+            return (
+                f"{name}: controller fault {st.error} (its run ended; a grant was "
+                f"refused: {exc.text})"
+            )
         return str(exc)
 
     async def _privilege(self, io: IoBackend | None, on: bool) -> None:
@@ -414,10 +483,15 @@ def _forward(events: asyncio.Queue[tuple[int, Any]], x: int) -> Callable[[Any], 
 
 
 async def resumed_run(
-    cfg: CellConfig, cell_text: str, journal: Journal, run_id: int, cell: Cell,
-    emit: Callable[[dict[str, Any]], None] | None = None, started_by: str | None = None,
+    cfg: CellConfig,
+    cell_text: str,
+    journal: Journal,
+    run_id: int,
+    cell: Cell,
+    emit: Callable[[dict[str, Any]], None] | None = None,
+    started_by: str | None = None,
     stall_s: float = STALL_S,
-) -> WorkspaceRun:  # fmt: skip
+) -> WorkspaceRun:
     """The run that goes on with workspace run ``run_id`` from where each robot stands
     (gateway/run/wsresume.py); refused (WorkspaceRefused) with why, before anything moves."""
     row = journal.run(run_id)
@@ -426,11 +500,13 @@ async def resumed_run(
     if row.outcome is Outcome.DONE:
         raise WorkspaceRefused(f"run {run_id} is done: nothing to resume")
     if row.cell_file != cell_text:
-        raise WorkspaceRefused(f"the cell configuration changed since run {run_id}: "
-                               "run the task anew")  # fmt: skip
+        raise WorkspaceRefused(
+            f"the cell configuration changed since run {run_id}: run the task anew"
+        )
     try:  # planning, here and below, off the event loop: a path of thousands of segments
-        task = await asyncio.to_thread(taskfile.loads, row.move_file,
-                                       f"<task file of run {run_id}>")  # fmt: skip
+        task = await asyncio.to_thread(
+            taskfile.loads, row.move_file, f"<task file of run {run_id}>"
+        )
         paths = await asyncio.to_thread(plan_paths, cfg, task)
     except TaskError as exc:  # the same text and cell planned before: only a changed release
         raise WorkspaceRefused(f"run {run_id}'s task no longer plans: {exc}") from None
@@ -448,17 +524,36 @@ async def resumed_run(
         counted = row.offset(p.robot) + (st.segment if own else 0)
         counted = counted if own else known.get(p.robot, counted)
         model = ScaraModel.from_config(cfg.robot(p.robot).kinematics)
-        at[p.robot] = await asyncio.to_thread(locate, model, p.q, st.joints, st.pose, counted,
-                                              START_TOLERANCE_MM)  # fmt: skip
+        at[p.robot] = await asyncio.to_thread(
+            locate, model, p.q, st.joints, st.pose, counted, START_TOLERANCE_MM
+        )
         joints[p.robot] = st.joints
         found[p.robot] = list(range(counted + 1, at[p.robot][0] + 1))
     if all(at[p.robot] == (p.segments, 0.0) for p in paths):
         raise WorkspaceRefused(f"run {run_id}: every segment is done")
     try:  # a new conflict map for the rest of both paths: seconds of numpy
-        plan = await asyncio.to_thread(plan_rest, cfg, (paths[0], paths[1]), at, joints,
-                                       task.settings.clearance_mm or 0.0, run_id)  # fmt: skip
+        plan = await asyncio.to_thread(
+            plan_rest,
+            cfg,
+            (paths[0], paths[1]),
+            at,
+            joints,
+            task.settings.clearance_mm or 0.0,
+            run_id,
+        )
     except ResumeRefused as exc:
         raise WorkspaceRefused(str(exc)) from None
-    return WorkspaceRun(cfg, cell_text, row.move_file, plan, journal, emit=emit,
-                        started_by=started_by, stall_s=stall_s, offsets=plan.offsets,
-                        resumed_from=run_id, found=found, standing=plan.standing)  # fmt: skip
+    return WorkspaceRun(
+        cfg,
+        cell_text,
+        row.move_file,
+        plan,
+        journal,
+        emit=emit,
+        started_by=started_by,
+        stall_s=stall_s,
+        offsets=plan.offsets,
+        resumed_from=run_id,
+        found=found,
+        standing=plan.standing,
+    )

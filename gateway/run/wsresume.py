@@ -58,8 +58,9 @@ class ResumedPlan:
     standing: tuple[bool, bool]  # per robot: its segment 1 is the rest where it stood
 
 
-def locate(model: ScaraModel, q: Array, joints: Sequence[float], pose: Sequence[float],
-           k0: int, tol: float) -> tuple[int, float]:  # fmt: skip
+def locate(
+    model: ScaraModel, q: Array, joints: Sequence[float], pose: Sequence[float], k0: int, tol: float
+) -> tuple[int, float]:
     """Where a robot stands on its path q (n + 1, 4) near point k0 (the last segment
     counted for it): (k, 0.0) at point k, (k, f) a fraction f into segment k + 1, or
     NOWHERE; within ``tol`` mm and degrees of the pose. Point k0 is tried first: a dwell
@@ -86,8 +87,9 @@ def _near(model: ScaraModel, q: Array, pose: Sequence[float], tol: float) -> boo
     return mm <= tol and deg <= tol
 
 
-def rest_of(path: RobotPath, k: int, f: float, joints: Sequence[float]
-            ) -> tuple[RobotPath, int, bool]:  # fmt: skip
+def rest_of(
+    path: RobotPath, k: int, f: float, joints: Sequence[float]
+) -> tuple[RobotPath, int, bool]:
     """The path from where the robot stands (point k, or f into segment k + 1, at
     ``joints``) to its end, its offset (the original segment before its segment 1), and
     whether its segment 1 is a rest where it stands (original segment k, done before).
@@ -103,28 +105,41 @@ def rest_of(path: RobotPath, k: int, f: float, joints: Sequence[float]
         duration[1] *= 1.0 - f
     dwell = np.concatenate(([True], path.dwell[k:]))
     step = (path.step[k - 1], *path.step[k:])
-    rest = RobotPath(robot=path.robot, q=q, duration=duration, dwell=dwell, step=step,
-                     speed_mmps=path.speed_mmps)  # fmt: skip
+    rest = RobotPath(
+        robot=path.robot, q=q, duration=duration, dwell=dwell, step=step, speed_mmps=path.speed_mmps
+    )
     return rest, k - 1, True
 
 
-def plan_rest(cell: CellConfig, paths: tuple[RobotPath, RobotPath],
-              at: Mapping[str, tuple[int, float]], joints: Mapping[str, Sequence[float]],
-              floor: float, run_id: int) -> ResumedPlan:  # fmt: skip
+def plan_rest(
+    cell: CellConfig,
+    paths: tuple[RobotPath, RobotPath],
+    at: Mapping[str, tuple[int, float]],
+    joints: Mapping[str, Sequence[float]],
+    floor: float,
+    run_id: int,
+) -> ResumedPlan:
     """Both robots' rests and their conflict map; refused if they cannot both finish."""
-    lost = [f"{p.robot} stands on no point or segment of its path near where it stopped"
-            for p in paths if at[p.robot][0] < 0]  # fmt: skip
+    lost = [
+        f"{p.robot} stands on no point or segment of its path near where it stopped"
+        for p in paths
+        if at[p.robot][0] < 0
+    ]
     if lost:
-        raise ResumeRefused(f"run {run_id}: " + "; ".join(lost) + ": it was moved since. "
-                            "`cellsync run approach` brings both to the task's start (the task "
-                            "then runs again from its beginning)")  # fmt: skip
+        raise ResumeRefused(
+            f"run {run_id}: " + "; ".join(lost) + ": it was moved since. "
+            "`cellsync run approach` brings both to the task's start (the task "
+            "then runs again from its beginning)"
+        )
     rests = [rest_of(p, *at[p.robot], joints[p.robot]) for p in paths]
     new = (rests[0][0], rests[1][0])
     _, conflict, ok = coordinate(cell, new, floor)
     a, b = new
     if conflict[0, 0]:
-        raise ResumeRefused(f"run {run_id}: {a.robot} and {b.robot} stand closer than their "
-                            "clearance: jog one of them clear first")  # fmt: skip
+        raise ResumeRefused(
+            f"run {run_id}: {a.robot} and {b.robot} stand closer than their "
+            "clearance: jog one of them clear first"
+        )
     if not ok[0, 0]:
         raise ResumeRefused(
             f"run {run_id}: from where they stand, no order lets both robots finish "

@@ -67,9 +67,16 @@ async def simulated_cell_process(scan_ms: float = 0.0) -> AsyncIterator[CellConf
     """`cellsync sim --ephemeral` as a child process; yields the config pointed at it."""
     cfg = config_mod.load_default_sim()
     proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "gateway.cli", "sim", "--ephemeral", "--scan-ms", str(scan_ms),
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
-    )  # fmt: skip
+        sys.executable,
+        "-m",
+        "gateway.cli",
+        "sim",
+        "--ephemeral",
+        "--scan-ms",
+        str(scan_ms),
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.DEVNULL,
+    )
     try:
         assert proc.stdout is not None
         ports: dict[str, int] = {}
@@ -133,9 +140,13 @@ async def bench_io(cfg: CellConfig, samples: int) -> dict[str, Any]:
     w50, w99 = percentiles_us(writes)
     r50, r99 = percentiles_us(reads)
     return {
-        "backend": cfg.io.backend, "samples": samples,
-        "write_us_p50": w50, "write_us_p99": w99, "read_us_p50": r50, "read_us_p99": r99,
-    }  # fmt: skip
+        "backend": cfg.io.backend,
+        "samples": samples,
+        "write_us_p50": w50,
+        "write_us_p99": w99,
+        "read_us_p50": r50,
+        "read_us_p99": r99,
+    }
 
 
 async def bench_sync(cfg: CellConfig, segments: int) -> dict[str, Any]:
@@ -144,9 +155,13 @@ async def bench_sync(cfg: CellConfig, segments: int) -> dict[str, Any]:
     timeout = cfg.io.timeout_s
     async with _idle_cell(cfg) as (cell, io):
         engine = Lockstep(
-            io, iomap, run_id=BENCH_RUN_ID, links=cell.links, io_timeout_s=timeout,
+            io,
+            iomap,
+            run_id=BENCH_RUN_ID,
+            links=cell.links,
+            io_timeout_s=timeout,
             poll_interval_s=cfg.io.poll_interval_s,
-        )  # fmt: skip
+        )
         try:
             await engine.prepare(1)
             # The raw cost of one handshake's I/O: a go write (same level: nothing is
@@ -188,12 +203,15 @@ async def bench_sync(cfg: CellConfig, segments: int) -> dict[str, Any]:
     return {
         "segments": len(records),
         "segments_per_s": round(len(records) / elapsed, 1),
-        "handshake_us_p50": h50, "handshake_us_p99": h99,
-        "raw_roundtrip_us_p50": raw50, "raw_roundtrip_us_p99": raw99,
+        "handshake_us_p50": h50,
+        "handshake_us_p99": h99,
+        "raw_roundtrip_us_p50": raw50,
+        "raw_roundtrip_us_p99": raw99,
         "overhead_ratio": round(h50 / raw50, 3),
         "reads_per_segment": round(sum(r.reads for r in records) / len(records), 3),
-        "done_via": via, "backend": cfg.io.backend,
-    }  # fmt: skip
+        "done_via": via,
+        "backend": cfg.io.backend,
+    }
 
 
 def bench_plan(cell: CellConfig, segments: int, repeat: int) -> dict[str, Any]:
@@ -203,8 +221,12 @@ def bench_plan(cell: CellConfig, segments: int, repeat: int) -> dict[str, Any]:
 
     req = movefile.loads(example_text(CARRY), f"<packaged {CARRY}>")
     angle = 30.0
-    move = planner.Move(planner.MoveKind.COMPOSE, by=(0.0, 40.0, 10.0), angle=angle,
-                        about=planner.About(planner.PivotKind.FRACTION, fraction=0.5))  # fmt: skip
+    move = planner.Move(
+        planner.MoveKind.COMPOSE,
+        by=(0.0, 40.0, 10.0),
+        angle=angle,
+        about=planner.About(planner.PivotKind.FRACTION, fraction=0.5),
+    )
     settings = replace(req.settings, max_segment_deg=angle / segments, max_segment_mm=1e6)
     req = replace(req, moves=(move,), settings=settings)
     times = []
@@ -215,12 +237,16 @@ def bench_plan(cell: CellConfig, segments: int, repeat: int) -> dict[str, Any]:
     p50 = float(np.median(times))
     ref = _reference_ms(cell, result, repeat)
     return {
-        "segments": result.segments, "robots": len(result.robots), "repeat": repeat,
-        "plan_ms_p50": round(p50 * 1000, 2), "plan_ms_max": round(max(times) * 1000, 2),
-        "reference_ms_p50": round(ref, 2), "plan_vs_reference": round(p50 * 1000 / ref, 2),
+        "segments": result.segments,
+        "robots": len(result.robots),
+        "repeat": repeat,
+        "plan_ms_p50": round(p50 * 1000, 2),
+        "plan_ms_max": round(max(times) * 1000, 2),
+        "reference_ms_p50": round(ref, 2),
+        "plan_vs_reference": round(p50 * 1000 / ref, 2),
         "segments_per_s": round(result.segments / p50),
         "linkage_error_mm_max": round(result.linkage_error_mm, 6),
-    }  # fmt: skip
+    }
 
 
 def _reference_ms(cell: CellConfig, result: Any, repeat: int) -> float:
@@ -231,8 +257,10 @@ def _reference_ms(cell: CellConfig, result: Any, repeat: int) -> float:
     from gateway.geometry.kinematics import ScaraModel, forward, inverse_unchecked
 
     robots = [(cell.robot(rp.robot), rp) for rp in result.robots]
-    work = [(ScaraModel.from_config(r.kinematics), r.base, to_cell(r.base, rp.points), rp.lefty)
-            for r, rp in robots]  # fmt: skip
+    work = [
+        (ScaraModel.from_config(r.kinematics), r.base, to_cell(r.base, rp.points), rp.lefty)
+        for r, rp in robots
+    ]
     times = []
     for _ in range(repeat):
         t0 = time.perf_counter()
@@ -245,10 +273,25 @@ def _reference_ms(cell: CellConfig, result: Any, repeat: int) -> float:
     return float(np.median(times)) * 1000.0
 
 
-CARRY_KEYS = ("segments", "skew_ms_p50", "skew_ms_p99", "gap_ms_p50", "gap_ms_p99",
-              "checkpoint_gap_ms_p99", "strain_mm_p50", "strain_mm_p99", "strain_mm_max",
-              "pauses", "pause_ms_max", "total_s", "min_total_s", "grasp_error_mm_max",
-              "speed_mmps", "assumed_skew_ms", "expected_strain_mm")  # fmt: skip
+CARRY_KEYS = (
+    "segments",
+    "skew_ms_p50",
+    "skew_ms_p99",
+    "gap_ms_p50",
+    "gap_ms_p99",
+    "checkpoint_gap_ms_p99",
+    "strain_mm_p50",
+    "strain_mm_p99",
+    "strain_mm_max",
+    "pauses",
+    "pause_ms_max",
+    "total_s",
+    "min_total_s",
+    "grasp_error_mm_max",
+    "speed_mmps",
+    "assumed_skew_ms",
+    "expected_strain_mm",
+)
 
 
 def with_go_kind(cfg: CellConfig, kind: GoKind) -> CellConfig:
@@ -299,8 +342,12 @@ async def bench_carry(
                         result = await carry.run(move)
                     io = base.robots[0].io
                     scan = io.scan_period_s * 1000.0 if io is not None else None
-                    row = {"go_kind": kind.value, "scan_ms": scan, "controller": controller,
-                           **{k: result.metrics.get(k) for k in CARRY_KEYS}}  # fmt: skip
+                    row = {
+                        "go_kind": kind.value,
+                        "scan_ms": scan,
+                        "controller": controller,
+                        **{k: result.metrics.get(k) for k in CARRY_KEYS},
+                    }
                     if mode == "timed":
                         row["block"] = options.block
                     out[mode][kind.value] = row
@@ -354,14 +401,19 @@ async def bench_soak(
 
     scan = base.robots[0].io.scan_period_s if base.robots[0].io else None
     return {
-        "runs": runs, "faults": len(faults), "fault_messages": faults[:5],
+        "runs": runs,
+        "faults": len(faults),
+        "fault_messages": faults[:5],
         "segments_per_run": min((f["segments"] for f in done), default=0),
         "segment_duration_ms": round(1000 * soak_duration(base, move), 3),
         "scan_ms": scan * 1000 if scan else None,
-        "skew_ms_p99_max": worst("skew_ms_p99"), "gap_ms_p99_max": worst("gap_ms_p99"),
-        "strain_mm_max": worst("strain_mm_max"), "audits_per_run": worst("audits"),
-        "seconds": round(time.perf_counter() - t0, 1), "controller": controller,
-    }  # fmt: skip
+        "skew_ms_p99_max": worst("skew_ms_p99"),
+        "gap_ms_p99_max": worst("gap_ms_p99"),
+        "strain_mm_max": worst("strain_mm_max"),
+        "audits_per_run": worst("audits"),
+        "seconds": round(time.perf_counter() - t0, 1),
+        "controller": controller,
+    }
 
 
 SOAK_IO_TIMEOUT_S = 0.5
@@ -395,10 +447,13 @@ async def _recover(cfg: CellConfig) -> None:
                 await link.ok(m.Reset)
 
 
-async def bench_daemon(seconds: float, long_segment_mm: float = LONG_SEGMENT_MM,
-                       resume_segment_deg: float = 0.7,
-                       segments_run: int = LONG_SEGMENTS_RUN,
-                       resume_after: int = RESUME_AFTER_SEGMENTS) -> dict[str, Any]:  # fmt: skip
+async def bench_daemon(
+    seconds: float,
+    long_segment_mm: float = LONG_SEGMENT_MM,
+    resume_segment_deg: float = 0.7,
+    segments_run: int = LONG_SEGMENTS_RUN,
+    resume_after: int = RESUME_AFTER_SEGMENTS,
+) -> dict[str, Any]:
     """`cellsync serve` connected to a simulated cell (a child process each) for
     ``seconds``: start-up to READY=1, then its resident memory and its CPU while idle.
     Then SIGTERM to exit, with every controller answering and with one that is connected
@@ -409,13 +464,17 @@ async def bench_daemon(seconds: float, long_segment_mm: float = LONG_SEGMENT_MM,
         cpu1, w1 = _cpu_s(proc.pid), time.perf_counter()
         rss_kb = _rss_kb(proc.pid)
     return {
-        "ready_s": round(ready_s, 3), "rss_mb": round(rss_kb / 1024, 1),
-        "idle_cpu_percent": round(100.0 * (cpu1 - cpu0) / (w1 - w0), 2), "seconds": seconds,
+        "ready_s": round(ready_s, 3),
+        "rss_mb": round(rss_kb / 1024, 1),
+        "idle_cpu_percent": round(100.0 * (cpu1 - cpu0) / (w1 - w0), 2),
+        "seconds": seconds,
         "stop_s_all_answering": round(await _stop_time(silent=None), 3),
         "stop_s": round(await _stop_time(silent="r2"), 3),
-        **_worst_lag(await _long_carry(long_segment_mm, segments_run),
-                     await _workspace_resume(resume_segment_deg, resume_after)),
-    }  # fmt: skip
+        **_worst_lag(
+            await _long_carry(long_segment_mm, segments_run),
+            await _workspace_resume(resume_segment_deg, resume_after),
+        ),
+    }
 
 
 def _worst_lag(*parts: dict[str, Any]) -> dict[str, Any]:
@@ -446,14 +505,18 @@ async def _workspace_resume(
     from gateway.geometry import taskfile
     from gateway.geometry.workspace import plan_workspace
 
-    task = re.sub(r"max_segment_deg = [0-9.]+", f"max_segment_deg = {segment_deg}",
-                  example_text(WORKSPACE))  # fmt: skip
+    task = re.sub(
+        r"max_segment_deg = [0-9.]+", f"max_segment_deg = {segment_deg}", example_text(WORKSPACE)
+    )
     base = config_mod.load_default_sim()
     plan = await asyncio.to_thread(plan_workspace, base, taskfile.loads(task))
-    homes = {p.robot: (float(p.q[0][0]), float(p.q[0][1]), float(p.q[0][2]), float(p.q[0][3]))
-             for p in plan.paths}  # fmt: skip
-    base = replace(base, robots=tuple(replace(r, sim=replace(r.sim, home=homes[r.name]))
-                                      for r in base.robots))  # fmt: skip
+    homes = {
+        p.robot: (float(p.q[0][0]), float(p.q[0][1]), float(p.q[0][2]), float(p.q[0][3]))
+        for p in plan.paths
+    }
+    base = replace(
+        base, robots=tuple(replace(r, sim=replace(r.sim, home=homes[r.name])) for r in base.robots)
+    )
     async with SimulatedCell(base, ephemeral=True) as sim, _daemon(sim.config()) as (proc, _):
         ep = Endpoint.unix(proc.runtime)
         await call(ep, "ping")
@@ -483,11 +546,16 @@ async def _workspace_resume(
             await stream.aclose()
         lag = max(pings["lag_ms_max"], float((await call(ep, "ping"))["loop_lag_ms_max"]))
         dropped = await _sessions(ep) - before
-    return {"workspace_resume": {"segments": [p.segments for p in plan.paths],
-                                 "resume_started_s": round(started_s, 3),
-                                 "resume_ping_ms_max": pings["rtt_ms_max"],
-                                 "pings": pings["pings"]},
-            "loop_lag_ms_max": round(lag, 2), "links_dropped": dropped}  # fmt: skip
+    return {
+        "workspace_resume": {
+            "segments": [p.segments for p in plan.paths],
+            "resume_started_s": round(started_s, 3),
+            "resume_ping_ms_max": pings["rtt_ms_max"],
+            "pings": pings["pings"],
+        },
+        "loop_lag_ms_max": round(lag, 2),
+        "links_dropped": dropped,
+    }
 
 
 async def _long_carry(segment_mm: float, segments_run: int = LONG_SEGMENTS_RUN) -> dict[str, Any]:
@@ -499,8 +567,11 @@ async def _long_carry(segment_mm: float, segments_run: int = LONG_SEGMENTS_RUN) 
     from gateway.daemon.client import Endpoint, call, events
 
     scale = segment_mm / LONG_SEGMENT_MM
-    move = with_settings(example_text(DEMO_CARRY), max_segment_mm=segment_mm,
-                         max_segment_deg=LONG_SEGMENT_DEG * scale)  # fmt: skip
+    move = with_settings(
+        example_text(DEMO_CARRY),
+        max_segment_mm=segment_mm,
+        max_segment_deg=LONG_SEGMENT_DEG * scale,
+    )
     base = config_mod.load_default_sim()
     async with SimulatedCell(base, ephemeral=True) as sim, _daemon(sim.config()) as (proc, _):
         ep = Endpoint.unix(proc.runtime)
@@ -531,12 +602,18 @@ async def _long_carry(segment_mm: float, segments_run: int = LONG_SEGMENTS_RUN) 
             await stream.aclose()
         lag = max(pings["lag_ms_max"], float((await call(ep, "ping"))["loop_lag_ms_max"]))
         dropped = await _sessions(ep) - before
-    return {"long_carry": {"segments": segments, "run_started_s": round(started_s, 3),
-                           "segments_run": done, "ended": ended,
-                           "ping_ms_max": pings["rtt_ms_max"],
-                           "pings": pings["pings"]},
-            "loop_lag_ms_max": round(lag, 2),
-            "links_dropped": dropped}  # fmt: skip
+    return {
+        "long_carry": {
+            "segments": segments,
+            "run_started_s": round(started_s, 3),
+            "segments_run": done,
+            "ended": ended,
+            "ping_ms_max": pings["rtt_ms_max"],
+            "pings": pings["pings"],
+        },
+        "loop_lag_ms_max": round(lag, 2),
+        "links_dropped": dropped,
+    }
 
 
 @contextlib.asynccontextmanager
@@ -546,9 +623,14 @@ async def _pinged(runtime: Path, period_s: float) -> AsyncIterator[dict[str, Any
     ``lag_ms_max``)."""
     found: dict[str, Any] = {}
     proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "gateway.simcell.pinger", str(runtime / "control.sock"),
-        str(period_s), stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE,
-    )  # fmt: skip
+        sys.executable,
+        "-m",
+        "gateway.simcell.pinger",
+        str(runtime / "control.sock"),
+        str(period_s),
+        stdin=asyncio.subprocess.PIPE,
+        stdout=asyncio.subprocess.PIPE,
+    )
     assert proc.stdout is not None
     try:
         await proc.stdout.readline()  # its first ping answered: it samples from here on
@@ -608,10 +690,20 @@ async def _daemon(cfg: CellConfig) -> AsyncIterator[tuple[_Served, float]]:
         env = {**os.environ, "NOTIFY_SOCKET": str(Path(tmp) / "notify")}
         t0 = time.perf_counter()
         proc = await asyncio.create_subprocess_exec(
-            sys.executable, "-m", "gateway.cli", "serve", "--config", str(cell),
-            "--runtime-dir", str(Path(tmp) / "run"), "--state-dir", str(Path(tmp) / "state"),
-            stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL, env=env,
-        )  # fmt: skip
+            sys.executable,
+            "-m",
+            "gateway.cli",
+            "serve",
+            "--config",
+            str(cell),
+            "--runtime-dir",
+            str(Path(tmp) / "run"),
+            "--state-dir",
+            str(Path(tmp) / "state"),
+            stdout=asyncio.subprocess.DEVNULL,
+            stderr=asyncio.subprocess.DEVNULL,
+            env=env,
+        )
         try:
             loop = asyncio.get_running_loop()
             async with asyncio.timeout(DAEMON_READY_TIMEOUT_S):

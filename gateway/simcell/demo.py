@@ -55,17 +55,27 @@ class RobotReport:
 
     def as_json(self) -> dict[str, Any]:
         return {
-            "name": self.name, "connected": self.connected, "moved": self.moved,
-            "segments_done": self.segments_done, "start_pose": self.start_pose,
-            "final_pose": self.final_pose, "final_joints": self.final_joints,
-            "max_excursion_mm": round(self.max_excursion_mm, 3), "error": self.error,
-        }  # fmt: skip
+            "name": self.name,
+            "connected": self.connected,
+            "moved": self.moved,
+            "segments_done": self.segments_done,
+            "start_pose": self.start_pose,
+            "final_pose": self.final_pose,
+            "final_joints": self.final_joints,
+            "max_excursion_mm": round(self.max_excursion_mm, 3),
+            "error": self.error,
+        }
 
 
 def square_path(start: tuple[float, float, float, float]) -> list[PathPoint]:
     x, y, z, yaw = start
-    corners = [(0, 0, 0), (SQUARE_MM, 0, TWIST_DEG), (SQUARE_MM, SQUARE_MM, TWIST_DEG),
-               (0, SQUARE_MM, 0), (0, 0, 0)]  # fmt: skip
+    corners = [
+        (0, 0, 0),
+        (SQUARE_MM, 0, TWIST_DEG),
+        (SQUARE_MM, SQUARE_MM, TWIST_DEG),
+        (0, SQUARE_MM, 0),
+        (0, 0, 0),
+    ]
     return [
         PathPoint(x + dx, y + dy, z, yaw + dyaw, speed=0.0 if i == 0 else SPEED_MMPS)
         for i, (dx, dy, dyaw) in enumerate(corners)
@@ -153,10 +163,23 @@ async def _carry(sim: SimulatedCell, cell_text: str) -> dict[str, Any]:
             return {"ok": False, "error": str(exc)}
         finally:
             journal.close()
-    keys = ("segments", "skew_ms_p50", "skew_ms_p99", "gap_ms_p50", "gap_ms_p99",
-            "strain_mm_p50", "strain_mm_p99", "strain_mm_max", "pauses", "pause_ms_max",
-            "grasp_error_mm_max", "total_s", "min_total_s", "speed_mmps",
-            "assumed_skew_ms")  # fmt: skip
+    keys = (
+        "segments",
+        "skew_ms_p50",
+        "skew_ms_p99",
+        "gap_ms_p50",
+        "gap_ms_p99",
+        "strain_mm_p50",
+        "strain_mm_p99",
+        "strain_mm_max",
+        "pauses",
+        "pause_ms_max",
+        "grasp_error_mm_max",
+        "total_s",
+        "min_total_s",
+        "speed_mmps",
+        "assumed_skew_ms",
+    )
     return {"ok": True, **{k: result.metrics[k] for k in keys}}
 
 
@@ -179,9 +202,9 @@ async def _move_all(cell: Cell, reports: dict[str, RobotReport]) -> None:
     try:
         segments = len(next(iter(paths.values()))) - 1
         for k in range(1, segments + 1):
-            await asyncio.gather(*(
-                link.ok(m.Go, run=DEMO_RUN_ID, segment=k) for link in cell.links.values()
-            ))  # fmt: skip
+            await asyncio.gather(
+                *(link.ok(m.Go, run=DEMO_RUN_ID, segment=k) for link in cell.links.values())
+            )
             dones = await asyncio.wait_for(
                 asyncio.gather(*(watch.future(n, k) for n in cell.links)), SEGMENT_DEADLINE_S
             )

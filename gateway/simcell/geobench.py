@@ -124,8 +124,9 @@ def exact_distance(p0: Array, p1: Array, q0: Array, q1: Array) -> float:
         cands.append((s, unit((b * s + f) / e) if e else Fraction(0)))
     for t in (Fraction(0), Fraction(1)):
         cands.append((unit((b * t - c) / a) if a else Fraction(0), t))
-    best = min(dot(g, g) for g in ([r[i] + s * d1[i] - t * d2[i] for i in range(3)]
-                                   for s, t in cands))  # fmt: skip
+    best = min(
+        dot(g, g) for g in ([r[i] + s * d1[i] - t * d2[i] for i in range(3)] for s, t in cands)
+    )
     return math.sqrt(best)
 
 

@@ -56,8 +56,16 @@ def main(argv: list[str]) -> int:
         told, _, _ = select.select([sys.stdin], [], [], period)  # the sampling period
         if told and not os.read(sys.stdin.fileno(), 1):
             break
-    print(json.dumps({"pings": len(rtts), "rtt_ms_max": round(max(rtts) * 1000.0, 2),
-                      "lag_ms_max": round(max(lags), 2)}), flush=True)  # fmt: skip
+    print(
+        json.dumps(
+            {
+                "pings": len(rtts),
+                "rtt_ms_max": round(max(rtts) * 1000.0, 2),
+                "lag_ms_max": round(max(lags), 2),
+            }
+        ),
+        flush=True,
+    )
     return 0
 
 

@@ -101,8 +101,16 @@ async def carry_on_vplus() -> dict[str, Any]:
                     period = machines[0].cycle
                     origins = [m.origin for m in machines]
                     starts = [c.hw.robot.starts for c in ctls]  # type: ignore[union-attr]
-                keys = ("segments", "skew_ms_p50", "skew_ms_p99", "gap_ms_p50", "gap_ms_p99",
-                        "checkpoint_gap_ms_p99", "total_s", "min_total_s")  # fmt: skip
+                keys = (
+                    "segments",
+                    "skew_ms_p50",
+                    "skew_ms_p99",
+                    "gap_ms_p50",
+                    "gap_ms_p99",
+                    "checkpoint_gap_ms_p99",
+                    "total_s",
+                    "min_total_s",
+                )
                 out[mode] = {k: result.metrics[k] for k in keys}
                 if mode == CarryMode.LOCKSTEP:
                     # the true start skew, from the simulated arms' own start instants, and

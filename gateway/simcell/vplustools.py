@@ -30,14 +30,20 @@ def settings(cfg: CellConfig, robot: str) -> dict[str, str | float | int]:
     r = cfg.robot(robot)
     k = r.kinematics
     out: dict[str, str | float | int] = {
-        "robot": r.name, "port": r.port, "capacity": r.sim.capacity,
-        "jog_mmps": r.sim.jog_mmps, "jog_degps": r.sim.jog_degps,
+        "robot": r.name,
+        "port": r.port,
+        "capacity": r.sim.capacity,
+        "jog_mmps": r.sim.jog_mmps,
+        "jog_degps": r.sim.jog_degps,
         **_lines(r),
-        "joint1_degps": k.joint_speed[0], "joint2_degps": k.joint_speed[1],
-        "joint3_mmps": k.joint_speed[2], "joint4_degps": k.joint_speed[3],
-        "rotation_degps": k.angular_speed, "accel_mmps2": k.linear_accel,
+        "joint1_degps": k.joint_speed[0],
+        "joint2_degps": k.joint_speed[1],
+        "joint3_mmps": k.joint_speed[2],
+        "joint4_degps": k.joint_speed[3],
+        "rotation_degps": k.angular_speed,
+        "accel_mmps2": k.linear_accel,
         "turn_accel_degps2": k.angular_accel,
-    }  # fmt: skip
+    }
     for i in range(4):
         out[f"joint{i + 1}_min"] = k.joint_min[i]
         out[f"joint{i + 1}_max"] = k.joint_max[i]
@@ -49,10 +55,12 @@ def _lines(r: RobotConfig) -> dict[str, str | float | int]:
     if r.io is None:
         return {}
     return {
-        "go_a": r.io.go_inputs[0], "go_b": r.io.go_inputs[1],
-        "go_fast": -1 if r.io.go_kind is GoKind.FAST else 0, "done_output": r.io.done_output,
+        "go_a": r.io.go_inputs[0],
+        "go_b": r.io.go_inputs[1],
+        "go_fast": -1 if r.io.go_kind is GoKind.FAST else 0,
+        "done_output": r.io.done_output,
         "priv_input": r.io.priv_input or 0,
-    }  # fmt: skip
+    }
 
 
 def export(cfg: CellConfig, robot: str) -> tuple[str, list[Problem]]:

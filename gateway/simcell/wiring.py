@@ -49,27 +49,44 @@ def controller_spec(
     k = robot.kinematics
     io = robot.io or RobotIo(go=(0, 1), done=0)
     geometry = ArmGeometry(
-        a1=k.a1, a2=k.a2, z_top=k.z_top, tool_x=k.tool_x, tool_y=k.tool_y,
-        q_min=k.joint_min, q_max=k.joint_max,
-    )  # fmt: skip
+        a1=k.a1,
+        a2=k.a2,
+        z_top=k.z_top,
+        tool_x=k.tool_x,
+        tool_y=k.tool_y,
+        q_min=k.joint_min,
+        q_max=k.joint_max,
+    )
     arm = ArmSpec(
-        geometry=geometry, joint_speed=k.joint_speed, joint_accel=k.joint_accel,
-        linear_accel=k.linear_accel, angular_speed=k.angular_speed,
-        angular_accel=k.angular_accel, home=robot.sim.home,
-    )  # fmt: skip
+        geometry=geometry,
+        joint_speed=k.joint_speed,
+        joint_accel=k.joint_accel,
+        linear_accel=k.linear_accel,
+        angular_speed=k.angular_speed,
+        angular_accel=k.angular_accel,
+        home=robot.sim.home,
+    )
     program = ProgramSpec(
-        robot=robot.name, capacity=robot.sim.capacity, jog_mmps=robot.sim.jog_mmps,
+        robot=robot.name,
+        capacity=robot.sim.capacity,
+        jog_mmps=robot.sim.jog_mmps,
         jog_degps=robot.sim.jog_degps,
         scan_period=scan_period(robot) if scan_s is None else scan_s,
         scan_jitter=robot.sim.scan_jitter_s if scan_s is None else 0.0,
-        fast_latency=robot.sim.fast_go_latency_s, seed=seed, go_inputs=io.go_inputs,
-        go_fast=io.go_kind is GoKind.FAST, done_output=io.done_output,
+        fast_latency=robot.sim.fast_go_latency_s,
+        seed=seed,
+        go_inputs=io.go_inputs,
+        go_fast=io.go_kind is GoKind.FAST,
+        done_output=io.done_output,
         priv_input=io.priv_input or 0,
-    )  # fmt: skip
+    )
     return SimControllerSpec(
-        program=program, arm=arm, host=robot.host, port=0 if ephemeral else robot.port,
+        program=program,
+        arm=arm,
+        host=robot.host,
+        port=0 if ephemeral else robot.port,
         implementation=controller,
-    )  # fmt: skip
+    )
 
 
 class SimulatedCell:
@@ -86,10 +103,14 @@ class SimulatedCell:
         self.source = cfg
         self.ephemeral = ephemeral
         self.implementation = Implementation(controller)  # what runs in each controller
-        self.controllers = SimCell([
-            controller_spec(r, ephemeral=ephemeral, scan_s=scan_s, seed=i, controller=controller)
-            for i, r in enumerate(cfg.robots)
-        ])  # fmt: skip
+        self.controllers = SimCell(
+            [
+                controller_spec(
+                    r, ephemeral=ephemeral, scan_s=scan_s, seed=i, controller=controller
+                )
+                for i, r in enumerate(cfg.robots)
+            ]
+        )
         self.module: SimIoModule | None = None
         self._server: ModbusModuleServer | GpioModuleServer | None = None
         self._modem: NullModem | None = None
@@ -107,8 +128,9 @@ class SimulatedCell:
         return self
 
     async def _start_io(self, io: IoConfig) -> None:
-        lines = [n for r in self.source.robots if r.io
-                 for n in (*r.io.go, r.io.done, r.io.priv or 0)]  # fmt: skip
+        lines = [
+            n for r in self.source.robots if r.io for n in (*r.io.go, r.io.done, r.io.priv or 0)
+        ]
         self.module = module = SimIoModule(size=max(16, max(lines, default=0) + 1))
         for r in self.source.robots:
             if r.io is not None:

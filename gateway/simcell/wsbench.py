@@ -112,8 +112,13 @@ class RunResult:
 GIVE_UP_FACTOR = 4.0
 
 
-def simulate(paths: tuple[RobotPath, RobotPath], policy: Policy, timing: Timing,
-             seed: int = 0, max_s: float | None = None) -> RunResult:  # fmt: skip
+def simulate(
+    paths: tuple[RobotPath, RobotPath],
+    policy: Policy,
+    timing: Timing,
+    seed: int = 0,
+    max_s: float | None = None,
+) -> RunResult:
     """Run both paths under the policy on a virtual clock, until both finish, nothing is
     left to happen (a deadlock), or max_s (a livelock)."""
     if max_s is None:
@@ -218,8 +223,13 @@ def simulate(paths: tuple[RobotPath, RobotPath], policy: Policy, timing: Timing,
         - sum(t1 - t0 for t0, t1, _, _ in a.log)
         for a in arms
     )
-    return RunResult(makespan, (ends[0] is not None, ends[1] is not None),
-                     (arms[0].log, arms[1].log), (waits[0], waits[1]), policy.retreats)  # fmt: skip
+    return RunResult(
+        makespan,
+        (ends[0] is not None, ends[1] is not None),
+        (arms[0].log, arms[1].log),
+        (waits[0], waits[1]),
+        policy.retreats,
+    )
 
 
 # --- the independent checker -------------------------------------------------------------
@@ -256,22 +266,33 @@ class Check:
     near_instants: int
 
 
-def check(cell: CellConfig, paths: tuple[RobotPath, RobotPath], run: RunResult,
-          dt: float = CHECK_DT_S, use_coal: bool = True) -> Check:  # fmt: skip
+def check(
+    cell: CellConfig,
+    paths: tuple[RobotPath, RobotPath],
+    run: RunResult,
+    dt: float = CHECK_DT_S,
+    use_coal: bool = True,
+) -> Check:
     """The executed trajectories, sampled every dt, through `measure`."""
     t = np.arange(0.0, run.makespan_s + dt, dt)
     q = [joints_at(p, log, t) for p, log in zip(paths, run.logs, strict=True)]
     return measure(cell, paths, (q[0], q[1]), use_coal)
 
 
-def measure(cell: CellConfig, paths: tuple[RobotPath, RobotPath], q: tuple[Array, Array],
-            use_coal: bool = True) -> Check:  # fmt: skip
+def measure(
+    cell: CellConfig,
+    paths: tuple[RobotPath, RobotPath],
+    q: tuple[Array, Array],
+    use_coal: bool = True,
+) -> Check:
     """The independent checker: both robots' joints at matching instants (k, 4) each; the
     capsule gap at every instant by numpy, by coal where it is under NEAR_MM; collisions
     are the runs of instants with a negative gap."""
     robots = [cell.robot(p.robot) for p in paths]
-    axes = [capsule_axes(ScaraModel.from_config(r.kinematics), r.body, r.base, qr)
-            for r, qr in zip(robots, q, strict=True)]  # fmt: skip
+    axes = [
+        capsule_axes(ScaraModel.from_config(r.kinematics), r.body, r.base, qr)
+        for r, qr in zip(robots, q, strict=True)
+    ]
     gap = gaps_at(axes[0], axes[1], robots[0].body, robots[1].body)
     near = np.flatnonzero(gap < NEAR_MM)
     if use_coal and near.size:
@@ -353,16 +374,30 @@ def variant_task(
         jobs = (RobotJob("r1", s1, ("f",)), RobotJob("r2", s2, ("f",)))
     elif variant == "C":
         assert rng is not None
-        pts = [Fixture(f"c{k}", (float(rng.uniform(325, 575)), float(rng.uniform(50, 250)),
-                                 Z_PLACE, YAW)) for k in range(2 * cycles)]  # fmt: skip
+        pts = [
+            Fixture(
+                f"c{k}", (float(rng.uniform(325, 575)), float(rng.uniform(50, 250)), Z_PLACE, YAW)
+            )
+            for k in range(2 * cycles)
+        ]
         fx = tuple(pts)
         names = [f.name for f in pts]
         jobs = (
-            RobotJob("r1", s1, tuple(names[0::2]), dwell_s=float(rng.uniform(0.1, 0.8)),
-                     start_s=float(rng.uniform(0.0, 1.0))),
-            RobotJob("r2", s2, tuple(names[1::2]), dwell_s=float(rng.uniform(0.1, 0.8)),
-                     start_s=float(rng.uniform(0.0, 1.0))),
-        )  # fmt: skip
+            RobotJob(
+                "r1",
+                s1,
+                tuple(names[0::2]),
+                dwell_s=float(rng.uniform(0.1, 0.8)),
+                start_s=float(rng.uniform(0.0, 1.0)),
+            ),
+            RobotJob(
+                "r2",
+                s2,
+                tuple(names[1::2]),
+                dwell_s=float(rng.uniform(0.1, 0.8)),
+                start_s=float(rng.uniform(0.0, 1.0)),
+            ),
+        )
     else:
         raise ValueError(variant)
     return WorkspaceTask(f"variant {variant}", settings, jobs, fx, f"<bench {variant}>")
@@ -424,8 +459,15 @@ def _job_ends(p: RobotPath) -> list[int]:
     return ends
 
 
-def run_policy(cell: CellConfig, pl: Planned, name: str, timing: Timing, seed: int,
-               use_coal: bool = True, dt: float = CHECK_DT_S) -> dict[str, Any]:  # fmt: skip
+def run_policy(
+    cell: CellConfig,
+    pl: Planned,
+    name: str,
+    timing: Timing,
+    seed: int,
+    use_coal: bool = True,
+    dt: float = CHECK_DT_S,
+) -> dict[str, Any]:
     pol = make_policy(name, pl)
     res = simulate(pl.paths, pol, timing, seed)
     deadlock = not all(res.finished)
@@ -448,9 +490,13 @@ VARIANTS = ("A", "B", "C")
 
 
 def plan_or_refusal(
-    cell: CellConfig, v: str, cycles: int, rng: np.random.Generator, layout: Layout,
+    cell: CellConfig,
+    v: str,
+    cycles: int,
+    rng: np.random.Generator,
+    layout: Layout,
     timing: Timing,
-) -> tuple[Planned | None, str | None, int]:  # fmt: skip
+) -> tuple[Planned | None, str | None, int]:
     """Variant v planned, or why it cannot be (no schedule lets both finish there); C is
     drawn again until one plans: (plan, refusal, draws refused)."""
     redrawn = 0
@@ -464,13 +510,22 @@ def plan_or_refusal(
             redrawn += 1  # no schedule exists: redrawn
 
 
-def bench_workspace(cell0: CellConfig, cycles: int = 6, seed: int = 0, layout: Layout = LAYOUT,
-                    variants: tuple[str, ...] = VARIANTS) -> dict[str, Any]:  # fmt: skip
+def bench_workspace(
+    cell0: CellConfig,
+    cycles: int = 6,
+    seed: int = 0,
+    layout: Layout = LAYOUT,
+    variants: tuple[str, ...] = VARIANTS,
+) -> dict[str, Any]:
     cell = bench_cell(cell0)
     timing = Timing()
-    out: dict[str, Any] = {"cycles_per_robot": cycles, "lookahead_s": LOOKAHEAD_S,
-                           "timing": dataclasses.asdict(timing),
-                           "layout": dataclasses.asdict(layout), "variants": {}}  # fmt: skip
+    out: dict[str, Any] = {
+        "cycles_per_robot": cycles,
+        "lookahead_s": LOOKAHEAD_S,
+        "timing": dataclasses.asdict(timing),
+        "layout": dataclasses.asdict(layout),
+        "variants": {},
+    }
     rng = np.random.default_rng(seed)
     for v in variants:
         t0 = time.perf_counter()
@@ -516,15 +571,19 @@ class _Audited(Cellsync):
         return self._audit(super().report(robot, kind, segment))
 
 
-def _with_timing(paths: tuple[RobotPath, RobotPath], rng: np.random.Generator
-                 ) -> tuple[RobotPath, RobotPath]:  # fmt: skip
+def _with_timing(
+    paths: tuple[RobotPath, RobotPath], rng: np.random.Generator
+) -> tuple[RobotPath, RobotPath]:
     """The same paths with random dwell times (0.5x to 3x) and start phases (0 to 1 s):
     the geometry, hence the conflict map, is unchanged."""
     out = []
     for p in paths:
         scale = np.where(p.dwell & (p.duration > 0), rng.uniform(0.5, 3.0), 1.0)
-        out.append(dataclasses.replace(p, duration=p.duration * scale,
-                                       start_s=float(rng.uniform(0.0, 1.0))))  # fmt: skip
+        out.append(
+            dataclasses.replace(
+                p, duration=p.duration * scale, start_s=float(rng.uniform(0.0, 1.0))
+            )
+        )
     return out[0], out[1]
 
 
@@ -551,13 +610,18 @@ def bench_trials(cell0: CellConfig, trials: int, seed: int = 0, pool: int = 8) -
         hold = None
         if rng.random() < 0.5:
             held += 1
-            hold = (int(rng.integers(0, 2)), float(rng.uniform(0.0, 4.0)),
-                    float(rng.uniform(0.2, 2.0)))  # fmt: skip
-        timing = Timing(spike_p=float(rng.uniform(0.0, 0.05)),
-                        missed_scan_p=float(rng.uniform(0.0, 0.1)), hold=hold)  # fmt: skip
+            hold = (
+                int(rng.integers(0, 2)),
+                float(rng.uniform(0.0, 4.0)),
+                float(rng.uniform(0.2, 2.0)),
+            )
+        timing = Timing(
+            spike_p=float(rng.uniform(0.0, 0.05)),
+            missed_scan_p=float(rng.uniform(0.0, 0.1)),
+            hold=hold,
+        )
         spiked += timing.spike_p > 0
-        pol = _Audited(Supervisor(pl.conflict, (paths[0].duration, paths[1].duration),
-                                  LOOKAHEAD_S))  # fmt: skip
+        pol = _Audited(Supervisor(pl.conflict, (paths[0].duration, paths[1].duration), LOOKAHEAD_S))
         res = simulate(paths, pol, timing, seed=int(rng.integers(1 << 31)))
         deadlocks += not all(res.finished)
         violations += pol.violations
@@ -590,8 +654,9 @@ def bench_trials(cell0: CellConfig, trials: int, seed: int = 0, pool: int = 8) -
 CELL_GIVE_UP_FACTOR = 8.0
 
 
-async def _cell_run(cell0: CellConfig, cell_text: str, pl: Planned, name: str, task_text: str,
-                    journal_dir: str) -> dict[str, Any]:  # fmt: skip
+async def _cell_run(
+    cell0: CellConfig, cell_text: str, pl: Planned, name: str, task_text: str, journal_dir: str
+) -> dict[str, Any]:
     """One policy's run of the planned task on a simulated cell (the V+ programs,
     interpreted, over TCP and Modbus), both arms sampled every ms."""
     from pathlib import Path
@@ -600,10 +665,14 @@ async def _cell_run(cell0: CellConfig, cell_text: str, pl: Planned, name: str, t
     from gateway.run.workspace import WorkspaceRun
     from gateway.simcell.wiring import SimulatedCell
 
-    homes = {p.robot: (float(p.q[0][0]), float(p.q[0][1]), float(p.q[0][2]), float(p.q[0][3]))
-             for p in pl.paths}  # fmt: skip
-    robots = tuple(dataclasses.replace(r, sim=dataclasses.replace(r.sim, home=homes[r.name]))
-                   for r in cell0.robots)  # fmt: skip
+    homes = {
+        p.robot: (float(p.q[0][0]), float(p.q[0][1]), float(p.q[0][2]), float(p.q[0][3]))
+        for p in pl.paths
+    }
+    robots = tuple(
+        dataclasses.replace(r, sim=dataclasses.replace(r.sim, home=homes[r.name]))
+        for r in cell0.robots
+    )
     cfg0 = dataclasses.replace(cell0, robots=robots)
     async with SimulatedCell(cfg0, ephemeral=True) as sim:
         cfg = sim.config()
@@ -624,8 +693,7 @@ async def _cell_run(cell0: CellConfig, cell_text: str, pl: Planned, name: str, t
         sampler = asyncio.get_running_loop().create_task(sample())
         journal = Journal(Path(journal_dir) / f"{name.replace(' ', '-')}.sqlite3")
         arbiter = None if name == "cellsync" else make_policy(name, pl)
-        runner = WorkspaceRun(cfg, cell_text, task_text, pl, journal, arbiter=arbiter,
-                              stall_s=5.0)  # fmt: skip
+        runner = WorkspaceRun(cfg, cell_text, task_text, pl, journal, arbiter=arbiter, stall_s=5.0)
         cap = CELL_GIVE_UP_FACTOR * sum(float(p.duration.sum()) for p in pl.paths) + 30.0
         t0 = loop.time()  # the cell's clock: a rate in its own time, on either clock
         deadlock, result = False, None
@@ -658,9 +726,15 @@ async def _cell_run(cell0: CellConfig, cell_text: str, pl: Planned, name: str, t
     }
 
 
-def bench_workspace_cell(cell0: CellConfig, cell_text: str, cycles: int = 1, seed: int = 0,
-                         layout: Layout = LAYOUT, variants: tuple[str, ...] = VARIANTS,
-                         clock: Clock = Clock.VIRTUAL) -> dict[str, Any]:  # fmt: skip
+def bench_workspace_cell(
+    cell0: CellConfig,
+    cell_text: str,
+    cycles: int = 1,
+    seed: int = 0,
+    layout: Layout = LAYOUT,
+    variants: tuple[str, ...] = VARIANTS,
+    clock: Clock = Clock.VIRTUAL,
+) -> dict[str, Any]:
     """Every policy and variant on the simulated cell, one after the other, on ``clock``."""
     import tempfile
 
@@ -668,9 +742,13 @@ def bench_workspace_cell(cell0: CellConfig, cell_text: str, cycles: int = 1, see
     timing = Timing()
     rng = np.random.default_rng(seed)
     t0 = time.perf_counter()
-    out: dict[str, Any] = {"on": "simulated cell (V+ programs, interpreted)",
-                           "clock": clock.value, "cycles_per_robot": cycles,
-                           "layout": dataclasses.asdict(layout), "variants": {}}  # fmt: skip
+    out: dict[str, Any] = {
+        "on": "simulated cell (V+ programs, interpreted)",
+        "clock": clock.value,
+        "cycles_per_robot": cycles,
+        "layout": dataclasses.asdict(layout),
+        "variants": {},
+    }
     with tempfile.TemporaryDirectory() as d:
         for v in variants:
             pl, refused, _ = plan_or_refusal(cell, v, cycles, rng, layout, timing)

@@ -35,10 +35,15 @@ TARGET_VS_BOUND = 0.85
 
 
 def bench_layouts(
-    cell0: CellConfig, cycles: int = CYCLES, seed: int = 0,
+    cell0: CellConfig,
+    cycles: int = CYCLES,
+    seed: int = 0,
     grid: tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]] = (
-        SPREADS, STACK_Y, FIXTURE_Y),
-) -> dict[str, Any]:  # fmt: skip
+        SPREADS,
+        STACK_Y,
+        FIXTURE_Y,
+    ),
+) -> dict[str, Any]:
     cell = bench_cell(cell0)
     timing = Timing()
     rows = []
@@ -47,13 +52,19 @@ def bench_layouts(
         for stack_y in stack_ys:
             for fixture_y in fixture_ys:
                 layout = Layout(spread, stack_y, fixture_y)
-                row: dict[str, Any] = {"spread_mm": spread, "stack_y_mm": stack_y,
-                                       "fixture_y_mm": fixture_y}  # fmt: skip
+                row: dict[str, Any] = {
+                    "spread_mm": spread,
+                    "stack_y_mm": stack_y,
+                    "fixture_y_mm": fixture_y,
+                }
                 for v in ("A", "B"):
                     row[v] = _variant(cell, variant_task(v, cycles, layout=layout), timing, seed)
                 rows.append(row)
-    return {"cycles_per_robot": cycles, "layouts": rows,
-            "summary": {v: _summary([r[v] for r in rows]) for v in ("A", "B")}}  # fmt: skip
+    return {
+        "cycles_per_robot": cycles,
+        "layouts": rows,
+        "summary": {v: _summary([r[v] for r in rows]) for v in ("A", "B")},
+    }
 
 
 def _variant(cell: CellConfig, task: Any, timing: Timing, seed: int) -> dict[str, Any]:
@@ -70,12 +81,15 @@ def _variant(cell: CellConfig, task: Any, timing: Timing, seed: int) -> dict[str
             collisions, deadlocks = int(r["collisions"] or 0), int(r["deadlocks"])
     zl, cs, bound = per_h["zone lock"], per_h["cellsync"], per_h["bound"]
     return {
-        "zone_lock_per_h": zl, "cellsync_per_h": cs, "bound_per_h": bound,
+        "zone_lock_per_h": zl,
+        "cellsync_per_h": cs,
+        "bound_per_h": bound,
         "cellsync_vs_zone_lock": round(cs / zl, 3) if zl else None,
         "cellsync_vs_bound": round(cs / bound, 3) if bound else None,
         "bound_vs_zone_lock": round(bound / zl, 3) if zl else None,
-        "cellsync_collisions": collisions, "cellsync_deadlocks": deadlocks,
-    }  # fmt: skip
+        "cellsync_collisions": collisions,
+        "cellsync_deadlocks": deadlocks,
+    }
 
 
 def _summary(cells: list[dict[str, Any]]) -> dict[str, Any]:
@@ -88,10 +102,15 @@ def _summary(cells: list[dict[str, Any]]) -> dict[str, Any]:
         return [round(min(vals), 3), round(statistics.median(vals), 3), round(max(vals), 3)]
 
     reachable = [c for c in ran if (c["bound_vs_zone_lock"] or 0) >= TARGET_VS_ZONE_LOCK]
-    met = [c for c in ran if (c["cellsync_vs_zone_lock"] or 0) >= TARGET_VS_ZONE_LOCK
-           and (c["cellsync_vs_bound"] or 0) >= TARGET_VS_BOUND]  # fmt: skip
+    met = [
+        c
+        for c in ran
+        if (c["cellsync_vs_zone_lock"] or 0) >= TARGET_VS_ZONE_LOCK
+        and (c["cellsync_vs_bound"] or 0) >= TARGET_VS_BOUND
+    ]
     return {
-        "layouts": len(cells), "planned": len(ran),
+        "layouts": len(cells),
+        "planned": len(ran),
         "cellsync_vs_zone_lock_min_median_max": spread("cellsync_vs_zone_lock"),
         "cellsync_vs_bound_min_median_max": spread("cellsync_vs_bound"),
         "bound_vs_zone_lock_min_median_max": spread("bound_vs_zone_lock"),
@@ -99,4 +118,4 @@ def _summary(cells: list[dict[str, Any]]) -> dict[str, Any]:
         "layouts_meeting_both_targets": len(met),
         "cellsync_collisions": sum(c["cellsync_collisions"] for c in ran),
         "cellsync_deadlocks": sum(c["cellsync_deadlocks"] for c in ran),
-    }  # fmt: skip
+    }

@@ -143,8 +143,12 @@ class _Lookahead(Policy):
 class ZoneLock(_Lookahead):
     name = "zone lock"
 
-    def __init__(self, needs: tuple[NDArray[np.bool_], NDArray[np.bool_]],
-                 durations: tuple[Array, Array], lookahead_s: float) -> None:  # fmt: skip
+    def __init__(
+        self,
+        needs: tuple[NDArray[np.bool_], NDArray[np.bool_]],
+        durations: tuple[Array, Array],
+        lookahead_s: float,
+    ) -> None:
         super().__init__(durations, lookahead_s)
         self.needs = needs
         self.holder: int | None = None
@@ -196,8 +200,10 @@ def zone_box(a: Sweep, b: Sweep, conflict: NDArray[np.bool_]) -> Array | None:
     conflicts with any of the other's; the zone is their intersection: (2, 3) [min, max],
     or None. A robot outside it cannot meet the other's conflicting segments."""
     boxes = []
-    for s, idx in ((a, np.flatnonzero(conflict.any(axis=1))),
-                   (b, np.flatnonzero(conflict.any(axis=0)))):  # fmt: skip
+    for s, idx in (
+        (a, np.flatnonzero(conflict.any(axis=1))),
+        (b, np.flatnonzero(conflict.any(axis=0))),
+    ):
         if idx.size == 0:
             return None
         lo, hi = _extent(s, idx)
@@ -243,9 +249,15 @@ class PaperMagnet(_Lookahead):
 
     name = "paper magnet"
 
-    def __init__(self, sweeps: tuple[Sweep, Sweep], q: tuple[Array, Array],
-                 shared: tuple[NDArray[np.bool_], NDArray[np.bool_]], two_l: float,
-                 durations: tuple[Array, Array], lookahead_s: float) -> None:  # fmt: skip
+    def __init__(
+        self,
+        sweeps: tuple[Sweep, Sweep],
+        q: tuple[Array, Array],
+        shared: tuple[NDArray[np.bool_], NDArray[np.bool_]],
+        two_l: float,
+        durations: tuple[Array, Array],
+        lookahead_s: float,
+    ) -> None:
         super().__init__(durations, lookahead_s)
         self.sweeps = sweeps
         self.q = q

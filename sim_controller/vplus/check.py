@@ -193,8 +193,9 @@ class _Flow:
     """Definite assignment through one program's statements (structured; a GOTO target
     keeps only what every path to it defined, the fall-through and earlier GOTOs)."""
 
-    def __init__(self, prog: s.Program, programs: dict[str, s.Program],
-                 summaries: dict[str, Summary]) -> None:  # fmt: skip
+    def __init__(
+        self, prog: s.Program, programs: dict[str, s.Program], summaries: dict[str, Summary]
+    ) -> None:
         self.prog = prog
         self.programs = programs
         self.summaries = summaries
@@ -231,8 +232,9 @@ class _Flow:
     _end_defs: Defined
     _ranges: list[tuple[int, int | float, int | float]]
 
-    def _block(self, body: tuple[s.Stmt, ...], d: Defined | None, collect: bool,
-               top: bool = False) -> Defined | None:  # fmt: skip
+    def _block(
+        self, body: tuple[s.Stmt, ...], d: Defined | None, collect: bool, top: bool = False
+    ) -> Defined | None:
         """Definitions after ``body``; None when it cannot fall through (RETURN, GOTO)."""
         if top:
             self._end_defs = set()
@@ -462,8 +464,11 @@ class _Flow:
                 k = _const_index(x)
                 key = f"{x.var.name}[{k}]"
                 if k is not None and key not in d and collect:
-                    self.found.append(Problem(self.prog.file, x.line or line,
-                                              f"{key} can be read before it is set"))  # fmt: skip
+                    self.found.append(
+                        Problem(
+                            self.prog.file, x.line or line, f"{key} can be read before it is set"
+                        )
+                    )
 
 
 def _target_name(t: s.Var | s.Index) -> str:
@@ -558,8 +563,14 @@ class _Lengths:
     ``$s = $s + x`` in a FOR of constant count grows by that count, in any other loop
     without bound)."""
 
-    def __init__(self, prog: s.Program, programs: dict[str, s.Program], r: _Round,
-                 found: list[Problem], consts: dict[str, float]) -> None:  # fmt: skip
+    def __init__(
+        self,
+        prog: s.Program,
+        programs: dict[str, s.Program],
+        r: _Round,
+        found: list[Problem],
+        consts: dict[str, float],
+    ) -> None:
         self.prog, self.programs, self.r = prog, programs, r
         self.found, self.consts = found, consts
         self.local = {p.var.name for p in prog.params}
@@ -649,8 +660,9 @@ class _Lengths:
             return res
         return st
 
-    def _loop(self, body: tuple[s.Stmt, ...], st: Lengths, guard: Guard,
-              count: int | None) -> Lengths:  # fmt: skip
+    def _loop(
+        self, body: tuple[s.Stmt, ...], st: Lengths, guard: Guard, count: int | None
+    ) -> Lengths:
         if count is not None and count <= 16:
             cur = dict(st)
             for _ in range(count):
@@ -841,16 +853,20 @@ def _tasks(programs: dict[str, s.Program], shared: set[str]) -> list[Problem]:
         if len(tasks) > 1 and var not in shared:
             (f1, l1), (f2, l2) = list(tasks.values())[:2]
             t1, t2 = list(tasks)[:2]
-            text = (f"global {var} is written by task {t1} ({f1}:{l1}) and task {t2}; list it "
-                    "in a ';shared:' comment if meant")  # fmt: skip
+            text = (
+                f"global {var} is written by task {t1} ({f1}:{l1}) and task {t2}; list it "
+                "in a ';shared:' comment if meant"
+            )
             out.append(Problem(f2, l2, text))
     for var, tasks in grown.items():
         other = {t: w for t, w in readers.get(var, {}).items() if t not in tasks}
         if other and var not in sized:
             t, (f, ln) = next(iter(tasks.items()))
             rt = next(iter(other))
-            text = (f"array {var}[] is extended at run time by task {t} while task {rt} reads "
-                    "it: size it at start-up")  # fmt: skip
+            text = (
+                f"array {var}[] is extended at run time by task {t} while task {rt} reads "
+                "it: size it at start-up"
+            )
             out.append(Problem(f, ln, text))
     return out
 

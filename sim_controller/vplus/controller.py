@@ -45,17 +45,27 @@ PHASES = {1: RunPhase.LOADING, 2: RunPhase.ARMED, 3: RunPhase.RUNNING, 4: RunPha
 def settings(spec: SimControllerSpec, vplus_port: int) -> dict[str, str | float | int]:
     p, arm = spec.program, spec.arm
     return {
-        "robot": p.robot, "model": p.model, "port": vplus_port, "capacity": p.capacity,
-        "jog_mmps": p.jog_mmps, "jog_degps": p.jog_degps, "go_a": p.go_inputs[0],
-        "go_b": p.go_inputs[1], "go_fast": -1 if p.go_fast else 0, "done_output": p.done_output,
+        "robot": p.robot,
+        "model": p.model,
+        "port": vplus_port,
+        "capacity": p.capacity,
+        "jog_mmps": p.jog_mmps,
+        "jog_degps": p.jog_degps,
+        "go_a": p.go_inputs[0],
+        "go_b": p.go_inputs[1],
+        "go_fast": -1 if p.go_fast else 0,
+        "done_output": p.done_output,
         "priv_input": p.priv_input,
         "joint1_degps": arm.joint_speed[0],
-        "joint2_degps": arm.joint_speed[1], "joint3_mmps": arm.joint_speed[2],
-        "joint4_degps": arm.joint_speed[3], "rotation_degps": arm.angular_speed,
-        "accel_mmps2": arm.linear_accel, "turn_accel_degps2": arm.angular_accel,
+        "joint2_degps": arm.joint_speed[1],
+        "joint3_mmps": arm.joint_speed[2],
+        "joint4_degps": arm.joint_speed[3],
+        "rotation_degps": arm.angular_speed,
+        "accel_mmps2": arm.linear_accel,
+        "turn_accel_degps2": arm.angular_accel,
         **{f"joint{i + 1}_min": arm.geometry.q_min[i] for i in range(4)},
         **{f"joint{i + 1}_max": arm.geometry.q_max[i] for i in range(4)},
-    }  # fmt: skip
+    }
 
 
 @dataclass
@@ -81,8 +91,13 @@ class ProgramView:
         phase = int(g.get("run.phase", 0))
         if phase == 0:
             return None
-        return RunView(int(g.get("run.id", 0)), int(g.get("run.count", 0)), PHASES[phase],
-                       int(g.get("run.done", 0)), int(g.get("run.active", 0)))  # fmt: skip
+        return RunView(
+            int(g.get("run.id", 0)),
+            int(g.get("run.count", 0)),
+            PHASES[phase],
+            int(g.get("run.done", 0)),
+            int(g.get("run.active", 0)),
+        )
 
     @property
     def fault(self) -> ErrorCode:
@@ -111,8 +126,9 @@ class VplusController:
         )
         vplus_port = spec.port or VPLUS_PORT
         self.net = NetStack(self.machine, spec.host, spec.port, vplus_port=vplus_port)
-        self.hw = Hardware(self.machine, self.arm, self.signals, self.net, p.scan_period,
-                           p.fast_latency, p.seed)  # fmt: skip
+        self.hw = Hardware(
+            self.machine, self.arm, self.signals, self.net, p.scan_period, p.fast_latency, p.seed
+        )
         self.machine.hw = self.hw  # type: ignore[attr-defined]
         texts = sources if sources is not None else program_files()
         cfg = settings(spec, vplus_port)

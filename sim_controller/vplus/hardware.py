@@ -98,8 +98,9 @@ class Robot:
         if not self.hw.power:
             raise VplusRuntimeError(facts.POWER_OFF, facts.ERROR_TEXTS[facts.POWER_OFF])
 
-    def motion(self, kind: str, target: Any, dist: float, fvars: dict[str, Any],
-               h: str) -> Block | None:  # fmt: skip
+    def motion(
+        self, kind: str, target: Any, dist: float, fvars: dict[str, Any], h: str
+    ) -> Block | None:
         """Start a motion, or wait (and retry) while the previous one runs."""
         self._check()
         m = self.hw.machine
@@ -109,8 +110,9 @@ class Robot:
         blended = False
         if self.arm.moving():
             if blend <= 0.0 or m.now < self.end - blend - 1e-9:
-                return Block(until=self.end - blend, ready=lambda: not self.arm.moving(),
-                             retry=True)  # fmt: skip
+                return Block(
+                    until=self.end - blend, ready=lambda: not self.arm.moving(), retry=True
+                )
             blended = True
         # Forward processing: the motion was planned while the previous one ran, so it
         # starts where that one ended, unless a BRAKE ended it.
@@ -133,8 +135,17 @@ class Robot:
         duration += self.stall
         self.stall = 0.0
         try:
-            motion = self._start(kind, target, dist, value, unit, duration, start_at, rotation,
-                                 blend if blended else 0.0)  # fmt: skip
+            motion = self._start(
+                kind,
+                target,
+                dist,
+                value,
+                unit,
+                duration,
+                start_at,
+                rotation,
+                blend if blended else 0.0,
+            )
         except Unreachable as exc:
             code = facts.JOINT_LIMIT if exc.joint_limit else facts.LOCATION_OUT_OF_RANGE
             raise VplusRuntimeError(code, f"{facts.ERROR_TEXTS[code]} {exc}") from None
@@ -144,9 +155,18 @@ class Robot:
         m.poke(at=motion)
         return None
 
-    def _start(self, kind: str, target: Any, dist: float, value: float, unit: str,
-               duration: float, start_at: float | None,
-               rotation: float | None = None, blend: float = 0.0) -> float:  # fmt: skip
+    def _start(
+        self,
+        kind: str,
+        target: Any,
+        dist: float,
+        value: float,
+        unit: str,
+        duration: float,
+        start_at: float | None,
+        rotation: float | None = None,
+        blend: float = 0.0,
+    ) -> float:
         arm, g = self.arm, self.arm.spec.geometry
         line = kind in ("line", "appro_line", "depart_line")
         if kind.startswith("depart"):
@@ -155,8 +175,9 @@ class Robot:
         elif kind.startswith("appro"):
             if target.__class__ is not Trans:
                 raise VplusRuntimeError(facts.ILLEGAL_VALUE, "*Illegal value*: APPRO location")
-            target = Trans(target.x, target.y, target.z + dist, target.yaw, target.pitch,
-                           target.roll)  # fmt: skip
+            target = Trans(
+                target.x, target.y, target.z + dist, target.yaw, target.pitch, target.roll
+            )
         if line:
             if target.__class__ is not Trans:
                 raise VplusRuntimeError(facts.ILLEGAL_VALUE, "*Illegal value*: MOVES location")
@@ -170,8 +191,9 @@ class Robot:
             # A motion starts at the tick its instruction ran in (the slice's instant), as
             # TIMER reads it, however late the simulator ran that slice.
             begin = self.hw.machine.now if start_at is None else start_at
-            return arm.move_linear(pose, speed, duration, begin, rotation,
-                                   self.accel_pct / 100.0, blend).t_end  # fmt: skip
+            return arm.move_linear(
+                pose, speed, duration, begin, rotation, self.accel_pct / 100.0, blend
+            ).t_end
         # Joint-interpolated: SPEED is a percent of each joint's maximum [RG speed_i]; a
         # SPEED in MMPS applies to straight lines only, so the ALWAYS percent is used.
         pct = (
@@ -187,8 +209,9 @@ class Robot:
                 if self.config in ("lefty", "righty")
                 else is_lefty(arm.joints())
             )
-            q = inverse(g, (target.x, target.y, target.z, yaw_of_roll(target.roll)), lefty,
-                        arm.joints()[3])  # fmt: skip
+            q = inverse(
+                g, (target.x, target.y, target.z, yaw_of_roll(target.roll)), lefty, arm.joints()[3]
+            )
         else:
             raise VplusRuntimeError(facts.ILLEGAL_VALUE, "*Illegal value*: MOVE location")
         qt = (float(q[0]), float(q[1]), float(q[2]), float(q[3]))
@@ -223,8 +246,16 @@ class Robot:
 
 
 class Hardware:
-    def __init__(self, machine: Machine, arm: SimArm, signals: SignalBus, net: NetStack,
-                 scan_period: float, fast_latency: float, seed: int) -> None:  # fmt: skip
+    def __init__(
+        self,
+        machine: Machine,
+        arm: SimArm,
+        signals: SignalBus,
+        net: NetStack,
+        scan_period: float,
+        fast_latency: float,
+        seed: int,
+    ) -> None:
         self.machine = machine
         self.signals = signals
         self.net = net
@@ -354,8 +385,12 @@ class Hardware:
             q = loc.joints
         elif loc.__class__ is Trans:
             try:
-                q = inverse(g, (loc.x, loc.y, loc.z, yaw_of_roll(loc.roll)),
-                            is_lefty(arm.joints()), arm.joints()[3])  # fmt: skip
+                q = inverse(
+                    g,
+                    (loc.x, loc.y, loc.z, yaw_of_roll(loc.roll)),
+                    is_lefty(arm.joints()),
+                    arm.joints()[3],
+                )
             except Unreachable as exc:
                 if not exc.joint_limit:
                     return 256

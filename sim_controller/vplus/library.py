@@ -147,8 +147,11 @@ def i_wait_event(c: Builder, st: s.Instr) -> Op:
         if m.now >= deadline - 1e-9:
             f.vars.pop(h, None)
             return None
-        return Block(until=None if deadline == math.inf else deadline,
-                     ready=lambda: task.events != 0, retry=True)  # fmt: skip
+        return Block(
+            until=None if deadline == math.inf else deadline,
+            ready=lambda: task.events != 0,
+            retry=True,
+        )
 
     return op
 

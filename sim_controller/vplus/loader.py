@@ -65,8 +65,9 @@ def reserved_problems(prog: s.Program) -> Iterator[tuple[int, str]]:
 # theirs): a simulated cell starts controllers on the same programs again and again, and
 # compiling them costs some 30 ms a controller. The code is shared: it finds its machine
 # through each frame's task (compiler.compile_program).
-_COMPILED: OrderedDict[tuple[int, ...], tuple[tuple[s.Module, ...], frozenset[str],
-                                              dict[str, Code]]] = OrderedDict()  # fmt: skip
+_COMPILED: OrderedDict[
+    tuple[int, ...], tuple[tuple[s.Module, ...], frozenset[str], dict[str, Code]]
+] = OrderedDict()
 COMPILED_SETS_KEPT = 16  # a test session's few distinct configurations, and then some
 
 

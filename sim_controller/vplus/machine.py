@@ -187,9 +187,15 @@ class Task:
 class Machine:
     """The V+ system of one controller: its programs, globals, tasks and scheduler."""
 
-    def __init__(self, loop: asyncio.AbstractEventLoop, boot: float, cycle_s: float,
-                 phase_s: float = 0.0, tasks: int = 7,
-                 readings: Readings = MANUALS) -> None:  # fmt: skip
+    def __init__(
+        self,
+        loop: asyncio.AbstractEventLoop,
+        boot: float,
+        cycle_s: float,
+        phase_s: float = 0.0,
+        tasks: int = 7,
+        readings: Readings = MANUALS,
+    ) -> None:
         self.loop = loop
         self.readings = readings  # the unconfirmed facts, as this controller reads them
         self.boot = boot

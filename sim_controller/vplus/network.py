@@ -82,9 +82,12 @@ class NetStack:
         # the stream's own buffer no bigger than the window: what the stack has not
         # taken stays with the sender (its socket's buffers), as TCP's window keeps it
         self._server = await asyncio.start_server(
-            self._on_client, self.host, self.bind_port, reuse_address=True,
+            self._on_client,
+            self.host,
+            self.bind_port,
+            reuse_address=True,
             limit=facts.TCP_RECEIVE_WINDOW,
-        )  # fmt: skip
+        )
 
     async def close(self) -> None:
         if self._server is not None:
@@ -133,8 +136,7 @@ class NetStack:
                 except ConnectionError:
                     # a reset: the stack flushes what the program has not read [RFC 793
                     # p.70, "all segment queues should be flushed"]
-                    unit.events = deque(e for e in unit.events
-                                        if e[0] != "data" or e[1] != handle)  # fmt: skip
+                    unit.events = deque(e for e in unit.events if e[0] != "data" or e[1] != handle)
                     client.queued = 0
                     data = b""
                 if not data:
@@ -273,9 +275,14 @@ class NetStack:
             return None
         if self.machine.readings.write_blocks and _unsent(client) >= facts.TCP_SEND_BUFFER:
             m = self.machine  # looked at again each cycle, and whenever data arrives
-            return Block(until=m.next_cycle(m.now),
-                         ready=lambda: _unsent(client) < facts.TCP_SEND_BUFFER
-                         or client.writer.is_closing() or handle not in self.clients)  # fmt: skip
+            return Block(
+                until=m.next_cycle(m.now),
+                ready=lambda: (
+                    _unsent(client) < facts.TCP_SEND_BUFFER
+                    or client.writer.is_closing()
+                    or handle not in self.clients
+                ),
+            )
         data = text.encode("latin-1", "replace")
         if self.out_tap is not None:
             data = self.out_tap(data)

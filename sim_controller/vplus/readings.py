@@ -69,13 +69,28 @@ class Readings:
 
 MANUALS = Readings()
 # The readings the simulator had before they were choices: what the programs were fitted to.
-CONVENIENT = Readings(interrupts=None, fast_inputs=(1001, 1002, 1003, 1004), event_persists=False,
-                      timer_unset_s=0.0, rotation_percent=False, write_blocks=False,
-                      priorities="number", blend_s=0.0)  # fmt: skip
+CONVENIENT = Readings(
+    interrupts=None,
+    fast_inputs=(1001, 1002, 1003, 1004),
+    event_persists=False,
+    timer_unset_s=0.0,
+    rotation_percent=False,
+    write_blocks=False,
+    priorities="number",
+    blend_s=0.0,
+)
 # Every fact at its most demanding reading for the programs.
-STRICT = Readings(interrupts=1, fast_inputs=(1001, 1002, 1003), event_persists=True,
-                  timer_unset_s=2_592_000.0, rotation_percent=True, write_blocks=True,
-                  priorities="ug58", duration_stretch="cruise", blend_s=0.016)  # fmt: skip
+STRICT = Readings(
+    interrupts=1,
+    fast_inputs=(1001, 1002, 1003),
+    event_persists=True,
+    timer_unset_s=2_592_000.0,
+    rotation_percent=True,
+    write_blocks=True,
+    priorities="ug58",
+    duration_stretch="cruise",
+    blend_s=0.016,
+)
 
 SETS: dict[str, Readings] = {"manuals": MANUALS, "convenient": CONVENIENT, "strict": STRICT}
 

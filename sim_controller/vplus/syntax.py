@@ -462,8 +462,9 @@ class _ToAst(Transformer[Token, Any]):
             return Num(_line(items[0]), _number(text))
         except ValueError:
             shown = text if len(text) <= 24 else f"{text[:20]}... ({len(text)} characters)"
-            raise VplusSyntaxError(self.file, _line(items[0]), f"constant {shown} is out of "
-                                   "range for any V+ number") from None  # fmt: skip
+            raise VplusSyntaxError(
+                self.file, _line(items[0]), f"constant {shown} is out of range for any V+ number"
+            ) from None
 
     def string(self, meta: Any, items: list[Any]) -> Str:
         return Str(_line(items[0]), str(items[0])[1:-1])
@@ -522,16 +523,20 @@ def _bounds(text: str, file: str) -> None:
     """Refuse, naming the line, a text past the bounds above: before lark (whose tree
     transform recurses once per level) sees it."""
     if len(text.encode("utf-8", "replace")) > MAX_SOURCE_BYTES:
-        raise VplusSyntaxError(file, 0, f"over {MAX_SOURCE_BYTES // 1024} KiB: no program file "
-                               "is that large (split it)")  # fmt: skip
+        raise VplusSyntaxError(
+            file,
+            0,
+            f"over {MAX_SOURCE_BYTES // 1024} KiB: no program file is that large (split it)",
+        )
     depth = 0
     for n, raw in enumerate(text.splitlines(), 1):
         line = _STRING.sub('""', raw).split(";", 1)[0]
         if _OPENS.match(line) and not _GOTO_IF.match(line):
             depth += 1
             if depth > MAX_BLOCK_DEPTH:
-                raise VplusSyntaxError(file, n, f"too deeply nested: blocks over "
-                                       f"{MAX_BLOCK_DEPTH} deep")  # fmt: skip
+                raise VplusSyntaxError(
+                    file, n, f"too deeply nested: blocks over {MAX_BLOCK_DEPTH} deep"
+                )
         elif _ENDS.match(line):
             depth = max(0, depth - 1)
         level = most = 0
@@ -542,12 +547,14 @@ def _bounds(text: str, file: str) -> None:
             elif c in ")]":
                 level -= 1
         if most > MAX_PAREN_DEPTH:
-            raise VplusSyntaxError(file, n, f"too deeply nested: parentheses over "
-                                   f"{MAX_PAREN_DEPTH} deep")  # fmt: skip
+            raise VplusSyntaxError(
+                file, n, f"too deeply nested: parentheses over {MAX_PAREN_DEPTH} deep"
+            )
         terms = len(_OPERATOR.findall(line))
         if terms > MAX_LINE_TERMS:
-            raise VplusSyntaxError(file, n, f"too deeply nested: an expression of over "
-                                   f"{MAX_LINE_TERMS} operators")  # fmt: skip
+            raise VplusSyntaxError(
+                file, n, f"too deeply nested: an expression of over {MAX_LINE_TERMS} operators"
+            )
 
 
 @functools.lru_cache(maxsize=32)

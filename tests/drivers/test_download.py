@@ -34,8 +34,7 @@ class Lines:
         return [line for line in self.got if line.startswith(verb + b" ")]
 
 
-def line_of(start: tuple[float, float, float, float], n: int, step: float = 2.0
-            ) -> list[PathPoint]:  # fmt: skip
+def line_of(start: tuple[float, float, float, float], n: int, step: float = 2.0) -> list[PathPoint]:
     x, y, z, yaw = start
     return [PathPoint(x, y, z, yaw)] + [
         PathPoint(x + step * i, y, z, yaw, speed=100) for i in range(1, n + 1)
@@ -222,7 +221,15 @@ def test_arrays_of_different_lengths_are_refused() -> None:
     assert p.speeds.tolist() == [5, 11] and p.durations.tolist() == [6, 12]
     msg = p.message(3, 1)
     assert (msg.run, msg.index, msg.x, msg.y, msg.z, msg.yaw, msg.speed, msg.duration) == (
-        3, 1, 7, 8, 9, 10, 11, 12)  # fmt: skip
+        3,
+        1,
+        7,
+        8,
+        9,
+        10,
+        11,
+        12,
+    )
 
 
 GOOD = [0.0, 300.0, 0.0, 0.0]
@@ -230,11 +237,20 @@ GOOD = [0.0, 300.0, 0.0, 0.0]
 
 @pytest.mark.parametrize(
     ("column", "value", "field"),
-    [(0, 10_000.0, "x"), (1, -10_000.0, "y"), (2, 10_000.0, "z"), (3, -10_000.0, "yaw"),
-     (1, float("nan"), "y"), (2, float("inf"), "z"), (3, float("nan"), "yaw"),
-     (4, 10_000.0, "speed"), (5, 4000.0, "duration"), (4, float("nan"), "speed"),
-     (5, float("inf"), "duration")],
-)  # fmt: skip
+    [
+        (0, 10_000.0, "x"),
+        (1, -10_000.0, "y"),
+        (2, 10_000.0, "z"),
+        (3, -10_000.0, "yaw"),
+        (1, float("nan"), "y"),
+        (2, float("inf"), "z"),
+        (3, float("nan"), "yaw"),
+        (4, 10_000.0, "speed"),
+        (5, 4000.0, "duration"),
+        (4, float("nan"), "speed"),
+        (5, float("inf"), "duration"),
+    ],
+)
 def test_each_column_is_checked_on_the_arrays(column: int, value: float, field: str) -> None:
     """One field of one later point out of its range (or not a number) while every other
     value is fine: check() finds it before anything is sent, naming the field."""
@@ -245,8 +261,9 @@ def test_each_column_is_checked_on_the_arrays(column: int, value: float, field: 
         path.check(1)
 
 
-@pytest.mark.parametrize(("speed", "duration"), [(0.0004, 0.0), (0.0, 0.0004), (0.0004, 0.0004),
-                                                 (0.00049, 0.00049)])  # fmt: skip
+@pytest.mark.parametrize(
+    ("speed", "duration"), [(0.0004, 0.0), (0.0, 0.0004), (0.0004, 0.0004), (0.00049, 0.00049)]
+)
 def test_a_speed_and_duration_that_both_round_to_zero_are_found(
     speed: float, duration: float
 ) -> None:
@@ -258,8 +275,7 @@ def test_a_speed_and_duration_that_both_round_to_zero_are_found(
 
 
 def test_arrays_of_any_shape_are_taken_as_rows() -> None:
-    path = PointPath(np.array(GOOD * 3), np.array([[0.0], [5.0], [5.0]]),
-                     np.zeros((3, 1)))  # fmt: skip
+    path = PointPath(np.array(GOOD * 3), np.array([[0.0], [5.0], [5.0]]), np.zeros((3, 1)))
     assert path.poses.shape == (3, 4) and path.speeds.shape == (3,)
     assert path.durations.shape == (3,)
     path.check(1)

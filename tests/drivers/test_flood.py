@@ -55,8 +55,16 @@ async def flooder(request: pytest.FixtureRequest) -> AsyncIterator[int]:
 
 
 def flooded_link(port: int) -> ControllerLink:
-    return ControllerLink(LinkConfig(robot="r1", host="127.0.0.1", port=port, read_timeout=0.5,
-                                     connect_timeout=2.0, backoff_max=5.0))  # fmt: skip
+    return ControllerLink(
+        LinkConfig(
+            robot="r1",
+            host="127.0.0.1",
+            port=port,
+            read_timeout=0.5,
+            connect_timeout=2.0,
+            backoff_max=5.0,
+        )
+    )
 
 
 async def dropped(link: ControllerLink) -> None:

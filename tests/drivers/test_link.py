@@ -358,9 +358,26 @@ async def test_requests_before_hello_are_refused_by_the_controller(sim: SimContr
 
 # ------------------------------------------------------------------ point lists as arrays
 
-EDGE = st.sampled_from([0.0, -0.0, 0.0004, 0.0005, 0.0006, 9_999.999, 9_999.9994, 9_999.9996,
-                        -9_999.9996, 3_600.0, 3_600.0004, 3_600.0006, math.inf, -math.inf,
-                        math.nan, 1e300])  # fmt: skip
+EDGE = st.sampled_from(
+    [
+        0.0,
+        -0.0,
+        0.0004,
+        0.0005,
+        0.0006,
+        9_999.999,
+        9_999.9994,
+        9_999.9996,
+        -9_999.9996,
+        3_600.0,
+        3_600.0004,
+        3_600.0006,
+        math.inf,
+        -math.inf,
+        math.nan,
+        1e300,
+    ]
+)
 VALUE = st.floats(-20_000, 20_000, allow_nan=False) | EDGE
 
 

@@ -46,9 +46,15 @@ async def controller(request: pytest.FixtureRequest) -> AsyncIterator[int]:
 
 
 def welcome(hello: m.Hello, **change: object) -> m.Welcome:
-    fields: dict[str, object] = dict(seq=hello.seq, version=m.PROTOCOL_VERSION, robot="r1",
-                                     model="Cobra-s600", capacity=100, jog_mmps=250.0,
-                                     jog_degps=60.0)  # fmt: skip
+    fields: dict[str, object] = dict(
+        seq=hello.seq,
+        version=m.PROTOCOL_VERSION,
+        robot="r1",
+        model="Cobra-s600",
+        capacity=100,
+        jog_mmps=250.0,
+        jog_degps=60.0,
+    )
     return m.Welcome(**{**fields, **change})  # type: ignore[arg-type]
 
 
@@ -74,8 +80,11 @@ def welcome(hello: m.Hello, **change: object) -> m.Welcome:
 async def test_a_welcome_that_does_not_fit_is_refused_saying_what_it_found(
     controller: int, reason: str
 ) -> None:
-    link = ControllerLink(LinkConfig(robot="r1", host="127.0.0.1", port=controller,
-                                     connect_timeout=1.0, backoff_max=0.05))  # fmt: skip
+    link = ControllerLink(
+        LinkConfig(
+            robot="r1", host="127.0.0.1", port=controller, connect_timeout=1.0, backoff_max=0.05
+        )
+    )
     try:
         with pytest.raises(ConnectFailed, match=reason):
             await link.connect(1.5)
@@ -87,8 +96,11 @@ async def test_a_welcome_that_does_not_fit_is_refused_saying_what_it_found(
 
 async def test_swapped_controllers_are_never_taken_for_each_other(make_sim: SimFactory) -> None:
     r2 = await make_sim(robot="r2")  # what answers at the address the cell file gives r1
-    link = ControllerLink(LinkConfig(robot="r1", host="127.0.0.1", port=r2.port,
-                                     connect_timeout=1.0, backoff_max=0.05))  # fmt: skip
+    link = ControllerLink(
+        LinkConfig(
+            robot="r1", host="127.0.0.1", port=r2.port, connect_timeout=1.0, backoff_max=0.05
+        )
+    )
     try:
         with pytest.raises(ConnectFailed, match="is robot 'r2'; the cell file names 'r1'"):
             await link.connect(1.5)

@@ -72,10 +72,16 @@ async def serving(tmp_path: Path, extra: str = "") -> AsyncIterator[Served]:
         log = tmp_path / "daemon.log"
         with log.open("wb") as out:
             proc = await spawn_cellsync(
-                "serve", "--config", str(cell_file(tmp_path, sim, extra)),
-                "--runtime-dir", str(runtime), "--state-dir", str(tmp_path / "state"),
-                stdout=out.fileno(), extra_env={"NOTIFY_SOCKET": str(tmp_path / "notify")},
-            )  # fmt: skip
+                "serve",
+                "--config",
+                str(cell_file(tmp_path, sim, extra)),
+                "--runtime-dir",
+                str(runtime),
+                "--state-dir",
+                str(tmp_path / "state"),
+                stdout=out.fileno(),
+                extra_env={"NOTIFY_SOCKET": str(tmp_path / "notify")},
+            )
         s = Served(sim, proc, notify, runtime, tmp_path / "state", log)
         # The simulated cell runs on real time in this process: what exists now (its
         # compiled programs, the collected tests) kept out of the collector's sight, so
@@ -105,9 +111,12 @@ async def ask_as_nobody(socket_path: Path, request: bytes | None = None) -> dict
         "print(s.makefile().readline())\n"
     )
     out = await asyncio.to_thread(
-        subprocess.run, [sys.executable, "-c", code, str(socket_path)],
-        capture_output=True, text=True, timeout=10,
-    )  # fmt: skip
+        subprocess.run,
+        [sys.executable, "-c", code, str(socket_path)],
+        capture_output=True,
+        text=True,
+        timeout=10,
+    )
     assert out.returncode == 0, out.stderr
     reply: dict[str, object] = json.loads(out.stdout)
     return reply

@@ -59,19 +59,29 @@ class Rig:
     def ctl(self, name: str) -> SimController:
         return self.sim.controllers[name]
 
-    async def arm(self, durations: dict[tuple[str, int], float] | None = None,
-                  trigger: Trigger = Trigger.IO, block: int = 1,
-                  segments: int = SEGMENTS) -> None:  # fmt: skip
+    async def arm(
+        self,
+        durations: dict[tuple[str, int], float] | None = None,
+        trigger: Trigger = Trigger.IO,
+        block: int = 1,
+        segments: int = SEGMENTS,
+    ) -> None:
         """Download a path of SEGMENTS small steps to each robot, ARM on IO, START."""
         await self.engine.prepare(1)
         for name, link in self.cell.links.items():
             st = await link.get_state()
             x, y, z, yaw = self.starts[name] = st.pose
             path = [PathPoint(x, y, z, yaw)] + [
-                PathPoint(x + STEP_MM * k, y, z, yaw, speed=200.0,
-                          duration=(durations or {}).get((name, k), 0.0))
+                PathPoint(
+                    x + STEP_MM * k,
+                    y,
+                    z,
+                    yaw,
+                    speed=200.0,
+                    duration=(durations or {}).get((name, k), 0.0),
+                )
                 for k in range(1, segments + 1)
-            ]  # fmt: skip
+            ]
             cfg = ArmConfig.LEFTY if st.state_flags & StateFlag.LEFTY else ArmConfig.RIGHTY
             await download_and_arm(link, self.engine.run_id, path, trigger, cfg, block=block)
         await self.engine.confirm_ready()
@@ -93,10 +103,13 @@ class Rig:
     def new_engine(self, **kw: object) -> Lockstep:
         """A fresh engine on the same cell (the rig's settings, with ``kw`` on top)."""
         self.engine.close()
-        args: dict[str, object] = {"io_timeout_s": 0.2, "line_lag_s": 0.1,
-                                   "links": self.cell.links, **kw}  # fmt: skip
-        self.engine = Lockstep(self.io, IoMap.from_config(self.cfg), run_id=RUN,
-                               **args)  # type: ignore[arg-type]  # fmt: skip
+        args: dict[str, object] = {
+            "io_timeout_s": 0.2,
+            "line_lag_s": 0.1,
+            "links": self.cell.links,
+            **kw,
+        }
+        self.engine = Lockstep(self.io, IoMap.from_config(self.cfg), run_id=RUN, **args)  # type: ignore[arg-type]
         return self.engine
 
     async def held(self) -> list[int]:
@@ -127,8 +140,14 @@ async def rig(request: pytest.FixtureRequest) -> AsyncIterator[Rig]:
         async with Cell(live) as cell:
             io = make_io(live)
             await io.open()
-            engine = Lockstep(io, IoMap.from_config(live), run_id=RUN, links=cell.links,
-                              io_timeout_s=io_timeout, line_lag_s=line_lag)  # fmt: skip
+            engine = Lockstep(
+                io,
+                IoMap.from_config(live),
+                run_id=RUN,
+                links=cell.links,
+                io_timeout_s=io_timeout,
+                line_lag_s=line_lag,
+            )
             try:
                 yield Rig(sim, cell, io, engine, live)
             finally:

@@ -185,14 +185,27 @@ async def tcp_server(tmp_path: Path) -> AsyncIterator[ControlServer]:
 
 @pytest.mark.parametrize(
     "first",
-    [b"[1, 2]\n", b'"auth"\n', b'{"method": "auth", "params": [1]}\n', DEEP,
-     b'{"method": "auth", "params": {"token": 7}}\n',
-     json.dumps({"method": "auth", "params": {"token": TOKEN + "x"}}).encode() + b"\n",
-     json.dumps({"method": "auth", "params": {"token": TOKEN[:-1]}}).encode() + b"\n",
-     json.dumps({"method": "echo", "params": {"token": TOKEN}}).encode() + b"\n"],
-    ids=["array", "string", "params-array", "deep", "token-number", "token-longer",
-         "token-shorter", "not-auth-with-token"],
-)  # fmt: skip
+    [
+        b"[1, 2]\n",
+        b'"auth"\n',
+        b'{"method": "auth", "params": [1]}\n',
+        DEEP,
+        b'{"method": "auth", "params": {"token": 7}}\n',
+        json.dumps({"method": "auth", "params": {"token": TOKEN + "x"}}).encode() + b"\n",
+        json.dumps({"method": "auth", "params": {"token": TOKEN[:-1]}}).encode() + b"\n",
+        json.dumps({"method": "echo", "params": {"token": TOKEN}}).encode() + b"\n",
+    ],
+    ids=[
+        "array",
+        "string",
+        "params-array",
+        "deep",
+        "token-number",
+        "token-longer",
+        "token-shorter",
+        "not-auth-with-token",
+    ],
+)
 async def test_a_tcp_client_whose_first_line_is_not_auth_is_refused_and_others_served(
     tcp_server: ControlServer, first: bytes
 ) -> None:
@@ -218,13 +231,19 @@ JSON_VALUE = st.recursive(
     ),
     max_leaves=8,
 )
-REQUEST = st.fixed_dictionaries(
-    {},
-    optional={"v": st.sampled_from([1, 2, "1", None]) | JSON_VALUE,
-              "id": JSON_VALUE,
-              "method": st.sampled_from(["echo", "refuse", "crash", "subscribe", "nope"]) | JSON_VALUE,
-              "params": JSON_VALUE},
-) | JSON_VALUE  # fmt: skip
+REQUEST = (
+    st.fixed_dictionaries(
+        {},
+        optional={
+            "v": st.sampled_from([1, 2, "1", None]) | JSON_VALUE,
+            "id": JSON_VALUE,
+            "method": st.sampled_from(["echo", "refuse", "crash", "subscribe", "nope"])
+            | JSON_VALUE,
+            "params": JSON_VALUE,
+        },
+    )
+    | JSON_VALUE
+)
 
 
 @given(requests=st.lists(REQUEST, min_size=1, max_size=4))

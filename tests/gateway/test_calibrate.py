@@ -12,8 +12,9 @@ from hypothesis import strategies as st
 from gateway.geometry.calibrate import CalibrationRefused, fit
 
 
-def touched(alpha: float, t: tuple[float, float, float], n: int = 5, noise: float = 0.0,
-            seed: int = 0) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def touched(
+    alpha: float, t: tuple[float, float, float], n: int = 5, noise: float = 0.0, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     p2 = np.column_stack(
         [rng.uniform(-300, 300, n), rng.uniform(-300, 300, n), rng.uniform(200, 350, n)]
@@ -24,8 +25,12 @@ def touched(alpha: float, t: tuple[float, float, float], n: int = 5, noise: floa
     return p1, p2
 
 
-@given(alpha=st.floats(-179.0, 179.0), x=st.floats(-1500, 1500), y=st.floats(-1500, 1500),
-       z=st.floats(-50, 50))  # fmt: skip
+@given(
+    alpha=st.floats(-179.0, 179.0),
+    x=st.floats(-1500, 1500),
+    y=st.floats(-1500, 1500),
+    z=st.floats(-50, 50),
+)
 def test_the_base_pose_is_recovered_exactly_from_exact_points(
     alpha: float, x: float, y: float, z: float
 ) -> None:

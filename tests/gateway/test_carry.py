@@ -43,8 +43,12 @@ class Rig:
     state_dir: Path
 
     def carry(self, **options: object) -> Carry:
-        return Carry(self.cfg, self.journal, cell_text=CELL_TEXT,
-                     options=CarryOptions(line_lag_s=0.1, **options))  # type: ignore[arg-type]  # fmt: skip
+        return Carry(
+            self.cfg,
+            self.journal,
+            cell_text=CELL_TEXT,
+            options=CarryOptions(line_lag_s=0.1, **options),
+        )  # type: ignore[arg-type]
 
     async def states(self) -> dict[str, m.State]:
         async with Cell(self.cfg) as cell:
@@ -95,8 +99,9 @@ def assert_once_each(journal: Journal, run_id: int) -> None:
 
 
 @pytest.mark.parametrize("rig", [0.0, 0.016], indirect=True, ids=["scan-0", "cx-scan"])
-async def test_a_lockstep_carry_runs_to_the_end_and_is_journalled(every_reading: str,
-                                                                  rig: Rig) -> None:  # fmt: skip
+async def test_a_lockstep_carry_runs_to_the_end_and_is_journalled(
+    every_reading: str, rig: Rig
+) -> None:
     events: list[dict[str, object]] = []
     carry = rig.carry()
     carry.emit = events.append
@@ -330,8 +335,9 @@ async def _bring_to(rig: Rig, robot: str, j: int) -> None:
     async with Cell(rig.cfg) as cell:
         here = np.array((await cell.links[robot].get_state()).pose)
         d = target - here
-        await cell.links[robot].ok(m.JogWorld, dx=float(d[0]), dy=float(d[1]), dz=float(d[2]),
-                                   dyaw=float(d[3]), speed=20.0)  # fmt: skip
+        await cell.links[robot].ok(
+            m.JogWorld, dx=float(d[0]), dy=float(d[1]), dz=float(d[2]), dyaw=float(d[3]), speed=20.0
+        )
         await rig.held()
 
 
@@ -365,10 +371,16 @@ async def test_the_gateway_killed_mid_run_leaves_a_consistent_journal_and_resume
     move = rig.state_dir / "carry.toml"
     move.write_text(MOVE)
     proc = await spawn_cellsync(
-        "run", "carry", str(move), "--config", str(cell_file),
-        "--state-dir", str(rig.state_dir / "state"), "--json",
+        "run",
+        "carry",
+        str(move),
+        "--config",
+        str(cell_file),
+        "--state-dir",
+        str(rig.state_dir / "state"),
+        "--json",
         stdout=asyncio.subprocess.PIPE,
-    )  # fmt: skip
+    )
     assert proc.stdout is not None
     async with asyncio.timeout(30):
         while True:
@@ -523,8 +535,9 @@ async def test_a_carry_longer_than_the_controllers_buffer_streams_to_its_last_po
     async with SimulatedCell(replace(base, robots=small), ephemeral=True) as sim:
         journal = Journal(tmp_path / "journal.sqlite3")
         try:
-            carry = Carry(sim.config(), journal, cell_text=CELL_TEXT,
-                          options=CarryOptions(line_lag_s=0.1))  # fmt: skip
+            carry = Carry(
+                sim.config(), journal, cell_text=CELL_TEXT, options=CarryOptions(line_lag_s=0.1)
+            )
             result = await carry.run(MOVE)
             assert (result.outcome, result.segments) == ("done", SEGMENTS)
             assert_once_each(journal, result.run_id)

@@ -66,12 +66,18 @@ def test_config_check_accepts_the_examples_and_names_problems(tmp_path: Path) ->
 
 @pytest.mark.parametrize(
     ("token", "mode", "problem"),
-    [(None, 0o600, "cannot read {path}: No such file or directory"),
-     ("a-token-of-twenty-chars", 0o644, "{path} is readable by others (mode 644): chmod o-rwx it"),
-     ("", 0o600, "the token must have at least 16 characters, it has 0"),
-     ("dir", 0o700, "cannot read {path}: Is a directory")],
+    [
+        (None, 0o600, "cannot read {path}: No such file or directory"),
+        (
+            "a-token-of-twenty-chars",
+            0o644,
+            "{path} is readable by others (mode 644): chmod o-rwx it",
+        ),
+        ("", 0o600, "the token must have at least 16 characters, it has 0"),
+        ("dir", 0o700, "cannot read {path}: Is a directory"),
+    ],
     ids=["missing", "readable-by-others", "empty", "a-directory"],
-)  # fmt: skip
+)
 def test_config_check_refuses_a_token_file_that_serve_would(
     tmp_path: Path, token: str | None, mode: int, problem: str
 ) -> None:
@@ -83,8 +89,10 @@ def test_config_check_refuses_a_token_file_that_serve_would(
     if path.exists():
         path.chmod(mode)
     cell = tmp_path / "cell.toml"
-    cell.write_text(Path("gateway/config/examples/sim-cell.toml").read_text()
-                    + f'\n[daemon]\nlisten = "127.0.0.1:7420"\ntoken_file = "{path}"\n')  # fmt: skip
+    cell.write_text(
+        Path("gateway/config/examples/sim-cell.toml").read_text()
+        + f'\n[daemon]\nlisten = "127.0.0.1:7420"\ntoken_file = "{path}"\n'
+    )
     out = run("config", "check", str(cell), "--json")
     assert out.returncode == 2, out.stdout + out.stderr
     assert json.loads(out.stdout)["problems"] == [f"daemon.token_file: {problem.format(path=path)}"]
@@ -138,8 +146,13 @@ def test_bench_sync_runs_segments_through_the_engine_and_prints_json() -> None:
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     assert out["segments"] == 40
-    for key in ("segments_per_s", "handshake_us_p50", "handshake_us_p99",
-                "raw_roundtrip_us_p50", "overhead_ratio"):  # fmt: skip
+    for key in (
+        "segments_per_s",
+        "handshake_us_p50",
+        "handshake_us_p99",
+        "raw_roundtrip_us_p50",
+        "overhead_ratio",
+    ):
         assert out[key] > 0
     assert sum(out["done_via"].values()) == 80  # both robots, every segment
 
@@ -180,8 +193,12 @@ def test_plot_writes_the_top_view(tmp_path: Path, suffix: str) -> None:
 
 def test_calibrate_finds_the_base_and_refuses_a_bad_point(tmp_path: Path) -> None:
     good = tmp_path / "points.toml"
-    pts = [((400.0, 150.0, 300.0), (500.0, -150.0, 300.0)), ((300.0, -200.0, 250.0), (600.0, 200.0, 250.0)),
-           ((450.0, 300.0, 320.0), (450.0, -300.0, 320.0)), ((250.0, 100.0, 300.0), (650.0, -100.0, 300.0))]  # fmt: skip
+    pts = [
+        ((400.0, 150.0, 300.0), (500.0, -150.0, 300.0)),
+        ((300.0, -200.0, 250.0), (600.0, 200.0, 250.0)),
+        ((450.0, 300.0, 320.0), (450.0, -300.0, 320.0)),
+        ((250.0, 100.0, 300.0), (650.0, -100.0, 300.0)),
+    ]
     good.write_text("".join(f"[[point]]\nr1 = {list(a)}\nr2 = {list(b)}\n" for a, b in pts))
     proc = run("calibrate", str(good), "--json")
     assert proc.returncode == 0, proc.stderr
@@ -263,19 +280,42 @@ async def test_run_carry_runs_and_lists_refuses_and_shows(tmp_path: Path) -> Non
 
 def test_bench_carry_prints_both_modes_for_each_go_line_kind(tmp_path: Path) -> None:
     short = tmp_path / "short.toml"  # the demo's bar, one short lift: a few seconds a run
-    short.write_text(example_text(DEMO_CARRY).split("[[move]]")[0]
-                     + '[[move]]\ntype = "translate"\nby = [0.0, 0.0, 6.0]\n')  # fmt: skip
-    proc = run("bench", "carry", "--json", "--move", str(short), "--clock", "virtual",
-               "--reading", "strict", timeout=180)  # fmt: skip
+    short.write_text(
+        example_text(DEMO_CARRY).split("[[move]]")[0]
+        + '[[move]]\ntype = "translate"\nby = [0.0, 0.0, 6.0]\n'
+    )
+    proc = run(
+        "bench",
+        "carry",
+        "--json",
+        "--move",
+        str(short),
+        "--clock",
+        "virtual",
+        "--reading",
+        "strict",
+        timeout=180,
+    )
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     assert (out["clock"], out["reading"]) == ("virtual", "strict")
     for mode in ("lockstep", "timed"):
         for kind in ("fast", "regular"):
             row = out[mode][kind]
-            for key in ("scan_ms", "segments", "skew_ms_p50", "skew_ms_p99", "gap_ms_p50",
-                        "gap_ms_p99", "strain_mm_p99", "strain_mm_max", "total_s",
-                        "min_total_s", "speed_mmps", "assumed_skew_ms"):  # fmt: skip
+            for key in (
+                "scan_ms",
+                "segments",
+                "skew_ms_p50",
+                "skew_ms_p99",
+                "gap_ms_p50",
+                "gap_ms_p99",
+                "strain_mm_p99",
+                "strain_mm_max",
+                "total_s",
+                "min_total_s",
+                "speed_mmps",
+                "assumed_skew_ms",
+            ):
                 assert key in row, key
             assert row["segments"] > 0 and row["go_kind"] == kind
         assert out[mode]["fast"]["assumed_skew_ms"] == 2.0
@@ -305,9 +345,22 @@ def test_bench_vplus_prints_the_interpreters_figures() -> None:
 def test_bench_daemon_prints_its_figures() -> None:
     # The long carry cut coarser (about 270 segments), 20 of them run: a smoke test of the
     # command (its figures are the bench's, on real time: not asserted here).
-    proc = run("bench", "daemon", "--json", "--seconds", "0.5", "--long-segment-mm", "1",
-               "--resume-segment-deg", "8", "--segments-run", "20", "--resume-after", "2",
-               timeout=120)  # fmt: skip
+    proc = run(
+        "bench",
+        "daemon",
+        "--json",
+        "--seconds",
+        "0.5",
+        "--long-segment-mm",
+        "1",
+        "--resume-segment-deg",
+        "8",
+        "--segments-run",
+        "20",
+        "--resume-after",
+        "2",
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     assert out["ready_s"] > 0 and out["rss_mb"] > 0 and out["idle_cpu_percent"] >= 0
@@ -330,8 +383,9 @@ def test_bash_completion_completes_commands_and_options() -> None:
             f"source /dev/stdin; COMP_WORDS=(cellsync {' '.join(words)}); "
             f"COMP_CWORD={len(words)}; _shtab_cellsync; echo ${{COMPREPLY[@]}}"
         )
-        out = subprocess.run(["bash", "-c", line], input=script.stdout, capture_output=True,
-                             text=True, timeout=30)  # fmt: skip
+        out = subprocess.run(
+            ["bash", "-c", line], input=script.stdout, capture_output=True, text=True, timeout=30
+        )
         assert out.returncode == 0, out.stderr
         return out.stdout.split()
 
@@ -360,8 +414,13 @@ def test_bad_ops_arguments_are_refused_before_any_daemon_is_asked(
     args: tuple[str, ...], text: str, tmp_path: Path
 ) -> None:
     no_token = {k: v for k, v in child_env().items() if k != "CELLSYNC_TOKEN"}
-    proc = subprocess.run([*CLI, *args, "--json", "--runtime-dir", str(tmp_path / "none")],
-                          capture_output=True, text=True, timeout=30, env=no_token)  # fmt: skip
+    proc = subprocess.run(
+        [*CLI, *args, "--json", "--runtime-dir", str(tmp_path / "none")],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        env=no_token,
+    )
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert text in json.loads(proc.stdout)["error"]
 

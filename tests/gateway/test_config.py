@@ -17,11 +17,38 @@ from gateway.errors import ConfigError
 
 EXAMPLES = Path(config.__file__).parent / "examples"
 # Keys the cell file knows, so that fuzzed edits reach the checks and not only "unknown key"
-KEYS = ["name", "go_kind", "go_inputs", "pose_tolerance_mm", "read_timeout_s", "backend", "host",
-        "port", "timeout_ms", "device_id", "base", "arm", "io", "go", "done", "home",
-        "capacity", "scan_period_s", "a1", "joint_min", "joint_max", "group", "listen",
-        "token_file", "done_output", "angular_accel", "body", "link2_radius",
-        "tracking_mm", "link1_z"]  # fmt: skip
+KEYS = [
+    "name",
+    "go_kind",
+    "go_inputs",
+    "pose_tolerance_mm",
+    "read_timeout_s",
+    "backend",
+    "host",
+    "port",
+    "timeout_ms",
+    "device_id",
+    "base",
+    "arm",
+    "io",
+    "go",
+    "done",
+    "home",
+    "capacity",
+    "scan_period_s",
+    "a1",
+    "joint_min",
+    "joint_max",
+    "group",
+    "listen",
+    "token_file",
+    "done_output",
+    "angular_accel",
+    "body",
+    "link2_radius",
+    "tracking_mm",
+    "link1_z",
+]
 
 GOOD = """
 [cell]
@@ -159,16 +186,23 @@ def test_an_io_map_loads_with_its_backend_parameters() -> None:
     io = cfg.robot("r1").io
     assert io is not None
     assert (io.go_inputs, io.go_kind, io.done_output, io.scan_period_s) == (
-        (1001, 1002), config.GoKind.FAST, 1, 0.016)  # fmt: skip
+        (1001, 1002),
+        config.GoKind.FAST,
+        1,
+        0.016,
+    )
 
 
 def test_the_expected_skew_follows_the_go_lines_kind_and_the_scan() -> None:
     fast = config.loads(IO_GOOD)
     assert fast.expected_skew_s == 0.002  # INT.EVENT on a fast input [SC]
-    regular = config.loads(IO_GOOD.replace(
-        "io = { go = [2, 3], done = 1 }",
-        'io = { go = [2, 3], done = 1, go_inputs = [1005, 1006], go_kind = "regular", '
-        "scan_period_s = 0.008 }"))  # fmt: skip
+    regular = config.loads(
+        IO_GOOD.replace(
+            "io = { go = [2, 3], done = 1 }",
+            'io = { go = [2, 3], done = 1, go_inputs = [1005, 1006], go_kind = "regular", '
+            "scan_period_s = 0.008 }",
+        )
+    )
     assert regular.expected_skew_s == 0.008  # polled: up to one scan of the slower robot
 
 
@@ -239,27 +273,34 @@ def test_each_io_problem_names_its_key(edit: tuple[str, str], expected: str) -> 
 @pytest.mark.parametrize("inputs", [[1005, 1004], [1006, 1007], [1012, 1001]])
 def test_a_fast_go_line_a_on_a_regular_input_is_refused(inputs: list[int]) -> None:
     """Line A carries the release pulse on INT.EVENT: it must be a fast input."""
-    text = IO_GOOD.replace("io = { go = [2, 3], done = 1 }",
-                           f"io = {{ go = [2, 3], done = 1, go_inputs = {inputs} }}")  # fmt: skip
+    text = IO_GOOD.replace(
+        "io = { go = [2, 3], done = 1 }", f"io = {{ go = [2, 3], done = 1, go_inputs = {inputs} }}"
+    )
     problems = _problems(text)
-    assert any(f'robot[1].io.go_kind: "fast" is false for input {inputs[0]}: go line A'
-               in p for p in problems), problems  # fmt: skip
+    assert any(
+        f'robot[1].io.go_kind: "fast" is false for input {inputs[0]}: go line A' in p
+        for p in problems
+    ), problems
     said_regular = text.replace(
         f"go_inputs = {inputs}", f'go_inputs = {inputs}, go_kind = "regular"'
     )
     assert config.loads(said_regular).robot("r2").io is not None
 
 
-@pytest.mark.parametrize(("inputs", "noted"), [
-    ([1001, 1005], False),  # line B is polled by nobody fast: any input
-    ([1003, 1002], False),
-    ([1004, 1002], True),  # INT.EVENT on 1004: not confirmed
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("inputs", "noted"),
+    [
+        ([1001, 1005], False),  # line B is polled by nobody fast: any input
+        ([1003, 1002], False),
+        ([1004, 1002], True),  # INT.EVENT on 1004: not confirmed
+    ],
+)
 def test_a_fast_go_line_a_on_1001_to_1003_is_ok_and_on_1004_noted(
     inputs: list[int], noted: bool
 ) -> None:
-    text = IO_GOOD.replace("io = { go = [2, 3], done = 1 }",
-                           f"io = {{ go = [2, 3], done = 1, go_inputs = {inputs} }}")  # fmt: skip
+    text = IO_GOOD.replace(
+        "io = { go = [2, 3], done = 1 }", f"io = {{ go = [2, 3], done = 1, go_inputs = {inputs} }}"
+    )
     found = config.notes(config.loads(text))
     assert [("robot[1].io.go_inputs" in n and "1004" in n) for n in found] == (
         [True] if noted else []
@@ -267,8 +308,10 @@ def test_a_fast_go_line_a_on_1001_to_1003_is_ok_and_on_1004_noted(
 
 
 def test_gpio_pins_cannot_be_both_go_and_done() -> None:
-    text = IO_GOOD.replace('backend = "modbus-tcp"\nhost = "127.0.0.1"\nport = 502',
-                           'backend = "serial-gpio"\ndevice = "/dev/ttyACM0"')  # fmt: skip
+    text = IO_GOOD.replace(
+        'backend = "modbus-tcp"\nhost = "127.0.0.1"\nport = 502',
+        'backend = "serial-gpio"\ndevice = "/dev/ttyACM0"',
+    )
     assert any("go and done need distinct pins, both use [0, 1]" in p for p in _problems(text))
 
 
@@ -352,10 +395,29 @@ TOML_VALUE = st.recursive(
 )
 
 
-@given(changes=st.lists(st.tuples(st.sampled_from(["cell", "link", "io", "robot0", "robot1", "robot0.sim",
-                                                   "robot1.kinematics", "daemon", ""]),
-                                  st.text(max_size=12) | st.sampled_from(KEYS), TOML_VALUE),
-                        min_size=1, max_size=4))  # fmt: skip
+@given(
+    changes=st.lists(
+        st.tuples(
+            st.sampled_from(
+                [
+                    "cell",
+                    "link",
+                    "io",
+                    "robot0",
+                    "robot1",
+                    "robot0.sim",
+                    "robot1.kinematics",
+                    "daemon",
+                    "",
+                ]
+            ),
+            st.text(max_size=12) | st.sampled_from(KEYS),
+            TOML_VALUE,
+        ),
+        min_size=1,
+        max_size=4,
+    )
+)
 @settings(max_examples=150, deadline=None)
 def test_any_edit_of_a_cell_file_loads_or_names_its_problems(
     changes: list[tuple[str, str, Any]],

@@ -49,10 +49,13 @@ async def test_stop_halts_motion_on_every_controller(served: Served) -> None:
 async def test_a_malformed_request_gets_an_error_and_the_daemon_goes_on(served: Served) -> None:
     await served.datagram()
     reader, writer = await asyncio.open_unix_connection(str(served.runtime / "control.sock"))
-    for line, code in ((b"garbage\n", "bad_request"), (b"[1, 2]\n", "bad_request"),
-                       (b'{"v": 9, "method": "status"}\n', "bad_version"),
-                       (b'{"v": 1, "id": 3, "method": "launch"}\n', "unknown_method"),
-                       (b'{"v": 1, "id": 4, "method": "status", "params": {"x": 1}}\n', "bad_request")):  # fmt: skip
+    for line, code in (
+        (b"garbage\n", "bad_request"),
+        (b"[1, 2]\n", "bad_request"),
+        (b'{"v": 9, "method": "status"}\n', "bad_version"),
+        (b'{"v": 1, "id": 3, "method": "launch"}\n', "unknown_method"),
+        (b'{"v": 1, "id": 4, "method": "status", "params": {"x": 1}}\n', "bad_request"),
+    ):
         writer.write(line)
         reply = json.loads(await reader.readline())
         assert reply["ok"] is False and reply["error"]["code"] == code, reply
@@ -88,9 +91,16 @@ async def test_a_second_daemon_on_the_same_runtime_directory_refuses_naming_the_
     """It starts nothing: no link, and the first daemon's socket stays, still answering."""
     await served.datagram()
     second = await cellsync_async(
-        "serve", "--config", str(tmp_path / "cell.toml"), "--runtime-dir", str(served.runtime),
-        "--state-dir", str(tmp_path / "state2"), "--json", timeout=30,
-    )  # fmt: skip
+        "serve",
+        "--config",
+        str(tmp_path / "cell.toml"),
+        "--runtime-dir",
+        str(served.runtime),
+        "--state-dir",
+        str(tmp_path / "state2"),
+        "--json",
+        timeout=30,
+    )
     assert second.returncode == 1, second.stdout + second.stderr
     said = json.loads(second.stdout.splitlines()[-1])
     assert said["code"] == "busy"
@@ -285,8 +295,9 @@ async def test_the_daemon_killed_mid_run_and_restarted_resumes_from_the_controll
         len(set(segments.values())) == 1 and min(segments.values()) >= 10
     )  # state from the controllers
     assert all("FAULT" in r["flags"] for r in status["robots"])  # the session was lost mid-run
-    shown = await cellsync_async("runs", "show", str(run_id), "--json", "--state-dir",
-                                 str(served.state), timeout=30)  # fmt: skip
+    shown = await cellsync_async(
+        "runs", "show", str(run_id), "--json", "--state-dir", str(served.state), timeout=30
+    )
     row = json.loads(shown.stdout)  # reconciled at restart: ended, and the in-flight segment
     assert row["outcome"] == "interrupted"  # the controllers finished is journalled
     assert row["last_completed"] == segments
@@ -340,8 +351,12 @@ async def test_the_watchdog_pings_only_while_the_daemon_is_healthy(
         sock.setblocking(False)
         monkeypatch.setenv("WATCHDOG_USEC", "100000")  # a ping every 50 ms
         monkeypatch.setenv("WATCHDOG_PID", str(os.getpid()))
-        daemon = Daemon(sim.config(), tmp_path / "run", notifier=Notifier(str(tmp_path / "notify")),
-                        state_dir=tmp_path / "state")  # fmt: skip
+        daemon = Daemon(
+            sim.config(),
+            tmp_path / "run",
+            notifier=Notifier(str(tmp_path / "notify")),
+            state_dir=tmp_path / "state",
+        )
         stop = asyncio.Event()
         task = asyncio.create_task(daemon.run(stop))
         loop = asyncio.get_running_loop()

@@ -198,9 +198,11 @@ async def test_a_carrys_computations_run_off_the_event_loop(
 def test_the_daemon_imports_its_runs_before_it_is_ready() -> None:
     """A run's modules (planner, strain, workspace) imported by the first request cost the
     loop some 40 ms; the daemon's own import brings them in, before READY=1."""
-    probe = ("import sys, gateway.daemon.service; "
-             "print(' '.join(m for m in ('gateway.run.carry', 'gateway.run.workspace', "
-             "'gateway.geometry.planner', 'gateway.geometry.workspace', "
-             "'gateway.run.approachrun') if m not in sys.modules))")  # fmt: skip
+    probe = (
+        "import sys, gateway.daemon.service; "
+        "print(' '.join(m for m in ('gateway.run.carry', 'gateway.run.workspace', "
+        "'gateway.geometry.planner', 'gateway.geometry.workspace', "
+        "'gateway.run.approachrun') if m not in sys.modules))"
+    )
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "", f"imported only when a run is asked for: {out.stdout}"

@@ -55,14 +55,14 @@ async def test_a_missed_deadline_is_found_within_one_read_of_it(rig: Rig) -> Non
 
 async def test_a_stuck_done_line_is_found_within_an_audit_period_and_the_lag(rig: Rig) -> None:
     lag, period, segment, n = rig.engine.line_lag, 0.3, 0.15, 12
-    await rig.arm(durations={(r, k): segment for r in ("r1", "r2") for k in range(2, n + 1)},
-                  segments=n)  # fmt: skip
+    await rig.arm(
+        durations={(r, k): segment for r in ("r1", "r2") for k in range(2, n + 1)}, segments=n
+    )
     rig.engine.audit_period = period
     heard: dict[int, float] = {}
     rig.cell.links["r1"].add_listener(
-        lambda msg: heard.setdefault(msg.segment, now())
-        if isinstance(msg, m.Done) else None
-    )  # fmt: skip
+        lambda msg: heard.setdefault(msg.segment, now()) if isinstance(msg, m.Done) else None
+    )
     await rig.engine.step(1, DEADLINE)
     assert rig.sim.module is not None
     line = rig.cfg.robot("r1").io

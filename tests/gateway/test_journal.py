@@ -14,10 +14,17 @@ POSE = (400.0, 10.0, 150.0, 5.0)
 
 
 def start(journal: Journal, **kw: object) -> int:
-    args: dict[str, object] = dict(mode=CarryMode.LOCKSTEP, move_file="move", cell_file="cell",
-                                   segments=3, first_segment=1, controller_run=0,
-                                   min_total_s=1.5, hints={"r1": 10.0, "r2": -5.0},
-                                   started_by="alice")  # fmt: skip
+    args: dict[str, object] = dict(
+        mode=CarryMode.LOCKSTEP,
+        move_file="move",
+        cell_file="cell",
+        segments=3,
+        first_segment=1,
+        controller_run=0,
+        min_total_s=1.5,
+        hints={"r1": 10.0, "r2": -5.0},
+        started_by="alice",
+    )
     return journal.start_run(**{**args, **kw})  # type: ignore[arg-type]
 
 
@@ -58,11 +65,24 @@ def test_segments_record_release_then_each_robots_completion(journal: Journal) -
     rid = start(journal)
     journal.released(rid, 1)
     assert journal.segments(rid) == [
-        {"segment": 1, "released_at": pytest.approx(journal.segments(rid)[0]["released_at"]),
-         "completed_at": None, "skew_ms": None, "strain_mm": None, "pause_ms": None}
-    ]  # fmt: skip
-    journal.completed(rid, 1, 0.8, [RobotDone("r1", 1.0, DoneVia.LINE, 10.0, 10.5, POSE),
-                                    RobotDone("r2", 1.1, DoneVia.TCP, 11.0, 11.5, POSE)])  # fmt: skip
+        {
+            "segment": 1,
+            "released_at": pytest.approx(journal.segments(rid)[0]["released_at"]),
+            "completed_at": None,
+            "skew_ms": None,
+            "strain_mm": None,
+            "pause_ms": None,
+        }
+    ]
+    journal.completed(
+        rid,
+        1,
+        0.8,
+        [
+            RobotDone("r1", 1.0, DoneVia.LINE, 10.0, 10.5, POSE),
+            RobotDone("r2", 1.1, DoneVia.TCP, 11.0, 11.5, POSE),
+        ],
+    )
     seg = journal.segments(rid)[0]
     assert seg["completed_at"] is not None and seg["skew_ms"] == 0.8
     journal.released(rid, 2)

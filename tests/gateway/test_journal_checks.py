@@ -49,18 +49,40 @@ def test_digest_is_the_first_16_hex_digits_of_the_utf8_sha256() -> None:
 
 def test_every_column_of_a_started_run_is_in_the_file(journal: Journal) -> None:
     before = time.time()
-    rid = start(journal, mode=CarryMode.TIMED, move_file="mv ü", cell_file="cell",
-                segments=9, first_segment=4, controller_run=12, min_total_s=2.25,
-                hints={"r1": 1.5}, started_by="bob")  # fmt: skip
+    rid = start(
+        journal,
+        mode=CarryMode.TIMED,
+        move_file="mv ü",
+        cell_file="cell",
+        segments=9,
+        first_segment=4,
+        controller_run=12,
+        min_total_s=2.25,
+        hints={"r1": 1.5},
+        started_by="bob",
+    )
     (row,) = rows(journal, "SELECT * FROM runs")
     assert row == {
-        "id": rid, "kind": "carry", "mode": "timed", "plan_hash": digest("mv ü"),
-        "config_hash": digest("cell"), "move_file": "mv ü", "cell_file": "cell",
-        "started_by": "bob", "started_at": row["started_at"], "ended_at": None,
-        "outcome": "running", "fault": None, "segments": 9, "first_segment": 4,
-        "resumed_from": None, "controller_run": 12, "min_total_s": 2.25,
-        "hints": json.dumps({"r1": 1.5}), "metrics": None,
-    }  # fmt: skip
+        "id": rid,
+        "kind": "carry",
+        "mode": "timed",
+        "plan_hash": digest("mv ü"),
+        "config_hash": digest("cell"),
+        "move_file": "mv ü",
+        "cell_file": "cell",
+        "started_by": "bob",
+        "started_at": row["started_at"],
+        "ended_at": None,
+        "outcome": "running",
+        "fault": None,
+        "segments": 9,
+        "first_segment": 4,
+        "resumed_from": None,
+        "controller_run": 12,
+        "min_total_s": 2.25,
+        "hints": json.dumps({"r1": 1.5}),
+        "metrics": None,
+    }
     assert before <= row["started_at"] <= time.time()  # type: ignore[operator]
 
 
@@ -80,9 +102,17 @@ def test_a_completion_records_every_robot_column(journal: Journal) -> None:
     rid = start(journal)
     journal.released(rid, 1)
     t = time.time()
-    journal.completed(rid, 1, 1.25, [RobotDone("r1", 3.5, DoneVia.LINE, 10.0, 10.5, POSE),
-                                     RobotDone("r2", 3.75, DoneVia.TCP, None, None, None)],
-                      0.0125, 300.5)  # fmt: skip
+    journal.completed(
+        rid,
+        1,
+        1.25,
+        [
+            RobotDone("r1", 3.5, DoneVia.LINE, 10.0, 10.5, POSE),
+            RobotDone("r2", 3.75, DoneVia.TCP, None, None, None),
+        ],
+        0.0125,
+        300.5,
+    )
     (seg,) = rows(journal, "SELECT * FROM segments")
     assert seg["skew_ms"] == 1.25 and seg["run_id"] == rid and seg["segment"] == 1
     assert (seg["strain_mm"], seg["pause_ms"]) == (0.0125, 300.5)
@@ -90,12 +120,33 @@ def test_a_completion_records_every_robot_column(journal: Journal) -> None:
     assert seg["released_at"] <= seg["completed_at"]  # type: ignore[operator]
     got = rows(journal, "SELECT * FROM robot_segments ORDER BY robot")
     assert got == [
-        {"run_id": rid, "segment": 1, "robot": "r1", "done_at": 3.5, "via": "io",
-         "ctl_started": 10.0, "ctl_ended": 10.5, "x": POSE[0], "y": POSE[1], "z": POSE[2],
-         "yaw": POSE[3]},
-        {"run_id": rid, "segment": 1, "robot": "r2", "done_at": 3.75, "via": "tcp",
-         "ctl_started": None, "ctl_ended": None, "x": None, "y": None, "z": None, "yaw": None},
-    ]  # fmt: skip
+        {
+            "run_id": rid,
+            "segment": 1,
+            "robot": "r1",
+            "done_at": 3.5,
+            "via": "io",
+            "ctl_started": 10.0,
+            "ctl_ended": 10.5,
+            "x": POSE[0],
+            "y": POSE[1],
+            "z": POSE[2],
+            "yaw": POSE[3],
+        },
+        {
+            "run_id": rid,
+            "segment": 1,
+            "robot": "r2",
+            "done_at": 3.75,
+            "via": "tcp",
+            "ctl_started": None,
+            "ctl_ended": None,
+            "x": None,
+            "y": None,
+            "z": None,
+            "yaw": None,
+        },
+    ]
 
 
 def test_a_completion_touches_only_its_own_segment(journal: Journal) -> None:
@@ -104,8 +155,10 @@ def test_a_completion_touches_only_its_own_segment(journal: Journal) -> None:
         journal.released(r, 1)
         journal.released(r, 2)
     journal.completed(rid, 2, 0.5, [])
-    done = {(s["run_id"], s["segment"]): s["completed_at"] for s in rows(
-        journal, "SELECT * FROM segments")}  # fmt: skip
+    done = {
+        (s["run_id"], s["segment"]): s["completed_at"]
+        for s in rows(journal, "SELECT * FROM segments")
+    }
     assert [k for k, v in done.items() if v is not None] == [(rid, 2)]
 
 
@@ -115,12 +168,33 @@ def test_a_lone_robot_done_records_its_columns(journal: Journal) -> None:
     journal.robot_done(rid, 4, "r2", None, None)
     got = rows(journal, "SELECT * FROM robot_segments ORDER BY segment")
     assert got == [
-        {"run_id": rid, "segment": 3, "robot": "r2", "done_at": None, "via": "found at resume",
-         "ctl_started": 5.0, "ctl_ended": 6.0, "x": POSE[0], "y": POSE[1], "z": POSE[2],
-         "yaw": POSE[3]},
-        {"run_id": rid, "segment": 4, "robot": "r2", "done_at": None, "via": "tcp",
-         "ctl_started": None, "ctl_ended": None, "x": None, "y": None, "z": None, "yaw": None},
-    ]  # fmt: skip
+        {
+            "run_id": rid,
+            "segment": 3,
+            "robot": "r2",
+            "done_at": None,
+            "via": "found at resume",
+            "ctl_started": 5.0,
+            "ctl_ended": 6.0,
+            "x": POSE[0],
+            "y": POSE[1],
+            "z": POSE[2],
+            "yaw": POSE[3],
+        },
+        {
+            "run_id": rid,
+            "segment": 4,
+            "robot": "r2",
+            "done_at": None,
+            "via": "tcp",
+            "ctl_started": None,
+            "ctl_ended": None,
+            "x": None,
+            "y": None,
+            "z": None,
+            "yaw": None,
+        },
+    ]
 
 
 def test_the_end_of_a_run_records_its_columns_on_its_run_only(journal: Journal) -> None:
@@ -164,8 +238,14 @@ def test_segments_read_back_in_order_of_their_number(journal: Journal) -> None:
     journal.released(other, 7)
     got = journal.segments(rid)
     assert [s["segment"] for s in got] == [1, 2, 3]
-    assert set(got[0]) == {"segment", "released_at", "completed_at", "skew_ms", "strain_mm",
-                           "pause_ms"}  # fmt: skip
+    assert set(got[0]) == {
+        "segment",
+        "released_at",
+        "completed_at",
+        "skew_ms",
+        "strain_mm",
+        "pause_ms",
+    }
 
 
 def test_the_last_completed_segment_is_each_robots_highest(journal: Journal) -> None:
@@ -369,7 +449,8 @@ def test_a_transaction_commits_its_writes_at_once_or_none(journal: Journal) -> N
     with pytest.raises(RuntimeError):
         interrupted()
     assert other.execute("SELECT completed_at FROM segments WHERE segment = 3").fetchone() == (
-        None,)  # fmt: skip
+        None,
+    )
     assert other.execute("SELECT COUNT(*) FROM segments WHERE segment = 4").fetchone() == (0,)
     with journal.transaction():  # releases too: one commit for a block's
         journal.released(rid, 4)
@@ -382,10 +463,13 @@ def test_a_transaction_commits_its_writes_at_once_or_none(journal: Journal) -> N
 def test_a_journal_from_before_the_strain_columns_gains_them(tmp_path: Path) -> None:
     path = tmp_path / "old.sqlite3"
     with sqlite3.connect(path) as db:
-        db.executescript(SCHEMA.replace(
-            "    strain_mm REAL,                  -- the grasps' worst distance error during it\n"
-            "    pause_ms REAL,                   -- its release waited this long for a slow link\n",
-            ""))  # fmt: skip
+        db.executescript(
+            SCHEMA.replace(
+                "    strain_mm REAL,                  -- the grasps' worst distance error during it\n"
+                "    pause_ms REAL,                   -- its release waited this long for a slow link\n",
+                "",
+            )
+        )
         assert "strain_mm" not in {r[1] for r in db.execute("PRAGMA table_info(segments)")}
     j = Journal(path)
     try:

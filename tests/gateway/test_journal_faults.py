@@ -24,16 +24,23 @@ async def test_a_run_refused_by_a_damaged_journal_gives_the_privilege_back(serve
     (served.state / "journal.sqlite3").write_bytes(GARBAGE)  # damaged while the daemon runs
     for wal in served.state.glob("journal.sqlite3-*"):
         wal.unlink()
-    run = await cellsync_async("run", "carry", "gateway/config/examples/demo-carry.toml", "--json",
-                               "--runtime-dir", str(served.runtime))  # fmt: skip
+    run = await cellsync_async(
+        "run",
+        "carry",
+        "gateway/config/examples/demo-carry.toml",
+        "--json",
+        "--runtime-dir",
+        str(served.runtime),
+    )
     assert run.returncode == 1, run.stdout + run.stderr
     assert "is not a database" in json.loads(run.stdout)["error"]
     st = json.loads(
         (await cellsync_async("status", "--json", "--runtime-dir", str(served.runtime))).stdout
     )
     assert st["privilege"] is None and st["run"] is None  # nothing holds the cell
-    jog = await cellsync_async("jog", "r1", "--joint", "4", "1", "--json", "--runtime-dir",
-                               str(served.runtime))  # fmt: skip
+    jog = await cellsync_async(
+        "jog", "r1", "--joint", "4", "1", "--json", "--runtime-dir", str(served.runtime)
+    )
     assert jog.returncode == 0, jog.stdout + jog.stderr
 
 
@@ -47,8 +54,16 @@ def test_the_daemon_refuses_to_start_on_a_state_directory_it_cannot_journal_in(
     else:
         state.mkdir()
         (state / "journal.sqlite3").write_bytes(GARBAGE)
-    out = cellsync("serve", "--config", "gateway/config/examples/sim-cell.toml",
-                   "--state-dir", str(state), "--runtime-dir", str(tmp_path / "run"), timeout=30)  # fmt: skip
+    out = cellsync(
+        "serve",
+        "--config",
+        "gateway/config/examples/sim-cell.toml",
+        "--state-dir",
+        str(state),
+        "--runtime-dir",
+        str(tmp_path / "run"),
+        timeout=30,
+    )
     assert out.returncode == 2, out.stderr
     assert str(state) in out.stderr and "Traceback" not in out.stderr
     assert ("cannot be written" if damage == "a file" else "is not a database") in out.stderr

@@ -155,8 +155,14 @@ async def test_a_run_after_an_odd_length_run_starts_cleanly(rig: Rig) -> None:
     for link in rig.cell.links.values():
         await link.ok(m.Stop)
     rig.engine.close()
-    rig.engine = Lockstep(rig.io, IoMap.from_config(rig.cfg), run_id=RUN + 1,
-                          links=rig.cell.links, io_timeout_s=0.2, line_lag_s=0.1)  # fmt: skip
+    rig.engine = Lockstep(
+        rig.io,
+        IoMap.from_config(rig.cfg),
+        run_id=RUN + 1,
+        links=rig.cell.links,
+        io_timeout_s=0.2,
+        line_lag_s=0.1,
+    )
     await rig.arm()
     await rig.engine.step(1, DEADLINE)
 

@@ -99,8 +99,9 @@ async def state(link: ControllerLink, pred: object, timeout: float = 5.0) -> Non
         undo()
 
 
-def done_line(segment: int, run: int = RUN,
-              pose: tuple[float, float, float, float] = (0.0, 300.0, 0.0, 0.0)) -> str:  # fmt: skip
+def done_line(
+    segment: int, run: int = RUN, pose: tuple[float, float, float, float] = (0.0, 300.0, 0.0, 0.0)
+) -> str:
     x, y, z, yaw = pose
     return f"DONE {run} {segment} 1.0 2.0 {x:.3f} {y:.3f} {z:.3f} {yaw:.3f}"
 
@@ -153,11 +154,16 @@ async def test_after_a_fault_the_first_fault_is_kept_and_raised_again(rig: Rig) 
 
 @pytest.mark.parametrize(
     ("robot", "line", "reason"),
-    [("r2", "FAULT 50 3.5 estop circuit open", "controller FAULT 50: estop circuit open"),
-     ("r1", "CLOSING 60 controller shutting down",
-      "controller closing the session: 60 controller shutting down")],
+    [
+        ("r2", "FAULT 50 3.5 estop circuit open", "controller FAULT 50: estop circuit open"),
+        (
+            "r1",
+            "CLOSING 60 controller shutting down",
+            "controller closing the session: 60 controller shutting down",
+        ),
+    ],
     ids=["fault", "closing"],
-)  # fmt: skip
+)
 async def test_a_report_already_in_stops_the_next_release(
     rig: Rig, robot: str, line: str, reason: str
 ) -> None:
@@ -401,8 +407,9 @@ async def test_segments_shorter_than_the_scan_never_look_stuck(rig: Rig) -> None
     rest brings its count back to TCP's."""
     n = 10
     rig.new_engine(line_lag_s=0.1)
-    await rig.arm(durations={(r, k): 0.05 for r in ("r1", "r2") for k in range(1, n + 1)},
-                  segments=n)  # fmt: skip
+    await rig.arm(
+        durations={(r, k): 0.05 for r in ("r1", "r2") for k in range(1, n + 1)}, segments=n
+    )
     assert rig.sim.module is not None
     line = rig.cfg.robot("r1").io
     assert line is not None
@@ -429,17 +436,25 @@ async def test_segments_shorter_than_the_scan_never_look_stuck(rig: Rig) -> None
 @pytest.mark.parametrize(
     ("line", "reason"),
     [
-        (done_line(2, run=RUN + 1),
-         f"DONE run {RUN + 1} segment 2 out of order (expected run {RUN} segment 2, released 1)"),
-        (done_line(2),
-         f"DONE run {RUN} segment 2 out of order (expected run {RUN} segment 2, released 1)"),
-        (done_line(3),
-         f"DONE run {RUN} segment 3 out of order (expected run {RUN} segment 2, released 1)"),
-        (done_line(1),
-         f"DONE run {RUN} segment 1 out of order (expected run {RUN} segment 2, released 1)"),
+        (
+            done_line(2, run=RUN + 1),
+            f"DONE run {RUN + 1} segment 2 out of order (expected run {RUN} segment 2, released 1)",
+        ),
+        (
+            done_line(2),
+            f"DONE run {RUN} segment 2 out of order (expected run {RUN} segment 2, released 1)",
+        ),
+        (
+            done_line(3),
+            f"DONE run {RUN} segment 3 out of order (expected run {RUN} segment 2, released 1)",
+        ),
+        (
+            done_line(1),
+            f"DONE run {RUN} segment 1 out of order (expected run {RUN} segment 2, released 1)",
+        ),
     ],
     ids=["another-run", "not-yet-released", "skips-ahead", "repeated"],
-)  # fmt: skip
+)
 async def test_a_done_report_that_does_not_fit_stops_the_next_release(
     rig: Rig, line: str, reason: str
 ) -> None:
@@ -452,9 +467,17 @@ async def test_a_done_report_that_does_not_fit_stops_the_next_release(
     assert fault.reason == reason
 
 
-@pytest.mark.parametrize(("mm", "deg", "bad"), [(0.4, 0.0, False), (0.0, 0.4, False),
-                                                 (0.5, 0.0, False), (0.0, 0.5, False),
-                                                 (0.7, 0.0, True), (0.0, 0.7, True)])  # fmt: skip
+@pytest.mark.parametrize(
+    ("mm", "deg", "bad"),
+    [
+        (0.4, 0.0, False),
+        (0.0, 0.4, False),
+        (0.5, 0.0, False),
+        (0.0, 0.5, False),
+        (0.7, 0.0, True),
+        (0.0, 0.7, True),
+    ],
+)
 async def test_a_report_off_the_plan_by_more_than_the_tolerance_stops_the_run(
     rig: Rig, mm: float, deg: float, bad: bool
 ) -> None:
@@ -751,8 +774,9 @@ async def test_a_line_whose_count_fell_behind_but_moves_is_not_stuck(rig: Rig) -
     line lag (0.3 s): not stuck (a count behind is a line that lags or aliases)."""
     n = 14
     rig.new_engine(line_lag_s=0.3)
-    await rig.arm(durations={(r, k): 0.05 for r in ("r1", "r2") for k in range(1, n + 1)},
-                  segments=n)  # fmt: skip
+    await rig.arm(
+        durations={(r, k): 0.05 for r in ("r1", "r2") for k in range(1, n + 1)}, segments=n
+    )
     assert rig.sim.module is not None
     line = rig.cfg.robot("r1").io
     assert line is not None
@@ -944,8 +968,9 @@ async def test_the_engines_default_line_lag_is_a_quarter_second_and_the_carry_us
     """An engine built without a line lag gives a stuck line exactly LINE_LAG_S (250 ms)
     to show its level at an audit; the carry's default is that same figure."""
     assert CarryOptions().line_lag_s == LINE_LAG_S == 0.25
-    default = Lockstep(rig.io, IoMap.from_config(rig.cfg), run_id=RUN, links=rig.cell.links,
-                       io_timeout_s=0.2)  # fmt: skip
+    default = Lockstep(
+        rig.io, IoMap.from_config(rig.cfg), run_id=RUN, links=rig.cell.links, io_timeout_s=0.2
+    )
     rig.engine.close()
     rig.engine = default
     await rig.arm()
@@ -985,8 +1010,11 @@ async def test_a_done_that_skips_a_segment_inside_a_released_block_stops_the_run
     """A TIMED block of 4 (segments 1-4) is released; a DONE for segment 3 arrives before
     those of 1 and 2: inside what was released, but not the next segment."""
     rig.new_engine(block=4)
-    await rig.arm(durations={(r, k): 1.0 for r in ("r1", "r2") for k in range(1, 5)},
-                  trigger=Trigger.TIMED, block=4)  # fmt: skip
+    await rig.arm(
+        durations={(r, k): 1.0 for r in ("r1", "r2") for k in range(1, 5)},
+        trigger=Trigger.TIMED,
+        block=4,
+    )
     step = asyncio.ensure_future(rig.engine.step(1, 20.0))
     await after_the_go_write(rig, 1)
     await inject(rig, "r2", done_line(3))
@@ -1009,8 +1037,11 @@ async def test_the_first_fault_is_kept_whatever_is_called_after_it(rig: Rig) -> 
     assert rig.sim.module is not None
     rig.sim.module.set_silent(True)
     try:
-        calls = {"settle": lambda: rig.engine.settle(0.5), "prepare": lambda: rig.engine.prepare(1),
-                 "confirm_ready": rig.engine.confirm_ready}  # fmt: skip
+        calls = {
+            "settle": lambda: rig.engine.settle(0.5),
+            "prepare": lambda: rig.engine.prepare(1),
+            "confirm_ready": rig.engine.confirm_ready,
+        }
         for name, call in calls.items():
             with pytest.raises(LockstepFault) as later:
                 await call()
@@ -1044,8 +1075,12 @@ async def test_every_release_raises_line_a_and_clears_it_a_pulse_later(rig: Rig)
     for k in (1, 2):
         await rig.engine.step(k, DEADLINE)
     writes_ = _go_writes(rig, since)
-    assert [lv for _, lv in writes_] == [[(True, True)] * 2, [(False, True)] * 2,
-                                         [(True, False)] * 2, [(False, False)] * 2]  # fmt: skip
+    assert [lv for _, lv in writes_] == [
+        [(True, True)] * 2,
+        [(False, True)] * 2,
+        [(True, False)] * 2,
+        [(False, False)] * 2,
+    ]
     for (raised, _), (cleared, _) in (writes_[0:2], writes_[2:4]):
         # applied at the module: at least the pulse; at most the pulse, the release's
         # answer, and a done read in flight when the pulse ended (two round trips)
@@ -1075,9 +1110,13 @@ async def test_the_next_release_waits_for_the_pulses_low_time(rig: Rig) -> None:
 def test_a_cell_of_regular_go_inputs_has_no_pulse_to_clear(rig: Rig) -> None:
     """Nobody's go input is fast: B alone releases, one write per release, A stays off."""
     regular = replace(
-        rig.cfg, robots=tuple(replace(r, io=replace(r.io, go_kind=GoKind.REGULAR))
-                              for r in rig.cfg.robots if r.io is not None),
-    )  # fmt: skip
+        rig.cfg,
+        robots=tuple(
+            replace(r, io=replace(r.io, go_kind=GoKind.REGULAR))
+            for r in rig.cfg.robots
+            if r.io is not None
+        ),
+    )
     mp = IoMap.from_config(regular)
     assert not mp.pulsed and IoMap.from_config(rig.cfg).pulsed
     levels = mp.go_levels(3, raised=mp.pulsed)

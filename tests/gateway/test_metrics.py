@@ -21,8 +21,10 @@ def done(seg: int, started: float, ended: float, x: float, y: float = 0.0) -> m.
 def two_robots(skew_s: float = 0.0, r2_x: float = 550.0) -> dict[str, dict[int, m.Done]]:
     """Three 1 s segments with 0.01 s between them; r2 starts ``skew_s`` late."""
     r1 = {k: done(k, 1.01 * (k - 1), 1.01 * (k - 1) + 1.0, x=250.0) for k in (1, 2, 3)}
-    r2 = {k: done(k, 1.01 * (k - 1) + skew_s, 1.01 * (k - 1) + 1.0 + skew_s, x=r2_x)
-          for k in (1, 2, 3)}  # fmt: skip
+    r2 = {
+        k: done(k, 1.01 * (k - 1) + skew_s, 1.01 * (k - 1) + 1.0 + skew_s, x=r2_x)
+        for k in (1, 2, 3)
+    }
     return {"r1": r1, "r2": r2}
 
 
@@ -30,8 +32,9 @@ def test_skew_is_the_spread_of_start_times_on_the_gateways_clock() -> None:
     dones = two_robots(skew_s=0.003)
     # r2's clock runs 0.5 s ahead of r1's: its offset maps it back
     shifted = {k: done(k, d.started + 0.5, d.ended + 0.5, d.x) for k, d in dones["r2"].items()}
-    out = compute({"r1": dones["r1"], "r2": shifted}, {"r1": 0.0, "r2": 0.5}, BASES,
-                  {("r1", "r2"): 0.0}, 3.0)  # fmt: skip
+    out = compute(
+        {"r1": dones["r1"], "r2": shifted}, {"r1": 0.0, "r2": 0.5}, BASES, {("r1", "r2"): 0.0}, 3.0
+    )
     assert out["segments"] == 3
     assert out["skew_ms_p50"] == pytest.approx(3.0, abs=1e-6)
     assert out["skew_ms_max"] == pytest.approx(3.0, abs=1e-6)

@@ -58,9 +58,10 @@ async def subscribed(served: Served) -> AsyncIterator[AsyncGenerator[dict[str, A
 
 
 async def first(
-    stream: AsyncGenerator[dict[str, Any], None], pred: Callable[[dict[str, Any]], bool],
+    stream: AsyncGenerator[dict[str, Any], None],
+    pred: Callable[[dict[str, Any]], bool],
     timeout: float = 20.0,
-) -> dict[str, Any]:  # fmt: skip
+) -> dict[str, Any]:
     async with asyncio.timeout(timeout):
         async for event in stream:
             if pred(event):
@@ -101,7 +102,9 @@ async def test_status_shows_lines_caps_privilege_and_the_run(served: Served) -> 
     served.sim.module.write_outputs(3, [True])
     st = json.loads((await cli(served, "status", "--json")).stdout)
     assert {r["name"]: (r["lines"]["go_a"], r["lines"]["go_b"]) for r in st["robots"]} == {
-        "r1": (False, False), "r2": (False, True)}  # fmt: skip
+        "r1": (False, False),
+        "r2": (False, True),
+    }
     served.sim.module.write_outputs(3, [False])
     text = await cli(served, "status")
     assert text.returncode == 0 and "privilege: free" in text.stdout and "r2" in text.stdout
@@ -228,8 +231,20 @@ async def test_a_linked_jog_moves_the_carried_object_and_both_robots_with_it(
     p1, p2 = cell_pose(served, "r1"), cell_pose(served, "r2")
     none = await cli(served, "jog", "--linked", "--by", "0", "10", "0", "--json")
     assert none.returncode == 2 and "no run has carried" in json.loads(none.stdout)["error"]
-    out = await cli(served, "jog", "--linked", "--by", "0", "10", "0", "--object", DEMO,
-                    "--speed", "20", "--json")  # fmt: skip
+    out = await cli(
+        served,
+        "jog",
+        "--linked",
+        "--by",
+        "0",
+        "10",
+        "0",
+        "--object",
+        DEMO,
+        "--speed",
+        "20",
+        "--json",
+    )
     assert out.returncode == 0, out.stdout + out.stderr
     assert json.loads(out.stdout.splitlines()[-1])["event"] == "done"
     q1, q2 = cell_pose(served, "r1"), cell_pose(served, "r2")

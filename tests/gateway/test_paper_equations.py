@@ -62,8 +62,9 @@ def facing(alpha: float, grasp: tuple[float, float], reach: float = 400.0) -> co
     return cell(alpha, grasp[0] - reach * math.cos(a), grasp[1] - reach * math.sin(a))
 
 
-def request(c: config.CellConfig, g1: tuple[float, float], g2: tuple[float, float],
-            moves: tuple[Move, ...]) -> CarryRequest:  # fmt: skip
+def request(
+    c: config.CellConfig, g1: tuple[float, float], g2: tuple[float, float], moves: tuple[Move, ...]
+) -> CarryRequest:
     """Grasps given in the cell frame (yaw 0), converted to each robot's own frame."""
     poses = []
     for name, (x, y) in (("r1", g1), ("r2", g2)):

@@ -50,11 +50,13 @@ def test_a_run_id_is_a_positive_integer_sqlite_can_hold(bad: Any) -> None:
 
 @given(value=JSON)
 def test_every_reader_either_accepts_or_refuses_as_bad_request(value: Any) -> None:
-    for read in (lambda: params.robots({"robots": value}, CELL),
-                 lambda: params.number({"k": value}, "k"),
-                 lambda: params.positive({"k": value}, "k"),
-                 lambda: params.vector({"k": value}, "k", 4),
-                 lambda: params.identifier({"k": value}, "k")):  # fmt: skip
+    for read in (
+        lambda: params.robots({"robots": value}, CELL),
+        lambda: params.number({"k": value}, "k"),
+        lambda: params.positive({"k": value}, "k"),
+        lambda: params.vector({"k": value}, "k", 4),
+        lambda: params.identifier({"k": value}, "k"),
+    ):
         code = None
         try:
             read()

@@ -65,15 +65,27 @@ def test_a_rotation_keeps_the_grasp_length_at_every_point_and_mid_segment() -> N
 
 def test_coarse_rotations_are_cut_finely_enough_for_the_chord_error() -> None:
     tol = 0.05
-    result = plan(CELL, with_moves(Move("rotate", angle=20.0, about=About("fraction", 0.5)),
-                                   max_segment_deg=20.0, max_segment_mm=1000.0))  # fmt: skip
+    result = plan(
+        CELL,
+        with_moves(
+            Move("rotate", angle=20.0, about=About("fraction", 0.5)),
+            max_segment_deg=20.0,
+            max_segment_mm=1000.0,
+        ),
+    )
     delta = 2 * math.degrees(math.acos(1 - tol / REQ.grasp_length))
     assert result.segments == math.ceil(20.0 / delta)
     assert result.linkage_error_mm <= tol
     # and the chord error is the formula's: L (1 - cos(delta / 2)) at mid-segment
-    one = plan(CELL, with_moves(Move("rotate", angle=6.0, about=About("fraction", 0.5)),
-                                max_segment_deg=20.0, max_segment_mm=1000.0,
-                                linkage_tolerance_mm=1.0))  # fmt: skip
+    one = plan(
+        CELL,
+        with_moves(
+            Move("rotate", angle=6.0, about=About("fraction", 0.5)),
+            max_segment_deg=20.0,
+            max_segment_mm=1000.0,
+            linkage_tolerance_mm=1.0,
+        ),
+    )
     assert one.segments == 1
     assert one.linkage_error_mm == pytest.approx(
         REQ.grasp_length * (1 - math.cos(math.radians(3.0)))
@@ -101,8 +113,10 @@ def test_the_robot_that_needs_longest_sets_every_segments_duration() -> None:
 def test_a_segment_whose_yaw_rate_is_slowest_takes_the_time_the_yaw_rate_sets() -> None:
     """A turn about r1's grasp with a low yaw-rate cap: every segment's time is r1's turn at
     that rate (a triangle, up to the 1 ms grid), longer than r2's swing at the speed cap."""
-    result = plan(CELL, with_moves(Move("rotate", angle=15.0, about=About("grasp", robot="r1")),
-                                   angular_degps=5.0))  # fmt: skip
+    result = plan(
+        CELL,
+        with_moves(Move("rotate", angle=15.0, about=About("grasp", robot="r1")), angular_degps=5.0),
+    )
     r1, r2 = result.robots
     k = CELL.robot("r1").kinematics
     yaw = triangle_time(np.abs(np.diff(r1.points[:, 3])), 5.0, k.angular_accel)
@@ -113,8 +127,13 @@ def test_a_segment_whose_yaw_rate_is_slowest_takes_the_time_the_yaw_rate_sets() 
 
 
 def test_joint_speeds_stay_under_their_limits_with_the_peak_margin() -> None:
-    result = plan(CELL, with_moves(Move("compose", by=(0.0, 60.0, 0.0), angle=30.0,
-                                        about=About("fraction", 0.5)), speed_mmps=2000.0))  # fmt: skip
+    result = plan(
+        CELL,
+        with_moves(
+            Move("compose", by=(0.0, 60.0, 0.0), angle=30.0, about=About("fraction", 0.5)),
+            speed_mmps=2000.0,
+        ),
+    )
     for rp in result.robots:
         model = ScaraModel.from_config(CELL.robot(rp.robot).kinematics)
         rate = np.abs(np.diff(rp.joints, axis=0)) / result.durations[:, None]
@@ -123,15 +142,29 @@ def test_joint_speeds_stay_under_their_limits_with_the_peak_margin() -> None:
 
 def test_three_robots_hold_one_object_rigidly() -> None:
     text = (Path(config.__file__).parent / "examples" / "sim-cell.toml").read_text()
-    three = config.loads(text + '\n[[robot]]\nname = "r3"\nhost = "127.0.0.1"\nport = 47103\n'
-                         'arm = "lefty"\nbase = { x = 450.0, y = 700.0, alpha = -90.0 }\n'
-                         'io = { go = [4, 5], done = 2 }\n')  # fmt: skip
+    three = config.loads(
+        text + '\n[[robot]]\nname = "r3"\nhost = "127.0.0.1"\nport = 47103\n'
+        'arm = "lefty"\nbase = { x = 450.0, y = 700.0, alpha = -90.0 }\n'
+        "io = { go = [4, 5], done = 2 }\n"
+    )
     from gateway.geometry.frames import to_robot
 
     g3 = to_robot(three.robot("r3").base, np.array([475.0, 300.0, 300.0, 0.0]))
     req = replace(REQ, grasps=(*REQ.grasps, replace(REQ.grasps[0], robot="r3", pose=tuple(g3))))
-    result = plan(three, replace(req, moves=(Move("compose", by=(0.0, 30.0, 5.0), angle=10.0,
-                                                  about=About("object", point=(75.0, 50.0))),)))  # fmt: skip
+    result = plan(
+        three,
+        replace(
+            req,
+            moves=(
+                Move(
+                    "compose",
+                    by=(0.0, 30.0, 5.0),
+                    angle=10.0,
+                    about=About("object", point=(75.0, 50.0)),
+                ),
+            ),
+        ),
+    )
     pts = [to_cell(three.robot(r.robot).base, r.points)[:, :2] for r in result.robots]
     for i, j in ((0, 1), (0, 2), (1, 2)):
         d = np.linalg.norm(pts[i] - pts[j], axis=1)
@@ -145,29 +178,86 @@ def test_three_robots_hold_one_object_rigidly() -> None:
 @pytest.mark.parametrize(
     ("request_", "match"),
     [
-        (with_moves(Move("translate", by=(300.0, 0.0, 0.0))), r"move 1, point \d+, robot r\d: .*outside the reach"),
-        (with_moves(Move("translate", by=(0.0, 0.0, 200.0))), r"move 1, point \d+, robot r1: .*joint 3 would be"),
-        (replace(with_moves(Move("rotate", angle=100.0, about=About("grasp", robot="r1"))),
-                 grasps=(replace(REQ.grasps[0], q4=300.0), REQ.grasps[1])),
-         r"move 1, point \d+, robot r1: .*joint 4 would be 36\d\.\d+, outside -360..360"),
-        (replace(REQ, grasp_length=160.0), r"grasps are 150.000 mm apart, the object's grasp length is 160 mm"),
+        (
+            with_moves(Move("translate", by=(300.0, 0.0, 0.0))),
+            r"move 1, point \d+, robot r\d: .*outside the reach",
+        ),
+        (
+            with_moves(Move("translate", by=(0.0, 0.0, 200.0))),
+            r"move 1, point \d+, robot r1: .*joint 3 would be",
+        ),
+        (
+            replace(
+                with_moves(Move("rotate", angle=100.0, about=About("grasp", robot="r1"))),
+                grasps=(replace(REQ.grasps[0], q4=300.0), REQ.grasps[1]),
+            ),
+            r"move 1, point \d+, robot r1: .*joint 4 would be 36\d\.\d+, outside -360..360",
+        ),
+        (
+            replace(REQ, grasp_length=160.0),
+            r"grasps are 150.000 mm apart, the object's grasp length is 160 mm",
+        ),
         (replace(REQ, grasp_length=0.0), r"grasp length must be positive"),
-        (replace(REQ, grasps=(REQ.grasps[0], replace(REQ.grasps[1], robot="r2", pose=(REQ.grasps[0].pose[0] - 900.0 + 0.0, 0.0, 0.0, 0.0)))),
-         r"grasps are .* apart|outside"),
-        (with_moves(Move("translate", by=(math.nan, 0.0, 0.0))), r"move 1: the move's numbers is not a finite number"),
-        (with_moves(Move("rotate", angle=math.inf, about=About("fraction", 0.5))), r"move 1: the move's numbers is not a finite number"),
-        (with_moves(Move("rotate", angle=10.0, about=None)), r"move 1: a rotate needs a rotation point"),
-        (with_moves(Move("rotate", angle=10.0, about=About("grasp", robot="r9"))), r"move 1: rotation point: no grasp of robot 'r9'"),
-        (with_moves(Move("rotate", angle=10.0, about=About("fraction", math.nan))), r"move 1: the rotation point is not a finite number"),
+        (
+            replace(
+                REQ,
+                grasps=(
+                    REQ.grasps[0],
+                    replace(
+                        REQ.grasps[1],
+                        robot="r2",
+                        pose=(REQ.grasps[0].pose[0] - 900.0 + 0.0, 0.0, 0.0, 0.0),
+                    ),
+                ),
+            ),
+            r"grasps are .* apart|outside",
+        ),
+        (
+            with_moves(Move("translate", by=(math.nan, 0.0, 0.0))),
+            r"move 1: the move's numbers is not a finite number",
+        ),
+        (
+            with_moves(Move("rotate", angle=math.inf, about=About("fraction", 0.5))),
+            r"move 1: the move's numbers is not a finite number",
+        ),
+        (
+            with_moves(Move("rotate", angle=10.0, about=None)),
+            r"move 1: a rotate needs a rotation point",
+        ),
+        (
+            with_moves(Move("rotate", angle=10.0, about=About("grasp", robot="r9"))),
+            r"move 1: rotation point: no grasp of robot 'r9'",
+        ),
+        (
+            with_moves(Move("rotate", angle=10.0, about=About("fraction", math.nan))),
+            r"move 1: the rotation point is not a finite number",
+        ),
         (with_moves(), r"the move list is empty"),
         (with_moves(Move("translate")), r"move 1: the move does nothing"),
         (replace(REQ, grasps=REQ.grasps[:1]), r"needs at least two grasps"),
-        (with_moves(Move("translate", by=(1.0, 0, 0)), max_segment_mm=0.0), r"setting max_segment_mm must be a positive number"),
+        (
+            with_moves(Move("translate", by=(1.0, 0, 0)), max_segment_mm=0.0),
+            r"setting max_segment_mm must be a positive number",
+        ),
     ],
-    ids=["unreachable", "z-limit", "joint4-limit", "grasp-length", "zero-length", "misplaced-grasp",
-         "nan", "inf", "no-pivot", "undefined-pivot", "nan-pivot", "empty", "no-op", "one-grasp",
-         "bad-setting"],
-)  # fmt: skip
+    ids=[
+        "unreachable",
+        "z-limit",
+        "joint4-limit",
+        "grasp-length",
+        "zero-length",
+        "misplaced-grasp",
+        "nan",
+        "inf",
+        "no-pivot",
+        "undefined-pivot",
+        "nan-pivot",
+        "empty",
+        "no-op",
+        "one-grasp",
+        "bad-setting",
+    ],
+)
 def test_bad_input_is_refused_with_the_move_and_point_named(
     request_: CarryRequest, match: str
 ) -> None:
@@ -196,9 +286,12 @@ def test_a_straight_segment_that_leaves_the_workspace_between_its_ends_is_found(
 
     g1 = to_robot(CELL.robot("r1").base, np.array([200.0, 60.0, 300.0, 0.0]))
     g2 = to_robot(CELL.robot("r2").base, np.array([350.0, 60.0, 300.0, 0.0]))
-    req = replace(REQ, grasps=(Grasp("r1", tuple(g1)), Grasp("r2", tuple(g2))),
-                  moves=(Move("translate", by=(-400.0, -120.0, 0.0)),),
-                  settings=replace(REQ.settings, max_segment_mm=1000.0, samples_per_segment=64))  # fmt: skip
+    req = replace(
+        REQ,
+        grasps=(Grasp("r1", tuple(g1)), Grasp("r2", tuple(g2))),
+        moves=(Move("translate", by=(-400.0, -120.0, 0.0)),),
+        settings=replace(REQ.settings, max_segment_mm=1000.0, samples_per_segment=64),
+    )
     with pytest.raises(
         PlanError, match=r"robot r1: segment 1, inside the straight line: .*joint 2"
     ):
@@ -215,16 +308,33 @@ def test_a_path_through_the_stretched_arm_is_refused_as_a_possible_flip() -> Non
 @pytest.mark.parametrize(
     ("edit", "expected"),
     [
-        (("by = [0.0, 60.0, 0.0]", "by = [nan, 60.0, 0.0]"), "move[1].by[0]: must be finite, got nan"),
+        (
+            ("by = [0.0, 60.0, 0.0]", "by = [nan, 60.0, 0.0]"),
+            "move[1].by[0]: must be finite, got nan",
+        ),
         (("angle = 20.0", "angle = inf"), "move[2].angle: must be finite, got inf"),
-        (('about = { fraction = 0.5 }\n\n[[move]]\ntype = "compose"', '\n[[move]]\ntype = "compose"'), "move[2].about: a rotate needs a rotation point"),
-        (("about = { fraction = 0.5 }", "about = { fraction = 0.5, grasp = \"r1\" }"), "move[2].about: needs exactly one of"),
-        (('type = "translate"                     # lift, then slide along +y', 'type = "spin"'),
-         "move[0].type: must be one of"),
+        (
+            (
+                'about = { fraction = 0.5 }\n\n[[move]]\ntype = "compose"',
+                '\n[[move]]\ntype = "compose"',
+            ),
+            "move[2].about: a rotate needs a rotation point",
+        ),
+        (
+            ("about = { fraction = 0.5 }", 'about = { fraction = 0.5, grasp = "r1" }'),
+            "move[2].about: needs exactly one of",
+        ),
+        (
+            ('type = "translate"                     # lift, then slide along +y', 'type = "spin"'),
+            "move[0].type: must be one of",
+        ),
         (("grasp_length = 150.0", "grasp_length = 0"), None),
-        (("pose = [400.0, 150.0, 300.0, 0.0]", "pose = [400.0, 150.0]"), "grasp[0].pose: must be a list of 4"),
+        (
+            ("pose = [400.0, 150.0, 300.0, 0.0]", "pose = [400.0, 150.0]"),
+            "grasp[0].pose: must be a list of 4",
+        ),
     ],
-)  # fmt: skip
+)
 def test_move_file_problems_name_their_key(edit: tuple[str, str], expected: str | None) -> None:
     text = EXAMPLE.read_text().replace(edit[0], edit[1], 1)
     if expected is None:  # valid TOML and types: the planner refuses it
@@ -245,18 +355,29 @@ def test_an_empty_move_list_in_a_file_is_refused() -> None:
 @pytest.mark.parametrize(
     ("request_", "pattern"),
     [
-        (with_moves(Move("translate", by=(0.0, 20.0, 0.0)), max_segment_mm=1e-9),
-         r"move 1: it would be cut into 2e\+10 segments \(plan\.max_segment_mm over 20 mm"),
-        (with_moves(Move("rotate", angle=1e9, about=About("fraction", 0.5))),
-         r"move 1: it would be cut into .* segments \(plan\.max_segment_deg"),
-        (with_moves(Move("translate", by=(1e300, 0.0, 0.0))),
-         r"move 1: it would be cut into 2e\+299 segments"),
-        (with_moves(Move("translate", by=(0.0, 20.0, 0.0)), max_segment_mm=0.0001,
-                    samples_per_segment=1000),
-         r"200,000 segments of 1000 samples, about 59\.7 GiB to plan"),
+        (
+            with_moves(Move("translate", by=(0.0, 20.0, 0.0)), max_segment_mm=1e-9),
+            r"move 1: it would be cut into 2e\+10 segments \(plan\.max_segment_mm over 20 mm",
+        ),
+        (
+            with_moves(Move("rotate", angle=1e9, about=About("fraction", 0.5))),
+            r"move 1: it would be cut into .* segments \(plan\.max_segment_deg",
+        ),
+        (
+            with_moves(Move("translate", by=(1e300, 0.0, 0.0))),
+            r"move 1: it would be cut into 2e\+299 segments",
+        ),
+        (
+            with_moves(
+                Move("translate", by=(0.0, 20.0, 0.0)),
+                max_segment_mm=0.0001,
+                samples_per_segment=1000,
+            ),
+            r"200,000 segments of 1000 samples, about 59\.7 GiB to plan",
+        ),
     ],
     ids=["tiny-segments", "a-billion-degrees", "1e300-mm", "samples"],
-)  # fmt: skip
+)
 def test_a_plan_too_big_to_make_is_refused_before_anything_is_allocated(
     request_: CarryRequest, pattern: str
 ) -> None:

@@ -42,9 +42,9 @@ def refused(req: CarryRequest) -> PlanError:
 
 
 @pytest.mark.parametrize(
-    "name", ["max_segment_mm", "max_segment_deg", "linkage_tolerance_mm", "speed_mmps",
-             "angular_degps"],
-)  # fmt: skip
+    "name",
+    ["max_segment_mm", "max_segment_deg", "linkage_tolerance_mm", "speed_mmps", "angular_degps"],
+)
 @pytest.mark.parametrize("bad", [0.0, -1.0, math.nan, math.inf])
 def test_each_setting_must_be_a_positive_number(name: str, bad: float) -> None:
     err = refused(with_moves(UP, **{name: bad}))
@@ -55,8 +55,9 @@ def test_each_setting_must_be_a_positive_number(name: str, bad: float) -> None:
 def test_samples_per_segment_must_be_at_least_one() -> None:
     err = refused(replace(REQ, moves=(UP,), settings=replace(REQ.settings, samples_per_segment=0)))
     assert str(err) == "setting samples_per_segment must be at least 1"
-    one = plan(CELL, replace(REQ, moves=(UP,), settings=replace(REQ.settings,
-                                                                samples_per_segment=1)))  # fmt: skip
+    one = plan(
+        CELL, replace(REQ, moves=(UP,), settings=replace(REQ.settings, samples_per_segment=1))
+    )
     assert one.segments == 2
 
 
@@ -99,8 +100,9 @@ def test_a_translation_with_an_angle_is_refused() -> None:
 
 
 def test_a_rotation_with_a_translation_is_refused() -> None:
-    err = refused(with_moves(Move("rotate", by=(0.0, 0.0, 1.0), angle=5.0,
-                                  about=About("fraction", 0.5))))  # fmt: skip
+    err = refused(
+        with_moves(Move("rotate", by=(0.0, 0.0, 1.0), angle=5.0, about=About("fraction", 0.5)))
+    )
     assert str(err) == "move 1: a rotation has no translation (use compose)"
 
 
@@ -113,8 +115,9 @@ def test_a_compose_needs_its_rotation_point() -> None:
 def test_a_rotation_point_that_is_not_finite_is_refused(k: int) -> None:
     point = [10.0, 10.0]
     point[k] = math.inf
-    err = refused(with_moves(Move("rotate", angle=5.0,
-                                  about=About("object", point=(point[0], point[1])))))  # fmt: skip
+    err = refused(
+        with_moves(Move("rotate", angle=5.0, about=About("object", point=(point[0], point[1]))))
+    )
     assert (
         str(err)
         == f"move 1: the rotation point is not a finite number: [0.0, {point[0]}, {point[1]}]"
@@ -130,14 +133,16 @@ def test_a_move_that_does_nothing_is_refused_but_a_lift_alone_is_a_move() -> Non
 
 
 def test_grasps_that_coincide_are_refused() -> None:
-    g2 = to_robot(CELL.robot("r2").base, to_cell(CELL.robot("r1").base,
-                                                  np.array(REQ.grasps[0].pose)))  # fmt: skip
+    g2 = to_robot(
+        CELL.robot("r2").base, to_cell(CELL.robot("r1").base, np.array(REQ.grasps[0].pose))
+    )
     err = refused(replace(REQ, grasps=(REQ.grasps[0], Grasp("r2", tuple(g2)))))
     assert str(err) == "object 'bar': grasps 1 and 2 coincide: a zero-length object"
 
 
-@pytest.mark.parametrize(("length", "ok"), [(150.049, True), (149.951, True), (150.051, False),
-                                            (149.949, False)])  # fmt: skip
+@pytest.mark.parametrize(
+    ("length", "ok"), [(150.049, True), (149.951, True), (150.051, False), (149.949, False)]
+)
 def test_the_grasps_must_be_the_grasp_length_apart_within_the_tolerance(
     length: float, ok: bool
 ) -> None:
@@ -184,8 +189,10 @@ def test_each_kind_of_rotation_point_stays_put(about: About, pivot: tuple[float,
 
 
 def test_a_compose_moves_its_pivot_straight_while_turning() -> None:
-    result = plan(CELL, with_moves(Move("compose", by=(0.0, 40.0, 0.0), angle=-10.0,
-                                        about=About("fraction", 0.5))))  # fmt: skip
+    result = plan(
+        CELL,
+        with_moves(Move("compose", by=(0.0, 40.0, 0.0), angle=-10.0, about=About("fraction", 0.5))),
+    )
     track = pivot_cell_track(result)
     mid = (track[0] + track[1]) / 2
     assert mid[-1] == pytest.approx((475.0, 190.0), abs=1e-9)
@@ -209,8 +216,9 @@ def test_moves_after_a_turn_start_from_where_the_last_one_ended() -> None:
 # --------------------------------------------------------------------------- joints
 
 
-@pytest.mark.parametrize(("dz", "ok"), [(86.999, True), (87.01, False), (-122.999, True),
-                                        (-123.01, False)])  # fmt: skip
+@pytest.mark.parametrize(
+    ("dz", "ok"), [(86.999, True), (87.01, False), (-122.999, True), (-123.01, False)]
+)
 def test_the_joint_limits_are_exact(dz: float, ok: bool) -> None:
     """Both grasps at z 300: q3 = z_top - z = 87 mm; joint 3 runs 0..210 mm."""
     req = with_moves(Move("translate", by=(0.0, 0.0, dz)))
@@ -256,8 +264,11 @@ def test_a_point_out_of_reach_names_the_point_and_the_reach() -> None:
     req = with_moves(radial(200.0), max_segment_mm=1000.0)
     err = refused(replace(req, settings=replace(req.settings, samples_per_segment=1)))
     assert (err.move, err.point, err.robot) == (1, 1, "r1")  # the end point
-    assert re.fullmatch(r"\([-\d.]+, [-\d.]+, 300\.000, 0\.000\) is outside the reach of the "
-                        r"arm \(50 to 600 mm\)", err.reason), err.reason  # fmt: skip
+    assert re.fullmatch(
+        r"\([-\d.]+, [-\d.]+, 300\.000, 0\.000\) is outside the reach of the "
+        r"arm \(50 to 600 mm\)",
+        err.reason,
+    ), err.reason
 
 
 def test_a_bad_sample_inside_a_segment_names_the_segment() -> None:
@@ -269,8 +280,10 @@ def test_a_bad_sample_inside_a_segment_names_the_segment() -> None:
 
 def test_joint_4_stays_on_the_turn_of_the_grasp() -> None:
     q4 = 300.0  # the start's joint 4 one turn up: kept, not re-chosen
-    req = replace(with_moves(Move("rotate", angle=10.0, about=About("fraction", 0.5))),
-                  grasps=(replace(REQ.grasps[0], q4=q4), REQ.grasps[1]))  # fmt: skip
+    req = replace(
+        with_moves(Move("rotate", angle=10.0, about=About("fraction", 0.5))),
+        grasps=(replace(REQ.grasps[0], q4=q4), REQ.grasps[1]),
+    )
     result = plan(CELL, req)
     j4 = result.robots[0].joints[:, 3]
     assert j4[0] > 180.0  # the turn nearest 300
@@ -287,13 +300,24 @@ def test_joint_speed_binds_and_is_kept_with_the_profile_peak() -> None:
     segment's duration is then set by its fastest joint, whose average rate times the
     triangle's peak factor (2, and 10 % for the controller's finer sampling: 2.2) stays
     under that joint's limit, and reaches it."""
-    req = with_moves(Move("rotate", angle=40.0, about=About("grasp", robot="r1")),
-                     speed_mmps=1e6, angular_degps=1e6)  # fmt: skip
+    req = with_moves(
+        Move("rotate", angle=40.0, about=About("grasp", robot="r1")),
+        speed_mmps=1e6,
+        angular_degps=1e6,
+    )
     # and accelerations far above too (else they pace a rest-to-rest segment first)
-    quick = replace(CELL, robots=tuple(
-        replace(r, kinematics=replace(r.kinematics, linear_accel=1e9, angular_accel=1e9,
-                                      angular_speed=1e6))
-        for r in CELL.robots))  # fmt: skip
+    quick = replace(
+        CELL,
+        robots=tuple(
+            replace(
+                r,
+                kinematics=replace(
+                    r.kinematics, linear_accel=1e9, angular_accel=1e9, angular_speed=1e6
+                ),
+            )
+            for r in CELL.robots
+        ),
+    )
     result = plan(quick, req)
     worst = 0.0
     for rp in result.robots:
@@ -307,8 +331,14 @@ def test_joint_speed_binds_and_is_kept_with_the_profile_peak() -> None:
 
 def test_durations_are_on_the_millisecond_grid_and_never_zero() -> None:
     # a turn about r1's own grasp in place: r1 only turns its tool, 1 ms steps at least
-    result = plan(CELL, with_moves(Move("rotate", angle=1e-9, about=About("grasp", robot="r1")),
-                                   angular_degps=1e6, speed_mmps=1e6))  # fmt: skip
+    result = plan(
+        CELL,
+        with_moves(
+            Move("rotate", angle=1e-9, about=About("grasp", robot="r1")),
+            angular_degps=1e6,
+            speed_mmps=1e6,
+        ),
+    )
     assert result.durations.min() == pytest.approx(0.001)
     assert (np.abs(result.durations * 1000 - np.round(result.durations * 1000)) < 1e-9).all()
     lin = plan(CELL, with_moves(Move("translate", by=(0.0, 10.0, 0.0)), speed_mmps=3.0))
@@ -343,19 +373,31 @@ def test_the_plan_reports_its_margins_speeds_and_budget() -> None:
     # a translation along the normal of the object, in step: no strain to speak of at
     # the cell's 2 ms of skew, so the requested speed is kept
     assert (summary["assumed_skew_ms"], summary["speed_mmps"], summary["speed_capped"]) == (
-        2.0, 100.0, False)  # fmt: skip
+        2.0,
+        100.0,
+        False,
+    )
     assert summary["expected_strain_mm"] <= 0.05
     margin, robot, joint = result.limit_margin
-    assert summary["closest_joint_limit"] == {"robot": robot, "joint": joint,
-                                              "margin": round(margin, 3)}  # fmt: skip
+    assert summary["closest_joint_limit"] == {
+        "robot": robot,
+        "joint": joint,
+        "margin": round(margin, 3),
+    }
     assert summary["singularity_margin_deg"] == round(result.singularity_margin_deg, 3)
     assert result.move_of_segment.tolist() == [1, 1, 1, 1]
 
 
 def test_a_plan_without_motion_has_no_speed_and_no_budget_limit() -> None:
-    still = Plan(robots=(), durations=np.zeros(0), move_of_segment=np.zeros(0, dtype=np.int64),
-                 segments_per_move=(), linkage_error_mm=0.0, limit_margin=(1.0, "r1", 1),
-                 singularity_margin_deg=10.0)  # fmt: skip
+    still = Plan(
+        robots=(),
+        durations=np.zeros(0),
+        move_of_segment=np.zeros(0, dtype=np.int64),
+        segments_per_move=(),
+        linkage_error_mm=0.0,
+        limit_margin=(1.0, "r1", 1),
+        singularity_margin_deg=10.0,
+    )
     assert still.max_grasp_speed == 0.0 and still.skew_budget_s == math.inf
 
 
@@ -374,12 +416,16 @@ def test_the_final_linkage_check_catches_a_rotation_cut_too_coarsely(
         return [(c, c0, max(1, n // 4)) for c, c0, n in real(*args, **kw)]
 
     monkeypatch.setattr(planner, "_cuts", coarse)
-    req = with_moves(UP, Move("rotate", angle=20.0, about=About("fraction", 0.5)),
-                     max_segment_deg=20.0)  # fmt: skip
+    req = with_moves(
+        UP, Move("rotate", angle=20.0, about=About("fraction", 0.5)), max_segment_deg=20.0
+    )
     err = refused(req)
     assert err.move == 2
-    m = re.match(r"the grasps of r1 and r2 are (\d+\.\d{4}) mm off the object's length "
-                 r"mid-segment \(tolerance 0\.05\)$", err.reason)  # fmt: skip
+    m = re.match(
+        r"the grasps of r1 and r2 are (\d+\.\d{4}) mm off the object's length "
+        r"mid-segment \(tolerance 0\.05\)$",
+        err.reason,
+    )
     assert m is not None, err.reason
     n = real(req, *_frame(req))[1][2] // 4
     chord = 150.0 * (1 - math.cos(math.radians(20.0 / n / 2)))
@@ -395,9 +441,15 @@ def _frame(req: CarryRequest) -> tuple[np.ndarray, float, np.ndarray, float]:
 
 def test_the_default_settings_are_the_documented_ones() -> None:
     s = PlanSettings()
-    assert (s.max_segment_mm, s.max_segment_deg, s.linkage_tolerance_mm, s.speed_mmps,
-            s.angular_degps, s.samples_per_segment, s.singularity_margin_deg) == (
-        5.0, 1.0, 0.05, 100.0, 45.0, 8, 2.0)  # fmt: skip
+    assert (
+        s.max_segment_mm,
+        s.max_segment_deg,
+        s.linkage_tolerance_mm,
+        s.speed_mmps,
+        s.angular_degps,
+        s.samples_per_segment,
+        s.singularity_margin_deg,
+    ) == (5.0, 1.0, 0.05, 100.0, 45.0, 8, 2.0)
 
 
 # --------------------------------------------------------------------------- a general object
@@ -454,9 +506,16 @@ def test_headings_add_up_over_moves() -> None:
     turn = Move("rotate", angle=10.0, about=About("cell", point=(470.0, 180.0)))
     result = plan(CELL, replace(req, moves=(turn, turn, turn)))
     assert cell_end(result) == pytest.approx(rigid(start, p, 30.0, np.zeros(3)), abs=1e-6)
-    both = plan(CELL, replace(req, moves=(
-        Move("rotate", angle=10.0, about=About("grasp", robot="r2")),
-        Move("rotate", angle=10.0, about=About("cell", point=(470.0, 180.0))))))  # fmt: skip
+    both = plan(
+        CELL,
+        replace(
+            req,
+            moves=(
+                Move("rotate", angle=10.0, about=About("grasp", robot="r2")),
+                Move("rotate", angle=10.0, about=About("cell", point=(470.0, 180.0))),
+            ),
+        ),
+    )
     after_first = rigid(start, start[1, :2], 10.0, np.zeros(3))
     assert cell_end(both) == pytest.approx(rigid(after_first, p, 10.0, np.zeros(3)), abs=1e-6)
 
@@ -476,11 +535,16 @@ def test_a_tiny_object_is_an_object() -> None:
     rigid body; a rotation is cut by max_segment_deg, the chord never binds (capped at 180)."""
     g1_cell = np.array([400.0, 150.0, 300.0, 0.0])
     g2_cell = np.array([400.5, 150.0, 300.0, 0.0])
-    req = replace(REQ, grasp_length=0.5, grasps=(
-        Grasp("r1", tuple(to_robot(CELL.robot("r1").base, g1_cell))),
-        Grasp("r2", tuple(to_robot(CELL.robot("r2").base, g2_cell)))),
+    req = replace(
+        REQ,
+        grasp_length=0.5,
+        grasps=(
+            Grasp("r1", tuple(to_robot(CELL.robot("r1").base, g1_cell))),
+            Grasp("r2", tuple(to_robot(CELL.robot("r2").base, g2_cell))),
+        ),
         moves=(Move("rotate", angle=300.0, about=About("fraction", 0.5)),),
-        settings=replace(REQ.settings, max_segment_deg=360.0, linkage_tolerance_mm=1.0))  # fmt: skip
+        settings=replace(REQ.settings, max_segment_deg=360.0, linkage_tolerance_mm=1.0),
+    )
     # a turn of 150 deg in one segment would make the controller's yaw profile no triangle
     with pytest.raises(PlanError, match=r"segment 1 turns the tool 150\.000 deg: at most 34\.560"):
         plan(CELL, req)
@@ -489,8 +553,14 @@ def test_a_tiny_object_is_an_object() -> None:
 
 
 def test_a_rotation_is_cut_by_the_arc_its_farthest_grasp_travels() -> None:
-    result = plan(CELL, with_moves(Move("rotate", angle=20.0, about=About("grasp", robot="r1")),
-                                   max_segment_deg=90.0, linkage_tolerance_mm=5.0))  # fmt: skip
+    result = plan(
+        CELL,
+        with_moves(
+            Move("rotate", angle=20.0, about=About("grasp", robot="r1")),
+            max_segment_deg=90.0,
+            linkage_tolerance_mm=5.0,
+        ),
+    )
     arc = math.radians(20.0) * 150.0  # r2's grasp, 150 mm from the pivot
     assert result.segments == math.ceil(arc / 5.0)
 
@@ -501,8 +571,11 @@ def test_a_vanishingly_short_move_is_one_segment() -> None:
 
 
 def test_too_many_segments_by_angle_alone_names_the_angle() -> None:
-    err = refused(with_moves(Move("rotate", angle=2e6, about=About("grasp", robot="r1")),
-                             max_segment_mm=100.0))  # fmt: skip
+    err = refused(
+        with_moves(
+            Move("rotate", angle=2e6, about=About("grasp", robot="r1")), max_segment_mm=100.0
+        )
+    )
     assert str(err).startswith(
         "move 1: it would be cut into 2e+06 segments (plan.max_segment_deg (or the linkage "
         "tolerance) over 5.23599e+06 mm and 2e+06 deg), more than a plan may have (1,000,000)"
@@ -537,8 +610,13 @@ def test_a_plan_too_big_in_memory_names_its_size() -> None:
 
 
 def test_the_segment_too_long_for_a_point_line_is_named() -> None:
-    err = refused(with_moves(Move("translate", by=(0.0, 0.1, 0.0)),
-                             Move("translate", by=(0.0, 5.0, 0.0)), speed_mmps=0.001))  # fmt: skip
+    err = refused(
+        with_moves(
+            Move("translate", by=(0.0, 0.1, 0.0)),
+            Move("translate", by=(0.0, 5.0, 0.0)),
+            speed_mmps=0.001,
+        )
+    )
     assert str(err) == (
         "move 2: segment 2 would last 10000 s, longer than a point line can carry (3600 s): "
         "raise plan.speed_mmps or plan.angular_degps, or cut finer"
@@ -546,8 +624,9 @@ def test_the_segment_too_long_for_a_point_line_is_named() -> None:
 
 
 def test_the_summary_rounds_each_figure_to_its_own_places() -> None:
-    result = plan(CELL, with_moves(Move("rotate", angle=7.0, about=About("fraction", 0.3)),
-                                   speed_mmps=3.0))  # fmt: skip
+    result = plan(
+        CELL, with_moves(Move("rotate", angle=7.0, about=About("fraction", 0.3)), speed_mmps=3.0)
+    )
     s = result.summary()
     assert s["linkage_error_mm_max"] == round(result.linkage_error_mm, 6)
     assert s["max_grasp_speed_mmps"] == round(result.max_grasp_speed, 3)
@@ -576,8 +655,9 @@ def test_a_bad_end_point_is_named_as_a_point_and_its_pose_exactly() -> None:
     x, y, z, _ = REQ.grasps[0].pose
     r = math.hypot(x, y)
     want = f"({x + 200 * x / r:.3f}, {y + 200 * y / r:.3f}, {z + 10:.3f}, 0.000)"
-    assert str(err) == (f"move 2, point 2, robot r1: {want} is outside the reach of the arm "
-                        "(50 to 600 mm)")  # fmt: skip
+    assert str(err) == (
+        f"move 2, point 2, robot r1: {want} is outside the reach of the arm (50 to 600 mm)"
+    )
 
 
 def test_the_final_check_at_the_points_names_the_point_and_its_move(
@@ -601,21 +681,29 @@ def test_the_final_check_at_the_points_names_the_point_and_its_move(
     req = with_moves(UP, Move("translate", by=(0.0, 10.0, 0.0)))
     err = refused(req)
     assert err.move == 2 and err.point == 4  # the last point of the plan
-    assert re.fullmatch(r"the grasps of r1 and r2 are 1\.0\d{3} mm off the object's length "
-                        r"\(tolerance 0\.05\)", err.reason), err.reason  # fmt: skip
+    assert re.fullmatch(
+        r"the grasps of r1 and r2 are 1\.0\d{3} mm off the object's length "
+        r"\(tolerance 0\.05\)",
+        err.reason,
+    ), err.reason
 
 
 def test_the_final_check_names_the_pair_that_is_off_among_three(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     text = (Path(config.__file__).parent / "examples" / "sim-cell.toml").read_text()
-    three = config.loads(text + '\n[[robot]]\nname = "r3"\nhost = "127.0.0.1"\nport = 47103\n'
-                         'arm = "lefty"\nbase = { x = 450.0, y = 700.0, alpha = -90.0 }\n'
-                         'io = { go = [4, 5], done = 2 }\n')  # fmt: skip
+    three = config.loads(
+        text + '\n[[robot]]\nname = "r3"\nhost = "127.0.0.1"\nport = 47103\n'
+        'arm = "lefty"\nbase = { x = 450.0, y = 700.0, alpha = -90.0 }\n'
+        "io = { go = [4, 5], done = 2 }\n"
+    )
     g3 = to_robot(three.robot("r3").base, np.array([460.0, 300.0, 300.0, 0.0]))
-    req = replace(REQ, grasps=(*REQ.grasps, replace(REQ.grasps[0], robot="r3", pose=tuple(g3))),
-                  moves=(Move("rotate", angle=20.0, about=About("fraction", 0.5)),),
-                  settings=replace(REQ.settings, max_segment_deg=20.0))  # fmt: skip
+    req = replace(
+        REQ,
+        grasps=(*REQ.grasps, replace(REQ.grasps[0], robot="r3", pose=tuple(g3))),
+        moves=(Move("rotate", angle=20.0, about=About("fraction", 0.5)),),
+        settings=replace(REQ.settings, max_segment_deg=20.0),
+    )
     real = planner._cuts
     monkeypatch.setattr(
         planner, "_cuts", lambda *a, **k: [(c, c0, 1) for c, c0, _ in real(*a, **k)]
@@ -633,11 +721,18 @@ def test_grasps_exactly_the_tolerance_off_the_length_are_accepted() -> None:
     numbers, so the difference is exactly the tolerance, which is allowed (> refuses)."""
     g1_cell = np.array([400.0, 150.0, 300.0, 0.0])
     g2_cell = np.array([400.125, 150.0, 300.0, 0.0])
-    grasps = (Grasp("r1", tuple(g1_cell)),  # r1's frame is the cell's
-              Grasp("r2", tuple(to_robot(CELL.robot("r2").base, g2_cell))))  # fmt: skip
+    grasps = (
+        Grasp("r1", tuple(g1_cell)),  # r1's frame is the cell's
+        Grasp("r2", tuple(to_robot(CELL.robot("r2").base, g2_cell))),
+    )
     assert to_cell(CELL.robot("r2").base, np.array(grasps[1].pose))[0] == 400.125
-    req = replace(REQ, grasp_length=0.0625, grasps=grasps, moves=(UP,),
-                  settings=replace(REQ.settings, linkage_tolerance_mm=0.0625))  # fmt: skip
+    req = replace(
+        REQ,
+        grasp_length=0.0625,
+        grasps=grasps,
+        moves=(UP,),
+        settings=replace(REQ.settings, linkage_tolerance_mm=0.0625),
+    )
     plan(CELL, req)
     with pytest.raises(PlanError, match=r"the grasps are 0\.125 mm apart"):
         plan(CELL, replace(req, grasp_length=0.0624))
@@ -649,8 +744,13 @@ def test_an_object_frame_point_of_a_tilted_object_is_where_the_frame_puts_it() -
     req = tilted()
     start = cell_start(req)
     a = math.radians(30.0)
-    pivot = start[0, :2] + np.array([30 * math.cos(a) - 40 * math.sin(a),
-                                     30 * math.sin(a) + 40 * math.cos(a)])  # fmt: skip
-    result = plan(CELL, replace(req, moves=(Move("rotate", angle=12.0,
-                                                 about=About("object", point=(30.0, 40.0))),)))  # fmt: skip
+    pivot = start[0, :2] + np.array(
+        [30 * math.cos(a) - 40 * math.sin(a), 30 * math.sin(a) + 40 * math.cos(a)]
+    )
+    result = plan(
+        CELL,
+        replace(
+            req, moves=(Move("rotate", angle=12.0, about=About("object", point=(30.0, 40.0))),)
+        ),
+    )
     assert cell_end(result) == pytest.approx(rigid(start, pivot, 12.0, np.zeros(3)), abs=1e-6)

@@ -36,14 +36,23 @@ async def test_a_run_is_plotted_from_the_journal(tmp_path: Path) -> None:
     assert all(len(g) == n - 1 for g in data["gap_ms"].values())
     for suffix in (".svg", ".png"):
         out = tmp_path / f"run{suffix}"
-        proc = cellsync("plot", "run", str(result.run_id), "-o", str(out), "--state-dir",
-                        str(tmp_path), "--json")  # fmt: skip
+        proc = cellsync(
+            "plot",
+            "run",
+            str(result.run_id),
+            "-o",
+            str(out),
+            "--state-dir",
+            str(tmp_path),
+            "--json",
+        )
         assert proc.returncode == 0, proc.stderr
         assert json.loads(proc.stdout) == {"ok": True, "run": result.run_id, "plot": str(out)}
         assert out.stat().st_size > 1000
     assert b"strain (mm)" in (tmp_path / "run.svg").read_bytes()
-    shown = json.loads(cellsync("runs", "show", str(result.run_id), "--state-dir",
-                                str(tmp_path), "--json").stdout)  # fmt: skip
+    shown = json.loads(
+        cellsync("runs", "show", str(result.run_id), "--state-dir", str(tmp_path), "--json").stdout
+    )
     for key in ("strain_mm_p50", "strain_mm_p99", "strain_mm_max", "pauses", "pause_ms_max"):
         assert shown["metrics"][key] == result.metrics[key]
 
@@ -60,11 +69,20 @@ def test_plot_run_refuses_a_workspace_run_and_says_what_does_draw_it(tmp_path: P
     from gateway.run.vocabulary import CarryMode
 
     journal = Journal.in_dir(tmp_path)
-    rid = journal.start_run(mode=CarryMode.WORKSPACE, move_file="", cell_file="", segments=3,
-                            first_segment=1, controller_run=0, min_total_s=1.0, hints={},
-                            kind="workspace")  # fmt: skip
+    rid = journal.start_run(
+        mode=CarryMode.WORKSPACE,
+        move_file="",
+        cell_file="",
+        segments=3,
+        first_segment=1,
+        controller_run=0,
+        min_total_s=1.0,
+        hints={},
+        kind="workspace",
+    )
     journal.close()
-    proc = cellsync("plot", "run", str(rid), "-o", str(tmp_path / "x.svg"), "--state-dir",
-                    str(tmp_path))  # fmt: skip
+    proc = cellsync(
+        "plot", "run", str(rid), "-o", str(tmp_path / "x.svg"), "--state-dir", str(tmp_path)
+    )
     assert proc.returncode == 2 and "is a workspace run" in proc.stderr, proc.stderr
     assert "plot workspace TASK" in proc.stderr and not (tmp_path / "x.svg").exists()

@@ -77,5 +77,9 @@ def test_only_a_jog_replaces_only_a_jog_of_the_same_robots(
 
 def test_a_grant_says_who_holds_what_since_when() -> None:
     grant = Privilege().acquire(Holder.JOG, ("r2",), "jog r2 world")
-    assert grant.as_json() == {"holder": "jog", "robots": ["r2"], "detail": "jog r2 world",
-                               "since": round(grant.since, 3)}  # fmt: skip
+    assert grant.as_json() == {
+        "holder": "jog",
+        "robots": ["r2"],
+        "detail": "jog r2 world",
+        "since": round(grant.since, 3),
+    }

@@ -120,11 +120,15 @@ def test_a_lockstep_plans_strain_in_closed_form_is_the_sampled_models(seed: int)
     pts = np.cumsum(rng.normal(0.0, 3.0, (robots, n + 1, 2)), axis=1)
     pts += rng.normal(0.0, 300.0, (robots, 1, 2))
     durations = rng.uniform(0.002, 0.4, n)
-    pairs = {(a, b): float(np.linalg.norm(pts[a, 0] - pts[b, 0]) + rng.normal(0.0, 0.5))
-             for a in range(robots) for b in range(a + 1, robots)}  # fmt: skip
+    pairs = {
+        (a, b): float(np.linalg.norm(pts[a, 0] - pts[b, 0]) + rng.normal(0.0, 0.5))
+        for a in range(robots)
+        for b in range(a + 1, robots)
+    }
     for skews in (np.zeros(robots), rng.uniform(0.0, 0.03, robots) * (rng.random(robots) < 0.7)):
-        sampled = strain.segment_strain(pts, strain.lockstep_starts(durations, skews),
-                                        durations, pairs)  # fmt: skip
+        sampled = strain.segment_strain(
+            pts, strain.lockstep_starts(durations, skews), durations, pairs
+        )
         closed = strain.lockstep_strain(pts, durations, pairs, skews)
         assert closed.shape == (n,)
         assert np.abs(closed - sampled).max() <= 1e-6

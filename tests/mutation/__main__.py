@@ -104,16 +104,17 @@ def _configure(dest: Path, spec: dict[str, Any]) -> None:
         f.write("\n".join(lines))
 
 
-def _mutmut(dest: Path, *args: str, log: Path | None = None,
-            env: dict[str, str] | None = None) -> str:  # fmt: skip
+def _mutmut(
+    dest: Path, *args: str, log: Path | None = None, env: dict[str, str] | None = None
+) -> str:
     cmd = [sys.executable, "-m", "mutmut", *args]
     full_env = {**os.environ, **(env or {})}
     if log is None:
-        return subprocess.run(cmd, cwd=dest, check=True, capture_output=True, text=True,
-                              env=full_env).stdout  # fmt: skip
+        return subprocess.run(
+            cmd, cwd=dest, check=True, capture_output=True, text=True, env=full_env
+        ).stdout
     with log.open("w", encoding="utf-8") as f:
-        subprocess.run(cmd, cwd=dest, check=True, stdout=f, stderr=subprocess.STDOUT,
-                       env=full_env)  # fmt: skip
+        subprocess.run(cmd, cwd=dest, check=True, stdout=f, stderr=subprocess.STDOUT, env=full_env)
     return ""
 
 
@@ -130,8 +131,14 @@ def run_module(
         _copy_tree(dest)
         _configure(dest, spec)
         try:
-            _mutmut(dest, "run", "--max-children", str(jobs), log=dest / "mutmut-run.log",
-                    env=dict(spec.get("env", {})))  # fmt: skip
+            _mutmut(
+                dest,
+                "run",
+                "--max-children",
+                str(jobs),
+                log=dest / "mutmut-run.log",
+                env=dict(spec.get("env", {})),
+            )
         except subprocess.CalledProcessError:
             report.error = f"mutmut failed: see build/mutation/{name}/mutmut-run.log"
             return report

@@ -46,8 +46,9 @@ def test_a_point_slower_than_the_wire_can_say_is_refused_when_built() -> None:
     # 0.0001 mm/s is 0 on the wire (3 decimals): a PT that would decode as refused
     with pytest.raises(ProtocolError):
         m.Point(run=1, index=1, x=1.0, y=2.0, z=3.0, yaw=0.0, speed=0.0001, duration=0.0)
-    assert m.Point(run=1, index=1, x=1.00049, y=2.0, z=3.0, yaw=0.0, speed=10.0,
-                   duration=0.0).x == 1.0  # held as it is sent  # fmt: skip
+    assert (
+        m.Point(run=1, index=1, x=1.00049, y=2.0, z=3.0, yaw=0.0, speed=10.0, duration=0.0).x == 1.0
+    )  # held as it is sent
 
 
 def _widest(cls: type[m.Message]) -> m.Message:
@@ -210,8 +211,11 @@ def test_session_rules_on_the_gateway_side() -> None:
     gw.send(m.Hello(seq=1, version=1, timeout_ms=500))
     with pytest.raises(LocalProtocolError, match="before WELCOME"):
         gw.send(m.Ping(seq=2))
-    gw.receive_data(codec.encode(m.Welcome(seq=1, version=1, robot="r1", model="C",
-                                           capacity=10, jog_mmps=1, jog_degps=1)))  # fmt: skip
+    gw.receive_data(
+        codec.encode(
+            m.Welcome(seq=1, version=1, robot="r1", model="C", capacity=10, jog_mmps=1, jog_degps=1)
+        )
+    )
     assert isinstance(gw.next_event(), m.Welcome)
     assert gw.state is SessionState.OPEN
     gw.send(m.Bye(seq=3))
@@ -230,8 +234,9 @@ def test_session_rules_on_the_controller_side() -> None:
     ctl.send(m.Err(seq=1, code=20, text="HELLO first"))  # allowed before HELLO
     ctl.receive_data(b"HELLO 2 1 500\nBYE 3\n")
     assert isinstance(ctl.next_event(), m.Hello)
-    ctl.send(m.Welcome(seq=2, version=1, robot="r1", model="C", capacity=10,
-                       jog_mmps=1, jog_degps=1))  # fmt: skip
+    ctl.send(
+        m.Welcome(seq=2, version=1, robot="r1", model="C", capacity=10, jog_mmps=1, jog_degps=1)
+    )
     assert isinstance(ctl.next_event(), m.Bye)
     ctl.send(m.Ok(seq=3))  # the reply to BYE is still allowed
     with pytest.raises(LocalProtocolError, match="after BYE"):

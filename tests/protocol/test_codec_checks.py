@@ -197,10 +197,14 @@ def test_free_text_anywhere_but_last_is_a_definition_error() -> None:
 
 @pytest.mark.parametrize(
     "line",
-    [b"ERR 5 10 line too long", b"ERR 5 10   line too long", b"ERR 5 10 line too long   ",
-     b"  ERR  5  10   line too long  "],
+    [
+        b"ERR 5 10 line too long",
+        b"ERR 5 10   line too long",
+        b"ERR 5 10 line too long   ",
+        b"  ERR  5  10   line too long  ",
+    ],
     ids=["plain", "padded-before", "padded-after", "padded-everywhere"],
-)  # fmt: skip
+)
 def test_free_text_padded_with_spaces_is_read_without_them(line: bytes) -> None:
     """Extra spaces before or after free text (V+ pads what it writes) are not part of it;
     the spaces inside it are."""

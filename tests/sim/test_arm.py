@@ -23,9 +23,11 @@ class Clock:
 
 
 joints = st.tuples(
-    st.floats(-105, 105), st.floats(-150, 150).filter(lambda v: abs(v) > 1.0),
-    st.floats(0, 210), st.floats(-360, 360),
-)  # fmt: skip
+    st.floats(-105, 105),
+    st.floats(-150, 150).filter(lambda v: abs(v) > 1.0),
+    st.floats(0, 210),
+    st.floats(-360, 360),
+)
 
 
 @given(q=joints)

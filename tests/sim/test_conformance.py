@@ -34,45 +34,148 @@ def pts(run: int, n: int, dy: float = 2.0) -> list[str]:
 
 
 SCRIPTS: dict[str, list[str]] = {
-    "session": ["PING 1", "HELLO 2 1 2000", "HELLO 3 9 2000", "PING 4", "HELLO 5 1 2000",
-                "GETSTATE 6", "BYE 7"],
-    "malformed": ["HELLO 1 1 2000", "FROB 2", "PING", "PING x", "GO 5", "RUN 6 1",
-                  "VERIFY 7 x", "START 8", "ABORT 9 1 2", "ARM 10 1 IO 0.5", "BYE 11"],
-    "run": ["HELLO 1 1 2000", "RUN 2 7 4 LEFTY", *pts(7, 4), "VERIFY 3 7", "VERIFY 4 8",
-            "START 5 7", "ARM 6 8 NET 0.5 1", "ARM 7 7 NET 0.5 1", "ARM 8 7 NET 0.5 1",
-            "GO 9 7 2", "START 10 7", "GO 11 7 1", "ABORT 12 7", "BYE 13"],
-    "away": ["HELLO 1 1 2000", "RUN 2 4 3 LEFTY", *pts(4, 3)[:0],
-             "PT 4 0 300.000 200.000 337.000 90.000 0.000 0.000",
-             "PT 4 1 300.000 198.000 337.000 90.000 100.000 0.000",
-             "PT 4 2 300.000 196.000 337.000 90.000 100.000 0.000",
-             "VERIFY 3 4", "ARM 4 4 FREE 0.5 1", "ARM 5 4 IO 0.5 3", "BYE 6"],
-    "points": ["HELLO 1 1 2000", "RUN 2 5 3 LEFTY", "PT 5 1 1 2 3 4 5 0", "VERIFY 3 5",
-               "RUN 4 6 2 LEFTY", "PT 6 0 1 2 3 4 0 0", "PT 6 1 1 2 3 4 0 0", "VERIFY 5 6",
-               "BYE 6"],
-    "jogs": ["HELLO 1 1 2000", "JOGJ 2 1 5 999", "JOGJ 3 9 5 10", "JOGW 4 1 0 0 0 9000",
-             "JOGV 5 JOINT 999 0 0 0 100", "JOGV 6 WORLD 0 0 0 0 5000", "JOGW 7 900 0 0 0 50",
-             "BYE 8"],
-    "jog-then-state": ["HELLO 1 1 2000", "JOGJ 2 1 5 30", "GETSTATE 3", "STOP 4",
-                       "RESET 5", "JOGW 6 0 -3 0 0 50", "GETSTATE 7", "BYE 8"],
+    "session": [
+        "PING 1",
+        "HELLO 2 1 2000",
+        "HELLO 3 9 2000",
+        "PING 4",
+        "HELLO 5 1 2000",
+        "GETSTATE 6",
+        "BYE 7",
+    ],
+    "malformed": [
+        "HELLO 1 1 2000",
+        "FROB 2",
+        "PING",
+        "PING x",
+        "GO 5",
+        "RUN 6 1",
+        "VERIFY 7 x",
+        "START 8",
+        "ABORT 9 1 2",
+        "ARM 10 1 IO 0.5",
+        "BYE 11",
+    ],
+    "run": [
+        "HELLO 1 1 2000",
+        "RUN 2 7 4 LEFTY",
+        *pts(7, 4),
+        "VERIFY 3 7",
+        "VERIFY 4 8",
+        "START 5 7",
+        "ARM 6 8 NET 0.5 1",
+        "ARM 7 7 NET 0.5 1",
+        "ARM 8 7 NET 0.5 1",
+        "GO 9 7 2",
+        "START 10 7",
+        "GO 11 7 1",
+        "ABORT 12 7",
+        "BYE 13",
+    ],
+    "away": [
+        "HELLO 1 1 2000",
+        "RUN 2 4 3 LEFTY",
+        *pts(4, 3)[:0],
+        "PT 4 0 300.000 200.000 337.000 90.000 0.000 0.000",
+        "PT 4 1 300.000 198.000 337.000 90.000 100.000 0.000",
+        "PT 4 2 300.000 196.000 337.000 90.000 100.000 0.000",
+        "VERIFY 3 4",
+        "ARM 4 4 FREE 0.5 1",
+        "ARM 5 4 IO 0.5 3",
+        "BYE 6",
+    ],
+    "points": [
+        "HELLO 1 1 2000",
+        "RUN 2 5 3 LEFTY",
+        "PT 5 1 1 2 3 4 5 0",
+        "VERIFY 3 5",
+        "RUN 4 6 2 LEFTY",
+        "PT 6 0 1 2 3 4 0 0",
+        "PT 6 1 1 2 3 4 0 0",
+        "VERIFY 5 6",
+        "BYE 6",
+    ],
+    "jogs": [
+        "HELLO 1 1 2000",
+        "JOGJ 2 1 5 999",
+        "JOGJ 3 9 5 10",
+        "JOGW 4 1 0 0 0 9000",
+        "JOGV 5 JOINT 999 0 0 0 100",
+        "JOGV 6 WORLD 0 0 0 0 5000",
+        "JOGW 7 900 0 0 0 50",
+        "BYE 8",
+    ],
+    "jog-then-state": [
+        "HELLO 1 1 2000",
+        "JOGJ 2 1 5 30",
+        "GETSTATE 3",
+        "STOP 4",
+        "RESET 5",
+        "JOGW 6 0 -3 0 0 50",
+        "GETSTATE 7",
+        "BYE 8",
+    ],
     # PROTOCOL.md 10's ranges: every field just outside them refused alike (ERR 10), and
     # the edges just inside taken
-    "hello-ranges": ["HELLO 1 1 49", "HELLO 2 1 600001", "HELLO 3 1 0", "HELLO 4 1 -1",
-                     "HELLO 5 1 50", "BYE 6"],
+    "hello-ranges": [
+        "HELLO 1 1 49",
+        "HELLO 2 1 600001",
+        "HELLO 3 1 0",
+        "HELLO 4 1 -1",
+        "HELLO 5 1 50",
+        "BYE 6",
+    ],
     "hello-top": ["HELLO 1 1 600000", "BYE 2"],
-    "seq-ranges": ["HELLO 1 1 2000", "PING -1", "PING 100000", "PING 999999", "PING 0",
-                   "PING 99999", "BYE 7"],
-    "run-ranges": ["HELLO 1 1 2000", "RUN 2 5 0 LEFTY", "RUN 3 5 1 LEFTY", "RUN 4 5 -1 LEFTY",
-                   "RUN 5 5 1000000 LEFTY", "RUN 6 0 3 LEFTY", "RUN 7 1000000 3 LEFTY",
-                   "RUN 8 999999 999999 LEFTY", "RUN 9 5 2 LEFTY", *pts(5, 2), "VERIFY 10 0",
-                   "VERIFY 11 1000000", "ARM 12 5 NET 0 1", "ARM 13 5 NET 100.001 1",
-                   "ARM 14 5 TIMED 0.5 1000000", "ARM 15 5 NET -0.5 1", "ARM 16 5 NET 0.5 0",
-                   "ARM 17 5 NET 0.5 1", "START 18 5", "GO 19 5 0", "GO 20 5 1000000",
-                   "GO 21 0 1", "LIMIT 22 5 0", "RETREAT 23 5 -1", "ABORT 24 0",
-                   "ABORT 25 5", "BYE 26"],
-    "jog-ranges": ["HELLO 1 1 2000", "JOGW 2 10000 0 0 0 10", "JOGW 3 0 0 0 -10000 10",
-                   "JOGV 4 JOINT 10000 0 0 0 100", "JOGV 5 JOINT 1 0 0 0 0",
-                   "JOGV 6 JOINT 1 0 0 0 2001", "JOGJ 7 0 5 10", "JOGJ 8 1 5 0", "BYE 9"],
-}  # fmt: skip
+    "seq-ranges": [
+        "HELLO 1 1 2000",
+        "PING -1",
+        "PING 100000",
+        "PING 999999",
+        "PING 0",
+        "PING 99999",
+        "BYE 7",
+    ],
+    "run-ranges": [
+        "HELLO 1 1 2000",
+        "RUN 2 5 0 LEFTY",
+        "RUN 3 5 1 LEFTY",
+        "RUN 4 5 -1 LEFTY",
+        "RUN 5 5 1000000 LEFTY",
+        "RUN 6 0 3 LEFTY",
+        "RUN 7 1000000 3 LEFTY",
+        "RUN 8 999999 999999 LEFTY",
+        "RUN 9 5 2 LEFTY",
+        *pts(5, 2),
+        "VERIFY 10 0",
+        "VERIFY 11 1000000",
+        "ARM 12 5 NET 0 1",
+        "ARM 13 5 NET 100.001 1",
+        "ARM 14 5 TIMED 0.5 1000000",
+        "ARM 15 5 NET -0.5 1",
+        "ARM 16 5 NET 0.5 0",
+        "ARM 17 5 NET 0.5 1",
+        "START 18 5",
+        "GO 19 5 0",
+        "GO 20 5 1000000",
+        "GO 21 0 1",
+        "LIMIT 22 5 0",
+        "RETREAT 23 5 -1",
+        "ABORT 24 0",
+        "ABORT 25 5",
+        "BYE 26",
+    ],
+    "jog-ranges": [
+        "HELLO 1 1 2000",
+        "JOGW 2 10000 0 0 0 10",
+        "JOGW 3 0 0 0 -10000 10",
+        "JOGV 4 JOINT 10000 0 0 0 100",
+        "JOGV 5 JOINT 1 0 0 0 0",
+        "JOGV 6 JOINT 1 0 0 0 2001",
+        "JOGJ 7 0 5 10",
+        "JOGJ 8 1 5 0",
+        "BYE 9",
+    ],
+}
 
 
 def _shape(line: str) -> tuple[str, ...]:
@@ -140,10 +243,14 @@ async def _timed_dones(impl: Implementation) -> list[tuple[str, ...]]:
     """A TIMED run of two blocks of 3: the DONEs, their order, poses and times."""
     async with _connected(impl) as (ctl, reader, writer):
         x, y, z, yaw = HOME
-        lines = ["HELLO 1 1 5000", "RUN 2 3 7 LEFTY"] + [
-            f"PT 3 {i} {x:.3f} {y - 2.0 * i:.3f} {z:.3f} {yaw:.3f} 0.000 {0.1 if i else 0:.3f}"
-            for i in range(7)
-        ] + ["VERIFY 3 3", "ARM 4 3 TIMED 0.5 3", "START 5 3"]  # fmt: skip
+        lines = (
+            ["HELLO 1 1 5000", "RUN 2 3 7 LEFTY"]
+            + [
+                f"PT 3 {i} {x:.3f} {y - 2.0 * i:.3f} {z:.3f} {yaw:.3f} 0.000 {0.1 if i else 0:.3f}"
+                for i in range(7)
+            ]
+            + ["VERIFY 3 3", "ARM 4 3 TIMED 0.5 3", "START 5 3"]
+        )
         writer.write("".join(f"{line}\n" for line in lines).encode())
         for _ in range(5):
             await asyncio.wait_for(reader.readline(), 3)

@@ -26,10 +26,14 @@ Armed = Callable[..., Awaitable[tuple[VplusController, Client]]]
 async def armed() -> AsyncIterator[Armed]:
     made: list[tuple[VplusController, Client]] = []
 
-    async def go(fast: bool = True, inputs: tuple[int, int] = (1001, 1002),
-                 n: int = 4) -> tuple[VplusController, Client]:  # fmt: skip
-        spec = SimControllerSpec(program=ProgramSpec(
-            scan_period=CYCLE, go_inputs=inputs, go_fast=fast, fast_latency=0.002))  # fmt: skip
+    async def go(
+        fast: bool = True, inputs: tuple[int, int] = (1001, 1002), n: int = 4
+    ) -> tuple[VplusController, Client]:
+        spec = SimControllerSpec(
+            program=ProgramSpec(
+                scan_period=CYCLE, go_inputs=inputs, go_fast=fast, fast_latency=0.002
+            )
+        )
         ctl = VplusController(spec)
         await ctl.start()
         r, w = await asyncio.open_connection("127.0.0.1", ctl.port)

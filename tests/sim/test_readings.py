@@ -33,8 +33,9 @@ async def make() -> AsyncIterator[Make]:
     made: list[tuple[VplusController, Client]] = []
 
     async def go(which: str, reading: Readings) -> tuple[VplusController, Client]:
-        spec = SimControllerSpec(program=ProgramSpec(scan_period=CYCLE, fast_latency=0.002),
-                                 readings=reading)  # fmt: skip
+        spec = SimControllerSpec(
+            program=ProgramSpec(scan_period=CYCLE, fast_latency=0.002), readings=reading
+        )
         ctl = VplusController(spec, sources=before_sources() if which == "before" else None)
         await ctl.start()
         r, w = await asyncio.open_connection("127.0.0.1", ctl.port)
@@ -63,15 +64,19 @@ async def _io_run(ctl: VplusController, client: Client, n: int = 3) -> list[str]
     return seen
 
 
-@pytest.mark.parametrize(("which", "reading", "runs"), [
-    ("before", readings.MANUALS, False),  # two INT.EVENT inputs: *Device not ready* at ARM
-    ("before", readings.CONVENIENT, True),
-    ("today", readings.MANUALS, True),  # one: go line A's pulse
-    ("today", readings.CONVENIENT, True),
-], ids=["before-one-interrupt", "before-any-number", "today-one-interrupt",
-        "today-any-number"])  # fmt: skip
-async def test_one_interrupt_input_per_system(make: Make, which: str, reading: Readings,
-                                              runs: bool) -> None:  # fmt: skip
+@pytest.mark.parametrize(
+    ("which", "reading", "runs"),
+    [
+        ("before", readings.MANUALS, False),  # two INT.EVENT inputs: *Device not ready* at ARM
+        ("before", readings.CONVENIENT, True),
+        ("today", readings.MANUALS, True),  # one: go line A's pulse
+        ("today", readings.CONVENIENT, True),
+    ],
+    ids=["before-one-interrupt", "before-any-number", "today-one-interrupt", "today-any-number"],
+)
+async def test_one_interrupt_input_per_system(
+    make: Make, which: str, reading: Readings, runs: bool
+) -> None:
     ctl, client = await make(which, reading)
     seen = await _io_run(ctl, client)
     if runs:
@@ -97,8 +102,9 @@ CONSUMED = replace(readings.CONVENIENT, event_persists=False)
     ],
     ids=["before-persistent", "before-consumed", "today-persistent", "today-consumed"],
 )
-async def test_the_server_task_sleeps_after_a_posted_line(make: Make, which: str,
-                                                          reading: Readings, busy: bool) -> None:  # fmt: skip
+async def test_the_server_task_sleeps_after_a_posted_line(
+    make: Make, which: str, reading: Readings, busy: bool
+) -> None:
     ctl, client = await make(which, reading)
     assert (await _io_run(ctl, client, n=1))[-1].startswith("DONE 5 1 ")  # cs.post: SET.EVENT 1
     server = ctl.machine.tasks[1]
@@ -126,8 +132,9 @@ FIRST_SLICE = replace(readings.CONVENIENT, timer_unset_s=0.0)
     ],
     ids=["before-uptime", "before-first-slice", "today-uptime", "today-first-slice"],
 )
-async def test_done_times_keep_their_milliseconds(make: Make, which: str, reading: Readings,
-                                                  exact: bool) -> None:  # fmt: skip
+async def test_done_times_keep_their_milliseconds(
+    make: Make, which: str, reading: Readings, exact: bool
+) -> None:
     ctl, client = await make(which, reading)
     seen = await _io_run(ctl, client, n=2)
     spans = [float(line.split()[4]) - float(line.split()[3]) for line in seen[2:]]
@@ -150,8 +157,12 @@ def test_every_timer_reading_in_the_programs_goes_to_a_double() -> None:
         return any(reads_timer(p) for p in parts if p is not None)
 
     def doubles(prog: s.Program, scope: str | None = None) -> set[str]:
-        return {v.name for st in s.walk(prog.body) if isinstance(st, s.Decl)
-                and st.type == "double" and scope in (None, st.scope) for v, _ in st.items}  # fmt: skip
+        return {
+            v.name
+            for st in s.walk(prog.body)
+            if isinstance(st, s.Decl) and st.type == "double" and scope in (None, st.scope)
+            for v, _ in st.items
+        }
 
     programs = [p for name, text in program_files().items() for p in s.parse(text, name).programs]
     double_globals = set().union(*(doubles(p, "global") for p in programs))
@@ -181,8 +192,9 @@ DEGPS = replace(readings.CONVENIENT, rotation_percent=False)
     ],
     ids=["before-percent", "before-degps", "today-percent", "today-degps"],
 )
-async def test_a_world_jog_turns_no_faster_than_its_cap(make: Make, which: str,
-                                                        reading: Readings, within: bool) -> None:  # fmt: skip
+async def test_a_world_jog_turns_no_faster_than_its_cap(
+    make: Make, which: str, reading: Readings, within: bool
+) -> None:
     ctl, client = await make(which, reading)
     assert await client.ask("JOGW 2 0 0 0 30 50") == "OK 2"  # a 30 deg turn, no travel
     await ctl.wait_until(ctl.arm.moving, timeout=2)
@@ -208,8 +220,9 @@ NEVER_BLOCKS = replace(readings.CONVENIENT, write_blocks=False)
     ],
     ids=["before-blocks", "before-never", "today-blocks", "today-never"],
 )
-async def test_a_peer_that_stops_reading_loses_its_session(which: str, reading: Readings,
-                                                           stops: bool) -> None:  # fmt: skip
+async def test_a_peer_that_stops_reading_loses_its_session(
+    which: str, reading: Readings, stops: bool
+) -> None:
     """A FREE run of 20 s; the client asks for STATE over and over and reads none of it,
     then falls silent. Its read timeout (1 s) must stop the arm, as for a silent peer."""
     spec = SimControllerSpec(program=ProgramSpec(scan_period=CYCLE), readings=reading)
@@ -242,16 +255,19 @@ async def test_a_start_yaw_a_turn_apart_is_at_point_0(make: Make, which: str, ok
     ctl, client = await make(which, readings.CONVENIENT)
     x, y, z, yaw = ctl.arm.pose()
     assert await client.ask("RUN 2 5 2 LEFTY") == "OK 2"
-    client.send(f"PT 5 0 {x:.3f} {y:.3f} {z:.3f} {yaw - 360:.3f} 0.000 0.000",
-                f"PT 5 1 {x:.3f} {y - 2:.3f} {z:.3f} {yaw - 360:.3f} 100.000 0.000")  # fmt: skip
+    client.send(
+        f"PT 5 0 {x:.3f} {y:.3f} {z:.3f} {yaw - 360:.3f} 0.000 0.000",
+        f"PT 5 1 {x:.3f} {y - 2:.3f} {z:.3f} {yaw - 360:.3f} 100.000 0.000",
+    )
     assert (await client.ask("VERIFY 3 5")).startswith("LOADED 3 5 2 ")
     reply = await client.ask("ARM 4 5 NET 0.5 1")
     assert (reply == "OK 4") is ok, reply
 
 
 @pytest.mark.parametrize(("which", "kept"), [("before", True), ("today", False)])
-async def test_bytes_without_a_line_do_not_keep_a_session(make: Make, which: str,
-                                                          kept: bool) -> None:  # fmt: skip
+async def test_bytes_without_a_line_do_not_keep_a_session(
+    make: Make, which: str, kept: bool
+) -> None:
     """A peer that trickles bytes and never ends a line (HELLO's timeout 1 s) is as silent
     as one that sends nothing: its session ends with CLOSING 61."""
     spec = SimControllerSpec(program=ProgramSpec(scan_period=CYCLE), readings=readings.CONVENIENT)
@@ -272,8 +288,7 @@ async def test_bytes_without_a_line_do_not_keep_a_session(make: Make, which: str
 
 
 @pytest.mark.parametrize(("which", "armed"), [("before", True), ("today", False)])
-async def test_a_reduced_monitor_speed_refuses_the_run(make: Make, which: str,
-                                                       armed: bool) -> None:  # fmt: skip
+async def test_a_reduced_monitor_speed_refuses_the_run(make: Make, which: str, armed: bool) -> None:
     """The pendant at 50 %: every motion and DURATION stretched [RG duration, speed]. The
     programs armed anyway, and the segment took twice its 50 ms; they refuse ARM (38)."""
     ctl, client = await make(which, readings.CONVENIENT)
@@ -302,8 +317,9 @@ NO_BLEND = replace(readings.CONVENIENT, blend_s=0.0)
     ],
     ids=["before-blends", "before-no-blend", "today-blends", "today-no-blend"],
 )
-async def test_a_timed_block_keeps_each_segments_duration(make: Make, which: str,
-                                                          reading: Readings, in_time: bool) -> None:  # fmt: skip
+async def test_a_timed_block_keeps_each_segments_duration(
+    make: Make, which: str, reading: Readings, in_time: bool
+) -> None:
     """A TIMED block of 5 segments of 0.1 s: the arm's motions, as the simulated arm ran
     them, each take their duration and start where the last ended (rest to rest)."""
     ctl, client = await make(which, reading)

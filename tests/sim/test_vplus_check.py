@@ -69,8 +69,12 @@ def test_export_fills_one_robots_configuration_from_the_cell_file(tmp_path: Path
 def test_export_writes_the_go_lines_and_their_kind(tmp_path: Path) -> None:
     sim = (Path(config.__file__).parent / "examples" / "sim-cell.toml").read_text()
     regular = tmp_path / "regular.toml"
-    regular.write_text(sim.replace('go_inputs = [1001, 1002], go_kind = "fast"',
-                                   'go_inputs = [1005, 1007], go_kind = "regular"'))  # fmt: skip
+    regular.write_text(
+        sim.replace(
+            'go_inputs = [1001, 1002], go_kind = "fast"',
+            'go_inputs = [1005, 1007], go_kind = "regular"',
+        )
+    )
     for cell, want in ((None, ("1001", "1002", "-1")), (regular, ("1005", "1007", "0"))):
         target = tmp_path / "r1.v2"
         args = ["vplus", "export", "--robot", "r1", "-o", str(target)]
@@ -96,25 +100,41 @@ def _program(body: str) -> str:
 
 
 DEEP = {
-    "blocks": (_program("IF a THEN\n" * 41 + "b = 1\n" + "END\n" * 41),
-               "t.v2:42: too deeply nested: blocks over 40 deep"),
-    "parentheses": (_program("a = " + "(" * 41 + "1" + ")" * 41 + "\n"),
-                    "t.v2:2: too deeply nested: parentheses over 40 deep"),
-    "a long sum": (_program("a = " + "+".join(["b"] * 202) + "\n"),
-                   "t.v2:2: too deeply nested: an expression of over 200 operators"),
-    "a NOT chain": (_program("a = " + "NOT " * 201 + "b\n"),
-                    "t.v2:2: too deeply nested: an expression of over 200 operators"),
-    "a constant past any double": (_program("a = 1\nb = 1e99999\n"),
-                                   "t.v2:3: constant 1e99999 is out of range for any V+ number"),
-    "a 100,000-digit constant": (_program("b = " + "9" * 100_000 + "\n"),
-                                 "t.v2:2: constant 99999999999999999999... (100000 characters) "
-                                 "is out of range for any V+ number"),
-    "a hexadecimal one": (_program("b = ^H" + "F" * 300 + "\n"),
-                          "t.v2:2: constant ^HFFFFFFFFFFFFFFFFFF... (302 characters) is out "
-                          "of range for any V+ number"),
-    "a file of 600 KiB": (_program("; " + "x" * 600 * 1024 + "\n"),
-                          "t.v2:0: over 512 KiB: no program file is that large (split it)"),
-}  # fmt: skip
+    "blocks": (
+        _program("IF a THEN\n" * 41 + "b = 1\n" + "END\n" * 41),
+        "t.v2:42: too deeply nested: blocks over 40 deep",
+    ),
+    "parentheses": (
+        _program("a = " + "(" * 41 + "1" + ")" * 41 + "\n"),
+        "t.v2:2: too deeply nested: parentheses over 40 deep",
+    ),
+    "a long sum": (
+        _program("a = " + "+".join(["b"] * 202) + "\n"),
+        "t.v2:2: too deeply nested: an expression of over 200 operators",
+    ),
+    "a NOT chain": (
+        _program("a = " + "NOT " * 201 + "b\n"),
+        "t.v2:2: too deeply nested: an expression of over 200 operators",
+    ),
+    "a constant past any double": (
+        _program("a = 1\nb = 1e99999\n"),
+        "t.v2:3: constant 1e99999 is out of range for any V+ number",
+    ),
+    "a 100,000-digit constant": (
+        _program("b = " + "9" * 100_000 + "\n"),
+        "t.v2:2: constant 99999999999999999999... (100000 characters) "
+        "is out of range for any V+ number",
+    ),
+    "a hexadecimal one": (
+        _program("b = ^H" + "F" * 300 + "\n"),
+        "t.v2:2: constant ^HFFFFFFFFFFFFFFFFFF... (302 characters) is out "
+        "of range for any V+ number",
+    ),
+    "a file of 600 KiB": (
+        _program("; " + "x" * 600 * 1024 + "\n"),
+        "t.v2:0: over 512 KiB: no program file is that large (split it)",
+    ),
+}
 
 
 @pytest.mark.parametrize("name", list(DEEP))
@@ -133,7 +153,8 @@ def test_text_at_the_checkers_bounds_parses_and_checks() -> None:
     """Every bound at once, just inside: 40 blocks, 40 parentheses, 200 operators, the
     largest double, in a file under 512 KiB."""
     inner = "(" * 40 + "+".join(["c"] * 161) + ")" * 40
-    text = _program("c = 1\n" + "IF c THEN\n" * 40 + f"b = {inner}\nd = 1.7976931348623157e308\n"
-                    + "END\n" * 40)  # fmt: skip
+    text = _program(
+        "c = 1\n" + "IF c THEN\n" * 40 + f"b = {inner}\nd = 1.7976931348623157e308\n" + "END\n" * 40
+    )
     syntax._parse.cache_clear()
     assert check_texts({"t.v2": text}) == []

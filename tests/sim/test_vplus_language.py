@@ -61,8 +61,12 @@ class Rig:
 async def make() -> AsyncIterator[Callable[..., Rig]]:
     made: list[Rig] = []
 
-    def build(text: str, scan: float = CYCLE, fast_latency: float = 0.002,
-              reading: Readings = FROM_FIRST_SLICE) -> Rig:  # fmt: skip
+    def build(
+        text: str,
+        scan: float = CYCLE,
+        fast_latency: float = 0.002,
+        reading: Readings = FROM_FIRST_SLICE,
+    ) -> Rig:
         loop = asyncio.get_running_loop()
         m = Machine(loop, loop.time(), cycle_s=scan, readings=reading)
         signals = SignalBus()
@@ -395,33 +399,48 @@ async def test_int_event_wakes_wait_event_on_a_rising_edge_only(make: Callable[.
 async def test_a_double_keeps_what_a_real_rounds(make: Callable[..., Rig]) -> None:
     """REAL variables hold single precision [UG p.100]; DOUBLE ones double, AUTO or
     GLOBAL, whichever program assigns them (near 30 days a REAL steps by 0.25 s)."""
-    rig = make(".PROGRAM t.main()\n    AUTO DOUBLE d\n    AUTO r\n    GLOBAL DOUBLE g\n"
-               "    d = 2592000.001\n    r = 2592000.001\n    CALL t.set()\n"
-               "    dms = (d-2592000)*1000\n    rms = (r-2592000)*1000\n"
-               "    gms = (g-2592000)*1000\n    hms = (h-2592000)*1000\n.END\n"
-               ".PROGRAM t.set()\n    g = 2592000.001\n    h = 2592000.001\n.END\n")  # fmt: skip
+    rig = make(
+        ".PROGRAM t.main()\n    AUTO DOUBLE d\n    AUTO r\n    GLOBAL DOUBLE g\n"
+        "    d = 2592000.001\n    r = 2592000.001\n    CALL t.set()\n"
+        "    dms = (d-2592000)*1000\n    rms = (r-2592000)*1000\n"
+        "    gms = (g-2592000)*1000\n    hms = (h-2592000)*1000\n.END\n"
+        ".PROGRAM t.set()\n    g = 2592000.001\n    h = 2592000.001\n.END\n"
+    )
     await rig.run()
     g = rig.g
     assert (g["dms"], g["gms"]) == (pytest.approx(1.0, abs=1e-3), pytest.approx(1.0, abs=1e-3))
     assert (g["rms"], g["hms"]) == (0.0, 0.0)  # the REALs, AUTO and GLOBAL, lost the 1 ms
 
 
-@pytest.mark.parametrize(("reading", "second"), [
-    (FROM_FIRST_SLICE, "*Device not ready*"), (readings.CONVENIENT, None),
-], ids=["one-per-system", "any-number"])  # fmt: skip
+@pytest.mark.parametrize(
+    ("reading", "second"),
+    [
+        (FROM_FIRST_SLICE, "*Device not ready*"),
+        (readings.CONVENIENT, None),
+    ],
+    ids=["one-per-system", "any-number"],
+)
 async def test_int_event_connects_as_many_inputs_as_the_reading_allows(
     make: Callable[..., Rig], reading: Readings, second: str | None
 ) -> None:
-    rig = make(".PROGRAM t.main()\n    INT.EVENT 1001\n    INT.EVENT 1001\n    got = 1\n"
-               "    INT.EVENT 1002\n    got = 2\n.END\n", reading=reading)  # fmt: skip
+    rig = make(
+        ".PROGRAM t.main()\n    INT.EVENT 1001\n    INT.EVENT 1001\n    got = 1\n"
+        "    INT.EVENT 1002\n    got = 2\n.END\n",
+        reading=reading,
+    )
     await rig.run()
     assert rig.g["got"] == (1 if second else 2)  # the same input again is no second one
     assert [second in str(e) for e in rig.errors] == ([True] if second else [])
 
 
-@pytest.mark.parametrize(("reading", "takes"), [
-    (FROM_FIRST_SLICE, False), (readings.CONVENIENT, True),
-], ids=["1001-1003", "1001-1004"])  # fmt: skip
+@pytest.mark.parametrize(
+    ("reading", "takes"),
+    [
+        (FROM_FIRST_SLICE, False),
+        (readings.CONVENIENT, True),
+    ],
+    ids=["1001-1003", "1001-1004"],
+)
 async def test_int_event_on_input_1004_as_the_reading_says(
     make: Callable[..., Rig], reading: Readings, takes: bool
 ) -> None:
@@ -430,16 +449,23 @@ async def test_int_event_on_input_1004_as_the_reading_says(
     assert ("ok" in rig.g) is takes
 
 
-@pytest.mark.parametrize(("reading", "again"), [
-    (FROM_FIRST_SLICE, True), (readings.CONVENIENT, False),
-], ids=["persists", "consumed"])  # fmt: skip
+@pytest.mark.parametrize(
+    ("reading", "again"),
+    [
+        (FROM_FIRST_SLICE, True),
+        (readings.CONVENIENT, False),
+    ],
+    ids=["persists", "consumed"],
+)
 async def test_an_event_flag_persists_after_wait_event_as_the_reading_says(
     make: Callable[..., Rig], reading: Readings, again: bool
 ) -> None:
-    rig = make(".PROGRAM t.main()\n    SET.EVENT\n    WAIT.EVENT 1\n    t0 = TIMER(1)\n"
-               "    WAIT.EVENT 1, 0.1\n    waited = TIMER(1)-t0\n    CLEAR.EVENT\n"
-               "    t0 = TIMER(1)\n    WAIT.EVENT 1, 0.1\n    cleared = TIMER(1)-t0\n.END\n",
-               reading=reading)  # fmt: skip
+    rig = make(
+        ".PROGRAM t.main()\n    SET.EVENT\n    WAIT.EVENT 1\n    t0 = TIMER(1)\n"
+        "    WAIT.EVENT 1, 0.1\n    waited = TIMER(1)-t0\n    CLEAR.EVENT\n"
+        "    t0 = TIMER(1)\n    WAIT.EVENT 1, 0.1\n    cleared = TIMER(1)-t0\n.END\n",
+        reading=reading,
+    )
     await rig.run()
     assert (rig.g["waited"] < 0.05) is again  # a persistent flag: the second wait returns at once
     assert rig.g["cleared"] >= 0.1 - 1e-6  # after CLEAR.EVENT a wait waits, in both readings

@@ -24,10 +24,13 @@ HOME = (325.0, 275.0, 337.0, 90.0)  # the simulated arm's home pose (x, y, z, ya
 
 # The renames that let the old programs load, undone: as they were (reserved words and all).
 UNRENAMED = (
-    ("cs.estop(isopen)", "cs.estop(open)"), ("        isopen = ", "        open = "),
-    ("cs.fmt(v, $s)", "cs.fmt(value, $s)"), ("$ENCODE(/F16.3, v)", "$ENCODE(/F16.3, value)"),
-    ("dist, turn, trig, lft,", "off, turn, trig, lefty,"), ("first, final, k,", "first, last, k,"),
-)  # fmt: skip
+    ("cs.estop(isopen)", "cs.estop(open)"),
+    ("        isopen = ", "        open = "),
+    ("cs.fmt(v, $s)", "cs.fmt(value, $s)"),
+    ("$ENCODE(/F16.3, v)", "$ENCODE(/F16.3, value)"),
+    ("dist, turn, trig, lft,", "off, turn, trig, lefty,"),
+    ("first, final, k,", "first, last, k,"),
+)
 
 
 def old_sources(raw: bool = False) -> dict[str, str]:
@@ -98,8 +101,11 @@ async def test_the_old_programs_do_not_load_reserved_words_named_variables() -> 
         VplusController(SimControllerSpec(), sources=old_sources(raw=True))
     from sim_controller.vplus.check import check_texts
 
-    named = {p.message.split("'")[1] for p in check_texts(old_sources(raw=True))
-             if "reserved word" in p.message}  # fmt: skip
+    named = {
+        p.message.split("'")[1]
+        for p in check_texts(old_sources(raw=True))
+        if "reserved word" in p.message
+    }
     assert named == {"open", "value", "lefty", "off", "last"}
     assert not [p for p in check_texts(old_sources()) if "reserved word" in p.message]
 

@@ -88,8 +88,9 @@ class Model:
         for c in cmds:
             to[c.robot] += (c,)
         ctrl = tuple((p, 0, p - 1, None, True) for p in self.start)
-        return State(self.sup.key(), (ctrl[0], ctrl[1]), (to[0], to[1]), ((), ()),
-                     (True, True), False)  # fmt: skip
+        return State(
+            self.sup.key(), (ctrl[0], ctrl[1]), (to[0], to[1]), ((), ()), (True, True), False
+        )
 
     def occupancy(self, s: State, x: int) -> list[int]:
         """The swept volumes the robot is inside: one while it moves; standing at the start
@@ -115,13 +116,21 @@ class Model:
         for x in (0, 1):
             out += self._controller(s, x)
             if s.ctrl[x][4] != s.priv_set[x]:
-                out.append((f"r{x + 1} sees PRIV {'on' if s.priv_set[x] else 'off'}",
-                            _with_ctrl(s, x, (*s.ctrl[x][:4], s.priv_set[x]))))  # fmt: skip
+                out.append(
+                    (
+                        f"r{x + 1} sees PRIV {'on' if s.priv_set[x] else 'off'}",
+                        _with_ctrl(s, x, (*s.ctrl[x][:4], s.priv_set[x])),
+                    )
+                )
             if not s.crashed and s.to_gw[x]:
                 out.append(self._gateway(s, x))
         if self.crash and not s.crashed:
-            out.append(("gateway crashes; the module drops PRIV",
-                        State(s.sup, s.ctrl, s.to_ctrl, s.to_gw, (False, False), True)))  # fmt: skip
+            out.append(
+                (
+                    "gateway crashes; the module drops PRIV",
+                    State(s.sup, s.ctrl, s.to_ctrl, s.to_gw, (False, False), True),
+                )
+            )
         return out
 
     def _controller(self, s: State, x: int) -> list[tuple[str, State]]:
@@ -139,15 +148,19 @@ class Model:
             t = _with_ctrl(s, x, c)
             to = list(t.to_ctrl)
             to[x] = rest
-            out.append((what, State(t.sup, t.ctrl, (to[0], to[1]), t.to_gw, t.priv_set,
-                                    t.crashed)))  # fmt: skip
+            out.append((what, State(t.sup, t.ctrl, (to[0], to[1]), t.to_gw, t.priv_set, t.crashed)))
         if motion == 0 and priv:
             if back is not None and pos > back:
-                out.append((f"{name} starts back over segment {pos - 1}",
-                            _with_ctrl(s, x, (pos, -1, limit, back, priv))))  # fmt: skip
+                out.append(
+                    (
+                        f"{name} starts back over segment {pos - 1}",
+                        _with_ctrl(s, x, (pos, -1, limit, back, priv)),
+                    )
+                )
             elif back is None and pos < self.n[x] and pos <= limit:
-                out.append((f"{name} starts segment {pos}",
-                            _with_ctrl(s, x, (pos, 1, limit, back, priv))))  # fmt: skip
+                out.append(
+                    (f"{name} starts segment {pos}", _with_ctrl(s, x, (pos, 1, limit, back, priv)))
+                )
         if motion > 0:
             t = _with_ctrl(s, x, (pos + 1, 0, limit, back, priv))
             out.append((f"{name} ends segment {pos}", _report(t, x, ("done", pos))))
@@ -157,8 +170,9 @@ class Model:
                 t = _with_ctrl(s, x, (p, 0, p - 1, None, priv))
                 out.append((f"{name} is back at segment {p}", _report(t, x, ("back", p))))
             else:
-                out.append((f"{name} is back at segment {p}",
-                            _with_ctrl(s, x, (p, 0, limit, back, priv))))  # fmt: skip
+                out.append(
+                    (f"{name} is back at segment {p}", _with_ctrl(s, x, (p, 0, limit, back, priv)))
+                )
         return out
 
     def _gateway(self, s: State, x: int) -> tuple[str, State]:
@@ -174,9 +188,10 @@ class Model:
         gw = list(s.to_gw)
         gw[x] = rest
         said = ", ".join(_say(c) for c in cmds) or "nothing"
-        return (f"gateway reads r{x + 1} {kind.upper()} {seg}: {said}",
-                State(self.sup.key(), s.ctrl, (to[0], to[1]), (gw[0], gw[1]), s.priv_set,
-                      s.crashed))  # fmt: skip
+        return (
+            f"gateway reads r{x + 1} {kind.upper()} {seg}: {said}",
+            State(self.sup.key(), s.ctrl, (to[0], to[1]), (gw[0], gw[1]), s.priv_set, s.crashed),
+        )
 
     # --- the search -----------------------------------------------------------------
 

@@ -49,8 +49,10 @@ def test_capsule_axes_follow_the_kinematics() -> None:
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.lists(st.floats(-80, 80), min_size=4, max_size=4),
-       st.lists(st.floats(-60, 60), min_size=4, max_size=4))  # fmt: skip
+@given(
+    st.lists(st.floats(-80, 80), min_size=4, max_size=4),
+    st.lists(st.floats(-60, 60), min_size=4, max_size=4),
+)
 def test_motion_bound_covers_every_point_of_a_joint_linear_motion(
     q0: list[float], dq: list[float]
 ) -> None:
@@ -148,8 +150,12 @@ def test_eq9_passes_crossing_links_that_cellsync_refuses() -> None:
 def test_the_stopping_margin_is_tracking_plus_reaction_plus_braking() -> None:
     """J1 alone turning 6 deg in 0.05 s (120 deg/s) with the tool 30 mm off the flange:
     the farthest point is a1 + a2 + 31.6 mm from J1."""
-    mover = Mover(MODEL, Body(tracking_mm=1.5, reaction_s=0.02), BasePose(),
-                  joint_accel=(2000.0, 4000.0, 4000.0, 6000.0))  # fmt: skip
+    mover = Mover(
+        MODEL,
+        Body(tracking_mm=1.5, reaction_s=0.02),
+        BasePose(),
+        joint_accel=(2000.0, 4000.0, 4000.0, 6000.0),
+    )
     dq = np.array([[6.0, 0.0, 0.0, 0.0]])
     lever = 325.0 + 275.0 + float(np.hypot(30.0, -10.0))
     speed = np.radians(120.0) * lever  # mm/s

@@ -51,8 +51,13 @@ def _parked() -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
     return c, (np.full(5, 0.05), np.full(5, 0.05))
 
 
-def _run(name: str, conflict: np.ndarray, durations: tuple[np.ndarray, np.ndarray],
-         start: tuple[int, int] = (0, 0), **broken: bool) -> Result:  # fmt: skip
+def _run(
+    name: str,
+    conflict: np.ndarray,
+    durations: tuple[np.ndarray, np.ndarray],
+    start: tuple[int, int] = (0, 0),
+    **broken: bool,
+) -> Result:
     t0 = time.perf_counter()
     model = Model(conflict, durations, LOOKAHEAD_S, start, **broken)
     res = model.explore(stop_at_first=bool(broken))
@@ -75,8 +80,11 @@ def _assert_proved(res: Result) -> None:
 def test_no_collision_deadlock_or_starvation_on_the_bench_geometry(variant: str) -> None:
     conflict, durations = _geometric(variant)
     assert conflict.any()  # the robots do share space
-    res = _run(f"variant {variant} ({conflict.shape[0]} x {conflict.shape[1]} segments)",
-               conflict, durations)  # fmt: skip
+    res = _run(
+        f"variant {variant} ({conflict.shape[0]} x {conflict.shape[1]} segments)",
+        conflict,
+        durations,
+    )
     _assert_proved(res)
     assert res.states > 1000
 
@@ -105,8 +113,9 @@ def test_broken_no_tie_break_yields_a_collision_trace() -> None:
 
 
 def test_broken_retreat_into_the_other_robots_reach_yields_a_collision_trace() -> None:
-    res = _run("broken: retreat through the other, parked", *_parked(), start=(2, 3),
-               safe_retreat=False)  # fmt: skip
+    res = _run(
+        "broken: retreat through the other, parked", *_parked(), start=(2, 3), safe_retreat=False
+    )
     assert res.collision is not None
     assert any("RETREAT" in s for s in res.collision)
     PROOF_LINES.append("  trace: " + "; ".join(res.collision))

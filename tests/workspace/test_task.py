@@ -64,23 +64,36 @@ def test_a_speed_no_point_line_can_carry_is_refused_when_planned() -> None:
     with pytest.raises(TaskError) as e:
         plan_paths(CELL, taskfile.loads(slow))
     assert len(e.value.problems) == 2  # each robot's path
-    assert all(p.startswith("task.speed_fraction: a segment of r") and
-               p.endswith("longer than a point line can carry (3600 s): raise it")
-               for p in e.value.problems)  # fmt: skip
+    assert all(
+        p.startswith("task.speed_fraction: a segment of r")
+        and p.endswith("longer than a point line can carry (3600 s): raise it")
+        for p in e.value.problems
+    )
     fine = EXAMPLE.read_text().replace("speed_fraction = 0.3 ", "speed_fraction = 0.001 ")
     assert max(float(p.duration.max()) for p in plan_paths(CELL, taskfile.loads(fine))) <= 3600
 
 
 @pytest.mark.parametrize(
     ("deg", "problem"),
-    [(1e-5, r"task.max_segment_deg: r1's path would be cut into \d+ segments, over 100,000 "
-            r"\(raise it\)"),
-     (0.01, r"task.max_segment_deg: the paths' coordination diagram would have 74,\d{3} x "
-            r"74,\d{3} = 5,\d{3},\d{3},\d{3} cells, over 4,000,000 \(raise it\)"),
-     (0.2, r"task.max_segment_deg: the paths' coordination diagram would have 3,\d{3} x "
-           r"3,\d{3} = 1\d,\d{3},\d{3} cells, over 4,000,000 \(raise it\)")],
+    [
+        (
+            1e-5,
+            r"task.max_segment_deg: r1's path would be cut into \d+ segments, over 100,000 "
+            r"\(raise it\)",
+        ),
+        (
+            0.01,
+            r"task.max_segment_deg: the paths' coordination diagram would have 74,\d{3} x "
+            r"74,\d{3} = 5,\d{3},\d{3},\d{3} cells, over 4,000,000 \(raise it\)",
+        ),
+        (
+            0.2,
+            r"task.max_segment_deg: the paths' coordination diagram would have 3,\d{3} x "
+            r"3,\d{3} = 1\d,\d{3},\d{3} cells, over 4,000,000 \(raise it\)",
+        ),
+    ],
     ids=["a path too finely cut", "the 41 GiB diagram", "a diagram too large"],
-)  # fmt: skip
+)
 def test_a_task_too_large_to_plan_is_refused_before_anything_is_allocated(
     deg: float, problem: str
 ) -> None:
@@ -88,8 +101,9 @@ def test_a_task_too_large_to_plan_is_refused_before_anything_is_allocated(
     file's floor of 0.01 deg), then the diagram's cells (the 41 GiB conflict map of a
     task cut at 0.01 deg is never asked for)."""
     task = taskfile.loads(EXAMPLE.read_text())
-    task = dataclasses.replace(task, settings=dataclasses.replace(task.settings,
-                                                                  max_segment_deg=deg))  # fmt: skip
+    task = dataclasses.replace(
+        task, settings=dataclasses.replace(task.settings, max_segment_deg=deg)
+    )
     with pytest.raises(TaskError) as e:
         plan_workspace(CELL, task)
     assert re.fullmatch(problem, e.value.problems[0]), e.value.problems
@@ -183,8 +197,18 @@ def test_the_layout_sweep_runs_each_layout_and_says_what_the_bound_allows() -> N
 
 
 def test_bench_workspace_takes_a_layout_and_a_variant_and_names_a_bad_layout() -> None:
-    proc = cellsync("bench", "workspace", "--virtual", "--cycles", "1", "--variant", "A",
-                    "--layout", "130,400,100", "--json")  # fmt: skip
+    proc = cellsync(
+        "bench",
+        "workspace",
+        "--virtual",
+        "--cycles",
+        "1",
+        "--variant",
+        "A",
+        "--layout",
+        "130,400,100",
+        "--json",
+    )
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     assert out["layout"] == {"spread": 130.0, "stack_y": 400.0, "fixture_y": 100.0}
@@ -192,8 +216,18 @@ def test_bench_workspace_takes_a_layout_and_a_variant_and_names_a_bad_layout() -
     a = out["variants"]["A"]["policies"]
     assert a["cellsync"]["collisions"] == 0 and a["cellsync"]["deadlocks"] == 0
     # where no schedule lets both finish, the variant says so instead of a figure
-    proc = cellsync("bench", "workspace", "--virtual", "--cycles", "1", "--variant", "B",
-                    "--layout", "130,450,100", "--json")  # fmt: skip
+    proc = cellsync(
+        "bench",
+        "workspace",
+        "--virtual",
+        "--cycles",
+        "1",
+        "--variant",
+        "B",
+        "--layout",
+        "130,450,100",
+        "--json",
+    )
     assert proc.returncode == 0, proc.stderr
     assert (
         "no schedule lets both robots finish" in json.loads(proc.stdout)["variants"]["B"]["refused"]

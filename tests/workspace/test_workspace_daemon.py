@@ -42,8 +42,15 @@ async def test_a_workspace_task_runs_stops_and_resumes_through_the_daemon(tmp_pa
 
             stream = events(served.runtime)
             await anext(stream)  # subscribed before the run starts
-            proc = await spawn_cellsync("run", "workspace", str(task), "--json", "--runtime-dir",
-                                        str(served.runtime), stdout=asyncio.subprocess.PIPE)  # fmt: skip
+            proc = await spawn_cellsync(
+                "run",
+                "workspace",
+                str(task),
+                "--json",
+                "--runtime-dir",
+                str(served.runtime),
+                stdout=asyncio.subprocess.PIPE,
+            )
             status = None
             async with asyncio.timeout(60):
                 async for event in stream:
@@ -97,11 +104,15 @@ async def test_bad_workspace_requests_are_refused_by_name_and_nothing_runs(tmp_p
             ("run_workspace", {}, ApiCode.BAD_REQUEST, "task: the task file's text"),
             ("run_workspace", {"task": bad_task}, ApiCode.BAD_REQUEST, "cycles"),
             ("run_approach", {"file": "[[nothing]]"}, ApiCode.BAD_REQUEST, "<file>"),
-            ("run_carry", {"move": demo, "mode": "workspace"}, ApiCode.BAD_REQUEST,
-             "mode: lockstep or timed"),
+            (
+                "run_carry",
+                {"move": demo, "mode": "workspace"},
+                ApiCode.BAD_REQUEST,
+                "mode: lockstep or timed",
+            ),
             ("run_resume", {"run": 999}, ApiCode.REFUSED, "999"),
             ("run_stop", {}, ApiCode.NO_RUN, "no run is in progress"),
-        ):  # fmt: skip
+        ):
             with pytest.raises(ApiError, match=words) as err:
                 await call(served.runtime, method, params)
             assert err.value.code is code, (method, err.value.code, err.value)

@@ -97,9 +97,15 @@ def test_a_resume_from_where_the_robots_block_each_other_is_refused(plan: Worksp
     joints = {a.robot: a.q[0], b.robot: b.q[0]}
     # Where both stand nearest each other (their capsules' gap, computed here on its own):
     # with a clearance floor above that gap, standing there is already too close.
-    axes = [capsule_axes(_model(p.robot), cfg.robot(p.robot).body, cfg.robot(p.robot).base,
-                         np.repeat(p.q[1:-1], n, axis=0) if x == 0 else np.tile(p.q[1:-1], (n, 1)))
-            for x, p, n in ((0, a, b.segments - 1), (1, b, a.segments - 1))]  # fmt: skip
+    axes = [
+        capsule_axes(
+            _model(p.robot),
+            cfg.robot(p.robot).body,
+            cfg.robot(p.robot).base,
+            np.repeat(p.q[1:-1], n, axis=0) if x == 0 else np.tile(p.q[1:-1], (n, 1)),
+        )
+        for x, p, n in ((0, a, b.segments - 1), (1, b, a.segments - 1))
+    ]
     gap = gaps_at(axes[0], axes[1], cfg.robot(a.robot).body, cfg.robot(b.robot).body)
     i, j = divmod(int(np.argmin(gap)), b.segments - 1)
     at = {a.robot: (i + 1, 0.0), b.robot: (j + 1, 0.0)}
@@ -124,12 +130,14 @@ def _segments(journal: Journal, run_id: int, robot: str) -> list[int]:
 
 
 def _tcp_segments(journal: Journal, run_id: int, robot: str) -> list[int]:
-    return sorted(r["segment"] for r in journal.robot_segments(run_id)
-                  if r["robot"] == robot and r["via"] == DoneVia.TCP)  # fmt: skip
+    return sorted(
+        r["segment"]
+        for r in journal.robot_segments(run_id)
+        if r["robot"] == robot and r["via"] == DoneVia.TCP
+    )
 
 
-async def _first_run(sim: SimulatedCell, plan: WorkspacePlan, journal: Journal, act: str
-                     ) -> Any:  # fmt: skip
+async def _first_run(sim: SimulatedCell, plan: WorkspacePlan, journal: Journal, act: str) -> Any:
     """The task until r1 has done 12 segments; then `act`: stop the run, or e-stop r2."""
     run: WorkspaceRun
 
@@ -235,9 +243,16 @@ async def test_a_carry_run_is_not_resumed_as_a_workspace_run(tmp_path: Path) -> 
     from gateway.run.vocabulary import CarryMode
 
     journal = Journal(tmp_path / "j.sqlite3")
-    rid = journal.start_run(mode=CarryMode.LOCKSTEP, move_file="", cell_file=CELL_TEXT,
-                            segments=3, first_segment=1, controller_run=0, min_total_s=1.0,
-                            hints={})  # fmt: skip
+    rid = journal.start_run(
+        mode=CarryMode.LOCKSTEP,
+        move_file="",
+        cell_file=CELL_TEXT,
+        segments=3,
+        first_segment=1,
+        controller_run=0,
+        min_total_s=1.0,
+        hints={},
+    )
     cfg = sim_config()
     with pytest.raises(WorkspaceRefused, match="is a carry run"):
         await resumed_run(cfg, CELL_TEXT, journal, rid, Cell(cfg))

@@ -25,8 +25,9 @@ from tests.support import sim_config
 from tests.workspace.arms import CELL_TEXT, TASK_TEXT, ArmSampler, at_start, gaps
 
 
-async def _sampled(cfg0: CellConfig, plan: WorkspacePlan, tmp_path: Path, **kw: object
-                   ) -> tuple[object, list[tuple[float, dict[str, tuple[float, ...]]]], Journal]:  # fmt: skip
+async def _sampled(
+    cfg0: CellConfig, plan: WorkspacePlan, tmp_path: Path, **kw: object
+) -> tuple[object, list[tuple[float, dict[str, tuple[float, ...]]]], Journal]:
     async with SimulatedCell(at_start(cfg0, plan), ephemeral=True) as sim:
         journal = Journal(tmp_path / "j.sqlite3")
         async with ArmSampler(sim) as arms:
@@ -66,9 +67,12 @@ async def _faulted(tmp_path: Path, act: str) -> Any:
         cfg = sim.config()
         target = cfg.robot("r2")  # r2's link goes through a proxy that can go silent
         proxy = await stack.enter_async_context(DelayProxy(target.host, target.port))
-        cfg = dataclasses.replace(cfg, robots=tuple(
-            dataclasses.replace(r, port=proxy.port) if r.name == "r2" else r for r in cfg.robots
-        ))  # fmt: skip
+        cfg = dataclasses.replace(
+            cfg,
+            robots=tuple(
+                dataclasses.replace(r, port=proxy.port) if r.name == "r2" else r for r in cfg.robots
+            ),
+        )
         ctls = {c.name: c for c in sim.controllers.controllers}
         reached = asyncio.Event()
 
@@ -158,10 +162,18 @@ async def test_the_gateway_killed_mid_run_leaves_both_stopped_within_their_grant
         cell_file.write_text(config_mod.sim_text_with_ports(sim.config()))
         async with ArmSampler(sim) as arms:
             proc = await spawn_cellsync(
-                "run", "workspace", str(task), "--config", str(cell_file), "--state-dir",
-                str(tmp_path / "state"), "--runtime-dir", str(tmp_path / "rt"), "--json",
+                "run",
+                "workspace",
+                str(task),
+                "--config",
+                str(cell_file),
+                "--state-dir",
+                str(tmp_path / "state"),
+                "--runtime-dir",
+                str(tmp_path / "rt"),
+                "--json",
                 stdout=asyncio.subprocess.PIPE,
-            )  # fmt: skip
+            )
             assert proc.stdout is not None
             while True:  # until r1 has done 12 segments
                 line = await asyncio.wait_for(proc.stdout.readline(), 30)
@@ -189,14 +201,23 @@ async def test_the_gateway_killed_mid_run_leaves_both_stopped_within_their_grant
             # The lost sessions latched fault 61: the operator resets it, then `run resume`
             # (standalone) journals the controllers' counts (the run ends interrupted) and
             # goes on from where each robot stands.
-            reset = await spawn_cellsync("reset", "--config", str(cell_file), "--json",
-                                         "--runtime-dir", str(tmp_path / "rt"))  # fmt: skip
+            reset = await spawn_cellsync(
+                "reset", "--config", str(cell_file), "--json", "--runtime-dir", str(tmp_path / "rt")
+            )
             assert await reset.wait() == 0
             proc = await spawn_cellsync(
-                "run", "resume", str(run_id), "--config", str(cell_file), "--state-dir",
-                str(tmp_path / "state"), "--runtime-dir", str(tmp_path / "rt"), "--json",
+                "run",
+                "resume",
+                str(run_id),
+                "--config",
+                str(cell_file),
+                "--state-dir",
+                str(tmp_path / "state"),
+                "--runtime-dir",
+                str(tmp_path / "rt"),
+                "--json",
                 stdout=asyncio.subprocess.PIPE,
-            )  # fmt: skip
+            )
             out, _ = await proc.communicate()
             assert proc.returncode == 0, out.decode()[-2000:]
             ended = json.loads(out.decode().splitlines()[-1])
@@ -208,8 +229,12 @@ async def test_the_gateway_killed_mid_run_leaves_both_stopped_within_their_grant
     for p in plan.paths:
         rows = [r for r in journal.robot_segments(run_id) if r["robot"] == p.robot]
         assert max(r["segment"] for r in rows) == done[p.robot]  # the controller's count
-        both = sorted(r["segment"] for rid in (run_id, second.id)
-                      for r in journal.robot_segments(rid) if r["robot"] == p.robot)  # fmt: skip
+        both = sorted(
+            r["segment"]
+            for rid in (run_id, second.id)
+            for r in journal.robot_segments(rid)
+            if r["robot"] == p.robot
+        )
         assert both == list(range(1, p.segments + 1)), (p.robot, both)  # each once
     journal.close()
     assert gaps(cfg0, arms.samples).min() > 0.0
@@ -231,8 +256,15 @@ async def test_run_approach_then_run_workspace_from_the_command_line(tmp_path: P
     async with SimulatedCell(cfg0, ephemeral=True) as sim:
         cell_file = tmp_path / "cell.toml"
         cell_file.write_text(config_mod.sim_text_with_ports(sim.config()))
-        common = ["--config", str(cell_file), "--state-dir", str(tmp_path / "state"), "--json",
-                  "--runtime-dir", str(tmp_path / "rt")]  # fmt: skip
+        common = [
+            "--config",
+            str(cell_file),
+            "--state-dir",
+            str(tmp_path / "state"),
+            "--json",
+            "--runtime-dir",
+            str(tmp_path / "rt"),
+        ]
 
         async def cli(*args: str) -> tuple[int, list[dict[str, object]]]:
             proc = await spawn_cellsync(*args, *common, stdout=asyncio.subprocess.PIPE)
