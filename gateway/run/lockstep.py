@@ -299,31 +299,10 @@ class Lockstep:
 
     async def step(self, k: int, deadline_s: float) -> SegmentRecord:
         """Release segment k and return once every robot has finished it."""
-        if self.fault is not None:
-            raise self.fault
-        if k != self.released + 1:
-            raise self._stop(k, f"segment {k} out of order: {self.released} was the last released")
-        for name, st in self._robots.items():
-            if st.done < self.released:
-                raise self._stop(k, f"not done with segment {self.released}", name)
-        self._check_links(k)  # a FAULT or a lost link already seen: release nothing
+        self._may_release(k)
         paused = await self._reports_in(k)
         self._check_links(k)  # a report that came in meanwhile, checked
-        audited = False
-        if self.links and k > 2 and self.clock() - self._audited_at >= self.audit_period:
-            if all(st.line_seen >= k - 2 for st in self._robots.values()):
-                # Every line has followed its reports to within one segment (its count
-                # can only lag): it is alive, and that is the audit, with no hold.
-                self._audited_at = self.clock()
-                self.audits += 1
-                audited = True
-            elif parity(k - 1) != self._audited_level:
-                # A line behind (stuck, or short segments skipping its changes): audit it
-                # at rest, at the other level than the last audit at rest (a line stuck at
-                # either level fails within two).
-                await self.audit(k, k - 1)
-                self.audit_holds += 1
-                audited = True
+        audited = await self._audit_if_due(k)
         if self.before_release is not None:
             self.before_release(k)  # the journal: released, before the go line changes
         if self.map.pulsed:  # the pulse's low time since the last clear: hardware timing
@@ -349,6 +328,60 @@ class Lockstep:
         clear_at = rec.go_acked_at + self.go_pulse if self.map.pulsed else None
         if self.after_release is not None:
             self.after_release(k)
+        clear_at = await self._dones_in(k, rec, deadline, deadline_s, clear_at)
+        if clear_at is not None:  # every robot done within the pulse: clear it, then go on
+            self._check_links(k)
+            wait = clear_at - clock()
+            if wait > 0:
+                await asyncio.sleep(wait)  # the pulse's width: hardware timing
+            await self._clear_pulse(k, float("inf"))
+        self._check_links(k)
+        self._current = None
+        self.records.append(rec)
+        return rec
+
+    def _may_release(self, k: int) -> None:
+        """Segment k is the next, every robot is done with the last, no fault is known."""
+        if self.fault is not None:
+            raise self.fault
+        if k != self.released + 1:
+            raise self._stop(k, f"segment {k} out of order: {self.released} was the last released")
+        for name, st in self._robots.items():
+            if st.done < self.released:
+                raise self._stop(k, f"not done with segment {self.released}", name)
+        self._check_links(k)  # a FAULT or a lost link already seen: release nothing
+
+    async def _audit_if_due(self, k: int) -> bool:
+        """The done lines' audit, once per audit period: True if this release is audited."""
+        if not (self.links and k > 2 and self.clock() - self._audited_at >= self.audit_period):
+            return False
+        if all(st.line_seen >= k - 2 for st in self._robots.values()):
+            # Every line has followed its reports to within one segment (its count can
+            # only lag): it is alive, and that is the audit, with no hold.
+            self._audited_at = self.clock()
+            self.audits += 1
+            return True
+        if parity(k - 1) != self._audited_level:
+            # A line behind (stuck, or short segments skipping its changes): audit it at
+            # rest, at the other level than the last audit at rest (a line stuck at either
+            # level fails within two).
+            await self.audit(k, k - 1)
+            self.audit_holds += 1
+            return True
+        return False
+
+    async def _dones_in(
+        self,
+        k: int,
+        rec: SegmentRecord,
+        deadline: float,
+        deadline_s: float,
+        clear_at: float | None,
+    ) -> float | None:
+        """Poll the done lines (a TCP DONE ends a pause early) until every robot is done
+        with segment k, clearing the go pulse at ``clear_at`` on the way; a robot not done
+        by ``deadline`` is a fault. Returns the pulse's clear time if it is still due."""
+        clock = self.clock
         while len(rec.done_at) < len(self._robots):
             self._check_links(k)
             if clear_at is not None and clock() >= clear_at and clock() < deadline:
@@ -379,16 +412,7 @@ class Lockstep:
                 with contextlib.suppress(TimeoutError):
                     # pacing between polls; a TCP DONE ends the pause early
                     await asyncio.wait_for(self._wake.wait(), pause)
-        if clear_at is not None:  # every robot done within the pulse: clear it, then go on
-            self._check_links(k)
-            wait = clear_at - clock()
-            if wait > 0:
-                await asyncio.sleep(wait)  # the pulse's width: hardware timing
-            await self._clear_pulse(k, float("inf"))
-        self._check_links(k)
-        self._current = None
-        self.records.append(rec)
-        return rec
+        return clear_at
 
     async def _clear_pulse(self, k: int, deadline: float) -> bool:
         """Go line A off again (B keeps k's parity): the next release is a rising edge.

@@ -304,6 +304,7 @@ class WorkspaceRun:
         """Every robot ready and at its path's start, before anything is journalled or
         sent (ARM checks the start again, on the controller)."""
         problems = []
+        off_start = False  # a robot away from its path's start: `run approach` brings it
         for link, p, pts in zip(links, self.plan.paths, points, strict=True):
             st = await link.get_state()
             flags = st.state_flags
@@ -315,16 +316,16 @@ class WorkspaceRun:
             mm = float(np.linalg.norm(np.asarray(st.pose[:3]) - pts[0][:3]))
             turn = abs((st.pose[3] - pts[0][3] + 180.0) % 360.0 - 180.0)
             if mm > START_TOLERANCE_MM or turn > START_TOLERANCE_MM:
+                off_start = True
                 problems.append(
                     f"{name} stands {mm:.3f} mm and {turn:.3f} deg from its path's "
                     f"start (point 0; tolerance {START_TOLERANCE_MM:g})"
                 )
         if problems:
-            hint = any("point 0" in p for p in problems)
             raise WorkspaceRefused(
                 "; ".join(problems)
                 + ". Nothing was moved"
-                + (": `cellsync run approach` brings both to the start" if hint else "")
+                + (": `cellsync run approach` brings both to the start" if off_start else "")
             )
 
     def _on_event(

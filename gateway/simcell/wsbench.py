@@ -28,6 +28,7 @@ import dataclasses
 import heapq
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -124,17 +125,68 @@ def simulate(
     if max_s is None:
         alone = sum(float(p.duration.sum()) + p.start_s for p in paths)
         max_s = GIVE_UP_FACTOR * alone + 30.0
-    rng = np.random.default_rng(seed)
-    arms = [_Arm(p.segments, p.duration, p.start_s) for p in paths]
-    heap: list[tuple[float, int, str, Any]] = []
-    seq = 0
+    return _Simulation(paths, policy, timing, seed).run(max_s)
 
-    def push(t: float, kind: str, payload: Any) -> None:
-        nonlocal seq
-        seq += 1
-        heapq.heappush(heap, (t, seq, kind, payload))
 
-    def delay() -> float:
+class _Simulation:
+    """The event queue of `simulate`: commands down each link, reports up, the arms'
+    segment ends, wake-ups and injected holds, each kind handled by its own method."""
+
+    def __init__(
+        self, paths: tuple[RobotPath, RobotPath], policy: Policy, timing: Timing, seed: int
+    ) -> None:
+        self.policy = policy
+        self.timing = timing
+        self.rng = np.random.default_rng(seed)
+        self.arms = [_Arm(p.segments, p.duration, p.start_s) for p in paths]
+        self.heap: list[tuple[float, int, str, Any]] = []
+        self.seq = 0
+        # TCP keeps order: nothing on a link overtakes what was sent on it before.
+        self.last_down = [0.0, 0.0]
+        self.last_up = [0.0, 0.0]
+        self.handlers: dict[str, Callable[[float, Any], None]] = {
+            "cmd": self._on_cmd,
+            "wake": self._on_wake,
+            "hold": self._on_hold,
+            "end": self._on_end,
+            "report": self._on_report,
+        }
+
+    def run(self, max_s: float) -> RunResult:
+        self._send(0.0, self.policy.start())
+        for x, a in enumerate(self.arms):
+            self._push(a.start_s, "wake", x)
+        if self.timing.hold is not None:
+            self._push(self.timing.hold[1], "hold", self.timing.hold)
+        now = 0.0
+        while self.heap:
+            now, _, kind, payload = heapq.heappop(self.heap)
+            if now > max_s:
+                break
+            self.handlers[kind](now, payload)
+        arms = self.arms
+        ends = [a.finished_at for a in arms]
+        makespan = max((e for e in ends if e is not None), default=now)
+        waits = tuple(
+            (a.finished_at if a.finished_at is not None else now)
+            - a.start_s
+            - sum(t1 - t0 for t0, t1, _, _ in a.log)
+            for a in arms
+        )
+        return RunResult(
+            makespan,
+            (ends[0] is not None, ends[1] is not None),
+            (arms[0].log, arms[1].log),
+            (waits[0], waits[1]),
+            self.policy.retreats,
+        )
+
+    def _push(self, t: float, kind: str, payload: Any) -> None:
+        self.seq += 1
+        heapq.heappush(self.heap, (t, self.seq, kind, payload))
+
+    def _delay(self) -> float:
+        timing, rng = self.timing, self.rng
         d = timing.link_s + rng.uniform(0.0, timing.cycle_s)
         if timing.spike_p and rng.random() < timing.spike_p:
             d += rng.uniform(0.0, timing.spike_s)
@@ -142,94 +194,67 @@ def simulate(
             d += timing.cycle_s
         return d
 
-    # TCP keeps order: nothing on a link overtakes what was sent on it before.
-    last_down = [0.0, 0.0]
-    last_up = [0.0, 0.0]
-
-    def send(now: float, cmds: list[Command]) -> None:
+    def _send(self, now: float, cmds: list[Command]) -> None:
         for c in cmds:
-            last_down[c.robot] = max(now + delay(), last_down[c.robot])
-            push(last_down[c.robot], "cmd", c)
+            self.last_down[c.robot] = max(now + self._delay(), self.last_down[c.robot])
+            self._push(self.last_down[c.robot], "cmd", c)
 
-    def report(now: float, x: int, what: str, k: int) -> None:
-        last_up[x] = max(now + delay(), last_up[x])
-        push(last_up[x], "report", (x, what, k))
+    def _report(self, now: float, x: int, what: str, k: int) -> None:
+        self.last_up[x] = max(now + self._delay(), self.last_up[x])
+        self._push(self.last_up[x], "report", (x, what, k))
 
-    def try_start(x: int, now: float) -> None:
-        a = arms[x]
+    def _try_start(self, x: int, now: float) -> None:
+        a = self.arms[x]
         if a.moving is not None or now < a.start_s or now < a.held_until:
             return
         if a.back_to is not None and a.pos > a.back_to:
             k = a.pos - 1
             a.moving = (k, -1, now, now + float(a.durations[k]))
-            push(a.moving[3], "end", x)
+            self._push(a.moving[3], "end", x)
         elif a.back_to is None and a.pos < a.n and a.pos <= a.limit:
             k = a.pos
             a.moving = (k, 1, now, now + float(a.durations[k]))
-            push(a.moving[3], "end", x)
+            self._push(a.moving[3], "end", x)
 
-    send(0.0, policy.start())
-    for x, a in enumerate(arms):
-        push(a.start_s, "wake", x)
-    if timing.hold is not None:
-        push(timing.hold[1], "hold", timing.hold)
-    now = 0.0
-    while heap:
-        now, _, kind, payload = heapq.heappop(heap)
-        if now > max_s:
-            break
-        if kind == "cmd":
-            c = payload
-            a = arms[c.robot]
-            if isinstance(c, Limit):
-                if a.back_to is None:
-                    a.limit = c.last
-            elif isinstance(c, Retreat):
-                a.back_to = c.to
-            try_start(c.robot, now)
-        elif kind == "wake":
-            try_start(payload, now)
-        elif kind == "hold":
-            x, _, dur = payload
-            arms[x].held_until = now + dur
-            push(now + dur, "wake", x)
-        elif kind == "end":
-            x = payload
-            a = arms[x]
-            assert a.moving is not None
-            k, d, t0, t1 = a.moving
-            a.log.append((t0, t1, k, d))
-            a.moving = None
-            if d > 0:
-                a.pos = k + 1
-                report(now, x, "done", k)
-                if a.pos >= a.n:
-                    a.finished_at = now
-            else:
-                a.pos = k
-                if a.pos == a.back_to:
-                    a.back_to = None
-                    a.limit = a.pos - 1
-                    report(now, x, "back", k)
-            try_start(x, now)
-        elif kind == "report":
-            x, what, k = payload
-            send(now, policy.report(x, what, k))
-    ends = [a.finished_at for a in arms]
-    makespan = max((e for e in ends if e is not None), default=now)
-    waits = tuple(
-        (a.finished_at if a.finished_at is not None else now)
-        - a.start_s
-        - sum(t1 - t0 for t0, t1, _, _ in a.log)
-        for a in arms
-    )
-    return RunResult(
-        makespan,
-        (ends[0] is not None, ends[1] is not None),
-        (arms[0].log, arms[1].log),
-        (waits[0], waits[1]),
-        policy.retreats,
-    )
+    def _on_cmd(self, now: float, c: Any) -> None:
+        a = self.arms[c.robot]
+        if isinstance(c, Limit):
+            if a.back_to is None:
+                a.limit = c.last
+        elif isinstance(c, Retreat):
+            a.back_to = c.to
+        self._try_start(c.robot, now)
+
+    def _on_wake(self, now: float, x: Any) -> None:
+        self._try_start(x, now)
+
+    def _on_hold(self, now: float, payload: Any) -> None:
+        x, _, dur = payload
+        self.arms[x].held_until = now + dur
+        self._push(now + dur, "wake", x)
+
+    def _on_end(self, now: float, x: Any) -> None:
+        a = self.arms[x]
+        assert a.moving is not None
+        k, d, t0, t1 = a.moving
+        a.log.append((t0, t1, k, d))
+        a.moving = None
+        if d > 0:
+            a.pos = k + 1
+            self._report(now, x, "done", k)
+            if a.pos >= a.n:
+                a.finished_at = now
+        else:
+            a.pos = k
+            if a.pos == a.back_to:
+                a.back_to = None
+                a.limit = a.pos - 1
+                self._report(now, x, "back", k)
+        self._try_start(x, now)
+
+    def _on_report(self, now: float, payload: Any) -> None:
+        x, what, k = payload
+        self._send(now, self.policy.report(x, what, k))
 
 
 # --- the independent checker -------------------------------------------------------------
@@ -423,29 +448,42 @@ def plan_variant(cell: CellConfig, task: WorkspaceTask, timing: Timing) -> Plann
     return Planned(plan.paths, plan.sweeps, plan.conflict, conflict_map(pos[0], pos[1]))
 
 
-POLICIES = ("sequential", "zone lock", "paper magnet", "cellsync", "bound")
+def _durations(pl: Planned) -> tuple[Array, Array]:
+    return (pl.paths[0].duration, pl.paths[1].duration)
+
+
+def _zone_needs(pl: Planned) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """Per robot, the segments inside the zone both robots' positions conflict in (none:
+    no zone)."""
+    box = zone_box(pl.sweeps[0], pl.sweeps[1], pl.position_conflict)
+    if box is None:
+        return (np.zeros(pl.paths[0].segments, bool), np.zeros(pl.paths[1].segments, bool))
+    return (in_box(pl.sweeps[0], box), in_box(pl.sweeps[1], box))
+
+
+def _paper_magnet(pl: Planned) -> Policy:
+    two_l = 2.0 * max(b.mover.body.link1_radius for b in pl.sweeps)
+    q = (pl.paths[0].q, pl.paths[1].q)
+    return PaperMagnet(pl.sweeps, q, _zone_needs(pl), two_l, _durations(pl), LOOKAHEAD_S)
+
+
+# Every policy the benches compare, by its name in the reports, in the reports' order.
+_BUILDERS: dict[str, Callable[[Planned], Policy]] = {
+    "sequential": lambda pl: Sequential((_job_ends(pl.paths[0]), _job_ends(pl.paths[1]))),
+    "zone lock": lambda pl: ZoneLock(_zone_needs(pl), _durations(pl), LOOKAHEAD_S),
+    "paper magnet": _paper_magnet,
+    "cellsync": lambda pl: Cellsync(Supervisor(pl.conflict, _durations(pl), LOOKAHEAD_S)),
+    "bound": lambda pl: Bound((pl.paths[0].segments, pl.paths[1].segments)),
+}
+POLICIES = tuple(_BUILDERS)
 
 
 def make_policy(name: str, pl: Planned) -> Policy:
-    paths = pl.paths
-    dur = (paths[0].duration, paths[1].duration)
-    if name == "cellsync":
-        return Cellsync(Supervisor(pl.conflict, dur, LOOKAHEAD_S))
-    if name == "bound":
-        return Bound((paths[0].segments, paths[1].segments))
-    if name == "sequential":
-        return Sequential((_job_ends(paths[0]), _job_ends(paths[1])))
-    box = zone_box(pl.sweeps[0], pl.sweeps[1], pl.position_conflict)
-    if box is None:
-        needs = (np.zeros(paths[0].segments, bool), np.zeros(paths[1].segments, bool))
-    else:
-        needs = (in_box(pl.sweeps[0], box), in_box(pl.sweeps[1], box))
-    if name == "zone lock":
-        return ZoneLock(needs, dur, LOOKAHEAD_S)
-    if name == "paper magnet":
-        two_l = 2.0 * max(b.mover.body.link1_radius for b in pl.sweeps)
-        return PaperMagnet(pl.sweeps, (paths[0].q, paths[1].q), needs, two_l, dur, LOOKAHEAD_S)
-    raise ValueError(name)
+    try:
+        build = _BUILDERS[name]
+    except KeyError:
+        raise ValueError(f"no policy {name!r}: one of {', '.join(POLICIES)}") from None
+    return build(pl)
 
 
 def _job_ends(p: RobotPath) -> list[int]:
