@@ -12,7 +12,7 @@ deadline or raises IoTimeout, and a write is never sent twice by the backend.
 from __future__ import annotations
 
 import abc
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from enum import Enum
 from types import TracebackType
 from typing import ClassVar
@@ -37,6 +37,15 @@ class IoBackend(abc.ABC):
     def __init__(self) -> None:
         self.state = IoState.CLOSED
         self.last_error: str | None = None  # why the link last failed (status shows it)
+
+    @classmethod
+    def config_problems(
+        cls, params: Mapping[str, object], gos: Sequence[int], dones: Sequence[int]
+    ) -> list[tuple[str, str]]:
+        """What this backend cannot do with a cell file's ``params`` and its wiring (the
+        go outputs and done inputs the robots use): (key under [io], why) for each, so
+        that `config check` names them before anything opens. Its own rules, here."""
+        return []
 
     def failed(self, exc: IoError) -> IoError:
         """Note why the link failed, for whoever shows the module's state; returns ``exc``

@@ -26,7 +26,7 @@ from __future__ import annotations
 import abc
 import asyncio
 import logging
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from pymodbus.client import AsyncModbusSerialClient, AsyncModbusTcpClient
@@ -233,6 +233,15 @@ class ModbusTcpBase(ModbusIo):
     def __init__(self, host: str, port: int = 502, device_id: int = 1) -> None:
         super().__init__(device_id)
         self.host, self.port = host, port
+
+    @classmethod
+    def config_problems(
+        cls, params: Mapping[str, object], gos: Sequence[int], dones: Sequence[int]
+    ) -> list[tuple[str, str]]:
+        port = params.get("port", 502)
+        if isinstance(port, int) and not 1 <= port <= 65535:
+            return [("port", f"must be within 1..65535, got {port}")]
+        return []
 
     def describe(self) -> str:
         return f"{self.host}:{self.port} unit {self.device_id}"

@@ -24,7 +24,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import serial
 
@@ -38,6 +38,22 @@ _HEX = re.compile(rb"\A[0-9a-fA-F]+\Z")
 
 class SerialGpioIo(IoBackend):
     name = "serial-gpio"
+
+    @classmethod
+    def config_problems(
+        cls, params: Mapping[str, object], gos: Sequence[int], dones: Sequence[int]
+    ) -> list[tuple[str, str]]:
+        out = []
+        shared = sorted(set(gos) & set(dones))
+        if shared:
+            # A GPIO pin is one line: as an output it reads back its own level, which the
+            # engine would take for a robot's done.
+            out.append(
+                ("robot.io", f"on a GPIO module go and done need distinct pins, both use {shared}")
+            )
+        if len(gos) > 1 and params.get("has_all") is False:
+            out.append(("has_all", "several go lines in one request need a module with writeall"))
+        return out
 
     def __init__(
         self,

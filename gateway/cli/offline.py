@@ -4,12 +4,11 @@ files, computes, prints; nothing is sent to any controller."""
 from __future__ import annotations
 
 import argparse
-import sys
 from typing import Any
 
 from gateway import config as config_mod
 from gateway.cli.args import Commands, config_arg, file_arg, state_arg
-from gateway.cli.output import ExitCode, print_json, print_record
+from gateway.cli.output import ExitCode, print_json, print_record, problem
 from gateway.errors import ConfigError
 
 
@@ -83,14 +82,12 @@ def _plot(args: argparse.Namespace) -> int:
         try:
             args.run_id = None if args.run_id is None else int(args.run_id)
         except ValueError:
-            print(f"cellsync: plot run: {args.run_id!r} is not a run id", file=sys.stderr)
-            return ExitCode.BAD_INPUT
+            return problem(args, f"plot run: {args.run_id!r} is not a run id")
         return _plot_run(args)
     if args.file == "workspace":
         return _plot_workspace(args)
     if args.run_id is not None:
-        print(f"cellsync: plot {args.file}: a run id goes with 'plot run ID'", file=sys.stderr)
-        return ExitCode.BAD_INPUT
+        return problem(args, f"plot {args.file}: a run id goes with 'plot run ID'")
     return _planned(args, plot_to=args.output)
 
 
@@ -101,15 +98,13 @@ def _plot_workspace(args: argparse.Namespace) -> int:
     from gateway.geometry.workspace import plan_workspace
 
     if args.run_id is None:
-        print("cellsync: plot workspace needs a task file", file=sys.stderr)
-        return ExitCode.BAD_INPUT
+        return problem(args, "plot workspace needs a task file")
     cell = config_mod.load_cell(args.config)[0]
     task = taskfile.load(args.run_id)
     try:
         plan = plan_workspace(cell, task)
     except TaskError as exc:
-        print(f"cellsync: {exc}", file=sys.stderr)
-        return ExitCode.BAD_INPUT
+        return problem(args, str(exc), details={"problems": exc.problems})
     out = plot_workspace(plan, args.output)
     print_record(args, {"ok": True, "task": task.name, "plot": str(out)})
     return ExitCode.OK
@@ -121,22 +116,19 @@ def _plot_run(args: argparse.Namespace) -> int:
     from protocol.errors import CellsyncError
 
     if args.run_id is None:
-        print("cellsync: plot run needs a run id", file=sys.stderr)
-        return ExitCode.BAD_INPUT
+        return problem(args, "plot run needs a run id")
     try:
         journal = Journal.in_dir(args.state_dir)
     except JournalFailed as exc:
-        print(f"cellsync: {exc}", file=sys.stderr)
-        return ExitCode.FAILED
+        return problem(args, str(exc), ExitCode.FAILED)
     try:
         tolerance = _tolerance(journal, args.run_id)
         out = plot_run(journal, args.run_id, args.output, tolerance)
     except JournalError as exc:
-        print(f"cellsync: {exc}", file=sys.stderr)
-        return ExitCode.FAILED if isinstance(exc, JournalFailed) else ExitCode.BAD_INPUT
+        failed = isinstance(exc, JournalFailed)
+        return problem(args, str(exc), ExitCode.FAILED if failed else ExitCode.BAD_INPUT)
     except CellsyncError as exc:
-        print(f"cellsync: {exc}", file=sys.stderr)
-        return ExitCode.BAD_INPUT
+        return problem(args, str(exc))
     finally:
         journal.close()
     print_record(args, {"ok": True, "run": args.run_id, "plot": str(out)})
@@ -155,7 +147,6 @@ def _tolerance(journal: Any, run_id: int) -> float | None:
 
 
 def _planned(args: argparse.Namespace, plot_to: str | None) -> int:
-    import sys
 
     from gateway.geometry import movefile, planner
 
@@ -166,19 +157,9 @@ def _planned(args: argparse.Namespace, plot_to: str | None) -> int:
     try:
         result = planner.plan(cell, req)
     except planner.PlanError as exc:
-        if args.json:
-            print_json(
-                {
-                    "ok": False,
-                    "error": str(exc),
-                    "move": exc.move,
-                    "point": exc.point,
-                    "robot": exc.robot,
-                }
-            )
-        else:
-            print(f"cellsync: {args.file}: {exc}", file=sys.stderr)
-        return ExitCode.BAD_INPUT
+        where = {"move": exc.move, "point": exc.point, "robot": exc.robot}
+        text = str(exc) if args.json else f"{args.file}: {exc}"
+        return problem(args, text, details=where)
     summary: dict[str, Any] = {"ok": True, "object": req.name, **result.summary()}
     if plot_to is not None:
         from gateway.geometry.plot import plot
@@ -206,17 +187,12 @@ def _planned_task(args: argparse.Namespace, cell: config_mod.CellConfig) -> int:
     try:
         plan = plan_workspace(cell, task)
     except TaskError as exc:
-        if args.json:
-            print_json({"ok": False, "error": str(exc), "problems": exc.problems})
-        else:
-            print(f"cellsync: {exc}", file=sys.stderr)
-        return ExitCode.BAD_INPUT
+        return problem(args, str(exc), details={"problems": exc.problems})
     print_record(args, {"ok": True, **plan.summary()})
     return ExitCode.OK
 
 
 def _calibrate(args: argparse.Namespace) -> int:
-    import sys
 
     from gateway.geometry import calibrate
 
@@ -227,11 +203,9 @@ def _calibrate(args: argparse.Namespace) -> int:
         out: dict[str, Any] = {"ok": False, "error": str(exc)}
         if exc.result is not None:
             out.update(exc.result.as_json())
-        if args.json:
-            print_json(out)
-        else:
-            print(f"cellsync: calibration refused: {exc}", file=sys.stderr)
-        return ExitCode.BAD_INPUT
+        extra = {k: v for k, v in out.items() if k not in ("ok", "error")}
+        text = str(exc) if args.json else f"calibration refused: {exc}"
+        return problem(args, text, details=extra)
     if args.json:
         print_json({"ok": True, **result.as_json()})
     else:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Mapping
 from enum import IntEnum
 
 from gateway.errors import ApiCode, ConfigError
@@ -74,6 +75,21 @@ def fail(
     """Report an error; its exit code."""
     report_error(args, code, text, **extra)
     return exit_code(code, run_start=run_start)
+
+
+def problem(
+    args: argparse.Namespace,
+    text: str,
+    code: ExitCode = ExitCode.BAD_INPUT,
+    details: Mapping[str, object] | None = None,
+) -> ExitCode:
+    """An error a command found itself (no daemon involved): one JSON object (with its
+    ``details``) with --json, else ``cellsync: text`` on stderr; ``code``, returned."""
+    if wants_json(args):
+        print_json({"ok": False, "error": text, **(details or {})})
+    else:
+        print(f"cellsync: {text}", file=sys.stderr)
+    return code
 
 
 def report_config_error(args: argparse.Namespace, exc: ConfigError) -> ExitCode:

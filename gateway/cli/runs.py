@@ -7,13 +7,12 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import sys
 from typing import Any
 
 from drivers.errors import LinkError
 from gateway.cli.args import Commands, config_arg, daemon_args, file_arg, state_arg
 from gateway.cli.connect import ask, daemon_running, endpoint_or_fail, follow
-from gateway.cli.output import ExitCode, fail, print_json, print_record
+from gateway.cli.output import ExitCode, fail, print_json, print_record, problem
 from gateway.errors import ApiCode
 from gateway.run.vocabulary import CARRY_MODES, CarryMode, Outcome, RunKind
 from protocol.errors import CellsyncError
@@ -249,8 +248,7 @@ def _runs(args: argparse.Namespace) -> int:
     try:
         journal = Journal.in_dir(args.state_dir)
     except JournalFailed as exc:
-        print(f"cellsync: {exc}", file=sys.stderr)
-        return ExitCode.FAILED
+        return problem(args, str(exc), ExitCode.FAILED)
     try:
         if args.action == "show":
             if args.id is None:
@@ -283,8 +281,8 @@ def _runs(args: argparse.Namespace) -> int:
                 )
             Console().print(table)
     except JournalError as exc:  # no such run: bad input; a damaged journal: a failure
-        print(f"cellsync: {exc}", file=sys.stderr)
-        return ExitCode.FAILED if isinstance(exc, JournalFailed) else ExitCode.BAD_INPUT
+        failed = isinstance(exc, JournalFailed)
+        return problem(args, str(exc), ExitCode.FAILED if failed else ExitCode.BAD_INPUT)
     finally:
         with contextlib.suppress(JournalFailed):
             journal.close()

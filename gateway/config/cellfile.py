@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from drivers.errors import UnknownBackend
-from drivers.io import BACKENDS, backend_params
+from drivers.io import BACKENDS, backend_class, backend_params
 from gateway.config.model import (
     BasePose,
     Body,
@@ -180,9 +180,6 @@ def _io(r: Reader, t: Any, robots: list[RobotConfig]) -> IoConfig:
         if not _is_kind(v, param.kind):
             r.fail(f"io.{key}", f"must be {_KIND_NAMES[param.kind]}, got {v!r}")
         params[key] = v
-    port = params.get("port", 502)
-    if backend == "modbus-tcp" and isinstance(port, int) and not 1 <= port <= 65535:
-        r.fail("io.port", f"must be within 1..65535, got {port}")
     timeout = r.number(t, "timeout_ms", "io.timeout_ms", 50, 1, 10_000) / 1000.0
     poll = r.number(t, "poll_interval_ms", "io.poll_interval_ms", 0, 0, 1000) / 1000.0
     missing = [f"robot[{i}]" for i, rb in enumerate(robots) if rb.io is None]
@@ -201,13 +198,9 @@ def _io(r: Reader, t: Any, robots: list[RobotConfig]) -> IoConfig:
         )
     if len(set(dones)) != len(dones):
         r.fail("robot.io.done", f"two robots share a done input: {dones}")
-    if backend == "serial-gpio" and set(gos) & set(dones):
-        # A GPIO pin is one line: as an output it reads back its own level, which the
-        # engine would take for a robot's done.
-        shared = sorted(set(gos) & set(dones))
-        r.fail("robot.io", f"on a GPIO module go and done need distinct pins, both use {shared}")
-    if backend == "serial-gpio" and len(gos) > 1 and params.get("has_all") is False:
-        r.fail("io.has_all", "several go lines in one request need a module with writeall")
+    if backend in BACKENDS and spec:  # the backend's own rules (its module is imported)
+        for key, why in backend_class(backend).config_problems(params, gos, dones):
+            r.fail(key if "." in key else f"io.{key}", why)
     return IoConfig(backend=backend, params=params, timeout_s=timeout, poll_interval_s=poll)
 
 
