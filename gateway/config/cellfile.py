@@ -230,7 +230,9 @@ def _robot(r: Reader, t: Any, key: str) -> RobotConfig:
         z=r.number(b, "z", f"{key}.base.z", 0.0),
         alpha=r.number(b, "alpha", f"{key}.base.alpha", 0.0, -360.0, 360.0),
     )
-    arm = ArmConfig(r.choice(t, "arm", f"{key}.arm", ("lefty", "righty"), "lefty").upper())
+    arm_name = r.choice(t, "arm", f"{key}.arm", ("lefty", "righty"), "lefty")
+    # (a name not one of them is a problem already: the file does not load)
+    arm = ArmConfig.RIGHTY if arm_name == "righty" else ArmConfig.LEFTY
     kin = _kinematics(r, r.get(t, "kinematics", f"{key}.kinematics", {}), f"{key}.kinematics")
     body = _body(r, r.get(t, "body", f"{key}.body", {}), f"{key}.body")
     sim = _sim(r, r.get(t, "sim", f"{key}.sim", {}), f"{key}.sim", kin)

@@ -191,7 +191,7 @@ class LinkedJogger:
             journal = Journal.in_dir(self.state_dir)
         except JournalFailed as exc:
             raise ApiError(ApiCode.UNAVAILABLE, str(exc)) from None
-        with contextlib.closing(journal):
+        with journal:
             rows = journal.runs(limit=1)
             if not rows:
                 raise ApiError(

@@ -150,11 +150,8 @@ class Runs:
     async def _resume_request(self, params: dict[str, Any]) -> dict[str, Any]:
         run_id = req.identifier(params, "run")
         try:
-            journal = Journal.in_dir(self.state_dir)
-            try:
+            with Journal.in_dir(self.state_dir) as journal:
                 kind = journal.run(run_id).kind
-            finally:
-                journal.close()
         except CellsyncError as exc:  # no such run, or no journal
             code = ApiCode.UNAVAILABLE if isinstance(exc, JournalFailed) else ApiCode.REFUSED
             raise ApiError(code, str(exc)) from None

@@ -304,12 +304,11 @@ class Daemon:
             log.error("journal not reconciled", error=str(exc))
             return
         try:
-            for line in await recovery.reconcile(journal, self.cell.links):
-                log.warning("interrupted run ended", detail=line)
+            with journal:
+                for line in await recovery.reconcile(journal, self.cell.links):
+                    log.warning("interrupted run ended", detail=line)
         except JournalFailed as exc:
             log.error("journal not reconciled", error=str(exc))
-        finally:
-            journal.close()
 
     async def _watchdog(self, interval: float) -> None:
         while True:

@@ -187,6 +187,18 @@ class Journal:
         with self._failing("close"):
             self._db.close()
 
+    def __enter__(self) -> Journal:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        """Closed on leaving the block; a failing close does not hide the block's own
+        error (that one is the cause)."""
+        if exc[0] is None:
+            self.close()
+        else:
+            with contextlib.suppress(JournalFailed):
+                self.close()
+
     @contextlib.contextmanager
     def _failing(self, what: str) -> Iterator[None]:
         """SQLite's and the file system's errors as JournalFailed, naming the journal and

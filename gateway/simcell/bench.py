@@ -323,36 +323,32 @@ async def bench_carry(
     if move is None:
         move = with_settings(example_text(DEMO_CARRY), max_segment_mm=1.5)
     out: dict[str, Any] = {}
-    with tempfile.TemporaryDirectory() as state:
-        journal = Journal.in_dir(state)
-        try:
-            for mode in CARRY_MODES:
-                options = CarryOptions(mode=mode, block=20)
-                out[mode] = {}
-                if cfg is not None:
-                    result = await Carry(cfg, journal, cell_text=cell_text, options=options).run(
-                        move
-                    )
-                    out[mode]["cell"] = {k: result.metrics.get(k) for k in CARRY_KEYS}
-                    continue
-                for kind in GoKind:
-                    base = with_go_kind(config_mod.load_default_sim(), kind)
-                    async with SimulatedCell(base, ephemeral=True, controller=controller) as sim:
-                        carry = Carry(sim.config(), journal, cell_text=cell_text, options=options)
-                        result = await carry.run(move)
-                    io = base.robots[0].io
-                    scan = io.scan_period_s * 1000.0 if io is not None else None
-                    row = {
-                        "go_kind": kind.value,
-                        "scan_ms": scan,
-                        "controller": controller,
-                        **{k: result.metrics.get(k) for k in CARRY_KEYS},
-                    }
-                    if mode == "timed":
-                        row["block"] = options.block
-                    out[mode][kind.value] = row
-        finally:
-            journal.close()
+    with tempfile.TemporaryDirectory() as state, Journal.in_dir(state) as journal:
+        for mode in CARRY_MODES:
+            options = CarryOptions(mode=mode, block=20)
+            out[mode] = {}
+            if cfg is not None:
+                result = await Carry(cfg, journal, cell_text=cell_text, options=options).run(
+                    move
+                )
+                out[mode]["cell"] = {k: result.metrics.get(k) for k in CARRY_KEYS}
+                continue
+            for kind in GoKind:
+                base = with_go_kind(config_mod.load_default_sim(), kind)
+                async with SimulatedCell(base, ephemeral=True, controller=controller) as sim:
+                    carry = Carry(sim.config(), journal, cell_text=cell_text, options=options)
+                    result = await carry.run(move)
+                io = base.robots[0].io
+                scan = io.scan_period_s * 1000.0 if io is not None else None
+                row = {
+                    "go_kind": kind.value,
+                    "scan_ms": scan,
+                    "controller": controller,
+                    **{k: result.metrics.get(k) for k in CARRY_KEYS},
+                }
+                if mode == "timed":
+                    row["block"] = options.block
+                out[mode][kind.value] = row
     return out
 
 
@@ -377,22 +373,18 @@ async def bench_soak(
     faults: list[str] = []
     figures: list[dict[str, Any]] = []
     t0 = time.perf_counter()
-    with tempfile.TemporaryDirectory() as state:
-        journal = Journal.in_dir(state)
-        try:
-            async with SimulatedCell(base, ephemeral=True, controller=controller) as sim:
-                cfg = sim.config()
-                for _ in range(runs):
-                    carry = Carry(cfg, journal, cell_text="", options=CarryOptions())
-                    try:
-                        result = await carry.run(move)
-                    except CarryFault as exc:
-                        faults.append(str(exc))
-                        await _recover(cfg)
-                        continue
-                    figures.append(result.metrics)
-        finally:
-            journal.close()
+    with tempfile.TemporaryDirectory() as state, Journal.in_dir(state) as journal:
+        async with SimulatedCell(base, ephemeral=True, controller=controller) as sim:
+            cfg = sim.config()
+            for _ in range(runs):
+                carry = Carry(cfg, journal, cell_text="", options=CarryOptions())
+                try:
+                    result = await carry.run(move)
+                except CarryFault as exc:
+                    faults.append(str(exc))
+                    await _recover(cfg)
+                    continue
+                figures.append(result.metrics)
     done = [f for f in figures if f.get("segments")]
 
     def worst(key: str) -> float | None:

@@ -155,14 +155,12 @@ async def _carry(sim: SimulatedCell, cell_text: str) -> dict[str, Any]:
 
     move = example_text(DEMO_CARRY)
     with tempfile.TemporaryDirectory() as state:
-        journal = Journal.in_dir(state)
         try:
-            result = await Carry(sim.config(), journal, cell_text=cell_text).run(move)
+            with Journal.in_dir(state) as journal:
+                result = await Carry(sim.config(), journal, cell_text=cell_text).run(move)
         except (CarryFault, CarryRefused, LinkError) as exc:
             log.error("demo carry failed", error=str(exc))
             return {"ok": False, "error": str(exc)}
-        finally:
-            journal.close()
     keys = (
         "segments",
         "skew_ms_p50",

@@ -83,57 +83,53 @@ async def carry_on_vplus() -> dict[str, Any]:
     passes: list[float] = []
     motion: list[float] = []
 
-    with tempfile.TemporaryDirectory() as state:
-        journal = Journal.in_dir(state)
-        try:
-            for mode in CARRY_MODES:
-                options = CarryOptions(mode=mode, block=20)
-                async with SimulatedCell(base, ephemeral=True) as sim:
-                    ctls = sim.controllers.controllers
-                    machines = [c.machine for c in ctls]  # type: ignore[union-attr]
-                    for m in machines:
-                        m.record_passes = True
-                    carry = Carry(sim.config(), journal, cell_text="", options=options)
-                    result = await carry.run(move)
-                    for m in machines:
-                        passes += m.pass_us
-                        motion += m.motion_us
-                    period = machines[0].cycle
-                    origins = [m.origin for m in machines]
-                    starts = [c.hw.robot.starts for c in ctls]  # type: ignore[union-attr]
-                keys = (
-                    "segments",
-                    "skew_ms_p50",
-                    "skew_ms_p99",
-                    "gap_ms_p50",
-                    "gap_ms_p99",
-                    "checkpoint_gap_ms_p99",
-                    "total_s",
-                    "min_total_s",
-                )
-                out[mode] = {k: result.metrics[k] for k in keys}
-                if mode == CarryMode.LOCKSTEP:
-                    # the true start skew, from the simulated arms' own start instants, and
-                    # what the timing rules allow for these two cycles' offset: d or P - d
-                    true = np.abs(
-                        np.subtract(
-                            *[
-                                np.asarray(x[-len(starts[1]) :])
-                                for x in (starts[0][-len(starts[1]) :], starts[1])
-                            ]
-                        )
+    with tempfile.TemporaryDirectory() as state, Journal.in_dir(state) as journal:
+        for mode in CARRY_MODES:
+            options = CarryOptions(mode=mode, block=20)
+            async with SimulatedCell(base, ephemeral=True) as sim:
+                ctls = sim.controllers.controllers
+                machines = [c.machine for c in ctls]  # type: ignore[union-attr]
+                for m in machines:
+                    m.record_passes = True
+                carry = Carry(sim.config(), journal, cell_text="", options=options)
+                result = await carry.run(move)
+                for m in machines:
+                    passes += m.pass_us
+                    motion += m.motion_us
+                period = machines[0].cycle
+                origins = [m.origin for m in machines]
+                starts = [c.hw.robot.starts for c in ctls]  # type: ignore[union-attr]
+            keys = (
+                "segments",
+                "skew_ms_p50",
+                "skew_ms_p99",
+                "gap_ms_p50",
+                "gap_ms_p99",
+                "checkpoint_gap_ms_p99",
+                "total_s",
+                "min_total_s",
+            )
+            out[mode] = {k: result.metrics[k] for k in keys}
+            if mode == CarryMode.LOCKSTEP:
+                # the true start skew, from the simulated arms' own start instants, and
+                # what the timing rules allow for these two cycles' offset: d or P - d
+                true = np.abs(
+                    np.subtract(
+                        *[
+                            np.asarray(x[-len(starts[1]) :])
+                            for x in (starts[0][-len(starts[1]) :], starts[1])
+                        ]
                     )
-                    true_ms = true * 1000.0
-                    d = ((origins[1] - origins[0]) % period) * 1000.0
-                    out[mode]["arm_skew_ms_p50"] = round(float(np.percentile(true_ms, 50)), 3)
-                    out[mode]["arm_skew_ms_p99"] = round(float(np.percentile(true_ms, 99)), 3)
-                    predicted = sorted({round(d, 3), round(period * 1000.0 - d, 3)})
-                    out[mode]["predicted_skew_ms"] = predicted
-                    # each segment's measured skew against the nearer of the two
-                    off = np.min(np.abs(true_ms[:, None] - np.asarray(predicted)[None, :]), 1)
-                    out[mode]["arm_skew_off_prediction_ms_max"] = round(float(off.max()), 3)
-        finally:
-            journal.close()
+                )
+                true_ms = true * 1000.0
+                d = ((origins[1] - origins[0]) % period) * 1000.0
+                out[mode]["arm_skew_ms_p50"] = round(float(np.percentile(true_ms, 50)), 3)
+                out[mode]["arm_skew_ms_p99"] = round(float(np.percentile(true_ms, 99)), 3)
+                predicted = sorted({round(d, 3), round(period * 1000.0 - d, 3)})
+                out[mode]["predicted_skew_ms"] = predicted
+                # each segment's measured skew against the nearer of the two
+                off = np.min(np.abs(true_ms[:, None] - np.asarray(predicted)[None, :]), 1)
+                out[mode]["arm_skew_off_prediction_ms_max"] = round(float(off.max()), 3)
     arr, mot = np.asarray(passes), np.asarray(motion)
     out["passes"] = int(arr.size)
     out["pass_us_p99"] = round(float(np.percentile(arr, 99)), 1) if arr.size else None
