@@ -30,7 +30,7 @@ from typing import Any
 
 from gateway.cli.output import ExitCode, fail
 from gateway.daemon.client import Client, Endpoint
-from gateway.daemon.jogcaps import JogCaps, velocity_problem
+from gateway.daemon.jogcaps import JogCaps, JogMode, velocity_problem
 from gateway.errors import ApiCode, ApiError
 
 # key -> (axis index, direction). Arrow keys arrive as escape sequences.
@@ -55,11 +55,12 @@ ARROWS = {
     "\x1bOA": "w",
 }
 QUIT = ("x", "\x1b", "\x03", "\x04")
+LINKED = "cell"  # a linked hold's frame: the carried object moves in the cell frame
 AXES = {
-    "joint": ("j1", "j2", "j3", "j4"),
-    "world": ("x", "y", "z", "yaw"),
-    "tool": ("tool x", "tool y", "z", "yaw"),
-    "cell": ("x", "y", "z", "turn"),
+    JogMode.JOINT: ("j1", "j2", "j3", "j4"),
+    JogMode.WORLD: ("x", "y", "z", "yaw"),
+    JogMode.TOOL: ("tool x", "tool y", "z", "yaw"),
+    LINKED: ("x", "y", "z", "turn"),
 }
 
 
@@ -73,7 +74,7 @@ def keys_in(data: str) -> list[str]:
 def velocity(frame: str, key: str, speed: float, yaw_speed: float) -> list[float]:
     axis, sign = KEYS[key]
     v = [0.0, 0.0, 0.0, 0.0]
-    v[axis] = sign * (yaw_speed if axis == 3 and frame != "joint" else speed)
+    v[axis] = sign * (yaw_speed if axis == 3 and frame != JogMode.JOINT else speed)
     return v
 
 
@@ -81,7 +82,8 @@ def speed_problem(frame: str, speed: float, yaw_speed: float, caps: JogCaps) -> 
     """Why these speeds cannot be used on this robot, or None: every velocity the keys can
     send, checked by the daemon's own rule (gateway.daemon.jogcaps)."""
     for key in KEYS:
-        problem = velocity_problem(caps, frame == "joint", velocity(frame, key, speed, yaw_speed))
+        joint = frame == JogMode.JOINT
+        problem = velocity_problem(caps, joint, velocity(frame, key, speed, yaw_speed))
         if problem is not None:
             return problem
     return None
@@ -91,7 +93,7 @@ async def hold(args: argparse.Namespace, ep: Endpoint) -> int:
     robot, frame, speed = args.robot, args.frame, args.speed
     yaw_speed = args.yaw_speed
     if args.linked:
-        robot, frame = "", "cell"
+        robot, frame = "", LINKED
     if not (sys.stdin.isatty() and sys.stdout.isatty()):
         return fail(
             args,
@@ -164,7 +166,7 @@ async def _keys(
     reads: asyncio.Queue[str] = asyncio.Queue()
     names = AXES[frame]
     print(
-        f"{robot}, {frame} frame, {speed:g} {'deg/s' if frame == 'joint' else 'mm/s'}: "
+        f"{robot}, {frame} frame, {speed:g} {'deg/s' if frame == JogMode.JOINT else 'mm/s'}: "
         f"hold a/d {names[0]}, s/w {names[1]}, f/r {names[2]}, q/e {names[3]}; "
         "space stops, x quits",
         flush=True,

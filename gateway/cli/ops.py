@@ -15,6 +15,7 @@ from gateway.cli.args import Commands, config_arg, daemon_args, file_arg
 from gateway.cli.connect import ask, daemon_running, endpoint_or_fail, follow, guard
 from gateway.cli.output import ExitCode, fail, print_json
 from gateway.daemon.client import Client, Endpoint, events
+from gateway.daemon.jogcaps import JogMode
 from gateway.errors import ApiCode
 from gateway.run import recovery
 
@@ -28,6 +29,8 @@ STANDALONE_CONFIG = (
 Show = Callable[[Any], None]  # a result on a terminal
 # What a recovery command does to the cell's links itself when no daemon runs.
 Standalone = Callable[[Mapping[str, ControllerLink], Sequence[str]], Awaitable[Mapping[str, Any]]]
+
+JOG_FRAMES = tuple(f.value for f in JogMode)
 
 
 def register(cmds: Commands) -> None:
@@ -91,8 +94,8 @@ def _jog_args(jog: argparse.ArgumentParser) -> None:
     )
     jog.add_argument(
         "--frame",
-        choices=["joint", "world", "tool"],
-        default="world",
+        choices=JOG_FRAMES,
+        default=JOG_FRAMES[1],
         help="--hold: the frame the keys move in (default world)",
     )
     jog.add_argument(
@@ -224,11 +227,11 @@ def _jog(args: argparse.Namespace) -> int:
         axis = args.joint[0]
         if axis != int(axis):
             return fail(args, ApiCode.BAD_REQUEST, f"--joint: AXIS is 1 to 4, got {axis:g}")
-        params.update(mode="joint", axis=int(axis), delta=args.joint[1])
+        params.update(mode=JogMode.JOINT, axis=int(axis), delta=args.joint[1])
     elif args.world:
-        params.update(mode="world", by=list(args.world))
+        params.update(mode=JogMode.WORLD, by=list(args.world))
     else:
-        params.update(mode="tool", by=list(args.tool))
+        params.update(mode=JogMode.TOOL, by=list(args.tool))
     return _one(args, ep, "jog", params, lambda result: print(f"{result['robot']}: jog started"))
 
 

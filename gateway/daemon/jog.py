@@ -28,6 +28,7 @@ import structlog
 from drivers.link import ControllerLink, LinkState
 from gateway.daemon.jogcaps import (
     JogCaps,
+    JogMode,
     cartesian_problem,
     joint_problem,
     velocity_problem,
@@ -50,7 +51,7 @@ HOLD_TTL_MS = 200
 # The watcher's poll of a jogged robot's state: how soon its privilege is given back.
 JOG_WATCH_S = 0.05
 
-FRAMES = ("joint", "world", "tool")
+FRAMES = tuple(JogMode)
 
 
 class Jogger:
@@ -75,8 +76,9 @@ class Jogger:
         mode, speed = params.get("mode"), positive(params, "speed")
         if mode not in FRAMES:
             raise ApiError(ApiCode.BAD_REQUEST, f"mode: one of {', '.join(FRAMES)}, got {mode!r}")
+        mode = JogMode(mode)
         model = self.models[robot]
-        if mode == "joint":
+        if mode is JogMode.JOINT:
             axis = params.get("axis")
             if isinstance(axis, bool) or axis not in (1, 2, 3, 4):
                 raise ApiError(ApiCode.BAD_REQUEST, f"axis: 1 to 4, got {axis!r}")
@@ -92,7 +94,7 @@ class Jogger:
             by = vector(params, "by", 4)
             _check(robot, cartesian_problem(caps, speed, 0.0))  # the yaw turns at most degps
             st = await self._state(robot, link)
-            if mode == "tool":
+            if mode is JogMode.TOOL:
                 by = tuple(float(v) for v in tool_to_base(st.pose[3], by))
             lefty = bool(st.state_flags & m.StateFlag.LEFTY)
             _out_of_range(
@@ -112,14 +114,14 @@ class Jogger:
         frame = params.get("frame")
         if frame not in FRAMES:
             raise ApiError(ApiCode.BAD_REQUEST, f"frame: one of {', '.join(FRAMES)}, got {frame!r}")
+        frame = JogMode(frame)
         v = vector(params, "v", 4)
-        _check(robot, velocity_problem(caps, frame == "joint", v))
-        if frame == "tool":
+        _check(robot, velocity_problem(caps, frame is JogMode.JOINT, v))
+        if frame is JogMode.TOOL:
             yaw = (await self._state(robot, link)).pose[3]
             v = tuple(float(x) for x in tool_to_base(yaw, v))
-        jf = m.JogFrame.JOINT if frame == "joint" else m.JogFrame.WORLD
         fields = {
-            "frame": jf,
+            "frame": frame.wire,
             "v1": v[0],
             "v2": v[1],
             "v3": v[2],

@@ -11,8 +11,22 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from enum import StrEnum
 
 from protocol import messages as m
+
+
+class JogMode(StrEnum):
+    """The frame a jog moves in, as the API and the CLI name it (PROTOCOL.md's JOGV knows
+    two: a tool jog is sent as a world jog turned by the tool's yaw)."""
+
+    JOINT = "joint"  # each joint on its own (deg/s; joint 3 mm/s)
+    WORLD = "world"  # the robot's base frame, as on the pendant
+    TOOL = "tool"  # x and y turned with the tool's yaw, z up
+
+    @property
+    def wire(self) -> m.JogFrame:
+        return m.JogFrame.JOINT if self is JogMode.JOINT else m.JogFrame.WORLD
 
 
 @dataclass(frozen=True)

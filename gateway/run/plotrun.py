@@ -15,6 +15,7 @@ from typing import Any
 
 from gateway.geometry.plot import pyplot
 from gateway.run.journal import Journal
+from gateway.run.vocabulary import RunKind
 from protocol.errors import CellsyncError
 
 COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:purple")
@@ -23,7 +24,7 @@ COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:purple")
 def series(journal: Journal, run_id: int) -> dict[str, Any]:
     """The per-segment figures of a run, as plotted (also for tests and --json)."""
     row = journal.run(run_id)
-    if row.kind != "carry":  # skew, gaps and strain are a carry's figures
+    if row.kind is not RunKind.CARRY:  # skew, gaps and strain are a carry's figures
         raise CellsyncError(
             f"run {run_id} is a {row.kind} run: `cellsync runs show "
             f"{run_id}` says what it did, `cellsync plot workspace TASK` "

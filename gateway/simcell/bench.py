@@ -328,9 +328,7 @@ async def bench_carry(
             options = CarryOptions(mode=mode, block=20)
             out[mode] = {}
             if cfg is not None:
-                result = await Carry(cfg, journal, cell_text=cell_text, options=options).run(
-                    move
-                )
+                result = await Carry(cfg, journal, cell_text=cell_text, options=options).run(move)
                 out[mode]["cell"] = {k: result.metrics.get(k) for k in CARRY_KEYS}
                 continue
             for kind in GoKind:

@@ -56,6 +56,7 @@ from gateway.simcell.wspolicies import (
     Cellsync,
     PaperMagnet,
     Policy,
+    Report,
     Sequential,
     ZoneLock,
     in_box,
@@ -199,7 +200,7 @@ class _Simulation:
             self.last_down[c.robot] = max(now + self._delay(), self.last_down[c.robot])
             self._push(self.last_down[c.robot], "cmd", c)
 
-    def _report(self, now: float, x: int, what: str, k: int) -> None:
+    def _report(self, now: float, x: int, what: Report, k: int) -> None:
         self.last_up[x] = max(now + self._delay(), self.last_up[x])
         self._push(self.last_up[x], "report", (x, what, k))
 
@@ -241,7 +242,7 @@ class _Simulation:
         a.moving = None
         if d > 0:
             a.pos = k + 1
-            self._report(now, x, "done", k)
+            self._report(now, x, Report.DONE, k)
             if a.pos >= a.n:
                 a.finished_at = now
         else:
@@ -249,7 +250,7 @@ class _Simulation:
             if a.pos == a.back_to:
                 a.back_to = None
                 a.limit = a.pos - 1
-                self._report(now, x, "back", k)
+                self._report(now, x, Report.BACK, k)
         self._try_start(x, now)
 
     def _on_report(self, now: float, payload: Any) -> None:
@@ -605,7 +606,7 @@ class _Audited(Cellsync):
     def start(self) -> list[Command]:
         return self._audit(super().start())
 
-    def report(self, robot: int, kind: str, segment: int) -> list[Command]:
+    def report(self, robot: int, kind: Report, segment: int) -> list[Command]:
         return self._audit(super().report(robot, kind, segment))
 
 

@@ -21,6 +21,8 @@ Supervisor), they are the baselines:
 
 from __future__ import annotations
 
+from enum import StrEnum
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -32,13 +34,20 @@ from gateway.run.supervisor import Command, Limit, Retreat, Supervisor
 Array = NDArray[np.float64]
 
 
+class Report(StrEnum):
+    """What a robot reports to a policy."""
+
+    DONE = "done"  # it finished a segment forward
+    BACK = "back"  # it finished a retreat, at the point it was sent back to
+
+
 class Policy:
     name = "policy"
 
     def start(self) -> list[Command]:
         raise NotImplementedError
 
-    def report(self, robot: int, kind: str, segment: int) -> list[Command]:
+    def report(self, robot: int, kind: Report, segment: int) -> list[Command]:
         raise NotImplementedError
 
     @property
@@ -47,10 +56,10 @@ class Policy:
 
     # The live runner's interface (gateway/run/workspace.py: Arbiter).
     def done(self, robot: int, segment: int) -> list[Command]:
-        return self.report(robot, "done", segment)
+        return self.report(robot, Report.DONE, segment)
 
     def retreated(self, robot: int, segment: int) -> list[Command]:
-        return self.report(robot, "back", segment)
+        return self.report(robot, Report.BACK, segment)
 
     @property
     def overtakes(self) -> list[int]:
@@ -66,8 +75,8 @@ class Cellsync(Policy):
     def start(self) -> list[Command]:
         return self.sup.start()
 
-    def report(self, robot: int, kind: str, segment: int) -> list[Command]:
-        if kind == "done":
+    def report(self, robot: int, kind: Report, segment: int) -> list[Command]:
+        if kind is Report.DONE:
             return self.sup.done(robot, segment)
         return self.sup.retreated(robot, segment)
 
@@ -85,7 +94,7 @@ class Bound(Policy):
     def start(self) -> list[Command]:
         return [Limit(0, self.n[0] - 1), Limit(1, self.n[1] - 1)]
 
-    def report(self, robot: int, kind: str, segment: int) -> list[Command]:
+    def report(self, robot: int, kind: Report, segment: int) -> list[Command]:
         return []
 
 
@@ -113,7 +122,7 @@ class Sequential(Policy):
         self.turn = x
         return [Limit(x, self.jobs[x][self.next_job[x]])]
 
-    def report(self, robot: int, kind: str, segment: int) -> list[Command]:
+    def report(self, robot: int, kind: Report, segment: int) -> list[Command]:
         k = self.next_job[robot]
         if robot == self.turn and k < len(self.jobs[robot]) and segment == self.jobs[robot][k]:
             self.next_job[robot] += 1
@@ -178,7 +187,7 @@ class ZoneLock(_Lookahead):
     def start(self) -> list[Command]:
         return self._grow(0) + self._grow(1)
 
-    def report(self, robot: int, kind: str, segment: int) -> list[Command]:
+    def report(self, robot: int, kind: Report, segment: int) -> list[Command]:
         x = robot
         self.progress[x] = p = segment + 1
         done = p >= self._n(x)
@@ -334,9 +343,9 @@ class PaperMagnet(_Lookahead):
     def start(self) -> list[Command]:
         return self._grow(0) + self._grow(1)
 
-    def report(self, robot: int, kind: str, segment: int) -> list[Command]:
+    def report(self, robot: int, kind: Report, segment: int) -> list[Command]:
         x = robot
-        if kind == "done":
+        if kind is Report.DONE:
             self.progress[x] = segment + 1
         else:
             self.progress[x] = self.upto[x] = segment

@@ -435,3 +435,11 @@ def test_every_command_takes_json_and_has_a_handler() -> None:
         name for name, p in commands.leaves.items() if not callable(p.get_default("handler"))
     ]
     assert no_json == [] and no_handler == []
+
+
+def test_the_controller_choices_are_the_simulators_implementations() -> None:
+    # the CLI names them without importing the simulator (every command would pay for it)
+    from gateway.cli.simulated import CONTROLLERS
+    from gateway.simcell.wiring import Implementation
+
+    assert CONTROLLERS == tuple(i.value for i in Implementation)
