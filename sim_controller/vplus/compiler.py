@@ -134,8 +134,7 @@ class Compiler:
             self.stmt(st)
 
     def stmt(self, st: s.Stmt) -> None:
-        method = getattr(self, "st_" + type(st).__name__)
-        method(st)
+        s.dispatch(self, "st_", st)(st)
 
     def st_Label(self, st: s.Label) -> None:
         if st.number in self.labels:
@@ -446,8 +445,8 @@ class Compiler:
     def expr(self, e: s.Expr | s.Format | None) -> Ev:
         if e is None:
             raise VplusLoadError(self.prog.file, 0, "an expression is missing")
-        method = getattr(self, "ex_" + type(e).__name__)
-        return method(e)  # type: ignore[no-any-return]
+        ev: Ev = s.dispatch(self, "ex_", e)(e)
+        return ev
 
     def ex_Num(self, e: s.Num) -> Ev:
         v = e.value

@@ -129,7 +129,7 @@ class VplusController:
         self.hw = Hardware(
             self.machine, self.arm, self.signals, self.net, p.scan_period, p.fast_latency, p.seed
         )
-        self.machine.hw = self.hw  # type: ignore[attr-defined]
+        self.machine.attach(self.hw)
         texts = sources if sources is not None else program_files()
         cfg = settings(spec, vplus_port)
         modules = []

@@ -11,11 +11,12 @@ from __future__ import annotations
 import math
 import struct
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from sim_controller.vplus import facts
 from sim_controller.vplus import syntax as s
 from sim_controller.vplus.errors import VplusLoadError, VplusRuntimeError
+from sim_controller.vplus.hardware import Hardware
 from sim_controller.vplus.machine import Block, Frame, TaskState
 from sim_controller.vplus.ops import Builder, Ev, Op
 from sim_controller.vplus.values import (
@@ -27,9 +28,6 @@ from sim_controller.vplus.values import (
     string,
     truth,
 )
-
-if TYPE_CHECKING:
-    from sim_controller.vplus.hardware import Hardware
 
 CONSTANTS: dict[str, Any] = {
     "true": facts.TRUE,
@@ -44,7 +42,10 @@ KEYWORDS = {"mmps", "ips", "monitor", "always", "power", "robot", "by"}
 
 
 def hw(f: Frame) -> Hardware:
-    return f.task.machine.hw  # type: ignore[attr-defined,no-any-return]
+    h = f.task.machine.devices
+    if not isinstance(h, Hardware):  # a machine built for the language alone (tests)
+        raise VplusRuntimeError(-1, "this simulated system has no hardware attached")
+    return h
 
 
 def _err(code: int, text: str | None = None) -> VplusRuntimeError:

@@ -222,6 +222,14 @@ class Machine:
         self.pass_us: list[float] = []  # CPU time of each scheduler pass (bench vplus)
         self.motion_us: list[float] = []  # ... of the motion task (task 0) in each pass
         self.record_passes = False
+        # The controller's devices (arm, signals, network: a hardware.Hardware, which this
+        # module cannot name: that one imports it), given by whoever builds the controller
+        # (attach); a machine without them runs only the language.
+        self.devices: object | None = None
+
+    def attach(self, devices: object) -> None:
+        """The devices this machine's instructions drive (library.hw finds them)."""
+        self.devices = devices
 
     # ---------------------------------------------------------------- time grid
 

@@ -8,6 +8,7 @@ that collide (check.py), the parser keeps them whole.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import re
@@ -229,20 +230,63 @@ class Module:
     programs: tuple[Program, ...] = field(default=())
 
 
+# ---------------------------------------------------------------- walking
+
+# The one traversal of the tree, on the dataclasses' own fields: a field added to a node
+# is walked by every pass (the loader, the compiler's declarations, the checker) without
+# a list of attribute names to keep in step.
+Child = Node | Item | Param
+
+
+def children(node: object) -> Iterator[Child]:
+    """The nodes directly under ``node``, in field order (tuples, and tuples of tuples such
+    as a CASE's clauses, looked into)."""
+    if not dataclasses.is_dataclass(node) or isinstance(node, type):
+        return
+    for f in dataclasses.fields(node):
+        yield from _nodes_in(getattr(node, f.name))
+
+
+def _nodes_in(v: object) -> Iterator[Child]:
+    if isinstance(v, Node | Item | Param):
+        yield v
+    elif isinstance(v, tuple):
+        for x in v:
+            yield from _nodes_in(x)
+
+
 def walk(body: tuple[Stmt, ...]) -> Iterator[Stmt]:
     """Every statement of a body, nested ones included, in order."""
     for st in body:
         yield st
-        if isinstance(st, If):
-            yield from walk(st.then)
-            yield from walk(st.orelse)
-        elif isinstance(st, While | DoUntil | For):
-            yield from walk(st.body)
-        elif isinstance(st, Case):
-            for _, b in st.clauses:
-                yield from walk(b)
-            if st.otherwise:
-                yield from walk(st.otherwise)
+        yield from walk(tuple(c for c in children(st) if isinstance(c, Stmt)))
+
+
+def expressions(node: object) -> Iterator[Node]:
+    """Every expression node under ``node`` (a statement, an expression, an item, or a
+    list of them), outermost first, not looking into nested statements: what a statement
+    reads (and its assignment's target). A declaration's names are definitions, not
+    expressions; an indexed variable's and a whole array's name are not scalar reads."""
+    if isinstance(node, list | tuple):
+        for x in node:
+            yield from expressions(x)
+        return
+    if isinstance(node, Decl):
+        return
+    if isinstance(node, Node) and not isinstance(node, Stmt):
+        yield node
+        if isinstance(node, ArrayRef):
+            return
+    for child in children(node):
+        if isinstance(child, Stmt) or (isinstance(node, Index) and child is node.var):
+            continue
+        yield from expressions(child)
+
+
+def dispatch(owner: object, prefix: str, node: Node) -> Any:
+    """``owner``'s method for this kind of node: ``prefix`` + its class name (st_If,
+    ex_Binary): the passes over the tree (compiler, checker) are visitors of this form."""
+    return getattr(owner, prefix + type(node).__name__)
 
 
 # ---------------------------------------------------------------- the parser

@@ -93,7 +93,9 @@ async def test_a_disk_that_fills_mid_run_holds_the_robots_and_says_so(rig: Rig) 
 def test_runs_on_a_damaged_journal_says_so_without_a_traceback(tmp_path: Path) -> None:
     (tmp_path / "journal.sqlite3").write_bytes(GARBAGE)
     out = cellsync("runs", "--state-dir", str(tmp_path), "--json")
-    assert out.returncode == 1
-    assert "is not a database" in out.stderr and "Traceback" not in out.stderr
+    assert out.returncode == 1 and "Traceback" not in out.stderr
+    said = json.loads(out.stdout)  # with --json, the error is JSON too
+    assert said["ok"] is False and "is not a database" in said["error"]
     shown = cellsync("runs", "show", "1", "--state-dir", str(tmp_path))
     assert shown.returncode == 1 and "Traceback" not in shown.stderr
+    assert "is not a database" in shown.stderr
