@@ -442,4 +442,4 @@ def test_the_controller_choices_are_the_simulators_implementations() -> None:
     from gateway.cli.simulated import CONTROLLERS
     from gateway.simcell.wiring import Implementation
 
-    assert CONTROLLERS == tuple(i.value for i in Implementation)
+    assert tuple(i.value for i in Implementation) == CONTROLLERS
