@@ -10,7 +10,8 @@ from sim_controller.arm import ArmSpec, SimArm
 from sim_controller.cell import SimCell
 from sim_controller.controllers import AnyController, Implementation, SimController
 from sim_controller.kinematics import ArmGeometry
-from sim_controller.program import ControllerProgram, ProgramSpec
+from sim_controller.python.program import ControllerProgram
+from sim_controller.spec import ProgramSpec
 from sim_controller.spec import SimControllerSpec
 
 __all__ = [

@@ -3,7 +3,7 @@
 The cell PC owns the module; its outputs drive each controller's go input and each
 controller's done output comes back on one of its inputs, as on the real cell. The module
 itself is fast (it answers at once); the controllers sample and publish their I/O at their
-own scan instants (program.py), so skew and latency have the same causes as on hardware.
+own scan instants (python/program.py, vplus/hardware.py), so skew and latency have the same causes as on hardware.
 
 Transports serve this one state: Modbus TCP and RTU (modbus_server.py) and a Numato-style
 serial GPIO module (gpio_server.py). Fault hooks act on every transport at once.
@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from sim_controller.controllers import AnyController
+    from sim_controller.controllers import Controller
 
 WRITE_LOG_KEPT = 256  # the writes a test can look back over (a few seconds of a run)
 
@@ -39,7 +39,7 @@ class SimIoModule:
         self.size = size
         self.outputs = [False] * size
         self.inputs = [False] * size
-        self._wires: list[tuple[Wire, AnyController]] = []
+        self._wires: list[tuple[Wire, Controller]] = []
         self._answering = asyncio.Event()
         self._answering.set()
         self.delay = 0.0  # s before each answer (a slow module)
@@ -57,7 +57,7 @@ class SimIoModule:
 
     def attach(
         self,
-        controller: AnyController,
+        controller: Controller,
         go_outputs: tuple[int, int],
         done_input: int,
         priv_output: int | None = None,

@@ -126,3 +126,19 @@ def test_no_import_cycles() -> None:
         if v not in index:
             visit(v)
     assert cycles == []
+
+
+@pytest.mark.parametrize("name", sorted(n for n in MODULES if n.startswith("sim_controller.vplus")))
+def test_the_interpreter_imports_nothing_of_the_python_model(name: str) -> None:
+    # the V+ interpreter and the Python reference model are two implementations of the
+    # same programs: one borrowing from the other would make their agreement say less
+    assert not {m for m in GRAPH[name] if m.startswith("sim_controller.python")}, name
+
+
+@pytest.mark.parametrize(
+    "name", sorted(n for n in MODULES if n.startswith("sim_controller.python"))
+)
+def test_the_python_model_imports_nothing_of_the_interpreter_but_its_facts(name: str) -> None:
+    # the facts (sim_controller/vplus/facts.py) are the manuals' numbers both follow
+    borrowed = {m for m in GRAPH[name] if m.startswith("sim_controller.vplus")}
+    assert borrowed <= {"sim_controller.vplus", "sim_controller.vplus.facts"}, name

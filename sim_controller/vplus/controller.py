@@ -1,6 +1,6 @@
 """A simulated SmartController that runs the shipped V+ programs (protocol/vplus/*.v2).
 
-It has the same face as the Python imitation (sim_controller/server.py): a TCP port, an
+It has the same face as the Python imitation (sim_controller/python/server.py): a TCP port, an
 arm, its signals, and the fault hooks tests use. Inside, a V+ machine runs cs.main, which
 starts the supervisor, the server task and the motion task, exactly as on a controller.
 The programs' CONFIGURATION block is filled from the ProgramSpec (as ``cellsync vplus
@@ -20,7 +20,7 @@ import structlog
 from protocol.messages import ErrorCode
 from protocol.vplusconfig import configure, program_files
 from sim_controller.arm import SimArm
-from sim_controller.program import RunPhase
+from sim_controller.spec import RunPhase
 from sim_controller.signals import SignalBus
 from sim_controller.vplus import readings, syntax
 from sim_controller.vplus.errors import VplusError

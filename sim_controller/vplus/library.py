@@ -2,7 +2,7 @@
 
 Each builder takes the compiler and the syntax node and returns an op (instructions) or an
 evaluator (functions). What they do to the robot, the I/O and the network goes through the
-controller's hardware (``machine.hw``, hardware.py); this module only reads arguments and
+controller's hardware (attached to the machine: ``hw(f)``, hardware.py); this module only reads arguments and
 applies V+'s rules for them. SEMANTICS.md lists every one with its source.
 """
 

@@ -25,7 +25,7 @@ import pytest
 from gateway.daemon.jog import HOLD_TTL_MS
 from gateway.geometry.frames import to_cell, tool_to_base
 from sim_controller import SimController
-from sim_controller.program import RunPhase
+from sim_controller.spec import RunPhase
 from tests.gateway.conftest import Served, ask_as_nobody, serving
 from tests.support import cellsync, cellsync_async, edited, spawn_cellsync
 

@@ -73,7 +73,7 @@ async def make() -> AsyncIterator[Callable[..., Rig]]:
         arm = SimArm(ArmSpec(), loop.time)
         net = NetStack(m, "127.0.0.1", 0, vplus_port=47101)
         hw = Hardware(m, arm, signals, net, scan, fast_latency, seed=1)
-        m.hw = hw  # type: ignore[attr-defined]
+        m.attach(hw)
         errors: list[VplusError] = []
         m.on_task_error = lambda n, e: errors.append(e)
         load(m, [syntax.parse(text, "t.v2")])

@@ -23,7 +23,7 @@ from protocol.connection import Connection, SessionState
 from protocol.errors import ProtocolError
 from protocol.messages import ErrorCode, Message, Role
 from sim_controller.arm import SimArm
-from sim_controller.program import ControllerProgram
+from sim_controller.python.program import ControllerProgram
 from sim_controller.signals import SignalBus
 from sim_controller.spec import SimControllerSpec
 from sim_controller.waiting import Waiters

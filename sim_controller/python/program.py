@@ -2,7 +2,7 @@
 
 This is the one piece of the simulator that a V+ interpreter will replace: it reacts to
 session messages, runs the segment loop and the jogs, and reports. It knows nothing of
-sockets: the server (server.py) feeds it messages and hands it a ``send`` function; it
+sockets: the server (python/server.py) feeds it messages and hands it a ``send`` function; it
 drives a SimArm and reads and writes a SignalBus. Each handler names the part of
 PROTOCOL.md it implements.
 """
@@ -24,41 +24,10 @@ from protocol.messages import ErrorCode, Message, StateFlag, Trigger
 from sim_controller.arm import Motion, SimArm
 from sim_controller.kinematics import Unreachable
 from sim_controller.signals import SignalBus
+from sim_controller.spec import ProgramSpec, RunPhase
 from sim_controller.vplus import facts
 
 Send = Callable[[Message], None]
-
-
-@dataclass(frozen=True)
-class ProgramSpec:
-    robot: str = "r1"
-    model: str = "Cobra-s600"
-    capacity: int = 2000  # points the run buffer holds (PROTOCOL.md "Point buffer")
-    jog_mmps: float = 250.0  # jog speed caps (250 mm/s: a reduced-speed limit for jogging)
-    jog_degps: float = 60.0
-    # XDIO inputs wired to go lines A and B (PROTOCOL.md 6.5): A rises on odd releases, B
-    # on even ones. go_fast: they are fast inputs and the programs wait with INT.EVENT;
-    # otherwise the programs poll them once per scan.
-    go_inputs: tuple[int, int] = (1001, 1002)
-    go_fast: bool = True
-    done_output: int = 1  # XDIO output wired back as the done line
-    priv_input: int = 0  # XDIO input of the privilege line (PROTOCOL.md 6.8), 0 none wired
-    scan_period: float = 0.0  # I/O scan, s (CX 0.016, EX 0.001, 0 = react at once)
-    scan_jitter: float = 0.0  # s: each scan instant lands up to this much late
-    # A CX's fast inputs (1001-1004) with INT.EVENT react within 2 ms, whatever the scan
-    # (SmartController User's Guide).
-    fast_inputs: tuple[int, ...] = (1001, 1002, 1003, 1004)
-    fast_latency: float = 0.002  # s, the most an INT.EVENT on a fast input takes
-    seed: int = 0  # for the jitter and the scan phase: a run is reproducible
-
-
-class RunPhase(Enum):
-    """Where the open run stands (PROTOCOL.md "Runs")."""
-
-    LOADING = "loading"  # RUN received; points arriving
-    ARMED = "armed"  # ARM accepted; waiting for START
-    RUNNING = "running"  # started: segments execute as released
-    ENDED = "ended"  # last segment done, aborted or faulted; kept for STATE readback
 
 
 @dataclass
