@@ -11,8 +11,7 @@ from sim_controller.cell import SimCell
 from sim_controller.controllers import AnyController, Implementation, SimController
 from sim_controller.kinematics import ArmGeometry
 from sim_controller.python.program import ControllerProgram
-from sim_controller.spec import ProgramSpec
-from sim_controller.spec import SimControllerSpec
+from sim_controller.spec import ProgramSpec, SimControllerSpec
 
 __all__ = [
     "AnyController",

@@ -3,7 +3,8 @@
 The cell PC owns the module; its outputs drive each controller's go input and each
 controller's done output comes back on one of its inputs, as on the real cell. The module
 itself is fast (it answers at once); the controllers sample and publish their I/O at their
-own scan instants (python/program.py, vplus/hardware.py), so skew and latency have the same causes as on hardware.
+own scan instants (python/program.py, vplus/hardware.py), so skew and latency have the
+same causes as on hardware.
 
 Transports serve this one state: Modbus TCP and RTU (modbus_server.py) and a Numato-style
 serial GPIO module (gpio_server.py). Fault hooks act on every transport at once.

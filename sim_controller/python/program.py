@@ -14,7 +14,6 @@ import math
 import random
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from enum import Enum
 
 from protocol import codec
 from protocol import messages as m

@@ -20,8 +20,8 @@ import structlog
 from protocol.messages import ErrorCode
 from protocol.vplusconfig import configure, program_files
 from sim_controller.arm import SimArm
-from sim_controller.spec import RunPhase
 from sim_controller.signals import SignalBus
+from sim_controller.spec import RunPhase
 from sim_controller.vplus import readings, syntax
 from sim_controller.vplus.errors import VplusError
 from sim_controller.vplus.hardware import Hardware

@@ -2,8 +2,8 @@
 
 Each builder takes the compiler and the syntax node and returns an op (instructions) or an
 evaluator (functions). What they do to the robot, the I/O and the network goes through the
-controller's hardware (attached to the machine: ``hw(f)``, hardware.py); this module only reads arguments and
-applies V+'s rules for them. SEMANTICS.md lists every one with its source.
+controller's hardware (attached to the machine: ``hw(f)``, hardware.py); this module only
+reads arguments and applies V+'s rules for them. SEMANTICS.md lists every one with its source.
 """
 
 from __future__ import annotations
