@@ -216,7 +216,7 @@ def release_go(ctl: Any, unit: int) -> float:
     """The module's writes that release ``unit`` on one simulated controller (PROTOCOL.md
     6.5), as the lockstep engine makes them: go line A raised and B to the unit's parity,
     then A cleared GO_PULSE_S later. The loop time of the release."""
-    from gateway.run.lockstep import GO_PULSE_S
+    from gateway.run.carry.lockstep import GO_PULSE_S
 
     a, b = ctl.spec.program.go_inputs
     loop = asyncio.get_running_loop()

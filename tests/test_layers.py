@@ -1,9 +1,9 @@
 """The layer rule, checked on the source: imports flow one way.
 
 protocol <- drivers <- gateway; sim_controller uses protocol only; inside gateway:
-cli -> simcell -> daemon -> run -> geometry -> config -> errors, and no import cycles
-(a module-level or a lazy import counts the same). Only gateway.simcell imports the
-simulator. protocol is sans-I/O and geometry pure computation: neither imports asyncio.
+cli -> simcell -> daemon -> run -> geometry -> config -> errors (and cli -> vplus ->
+config), and no import cycles (a module-level or a lazy import counts the same). Only
+gateway.simcell imports the simulator, and gateway.vplus its V+ checker and parser. protocol is sans-I/O and geometry pure computation: neither imports asyncio.
 """
 
 from __future__ import annotations
@@ -24,7 +24,8 @@ GATEWAY_LAYERS = {
     "run": {"errors", "config", "geometry"},
     "daemon": {"errors", "config", "geometry", "run"},
     "simcell": {"errors", "config", "geometry", "run", "daemon"},  # the bench is a client
-    "cli": {"errors", "config", "geometry", "run", "daemon", "simcell"},
+    "vplus": {"errors", "config"},  # the V+ programs as files: check, export
+    "cli": {"errors", "config", "geometry", "run", "daemon", "simcell", "vplus"},
 }
 TOP_LEVEL = {
     "protocol": set(),
@@ -78,7 +79,12 @@ def test_imports_flow_one_way(name: str) -> None:
     ours = {m for m in GRAPH[name] if m.split(".")[0] in PACKAGES}
     foreign = {m.split(".")[0] for m in ours} - {top} - TOP_LEVEL[top]
     assert not foreign, f"{name} imports {sorted(foreign)}"
-    if top == "gateway" and "sim_controller" in {m.split(".")[0] for m in ours}:
+    simulator = {m for m in ours if m.split(".")[0] == "sim_controller"}
+    if top == "gateway" and layer(name) == "vplus":
+        tools = {m for m in simulator if not m.startswith("sim_controller.vplus.check")}
+        tools -= {"sim_controller.vplus", "sim_controller.vplus.syntax"}
+        assert not tools, f"{name} imports the simulator beyond the V+ checker: {sorted(tools)}"
+    elif top == "gateway" and simulator:
         assert layer(name) == "simcell", f"{name} imports the simulator"
     if top == "gateway" and layer(name) in GATEWAY_LAYERS:
         used = {layer(m) for m in ours if m.startswith("gateway.")} - {layer(name), "gateway"}

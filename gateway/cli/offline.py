@@ -92,10 +92,10 @@ def _plot(args: argparse.Namespace) -> int:
 
 
 def _plot_workspace(args: argparse.Namespace) -> int:
-    from gateway.geometry import taskfile
-    from gateway.geometry.plotworkspace import plot_workspace
-    from gateway.geometry.task import TaskError
-    from gateway.geometry.workspace import plan_workspace
+    from gateway.geometry.workspace import taskfile
+    from gateway.geometry.workspace.plan import plan_workspace
+    from gateway.geometry.workspace.plot import plot_workspace
+    from gateway.geometry.workspace.task import TaskError
 
     if args.run_id is None:
         return problem(args, "plot workspace needs a task file")
@@ -111,8 +111,8 @@ def _plot_workspace(args: argparse.Namespace) -> int:
 
 
 def _plot_run(args: argparse.Namespace) -> int:
+    from gateway.run.carry.plot import plot_run
     from gateway.run.journal import Journal, JournalError, JournalFailed
-    from gateway.run.plotrun import plot_run
     from protocol.errors import CellsyncError
 
     if args.run_id is None:
@@ -137,7 +137,7 @@ def _plot_run(args: argparse.Namespace) -> int:
 
 def _tolerance(journal: Any, run_id: int) -> float | None:
     """The run's linkage tolerance, from the move file it was planned from."""
-    from gateway.geometry import movefile
+    from gateway.geometry.carry import movefile
     from protocol.errors import CellsyncError
 
     try:
@@ -148,7 +148,7 @@ def _tolerance(journal: Any, run_id: int) -> float | None:
 
 def _planned(args: argparse.Namespace, plot_to: str | None) -> int:
 
-    from gateway.geometry import movefile, planner
+    from gateway.geometry.carry import movefile, planner
 
     cell = config_mod.load_cell(args.config)[0]
     if _is_task_file(args.file):
@@ -173,15 +173,15 @@ def _planned(args: argparse.Namespace, plot_to: str | None) -> int:
 
 def _is_task_file(path: str) -> bool:
     from gateway.config.tomlreader import read_toml
-    from gateway.geometry.taskfile import is_task
+    from gateway.geometry.workspace.taskfile import is_task
 
     return is_task(read_toml(path))
 
 
 def _planned_task(args: argparse.Namespace, cell: config_mod.CellConfig) -> int:
-    from gateway.geometry import taskfile
-    from gateway.geometry.task import TaskError
-    from gateway.geometry.workspace import plan_workspace
+    from gateway.geometry.workspace import taskfile
+    from gateway.geometry.workspace.plan import plan_workspace
+    from gateway.geometry.workspace.task import TaskError
 
     task = taskfile.load(args.file)
     try:

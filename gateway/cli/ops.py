@@ -17,7 +17,7 @@ from gateway.cli.output import ExitCode, fail, print_json
 from gateway.daemon.client import Client, Endpoint, events
 from gateway.daemon.jogcaps import JogMode
 from gateway.errors import ApiCode
-from gateway.run import recovery
+from gateway.run import stopreset
 
 # status --watch shows poses again this often even when no event came (they move)
 WATCH_REFRESH_S = 1.0
@@ -147,7 +147,7 @@ def _status_of_the_cell(args: argparse.Namespace) -> int:
 
     async def look() -> dict[str, Any]:
         io = make_io(cfg) if cfg.io is not None else None
-        async with recovery.reachable(cfg) as cell:
+        async with stopreset.reachable(cfg) as cell:
             try:
                 if io is not None:
                     with contextlib.suppress(IoError):  # status says the module is down
@@ -173,7 +173,7 @@ def _stop(args: argparse.Namespace) -> int:
         unreachable = ", ".join(result["unreachable"]) or "none"
         print(f"stopped: {stopped}; unreachable: {unreachable}")
 
-    return _request(args, "stop", {"robots": args.robots}, show, standalone=recovery.stop)
+    return _request(args, "stop", {"robots": args.robots}, show, standalone=stopreset.stop)
 
 
 def _reset(args: argparse.Namespace) -> int:
@@ -182,7 +182,7 @@ def _reset(args: argparse.Namespace) -> int:
         for robot, why in result["refused"].items():
             print(f"  {robot}: {why}")
 
-    return _request(args, "reset", {"robots": args.robots}, show, standalone=recovery.reset)
+    return _request(args, "reset", {"robots": args.robots}, show, standalone=stopreset.reset)
 
 
 def _teach(args: argparse.Namespace) -> int:
@@ -302,7 +302,7 @@ def _on_the_cell(args: argparse.Namespace, action: Standalone, show: Show) -> in
         )
 
     async def act() -> dict[str, Any]:
-        async with recovery.reachable(cfg) as cell:
+        async with stopreset.reachable(cfg) as cell:
             return dict(await action(cell.links, args.robots or names))
 
     result = asyncio.run(act())

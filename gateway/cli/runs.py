@@ -109,10 +109,10 @@ def _coordinated(args: argparse.Namespace, approach: bool) -> int:
     cfg, cell_text = load_cell(args.config)
 
     async def build(cell: Any, journal: Any, emit: Any) -> Any:
-        from gateway.geometry import taskfile
-        from gateway.geometry.workspace import plan_workspace
-        from gateway.run.approachrun import approach_plan, start_joints
-        from gateway.run.workspace import WorkspaceRun
+        from gateway.geometry.workspace import taskfile
+        from gateway.geometry.workspace.plan import plan_workspace
+        from gateway.run.workspace.approach import approach_plan, start_joints
+        from gateway.run.workspace.run import WorkspaceRun
 
         if approach:
             start = start_joints(cfg, text, args.file)
@@ -128,11 +128,11 @@ def _standalone_workspace(args: argparse.Namespace, cfg: Any, build: Any) -> int
     """Run the workspace run ``build(cell, journal, emit)`` makes, on the cell's own links."""
     from gateway.cli.progress import reporter
     from gateway.errors import ConfigError
-    from gateway.geometry.planner import PlanError
-    from gateway.geometry.task import TaskError
+    from gateway.geometry.carry.planner import PlanError
+    from gateway.geometry.workspace.task import TaskError
     from gateway.run.cell import Cell
     from gateway.run.journal import Journal, JournalFailed
-    from gateway.run.workspace import WorkspaceRefused
+    from gateway.run.workspace.run import WorkspaceRefused
 
     try:
         journal = Journal.in_dir(args.state_dir)
@@ -185,7 +185,7 @@ def _stop(args: argparse.Namespace) -> int:
 def _standalone(args: argparse.Namespace, params: dict[str, Any]) -> int:
     from gateway.cli.progress import reporter
     from gateway.config import load_cell
-    from gateway.run.carry import Carry, CarryOptions
+    from gateway.run.carry.run import Carry, CarryOptions
     from gateway.run.errors import CarryFault, CarryRefused
     from gateway.run.journal import Journal, JournalFailed
 
@@ -235,7 +235,7 @@ def _kind(journal: Any, run_id: int) -> RunKind | None:
 
 def _resume_workspace(args: argparse.Namespace, cfg: Any, cell_text: str, run_id: int) -> int:
     async def build(cell: Any, journal: Any, emit: Any) -> Any:
-        from gateway.run.workspace import resumed_run
+        from gateway.run.workspace.run import resumed_run
 
         return await resumed_run(cfg, cell_text, journal, run_id, cell, emit=emit)
 

@@ -327,8 +327,8 @@ def _bench_geometry(args: argparse.Namespace) -> int:
 
 
 def _bench_workspace(args: argparse.Namespace) -> int:
-    from gateway.simcell import wsbench
     from gateway.simcell.clock import Clock
+    from gateway.simcell.workspace import bench as wsbench
 
     if (args.cycles is not None and args.cycles < 1) or args.trials < 0:
         print_json({"ok": False, "error": "--cycles must be at least 1, --trials at least 0"})
@@ -355,7 +355,7 @@ def _bench_workspace(args: argparse.Namespace) -> int:
         layout = wsbench.Layout(spread, stack_y, fixture_y)
     variants = tuple(dict.fromkeys(args.variant or wsbench.VARIANTS))
     if args.layouts:
-        from gateway.simcell.wslayouts import CYCLES, bench_layouts
+        from gateway.simcell.workspace.layouts import CYCLES, bench_layouts
 
         print_json(bench_layouts(cell, args.cycles or CYCLES, args.seed))
     elif args.virtual:

@@ -34,7 +34,7 @@ def register(cmds: Commands) -> None:
 
 
 def _check(args: argparse.Namespace) -> int:
-    from gateway.simcell.vplustools import check_files
+    from gateway.vplus.files import check_files
 
     problems = check_files(list(args.files), syntax_only=args.syntax)
     if args.json:
@@ -46,7 +46,7 @@ def _check(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from gateway.simcell.vplustools import export
+    from gateway.vplus.files import export
 
     cfg = config_mod.load_cell(args.config)[0]
     try:

@@ -101,12 +101,12 @@ class SimRobot:
 
 @dataclass(frozen=True)
 class Body:
-    """The robot's volume as capsules (gateway/geometry/capsules.py), and how it stops.
+    """The robot's volume as capsules (gateway/geometry/workspace/capsules.py), and how it stops.
 
     Every figure is an estimate from the Cobra s600's outline, not a datasheet: measure
     each robot with its tooling and set them in the cell file (`[robot.body]`). Heights
     are mm above the robot's base plane; radii include the cable loom. Braking uses the
-    kinematics' joint_accel as each joint's deceleration (gateway/geometry/clearance.py).
+    kinematics' joint_accel as each joint's deceleration (gateway/geometry/workspace/clearance.py).
     """
 
     link1_radius: float = 85.0  # the inner link's half-width, J1 to J2

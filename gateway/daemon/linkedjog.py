@@ -1,7 +1,8 @@
 """Jogging the carried object through the daemon: steps, and hold-to-run.
 
-Both are carries of one move planned from where the robots stand (gateway.geometry.linkedmove), run
-by the daemon like any run: checked, journalled, in lockstep, holding the motion privilege.
+Both are carries of one move planned from where the robots stand
+(gateway.geometry.carry.linkedmove), run by the daemon like any run: checked, journalled,
+in lockstep, holding the motion privilege.
 
 Hold-to-run plans a few seconds of motion ahead (less near the edge of the workspace) and
 starts it at the first key event; every further key event renews a lease of
@@ -29,8 +30,8 @@ from gateway.daemon.jog import HOLD_TTL_MS, JOG_WATCH_S
 from gateway.daemon.jogcaps import JogCaps, cartesian_problem
 from gateway.daemon.params import number, positive, vector
 from gateway.errors import ApiCode, ApiError, ConfigError
-from gateway.geometry.linkedmove import HOLD_AHEAD_S, linked_move, object_of
-from gateway.geometry.planner import CarryRequest, PlanError, plan
+from gateway.geometry.carry.linkedmove import HOLD_AHEAD_S, linked_move, object_of
+from gateway.geometry.carry.planner import CarryRequest, PlanError, plan
 from gateway.run import clocks
 from protocol.errors import CellsyncError
 

@@ -27,16 +27,17 @@ from gateway.daemon import params as req
 from gateway.daemon.api import PEER
 from gateway.daemon.privilege import Holder, Privilege, PrivilegeBusy
 from gateway.errors import ApiCode, ApiError, ConfigError
-from gateway.geometry import movefile, taskfile
-from gateway.geometry.task import TaskError
-from gateway.geometry.workspace import plan_workspace
-from gateway.run.approachrun import approach_plan, start_joints
-from gateway.run.carry import Carry, CarryOptions
+from gateway.geometry.carry import movefile
+from gateway.geometry.workspace import taskfile
+from gateway.geometry.workspace.plan import plan_workspace
+from gateway.geometry.workspace.task import TaskError
+from gateway.run.carry.run import Carry, CarryOptions
 from gateway.run.cell import Cell
 from gateway.run.errors import CarryFault, CarryRefused
 from gateway.run.journal import Journal, JournalFailed
 from gateway.run.vocabulary import CARRY_MODES, CarryMode, Outcome, RunEvent, RunKind
-from gateway.run.workspace import WorkspaceRefused, WorkspaceRun, resumed_run
+from gateway.run.workspace.approach import approach_plan, start_joints
+from gateway.run.workspace.run import WorkspaceRefused, WorkspaceRun, resumed_run
 from protocol import codec
 from protocol import messages as m
 from protocol.errors import CellsyncError

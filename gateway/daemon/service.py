@@ -36,7 +36,7 @@ from gateway.daemon.status import cell_status
 from gateway.daemon.taught import TaughtPositions
 from gateway.errors import ApiCode, ApiError, ConfigError
 from gateway.geometry.kinematics import ScaraModel
-from gateway.run import clocks, recovery
+from gateway.run import clocks, reconcile, stopreset
 from gateway.run.cell import Cell
 from gateway.run.iomap import IoMap, make_io
 from gateway.run.journal import Journal, JournalFailed, default_state_dir
@@ -232,7 +232,7 @@ class Daemon:
             for task in tasks:
                 with contextlib.suppress(asyncio.CancelledError):
                     await task
-            await recovery.stop_all(self.cell.links, EXIT_STOP_S)
+            await stopreset.stop_all(self.cell.links, EXIT_STOP_S)
             await self.api.close()
             await self.cell.close()
             if self.io is not None:
@@ -297,7 +297,7 @@ class Daemon:
 
     async def _reconcile(self) -> None:
         """Runs left running by a gateway that died get their end, from the controllers'
-        own counts, before the daemon says it is ready (gateway.run.recovery.reconcile)."""
+        own counts, before the daemon says it is ready (gateway.run.reconcile.reconcile)."""
         try:
             journal = Journal.in_dir(self.state_dir)
         except JournalFailed as exc:
@@ -305,7 +305,7 @@ class Daemon:
             return
         try:
             with journal:
-                for line in await recovery.reconcile(journal, self.cell.links):
+                for line in await reconcile.reconcile(journal, self.cell.links):
                     log.warning("interrupted run ended", detail=line)
         except JournalFailed as exc:
             log.error("journal not reconciled", error=str(exc))
@@ -421,7 +421,7 @@ class Daemon:
     async def _reset(self, params: dict[str, Any]) -> dict[str, Any]:
         """RESET latched faults (the operator has cleared the cause). Refused by a
         controller whose e-stop is still open; nothing moves."""
-        return dict(await recovery.reset(self.cell.links, req.robots(params, self.cell.links)))
+        return dict(await stopreset.reset(self.cell.links, req.robots(params, self.cell.links)))
 
     async def _stop(self, params: dict[str, Any]) -> dict[str, Any]:
         """Stop all motion now (STOP: the arm brakes, a run ends), on every controller that
@@ -429,7 +429,7 @@ class Daemon:
         there too, before anything is sent."""
         robots = req.robots(params, self.cell.links)
         self.runs.stop_run("stopped (all motion) by the operator")
-        return dict(await recovery.stop(self.cell.links, robots))
+        return dict(await stopreset.stop(self.cell.links, robots))
 
 
 def _wake_at(fut: asyncio.Future[float], due: float) -> None:

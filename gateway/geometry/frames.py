@@ -8,7 +8,7 @@ pose (x, y, z, yaw) in the cell frame is, in that robot's own frame,
 
 so a cell displacement d appears to the robot as R(-alpha) d. The paper's equation 1 is
 this for d = (dx, 0); its equation 2 as printed has the sign of dx' wrong (it is
-+dy sin(alpha)): see tests/gateway/test_paper_equations.py. Pure numpy, degrees.
++dy sin(alpha)): see tests/gateway/geometry/test_paper_equations.py. Pure numpy, degrees.
 """
 
 from __future__ import annotations

@@ -13,9 +13,9 @@ from typing import Any
 import numpy as np
 
 from gateway.config import CellConfig
+from gateway.geometry.carry.planner import Plan
 from gateway.geometry.frames import points_to_cell, to_cell
 from gateway.geometry.kinematics import ScaraModel, link_points
-from gateway.geometry.planner import Plan
 from protocol.errors import CellsyncError
 
 COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:purple")

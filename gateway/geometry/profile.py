@@ -13,7 +13,7 @@ s(tau), tau = t / T in [0, 1]:
 with peak speed 2 d / T at the middle and acceleration 4 d / T^2 (at most a when T is at
 least the natural length). NOT CONFIRMED: that V+ DURATION stretches a motion this way
 (protocol/vplus/README.md); the simulator does (sim_controller/arm.py), and a robot that
-does not shows it in the strain measured from its reports (gateway/geometry/strain.py).
+does not shows it in the strain measured from its reports (gateway/geometry/carry/strain.py).
 
 Pure numpy; times in seconds, lengths in mm (degrees for a turn).
 """

@@ -1,5 +1,5 @@
 """One run on the controllers, from its journal row to its last event: the part that every
-run kind shares (a carry, gateway/run/carry.py; a workspace run, gateway/run/workspace.py).
+run kind shares (a carry, gateway/run/carry/run.py; a workspace run, gateway/run/workspace/run.py).
 
 What it owns, once for both, because the fault paths are what keeps the robots safe:
 - the controllers' run number for a journal run (`controller_run_id`);

@@ -12,8 +12,8 @@ from enum import StrEnum
 class RunKind(StrEnum):
     """What a journalled run is (the journal's ``kind``): which runner executes and resumes it."""
 
-    CARRY = "carry"  # a cooperative carry of one object (gateway/run/carry.py)
-    WORKSPACE = "workspace"  # two robots sharing one space (gateway/run/workspace.py)
+    CARRY = "carry"  # a cooperative carry of one object (gateway/run/carry/run.py)
+    WORKSPACE = "workspace"  # two robots sharing one space (gateway/run/workspace/run.py)
 
 
 class CarryMode(StrEnum):
@@ -72,7 +72,7 @@ class RunEvent(StrEnum):
 # What run events, metrics and journal rows carry: plain JSON values, no nesting.
 Scalar = str | int | float | bool | None
 EventData = dict[str, Scalar]  # one run event: {"event": RunEvent, "run": id, ...}
-Metrics = dict[str, float | int | None]  # a run's figures (gateway.run.metrics.compute)
+Metrics = dict[str, float | int | None]  # a run's figures (gateway.run.carry.metrics.compute)
 
 # Why a robot at a reduced monitor speed is refused a run (STATE flag SLOW, ERR 38): the
 # monitor speed scales every motion and DURATION (V+ Reference Guide, DURATION, SPEED).

@@ -32,9 +32,9 @@ from drivers.io.base import IoBackend
 from gateway import config as config_mod
 from gateway.config import CellConfig, GoKind
 from gateway.config.packaged import CARRY, DEMO_CARRY, example_text, with_settings
+from gateway.run.carry.lockstep import Lockstep
 from gateway.run.cell import Cell
 from gateway.run.iomap import IoMap, make_io
-from gateway.run.lockstep import Lockstep
 from gateway.run.vocabulary import CARRY_MODES
 from gateway.simcell.wiring import Implementation, SimulatedCell
 from protocol import messages as m
@@ -217,7 +217,7 @@ async def bench_sync(cfg: CellConfig, segments: int) -> dict[str, Any]:
 def bench_plan(cell: CellConfig, segments: int, repeat: int) -> dict[str, Any]:
     """Plan and fully validate one composed move (slide, lift and turn) of ``segments``
     segments for the cell's two robots, ``repeat`` times; the example carry's grasps."""
-    from gateway.geometry import movefile, planner
+    from gateway.geometry.carry import movefile, planner
 
     req = movefile.loads(example_text(CARRY), f"<packaged {CARRY}>")
     angle = 30.0
@@ -317,7 +317,7 @@ async def bench_carry(
     kind's skew (a regular input's is a whole scan: slower). Without a cell file: the
     packaged simulated cell (a CX's 16 ms scan) and the demo's bar, cut into 1.5 mm
     segments for the statistics; with one, that cell as it is."""
-    from gateway.run.carry import Carry, CarryOptions
+    from gateway.run.carry.run import Carry, CarryOptions
     from gateway.run.journal import Journal
 
     if move is None:
@@ -357,7 +357,7 @@ async def bench_soak(
     16 ms scan, fast inputs), each of at least ``segments`` segments shorter than the scan
     period: a bar turned back and forth in steps of 0.02 deg, some 0.05 mm at each grasp.
     Faults, with their messages; and the figures of the runs."""
-    from gateway.run.carry import Carry, CarryOptions
+    from gateway.run.carry.run import Carry, CarryOptions
     from gateway.run.errors import CarryFault
     from gateway.run.journal import Journal
 
@@ -422,8 +422,8 @@ def soak_move(segments: int) -> str:
 
 
 def soak_duration(cfg: CellConfig, move: str) -> float:
-    from gateway.geometry import movefile
-    from gateway.geometry.planner import plan
+    from gateway.geometry.carry import movefile
+    from gateway.geometry.carry.planner import plan
 
     return float(plan(cfg, movefile.loads(move)).durations.max())
 
@@ -492,8 +492,8 @@ async def _workspace_resume(
 
     from gateway.config.packaged import WORKSPACE
     from gateway.daemon.client import Endpoint, call, events
-    from gateway.geometry import taskfile
-    from gateway.geometry.workspace import plan_workspace
+    from gateway.geometry.workspace import taskfile
+    from gateway.geometry.workspace.plan import plan_workspace
 
     task = re.sub(
         r"max_segment_deg = [0-9.]+", f"max_segment_deg = {segment_deg}", example_text(WORKSPACE)

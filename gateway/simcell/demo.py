@@ -150,7 +150,7 @@ async def run_demo(
 
 
 async def _carry(sim: SimulatedCell, cell_text: str) -> dict[str, Any]:
-    from gateway.run.carry import Carry
+    from gateway.run.carry.run import Carry
     from gateway.run.errors import CarryFault, CarryRefused
 
     move = example_text(DEMO_CARRY)

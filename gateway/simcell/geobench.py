@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gateway.geometry.segdist import segment_distance_soa
+from gateway.geometry.workspace.segdist import segment_distance_soa
 from protocol.errors import CellsyncError
 
 Array = NDArray[np.float64]

@@ -73,7 +73,7 @@ def statements_per_s(seconds: float) -> float:
 
 
 async def carry_on_vplus() -> dict[str, Any]:
-    from gateway.run.carry import Carry, CarryOptions
+    from gateway.run.carry.run import Carry, CarryOptions
     from gateway.run.journal import Journal
     from gateway.run.vocabulary import CARRY_MODES, CarryMode
 

@@ -20,7 +20,7 @@ import pytest
 
 from gateway.config import load_cell, sim_text_with_ports
 from gateway.simcell.wiring import SimulatedCell
-from tests.gateway.lockstep_rig import rig  # noqa: F401  # the lockstep rig fixture
+from tests.gateway.run.lockstep_rig import rig  # noqa: F401  # the lockstep rig fixture
 from tests.support import cellsync, edited, spawn_cellsync
 
 
@@ -44,7 +44,7 @@ class Served:
 
 def cell_file(tmp: Path, sim: SimulatedCell, extra: str = "") -> Path:
     path = tmp / "cell.toml"
-    # the simulated module answers from the test process's loop (see tests/gateway/test_carry.py)
+    # the simulated module answers from the test process's loop (see tests/gateway/run/test_carry.py)
     text = edited(sim_text_with_ports(sim.config()), lambda doc: doc["io"].update(timeout_ms=500))
     path.write_text(text + extra)
     return path

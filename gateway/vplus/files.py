@@ -1,0 +1,74 @@
+"""`cellsync vplus check` and `cellsync vplus export`: the V+ programs as files.
+
+The checker and the parser live with the interpreter (sim_controller/vplus/check/); this
+module reaches them for the CLI.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from gateway.config import CellConfig, GoKind, RobotConfig
+from protocol.vplusconfig import configure, program_files
+from sim_controller.vplus.check import Problem, check_texts
+
+
+def check_files(paths: list[Path], syntax_only: bool = False) -> list[Problem]:
+    texts = {}
+    problems = []
+    for p in paths:
+        try:
+            texts[str(p)] = p.read_text("latin-1")
+        except OSError as exc:
+            problems.append(Problem(str(p), 0, f"cannot read: {exc.strerror or exc}"))
+    return sorted(problems + check_texts(texts, syntax_only))
+
+
+def settings(cfg: CellConfig, robot: str) -> dict[str, str | float | int]:
+    """The CONFIGURATION block of one robot, from the cell file."""
+    r = cfg.robot(robot)
+    k = r.kinematics
+    out: dict[str, str | float | int] = {
+        "robot": r.name,
+        "port": r.port,
+        "capacity": r.sim.capacity,
+        "jog_mmps": r.sim.jog_mmps,
+        "jog_degps": r.sim.jog_degps,
+        **_lines(r),
+        "joint1_degps": k.joint_speed[0],
+        "joint2_degps": k.joint_speed[1],
+        "joint3_mmps": k.joint_speed[2],
+        "joint4_degps": k.joint_speed[3],
+        "rotation_degps": k.angular_speed,
+        "accel_mmps2": k.linear_accel,
+        "turn_accel_degps2": k.angular_accel,
+    }
+    for i in range(4):
+        out[f"joint{i + 1}_min"] = k.joint_min[i]
+        out[f"joint{i + 1}_max"] = k.joint_max[i]
+    return out
+
+
+def _lines(r: RobotConfig) -> dict[str, str | float | int]:
+    """The handshake lines' settings; a robot without them keeps the programs' defaults."""
+    if r.io is None:
+        return {}
+    return {
+        "go_a": r.io.go_inputs[0],
+        "go_b": r.io.go_inputs[1],
+        "go_fast": -1 if r.io.go_kind is GoKind.FAST else 0,
+        "done_output": r.io.done_output,
+        "priv_input": r.io.priv_input or 0,
+    }
+
+
+def export(cfg: CellConfig, robot: str) -> tuple[str, list[Problem]]:
+    """The one file to load onto ``robot``'s controller, and the checker's problems."""
+    values = settings(cfg, robot)
+    parts = []
+    for name, text in program_files().items():
+        if "CONFIGURATION (per robot)" in text:
+            text = configure(text, values)
+        parts.append(f"; ---- {name} (cellsync vplus export, robot {robot}) ----\n{text}")
+    joined = "\n".join(parts)
+    return joined, check_texts({f"{robot}.v2": joined})

@@ -1,0 +1,209 @@
+"""The daemon in process, on the virtual clock (every instant exact): the I/O module kept as
+a link is (a module that missed its deadline is probed back, shown down with its cause
+meanwhile, and the cell is ready again without a restart), and a run stopped at any
+moment of its start (validation, planning, download, arming, starting) ends there."""
+
+from __future__ import annotations
+
+import asyncio
+import subprocess
+import sys
+import threading
+from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from gateway.config.packaged import DEMO_CARRY, example_text
+from gateway.daemon.client import call, events
+from gateway.daemon.service import Daemon
+from gateway.errors import ApiError
+from gateway.geometry.carry import movefile
+from gateway.geometry.workspace import taskfile
+from gateway.geometry.workspace.plan import plan_workspace
+from gateway.run.carry import run as carry_mod
+from gateway.run.journal import Journal
+from gateway.simcell.wiring import SimulatedCell
+from tests.gateway.workspace.arms import at_start
+from tests.support import on_virtual_clock, sim_config
+
+MOVE = example_text(DEMO_CARRY)
+TASK = example_text("workspace.toml")
+
+
+def _done(ctl: Any) -> int:
+    """The segments the controller has counted done in its current run."""
+    run = ctl.program.run
+    return 0 if run is None else int(run.done_segment)
+
+
+DEADLINE_S = 0.05  # a real module's deadline
+
+
+@dataclass
+class InProcess:
+    sim: SimulatedCell
+    daemon: Daemon
+    runtime: Path
+    state: Path
+
+    async def status(self) -> dict[str, Any]:
+        result: dict[str, Any] = await call(self.runtime, "status")
+        return result
+
+    async def run_ends(self) -> tuple[str, str | None]:
+        """Once the daemon's run has ended: its outcome and fault, as journalled."""
+        task = self.daemon.runs.task
+        assert task is not None
+        await asyncio.wait_for(asyncio.shield(task), 60)
+        journal = Journal(self.state / "journal.sqlite3")
+        try:
+            row = journal.runs()[0]
+        finally:
+            journal.close()
+        return row.outcome.value, row.fault
+
+
+# Not named "served": that fixture (tests/gateway/conftest.py) is the daemon as a
+# subprocess, and a test using it runs on real time.
+@pytest.fixture
+async def daemon_cell(tmp_path: Path, request: pytest.FixtureRequest) -> AsyncIterator[InProcess]:
+    """The daemon on the simulated cell; param "workspace": the arms at the packaged
+    workspace task's start (else where the demo's carry starts)."""
+    assert on_virtual_clock(), "these tests assert instants of the virtual clock"
+    cfg = sim_config(io_timeout_s=DEADLINE_S)
+    if getattr(request, "param", "carry") == "workspace":
+        cfg = at_start(cfg, plan_workspace(cfg, taskfile.loads(TASK)))
+    async with SimulatedCell(cfg, ephemeral=True) as sim:
+        live = sim.config()
+        daemon = Daemon(live, tmp_path / "run", state_dir=tmp_path / "state")
+        stop = asyncio.Event()
+        task = asyncio.create_task(daemon.run(stop))
+        try:
+            await asyncio.wait_for(daemon.ready.wait(), 10)
+            yield InProcess(sim, daemon, tmp_path / "run", tmp_path / "state")
+        finally:
+            stop.set()
+            await task
+
+
+async def test_a_module_that_missed_its_deadline_comes_back_and_the_cell_runs_again(
+    daemon_cell: InProcess,
+) -> None:
+    module = daemon_cell.sim.module
+    assert module is not None
+    loop = asyncio.get_running_loop()
+    module.delay = 0.2  # every answer held 200 ms, four times the module's deadline
+    with pytest.raises(ApiError, match=r"segment 1: I/O module: .*: no answer from .* in 50 ms"):
+        await call(daemon_cell.runtime, "run_carry", {"move": MOVE})  # faults at its first write
+    outcome, fault = await daemon_cell.run_ends()
+    assert outcome == "fault" and "I/O module" in (fault or ""), fault
+    held_at = loop.time()
+    st = await daemon_cell.status()
+    assert st["io"]["state"] != "ready" and st["ready"] is False  # not ready while it is down
+    assert "no answer" in (st["io"]["error"] or ""), st["io"]
+    with pytest.raises(ApiError, match=r"not every link is up: r1 ready, r2 ready, io "):
+        await call(daemon_cell.runtime, "run_carry", {"move": MOVE})  # refused, naming the module
+    await asyncio.sleep(1.0 - (loop.time() - held_at))  # the module is slow for a second
+    stream = events(daemon_cell.runtime)
+    assert (await anext(stream))["event"] == "subscribed"
+    module.delay = 0.0
+    healthy = loop.time()
+    async with asyncio.timeout(10):
+        async for event in stream:  # the daemon's own word that the module is back
+            if event.get("event") == "io" and event["state"] == "ready":
+                break
+    back_s = loop.time() - healthy
+    # probed each IO_RETRY_S while down (within the backend's own backoff): back within 5 s
+    assert back_s <= 5.0, back_s
+    st = await daemon_cell.status()
+    assert st["ready"] is True and "error" not in st["io"]
+    await call(daemon_cell.runtime, "run_carry", {"move": MOVE})  # a new carry runs to its end
+    assert await daemon_cell.run_ends() == ("done", None)
+
+
+@pytest.mark.parametrize("after_ms", [0, 10, 50, 150, 400])
+@pytest.mark.parametrize("daemon_cell", ["carry", "workspace", "resume"], indirect=True)
+async def test_a_run_stopped_while_it_starts_ends_there_and_nothing_moves_after_the_answer(
+    daemon_cell: InProcess, after_ms: int, request: pytest.FixtureRequest
+) -> None:
+    """`run stop` 0 to 400 ms after `run carry`, `run workspace` or `run resume` (of a carry
+    stopped 1 s in): answered (never no_run), the run ends stopped (or never starts), and
+    nothing moves after the answer but the segment a robot was in (a carry's robots finish
+    it together)."""
+    ctls = {c.name: c for c in daemon_cell.sim.controllers.controllers}
+    kind = request.node.callspec.params["daemon_cell"]
+    if kind == "workspace":
+        asked = call(daemon_cell.runtime, "run_workspace", {"task": TASK})
+    elif kind == "resume":
+        first = (await call(daemon_cell.runtime, "run_carry", {"move": MOVE}))["run"]
+        await asyncio.sleep(1.0)  # a second of the carry: then it is stopped
+        await call(daemon_cell.runtime, "run_stop")
+        assert await daemon_cell.run_ends() == ("stopped", "stopped by the operator")
+        asked = call(daemon_cell.runtime, "run_resume", {"run": first})
+    else:
+        asked = call(daemon_cell.runtime, "run_carry", {"move": MOVE})
+    started = asyncio.ensure_future(asked)
+    await asyncio.sleep(after_ms / 1000)
+    answer = await call(daemon_cell.runtime, "run_stop")
+    assert answer["stopping"] is True
+    at_answer = {n: c.arm.pose() for n, c in ctls.items()}
+    done_at_answer = {n: _done(c) for n, c in ctls.items()}
+    refused: ApiError | None = None
+    try:
+        reply = await started
+    except ApiError as exc:
+        refused = exc
+    if refused is not None:  # stopped before it started: refused as stopped, nothing sent
+        assert answer["started"] is False, answer
+        assert refused.code.value == "fault", refused
+        assert str(refused).startswith("stopped by the operator before the run started"), refused
+        assert {n: c.arm.pose() for n, c in ctls.items()} == at_answer
+        return
+    assert reply["run"] >= 1  # it had reached its START: it releases nothing more
+    outcome, fault = await daemon_cell.run_ends()
+    assert outcome == "stopped" and fault == "stopped by the operator", (outcome, fault)
+    for name, ctl in ctls.items():  # at most the segment it was in, then still
+        assert _done(ctl) <= done_at_answer[name] + 1, name
+        assert not ctl.arm.moving(), name
+
+
+async def test_a_carrys_computations_run_off_the_event_loop(
+    daemon_cell: InProcess, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The steps whose cost grows with the move (its parse, its plan, the cell-frame track
+    the strain is computed on; hundreds of thousands of points in a long carry) run on a
+    worker thread: on the loop they delayed every ping and link by tens of ms (bench daemon).
+    Each is the real function, recorded as it runs."""
+    loop_thread = threading.get_ident()
+    threads: dict[str, set[int]] = {}
+
+    def recorded(name: str, real: Callable[..., Any]) -> Callable[..., Any]:
+        def spy(*args: Any, **kwargs: Any) -> Any:
+            threads.setdefault(name, set()).add(threading.get_ident())
+            return real(*args, **kwargs)
+
+        return spy
+
+    monkeypatch.setattr(carry_mod._Track, "of", recorded("track", carry_mod._Track.of))
+    monkeypatch.setattr(carry_mod.Carry, "_plan", recorded("plan", carry_mod.Carry._plan))
+    monkeypatch.setattr(movefile, "loads", recorded("parse", movefile.loads))
+    await call(daemon_cell.runtime, "run_carry", {"move": MOVE})
+    assert await daemon_cell.run_ends() == ("done", None)
+    assert set(threads) == {"track", "plan", "parse"}, threads
+    assert all(loop_thread not in ids for ids in threads.values()), threads
+
+
+def test_the_daemon_imports_its_runs_before_it_is_ready() -> None:
+    """A run's modules (planner, strain, workspace) imported by the first request cost the
+    loop some 40 ms; the daemon's own import brings them in, before READY=1."""
+    probe = (
+        "import sys, gateway.daemon.service; "
+        "print(' '.join(m for m in ('gateway.run.carry.run', 'gateway.run.workspace.run', "
+        "'gateway.geometry.carry.planner', 'gateway.geometry.workspace.plan', "
+        "'gateway.run.workspace.approach') if m not in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "", f"imported only when a run is asked for: {out.stdout}"

@@ -1,0 +1,88 @@
+"""`cellsync plot run ID`: a journalled carry's skew, gaps, strain and pauses per segment,
+drawn from the journal (issue 12, item 5)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from gateway.config import load_cell
+from gateway.config.packaged import DEMO_CARRY, example_text
+from gateway.run.carry.plot import series
+from gateway.run.carry.run import Carry
+from gateway.run.journal import Journal
+from gateway.simcell.wiring import SimulatedCell
+from tests.support import cellsync, sim_config
+
+_, CELL_TEXT = load_cell(None)
+MOVE = example_text(DEMO_CARRY).split("[[move]]")[0] + (
+    '[[move]]\ntype = "rotate"\nangle = 5.0\nabout = { fraction = 0.5 }\n'
+)
+
+
+async def test_a_run_is_plotted_from_the_journal(tmp_path: Path) -> None:
+    async with SimulatedCell(sim_config(io_timeout_s=0.5), ephemeral=True) as sim:
+        journal = Journal.in_dir(tmp_path)
+        try:
+            result = await Carry(sim.config(), journal, cell_text=CELL_TEXT).run(MOVE)
+            data = series(journal, result.run_id)
+        finally:
+            journal.close()
+    n = result.metrics["segments"]
+    assert data["segment"] == list(range(1, n + 1))
+    assert len(data["strain_mm"]) == n and None not in data["strain_mm"]
+    assert round(max(data["strain_mm"]), 4) == result.metrics["strain_mm_max"]
+    assert set(data["gap_ms"]) == {"r1", "r2"}
+    assert all(len(g) == n - 1 for g in data["gap_ms"].values())
+    for suffix in (".svg", ".png"):
+        out = tmp_path / f"run{suffix}"
+        proc = cellsync(
+            "plot",
+            "run",
+            str(result.run_id),
+            "-o",
+            str(out),
+            "--state-dir",
+            str(tmp_path),
+            "--json",
+        )
+        assert proc.returncode == 0, proc.stderr
+        assert json.loads(proc.stdout) == {"ok": True, "run": result.run_id, "plot": str(out)}
+        assert out.stat().st_size > 1000
+    assert b"strain (mm)" in (tmp_path / "run.svg").read_bytes()
+    shown = json.loads(
+        cellsync("runs", "show", str(result.run_id), "--state-dir", str(tmp_path), "--json").stdout
+    )
+    for key in ("strain_mm_p50", "strain_mm_p99", "strain_mm_max", "pauses", "pause_ms_max"):
+        assert shown["metrics"][key] == result.metrics[key]
+
+
+def test_plot_run_names_what_is_wrong(tmp_path: Path) -> None:
+    Journal.in_dir(tmp_path).close()
+    proc = cellsync("plot", "run", "7", "-o", str(tmp_path / "x.svg"), "--state-dir", str(tmp_path))
+    assert proc.returncode != 0 and "7" in proc.stderr
+    proc = cellsync("plot", "run", "-o", str(tmp_path / "x.svg"), "--state-dir", str(tmp_path))
+    assert proc.returncode != 0 and "plot run needs a run id" in proc.stderr
+
+
+def test_plot_run_refuses_a_workspace_run_and_says_what_does_draw_it(tmp_path: Path) -> None:
+    from gateway.run.vocabulary import CarryMode
+
+    journal = Journal.in_dir(tmp_path)
+    rid = journal.start_run(
+        mode=CarryMode.WORKSPACE,
+        move_file="",
+        cell_file="",
+        segments=3,
+        first_segment=1,
+        controller_run=0,
+        min_total_s=1.0,
+        hints={},
+        kind="workspace",
+    )
+    journal.close()
+    proc = cellsync(
+        "plot", "run", str(rid), "-o", str(tmp_path / "x.svg"), "--state-dir", str(tmp_path)
+    )
+    assert proc.returncode == 2 and "is a workspace run" in proc.stderr, proc.stderr
+    assert "plot workspace TASK" in proc.stderr and not (tmp_path / "x.svg").exists()
