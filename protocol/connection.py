@@ -43,6 +43,40 @@ class SessionState(Enum):
     CLOSED = "closed"  # CLOSING seen or end of stream: nothing more is sent
 
 
+S = SessionState
+# What each end may send in each state (None: every message of its role): the session
+# rules above, as a table (h11's _state.py keeps its rules so). A message left out is
+# refused, saying why (REFUSED).
+ALLOWED: dict[tuple[Role, SessionState], tuple[type[Message], ...] | None] = {
+    (Role.GATEWAY, S.IDLE): (m.Hello,),
+    (Role.GATEWAY, S.HELLO_SENT): (),
+    (Role.GATEWAY, S.OPEN): None,
+    (Role.GATEWAY, S.CLOSING): (),
+    (Role.GATEWAY, S.CLOSED): (),
+    (Role.CONTROLLER, S.IDLE): (m.Err, m.Closing),
+    (Role.CONTROLLER, S.HELLO_SENT): None,
+    (Role.CONTROLLER, S.OPEN): None,
+    (Role.CONTROLLER, S.CLOSING): (m.Ok, m.Err, m.Closing),
+    (Role.CONTROLLER, S.CLOSED): (),
+}
+REFUSED = {
+    S.IDLE: "before HELLO",
+    S.HELLO_SENT: "before WELCOME",
+    S.OPEN: "",  # (nothing is refused when open)
+    S.CLOSING: "after BYE",
+    S.CLOSED: "after the session closed",
+}
+# The state a message leads to, sent or received: (state, kind), or (None, kind) from any
+# state; a message in neither leaves the state as it is.
+TRANSITIONS: dict[tuple[SessionState | None, type[Message]], SessionState] = {
+    (None, m.Hello): S.HELLO_SENT,
+    (None, m.Welcome): S.OPEN,
+    (S.HELLO_SENT, m.Err): S.IDLE,  # HELLO refused: the gateway may try again
+    (None, m.Bye): S.CLOSING,
+    (None, m.Closing): S.CLOSED,
+}
+
+
 class _Sentinel(Enum):
     NEED_DATA = "need_data"  # no complete line is buffered
     CLOSED = "closed"  # the peer ended the stream and every line has been read
@@ -118,30 +152,13 @@ class Connection:
         return data
 
     def _check_allowed(self, msg: Message) -> None:
-        st = self.state
-        if st is SessionState.CLOSED:
-            raise LocalProtocolError(f"{msg.VERB} after the session closed")
-        if st is SessionState.CLOSING:
-            if self.our_role is Role.GATEWAY or not isinstance(msg, m.Ok | m.Err | m.Closing):
-                raise LocalProtocolError(f"{msg.VERB} after BYE")
-            return
-        if self.our_role is Role.GATEWAY:
-            if st is SessionState.IDLE and not isinstance(msg, m.Hello):
-                raise LocalProtocolError(f"{msg.VERB} before HELLO")
-            if st is SessionState.HELLO_SENT:
-                raise LocalProtocolError(f"{msg.VERB} before WELCOME")
-        elif st is SessionState.IDLE and not isinstance(msg, m.Err | m.Closing):
-            raise LocalProtocolError(f"{msg.VERB} before HELLO")
+        allowed = ALLOWED[self.our_role, self.state]
+        if allowed is not None and type(msg) not in allowed:
+            raise LocalProtocolError(f"{msg.VERB} {REFUSED[self.state]}")
 
     def _track(self, msg: Message) -> None:
         """Advance the session state on a message sent or received."""
-        if isinstance(msg, m.Hello):
-            self.state = SessionState.HELLO_SENT
-        elif isinstance(msg, m.Welcome):
-            self.state = SessionState.OPEN
-        elif isinstance(msg, m.Err) and self.state is SessionState.HELLO_SENT:
-            self.state = SessionState.IDLE  # HELLO refused: the gateway may try again
-        elif isinstance(msg, m.Bye):
-            self.state = SessionState.CLOSING
-        elif isinstance(msg, m.Closing):
-            self.state = SessionState.CLOSED
+        kind = type(msg)
+        nxt = TRANSITIONS.get((self.state, kind), TRANSITIONS.get((None, kind)))
+        if nxt is not None:
+            self.state = nxt
