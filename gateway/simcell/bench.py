@@ -1,12 +1,19 @@
-"""`cellsync bench io` and `cellsync bench sync`: measurements as commands, JSON out.
+"""The cell's benchmarks, measurements as commands, JSON out (the shared workspace's and
+the geometry's and the interpreter's have modules of their own: workspace/, geobench.py,
+vplusbench.py):
 
-With --config they run against that cell (a real one works unchanged); without, against
-a simulated cell in a child process (`cellsync sim --ephemeral --scan-ms 0`), so that the
-simulator and the gateway use separate cores as the controllers and the PC do.
-
-Neither moves a robot: `bench io` refuses while any controller has a run armed or
-running (a go line change would release a segment), and `bench sync` runs segments whose
-points are all the robot's current pose.
+- `bench io`: the I/O module's round trip; `bench sync`: the handshake per segment. With
+  --config they run against that cell (a real one works unchanged); without, against a
+  simulated cell in a child process (`cellsync sim --ephemeral --scan-ms 0`), so that the
+  simulator and the gateway use separate cores as the controllers and the PC do. Neither
+  moves a robot: `bench io` refuses while any controller has a run armed or running (a
+  go line change would release a segment), and `bench sync` runs segments whose points
+  are all the robot's current pose.
+- `bench plan`: planning time against the plain IK + FK of the same points.
+- `bench carry`: the same carry in lockstep and timed mode, on each go-line kind.
+- `bench soak`: many carries back to back on one simulated cell (faults, figures).
+- `bench daemon`: the daemon's start, idle CPU, memory, loop lag and ping latency while
+  it runs a long carry and resumes a workspace run, and its stop.
 """
 
 from __future__ import annotations

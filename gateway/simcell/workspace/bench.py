@@ -545,7 +545,7 @@ def plan_or_refusal(
             return plan_variant(cell, task, timing), None, redrawn
         except TaskError as exc:
             if v != "C":
-                return None, str(exc).splitlines()[-1].strip(" -"), redrawn
+                return None, exc.problems[-1], redrawn
             redrawn += 1  # no schedule exists: redrawn
 
 

@@ -71,7 +71,7 @@ def _variant(cell: CellConfig, task: Any, timing: Timing, seed: int) -> dict[str
     try:
         pl = plan_variant(cell, task, timing)
     except TaskError as exc:
-        return {"refused": str(exc).splitlines()[-1].strip(" -")}
+        return {"refused": exc.problems[-1]}
     per_h = {}
     collisions = deadlocks = 0
     for name in ("zone lock", "cellsync", "bound"):
