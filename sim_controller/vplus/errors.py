@@ -1,9 +1,15 @@
-"""The interpreter's errors: each names the file and line, as V+ reports a program error."""
+"""The interpreter's errors: each names the file and line, as V+ reports a program error.
+
+VplusError is cellsync's (a program that does not load reaches the user through `vplus
+check` and `cellsync sim`); VplusRuntimeError is the V+ system's own error inside a task,
+which the task turns into a located VplusError or hands to its REACTE program."""
 
 from __future__ import annotations
 
+from protocol.errors import CellsyncError
 
-class VplusError(Exception):
+
+class VplusError(CellsyncError):
     """Base of the interpreter's errors."""
 
     def __init__(self, file: str, line: int, reason: str) -> None:
