@@ -283,10 +283,17 @@ def expressions(node: object) -> Iterator[Node]:
         yield from expressions(child)
 
 
-def dispatch(owner: object, prefix: str, node: Node) -> Any:
+_REQUIRED: Any = object()
+
+
+def dispatch(owner: object, prefix: str, node: Node, default: Any = _REQUIRED) -> Any:
     """``owner``'s method for this kind of node: ``prefix`` + its class name (st_If,
-    ex_Binary): the passes over the tree (compiler, checker) are visitors of this form."""
-    return getattr(owner, prefix + type(node).__name__)
+    ex_Binary): the passes over the tree (compiler, checker) are visitors of this form.
+    Without ``default`` every kind needs its method (the compiler: a kind it cannot
+    compile is a bug, not a statement to skip)."""
+    if default is _REQUIRED:
+        return getattr(owner, prefix + type(node).__name__)
+    return getattr(owner, prefix + type(node).__name__, default)
 
 
 # ---------------------------------------------------------------- the parser

@@ -133,7 +133,7 @@ class _Flow:
                 continue
             if d is None:
                 continue  # unreachable after RETURN/GOTO, until a label
-            method = getattr(self, "_st_" + type(st).__name__, None)
+            method = s.dispatch(self, "_st_", st, None)
             d = method(st, d, top) if method is not None else d
         if top and d is not None:
             self._end_defs = d

@@ -102,7 +102,7 @@ class _Lengths:
 
     def _block(self, body: tuple[s.Stmt, ...], st: Lengths, guard: Guard) -> Lengths:
         for x in body:
-            method = getattr(self, "_st_" + type(x).__name__, None)
+            method = s.dispatch(self, "_st_", x, None)
             if method is not None:
                 st = method(x, st, guard)
         return st
