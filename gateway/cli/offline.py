@@ -122,15 +122,14 @@ def _plot_run(args: argparse.Namespace) -> int:
     except JournalFailed as exc:
         return problem(args, str(exc), ExitCode.FAILED)
     try:
-        tolerance = _tolerance(journal, args.run_id)
-        out = plot_run(journal, args.run_id, args.output, tolerance)
+        with journal:
+            tolerance = _tolerance(journal, args.run_id)
+            out = plot_run(journal, args.run_id, args.output, tolerance)
     except JournalError as exc:
         failed = isinstance(exc, JournalFailed)
         return problem(args, str(exc), ExitCode.FAILED if failed else ExitCode.BAD_INPUT)
     except CellsyncError as exc:
         return problem(args, str(exc))
-    finally:
-        journal.close()
     print_record(args, {"ok": True, "run": args.run_id, "plot": str(out)})
     return ExitCode.OK
 

@@ -250,40 +250,40 @@ def _runs(args: argparse.Namespace) -> int:
     except JournalFailed as exc:
         return problem(args, str(exc), ExitCode.FAILED)
     try:
-        if args.action == "show":
-            if args.id is None:
-                raise JournalError("runs show needs a run id")
-            row = journal.run(args.id)
-            detail = {
-                **row.as_json(),
-                "segments_recorded": len(journal.segments(row.id)),
-                "last_completed": journal.last_completed(row.id),
-            }
-            print_record(args, detail)
-            return ExitCode.OK
-        rows = journal.runs()
-        if args.json:
-            print_json([r.as_json() for r in rows])
-        else:
-            from rich.console import Console
-            from rich.table import Table
+        with journal:
+            if args.action == "show":
+                if args.id is None:
+                    raise JournalError("runs show needs a run id")
+                row = journal.run(args.id)
+                detail = {
+                    **row.as_json(),
+                    "segments_recorded": len(journal.segments(row.id)),
+                    "last_completed": journal.last_completed(row.id),
+                }
+                print_record(args, detail)
+                return ExitCode.OK
+            rows = journal.runs()
+            if args.json:
+                print_json([r.as_json() for r in rows])
+            else:
+                from rich.console import Console
+                from rich.table import Table
 
-            table = Table("id", "mode", "outcome", "segments", "from", "started by", "resumed from")
-            for r in rows:
-                table.add_row(
-                    str(r.id),
-                    r.mode,
-                    r.outcome,
-                    str(r.segments),
-                    str(r.first_segment),
-                    r.started_by,
-                    str(r.resumed_from or ""),
+                table = Table(
+                    "id", "mode", "outcome", "segments", "from", "started by", "resumed from"
                 )
-            Console().print(table)
+                for r in rows:
+                    table.add_row(
+                        str(r.id),
+                        r.mode,
+                        r.outcome,
+                        str(r.segments),
+                        str(r.first_segment),
+                        r.started_by,
+                        str(r.resumed_from or ""),
+                    )
+                Console().print(table)
     except JournalError as exc:  # no such run: bad input; a damaged journal: a failure
         failed = isinstance(exc, JournalFailed)
         return problem(args, str(exc), ExitCode.FAILED if failed else ExitCode.BAD_INPUT)
-    finally:
-        with contextlib.suppress(JournalFailed):
-            journal.close()
     return ExitCode.OK
