@@ -9,6 +9,7 @@ in the programs differs from robot to robot. Pure text: no I/O beyond reading th
 
 from __future__ import annotations
 
+import hashlib
 import re
 from collections.abc import Mapping
 from importlib import resources
@@ -63,6 +64,16 @@ def program_files() -> dict[str, str]:
         for f in sorted(root.iterdir(), key=lambda f: f.name)
         if f.name.endswith(".v2")
     }
+
+
+def program_build() -> str:
+    """The build of the shipped V+ programs: the first 12 hex digits of the SHA-256 of
+    their files in load order, each name and text (line endings as LF). The same files
+    give the same build on every machine; `cellsync --version` prints it."""
+    h = hashlib.sha256()
+    for name, text in program_files().items():
+        h.update(name.encode("utf-8") + b"\0" + text.replace("\r\n", "\n").encode("utf-8") + b"\0")
+    return h.hexdigest()[:12]
 
 
 def _literal(value: str | float | int) -> str:

@@ -20,6 +20,12 @@ def build() -> tuple[argparse.ArgumentParser, Commands]:
         description="Synchronized motion for two Cobra s600 robots (not a safety device).",
     )
     p.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
+    p.add_argument(
+        "--version",
+        action=_Version,
+        nargs=0,
+        help="the package's version, the protocol's, and the V+ programs' build",
+    )
     cmds = Commands(p.add_subparsers(dest="command", required=True, metavar="COMMAND"))
     for module in (simulated, offline, runs, serve, ops, vplus):
         module.register(cmds)
@@ -31,6 +37,29 @@ def build() -> tuple[argparse.ArgumentParser, Commands]:
     )
     completion.add_argument("shell", choices=["bash", "zsh", "tcsh"])
     return p, cmds
+
+
+class _Version(argparse.Action):
+    """--version, worked out only when asked for (every other command skips its cost)."""
+
+    def __call__(self, parser: argparse.ArgumentParser, *args: object, **kw: object) -> None:
+        print(version_text())
+        parser.exit(ExitCode.OK)
+
+
+def version_text() -> str:
+    """``cellsync 0.1.0 (protocol 1, V+ programs 1a2b3c4d5e6f)``: what an integrator
+    quotes when reporting a problem, and what the controllers must run (PROTOCOL.md)."""
+    from importlib import metadata
+
+    from protocol.messages import PROTOCOL_VERSION
+    from protocol.vplusconfig import program_build
+
+    try:
+        package = metadata.version("cellsync")
+    except metadata.PackageNotFoundError:  # run from a source tree that is not installed
+        package = "(not installed)"
+    return f"cellsync {package} (protocol {PROTOCOL_VERSION}, V+ programs {program_build()})"
 
 
 def main(argv: Sequence[str] | None = None) -> int:

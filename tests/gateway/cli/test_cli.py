@@ -443,3 +443,18 @@ def test_the_controller_choices_are_the_simulators_implementations() -> None:
     from gateway.simcell.wiring import Implementation
 
     assert tuple(i.value for i in Implementation) == CONTROLLERS
+
+
+def test_version_names_the_package_the_protocol_and_the_v_plus_build() -> None:
+    import hashlib
+    from importlib import metadata
+
+    from protocol.vplusconfig import program_files
+
+    proc = cellsync("--version")
+    assert proc.returncode == 0, proc.stderr
+    h = hashlib.sha256()  # the build, worked out here from the shipped files
+    for name, text in program_files().items():
+        h.update(name.encode() + b"\0" + text.replace("\r\n", "\n").encode() + b"\0")
+    want = f"cellsync {metadata.version('cellsync')} (protocol 1, V+ programs {h.hexdigest()[:12]})"
+    assert proc.stdout.strip() == want
