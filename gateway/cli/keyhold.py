@@ -29,6 +29,7 @@ import tty
 from typing import Any
 
 from gateway.cli.output import ExitCode, fail
+from gateway.config.tomlreader import read_text
 from gateway.daemon.client import Client, Endpoint
 from gateway.daemon.jogcaps import JogCaps, JogMode, velocity_problem
 from gateway.errors import ApiCode, ApiError
@@ -142,8 +143,7 @@ class _Linked:
         self.client = client
         self.params: dict[str, Any] = {}
         if object_file:
-            with open(object_file, encoding="utf-8") as f:
-                self.params["object"] = f.read()
+            self.params["object"] = read_text(object_file)
 
     async def move(self, v: list[float]) -> None:
         await self.client.call("jog_linked_hold", {**self.params, "v": v}, timeout=30)

@@ -14,6 +14,7 @@ from drivers.link import ControllerLink, LinkState
 from gateway.cli.args import Commands, config_arg, daemon_args, file_arg
 from gateway.cli.connect import ask, daemon_running, endpoint_or_fail, follow, guard
 from gateway.cli.output import ExitCode, fail, print_json
+from gateway.config.tomlreader import read_text
 from gateway.daemon.client import Client, Endpoint, events
 from gateway.daemon.jogcaps import JogMode
 from gateway.errors import ApiCode
@@ -262,8 +263,7 @@ def _linked(args: argparse.Namespace, ep: Endpoint) -> int:
     if args.angle:
         params["angle"] = args.angle
     if args.object:
-        with open(args.object, encoding="utf-8") as f:
-            params["object"] = f.read()
+        params["object"] = read_text(args.object)
     return follow(args, ep, "jog_linked", params)
 
 

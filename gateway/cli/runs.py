@@ -13,6 +13,7 @@ from drivers.errors import LinkError
 from gateway.cli.args import Commands, config_arg, daemon_args, file_arg, state_arg
 from gateway.cli.connect import ask, daemon_running, endpoint_or_fail, follow
 from gateway.cli.output import ExitCode, fail, print_json, print_record, problem
+from gateway.config.tomlreader import read_text
 from gateway.errors import ApiCode
 from gateway.run.vocabulary import CARRY_MODES, CarryMode, Outcome, RunKind
 from protocol.errors import CellsyncError
@@ -63,8 +64,7 @@ def register(cmds: Commands) -> None:
 
 
 def _carry(args: argparse.Namespace) -> int:
-    with open(args.file, encoding="utf-8") as f:
-        move = f.read()
+    move = read_text(args.file)  # unreadable or not text: ConfigError, exit 2
     return _start(args, "run_carry", {"move": move})
 
 
@@ -99,8 +99,7 @@ def _coordinated(args: argparse.Namespace, approach: bool) -> int:
     ep = endpoint_or_fail(args)
     if isinstance(ep, ExitCode):
         return ep
-    with open(args.file, encoding="utf-8") as f:
-        text = f.read()
+    text = read_text(args.file)
     if daemon_running(ep):
         method, key = ("run_approach", "file") if approach else ("run_workspace", "task")
         return follow(args, ep, method, {key: text})

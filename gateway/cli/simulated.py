@@ -15,6 +15,7 @@ from typing import Any
 from gateway import config as config_mod
 from gateway.cli.args import Commands, config_arg, file_arg
 from gateway.cli.output import ExitCode, print_json
+from gateway.config.tomlreader import read_text
 from gateway.errors import ConfigError
 from protocol.errors import CellsyncError
 
@@ -432,8 +433,7 @@ def _bench_carry(args: argparse.Namespace) -> int:
     cell_cfg, text = config_mod.load_cell(args.config)
     move = None
     if args.move:
-        with open(args.move, encoding="utf-8") as f:
-            move = f.read()
+        move = read_text(args.move)
     clock = Clock(args.clock)
     if args.config and clock is Clock.VIRTUAL:
         print_json(

@@ -458,3 +458,39 @@ def test_version_names_the_package_the_protocol_and_the_v_plus_build() -> None:
         h.update(name.encode() + b"\0" + text.replace("\r\n", "\n").encode() + b"\0")
     want = f"cellsync {metadata.version('cellsync')} (protocol 1, V+ programs {h.hexdigest()[:12]})"
     assert proc.stdout.strip() == want
+
+
+def _unreadable(tmp_path: Path) -> dict[str, tuple[str, str]]:
+    """A missing file, a directory and a binary file: each with what the error says."""
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"\x00\xd0\xff\xfe not text")
+    return {
+        "missing": (str(tmp_path / "nonexist.toml"), "cannot read: No such file or directory"),
+        "directory": (str(tmp_path), "cannot read: Is a directory"),
+        "binary": (str(binary), "not UTF-8 text"),
+    }
+
+
+@pytest.mark.parametrize("command", ["carry", "workspace", "approach"])
+@pytest.mark.parametrize("what", ["missing", "directory", "binary"])
+def test_a_run_of_an_unreadable_file_exits_2_naming_it(
+    tmp_path: Path, command: str, what: str
+) -> None:
+    path, says = _unreadable(tmp_path)[what]
+    runtime = str(tmp_path / "no-daemon")
+    proc = cellsync("run", command, path, "--runtime-dir", runtime)
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert proc.stderr.startswith(f"cellsync: {path}: {says}")
+
+
+@pytest.mark.parametrize("what", ["missing", "directory", "binary"])
+def test_a_linked_jog_of_an_unreadable_object_file_exits_2_naming_it(
+    tmp_path: Path, what: str
+) -> None:
+    path, says = _unreadable(tmp_path)[what]
+    runtime = str(tmp_path / "no-daemon")
+    args = ("jog", "--linked", "--object", path, "--by", "1", "0", "0")
+    proc = cellsync(*args, "--runtime-dir", runtime)
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr and f"cellsync: {path}: {says}" in proc.stderr
