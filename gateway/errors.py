@@ -26,6 +26,11 @@ class LocatedError(CellsyncError):
             super().__init__(f"{source}: {len(problems)} problems\n{lines}")
 
 
+class InputError(CellsyncError):
+    """A command's input cannot be used (an output path, a file kind, an argument's value):
+    nothing was sent to a controller. The CLI exits 2."""
+
+
 class ConfigError(LocatedError):
     """A configuration file is not valid."""
 

@@ -9,8 +9,9 @@ from collections.abc import Sequence
 
 from gateway.cli import logs, offline, ops, runs, serve, simulated, vplus
 from gateway.cli.args import Commands
-from gateway.cli.output import ExitCode, print_json, report_config_error
-from gateway.errors import ConfigError
+from gateway.cli.output import ExitCode, print_json, problem, report_config_error
+from gateway.errors import ConfigError, InputError
+from protocol.errors import CellsyncError
 
 
 def build() -> tuple[argparse.ArgumentParser, Commands]:
@@ -69,6 +70,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.handler(args))
     except ConfigError as exc:
         return report_config_error(args, exc)
+    except InputError as exc:  # nothing was sent: bad input
+        return problem(args, str(exc))
+    except CellsyncError as exc:  # a deliberate error no command handled: said, no traceback
+        return problem(args, str(exc), ExitCode.FAILED)
     except KeyboardInterrupt:
         return ExitCode.FAILED
 

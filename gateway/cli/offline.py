@@ -78,6 +78,9 @@ def _plan(args: argparse.Namespace) -> int:
 
 
 def _plot(args: argparse.Namespace) -> int:
+    from gateway.geometry.plot import output_path
+
+    output_path(args.output)  # a plot that cannot be written is refused before any work
     if args.file == "run":
         try:
             args.run_id = None if args.run_id is None else int(args.run_id)
@@ -85,22 +88,23 @@ def _plot(args: argparse.Namespace) -> int:
             return problem(args, f"plot run: {args.run_id!r} is not a run id")
         return _plot_run(args)
     if args.file == "workspace":
-        return _plot_workspace(args)
+        if args.run_id is None:
+            return problem(args, "plot workspace needs a task file")
+        return _plot_workspace(args, args.run_id)
     if args.run_id is not None:
         return problem(args, f"plot {args.file}: a run id goes with 'plot run ID'")
     return _planned(args, plot_to=args.output)
 
 
-def _plot_workspace(args: argparse.Namespace) -> int:
+def _plot_workspace(args: argparse.Namespace, task_file: str) -> int:
+    """The task's conflict map (`plot workspace TASK`, or `plot TASK`)."""
     from gateway.geometry.workspace import taskfile
     from gateway.geometry.workspace.plan import plan_workspace
     from gateway.geometry.workspace.plot import plot_workspace
     from gateway.geometry.workspace.task import TaskError
 
-    if args.run_id is None:
-        return problem(args, "plot workspace needs a task file")
     cell = config_mod.load_cell(args.config)[0]
-    task = taskfile.load(args.run_id)
+    task = taskfile.load(task_file)
     try:
         plan = plan_workspace(cell, task)
     except TaskError as exc:
@@ -151,7 +155,7 @@ def _planned(args: argparse.Namespace, plot_to: str | None) -> int:
 
     cell = config_mod.load_cell(args.config)[0]
     if _is_task_file(args.file):
-        return _planned_task(args, cell)
+        return _planned_task(args, cell) if plot_to is None else _plot_workspace(args, args.file)
     req = movefile.load(args.file)
     try:
         result = planner.plan(cell, req)

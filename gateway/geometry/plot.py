@@ -7,12 +7,14 @@ an optional extra (`pip install cellsync[plot]`), imported only here, only when 
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from gateway.config import CellConfig
+from gateway.errors import InputError
 from gateway.geometry.carry.planner import Plan
 from gateway.geometry.frames import points_to_cell, to_cell
 from gateway.geometry.kinematics import ScaraModel, link_points
@@ -31,10 +33,21 @@ def pyplot(out: str | Path) -> tuple[Any, Path]:
         import matplotlib.pyplot as plt
     except ImportError:
         raise CellsyncError("plotting needs matplotlib: pip install 'cellsync[plot]'") from None
+    return plt, output_path(out)
+
+
+def output_path(out: str | Path) -> Path:
+    """A plot's file, checked before anything is computed: .svg or .png, in a directory
+    that exists and can be written (InputError otherwise, naming it)."""
     path = Path(out)
     if path.suffix.lower() not in (".svg", ".png"):
-        raise CellsyncError(f"{path}: the plot is written as .svg or .png")
-    return plt, path
+        raise InputError(f"{path}: the plot is written as .svg or .png (by its suffix)")
+    folder = path.parent
+    if not folder.is_dir():
+        raise InputError(f"{path}: there is no directory {folder}")
+    if not os.access(folder, os.W_OK):
+        raise InputError(f"{path}: the directory {folder} cannot be written")
+    return path
 
 
 def plot(cell: CellConfig, plan: Plan, out: str | Path, title: str = "") -> Path:

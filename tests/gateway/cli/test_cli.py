@@ -494,3 +494,25 @@ def test_a_linked_jog_of_an_unreadable_object_file_exits_2_naming_it(
     proc = cellsync(*args, "--runtime-dir", runtime)
     assert proc.returncode == 2, proc.stderr
     assert "Traceback" not in proc.stderr and f"cellsync: {path}: {says}" in proc.stderr
+
+
+@pytest.mark.parametrize("file", ["carry.toml", "workspace.toml"])
+@pytest.mark.parametrize(
+    ("out", "says"),
+    [
+        ("x.pdf", "the plot is written as .svg or .png"),
+        ("nonexistdir/x.svg", "there is no directory"),
+    ],
+)
+def test_a_plot_that_cannot_be_written_exits_2_before_any_work(
+    tmp_path: Path, file: str, out: str, says: str
+) -> None:
+    examples = Path(config_mod.__file__).parent / "examples"
+    target = tmp_path / out
+    proc = cellsync(
+        "plot", str(examples / file), "-o", str(target), "--config", str(examples / "sim-cell.toml")
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert proc.stderr.startswith(f"cellsync: {target}: {says}")
+    assert not target.exists()
