@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 import logging
 
 from pymodbus.framer import FramerType
@@ -99,7 +100,11 @@ class ModbusModuleServer:
             self._server = ModbusSerialServer(
                 device, framer=FramerType.RTU, port=self._serial, baudrate=self._baud
             )
-        await self._server.serve_forever(background=True)
+        try:
+            await self._server.serve_forever(background=True)
+        except RuntimeError as exc:  # pymodbus says no more than that it could not listen
+            where = f"{self._host}:{self._port}" if self._serial is None else self._serial
+            raise OSError(errno.EADDRINUSE, f"the I/O module cannot listen on {where}") from exc
         if self._serial is None:
             self._last_port = self.port
 

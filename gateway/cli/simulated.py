@@ -14,7 +14,7 @@ from typing import Any
 
 from gateway import config as config_mod
 from gateway.cli.args import Commands, config_arg, file_arg
-from gateway.cli.output import ExitCode, print_json
+from gateway.cli.output import ExitCode, print_json, problem
 from gateway.config.tomlreader import read_text
 from gateway.errors import ConfigError
 from protocol.errors import CellsyncError
@@ -305,8 +305,15 @@ def _sim(args: argparse.Namespace) -> int:
             gc.freeze()
             await stop.wait()
 
-    with contextlib.suppress(KeyboardInterrupt):
-        asyncio.run(serve())
+    try:
+        with contextlib.suppress(KeyboardInterrupt):
+            asyncio.run(serve())
+    except OSError as exc:  # a port of the cell file in use (another `cellsync sim`?)
+        text = (
+            f"the simulated cell cannot start: {exc.strerror or exc}; another `cellsync sim` "
+            "may be running, or change the ports in the cell file (or use --ephemeral)"
+        )
+        return problem(args, text)
     return ExitCode.OK
 
 

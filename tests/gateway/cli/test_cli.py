@@ -516,3 +516,34 @@ def test_a_plot_that_cannot_be_written_exits_2_before_any_work(
     assert "Traceback" not in proc.stderr
     assert proc.stderr.startswith(f"cellsync: {target}: {says}")
     assert not target.exists()
+
+
+def test_sim_on_a_port_in_use_exits_2_naming_it(tmp_path: Path) -> None:
+    import socket
+
+    taken = socket.socket()
+    spare = [socket.socket() for _ in range(2)]
+    with taken, spare[0], spare[1]:
+        for s in (taken, *spare):
+            s.bind(("127.0.0.1", 0))
+        taken.listen()
+        io_port = taken.getsockname()[1]
+        robot_ports = [s.getsockname()[1] for s in spare]
+
+        def ports(doc: dict[str, Any]) -> None:
+            doc["io"]["port"] = io_port  # in use: the module cannot listen there
+            for robot, port in zip(doc["robot"], robot_ports, strict=True):
+                robot["port"] = port
+
+        text = (Path(config_mod.__file__).parent / "examples" / "sim-cell.toml").read_text()
+        cell = tmp_path / "cell.toml"
+        cell.write_text(edited(text, ports))
+        for s in spare:
+            s.close()  # free for the controllers (bound, never listened: nobody took them)
+        proc = cellsync("sim", "--config", str(cell))
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert proc.stderr.startswith(
+        f"cellsync: the simulated cell cannot start: the I/O module cannot listen on "
+        f"127.0.0.1:{io_port}; another `cellsync sim` may be running"
+    )
