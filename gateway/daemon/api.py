@@ -270,6 +270,12 @@ class ControlServer:
                     self._subscribers.add(writer)
         except ConnectionError:
             pass
+        except asyncio.CancelledError:
+            # The daemon is stopping (the loop cancels what still runs): this client's
+            # connection ends here. Ending the handler normally, not cancelled, is what
+            # keeps asyncio's stream callback (3.11) from logging the cancellation as an
+            # "Exception in callback" error with a traceback.
+            pass
         finally:
             self._subscribers.discard(writer)
             writer.close()

@@ -34,6 +34,24 @@ async def test_ready_status_and_a_clean_stop_on_sigterm(served: Served) -> None:
     assert lines and all(json.loads(line)["event"] for line in lines)  # JSON logs on stdout
 
 
+async def test_a_stop_with_clients_connected_ends_them_without_an_error(served: Served) -> None:
+    await served.datagram()
+    sock = str(served.runtime / "control.sock")
+    watching = await asyncio.open_unix_connection(sock)  # as `status --watch` is
+    watching[1].write(b'{"v": 1, "id": 1, "method": "subscribe"}\n')
+    assert json.loads(await watching[0].readline())["result"] == {"subscribed": True}
+    idle = await asyncio.open_unix_connection(sock)  # connected, asking nothing
+    served.proc.send_signal(signal.SIGTERM)
+    assert await asyncio.wait_for(served.proc.wait(), 10) == 0
+    for reader, writer in (watching, idle):
+        while await reader.read(4096):  # each connection ends (the event first, perhaps)
+            pass
+        writer.close()
+    logged = [json.loads(line) for line in served.log.read_text().splitlines()]
+    errors = [e for e in logged if e["level"] in ("error", "critical") or "exception" in e]
+    assert errors == []
+
+
 async def test_stop_halts_motion_on_every_controller(served: Served) -> None:
     await served.datagram()
     arm = served.sim.controllers["r1"].arm
