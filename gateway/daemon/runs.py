@@ -50,6 +50,8 @@ class Stoppable(Protocol):
 
     def stop(self, reason: str = ...) -> None: ...
 
+    def brake(self, reason: str) -> None: ...
+
 
 class Runs:
     def __init__(
@@ -91,6 +93,14 @@ class Runs:
     # RunControl, for the object jogger
     def run_in_progress(self) -> int | None:
         return None if self.status is None else int(self.status["run"])
+
+    def brake_run(self, reason: str) -> bool:
+        """The operator brakes every robot (`cellsync stop`): the run in progress ends
+        stopped, whatever its segment in progress does; one being built ends there."""
+        if self.running() and self.runner is not None:
+            self.runner.brake(reason)
+            return True
+        return self.stop_run(reason)
 
     def stop_run(self, reason: str) -> bool:
         """Stop the run: at its next boundary once its runner exists (before its START it

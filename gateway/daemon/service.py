@@ -428,7 +428,7 @@ class Daemon:
         can be reached, or on the ones named; a run still being validated or planned ends
         there too, before anything is sent."""
         robots = req.robots(params, self.cell.links)
-        self.runs.stop_run("stopped (all motion) by the operator")
+        self.runs.brake_run("stopped (all motion) by the operator")
         return dict(await stopreset.stop(self.cell.links, robots))
 
 

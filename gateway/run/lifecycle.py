@@ -92,6 +92,10 @@ class Ending:
     outcome: Outcome = Outcome.DONE
     reason: str | None = None
     segment: int | None = None  # the plan segment it ended at (None: not known or not one)
+    # Set when the operator braked the robots (`cellsync stop`): what follows (a robot
+    # that never reports its segment done, a controller's run ended) is the brake's doing,
+    # and the run ends stopped, saying so, not faulted.
+    braked: str | None = None
 
     @property
     def done(self) -> bool:
@@ -99,6 +103,14 @@ class Ending:
 
     def end(self, outcome: Outcome, reason: str, segment: int | None = None) -> None:
         self.outcome, self.reason, self.segment = outcome, reason, segment
+
+    def fault(self, reason: str, segment: int | None = None) -> None:
+        """A fault ends the run, unless the operator's brake caused it: then it is stopped
+        (resumable from where the robots stand), and the reason says both."""
+        if self.braked is not None:
+            self.end(Outcome.STOPPED, f"{self.braked} (then: {reason})", segment)
+        else:
+            self.end(Outcome.FAULT, reason, segment)
 
 
 # A run's figures: the journal keeps the scalars, the last event carries them all.
@@ -175,9 +187,9 @@ class ControllerRun:
         except JournalFailed as exc:  # nothing is released that the journal cannot record
             ending.end(Outcome.FAULT, f"{exc}: no robot is released again")
         except RunFault as exc:
-            ending.end(Outcome.FAULT, str(exc))
+            ending.fault(str(exc))
         except (LinkError, CellsyncError) as exc:
-            ending.end(Outcome.FAULT, f"{type(exc).__name__}: {exc}")
+            ending.fault(f"{type(exc).__name__}: {exc}")
         except BaseException:
             ending.end(Outcome.ABORTED, ABORTED_TEXT)
             raise

@@ -113,6 +113,8 @@ class Carry:
         self.started_by = started_by  # the journal's "started by" (None: this process' user)
         # Set by stop(): release nothing more, end the run "stopped" at the next boundary.
         self._stop_reason: str | None = None
+        self._braked: str | None = None  # set by brake()
+        self._execution: ControllerRun | None = None  # the execution in progress
         # test hooks: called with (unit, engine) before a unit is released
         self.before_unit: BeforeUnit | None = None
         self.last_skew_ms: float | None = None
@@ -122,6 +124,14 @@ class Carry:
         """Stop at the next segment (or block) boundary: the unit in progress finishes on
         every robot, nothing more is released, and the run ends "stopped" (resumable)."""
         self._stop_reason = reason
+
+    def brake(self, reason: str) -> None:
+        """The operator is braking the robots now (STOP, mid-segment): nothing more is
+        released, and the run ends "stopped" however its segment in progress ends."""
+        self._braked = reason
+        self.stop(reason)
+        if self._execution is not None:
+            self._execution.ending.braked = reason
 
     # ---------------------------------------------------------------- entry points
 
@@ -275,6 +285,8 @@ class Carry:
             if here is not None:  # the first segment starts where the robots stand
                 pts[0] = np.asarray(here[name], dtype=float)
         run = ControllerRun(self.journal, jid, self.options.mode, cell.links, self.emit)
+        run.ending.braked = self._braked
+        self._execution = run
         engine = Lockstep(
             io,
             iomap,
@@ -312,7 +324,7 @@ class Carry:
                 await self._prepare(run, engine, cell, the_plan, planned, durations, books)
                 await self._release(run, ending, engine, durations, books, the_plan.segments)
             except LockstepFault as exc:
-                ending.end(Outcome.FAULT, str(exc), start + min(exc.segment * block, n))
+                ending.fault(str(exc), start + min(exc.segment * block, n))
         if not run.ending.done:
             ending = run.ending
             raise CarryFault(jid, ending.reason or ending.outcome, ending.segment, ending.outcome)

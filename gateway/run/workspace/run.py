@@ -137,6 +137,8 @@ class WorkspaceRun:
         self.offsets = offsets
         self.resumed_from = resumed_from
         self._stop_reason: str | None = None
+        self._braked: str | None = None  # set by brake()
+        self._execution: ControllerRun | None = None  # the execution in progress
         self._events: asyncio.Queue[tuple[int, Any]] | None = None
         self.stall_s = stall_s
         self.cfg = cfg
@@ -147,6 +149,14 @@ class WorkspaceRun:
         self.emit = emit or (lambda _: None)
         self.started_by = started_by
         self.robots = [p.robot for p in plan.paths]
+
+    def brake(self, reason: str) -> None:
+        """The operator is braking the robots now (STOP): nothing more is granted, and the
+        run ends "stopped" whatever the controllers report of the brake."""
+        self._braked = reason
+        if self._execution is not None:
+            self._execution.ending.braked = reason
+        self.stop(reason)
 
     def stop(self, reason: str = "stopped by the operator") -> None:
         """End the run at the robots' grants (each stops at a segment's end): nothing more
@@ -189,6 +199,8 @@ class WorkspaceRun:
             resumed_from=self.resumed_from,
         )
         run = ControllerRun(self.journal, jid, CarryMode.WORKSPACE, links, self.emit)
+        run.ending.braked = self._braked
+        self._execution = run
         for robot, segs in self.found.items():  # the journal says how each got where it stands
             for k in segs:
                 self.journal.robot_done(jid, k, robot, None, None, via=DoneVia.FOUND)
@@ -274,6 +286,9 @@ class WorkspaceRun:
         if self._stop_reason is None:  # stopped while it started: nothing is granted
             await self._send(links, run.number, jid, sup.start(), grants)
         while not all(progress[x] >= paths[x].segments for x in (0, 1)):
+            if self._braked is not None:  # the arms brake where they are: nothing to wait for
+                ending.end(Outcome.STOPPED, self._braked)
+                return
             if self._stop_reason is not None and self._at_grants(progress):
                 ending.end(Outcome.STOPPED, self._stop_reason)
                 return

@@ -207,3 +207,25 @@ def test_the_daemon_imports_its_runs_before_it_is_ready() -> None:
     )
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "", f"imported only when a run is asked for: {out.stdout}"
+
+
+@pytest.mark.parametrize("daemon_cell", ["carry", "workspace"], indirect=True)
+async def test_the_operators_brake_during_a_run_is_journalled_as_a_stop(
+    daemon_cell: InProcess, request: pytest.FixtureRequest
+) -> None:
+    """`cellsync stop` (STOP: every arm brakes mid-segment) during a run: the run ends
+    stopped, saying the operator stopped it, not a fault of a robot that never finished
+    its segment; every arm is still."""
+    if request.node.callspec.params["daemon_cell"] == "workspace":
+        await call(daemon_cell.runtime, "run_workspace", {"task": TASK})
+    else:
+        await call(daemon_cell.runtime, "run_carry", {"move": MOVE})
+    await asyncio.sleep(1.0)  # a second into the run: the arms are moving
+    ctls = daemon_cell.sim.controllers.controllers
+    assert any(c.arm.moving() for c in ctls)
+    braked = await call(daemon_cell.runtime, "stop")
+    assert sorted(braked["stopped"]) == ["r1", "r2"]
+    outcome, fault = await daemon_cell.run_ends()
+    assert outcome == "stopped", (outcome, fault)
+    assert fault is not None and fault.startswith("stopped (all motion) by the operator"), fault
+    assert not any(c.arm.moving() for c in ctls)
