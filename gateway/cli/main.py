@@ -63,6 +63,11 @@ def version_text() -> str:
     return f"cellsync {package} (protocol {PROTOCOL_VERSION}, V+ programs {program_build()})"
 
 
+def parser() -> argparse.ArgumentParser:
+    """The whole parser (for the man page: packaging/cellsync.1, argparse-manpage)."""
+    return build()[0]
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build()[0].parse_args(argv)
     logs.configure(sys.stderr, args.log_level)
