@@ -7,7 +7,7 @@ from pathlib import Path
 
 from gateway import config as config_mod
 from gateway.cli.args import Commands, config_arg
-from gateway.cli.output import ExitCode, print_json
+from gateway.cli.output import ExitCode, print_json, problem
 
 
 def register(cmds: Commands) -> None:
@@ -42,6 +42,18 @@ def _check(args: argparse.Namespace) -> int:
     else:
         for p in problems:
             print(p)
+        files = len(args.files)
+        checked = f"{files} file{'s' if files != 1 else ''} checked"
+        what = "the grammar" if args.syntax else "every check"
+        if problems:
+            many = len(problems) != 1
+            with_problems = len({p.file for p in problems})
+            print(
+                f"{checked} ({what}): {len(problems)} problem{'s' if many else ''} in "
+                f"{with_problems} file{'s' if with_problems != 1 else ''}"
+            )
+        else:
+            print(f"{checked} ({what}): no problem found")
     return ExitCode.FAILED if problems else ExitCode.OK
 
 
@@ -49,15 +61,18 @@ def _export(args: argparse.Namespace) -> int:
     from gateway.vplus.files import export
 
     cfg = config_mod.load_cell(args.config)[0]
-    try:
-        text, problems = export(cfg, args.robot)
-    except KeyError as exc:
-        raise SystemExit(f"cellsync vplus export: {exc.args[0]}") from None
+    names = [r.name for r in cfg.robots]
+    if args.robot not in names:
+        return problem(args, f"vplus export: --robot {args.robot!r}: one of {', '.join(names)}")
+    text, problems = export(cfg, args.robot)
     if problems:
         for p in problems:
             print(p)
         return ExitCode.FAILED
-    args.output.write_text(text, encoding="latin-1")
+    try:
+        args.output.write_text(text, encoding="latin-1")
+    except OSError as exc:
+        return problem(args, f"{args.output}: cannot write: {exc.strerror or exc}")
     if args.json:
         print_json({"robot": args.robot, "file": str(args.output), "bytes": len(text)})
     else:

@@ -20,7 +20,8 @@ OLD = sorted(str(p) for p in (Path(__file__).parent / "old_vplus").glob("*.v2"))
 
 def test_the_shipped_programs_check_clean() -> None:
     out = cellsync("vplus", "check", *SHIPPED)
-    assert (out.returncode, out.stdout, out.stderr) == (0, "", "")
+    said = f"{len(SHIPPED)} files checked (every check): no problem found\n"
+    assert (out.returncode, out.stdout, out.stderr) == (0, said, "")
 
 
 def test_the_old_programs_show_each_kind_of_defect_with_file_and_line() -> None:
@@ -34,7 +35,12 @@ def test_the_old_programs_show_each_kind_of_defect_with_file_and_line() -> None:
     assert any(m.startswith("global run.phase is written by task") for _, m in messages)
     assert any("129 characters" in m for _, m in messages)  # a 128-character line + LF
     text = cellsync("vplus", "check", *OLD).stdout.splitlines()
-    assert all(line.split(":")[1].isdigit() for line in text)  # file:line: message
+    assert all(line.split(":")[1].isdigit() for line in text[:-1])  # file:line: message
+    files = len({p["file"] for p in found})
+    assert text[-1] == (  # every problem, then a summary
+        f"{len(OLD)} files checked (every check): {len(found)} problems in {files} files"
+    )
+    assert len(text) == len(found) + 1
 
 
 def test_syntax_only_accepts_programs_the_full_check_refuses(tmp_path: Path) -> None:
@@ -63,7 +69,10 @@ def test_export_fills_one_robots_configuration_from_the_cell_file(tmp_path: Path
     assert '$cs.robot = "r2"' in text and "cs.port = 47102" in text
     assert cellsync("vplus", "check", str(target)).returncode == 0
     bad = cellsync("vplus", "export", "--robot", "r9", "-o", str(tmp_path / "x.v2"))
-    assert bad.returncode != 0 and "r9" in bad.stdout + bad.stderr
+    assert bad.returncode == 2  # bad input
+    assert bad.stderr == "cellsync: vplus export: --robot 'r9': one of r1, r2\n"
+    nowhere = cellsync("vplus", "export", "--robot", "r2", "-o", str(tmp_path / "no/x.v2"))
+    assert nowhere.returncode == 2 and "cannot write: No such file or directory" in nowhere.stderr
 
 
 def test_export_writes_the_go_lines_and_their_kind(tmp_path: Path) -> None:
@@ -92,7 +101,7 @@ def test_constructs_of_public_v_plus_code_parse_and_check() -> None:
     sample = str(Path(__file__).parent / "public_constructs.v2")
     assert cellsync("vplus", "check", "--syntax", sample).returncode == 0
     out = cellsync("vplus", "check", sample)
-    assert (out.returncode, out.stdout) == (0, "")
+    assert (out.returncode, out.stdout) == (0, "1 file checked (every check): no problem found\n")
 
 
 def _program(body: str) -> str:
