@@ -15,6 +15,14 @@ from typing import Any
 import shtab
 
 Handler = Callable[[argparse.Namespace], int]
+LOG_LEVELS = ("debug", "info", "warning", "error")
+
+
+def log_level_arg(p: argparse.ArgumentParser, top: bool = False) -> None:
+    """--log-level, given before the command or after it (``cellsync serve --log-level
+    info``): the command's own copy leaves the top level's value alone unless it is given."""
+    default = "warning" if top else argparse.SUPPRESS
+    p.add_argument("--log-level", default=default, choices=LOG_LEVELS, help="what is logged")
 
 
 class Commands:
@@ -37,6 +45,7 @@ class Commands:
         p: argparse.ArgumentParser = self._sub.add_parser(name, help=help)
         p.set_defaults(handler=handler)
         p.add_argument("--json", action="store_true", help=json_help)
+        log_level_arg(p)
         self.leaves[f"{self.prefix} {name}"] = p
         return p
 

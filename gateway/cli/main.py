@@ -8,7 +8,7 @@ import sys
 from collections.abc import Sequence
 
 from gateway.cli import logs, offline, ops, runs, serve, simulated, vplus
-from gateway.cli.args import Commands
+from gateway.cli.args import Commands, log_level_arg
 from gateway.cli.output import ExitCode, print_json, problem, report_config_error
 from gateway.errors import ConfigError, InputError
 from protocol.errors import CellsyncError
@@ -20,7 +20,7 @@ def build() -> tuple[argparse.ArgumentParser, Commands]:
         prog="cellsync",
         description="Synchronized motion for two Cobra s600 robots (not a safety device).",
     )
-    p.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
+    log_level_arg(p, top=True)
     p.add_argument(
         "--version",
         action=_Version,

@@ -547,3 +547,18 @@ def test_sim_on_a_port_in_use_exits_2_naming_it(tmp_path: Path) -> None:
         f"cellsync: the simulated cell cannot start: the I/O module cannot listen on "
         f"127.0.0.1:{io_port}; another `cellsync sim` may be running"
     )
+
+
+@pytest.mark.parametrize(
+    ("argv", "level"),
+    [
+        (["status"], "warning"),
+        (["--log-level", "error", "status"], "error"),
+        (["status", "--log-level", "debug"], "debug"),
+        (["--log-level", "error", "run", "carry", "m.toml", "--log-level", "info"], "info"),
+    ],
+)
+def test_log_level_is_taken_before_or_after_the_command(argv: list[str], level: str) -> None:
+    from gateway.cli.main import parser
+
+    assert parser().parse_args(argv).log_level == level
