@@ -7,6 +7,7 @@ leaves a default in force that nobody chose.
 
 from __future__ import annotations
 
+import difflib
 import math
 import tomllib
 from collections.abc import Callable
@@ -70,7 +71,9 @@ class Reader:
             self.fail(key, f"must be a table, got {_kind(data)}")
             return {}
         for extra in sorted(set(data) - allowed):
-            self.fail(f"{key}.{extra}" if key else extra, "unknown key")
+            self.fail(
+                f"{key}.{extra}" if key else extra, "unknown key" + _did_you_mean(extra, allowed)
+            )
         return data
 
     def get(
@@ -188,6 +191,13 @@ def table_list(r: Reader, top: dict[str, Any], key: str, required: bool = True) 
         r.fail(key, f"must be a list of [[{key}]] tables")
         return []
     return v
+
+
+def _did_you_mean(key: str, allowed: set[str]) -> str:
+    """``; did you mean 'alpha'?`` for a key one slip away from a known one (difflib's
+    ratio, the threshold its get_close_matches uses by default), else nothing."""
+    close = difflib.get_close_matches(str(key), sorted(allowed), n=1, cutoff=0.6)
+    return f"; did you mean {close[0]!r}?" if close else ""
 
 
 def _kind(v: Any) -> str:

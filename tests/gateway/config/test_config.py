@@ -117,8 +117,11 @@ def _problems(text: str) -> list[str]:
         (("port = 5001", "port = 5000"), "robot[1].port: 127.0.0.1:5000 is also robot[0]'s"),
         (("alpha = 180.0", "alpha = nan"), "robot[1].base.alpha: must be finite"),
         (("alpha = 180.0", "alpha = 400.0"), "robot[1].base.alpha: must be within"),
-        (("alpha = 180.0", "alpah = 1.0"), "robot[1].base.alpah: unknown key"),
-        (("[cell]", "[cel]"), "cel: unknown key"),
+        (
+            ("alpha = 180.0", "alpah = 1.0"),
+            "robot[1].base.alpah: unknown key; did you mean 'alpha'?",
+        ),
+        (("[cell]", "[cel]"), "cel: unknown key; did you mean 'cell'?"),
         (('name = "t"', 'name = "t"\npose_tolerance_mm = 0'), "cell.pose_tolerance_mm: must be"),
         (('host = "127.0.0.1"\nport = 5001', "port = 5001"), "robot[1].host: is required"),
     ],
@@ -143,7 +146,7 @@ jont_speed = [1, 2, 3, 4]
     assert "robot[1].kinematics.a1: must be greater than 0, got -1" in got
     assert any(p.startswith("robot[1].kinematics.joint_min: must be a list of 4") for p in got)
     assert "robot[1].kinematics.joint_max[3]: must be finite, got inf" in got
-    assert "robot[1].kinematics.jont_speed: unknown key" in got
+    assert "robot[1].kinematics.jont_speed: unknown key; did you mean 'joint_speed'?" in got
 
 
 def test_joint_ranges_must_be_ordered_and_the_first_base_is_the_cell_frame() -> None:
@@ -442,3 +445,8 @@ def test_any_edit_of_a_cell_file_loads_or_names_its_problems(
         assert len(cfg.robots) == 2
     else:
         assert problems and all(isinstance(p, str) and ": " in p for p in problems)
+
+
+def test_an_unknown_key_far_from_every_known_one_gets_no_suggestion() -> None:
+    got = _problems(GOOD + "\n[quixotic]\n")
+    assert "quixotic: unknown key" in got  # exactly: no "did you mean"
