@@ -39,6 +39,19 @@ def endpoint(args: argparse.Namespace) -> Endpoint:
     return Endpoint(tcp=(host, int(port)), token=token)
 
 
+# What to do when the daemon cannot be reached: where it comes from, and the way around it.
+NO_DAEMON_HINT = (
+    "is `cellsync serve` running (on a cell PC: `systemctl status cellsync`; here its "
+    "--runtime-dir, or --connect HOST:PORT)? stop, reset and the run commands also work "
+    "without it, on the cell file's controllers (--config)"
+)
+
+
+def unreachable(ep: Endpoint | None, exc: BaseException) -> str:
+    where = f" at {ep}" if ep is not None else ""
+    return f"the daemon is not reachable{where}: {exc}; {NO_DAEMON_HINT}"
+
+
 def daemon_running(ep: Endpoint) -> bool:
     """A run goes through the daemon when one is there (it owns the links)."""
     return ep.tcp is not None or (ep.path is not None and ep.path.exists())
@@ -59,7 +72,7 @@ def ask(
     except ApiError as exc:
         return api_failure(args, exc), None
     except (OSError, TimeoutError) as exc:
-        return fail(args, ApiCode.UNREACHABLE, f"the daemon is not reachable at {ep}: {exc}"), None
+        return fail(args, ApiCode.UNREACHABLE, unreachable(ep, exc)), None
 
 
 def guard(args: argparse.Namespace, coro: Coroutine[Any, Any, int]) -> int:
@@ -69,7 +82,7 @@ def guard(args: argparse.Namespace, coro: Coroutine[Any, Any, int]) -> int:
     except ApiError as exc:
         return fail(args, exc.code, str(exc))
     except (OSError, TimeoutError) as exc:
-        return fail(args, ApiCode.UNREACHABLE, f"the daemon is not reachable: {exc}")
+        return fail(args, ApiCode.UNREACHABLE, unreachable(None, exc))
     except KeyboardInterrupt:
         return ExitCode.OK
 
@@ -112,7 +125,7 @@ def follow(args: argparse.Namespace, ep: Endpoint, method: str, params: dict[str
     try:
         return asyncio.run(main())
     except (OSError, TimeoutError) as exc:
-        return fail(args, ApiCode.UNREACHABLE, f"the daemon is not reachable at {ep}: {exc}")
+        return fail(args, ApiCode.UNREACHABLE, unreachable(ep, exc))
 
 
 def endpoint_or_fail(args: argparse.Namespace) -> Endpoint | ExitCode:

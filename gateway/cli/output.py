@@ -7,7 +7,8 @@ Exit codes, the same for every command:
   3  a controller or the daemon could not be reached
 
 JSON (``--json``, and run progress off a terminal) is one object a line on stdout; an
-error is {"ok": false, "code": ..., "error": ...}. On a terminal errors go to stderr.
+error is {"ok": false, "code": ..., "error": ...}. Without --json errors go to stderr as
+one ``cellsync: ...`` line, on a terminal or not.
 """
 
 from __future__ import annotations
@@ -62,8 +63,9 @@ def print_record(args: argparse.Namespace, record: dict[str, object]) -> None:
 
 
 def report_error(args: argparse.Namespace, code: ApiCode, text: str, **extra: object) -> None:
-    """An error as JSON (with --json, or off a terminal) or a line on stderr."""
-    if wants_json(args) or not sys.stdout.isatty():
+    """An error as JSON on stdout with --json, else a line on stderr (on a terminal or
+    not: a script that wants JSON asks for it)."""
+    if wants_json(args):
         print_json({"ok": False, "code": code, "error": text, **extra})
     else:
         print(f"cellsync: {code}: {text}", file=sys.stderr)
@@ -95,7 +97,7 @@ def problem(
 def report_config_error(args: argparse.Namespace, exc: ConfigError) -> ExitCode:
     """A file that is not valid: every problem, each naming its key."""
     if wants_json(args):
-        print_json({"ok": False, "source": exc.source, "problems": exc.problems})
+        print_json({"ok": False, "error": str(exc), "source": exc.source, "problems": exc.problems})
     else:
         print(f"cellsync: {exc}", file=sys.stderr)
     return ExitCode.BAD_INPUT

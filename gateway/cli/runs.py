@@ -64,8 +64,25 @@ def register(cmds: Commands) -> None:
 
 
 def _carry(args: argparse.Namespace) -> int:
+    from gateway.geometry.carry import movefile
+
     move = read_text(args.file)  # unreadable or not text: ConfigError, exit 2
+    if _is_task(move, args.file):
+        return problem(
+            args,
+            f"{args.file}: a shared-workspace task, not a move file: `cellsync run workspace "
+            f"{args.file}` runs it",
+        )
+    movefile.loads(move, args.file)  # every problem named, with the file's name: exit 2
     return _start(args, "run_carry", {"move": move})
+
+
+def _is_task(text: str, source: str) -> bool:
+    """A task file (a [task] table), or a move file (read as TOML: ConfigError if not)."""
+    from gateway.config.tomlreader import parse_toml
+    from gateway.geometry.workspace import taskfile
+
+    return taskfile.is_task(parse_toml(text, source))
 
 
 def _resume(args: argparse.Namespace) -> int:
@@ -100,24 +117,37 @@ def _coordinated(args: argparse.Namespace, approach: bool) -> int:
     if isinstance(ep, ExitCode):
         return ep
     text = read_text(args.file)
+    if not approach and not _is_task(text, args.file):
+        return problem(
+            args,
+            f"{args.file}: a move file (a carry), not a shared-workspace task: `cellsync run "
+            f"carry {args.file}` runs it",
+        )
+    from gateway.geometry.workspace import taskfile
+
+    task = None if approach else taskfile.loads(text, args.file)  # its keys: exit 2
     if daemon_running(ep):
         method, key = ("run_approach", "file") if approach else ("run_workspace", "task")
         return follow(args, ep, method, {key: text})
     from gateway.config import load_cell
+    from gateway.geometry.workspace.plan import plan_workspace
+    from gateway.geometry.workspace.task import TaskError
 
     cfg, cell_text = load_cell(args.config)
+    try:  # validated completely (reachability, a schedule) before the cell is connected
+        planned = None if task is None else plan_workspace(cfg, task)
+    except TaskError as exc:
+        return fail(args, ApiCode.REFUSED, str(exc), run_start=True)
 
     async def build(cell: Any, journal: Any, emit: Any) -> Any:
-        from gateway.geometry.workspace import taskfile
-        from gateway.geometry.workspace.plan import plan_workspace
         from gateway.run.workspace.approach import approach_plan, start_joints
         from gateway.run.workspace.run import WorkspaceRun
 
-        if approach:
+        if planned is None:
             start = start_joints(cfg, text, args.file)
             plan: Any = await approach_plan(cfg, cell, start, args.file)
         else:
-            plan = plan_workspace(cfg, taskfile.loads(text, args.file))
+            plan = planned
         return WorkspaceRun(cfg, cell_text, text, plan, journal, emit=emit)
 
     return _standalone_workspace(args, cfg, build)

@@ -562,3 +562,38 @@ def test_log_level_is_taken_before_or_after_the_command(argv: list[str], level: 
     from gateway.cli.main import parser
 
     assert parser().parse_args(argv).log_level == level
+
+
+@pytest.mark.parametrize(
+    ("command", "file", "says"),
+    [
+        (
+            "carry",
+            "workspace.toml",
+            "a shared-workspace task, not a move file: `cellsync run workspace",
+        ),
+        (
+            "workspace",
+            "carry.toml",
+            "a move file (a carry), not a shared-workspace task: `cellsync run carry",
+        ),
+    ],
+)
+def test_a_run_of_the_other_kinds_file_exits_2_naming_the_command_for_it(
+    tmp_path: Path, command: str, file: str, says: str
+) -> None:
+    path = str(Path(config_mod.__file__).parent / "examples" / file)
+    proc = cellsync("run", command, path, "--runtime-dir", str(tmp_path / "no-daemon"))
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.startswith(f"cellsync: {path}: {says} {path}` runs it")
+    assert proc.stdout == ""
+
+
+def test_no_daemon_says_how_to_get_one_on_stderr_and_exits_3(tmp_path: Path) -> None:
+    proc = cellsync("status", "--runtime-dir", str(tmp_path / "none"))
+    assert proc.returncode == 3
+    assert proc.stdout == ""  # no JSON unless asked for, on a terminal or not
+    assert proc.stderr.startswith("cellsync: unreachable: the daemon is not reachable at ")
+    assert "is `cellsync serve` running" in proc.stderr and "(--config)" in proc.stderr
+    asked = cellsync("status", "--json", "--runtime-dir", str(tmp_path / "none"))
+    assert asked.returncode == 3 and json.loads(asked.stdout)["code"] == "unreachable"
