@@ -121,7 +121,7 @@ def _cell(r: Reader, doc: dict[str, Any], source: str) -> CellConfig | None:
 
 
 def _daemon(r: Reader, t: Any) -> DaemonConfig:
-    t = r.table(t, "daemon", {"group", "listen", "token_file"})
+    t = r.table(t, "daemon", {"group", "listen", "token_file", "metrics"})
     group = r.string(t, "group", "daemon.group", None) or None
     listen = None
     if "listen" in t:
@@ -131,7 +131,26 @@ def _daemon(r: Reader, t: Any) -> DaemonConfig:
         r.fail("daemon.token_file", "is required with daemon.listen: TCP clients need a token")
     if token_file is not None and not Path(token_file).is_absolute():
         r.fail("daemon.token_file", f"must be an absolute path, got {token_file!r}")
-    return DaemonConfig(group=group, listen=listen, token_file=token_file)
+    metrics = None
+    if "metrics" in t:
+        metrics = _address(r, r.string(t, "metrics", "daemon.metrics"), "daemon.metrics")
+    return DaemonConfig(group=group, listen=listen, token_file=token_file, metrics=metrics)
+
+
+def _address(r: Reader, text: str, key: str) -> tuple[str, int] | None:
+    """ "127.0.0.1:9464" (or another address literal, or "[::1]:9464") and a port."""
+    host, _, port_text = text.rpartition(":")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    try:
+        ipaddress.ip_address(host)
+        port = int(port_text)
+    except ValueError:
+        r.fail(key, f"must be an address and port such as 127.0.0.1:9464, got {text!r}")
+        return None
+    if not 1 <= port <= 65535:
+        r.fail(key, f"the port must be within 1..65535, got {port}")
+        return None
+    return host, port
 
 
 def _loopback(r: Reader, text: str) -> tuple[str, int] | None:

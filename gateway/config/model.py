@@ -154,6 +154,8 @@ class DaemonConfig:
     group: str | None = None  # its members may use the control socket (besides root)
     listen: tuple[str, int] | None = None  # loopback (host, port) of the TCP listener
     token_file: str | None = None  # the listener's token: one line, unreadable to others
+    # the Prometheus endpoint (host, port), read-only; None: none (gateway/daemon/prometheus.py)
+    metrics: tuple[str, int] | None = None
 
 
 @dataclass(frozen=True)

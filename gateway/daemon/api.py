@@ -101,6 +101,8 @@ class ControlServer:
         self._server: asyncio.AbstractServer | None = None
         self._tcp_server: asyncio.Server | None = None
         self._subscribers: set[asyncio.StreamWriter] = set()
+        # in-process observers of every published event (the Prometheus counters)
+        self.listeners: list[Callable[[dict[str, Any]], None]] = []
         self.refused = 0
         self._lock_fd: int | None = None
 
@@ -108,7 +110,10 @@ class ControlServer:
         self.methods[name] = handler
 
     def publish(self, event: dict[str, Any]) -> None:
-        """Send an event to every subscriber (a slow or gone one is dropped)."""
+        """Send an event to every subscriber (a slow or gone one is dropped), and to every
+        listener in this process (telemetry)."""
+        for listener in self.listeners:
+            listener(event)
         data = line({"v": API_VERSION, **event})
         for writer in list(self._subscribers):
             if writer.is_closing() or writer.transport.get_write_buffer_size() > MAX_REQUEST:

@@ -79,6 +79,8 @@ class Runs:
         self.task: asyncio.Task[None] | None = None
         self.runner: Stoppable | None = None  # for a stop at the next boundary
         self.starting = 0  # run requests being handled now
+        # told each carry segment's figures as it is journalled (the daemon's telemetry)
+        self.on_segment: Callable[[float | None, float | None], None] | None = None
         # A run exists from the moment its request is accepted: the requests being
         # validated or planned, which a stop ends there, and why it did.
         self._requests: set[asyncio.Task[Any]] = set()
@@ -240,7 +242,7 @@ class Runs:
 
         async def build(journal: Journal, emit: Callable[[dict[str, Any]], None], who: str) -> Any:
             options = CarryOptions(mode=CarryMode(mode), block=block)
-            return Carry(
+            carry = Carry(
                 self.cfg,
                 journal,
                 cell_text=self.cell_text,
@@ -248,6 +250,8 @@ class Runs:
                 emit=emit,
                 started_by=who,
             )
+            carry.on_segment = self.on_segment
+            return carry
 
         return await self._launch(started_by, build, start)
 

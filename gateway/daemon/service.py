@@ -154,6 +154,8 @@ class Daemon:
         self._lag_max = 0.0  # the loop's longest lag since the last ping
         self._prober: asyncio.Task[None] | None = None
         self._changed = asyncio.Event()  # a link or the module changed state
+        self.metrics: Any = None  # the Prometheus endpoint, if the cell file asks for one
+        self.metrics_port: int | None = None
         self.api.method("ping", self._ping)
         self.api.method("status", self._status)
         self.api.method("stop", self._stop)
@@ -189,6 +191,7 @@ class Daemon:
 
     async def run(self, stop: asyncio.Event) -> None:
         await self.api.start()
+        self._start_metrics()
         for name, link in self.cell.links.items():
             link.add_state_listener(functools.partial(self._link_changed, name))
             link.start()
@@ -233,6 +236,8 @@ class Daemon:
                 with contextlib.suppress(asyncio.CancelledError):
                     await task
             await stopreset.stop_all(self.cell.links, EXIT_STOP_S)
+            if self.metrics is not None:  # its thread ends within its server's poll (0.5 s)
+                await asyncio.to_thread(self.metrics.close)
             await self.api.close()
             await self.cell.close()
             if self.io is not None:
@@ -381,6 +386,31 @@ class Daemon:
             t0 = loop.time()
             await asyncio.sleep(LAG_PROBE_S)  # the probe's period: its overshoot is the lag
             self._lag_max = max(self._lag_max, loop.time() - t0 - LAG_PROBE_S)
+
+    def _start_metrics(self) -> None:
+        """The Prometheus endpoint, where the cell file names one (prometheus.py)."""
+        where = self.cfg.daemon.metrics
+        if where is None:
+            return
+        try:  # prometheus_client, an extra: imported only when the cell file asks for it
+            from gateway.daemon.prometheus import Telemetry
+        except ImportError as exc:
+            raise ConfigError(
+                self.cfg.source,
+                [
+                    f"daemon.metrics needs prometheus-client ({exc}): "
+                    "pip install 'cellsync[metrics]'"
+                ],
+            ) from None
+
+        self.metrics = Telemetry(asyncio.get_running_loop(), lambda: self._status({}), self._lag)
+        self.metrics_port = self.metrics.start(*where)
+        self.api.listeners.append(self.metrics.on_event)
+        self.runs.on_segment = self.metrics.on_segment
+        log.info("metrics", address=f"{where[0]}:{self.metrics_port}")
+
+    def _lag(self) -> float:
+        return self._lag_max
 
     async def _status(self, params: dict[str, Any]) -> dict[str, Any]:
         if params:

@@ -96,6 +96,9 @@ class Ending:
     # that never reports its segment done, a controller's run ended) is the brake's doing,
     # and the run ends stopped, saying so, not faulted.
     braked: str | None = None
+    # what kind of fault ended it (the exception's class: LockstepFault, LinkLost, ...),
+    # for telemetry's faults by cause; None unless it faulted
+    cause: str | None = None
 
     @property
     def done(self) -> bool:
@@ -104,13 +107,14 @@ class Ending:
     def end(self, outcome: Outcome, reason: str, segment: int | None = None) -> None:
         self.outcome, self.reason, self.segment = outcome, reason, segment
 
-    def fault(self, reason: str, segment: int | None = None) -> None:
+    def fault(self, reason: str, segment: int | None = None, cause: str = "RunFault") -> None:
         """A fault ends the run, unless the operator's brake caused it: then it is stopped
         (resumable from where the robots stand), and the reason says both."""
         if self.braked is not None:
             self.end(Outcome.STOPPED, f"{self.braked} (then: {reason})", segment)
         else:
             self.end(Outcome.FAULT, reason, segment)
+            self.cause = cause
 
 
 # A run's figures: the journal keeps the scalars, the last event carries them all.
@@ -186,10 +190,11 @@ class ControllerRun:
             yield ending
         except JournalFailed as exc:  # nothing is released that the journal cannot record
             ending.end(Outcome.FAULT, f"{exc}: no robot is released again")
+            ending.cause = type(exc).__name__
         except RunFault as exc:
-            ending.fault(str(exc))
+            ending.fault(str(exc), cause=type(exc).__name__)
         except (LinkError, CellsyncError) as exc:
-            ending.fault(f"{type(exc).__name__}: {exc}")
+            ending.fault(f"{type(exc).__name__}: {exc}", cause=type(exc).__name__)
         except BaseException:
             ending.end(Outcome.ABORTED, ABORTED_TEXT)
             raise
@@ -205,6 +210,7 @@ class ControllerRun:
                     "mode": self.mode,
                     "reason": ending.reason,
                     "segment": ending.segment,
+                    "cause": ending.cause,
                     **self.metrics,
                 }
             )

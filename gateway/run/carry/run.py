@@ -118,6 +118,9 @@ class Carry:
         # test hooks: called with (unit, engine) before a unit is released
         self.before_unit: BeforeUnit | None = None
         self.last_skew_ms: float | None = None
+        # told each journalled segment's start skew (ms) and strain (mm), None where a
+        # robot's DONE is missing (the daemon's telemetry)
+        self.on_segment: Callable[[float | None, float | None], None] | None = None
         self._track = _Track(np.zeros((0, 1, 2)), np.zeros(0), {})  # set by each run
 
     def stop(self, reason: str = "stopped by the operator") -> None:
@@ -324,7 +327,7 @@ class Carry:
                 await self._prepare(run, engine, cell, the_plan, planned, durations, books)
                 await self._release(run, ending, engine, durations, books, the_plan.segments)
             except LockstepFault as exc:
-                ending.fault(str(exc), start + min(exc.segment * block, n))
+                ending.fault(str(exc), start + min(exc.segment * block, n), "LockstepFault")
         if not run.ending.done:
             ending = run.ending
             raise CarryFault(jid, ending.reason or ending.outcome, ending.segment, ending.outcome)
@@ -490,6 +493,8 @@ class Carry:
         first_of_unit = (unit - 1) * engine.block + 1 == s
         pause = rec.pause_s * 1000.0 if first_of_unit else 0.0
         self.journal.completed(jid, start + s, skew, rows, strain, round(pause, 3))
+        if self.on_segment is not None:
+            self.on_segment(skew, strain)
         return skew
 
     def _last_strain(self) -> float | None:

@@ -450,3 +450,32 @@ def test_any_edit_of_a_cell_file_loads_or_names_its_problems(
 def test_an_unknown_key_far_from_every_known_one_gets_no_suggestion() -> None:
     got = _problems(GOOD + "\n[quixotic]\n")
     assert "quixotic: unknown key" in got  # exactly: no "did you mean"
+
+
+@pytest.mark.parametrize(
+    ("value", "expected"),
+    [
+        ('"127.0.0.1:9464"', ("127.0.0.1", 9464)),
+        ('"[::1]:9464"', ("::1", 9464)),
+        ('"0.0.0.0:9464"', ("0.0.0.0", 9464)),  # any address literal: read-only figures
+    ],
+)
+def test_the_metrics_endpoint_is_an_address_and_a_port(
+    value: str, expected: tuple[str, int]
+) -> None:
+    cfg = config.loads(GOOD + f"\n[daemon]\nmetrics = {value}\n")
+    assert cfg.daemon.metrics == expected
+    assert config.loads(GOOD).daemon.metrics is None  # off unless the file names it
+
+
+@pytest.mark.parametrize(
+    ("value", "says"),
+    [
+        ('"localhost:9464"', "daemon.metrics: must be an address and port such as 127.0.0.1:9464"),
+        ('"127.0.0.1:0"', "daemon.metrics: the port must be within 1..65535, got 0"),
+        ('"127.0.0.1"', "daemon.metrics: must be an address and port"),
+    ],
+)
+def test_a_bad_metrics_endpoint_names_the_key(value: str, says: str) -> None:
+    problems = _problems(GOOD + f"\n[daemon]\nmetrics = {value}\n")
+    assert any(p.startswith(says) for p in problems), problems

@@ -6,6 +6,7 @@ moment of its start (validation, planning, download, arming, starting) ends ther
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import subprocess
 import sys
 import threading
@@ -229,3 +230,68 @@ async def test_the_operators_brake_during_a_run_is_journalled_as_a_stop(
     assert outcome == "stopped", (outcome, fault)
     assert fault is not None and fault.startswith("stopped (all motion) by the operator"), fault
     assert not any(c.arm.moving() for c in ctls)
+
+
+async def test_a_prometheus_scrape_reads_the_cells_state_and_the_runs_figures(
+    tmp_path: Path,
+) -> None:
+    """The daemon's metrics endpoint, read by prometheus_client's own parser after a carry
+    through the daemon: the run counted by kind and outcome, its segments, its skew and
+    strain histograms, and the cell's state read at the scrape."""
+    import urllib.request
+
+    from prometheus_client.parser import text_string_to_metric_families
+
+    cfg = sim_config(io_timeout_s=DEADLINE_S)
+    async with SimulatedCell(cfg, ephemeral=True) as sim:
+        live = sim.config()
+        live = dataclasses.replace(
+            live, daemon=dataclasses.replace(live.daemon, metrics=("127.0.0.1", 0))
+        )
+        daemon = Daemon(live, tmp_path / "run", state_dir=tmp_path / "state")
+        stop = asyncio.Event()
+        task = asyncio.create_task(daemon.run(stop))
+        try:
+            await asyncio.wait_for(daemon.ready.wait(), 10)
+            run_id = (await call(tmp_path / "run", "run_carry", {"move": MOVE}))["run"]
+            assert daemon.runs.task is not None
+            await asyncio.wait_for(asyncio.shield(daemon.runs.task), 60)
+            url = f"http://127.0.0.1:{daemon.metrics_port}/metrics"
+
+            loop = asyncio.get_running_loop()
+            got: asyncio.Future[str] = loop.create_future()
+
+            def scrape() -> None:  # as Prometheus does, from outside the daemon's loop
+                try:
+                    with urllib.request.urlopen(url, timeout=10) as r:
+                        loop.call_soon_threadsafe(got.set_result, r.read().decode())
+                except OSError as exc:
+                    loop.call_soon_threadsafe(got.set_exception, exc)
+
+            # A thread of its own, not asyncio.to_thread: the virtual clock stands still
+            # while a to_thread job runs, and the scrape's status needs the cell's time.
+            threading.Thread(target=scrape, daemon=True).start()
+            text = await got  # (no timeout in loop time: the scrape takes real time)
+        finally:
+            stop.set()
+            await task
+    samples = {
+        (s.name, tuple(sorted(s.labels.items()))): s.value
+        for family in text_string_to_metric_families(text)
+        for s in family.samples
+    }
+    with Journal(tmp_path / "state" / "journal.sqlite3") as journal:
+        row = journal.run(run_id)
+        segments = len(journal.segments(run_id))
+    assert row.outcome.value == "done"
+    assert samples[("cellsync_runs_total", (("kind", "carry"), ("outcome", "done")))] == 1
+    assert samples[("cellsync_segments_total", (("kind", "carry"),))] == row.segments
+    assert samples[("cellsync_carry_skew_seconds_count", ())] == segments
+    assert samples[("cellsync_carry_strain_mm_count", ())] == segments
+    assert samples[("cellsync_status_up", ())] == 1
+    assert samples[("cellsync_ready", ())] == 1
+    assert samples[("cellsync_io_up", ())] == 1
+    assert samples[("cellsync_run_in_progress", ())] == 0
+    for robot in ("r1", "r2"):
+        assert samples[("cellsync_link_state", (("robot", robot), ("state", "ready")))] == 1
+        assert samples[("cellsync_link_state", (("robot", robot), ("state", "backoff")))] == 0
