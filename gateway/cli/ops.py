@@ -133,7 +133,20 @@ def _status(args: argparse.Namespace) -> int:
         return guard(args, watch(args, ep))
     if args.config and not daemon_running(ep):
         return _status_of_the_cell(args)
-    return _one(args, ep, "status", {}, lambda st: _print_rich(status_view(st)))
+    code, st = ask(args, ep, "status", {})
+    if code is not ExitCode.OK:
+        return code
+    return _show_status(args, st)
+
+
+def _show_status(args: argparse.Namespace, st: dict[str, Any]) -> int:
+    """The status as JSON or text; exit 0 when the cell is ready, 1 when it is not (so a
+    script or a health check can tell)."""
+    if args.json:
+        print_json(st)
+    else:
+        print(status_view(st))
+    return ExitCode.OK if st.get("ready") else ExitCode.FAILED
 
 
 def _status_of_the_cell(args: argparse.Namespace) -> int:
@@ -160,12 +173,7 @@ def _status_of_the_cell(args: argparse.Namespace) -> int:
                 if io is not None:
                     await io.close()
 
-    st = asyncio.run(look())
-    if args.json:
-        print_json(st)
-    else:
-        _print_rich(status_view(st))
-    return ExitCode.OK
+    return _show_status(args, asyncio.run(look()))
 
 
 def _stop(args: argparse.Namespace) -> int:
@@ -327,55 +335,57 @@ def _one(
     return ExitCode.OK
 
 
-def _print_rich(view: Any) -> None:
-    from rich.console import Console
-
-    Console().print(view)
+STATUS_WIDTH = 80  # the status fits a terminal of this many columns
 
 
-def status_view(st: dict[str, Any]) -> Any:
-    """The status as a rich table (colour only where rich finds a terminal)."""
-    from rich.table import Table
-
-    grant = st.get("privilege")
-    run = st.get("run")
-    caption = [f"privilege: {grant['detail']}" if grant else "privilege: free"]
-    if run:
-        caption.append(
-            f"run {run['run']} ({run['mode']}, {run['by']}): segment "
-            f"{run['segment']} of {run['of']}"
-        )
-    if st.get("io"):
-        caption.append(f"io {st['io']['backend']}: {st['io']['state']}")
-    ready = "ready" if st["ready"] else "not ready"
-    t = Table(
-        "robot",
-        "link",
-        "mode",
-        "flags",
-        "pose (x y z yaw)",
-        "joints",
-        "go A/B",
-        "done",
-        title=f"cell {st['cell']}: {ready}",
-        caption="; ".join(caption),
-    )
-    for r in st["robots"]:
-        pose = " ".join(f"{v:.2f}" for v in r.get("pose") or [])
-        joints = " ".join(f"{v:.2f}" for v in r.get("joints") or [])
+def status_view(st: dict[str, Any]) -> str:
+    """The status as text that fits STATUS_WIDTH columns: a header that says whether the
+    cell is ready and, if not, why; a line per robot, then its pose and joints, or why
+    its link is down; the module, the privilege, the run."""
+    robots = st["robots"]
+    io = st.get("io")
+    if st["ready"]:
+        head = f"cell {st['cell']}: READY"
+    else:
+        why = [f"{r['name']} {r['link']}" for r in robots if r["link"] != "ready"]
+        if io is not None and io.get("state") != "ready":
+            why.append(f"I/O module {io.get('state')}")
+        head = f"cell {st['cell']}: NOT READY" + (f" ({', '.join(why)})" if why else "")
+    out = [head, f"{'robot':<8}{'link':<12}{'mode':<10}{'arm':<7}{'go A/B':<9}{'done':<6}flags"]
+    for r in robots:
         lines = r.get("lines") or {}
-        flags = " ".join(r.get("flags") or [])
-        t.add_row(
-            r["name"],
-            r["link"],
-            r.get("mode") or "-",
-            flags,
-            pose,
-            joints,
-            f"{_level(lines.get('go_a'))}/{_level(lines.get('go_b'))}",
-            _level(lines.get("done")),
+        flags = [f for f in r.get("flags") or [] if f != "LEFTY"]
+        arm = "-" if r.get("flags") is None else "lefty" if "LEFTY" in r["flags"] else "righty"
+        go = f"{_level(lines.get('go_a'))}/{_level(lines.get('go_b'))}"
+        out.append(
+            f"{r['name']:<8}{r['link']:<12}{r.get('mode') or '-':<10}{arm:<7}{go:<9}"
+            f"{_level(lines.get('done')):<6}{' '.join(flags) or '-'}"
         )
-    return t
+        if r.get("pose") is not None:
+            pose = " ".join(f"{v:.1f}" for v in r["pose"])
+            joints = " ".join(f"{v:.1f}" for v in r.get("joints") or [])
+            out.append(f"  at {pose} (x y z yaw)   joints {joints}")
+        cause = r.get("link_error") or r.get("state_error")
+        if cause:
+            out.extend(_wrapped(f"  {r['link']}: {cause}"))
+    if io is not None:
+        state = f"I/O module {io['backend']}: {io['state']}"
+        out.extend(_wrapped(state + (f": {io['error']}" if io.get("error") else "")))
+    grant = st.get("privilege")
+    out.append(f"privilege: {grant['detail']}" if grant else "privilege: free")
+    run = st.get("run")
+    if run:
+        out.append(
+            f"run {run['run']} ({run['mode']}, by {run['by']}): segment {run['segment']} "
+            f"of {run['of']}"
+        )
+    return "\n".join(out)
+
+
+def _wrapped(text: str) -> list[str]:
+    import textwrap
+
+    return textwrap.wrap(text, STATUS_WIDTH, subsequent_indent="    ") or [text]
 
 
 def _level(v: bool | None) -> str:
@@ -391,6 +401,7 @@ async def watch(args: argparse.Namespace, ep: Endpoint) -> int:
     live = None
     if not args.json and sys.stdout.isatty():
         from rich.live import Live
+        from rich.text import Text
 
         live = Live(auto_refresh=False)
         live.start()
@@ -399,7 +410,7 @@ async def watch(args: argparse.Namespace, ep: Endpoint) -> int:
             while True:
                 st = await client.call("status")
                 if live is not None:
-                    live.update(status_view(st), refresh=True)
+                    live.update(Text(status_view(st)), refresh=True)  # text, not markup
                 else:
                     print_json(st)
                 done, _ = await asyncio.wait({pending}, timeout=WATCH_REFRESH_S)

@@ -597,3 +597,48 @@ def test_no_daemon_says_how_to_get_one_on_stderr_and_exits_3(tmp_path: Path) -> 
     assert "is `cellsync serve` running" in proc.stderr and "(--config)" in proc.stderr
     asked = cellsync("status", "--json", "--runtime-dir", str(tmp_path / "none"))
     assert asked.returncode == 3 and json.loads(asked.stdout)["code"] == "unreachable"
+
+
+def test_status_fits_80_columns_and_says_why_the_cell_is_not_ready() -> None:
+    from gateway.cli.ops import status_view
+
+    down = (
+        'r2: connect to 127.0.0.1:47102: ConnectionRefusedError(111, "Connect call failed '
+        "('127.0.0.1', 47102)\")"
+    )
+    st = {
+        "cell": "sim-cell",
+        "ready": False,
+        "robots": [
+            {
+                "name": "r1",
+                "link": "ready",
+                "mode": "idle",
+                "flags": ["POWER", "LEFTY"],
+                "pose": [325.0, 275.0, 337.0, 90.0],
+                "joints": [0.0, 90.0, 50.0, 0.0],
+                "lines": {"go_a": False, "go_b": False, "done": False},
+                "link_error": None,
+            },
+            {
+                "name": "r2",
+                "link": "backoff",
+                "mode": None,
+                "flags": None,
+                "pose": None,
+                "joints": None,
+                "lines": None,
+                "link_error": down,
+            },
+        ],
+        "io": {"backend": "modbus-tcp", "state": "backoff", "error": "no answer within 50 ms"},
+        "privilege": None,
+        "run": None,
+    }
+    text = status_view(st).splitlines()
+    assert text[0] == "cell sim-cell: NOT READY (r2 backoff, I/O module backoff)"
+    assert all(len(line) <= 80 for line in text), text
+    assert "  at 325.0 275.0 337.0 90.0 (x y z yaw)   joints 0.0 90.0 50.0 0.0" in text
+    joined = " ".join(line.strip() for line in text)
+    assert f"backoff: {down}" in joined  # the cause, whole (wrapped)
+    assert "I/O module modbus-tcp: backoff: no answer within 50 ms" in joined

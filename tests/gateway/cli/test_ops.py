@@ -108,6 +108,11 @@ async def test_status_shows_lines_caps_privilege_and_the_run(served: Served) -> 
     served.sim.module.write_outputs(3, [False])
     text = await cli(served, "status")
     assert text.returncode == 0 and "privilege: free" in text.stdout and "r2" in text.stdout
+    lines = text.stdout.splitlines()
+    assert lines[0] == f"cell {st['cell']}: READY"
+    assert all(len(line) <= 80 for line in lines), lines  # (it never asks the terminal)
+    assert any(line.startswith("r1      ready       idle      lefty") for line in lines)
+    assert any(line.startswith("r2      ready       idle      righty") for line in lines)
 
 
 async def test_a_tool_jog_moves_along_the_tools_own_axes(served: Served) -> None:
