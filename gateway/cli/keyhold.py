@@ -65,6 +65,20 @@ AXES = {
 }
 
 
+def key_line(robot: str, frame: str, speed: float, yaw_speed: float) -> str:
+    """What the keys do, in the units each axis moves in: two lines within 80 columns."""
+    names = AXES[frame]
+    if frame == JogMode.JOINT:  # joint 3 is the quill: a length
+        units = f"{speed:g} deg/s (joint 3: {speed:g} mm/s)"
+    else:
+        units = f"{speed:g} mm/s, yaw {yaw_speed:g} deg/s"
+    return (
+        f"{robot}, {frame} frame, {units}\n"
+        f"hold a/d {names[0]}, s/w {names[1]}, f/r {names[2]}, q/e {names[3]}; "
+        "space stops, x quits"
+    )
+
+
 def keys_in(data: str) -> list[str]:
     """The keys of one read from the terminal, arrow sequences as their letters."""
     for seq, key in ARROWS.items():
@@ -165,12 +179,7 @@ async def _keys(
     saved = termios.tcgetattr(fd)
     reads: asyncio.Queue[str] = asyncio.Queue()
     names = AXES[frame]
-    print(
-        f"{robot}, {frame} frame, {speed:g} {'deg/s' if frame == JogMode.JOINT else 'mm/s'}: "
-        f"hold a/d {names[0]}, s/w {names[1]}, f/r {names[2]}, q/e {names[3]}; "
-        "space stops, x quits",
-        flush=True,
-    )
+    print(key_line(robot, frame, speed, yaw_speed), flush=True)
     tty.setcbreak(fd)  # keys one by one, no echo; Ctrl-C still signals
     loop.add_reader(fd, lambda: reads.put_nowait(os.read(fd, 64).decode("ascii", "replace")))
     loop.add_signal_handler(signal.SIGINT, lambda: reads.put_nowait("\x03"))

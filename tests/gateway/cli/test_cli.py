@@ -642,3 +642,16 @@ def test_status_fits_80_columns_and_says_why_the_cell_is_not_ready() -> None:
     joined = " ".join(line.strip() for line in text)
     assert f"backoff: {down}" in joined  # the cause, whole (wrapped)
     assert "I/O module modbus-tcp: backoff: no answer within 50 ms" in joined
+
+
+@pytest.mark.parametrize("frame", ["joint", "world", "tool", "cell"])
+def test_the_hold_key_line_fits_80_columns_in_each_axis_units(frame: str) -> None:
+    from gateway.cli.keyhold import key_line
+
+    robot = "the carried object" if frame == "cell" else "r1"
+    text = key_line(robot, frame, 20.0, 30.0)
+    assert all(len(line) <= 80 for line in text.splitlines()), text
+    if frame == "joint":  # joint 3 is the quill: mm/s, not deg/s
+        assert "20 deg/s (joint 3: 20 mm/s)" in text
+    else:
+        assert "20 mm/s, yaw 30 deg/s" in text
