@@ -14,8 +14,10 @@ one ``cellsync: ...`` line, on a terminal or not.
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import sys
+import textwrap
 from collections.abc import Mapping
 from enum import IntEnum
 
@@ -54,12 +56,53 @@ def print_json(obj: object) -> None:
 
 
 def print_record(args: argparse.Namespace, record: dict[str, object]) -> None:
-    """A result: one JSON object with --json, else one ``key: value`` line per field."""
+    """A result: one JSON object with --json, else one ``key: value`` line per field, in
+    words a user reads (human_lines)."""
     if wants_json(args):
         print_json(record)
     else:
-        for key, value in record.items():
-            print(f"{key}: {value}")
+        for line in human_lines(record):
+            print(line)
+
+
+def human_lines(record: dict[str, object], indent: str = "") -> list[str]:
+    """``key: value`` lines: a float rounded to what it means, None as "-", true/false as
+    yes/no, an epoch time (a key ending in ``_at``) as a local date and time, a table as
+    ``a=1, b=2``, a list of tables one indented line each."""
+    out = []
+    for key, value in record.items():
+        if isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
+            out.append(f"{indent}{key}:")
+            for v in value:  # one entry a line, wrapped within 80 columns
+                out.extend(
+                    textwrap.wrap(
+                        human(v),
+                        80,
+                        initial_indent=f"{indent}  - ",
+                        subsequent_indent=f"{indent}    ",
+                    )
+                )
+        else:
+            line = f"{indent}{key}: {human(value, key)}"
+            out.extend(textwrap.wrap(line, 80, subsequent_indent=f"{indent}    ") or [line])
+    return out
+
+
+def human(value: object, key: str = "") -> str:
+    """One value as a user reads it (see human_lines)."""
+    if value is None:
+        return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, float) and key.endswith("_at"):
+        return datetime.datetime.fromtimestamp(value).astimezone().strftime("%Y-%m-%d %H:%M:%S %Z")
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    if isinstance(value, dict):
+        return ", ".join(f"{k}={human(v, str(k))}" for k, v in value.items()) or "-"
+    if isinstance(value, list | tuple):
+        return ", ".join(human(v) for v in value) or "-"
+    return str(value)
 
 
 def report_error(args: argparse.Namespace, code: ApiCode, text: str, **extra: object) -> None:

@@ -7,12 +7,13 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+from pathlib import Path
 from typing import Any
 
 from drivers.errors import LinkError
 from gateway.cli.args import Commands, config_arg, daemon_args, file_arg, state_arg
 from gateway.cli.connect import ask, daemon_running, endpoint_or_fail, follow
-from gateway.cli.output import ExitCode, fail, print_json, print_record, problem
+from gateway.cli.output import ExitCode, fail, human, print_json, print_record, problem
 from gateway.config.tomlreader import read_text
 from gateway.errors import ApiCode
 from gateway.run.vocabulary import CARRY_MODES, CarryMode, Outcome, RunKind
@@ -74,7 +75,12 @@ def _carry(args: argparse.Namespace) -> int:
             f"{args.file}` runs it",
         )
     movefile.loads(move, args.file)  # every problem named, with the file's name: exit 2
-    return _start(args, "run_carry", {"move": move})
+    return _start(args, "run_carry", {"move": move, "file_name": _name(args.file)})
+
+
+def _name(path: str) -> str:
+    """A file's name for the journal: its absolute path (the run is found again by it)."""
+    return str(Path(path).resolve())
 
 
 def _is_task(text: str, source: str) -> bool:
@@ -128,7 +134,7 @@ def _coordinated(args: argparse.Namespace, approach: bool) -> int:
     task = None if approach else taskfile.loads(text, args.file)  # its keys: exit 2
     if daemon_running(ep):
         method, key = ("run_approach", "file") if approach else ("run_workspace", "task")
-        return follow(args, ep, method, {key: text})
+        return follow(args, ep, method, {key: text, "file_name": _name(args.file)})
     from gateway.config import load_cell
     from gateway.geometry.workspace.plan import plan_workspace
     from gateway.geometry.workspace.task import TaskError
@@ -148,7 +154,7 @@ def _coordinated(args: argparse.Namespace, approach: bool) -> int:
             plan: Any = await approach_plan(cfg, cell, start, args.file)
         else:
             plan = planned
-        return WorkspaceRun(cfg, cell_text, text, plan, journal, emit=emit)
+        return WorkspaceRun(cfg, cell_text, text, plan, journal, emit=emit, source=_name(args.file))
 
     return _standalone_workspace(args, cfg, build)
 
@@ -238,7 +244,7 @@ def _standalone(args: argparse.Namespace, params: dict[str, Any]) -> int:
     try:
         with view:
             if "move" in params:
-                asyncio.run(runner.run(params["move"]))
+                asyncio.run(runner.run(params["move"], source=params.get("file_name")))
             else:
                 asyncio.run(runner.resume(params["run"]))
     except CarryRefused as exc:
@@ -298,18 +304,25 @@ def _runs(args: argparse.Namespace) -> int:
                 from rich.console import Console
                 from rich.table import Table
 
-                table = Table(
-                    "id", "mode", "outcome", "segments", "from", "started by", "resumed from"
-                )
+                if not rows:
+                    print(f"no runs in the journal {journal.path}")
+                    return ExitCode.OK
+                table = Table("id", "started", "kind", "outcome", "segments", "by", "file")
                 for r in rows:
+                    span = (
+                        f"{r.first_segment}-{r.segments}"
+                        if r.first_segment > 1
+                        else f"{r.segments}"
+                    )
+                    resumed = f" (resumes {r.resumed_from})" if r.resumed_from else ""
                     table.add_row(
                         str(r.id),
-                        r.mode,
-                        r.outcome,
-                        str(r.segments),
-                        str(r.first_segment),
+                        human(r.started_at, "started_at").rsplit(" ", 1)[0],
+                        f"{r.kind} {r.mode}" if r.kind is RunKind.CARRY else str(r.kind),
+                        f"{r.outcome}{resumed}",
+                        span,
                         r.started_by,
-                        str(r.resumed_from or ""),
+                        Path(r.source).name if r.source else "-",
                     )
                 Console().print(table)
     except JournalError as exc:  # no such run: bad input; a damaged journal: a failure

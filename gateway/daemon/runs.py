@@ -151,11 +151,14 @@ class Runs:
         move = params.get("move")
         if not isinstance(move, str) or not move:
             raise ApiError(ApiCode.BAD_REQUEST, "move: the move file's text")
+        source = _source(params)
         try:  # every problem named, before anything else; off the loop (a file may be long)
-            await asyncio.to_thread(movefile.loads, move, "<move file>")
+            await asyncio.to_thread(movefile.loads, move, source or "<move file>")
         except ConfigError as exc:
             raise ApiError(ApiCode.BAD_REQUEST, str(exc)) from None
-        return await self._carry(params, lambda carry: carry.run(move, self.cell, self.io))
+        return await self._carry(
+            params, lambda carry: carry.run(move, self.cell, self.io, source=source)
+        )
 
     async def resume(self, params: dict[str, Any]) -> dict[str, Any]:
         return await self._accepted(self._resume_request(params))
@@ -177,9 +180,10 @@ class Runs:
 
     async def _workspace_request(self, params: dict[str, Any]) -> dict[str, Any]:
         text = _text(params, "task", "the task file's text")
+        source = _source(params)
         try:  # validated completely (reachability, a schedule, the buffer) off the loop
             plan = await asyncio.to_thread(
-                lambda: plan_workspace(self.cfg, taskfile.loads(text, "<task file>"))
+                lambda: plan_workspace(self.cfg, taskfile.loads(text, source or "<task file>"))
             )
         except (ConfigError, TaskError) as exc:  # its keys, or its plan: every problem named
             raise ApiError(ApiCode.BAD_REQUEST, str(exc)) from None
@@ -187,19 +191,23 @@ class Runs:
         async def planned() -> Any:
             return plan
 
-        return await self._coordinated(text, planned, "run workspace")
+        return await self._coordinated(text, planned, "run workspace", source)
 
     async def approach(self, params: dict[str, Any]) -> dict[str, Any]:
         return await self._accepted(self._approach_request(params))
 
     async def _approach_request(self, params: dict[str, Any]) -> dict[str, Any]:
         text = _text(params, "file", "the task or move file's text")
+        name = _source(params) or "the task or move file"
         try:
-            start = await asyncio.to_thread(start_joints, self.cfg, text, "<file>")
+            start = await asyncio.to_thread(start_joints, self.cfg, text, name)
         except CellsyncError as exc:  # the file does not validate or plan: every problem
             raise ApiError(ApiCode.BAD_REQUEST, str(exc)) from None
         return await self._coordinated(
-            text, lambda: approach_plan(self.cfg, self.cell, start, "<file>"), "run approach"
+            text,
+            lambda: approach_plan(self.cfg, self.cell, start, name),
+            "run approach",
+            _source(params),
         )
 
     async def stop(self, params: dict[str, Any]) -> dict[str, Any]:
@@ -256,7 +264,11 @@ class Runs:
         return await self._launch(started_by, build, start)
 
     async def _coordinated(
-        self, text: str, make_plan: Callable[[], Awaitable[Any]], started_by: str
+        self,
+        text: str,
+        make_plan: Callable[[], Awaitable[Any]],
+        started_by: str,
+        source: str | None = None,
     ) -> dict[str, Any]:
         """A workspace run (a task's, or an approach's: its plan needs where the robots
         stand, so it is made once the privilege is held)."""
@@ -264,7 +276,14 @@ class Runs:
         async def build(journal: Journal, emit: Callable[[dict[str, Any]], None], who: str) -> Any:
             plan = await make_plan()
             return WorkspaceRun(
-                self.cfg, self.cell_text, text, plan, journal, emit=emit, started_by=who
+                self.cfg,
+                self.cell_text,
+                text,
+                plan,
+                journal,
+                emit=emit,
+                started_by=who,
+                source=source,
             )
 
         return await self._launch(started_by, build, self._run_workspace)
@@ -388,6 +407,17 @@ def _api_error(exc: Exception) -> ApiError:
     if isinstance(exc, CellsyncError):  # a link lost before the run started
         return ApiError(ApiCode.UNAVAILABLE, str(exc))
     return ApiError(ApiCode.FAILED, f"{type(exc).__name__}: {exc}")
+
+
+def _source(params: dict[str, Any]) -> str | None:
+    """The file's name as the client gave it (``file_name``, optional): its problems and
+    the journal name it; a name that is not a short printable string is refused."""
+    name = params.get("file_name")
+    if name is None:
+        return None
+    if not isinstance(name, str) or not name or len(name) > 4096 or not name.isprintable():
+        raise ApiError(ApiCode.BAD_REQUEST, "file_name: the file's name, printable text")
+    return name
 
 
 def _text(params: dict[str, Any], key: str, what: str) -> str:

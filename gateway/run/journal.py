@@ -18,6 +18,7 @@ resumes), so "no segment executed twice" is a property of the table.
 from __future__ import annotations
 
 import contextlib
+import datetime
 import getpass
 import hashlib
 import json
@@ -54,7 +55,8 @@ CREATE TABLE IF NOT EXISTS runs (
     hints TEXT NOT NULL DEFAULT '{}', -- carry: each robot's joint 4 at the start (replans
                                      -- exactly); workspace: the task segment each robot's
                                      -- path of this run starts after (RunRow.offset)
-    metrics TEXT
+    metrics TEXT,
+    source TEXT                      -- the move or task file's name, as its user gave it
 );
 CREATE TABLE IF NOT EXISTS segments (
     run_id INTEGER NOT NULL REFERENCES runs(id),
@@ -129,6 +131,7 @@ class RunRow:
     min_total_s: float
     hints: dict[str, float]
     metrics: Metrics | None
+    source: str | None = None  # the move or task file's name (None: not known)
 
     def offset(self, robot: str) -> int:
         """The task or plan segment before this run's segment 1 for ``robot``: what its
@@ -140,6 +143,9 @@ class RunRow:
 
     def as_json(self, full: bool = False) -> dict[str, object]:
         out = {k: v for k, v in vars(self).items() if full or k not in ("move_file", "cell_file")}
+        for key in ("started_at", "ended_at"):  # beside the epoch: the instant, readable
+            when = getattr(self, key)
+            out[key.replace("_at", "")] = None if when is None else _iso(when)
         return out
 
 
@@ -178,6 +184,8 @@ class Journal:
             for column in ("strain_mm", "pause_ms"):
                 if column not in have:
                     self._db.execute(f"ALTER TABLE segments ADD COLUMN {column} REAL")
+            if "source" not in {row[1] for row in self._db.execute("PRAGMA table_info(runs)")}:
+                self._db.execute("ALTER TABLE runs ADD COLUMN source TEXT")
 
     @classmethod
     def in_dir(cls, state_dir: str | Path | None = None) -> Journal:
@@ -256,12 +264,13 @@ class Journal:
         resumed_from: int | None = None,
         started_by: str | None = None,
         kind: RunKind = RunKind.CARRY,
+        source: str | None = None,
     ) -> int:
         with self._failing("start run"):
             cur = self._tx(
                 "INSERT INTO runs (kind, mode, plan_hash, config_hash, move_file, cell_file, "
                 "started_by, started_at, segments, first_segment, resumed_from, controller_run, "
-                "min_total_s, hints) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "min_total_s, hints, source) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     kind,
                     mode,
@@ -277,6 +286,7 @@ class Journal:
                     controller_run,
                     min_total_s,
                     json.dumps(hints),
+                    source,
                 ),
             )
             assert cur.lastrowid is not None
@@ -449,6 +459,10 @@ class Journal:
         data["mode"], data["outcome"] = CarryMode(data["mode"]), Outcome(data["outcome"])
         data["kind"] = RunKind(data["kind"])
         return RunRow(**data)
+
+
+def _iso(epoch: float) -> str:
+    return datetime.datetime.fromtimestamp(epoch, datetime.UTC).isoformat(timespec="seconds")
 
 
 def _who() -> str:

@@ -139,9 +139,16 @@ class Carry:
     # ---------------------------------------------------------------- entry points
 
     async def run(
-        self, move_text: str, cell: Cell | None = None, io: IoBackend | None = None
+        self,
+        move_text: str,
+        cell: Cell | None = None,
+        io: IoBackend | None = None,
+        source: str | None = None,
     ) -> CarryResult:
-        req = await asyncio.to_thread(movefile.loads, move_text, "<move file>")  # off the loop
+        """Carry the move file ``move_text`` (``source``: its name, for its problems and
+        the journal; None: not known)."""
+        name = source or "<move file>"
+        req = await asyncio.to_thread(movefile.loads, move_text, name)  # off the loop
         async with connected(self.cfg, cell, io) as (cell, io):
             states = await self._states(cell)
             hints = {g.robot: states[g.robot].j4 for g in req.grasps}
@@ -157,6 +164,7 @@ class Carry:
                 min_total_s=the_plan.duration_s,
                 hints=hints,
                 started_by=self.started_by,
+                source=source,
             )
             return await self._execute(cell, io, req, the_plan, jid, start=0)
 
@@ -173,7 +181,8 @@ class Carry:
             )
         if row.cell_file != self.cell_text:
             raise CarryRefused(f"the cell configuration changed since run {run_id}: plan it anew")
-        req = await asyncio.to_thread(movefile.loads, row.move_file, f"<move file of run {run_id}>")
+        name = row.source or f"the move file of run {run_id}"
+        req = await asyncio.to_thread(movefile.loads, row.move_file, name)
         the_plan = await asyncio.to_thread(self._plan, req, row.hints)  # off the event loop
         async with connected(self.cfg, cell, io) as (cell, io):
             if row.outcome is Outcome.RUNNING:
@@ -209,6 +218,7 @@ class Carry:
                 hints=row.hints,
                 resumed_from=run_id,
                 started_by=self.started_by,
+                source=row.source,
             )
             for rp in the_plan.robots:  # the journal says exactly how each got there
                 for k in range(counted[rp.robot] + 1, j + 1):

@@ -128,6 +128,7 @@ class WorkspaceRun:
         resumed_from: int | None = None,
         found: dict[str, list[int]] | None = None,
         standing: tuple[bool, bool] = (False, False),
+        source: str | None = None,
     ) -> None:
         # per robot: its segment 1 is a rest where it stood when the run before ended (that
         # run journalled the segment; this one does not again)
@@ -144,6 +145,7 @@ class WorkspaceRun:
         self.cfg = cfg
         self.cell_text = cell_text
         self.task_text = task_text
+        self.source = source  # the task file's name, for the journal (None: not known)
         self.plan = plan
         self.journal = journal
         self.emit = emit or (lambda _: None)
@@ -197,6 +199,7 @@ class WorkspaceRun:
             started_by=self.started_by,
             kind=RunKind.WORKSPACE,
             resumed_from=self.resumed_from,
+            source=self.source,
         )
         run = ControllerRun(self.journal, jid, CarryMode.WORKSPACE, links, self.emit)
         run.ending.braked = self._braked
@@ -522,7 +525,7 @@ async def resumed_run(
         )
     try:  # planning, here and below, off the event loop: a path of thousands of segments
         task = await asyncio.to_thread(
-            taskfile.loads, row.move_file, f"<task file of run {run_id}>"
+            taskfile.loads, row.move_file, row.source or f"the task file of run {run_id}"
         )
         paths = await asyncio.to_thread(plan_paths, cfg, task)
     except TaskError as exc:  # the same text and cell planned before: only a changed release
@@ -573,4 +576,5 @@ async def resumed_run(
         resumed_from=run_id,
         found=found,
         standing=plan.standing,
+        source=row.source,
     )

@@ -134,3 +134,49 @@ def test_what_was_written_survives_closing_and_reopening(tmp_path: Path) -> None
         assert [s["segment"] for s in again.segments(rid)] == [1]
     finally:
         again.close()
+
+
+def _started(j: Journal, source: str | None) -> int:
+    return j.start_run(
+        mode=CarryMode.LOCKSTEP,
+        move_file="m",
+        cell_file="c",
+        segments=40,
+        first_segment=1,
+        controller_run=0,
+        min_total_s=1.0,
+        hints={},
+        source=source,
+    )
+
+
+def test_runs_lists_each_run_with_its_date_and_file_and_says_when_there_is_none(
+    tmp_path: Path,
+) -> None:
+    import datetime
+    import json
+
+    from tests.support import cellsync
+
+    empty = cellsync("runs", "--state-dir", str(tmp_path))
+    assert empty.returncode == 0
+    assert empty.stdout.strip() == f"no runs in the journal {tmp_path / 'journal.sqlite3'}"
+    with Journal.in_dir(tmp_path) as j:
+        first = _started(j, "/cells/a/bar-carry.toml")
+        j.end_run(first, Outcome.DONE, None, {"skew_ms_p99": 1.25})
+        second = _started(j, None)  # a run whose file's name nobody gave
+        row = j.run(first)
+    listed = cellsync("runs", "--state-dir", str(tmp_path), extra_env={"COLUMNS": "100"})
+    assert listed.returncode == 0, listed.stderr
+    day = datetime.datetime.fromtimestamp(row.started_at).strftime("%Y-%m-%d %H:%M")
+    lines = listed.stdout.splitlines()
+    mine = next(line for line in lines if f" {first} " in line)
+    assert day in mine and "bar-carry.toml" in mine and "done" in mine and "carry lockstep" in mine
+    assert any(f" {second} " in line and " - " in line for line in lines)
+    shown = cellsync("runs", "show", str(first), "--state-dir", str(tmp_path)).stdout
+    assert f"started_at: {day}" in shown and "source: /cells/a/bar-carry.toml" in shown
+    assert "skew_ms_p99=1.25" in shown and "resumed_from: -" in shown
+    as_json = json.loads(cellsync("runs", "--json", "--state-dir", str(tmp_path)).stdout)
+    got = {r["id"]: r for r in as_json}
+    assert got[first]["source"] == "/cells/a/bar-carry.toml" and got[second]["source"] is None
+    assert got[first]["started"].endswith("+00:00") and got[first]["ended"] is not None

@@ -82,6 +82,7 @@ def test_every_column_of_a_started_run_is_in_the_file(journal: Journal) -> None:
         "min_total_s": 2.25,
         "hints": json.dumps({"r1": 1.5}),
         "metrics": None,
+        "source": None,  # no file name given
     }
     assert before <= row["started_at"] <= time.time()  # type: ignore[operator]
 

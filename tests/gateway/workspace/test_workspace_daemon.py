@@ -103,7 +103,25 @@ async def test_bad_workspace_requests_are_refused_by_name_and_nothing_runs(tmp_p
         for method, params, code, words in (
             ("run_workspace", {}, ApiCode.BAD_REQUEST, "task: the task file's text"),
             ("run_workspace", {"task": bad_task}, ApiCode.BAD_REQUEST, "cycles"),
-            ("run_approach", {"file": "[[nothing]]"}, ApiCode.BAD_REQUEST, "<file>"),
+            (  # the file's name, as the client gives it, names its problems
+                "run_workspace",
+                {"task": bad_task, "file_name": "/cells/a/task.toml"},
+                ApiCode.BAD_REQUEST,
+                "^/cells/a/task.toml: .*cycles",
+            ),
+            (
+                "run_carry",
+                {"move": "[[nothing]]", "file_name": "/cells/a/bar.toml"},
+                ApiCode.BAD_REQUEST,
+                "^/cells/a/bar.toml: ",
+            ),
+            ("run_carry", {"move": demo, "file_name": 7}, ApiCode.BAD_REQUEST, "file_name: "),
+            (
+                "run_approach",
+                {"file": "[[nothing]]"},
+                ApiCode.BAD_REQUEST,
+                "the task or move file: ",
+            ),
             (
                 "run_carry",
                 {"move": demo, "mode": "workspace"},
