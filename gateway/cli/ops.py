@@ -209,13 +209,33 @@ def _teach(args: argparse.Namespace) -> int:
                 for robot, rec in records.items()
             ]
             print(tomli_w.dumps({"grasp": grasps}), end="")
+        elif args.name:
+            print(f"taught {args.name}:")
+            print("\n".join(taught_lines(records)))
+        elif not records:
+            print("no taught positions yet: `cellsync teach NAME` records where the robots stand")
         else:
-            for key, value in records.items():
-                print(f"{key}: {value}")
+            for name, robots in sorted(records.items()):
+                print(f"{name}:")
+                print("\n".join(taught_lines(robots)))
 
     if args.name:
         return _request(args, "teach", {"name": args.name, "robots": args.robot}, show)
     return _request(args, "taught", {}, show)
+
+
+def taught_lines(robots: dict[str, Any]) -> list[str]:
+    """Each robot of a taught position: when, where (x y z yaw), its joints; 80 columns."""
+    from gateway.cli.output import human
+
+    out = []
+    for robot, rec in sorted(robots.items()):
+        when = human(rec.get("at"), "taught_at").rsplit(" ", 1)[0] if rec.get("at") else "-"
+        pose = " ".join(f"{v:.2f}" for v in rec["pose"])
+        joints = " ".join(f"{v:.2f}" for v in rec["joints"])
+        out.append(f"  {robot} ({when}): at {pose}")
+        out.append(f"  {' ' * len(robot)}   joints {joints}")
+    return out
 
 
 def _jog(args: argparse.Namespace) -> int:

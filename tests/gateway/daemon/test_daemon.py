@@ -231,6 +231,8 @@ async def test_status_watch_prints_a_line_at_every_change(served: Served) -> Non
 
 async def test_teach_records_named_positions_and_prints_grasps(served: Served) -> None:
     await served.datagram()
+    none = await asyncio.to_thread(served.cli, "teach")
+    assert none.returncode == 0 and none.stdout.startswith("no taught positions yet")
     out = await asyncio.to_thread(served.cli, "teach", "pick-1", "--json")
     assert out.returncode == 0, out.stderr
     taught = json.loads(out.stdout)
@@ -238,6 +240,11 @@ async def test_teach_records_named_positions_and_prints_grasps(served: Served) -
     assert taught["robots"]["r1"]["pose"] == pytest.approx(list(pose), abs=1e-3)
     listed = json.loads((await asyncio.to_thread(served.cli, "teach", "--json")).stdout)
     assert set(listed) == {"pick-1"} and set(listed["pick-1"]) == {"r1", "r2"}
+    text = (await asyncio.to_thread(served.cli, "teach")).stdout.splitlines()
+    assert text[0] == "pick-1:" and all(len(line) <= 80 for line in text), text
+    x, y, z, yaw = pose
+    assert any(line.endswith(f": at {x:.2f} {y:.2f} {z:.2f} {yaw:.2f}") for line in text), text
+    assert "{" not in "".join(text) and "[" not in "".join(text)  # no Python reprs
     grasps = await asyncio.to_thread(served.cli, "teach", "pick-2", "--robot", "r2", "--grasps")
     assert grasps.stdout.startswith('[[grasp]]\nrobot = "r2"\npose = [')
     bad = await asyncio.to_thread(served.cli, "teach", "no good", "--json")
