@@ -187,16 +187,18 @@ class LinkedJogger:
 
     def _latest_object(self) -> tuple[str, str]:
         from gateway.run.journal import Journal, JournalFailed
+        from gateway.run.vocabulary import RunKind
 
         try:
             journal = Journal.in_dir(self.state_dir)
         except JournalFailed as exc:
             raise ApiError(ApiCode.UNAVAILABLE, str(exc)) from None
         with journal:
-            rows = journal.runs(limit=1)
-            if not rows:
+            # the latest carry's object: a workspace run's task file carries none
+            carry = journal.latest(RunKind.CARRY)
+            if carry is None:
                 raise ApiError(
                     ApiCode.REFUSED,
                     "no run has carried an object yet: give the object (its move file)",
                 )
-            return journal.run(rows[0].id).move_file, f"<object of run {rows[0].id}>"
+            return carry.move_file, carry.source or f"the object of run {carry.id}"

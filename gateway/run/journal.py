@@ -393,6 +393,15 @@ class Journal:
             cur = self._db.execute("SELECT * FROM runs ORDER BY id DESC LIMIT ?", (limit,))
             return [self._row(r, cur) for r in cur.fetchall()]
 
+    def latest(self, kind: RunKind) -> RunRow | None:
+        """The latest run of this kind (its files included), or None."""
+        with self._failing("latest"):
+            cur = self._db.execute(
+                "SELECT * FROM runs WHERE kind = ? ORDER BY id DESC LIMIT 1", (kind,)
+            )
+            row = cur.fetchone()
+            return None if row is None else self._row(row, cur)
+
     def run(self, run_id: int) -> RunRow:
         with self._failing("run"):
             cur = self._db.execute("SELECT * FROM runs WHERE id = ?", (run_id,))

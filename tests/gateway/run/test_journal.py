@@ -180,3 +180,27 @@ def test_runs_lists_each_run_with_its_date_and_file_and_says_when_there_is_none(
     got = {r["id"]: r for r in as_json}
     assert got[first]["source"] == "/cells/a/bar-carry.toml" and got[second]["source"] is None
     assert got[first]["started"].endswith("+00:00") and got[first]["ended"] is not None
+
+
+def test_the_latest_run_of_a_kind_skips_the_other_kind(tmp_path: Path) -> None:
+    # a linked jog's object is the latest carry's, even after a workspace run
+    from gateway.run.vocabulary import RunKind
+
+    with Journal.in_dir(tmp_path) as j:
+        assert j.latest(RunKind.CARRY) is None
+        carry = _started(j, "/cells/bar.toml")
+        workspace = j.start_run(
+            mode=CarryMode.WORKSPACE,
+            move_file="[task]",
+            cell_file="c",
+            segments=9,
+            first_segment=1,
+            controller_run=0,
+            min_total_s=1.0,
+            hints={},
+            kind=RunKind.WORKSPACE,
+        )
+        latest = j.latest(RunKind.CARRY)
+        assert latest is not None and latest.id == carry and latest.move_file == "m"
+        newest = j.latest(RunKind.WORKSPACE)
+        assert newest is not None and newest.id == workspace
