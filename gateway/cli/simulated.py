@@ -10,6 +10,7 @@ import asyncio
 import contextlib
 import gc
 import signal
+import textwrap
 from typing import Any
 
 from gateway import config as config_mod
@@ -242,10 +243,8 @@ def _demo(args: argparse.Namespace) -> int:
     else:
         interpreted = controller is Implementation.VPLUS
         what = "the V+ programs, interpreted" if interpreted else "Python model"
-        print(
-            f"cellsync demo on the simulated cell {cfg.name!r} (controllers: {what}; "
-            f"{clock.value} clock)"
-        )
+        print(f"cellsync demo on the simulated cell {cfg.name!r}")
+        print(f"  controllers: {what}; {clock.value} clock")
         for r in reports:
             state = "ok" if r.connected and r.moved else f"FAILED: {r.error}"
             print(
@@ -253,16 +252,19 @@ def _demo(args: argparse.Namespace) -> int:
                 f"segments={r.segments_done} excursion={r.max_excursion_mm:.1f} mm  {state}"
             )
             print(f"      final joints {r.final_joints}")
-        if carried.get("ok"):
-            print(
-                f"  carry: {carried['segments']} segments in lockstep; start skew p50/p99 "
+        if "segments" in carried:
+            text = (
+                f"carry: {carried['segments']} segments in lockstep; start skew p50/p99 "
                 f"{carried['skew_ms_p50']}/{carried['skew_ms_p99']} ms, strain p99/max "
                 f"{carried['strain_mm_p99']}/{carried['strain_mm_max']} mm, idle gap p99 "
                 f"{carried['gap_ms_p99']} ms, grasp-distance error max "
                 f"{carried['grasp_error_mm_max']} mm, {carried['total_s']} s "
                 f"(plan minimum {carried['min_total_s']} s)"
             )
-        else:
+            print(textwrap.fill(text, 80, initial_indent="  ", subsequent_indent="    "))
+        for why in carried.get("exceeded") or []:
+            print(f"  carry: NOT OK: {why}")
+        if "error" in carried or "segments" not in carried:
             print(f"  carry: FAILED: {carried.get('error', 'not run')}")
     if not ok:
         return ExitCode.UNREACHABLE if not all(r.connected for r in reports) else ExitCode.FAILED

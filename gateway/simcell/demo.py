@@ -24,6 +24,7 @@ from drivers.errors import LinkError
 from drivers.link import ControllerLink
 from gateway.config import CellConfig
 from gateway.config.packaged import DEMO_CARRY, example_text
+from gateway.geometry.carry import movefile
 from gateway.run.cell import Cell
 from gateway.run.journal import Journal
 from gateway.simcell.wiring import Implementation, SimulatedCell
@@ -178,7 +179,28 @@ async def _carry(sim: SimulatedCell, cell_text: str) -> dict[str, Any]:
         "speed_mmps",
         "assumed_skew_ms",
     )
-    return {"ok": True, **{k: result.metrics[k] for k in keys}}
+    figures = {k: result.metrics[k] for k in keys}
+    tolerance = movefile.loads(move, DEMO_CARRY).settings.linkage_tolerance_mm
+    exceeded = bounds_exceeded(figures, tolerance)
+    return {"ok": not exceeded, "linkage_tolerance_mm": tolerance, "exceeded": exceeded, **figures}
+
+
+def bounds_exceeded(figures: dict[str, Any], tolerance_mm: float) -> list[str]:
+    """What of a carry's figures is past the bounds its plan was made for: the grasps'
+    strain past the linkage tolerance, the start skew past the skew the plan assumed. A
+    run can end done (every segment checked at its end) and still be past them: the
+    demo says so rather than ok."""
+    out = []
+    strain, skew, assumed = (
+        figures.get("strain_mm_max"),
+        figures.get("skew_ms_p99"),
+        figures.get("assumed_skew_ms"),
+    )
+    if strain is not None and strain > tolerance_mm:
+        out.append(f"strain max {strain} mm is over the {tolerance_mm:g} mm linkage tolerance")
+    if skew is not None and assumed is not None and skew > assumed:
+        out.append(f"start skew p99 {skew} ms is over the {assumed} ms the plan assumed")
+    return out
 
 
 async def _move_all(cell: Cell, reports: dict[str, RobotReport]) -> None:

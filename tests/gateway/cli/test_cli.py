@@ -655,3 +655,21 @@ def test_the_hold_key_line_fits_80_columns_in_each_axis_units(frame: str) -> Non
         assert "20 deg/s (joint 3: 20 mm/s)" in text
     else:
         assert "20 mm/s, yaw 30 deg/s" in text
+
+
+def test_the_demo_calls_a_carry_past_its_plans_bounds_not_ok() -> None:
+    from gateway.simcell.demo import bounds_exceeded
+
+    within = {"strain_mm_max": 0.049, "skew_ms_p99": 1.9, "assumed_skew_ms": 2.0}
+    assert bounds_exceeded(within, 0.05) == []
+    past = {"strain_mm_max": 0.099, "skew_ms_p99": 7.4, "assumed_skew_ms": 2.0}
+    assert bounds_exceeded(past, 0.05) == [
+        "strain max 0.099 mm is over the 0.05 mm linkage tolerance",
+        "start skew p99 7.4 ms is over the 2.0 ms the plan assumed",
+    ]
+
+
+def test_the_demos_lines_fit_80_columns() -> None:
+    out = cellsync("demo")
+    assert out.returncode == 0, out.stderr
+    assert all(len(line) <= 80 for line in out.stdout.splitlines()), out.stdout
