@@ -19,7 +19,7 @@ from gateway.geometry.kinematics import ScaraModel
 from gateway.geometry.profile import triangle_time
 
 CELL = config.load_default_sim()
-EXAMPLE = Path(config.__file__).parent / "examples" / "carry.toml"
+EXAMPLE = Path(__file__).with_name("bar-150.toml")  # the 150 mm bar these tests measure
 REQ = movefile.load(EXAMPLE)
 
 

@@ -235,3 +235,23 @@ def test_bench_workspace_takes_a_layout_and_a_variant_and_names_a_bad_layout() -
     )
     bad = cellsync("bench", "workspace", "--virtual", "--layout", "130,400", "--json")
     assert bad.returncode == 2 and "--layout: three numbers" in json.loads(bad.stdout)["error"]
+
+
+@pytest.mark.parametrize("example", ["carry.toml", "demo-carry.toml", "workspace.toml"])
+def test_each_packaged_example_can_be_approached_from_the_simulated_arms_home(
+    example: str,
+) -> None:
+    # (`cellsync run approach gateway/config/examples/carry.toml` once always refused:
+    # its two grasps stood within each other's clearance)
+    import numpy as np
+
+    from gateway.config import load_default_sim
+    from gateway.config.packaged import example_text
+    from gateway.geometry.workspace.approach import plan_approach
+    from gateway.run.workspace.approach import start_joints
+
+    cfg = load_default_sim()
+    home = {r.name: np.array(r.sim.home, float) for r in cfg.robots}
+    start = start_joints(cfg, example_text(example), example)
+    plan = plan_approach(cfg, home, start, example)
+    assert plan.viable[0, 0]
