@@ -121,7 +121,7 @@ def _cell(r: Reader, doc: dict[str, Any], source: str) -> CellConfig | None:
 
 
 def _daemon(r: Reader, t: Any) -> DaemonConfig:
-    t = r.table(t, "daemon", {"group", "listen", "token_file", "metrics"})
+    t = r.table(t, "daemon", {"group", "listen", "token_file", "metrics", "opcua"})
     group = r.string(t, "group", "daemon.group", None) or None
     listen = None
     if "listen" in t:
@@ -134,7 +134,12 @@ def _daemon(r: Reader, t: Any) -> DaemonConfig:
     metrics = None
     if "metrics" in t:
         metrics = _address(r, r.string(t, "metrics", "daemon.metrics"), "daemon.metrics")
-    return DaemonConfig(group=group, listen=listen, token_file=token_file, metrics=metrics)
+    opcua = None
+    if "opcua" in t:
+        opcua = _address(r, r.string(t, "opcua", "daemon.opcua"), "daemon.opcua")
+    return DaemonConfig(
+        group=group, listen=listen, token_file=token_file, metrics=metrics, opcua=opcua
+    )
 
 
 def _address(r: Reader, text: str, key: str) -> tuple[str, int] | None:

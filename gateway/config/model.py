@@ -156,6 +156,8 @@ class DaemonConfig:
     token_file: str | None = None  # the listener's token: one line, unreadable to others
     # the Prometheus endpoint (host, port), read-only; None: none (gateway/daemon/prometheus.py)
     metrics: tuple[str, int] | None = None
+    # the OPC UA server (host, port), read-only; None: none (gateway/daemon/opcua.py)
+    opcua: tuple[str, int] | None = None
 
 
 @dataclass(frozen=True)

@@ -155,6 +155,7 @@ class Daemon:
         self._prober: asyncio.Task[None] | None = None
         self._changed = asyncio.Event()  # a link or the module changed state
         self.metrics: Any = None  # the Prometheus endpoint, if the cell file asks for one
+        self.opcua: Any = None  # the OPC UA server, if the cell file asks for one
         self.metrics_port: int | None = None
         self.api.method("ping", self._ping)
         self.api.method("status", self._status)
@@ -192,6 +193,7 @@ class Daemon:
     async def run(self, stop: asyncio.Event) -> None:
         await self.api.start()
         self._start_metrics()
+        await self._start_opcua()
         for name, link in self.cell.links.items():
             link.add_state_listener(functools.partial(self._link_changed, name))
             link.start()
@@ -236,6 +238,8 @@ class Daemon:
                 with contextlib.suppress(asyncio.CancelledError):
                     await task
             await stopreset.stop_all(self.cell.links, EXIT_STOP_S)
+            if self.opcua is not None:
+                await self.opcua.close()
             if self.metrics is not None:  # its thread ends within its server's poll (0.5 s)
                 await asyncio.to_thread(self.metrics.close)
             await self.api.close()
@@ -408,6 +412,35 @@ class Daemon:
         self.api.listeners.append(self.metrics.on_event)
         self.runs.on_segment = self.metrics.on_segment
         log.info("metrics", address=f"{where[0]}:{self.metrics_port}")
+
+    async def _start_opcua(self) -> None:
+        """The OPC UA server, where the cell file names one (opcua.py)."""
+        where = self.cfg.daemon.opcua
+        if where is None:
+            return
+        try:  # asyncua, an extra: imported only when the cell file asks for it
+            from gateway.daemon.opcua import OpcUaServer
+        except ImportError as exc:
+            raise ConfigError(
+                self.cfg.source,
+                [f"daemon.opcua needs asyncua ({exc}): pip install 'cellsync[opcua]'"],
+            ) from None
+        robots = [r.name for r in self.cfg.robots]
+        self.opcua = OpcUaServer(self.cfg.name, robots, lambda: self._status({}), self._last_runs)
+        await self.opcua.start(*where)
+        self.api.listeners.append(self.opcua.on_event)
+        log.info("opcua", address=f"opc.tcp://{where[0]}:{where[1]}/cellsync/")
+
+    def _last_runs(self) -> list[str]:
+        """The journal's last runs, a line each (the OPC UA Journal node)."""
+        try:
+            with Journal.in_dir(self.state_dir) as journal:
+                rows = journal.runs(limit=10)
+        except JournalFailed as exc:
+            return [f"the journal cannot be read: {exc}"]
+        return [
+            f"{r.id} {r.kind} {r.outcome} {r.segments} segments, by {r.started_by}" for r in rows
+        ]
 
     def _lag(self) -> float:
         return self._lag_max

@@ -479,3 +479,11 @@ def test_the_metrics_endpoint_is_an_address_and_a_port(
 def test_a_bad_metrics_endpoint_names_the_key(value: str, says: str) -> None:
     problems = _problems(GOOD + f"\n[daemon]\nmetrics = {value}\n")
     assert any(p.startswith(says) for p in problems), problems
+
+
+def test_the_opc_ua_server_is_an_address_and_a_port_and_off_unless_named() -> None:
+    cfg = config.loads(GOOD + '\n[daemon]\nopcua = "127.0.0.1:4840"\n')
+    assert cfg.daemon.opcua == ("127.0.0.1", 4840)
+    assert config.loads(GOOD).daemon.opcua is None
+    problems = _problems(GOOD + '\n[daemon]\nopcua = "plant-pc:4840"\n')
+    assert any(p.startswith("daemon.opcua: must be an address and port") for p in problems)

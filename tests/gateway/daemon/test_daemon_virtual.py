@@ -295,3 +295,60 @@ async def test_a_prometheus_scrape_reads_the_cells_state_and_the_runs_figures(
     for robot in ("r1", "r2"):
         assert samples[("cellsync_link_state", (("robot", robot), ("state", "ready")))] == 1
         assert samples[("cellsync_link_state", (("robot", robot), ("state", "backoff")))] == 0
+
+
+async def test_an_opc_ua_client_reads_the_cell_from_the_daemon(tmp_path: Path) -> None:
+    """asyncua's own client, on the daemon's OPC UA server over the cell's network: the
+    motion device system's readiness, each controller's link, each arm's pose and joints
+    as the simulated arm stands, and nothing it may write."""
+    from asyncua import Client, ua
+
+    cfg = sim_config(io_timeout_s=DEADLINE_S)
+    async with SimulatedCell(cfg, ephemeral=True) as sim:
+        live = sim.config()
+        live = dataclasses.replace(
+            live, daemon=dataclasses.replace(live.daemon, opcua=("127.0.0.1", 48400))
+        )
+        daemon = Daemon(live, tmp_path / "run", state_dir=tmp_path / "state")
+        stop = asyncio.Event()
+        task = asyncio.create_task(daemon.run(stop))
+        try:
+            await asyncio.wait_for(daemon.ready.wait(), 10)
+            await daemon.opcua.refresh()  # every value as the daemon sees it now
+            async with Client("opc.tcp://127.0.0.1:48400/cellsync/") as client:
+                idx = await client.get_namespace_index("urn:cellsync")
+
+                async def read(*path: str) -> object:
+                    node = await client.nodes.objects.get_child([f"{idx}:{p}" for p in path])
+                    return await node.read_value()
+
+                system = ("DeviceSet", live.name)
+                assert await read(*system, "Ready") is True
+                for robot in ("r1", "r2"):
+                    ctl = sim.controllers[robot]
+                    assert await read(*system, "Controllers", robot, "LinkState") == "ready"
+                    pose = await read(*system, "MotionDevices", robot, "Pose")
+                    assert pose == pytest.approx(list(ctl.arm.pose()), abs=1e-3)
+                    joints = await read(*system, "MotionDevices", robot, "Joints")
+                    assert joints == pytest.approx(list(ctl.arm.joints()), abs=1e-3)
+                arm = await read(*system, "MotionDevices", "r2", "ArmConfiguration")
+                assert arm == "righty"
+                assert await read(*system, "Run", "InProgress") is False
+                node = await client.nodes.objects.get_child(
+                    [f"{idx}:{p}" for p in (*system, "Ready")]
+                )
+                with pytest.raises(ua.UaStatusCodeError):  # read-only
+                    await node.write_value(False)
+                segment = asyncio.Event()  # the run's first segment done, as published
+                daemon.api.listeners.append(
+                    lambda e: segment.set() if e.get("event") == "run.segment" else None
+                )
+                run_id = (await call(tmp_path / "run", "run_carry", {"move": MOVE}))["run"]
+                await segment.wait()
+                await daemon.opcua.refresh()
+                assert await read(*system, "Run", "InProgress") is True
+                assert await read(*system, "Run", "Id") == run_id
+                assert await read(*system, "Run", "Segment") >= 1
+        finally:
+            stop.set()
+            await task
