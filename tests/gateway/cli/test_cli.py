@@ -50,6 +50,7 @@ def test_demo_prints_a_readable_summary() -> None:
     assert proc.returncode == 0, proc.stderr
     assert re.search(r"r1: connected=True moved=True segments=4", proc.stdout)
     assert re.search(r"r2: connected=True moved=True segments=4", proc.stdout)
+    assert all(len(line) <= 80 for line in proc.stdout.splitlines()), proc.stdout
 
 
 def test_config_check_accepts_the_examples_and_names_problems(tmp_path: Path) -> None:
@@ -460,6 +461,27 @@ def test_version_names_the_package_the_protocol_and_the_v_plus_build() -> None:
     assert proc.stdout.strip() == want
 
 
+def _in_process(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str]:
+    """`cellsync ARGV...` in this process (the same main(): no interpreter to start, for
+    the many small cases of one rule): its exit code and stderr. A traceback would fail
+    the test by escaping main()."""
+    import logging
+
+    import structlog
+
+    from gateway.cli.main import main
+
+    root = logging.getLogger()
+    saved = (root.handlers[:], root.level, structlog.get_config())
+    try:  # main() configures logging for its process: this one's is put back after
+        code = main(list(argv))
+    finally:
+        root.handlers[:], level, config = saved
+        root.setLevel(level)
+        structlog.configure(**config)
+    return code, capsys.readouterr().err
+
+
 def _unreadable(tmp_path: Path) -> dict[str, tuple[str, str]]:
     """A missing file, a directory and a binary file: each with what the error says."""
     binary = tmp_path / "binary.toml"
@@ -474,26 +496,25 @@ def _unreadable(tmp_path: Path) -> dict[str, tuple[str, str]]:
 @pytest.mark.parametrize("command", ["carry", "workspace", "approach"])
 @pytest.mark.parametrize("what", ["missing", "directory", "binary"])
 def test_a_run_of_an_unreadable_file_exits_2_naming_it(
-    tmp_path: Path, command: str, what: str
+    tmp_path: Path, command: str, what: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
     path, says = _unreadable(tmp_path)[what]
     runtime = str(tmp_path / "no-daemon")
-    proc = cellsync("run", command, path, "--runtime-dir", runtime)
-    assert proc.returncode == 2, proc.stderr
-    assert "Traceback" not in proc.stderr
-    assert proc.stderr.startswith(f"cellsync: {path}: {says}")
+    code, err = _in_process(capsys, "run", command, path, "--runtime-dir", runtime)
+    assert code == 2, err
+    assert err.startswith(f"cellsync: {path}: {says}")
 
 
 @pytest.mark.parametrize("what", ["missing", "directory", "binary"])
 def test_a_linked_jog_of_an_unreadable_object_file_exits_2_naming_it(
-    tmp_path: Path, what: str
+    tmp_path: Path, what: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
     path, says = _unreadable(tmp_path)[what]
     runtime = str(tmp_path / "no-daemon")
     args = ("jog", "--linked", "--object", path, "--by", "1", "0", "0")
-    proc = cellsync(*args, "--runtime-dir", runtime)
-    assert proc.returncode == 2, proc.stderr
-    assert "Traceback" not in proc.stderr and f"cellsync: {path}: {says}" in proc.stderr
+    code, err = _in_process(capsys, *args, "--runtime-dir", runtime)
+    assert code == 2, err
+    assert f"cellsync: {path}: {says}" in err
 
 
 @pytest.mark.parametrize("file", ["carry.toml", "workspace.toml"])
@@ -505,16 +526,16 @@ def test_a_linked_jog_of_an_unreadable_object_file_exits_2_naming_it(
     ],
 )
 def test_a_plot_that_cannot_be_written_exits_2_before_any_work(
-    tmp_path: Path, file: str, out: str, says: str
+    tmp_path: Path, file: str, out: str, says: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
     examples = Path(config_mod.__file__).parent / "examples"
     target = tmp_path / out
-    proc = cellsync(
-        "plot", str(examples / file), "-o", str(target), "--config", str(examples / "sim-cell.toml")
+    cell = str(examples / "sim-cell.toml")
+    code, err = _in_process(
+        capsys, "plot", str(examples / file), "-o", str(target), "--config", cell
     )
-    assert proc.returncode == 2, proc.stderr
-    assert "Traceback" not in proc.stderr
-    assert proc.stderr.startswith(f"cellsync: {target}: {says}")
+    assert code == 2, err
+    assert err.startswith(f"cellsync: {target}: {says}")
     assert not target.exists()
 
 
@@ -667,9 +688,3 @@ def test_the_demo_calls_a_carry_past_its_plans_bounds_not_ok() -> None:
         "strain max 0.099 mm is over the 0.05 mm linkage tolerance",
         "start skew p99 7.4 ms is over the 2.0 ms the plan assumed",
     ]
-
-
-def test_the_demos_lines_fit_80_columns() -> None:
-    out = cellsync("demo")
-    assert out.returncode == 0, out.stderr
-    assert all(len(line) <= 80 for line in out.stdout.splitlines()), out.stdout
