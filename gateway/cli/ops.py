@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import logging
 import sys
 from collections.abc import Awaitable, Callable, Mapping, Sequence
 from typing import Any
@@ -158,6 +159,10 @@ def _status_of_the_cell(args: argparse.Namespace) -> int:
     from gateway.run.iomap import IoMap, make_io
 
     cfg = load_cell(args.config)[0]
+    if args.log_level not in ("debug", "info"):
+        # each link's failed connects would be logged as warnings before the table: the
+        # table says why each link is down (link_error), once
+        logging.getLogger("link").setLevel(logging.ERROR)
 
     async def look() -> dict[str, Any]:
         io = make_io(cfg) if cfg.io is not None else None

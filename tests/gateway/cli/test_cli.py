@@ -688,3 +688,32 @@ def test_the_demo_calls_a_carry_past_its_plans_bounds_not_ok() -> None:
         "strain max 0.099 mm is over the 0.05 mm linkage tolerance",
         "start skew p99 7.4 ms is over the 2.0 ms the plan assumed",
     ]
+
+
+def test_status_of_an_unreachable_cell_says_why_without_log_noise_and_exits_1(
+    tmp_path: Path,
+) -> None:
+    import socket
+
+    free = []
+    for _ in range(3):  # ports nobody listens on (bound for a moment, never listened)
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            free.append(s.getsockname()[1])
+
+    def ports(doc: dict[str, Any]) -> None:
+        doc["io"]["port"] = free[0]
+        for robot, port in zip(doc["robot"], free[1:], strict=True):
+            robot["port"] = port
+
+    text = (Path(config_mod.__file__).parent / "examples" / "sim-cell.toml").read_text()
+    cell = tmp_path / "cell.toml"
+    cell.write_text(edited(text, ports))
+    proc = cellsync("status", "--config", str(cell), "--runtime-dir", str(tmp_path / "none"))
+    assert proc.returncode == 1  # not ready
+    assert proc.stderr == ""  # the links' retries are not logged over the table
+    lines = proc.stdout.splitlines()
+    assert lines[0].startswith("cell sim-cell: NOT READY (r1 ")
+    joined = " ".join(line.strip() for line in lines)
+    for robot, port in zip(("r1", "r2"), free[1:], strict=True):  # each link's cause, once
+        assert joined.count(f"{robot}: connect to 127.0.0.1:{port}") == 1, joined
