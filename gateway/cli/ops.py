@@ -23,6 +23,7 @@ from gateway.run import stopreset
 
 # status --watch shows poses again this often even when no event came (they move)
 WATCH_REFRESH_S = 1.0
+WATCH_RETRY_S = 1.0  # status --watch asks for a daemon that went away this often
 STANDALONE_CONFIG = (
     "with no daemon running: the cell file whose controllers to reach directly (without "
     "it, the command needs the daemon)"
@@ -418,34 +419,68 @@ def _level(v: bool | None) -> str:
 
 
 async def watch(args: argparse.Namespace, ep: Endpoint) -> int:
-    """status, shown again at every event from the daemon (and every second for poses):
-    a live table on a terminal, one JSON line a change off it."""
-    stream = events(ep)
-    await anext(stream)  # subscribed
-    pending = asyncio.ensure_future(anext(stream))
+    """status, shown again at every event from the daemon (and every second for poses): a
+    live view on a terminal, else the status at each change (JSON lines with --json).
+    When the daemon goes away (a restart) it says so and waits for it: Ctrl-C quits. A
+    daemon that cannot be reached at the start is an error (exit 3), not a wait."""
     live = None
     if not args.json and sys.stdout.isatty():
         from rich.live import Live
-        from rich.text import Text
 
         live = Live(auto_refresh=False)
         live.start()
+
+    def show(st: dict[str, Any] | None) -> None:
+        from rich.text import Text
+
+        gone = "the daemon is not reachable: waiting for it to come back (Ctrl-C quits)"
+        if live is not None:
+            live.update(Text(gone if st is None else status_view(st)), refresh=True)
+        elif args.json:
+            print_json(
+                {"ok": False, "code": "unreachable", "error": gone, "waiting": True}
+                if st is None
+                else st
+            )
+        else:
+            print(gone if st is None else status_view(st) + "\n", flush=True)
+
+    try:
+        await _watch_session(ep, show, first=True)
+        while True:
+            show(None)
+            await asyncio.sleep(WATCH_RETRY_S)  # the pace of asking for a daemon that is gone
+            await _watch_session(ep, show, first=False)
+    finally:
+        if live is not None:
+            live.stop()
+
+
+async def _watch_session(
+    ep: Endpoint, show: Callable[[dict[str, Any] | None], None], first: bool
+) -> None:
+    """One connection's watch, until the daemon goes away. The first one's connection
+    failure is raised (nothing was ever watched); a later one's is the daemon still gone."""
+    try:
+        stream = events(ep)
+        await anext(stream)  # subscribed
+    except (OSError, TimeoutError, StopAsyncIteration) as exc:
+        if first:  # (an end of stream at once is as much a daemon not reachable)
+            raise ConnectionError(str(exc) or "the daemon closed the connection") from exc
+        return
+    pending = asyncio.ensure_future(anext(stream))
     try:
         async with Client(ep) as client:
             while True:
-                st = await client.call("status")
-                if live is not None:
-                    live.update(Text(status_view(st)), refresh=True)  # text, not markup
-                else:
-                    print_json(st)
+                show(await client.call("status"))
                 done, _ = await asyncio.wait({pending}, timeout=WATCH_REFRESH_S)
                 if done:
                     try:
                         pending.result()
                     except StopAsyncIteration:
-                        return ExitCode.UNREACHABLE  # the daemon went away
+                        return  # the daemon went away
                     pending = asyncio.ensure_future(anext(stream))
+    except (OSError, TimeoutError):
+        return  # the connection broke: the daemon went away
     finally:
         pending.cancel()
-        if live is not None:
-            live.stop()

@@ -229,6 +229,44 @@ async def test_status_watch_prints_a_line_at_every_change(served: Served) -> Non
         await watch.wait()
 
 
+async def test_status_watch_waits_for_a_restarted_daemon(served: Served, tmp_path: Path) -> None:
+    await served.datagram()
+    watch = await spawn_cellsync(
+        "status",
+        "--watch",
+        "--json",
+        "--runtime-dir",
+        str(served.runtime),
+        stdout=asyncio.subprocess.PIPE,
+    )
+    try:
+        assert watch.stdout is not None
+        first = json.loads(await asyncio.wait_for(watch.stdout.readline(), 10))
+        assert first["ready"] is True
+        served.proc.send_signal(signal.SIGTERM)  # the daemon restarts: first it goes
+        assert await asyncio.wait_for(served.proc.wait(), 10) == 0
+        async with asyncio.timeout(30):
+            while "waiting" not in (said := json.loads(await watch.stdout.readline())):
+                pass
+        assert said["code"] == "unreachable" and watch.returncode is None  # still watching
+        served.proc = await spawn_cellsync(
+            "serve",
+            "--config",
+            str(tmp_path / "cell.toml"),
+            "--runtime-dir",
+            str(served.runtime),
+            "--state-dir",
+            str(served.state),
+            extra_env={"NOTIFY_SOCKET": str(tmp_path / "notify")},
+        )
+        async with asyncio.timeout(30):  # then it comes back, and the watch with it
+            while not json.loads(await watch.stdout.readline()).get("ready"):
+                pass
+    finally:
+        watch.terminate()
+        await watch.wait()
+
+
 async def test_teach_records_named_positions_and_prints_grasps(served: Served) -> None:
     await served.datagram()
     none = await asyncio.to_thread(served.cli, "teach")
