@@ -96,7 +96,9 @@ def _configure(dest: Path, spec: dict[str, Any]) -> None:
         f"source_paths = {json.dumps(PACKAGES)}",
         f"only_mutate = {json.dumps(spec['mutate'])}",
         f"pytest_add_cli_args_test_selection = {json.dumps(spec['tests'])}",
-        'pytest_add_cli_args = ["-p", "no:cacheprovider", "-q", "--timeout=120"]',
+        # -n 0: in one process (the suite's addopts ask for xdist workers, whose coverage
+        # mutmut's stats cannot see: it would find no test for any mutant)
+        'pytest_add_cli_args = ["-p", "no:cacheprovider", "-q", "--timeout=120", "-n", "0"]',
         f"do_not_mutate_patterns = {json.dumps([LOG_CALL])}",
         "",
     ]
