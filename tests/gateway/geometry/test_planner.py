@@ -389,3 +389,18 @@ def test_a_segment_longer_than_a_point_line_carries_is_refused() -> None:
     slow = with_moves(Move("translate", by=(0.0, 20.0, 0.0)), speed_mmps=0.001)  # 5 mm: 10000 s
     with pytest.raises(PlanError, match=r"segment 1 would last 10000 s, longer than a point line"):
         plan(CELL, slow)
+
+
+def test_the_plan_plot_zooms_to_the_motion_not_the_cell() -> None:
+    from gateway.geometry.plot import _extent
+
+    the_plan = plan(CELL, REQ)
+    lo, hi = _extent(CELL, the_plan, margin=40.0)
+    size = hi - lo
+    assert (size >= 100.0).all()  # a short move is not drawn as long
+    assert (size < 600.0).all()  # the 150 mm bar and its 60 mm slide, not the 2,300 mm cell
+    for rp in the_plan.robots:  # every grasp point inside the zoomed box
+        from gateway.geometry.frames import to_cell
+
+        xy = to_cell(CELL.robot(rp.robot).base, rp.points)[:, :2]
+        assert (xy >= lo).all() and (xy <= hi).all()
