@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from gateway.geometry.plot import pyplot
+from gateway.run.carry.lockstep import PAUSE_MIN_S
 from gateway.run.journal import Journal
 from gateway.run.vocabulary import RunKind
 from protocol.errors import CellsyncError
@@ -47,10 +48,26 @@ def series(journal: Journal, run_id: int) -> dict[str, Any]:
         "segment": [s["segment"] for s in segs],
         "skew_ms": [s["skew_ms"] for s in segs],
         "strain_mm": [s["strain_mm"] for s in segs],
-        "pause_ms": [s["pause_ms"] for s in segs],
+        # a pause as the run's summary counts one (lockstep.PAUSE_MIN_S): the engine's
+        # wait for the reports of the segment before is journalled even when it is a few
+        # microseconds, which is no pause
+        "pause_ms": [
+            p if p is not None and p > PAUSE_MIN_S * 1000.0 else 0.0
+            for p in (s["pause_ms"] for s in segs)
+        ],
+        "segments": row.segments,  # the plan's
+        "first_segment": row.first_segment,
+        "fault": row.fault,
+        "fault_segment": _fault_segment(journal, run_id) if row.outcome != "done" else None,
         "gap_ms": {n: sorted(g.items()) for n, g in gaps.items()},
         "expected_strain_mm": metrics.get("expected_strain_mm"),
     }
+
+
+def _fault_segment(journal: Journal, run_id: int) -> int | None:
+    """Where a run that did not end done stopped: the last segment released."""
+    released = [int(s["segment"]) for s in journal.segments(run_id) if s["segment"] is not None]
+    return max(released) if released else None
 
 
 def plot_run(journal: Journal, run_id: int, out: str | Path, tolerance_mm: float | None) -> Path:
@@ -71,6 +88,7 @@ def plot_run(journal: Journal, run_id: int, out: str | Path, tolerance_mm: float
             xs, ys = zip(*pts, strict=True)
             a_gap.plot(xs, ys, ".", ms=3, color=COLOURS[i % len(COLOURS)], label=name)
     a_gap.set_ylabel("idle gap (ms)")
+    a_gap.ticklabel_format(axis="y", useOffset=False)  # a steady gap reads as its value
     a_gap.legend(loc="upper right")
     a_strain.plot(seg, clean(data["strain_mm"]), ".", ms=3, color="tab:red")
     if tolerance_mm is not None:
@@ -83,7 +101,22 @@ def plot_run(journal: Journal, run_id: int, out: str | Path, tolerance_mm: float
     a_strain.legend(loc="upper right")
     a_pause.bar(seg, clean(data["pause_ms"]), width=1.0, color="tab:purple")
     a_pause.set_ylabel("pause (ms)")
-    a_pause.set_xlabel("segment")
+    a_pause.set_xlabel(f"segment (the plan has {data['segments']})")
+    end = data["fault_segment"]
+    for ax in (a_skew, a_gap, a_strain, a_pause):
+        ax.set_xlim(data["first_segment"] - 1, data["segments"] + 1)  # the whole plan's length
+        if end is not None:  # where it stopped, on every panel
+            ax.axvline(end, color="tab:red", lw=1.2, ls="--")
+    if end is not None:
+        a_skew.annotate(
+            f"{data['outcome']} at segment {end}",
+            (end, 1.0),
+            xycoords=("data", "axes fraction"),
+            xytext=(4, -12),
+            textcoords="offset points",
+            color="tab:red",
+            fontsize=8,
+        )
     fig.suptitle(f"run {run_id} ({data['mode']}, {data['outcome']})")
     fig.tight_layout()
     fig.savefig(path)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from gateway.config import load_cell
 from gateway.config.packaged import DEMO_CARRY, example_text
-from gateway.run.carry.plot import series
+from gateway.run.carry.plot import plot_run, series
 from gateway.run.carry.run import Carry
 from gateway.run.journal import Journal
 from gateway.simcell.wiring import SimulatedCell
@@ -34,6 +34,9 @@ async def test_a_run_is_plotted_from_the_journal(tmp_path: Path) -> None:
     assert round(max(data["strain_mm"]), 4) == result.metrics["strain_mm_max"]
     assert set(data["gap_ms"]) == {"r1", "r2"}
     assert all(len(g) == n - 1 for g in data["gap_ms"].values())
+    # the pauses drawn are those the summary counts: none on this run, none drawn
+    assert result.metrics["pauses"] == 0 and set(data["pause_ms"]) == {0.0}
+    assert data["segments"] == n and data["fault_segment"] is None
     for suffix in (".svg", ".png"):
         out = tmp_path / f"run{suffix}"
         proc = cellsync(
@@ -86,3 +89,37 @@ def test_plot_run_refuses_a_workspace_run_and_says_what_does_draw_it(tmp_path: P
     )
     assert proc.returncode == 2 and "is a workspace run" in proc.stderr, proc.stderr
     assert "plot workspace TASK" in proc.stderr and not (tmp_path / "x.svg").exists()
+
+
+def test_a_faulted_runs_series_marks_where_it_stopped_and_drops_phantom_pauses(
+    tmp_path: Path,
+) -> None:
+    from gateway.run.journal import RobotDone
+    from gateway.run.vocabulary import CarryMode, Outcome
+
+    with Journal.in_dir(tmp_path) as j:
+        rid = j.start_run(
+            mode=CarryMode.LOCKSTEP,
+            move_file="m",
+            cell_file="c",
+            segments=40,
+            first_segment=1,
+            controller_run=1,
+            min_total_s=4.0,
+            hints={},
+        )
+        for s in range(1, 11):  # segment 10 released, never completed: the fault
+            j.released(rid, s)
+            if s < 10:
+                rows = [
+                    RobotDone(r, 1.0, None, 0.1 * s, 0.1 * s + 0.09, (0, 0, 0, 0))
+                    for r in ("r1", "r2")
+                ]
+                j.completed(rid, s, 0.5, rows, 0.01, 0.004 if s % 2 else 25.0)
+        j.end_run(rid, Outcome.FAULT, "segment 10: r2: no done within 567 ms", {"pauses": 4})
+        data = series(j, rid)
+        plot_run(j, rid, tmp_path / "run.svg", 0.05)
+    assert data["fault_segment"] == 10 and data["segments"] == 40
+    # 4 µs waits are journalled but no pause (the summary counts 4, all of 25 ms)
+    assert data["pause_ms"][:9] == [0.0, 25.0, 0.0, 25.0, 0.0, 25.0, 0.0, 25.0, 0.0]
+    assert b"fault at segment 10" in (tmp_path / "run.svg").read_bytes()
