@@ -22,7 +22,8 @@ def plot_workspace(plan: WorkspacePlan, out: str | Path) -> Path:
     plt, path = pyplot(out)
     from matplotlib.patches import Polygon
 
-    fig, (top, cmap) = plt.subplots(1, 2, figsize=(14, 6.5))
+    fig, (top, cmap) = plt.subplots(1, 2, figsize=(15, 7.5))
+    margins = {c["robot"]: float(c["margin_mm"]) for c in plan.summary()["clearance"]}
     for x, (sw, p) in enumerate(zip(plan.sweeps, plan.paths, strict=True)):
         m = sw.mover
         colour = COLOURS[x]
@@ -41,6 +42,11 @@ def plot_workspace(plan: WorkspacePlan, out: str | Path) -> Path:
                         _stadium(a, b, r), closed=True, fc=colour, alpha=0.12, ec=colour, lw=0.8
                     )
                 )
+                if k == 0:  # the clearance kept around it: the margin that makes pairs conflict
+                    outline = _stadium(a, b, r + margins.get(p.robot, 0.0))
+                    top.add_patch(
+                        Polygon(outline, closed=True, fill=False, ec=colour, lw=0.8, ls="--")
+                    )
     for f in plan.task.fixtures:
         top.plot(f.pose[0], f.pose[1], "k+", ms=12)
         top.annotate(f.name, f.pose[:2], textcoords="offset points", xytext=(6, 6))
@@ -50,30 +56,51 @@ def plot_workspace(plan: WorkspacePlan, out: str | Path) -> Path:
     top.set_aspect("equal")
     top.set_xlabel("cell x (mm)")
     top.set_ylabel("cell y (mm)")
-    top.set_title(f"{plan.task.name}: top view")
-    top.legend(loc="lower left", fontsize=8)
-    img = np.where(plan.conflict, 1.0, np.where(plan.viable, 0.0, 0.35))
+    top.set_title(
+        f"{plan.task.name}: top view (dashed: each arm's clearance margin at its start, "
+        + ", ".join(f"{r} {m:.0f} mm" for r, m in margins.items())
+        + ")",
+        fontsize=10,
+    )
+    top.plot([], [], "k--", lw=0.8, label="clearance margin")
+    top.legend(loc="lower left", fontsize=9)
+    from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Patch
+
+    # 0: free, 1: no forward schedule from there, 2: the pair conflicts
+    img = np.where(plan.conflict, 2, np.where(plan.viable, 0, 1))
+    colours = ListedColormap(["white", "#f4c27a", "#c0392b"])
     cmap.imshow(
-        img,
-        origin="lower",
-        cmap="Greys",
-        aspect="auto",
-        interpolation="nearest",
-        vmin=0.0,
-        vmax=1.0,
+        img, origin="lower", cmap=colours, aspect="auto", interpolation="nearest", vmin=0, vmax=2
+    )
+    cmap.legend(
+        handles=[
+            Patch(color="#c0392b", label="conflict: within the clearance"),
+            Patch(color="#f4c27a", label="no forward schedule lets both finish"),
+        ],
+        loc="lower left",
+        bbox_to_anchor=(0.0, 1.01),  # above the map: it hides no cell
+        ncol=2,
+        fontsize=9,
+        frameon=False,
     )
     pa, pb = plan.paths
     cmap.set_ylabel(f"{pa.robot} segment")
     cmap.set_xlabel(f"{pb.robot} segment")
     cmap.set_title(
-        f"conflict map: {int(plan.conflict.sum())} of {plan.conflict.size} pairs "
-        "(dark); no forward schedule (grey)"
+        f"conflict map: {int(plan.conflict.sum())} of {plan.conflict.size} segment pairs",
+        fontsize=10,
+        pad=24,
     )
     for axis, p in ((cmap.yaxis, pa), (cmap.xaxis, pb)):
-        ticks = [k for k in range(p.segments) if k == 0 or p.step[k] != p.step[k - 1]]
-        axis.set_ticks(ticks[::2])
-        axis.set_ticklabels([p.step[k] for k in ticks[::2]], fontsize=6)
-    plt.setp(cmap.get_xticklabels(), rotation=70, ha="right")
+        steps = [k for k in range(p.segments) if k == 0 or p.step[k] != p.step[k - 1]]
+        ticks: list[int] = []
+        for k in steps:  # a step of a segment or two next to another: one label, not two
+            if not ticks or k - ticks[-1] >= 3:
+                ticks.append(k)
+        axis.set_ticks(ticks)
+        axis.set_ticklabels([p.step[k] for k in ticks], fontsize=8)
+    plt.setp(cmap.get_xticklabels(), rotation=60, ha="right")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
