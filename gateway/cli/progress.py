@@ -31,45 +31,31 @@ class JsonEvents:
 
 
 class ProgressBar:
-    """Segments done of total, rate, time left, the current start skew and strain, and
-    the pauses a slow link caused."""
+    """Segments done of total, time left and, for a carry, the current start skew and
+    strain and the pauses a slow link caused: one line within 80 columns."""
 
     def __init__(self) -> None:
         self.console = Console(stderr=False)
         self.progress = Progress(
             TextColumn("[bold]{task.description}"),
-            BarColumn(),
+            BarColumn(bar_width=10),
             MofNCompleteColumn(),
-            TextColumn("{task.fields[rate]} seg/s"),
-            TimeRemainingColumn(),
-            TextColumn("skew {task.fields[skew]} ms"),
-            TextColumn("strain {task.fields[strain]} mm"),
-            TextColumn("pauses {task.fields[pauses]}"),
+            TimeRemainingColumn(compact=True),
+            TextColumn("{task.fields[figures]}"),
             console=self.console,
         )
         self.task: Any = None
+        self.carry = True
 
     def __call__(self, event: dict[str, Any]) -> None:
         kind = event.get("event")
         if kind == RunEvent.START:
+            self.carry = event.get("mode") != CarryMode.WORKSPACE
             self.task = self.progress.add_task(
-                f"run {event['run']} ({event['mode']})",
-                total=event["segments"],
-                rate="-",
-                skew="-",
-                strain="-",
-                pauses=0,
+                f"run {event['run']}", total=event["segments"], figures=""
             )
         elif kind == RunEvent.SEGMENT and self.task is not None:
-            skew, strain = event.get("skew_ms"), event.get("strain_mm")
-            self.progress.update(
-                self.task,
-                completed=event["done"],
-                rate=event.get("rate") or "-",
-                skew="-" if skew is None else skew,
-                strain="-" if strain is None else strain,
-                pauses=event.get("pauses", 0),
-            )
+            self.progress.update(self.task, completed=event["done"], figures=self._figures(event))
         elif kind == RunEvent.FAULT:
             self.console.print(f"[bold red]FAULT[/] run {event['run']}: {event['reason']}")
         elif kind in (RunEvent.STOPPED, RunEvent.ABORTED):
@@ -91,6 +77,22 @@ class ProgressBar:
                 f"{event.get('pause_ms_max')} ms), {event.get('total_s')} s of a minimum "
                 f"{event.get('min_total_s')} s"
             )
+
+    def _figures(self, event: dict[str, Any]) -> str:
+        """A carry's skew, strain and pauses as far as known (a workspace run has none:
+        its robots do not start segments together)."""
+        if not self.carry:
+            return ""
+        skew, strain = event.get("skew_ms"), event.get("strain_mm")
+        out = []
+        if skew is not None:
+            out.append(f"skew {skew:.2f}ms")
+        if strain is not None:
+            out.append(f"strain {strain:.3f}mm")
+        pauses = event.get("pauses") or 0
+        if pauses:
+            out.append(f"pauses {pauses}")
+        return " ".join(out)
 
     def __enter__(self) -> ProgressBar:
         self.progress.start()

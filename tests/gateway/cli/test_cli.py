@@ -717,3 +717,34 @@ def test_status_of_an_unreachable_cell_says_why_without_log_noise_and_exits_1(
     joined = " ".join(line.strip() for line in lines)
     for robot, port in zip(("r1", "r2"), free[1:], strict=True):  # each link's cause, once
         assert joined.count(f"{robot}: connect to 127.0.0.1:{port}") == 1, joined
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "workspace"])
+def test_the_progress_line_fits_80_columns_untruncated(mode: str) -> None:
+    import io
+
+    from rich.console import Console
+
+    from gateway.cli.progress import ProgressBar
+
+    bar = ProgressBar()
+    bar({"event": "start", "run": 12345, "segments": 234567, "mode": mode})
+    bar(
+        {
+            "event": "segment",
+            "run": 12345,
+            "done": 123456,
+            "total": 234567,
+            "skew_ms": 12.345,
+            "strain_mm": 0.0241,
+            "pauses": 123,
+        }
+    )
+    out = Console(width=80, record=True, file=io.StringIO())
+    out.print(bar.progress.make_tasks_table(bar.progress.tasks))
+    line = out.export_text().rstrip("\n")
+    assert "…" not in line and "123456/234567" in line, line
+    if mode == "lockstep":
+        assert line.endswith("skew 12.35ms strain 0.024mm pauses 123"), line
+    else:  # no figures that a workspace run does not have
+        assert "skew" not in line and "seg/s" not in line, line
