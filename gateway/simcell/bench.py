@@ -470,6 +470,7 @@ async def bench_daemon(
         **_worst_lag(
             await _long_carry(long_segment_mm, segments_run),
             await _workspace_resume(resume_segment_deg, resume_after),
+            await _telemetry_polled(),
         ),
     }
 
@@ -613,6 +614,98 @@ async def _long_carry(segment_mm: float, segments_run: int = LONG_SEGMENTS_RUN) 
     }
 
 
+TELEMETRY_POLL_S = 0.1  # ten times a SCADA's or a scraper's usual pace
+
+
+async def _telemetry_polled() -> dict[str, Any]:
+    """The demo's carry through a daemon serving both telemetry endpoints while a
+    Prometheus scrape (a thread) and an OPC UA client (asyncua's, reading every robot's
+    pose and link) poll it every TELEMETRY_POLL_S, and a client pings it: the daemon's
+    loop lag and the pings' round trip with telemetry read (``telemetry``)."""
+    import threading
+    import urllib.request
+
+    from asyncua.client.client import Client
+
+    from gateway.daemon.client import Endpoint, call, events
+
+    ports = []
+    for _ in range(2):  # two ports nobody listens on, for the two endpoints
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            ports.append(s.getsockname()[1])
+    extra = f'\n[daemon]\nmetrics = "127.0.0.1:{ports[0]}"\nopcua = "127.0.0.1:{ports[1]}"\n'
+    base = config_mod.load_default_sim()
+    scrapes, reads, stop = [0], [0], threading.Event()
+
+    def scrape() -> None:
+        url = f"http://127.0.0.1:{ports[0]}/metrics"
+        while not stop.wait(TELEMETRY_POLL_S):  # the scraper's pace
+            with contextlib.suppress(OSError), urllib.request.urlopen(url, timeout=5) as r:
+                r.read()
+                scrapes[0] += 1
+
+    # the cell in a process of its own: the OPC UA client and the scraper here must not
+    # hold up the simulated module's answers (a real module is not in this process either)
+    async with simulated_cell_process(scan_ms=16.0) as cfg, _daemon(cfg, extra) as (proc, _):
+        ep = Endpoint.unix(proc.runtime)
+        await call(ep, "ping")  # the lag of start-up is not this measurement
+        stream = events(ep)
+        await anext(stream)
+        scraper = threading.Thread(target=scrape, daemon=True)
+        scraper.start()
+        try:
+            async with (
+                Client(f"opc.tcp://127.0.0.1:{ports[1]}/cellsync/") as ua,
+                _pinged(proc.runtime, LAG_SAMPLE_S) as pings,
+            ):
+                idx = await ua.get_namespace_index("urn:cellsync")
+                nodes = [
+                    await ua.nodes.objects.get_child(
+                        [f"{idx}:{p}" for p in ("DeviceSet", base.name, where, robot, what)]
+                    )
+                    for robot in (r.name for r in base.robots)
+                    for where, what in (("MotionDevices", "Pose"), ("Controllers", "LinkState"))
+                ]
+                run = (await call(ep, "run_carry", {"move": example_text(DEMO_CARRY)}))["run"]
+                ended, reason = "running", None
+                pending = asyncio.ensure_future(anext(stream))
+                async with asyncio.timeout(120):
+                    while ended == "running":
+                        for node in nodes:  # the client's poll
+                            await node.read_value()
+                        reads[0] += 1
+                        done, _ = await asyncio.wait({pending}, timeout=TELEMETRY_POLL_S)
+                        if done:  # an event: the run's end, or the next one awaited
+                            event = pending.result()
+                            if event.get("run") == run and event["event"] in (
+                                "run.done",
+                                "run.fault",
+                                "run.stopped",
+                            ):
+                                ended = event["event"].removeprefix("run.")
+                                reason = event.get("reason")
+                            pending = asyncio.ensure_future(anext(stream))
+                pending.cancel()
+        finally:
+            stop.set()
+            scraper.join()
+            await stream.aclose()
+        lag = max(pings["lag_ms_max"], float((await call(ep, "ping"))["loop_lag_ms_max"]))
+    return {
+        "telemetry": {
+            "ended": ended,
+            "reason": reason,
+            "scrapes": scrapes[0],
+            "opcua_polls": reads[0],
+            "ping_ms_max": pings["rtt_ms_max"],
+            "loop_lag_ms_max": round(lag, 2),
+        },
+        "loop_lag_ms_max": round(lag, 2),
+        "links_dropped": 0,
+    }
+
+
 @contextlib.asynccontextmanager
 async def _pinged(runtime: Path, period_s: float) -> AsyncIterator[dict[str, Any]]:
     """A ping every ``period_s`` from a process of its own (gateway.simcell.pinger) while
@@ -675,12 +768,13 @@ class _Served:
 
 
 @contextlib.asynccontextmanager
-async def _daemon(cfg: CellConfig) -> AsyncIterator[tuple[_Served, float]]:
-    """`cellsync serve` on the cell ``cfg`` points at, once it has sent READY=1: the
-    process and its start-up time. Ended (and waited for) on the way out."""
+async def _daemon(cfg: CellConfig, extra: str = "") -> AsyncIterator[tuple[_Served, float]]:
+    """`cellsync serve` on the cell ``cfg`` points at (``extra``: appended to its cell
+    file), once it has sent READY=1: the process and its start-up time. Ended (and waited
+    for) on the way out."""
     with tempfile.TemporaryDirectory() as tmp:
         cell = Path(tmp) / "cell.toml"
-        cell.write_text(config_mod.sim_text_with_ports(cfg))
+        cell.write_text(config_mod.sim_text_with_ports(cfg) + extra)
         notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         notify.bind(str(Path(tmp) / "notify"))
         notify.setblocking(False)

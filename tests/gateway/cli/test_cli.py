@@ -372,6 +372,10 @@ def test_bench_daemon_prints_its_figures() -> None:
     # the client's pings, from a process of their own, answered all along both runs
     for part, rtt in (("long_carry", "ping_ms_max"), ("workspace_resume", "resume_ping_ms_max")):
         assert out[part]["pings"] >= 1 and out[part][rtt] > 0, out[part]
+    # the demo's carry with both telemetry endpoints polled: scraped, read, to its end
+    telemetry = out["telemetry"]
+    assert telemetry["ended"] in ("done", "fault"), telemetry
+    assert telemetry["scrapes"] >= 1 and telemetry["opcua_polls"] >= 1, telemetry
 
 
 def test_bash_completion_completes_commands_and_options() -> None:
