@@ -6,6 +6,7 @@ moment of its start (validation, planning, download, arming, starting) ends ther
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import subprocess
 import sys
@@ -232,6 +233,26 @@ async def test_the_operators_brake_during_a_run_is_journalled_as_a_stop(
     assert not any(c.arm.moving() for c in ctls)
 
 
+@contextlib.asynccontextmanager
+async def _serving(
+    tmp_path: Path, **daemon: Any
+) -> AsyncIterator[tuple[SimulatedCell, Daemon, Any]]:
+    """The daemon, its [daemon] settings replaced by ``daemon``, on the simulated cell,
+    once ready: the cell, the daemon and its config; stopped on the way out."""
+    async with SimulatedCell(sim_config(io_timeout_s=DEADLINE_S), ephemeral=True) as sim:
+        live = sim.config()
+        live = dataclasses.replace(live, daemon=dataclasses.replace(live.daemon, **daemon))
+        served = Daemon(live, tmp_path / "run", state_dir=tmp_path / "state")
+        stop = asyncio.Event()
+        task = asyncio.create_task(served.run(stop))
+        try:
+            await asyncio.wait_for(served.ready.wait(), 10)
+            yield sim, served, live
+        finally:
+            stop.set()
+            await task
+
+
 async def test_a_prometheus_scrape_reads_the_cells_state_and_the_runs_figures(
     tmp_path: Path,
 ) -> None:
@@ -242,39 +263,26 @@ async def test_a_prometheus_scrape_reads_the_cells_state_and_the_runs_figures(
 
     from prometheus_client.parser import text_string_to_metric_families
 
-    cfg = sim_config(io_timeout_s=DEADLINE_S)
-    async with SimulatedCell(cfg, ephemeral=True) as sim:
-        live = sim.config()
-        live = dataclasses.replace(
-            live, daemon=dataclasses.replace(live.daemon, metrics=("127.0.0.1", 0))
-        )
-        daemon = Daemon(live, tmp_path / "run", state_dir=tmp_path / "state")
-        stop = asyncio.Event()
-        task = asyncio.create_task(daemon.run(stop))
-        try:
-            await asyncio.wait_for(daemon.ready.wait(), 10)
-            run_id = (await call(tmp_path / "run", "run_carry", {"move": MOVE}))["run"]
-            assert daemon.runs.task is not None
-            await asyncio.wait_for(asyncio.shield(daemon.runs.task), 60)
-            url = f"http://127.0.0.1:{daemon.metrics_port}/metrics"
+    async with _serving(tmp_path, metrics=("127.0.0.1", 0)) as (_, daemon, _live):
+        run_id = (await call(tmp_path / "run", "run_carry", {"move": MOVE}))["run"]
+        assert daemon.runs.task is not None
+        await asyncio.wait_for(asyncio.shield(daemon.runs.task), 60)
+        url = f"http://127.0.0.1:{daemon.metrics_port}/metrics"
 
-            loop = asyncio.get_running_loop()
-            got: asyncio.Future[str] = loop.create_future()
+        loop = asyncio.get_running_loop()
+        got: asyncio.Future[str] = loop.create_future()
 
-            def scrape() -> None:  # as Prometheus does, from outside the daemon's loop
-                try:
-                    with urllib.request.urlopen(url, timeout=10) as r:
-                        loop.call_soon_threadsafe(got.set_result, r.read().decode())
-                except OSError as exc:
-                    loop.call_soon_threadsafe(got.set_exception, exc)
+        def scrape() -> None:  # as Prometheus does, from outside the daemon's loop
+            try:
+                with urllib.request.urlopen(url, timeout=10) as r:
+                    loop.call_soon_threadsafe(got.set_result, r.read().decode())
+            except OSError as exc:
+                loop.call_soon_threadsafe(got.set_exception, exc)
 
-            # A thread of its own, not asyncio.to_thread: the virtual clock stands still
-            # while a to_thread job runs, and the scrape's status needs the cell's time.
-            threading.Thread(target=scrape, daemon=True).start()
-            text = await got  # (no timeout in loop time: the scrape takes real time)
-        finally:
-            stop.set()
-            await task
+        # A thread of its own, not asyncio.to_thread: the virtual clock stands still
+        # while a to_thread job runs, and the scrape's status needs the cell's time.
+        threading.Thread(target=scrape, daemon=True).start()
+        text = await got  # (no timeout in loop time: the scrape takes real time)
     samples = {
         (s.name, tuple(sorted(s.labels.items()))): s.value
         for family in text_string_to_metric_families(text)
@@ -303,52 +311,37 @@ async def test_an_opc_ua_client_reads_the_cell_from_the_daemon(tmp_path: Path) -
     as the simulated arm stands, and nothing it may write."""
     from asyncua import Client, ua
 
-    cfg = sim_config(io_timeout_s=DEADLINE_S)
-    async with SimulatedCell(cfg, ephemeral=True) as sim:
-        live = sim.config()
-        live = dataclasses.replace(
-            live, daemon=dataclasses.replace(live.daemon, opcua=("127.0.0.1", 48400))
-        )
-        daemon = Daemon(live, tmp_path / "run", state_dir=tmp_path / "state")
-        stop = asyncio.Event()
-        task = asyncio.create_task(daemon.run(stop))
-        try:
-            await asyncio.wait_for(daemon.ready.wait(), 10)
-            await daemon.opcua.refresh()  # every value as the daemon sees it now
-            async with Client("opc.tcp://127.0.0.1:48400/cellsync/") as client:
-                idx = await client.get_namespace_index("urn:cellsync")
+    async with _serving(tmp_path, opcua=("127.0.0.1", 48400)) as (sim, daemon, live):
+        await daemon.opcua.refresh()  # every value as the daemon sees it now
+        async with Client("opc.tcp://127.0.0.1:48400/cellsync/") as client:
+            idx = await client.get_namespace_index("urn:cellsync")
 
-                async def read(*path: str) -> object:
-                    node = await client.nodes.objects.get_child([f"{idx}:{p}" for p in path])
-                    return await node.read_value()
+            async def read(*path: str) -> object:
+                node = await client.nodes.objects.get_child([f"{idx}:{p}" for p in path])
+                return await node.read_value()
 
-                system = ("DeviceSet", live.name)
-                assert await read(*system, "Ready") is True
-                for robot in ("r1", "r2"):
-                    ctl = sim.controllers[robot]
-                    assert await read(*system, "Controllers", robot, "LinkState") == "ready"
-                    pose = await read(*system, "MotionDevices", robot, "Pose")
-                    assert pose == pytest.approx(list(ctl.arm.pose()), abs=1e-3)
-                    joints = await read(*system, "MotionDevices", robot, "Joints")
-                    assert joints == pytest.approx(list(ctl.arm.joints()), abs=1e-3)
-                arm = await read(*system, "MotionDevices", "r2", "ArmConfiguration")
-                assert arm == "righty"
-                assert await read(*system, "Run", "InProgress") is False
-                node = await client.nodes.objects.get_child(
-                    [f"{idx}:{p}" for p in (*system, "Ready")]
-                )
-                with pytest.raises(ua.UaStatusCodeError):  # read-only
-                    await node.write_value(False)
-                segment = asyncio.Event()  # the run's first segment done, as published
-                daemon.api.listeners.append(
-                    lambda e: segment.set() if e.get("event") == "run.segment" else None
-                )
-                run_id = (await call(tmp_path / "run", "run_carry", {"move": MOVE}))["run"]
-                await segment.wait()
-                await daemon.opcua.refresh()
-                assert await read(*system, "Run", "InProgress") is True
-                assert await read(*system, "Run", "Id") == run_id
-                assert await read(*system, "Run", "Segment") >= 1
-        finally:
-            stop.set()
-            await task
+            system = ("DeviceSet", live.name)
+            assert await read(*system, "Ready") is True
+            for robot in ("r1", "r2"):
+                ctl = sim.controllers[robot]
+                assert await read(*system, "Controllers", robot, "LinkState") == "ready"
+                pose = await read(*system, "MotionDevices", robot, "Pose")
+                assert pose == pytest.approx(list(ctl.arm.pose()), abs=1e-3)
+                joints = await read(*system, "MotionDevices", robot, "Joints")
+                assert joints == pytest.approx(list(ctl.arm.joints()), abs=1e-3)
+            arm = await read(*system, "MotionDevices", "r2", "ArmConfiguration")
+            assert arm == "righty"
+            assert await read(*system, "Run", "InProgress") is False
+            node = await client.nodes.objects.get_child([f"{idx}:{p}" for p in (*system, "Ready")])
+            with pytest.raises(ua.UaStatusCodeError):  # read-only
+                await node.write_value(False)
+            segment = asyncio.Event()  # the run's first segment done, as published
+            daemon.api.listeners.append(
+                lambda e: segment.set() if e.get("event") == "run.segment" else None
+            )
+            run_id = (await call(tmp_path / "run", "run_carry", {"move": MOVE}))["run"]
+            await segment.wait()
+            await daemon.opcua.refresh()
+            assert await read(*system, "Run", "InProgress") is True
+            assert await read(*system, "Run", "Id") == run_id
+            assert await read(*system, "Run", "Segment") >= 1
