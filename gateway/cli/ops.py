@@ -381,7 +381,7 @@ def status_view(st: dict[str, Any]) -> str:
     for r in robots:
         lines = r.get("lines") or {}
         flags = [f for f in r.get("flags") or [] if f != "LEFTY"]
-        arm = "-" if r.get("flags") is None else "lefty" if "LEFTY" in r["flags"] else "righty"
+        arm = r.get("arm") or "-"
         go = f"{_level(lines.get('go_a'))}/{_level(lines.get('go_b'))}"
         out.append(
             f"{r['name']:<8}{r['link']:<12}{r.get('mode') or '-':<10}{arm:<7}{go:<9}"

@@ -116,8 +116,7 @@ class OpcUaServer:
         await v["Ready"].write_value(bool(st.get("ready")))
         for r in st.get("robots", []):
             name = r["name"]
-            flags = r.get("flags")
-            arm = "" if flags is None else "lefty" if "LEFTY" in flags else "righty"
+            arm = r.get("arm") or ""
             await v[f"{name}.mode"].write_value(r.get("mode") or "")
             await v[f"{name}.arm"].write_value(arm)
             if r.get("pose") is not None:

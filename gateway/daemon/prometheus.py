@@ -25,6 +25,8 @@ from prometheus_client.core import GaugeMetricFamily, Metric
 from prometheus_client.exposition import start_http_server
 from prometheus_client.registry import Collector
 
+from gateway.run.vocabulary import CarryMode, RunKind
+
 # A scrape waits this long for the daemon's status: a loop held longer than that is
 # reported as the scrape's failure (cellsync_status_up 0), never by blocking the scraper.
 SCRAPE_TIMEOUT_S = 2.0
@@ -87,7 +89,8 @@ class Telemetry:
         if not name.startswith("run."):
             return
         what = name[4:]
-        kind = "workspace" if event.get("mode") == "workspace" else "carry"
+        workspace = event.get("mode") == CarryMode.WORKSPACE
+        kind = str(RunKind.WORKSPACE if workspace else RunKind.CARRY)
         if what == "segment":
             self.segments.labels(kind).inc(self._completed(event))
         elif what in ENDINGS:

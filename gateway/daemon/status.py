@@ -30,6 +30,7 @@ ROBOT_STATUS_KEYS = (
     "run",
     "segment",
     "flags",
+    "arm",
     "jog_caps",
     "lines",
     "state_error",
@@ -92,6 +93,8 @@ async def cell_status(
                     run=st.run,
                     segment=st.segment,
                     flags=[f.name for f in m.StateFlag if st.state_flags & f],
+                    # the arm configuration it stands in, as a cell file names it
+                    arm=_arm(st.state_flags),
                 )
         if name in lines:
             entry["lines"] = lines[name]
@@ -109,6 +112,11 @@ async def cell_status(
         "privilege": privilege,
         "run": run,
     }
+
+
+def _arm(flags: int) -> str:
+    config = m.ArmConfig.LEFTY if flags & m.StateFlag.LEFTY else m.ArmConfig.RIGHTY
+    return config.value.lower()
 
 
 async def line_levels(
