@@ -752,3 +752,24 @@ def test_the_progress_line_fits_80_columns_untruncated(mode: str) -> None:
         assert line.endswith("skew 12.35ms strain 0.024mm pauses 123"), line
     else:  # no figures that a workspace run does not have
         assert "skew" not in line and "seg/s" not in line, line
+
+
+def test_run_progress_off_a_terminal_without_json_is_text() -> None:
+    import io
+
+    from gateway.cli.progress import TextEvents, reporter
+
+    assert isinstance(reporter(False), TextEvents)  # (pytest's stdout is no terminal)
+    out = io.StringIO()
+    view = TextEvents(out)
+    view({"event": "start", "run": 7, "segments": 100, "mode": "lockstep"})
+    for done in range(1, 101):
+        view({"event": "segment", "run": 7, "done": done, "total": 100})
+    view({"event": "stopped", "run": 7, "reason": "stopped by the operator"})
+    lines = out.getvalue().splitlines()
+    assert lines[0] == "run 7 started (lockstep): 100 segments"
+    assert lines[1:11] == [f"run 7: {k} of 100 segments done" for k in range(10, 101, 10)]
+    assert lines[-1] == (
+        "STOPPED run 7: stopped by the operator; `cellsync run resume 7` goes on from there"
+    )
+    assert not any(line.startswith("{") for line in lines)  # JSON only with --json
