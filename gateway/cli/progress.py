@@ -1,4 +1,5 @@
-"""How a run shows its progress: a live bar on a terminal, JSON events one a line off it."""
+"""How a run shows its progress: a live bar on a terminal, text lines off it, JSON events
+one a line with --json."""
 
 from __future__ import annotations
 
