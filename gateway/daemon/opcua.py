@@ -33,6 +33,7 @@ log = structlog.get_logger("cellsync.opcua")
 UPDATE_S = 1.0
 NAMESPACE = "urn:cellsync"
 LAST_RUNS = 10  # runs the Journal node lists
+STOP_S = 2.0  # the server's stop waits at most this long for its clients' connections
 
 Status = Callable[[], Awaitable[dict[str, Any]]]
 LastRuns = Callable[[], list[str]]
@@ -148,4 +149,7 @@ class OpcUaServer:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._task
-        await self.server.stop()
+        try:  # a client that never closes its connection must not hold the daemon's stop
+            await asyncio.wait_for(self.server.stop(), STOP_S)
+        except TimeoutError:
+            log.warning("OPC UA server stopped with clients still connected", within_s=STOP_S)
