@@ -8,13 +8,14 @@ import asyncio
 import contextlib
 import logging
 import sys
+import textwrap
 from collections.abc import Awaitable, Callable, Mapping, Sequence
 from typing import Any
 
 from drivers.link import ControllerLink, LinkState
 from gateway.cli.args import Commands, config_arg, daemon_args, file_arg
 from gateway.cli.connect import ask, daemon_running, endpoint_or_fail, follow, guard
-from gateway.cli.output import ExitCode, fail, print_json
+from gateway.cli.output import ExitCode, fail, human, print_json
 from gateway.config.tomlreader import read_text
 from gateway.daemon.client import Client, Endpoint, events
 from gateway.daemon.jogcaps import JogMode
@@ -232,8 +233,6 @@ def _teach(args: argparse.Namespace) -> int:
 
 def taught_lines(robots: dict[str, Any]) -> list[str]:
     """Each robot of a taught position: when, where (x y z yaw), its joints; 80 columns."""
-    from gateway.cli.output import human
-
     out = []
     for robot, rec in sorted(robots.items()):
         when = human(rec.get("at"), "taught_at").rsplit(" ", 1)[0] if rec.get("at") else "-"
@@ -409,8 +408,6 @@ def status_view(st: dict[str, Any]) -> str:
 
 
 def _wrapped(text: str) -> list[str]:
-    import textwrap
-
     return textwrap.wrap(text, STATUS_WIDTH, subsequent_indent="    ") or [text]
 
 

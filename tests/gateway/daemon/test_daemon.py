@@ -195,9 +195,9 @@ async def test_subscribers_get_link_events_as_they_happen(served: Served) -> Non
     await stream.aclose()
 
 
-async def test_status_watch_prints_a_line_at_every_change(served: Served) -> None:
-    await served.datagram()
-    watch = await spawn_cellsync(
+async def _watching(served: Served) -> asyncio.subprocess.Process:
+    """`cellsync status --watch --json` on the served daemon, its lines on a pipe."""
+    return await spawn_cellsync(
         "status",
         "--watch",
         "--json",
@@ -205,6 +205,11 @@ async def test_status_watch_prints_a_line_at_every_change(served: Served) -> Non
         str(served.runtime),
         stdout=asyncio.subprocess.PIPE,
     )
+
+
+async def test_status_watch_prints_a_line_at_every_change(served: Served) -> None:
+    await served.datagram()
+    watch = await _watching(served)
     try:
         assert watch.stdout is not None
         first = json.loads(await asyncio.wait_for(watch.stdout.readline(), 10))
@@ -231,14 +236,7 @@ async def test_status_watch_prints_a_line_at_every_change(served: Served) -> Non
 
 async def test_status_watch_waits_for_a_restarted_daemon(served: Served, tmp_path: Path) -> None:
     await served.datagram()
-    watch = await spawn_cellsync(
-        "status",
-        "--watch",
-        "--json",
-        "--runtime-dir",
-        str(served.runtime),
-        stdout=asyncio.subprocess.PIPE,
-    )
+    watch = await _watching(served)
     try:
         assert watch.stdout is not None
         first = json.loads(await asyncio.wait_for(watch.stdout.readline(), 10))
