@@ -121,7 +121,7 @@ def _cell(r: Reader, doc: dict[str, Any], source: str) -> CellConfig | None:
 
 
 def _daemon(r: Reader, t: Any) -> DaemonConfig:
-    t = r.table(t, "daemon", {"group", "listen", "token_file", "metrics", "opcua"})
+    t = r.table(t, "daemon", {"group", "listen", "token_file", "metrics", "opcua", "opcua_stop"})
     group = r.string(t, "group", "daemon.group", None) or None
     listen = None
     if "listen" in t:
@@ -137,8 +137,21 @@ def _daemon(r: Reader, t: Any) -> DaemonConfig:
     opcua = None
     if "opcua" in t:
         opcua = _address(r, r.string(t, "opcua", "daemon.opcua"), "daemon.opcua")
+    opcua_stop = r.boolean(t, "opcua_stop", "daemon.opcua_stop", False)
+    if opcua_stop and "opcua" not in t:
+        r.fail("daemon.opcua_stop", "needs daemon.opcua: the server that offers the Stop")
+    if opcua_stop and token_file is None:
+        r.fail(
+            "daemon.opcua_stop",
+            "needs daemon.token_file: the password an OPC UA client logs in with to stop",
+        )
     return DaemonConfig(
-        group=group, listen=listen, token_file=token_file, metrics=metrics, opcua=opcua
+        group=group,
+        listen=listen,
+        token_file=token_file,
+        metrics=metrics,
+        opcua=opcua,
+        opcua_stop=opcua_stop,
     )
 
 

@@ -158,6 +158,9 @@ class DaemonConfig:
     metrics: tuple[str, int] | None = None
     # the OPC UA server (host, port), read-only; None: none (gateway/daemon/opcua.py)
     opcua: tuple[str, int] | None = None
+    # the OPC UA server also offers Stop (all motion), to a client logged in with the
+    # token file's token as its password; anonymous clients still only read
+    opcua_stop: bool = False
 
 
 @dataclass(frozen=True)

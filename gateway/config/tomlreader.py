@@ -99,6 +99,13 @@ class Reader:
             return ""
         return v
 
+    def boolean(self, t: dict[str, Any], key: str, path: str, default: bool) -> bool:
+        v = self.get(t, key, path, default)
+        if not isinstance(v, bool):
+            self.fail(path, f"must be true or false, got {_kind(v)}")
+            return default
+        return v
+
     def number(
         self,
         t: dict[str, Any],

@@ -138,6 +138,7 @@ class Daemon:
     ) -> None:
         token = check_daemon_config(cfg)
         check_state_dir(state_dir or default_state_dir())
+        self._token = token
         self.cfg = cfg
         self.cell = Cell(cfg)
         self.io: IoBackend | None = make_io(cfg) if cfg.io is not None else None
@@ -426,7 +427,15 @@ class Daemon:
                 [f"daemon.opcua needs asyncua ({exc}): pip install 'cellsync[opcua]'"],
             ) from None
         robots = [r.name for r in self.cfg.robots]
-        self.opcua = OpcUaServer(self.cfg.name, robots, lambda: self._status({}), self._last_runs)
+        self.opcua = OpcUaServer(
+            self.cfg.name,
+            robots,
+            lambda: self._status({}),
+            self._last_runs,
+            stop=self._stop_by if self.cfg.daemon.opcua_stop else None,
+            token=self._token,
+            cert_dir=self.state_dir / "opcua",
+        )
         await self.opcua.start(*where)
         self.api.listeners.append(self.opcua.on_event)
         log.info("opcua", address=f"opc.tcp://{where[0]}:{where[1]}/cellsync/")
@@ -493,6 +502,16 @@ class Daemon:
         robots = req.robots(params, self.cell.links)
         self.runs.brake_run("stopped (all motion) by the operator")
         return dict(await stopreset.stop(self.cell.links, robots))
+
+    async def _stop_by(self, user: str) -> str:
+        """Stop all motion for an OPC UA operator (opcua.py): as `cellsync stop`, the
+        journal naming who; one line saying which robots confirmed it."""
+        self.runs.brake_run(f"stopped (all motion) by the operator {user!r} over OPC UA")
+        done = await stopreset.stop(self.cell.links, list(self.cell.links))
+        line = "stopped: " + (", ".join(done["stopped"]) or "none")
+        if done["unreachable"]:
+            line += "; not reached: " + ", ".join(done["unreachable"])
+        return line
 
 
 def _wake_at(fut: asyncio.Future[float], due: float) -> None:

@@ -487,3 +487,33 @@ def test_the_opc_ua_server_is_an_address_and_a_port_and_off_unless_named() -> No
     assert config.loads(GOOD).daemon.opcua is None
     problems = _problems(GOOD + '\n[daemon]\nopcua = "plant-pc:4840"\n')
     assert any(p.startswith("daemon.opcua: must be an address and port") for p in problems)
+
+
+def test_the_opc_ua_stop_is_off_unless_asked_and_needs_the_server_and_a_token() -> None:
+    base = GOOD + '\n[daemon]\nopcua = "127.0.0.1:4840"\n'
+    assert config.loads(base).daemon.opcua_stop is False
+    token = 'token_file = "/etc/cellsync/token"\n'
+    cfg = config.loads(base + token + "opcua_stop = true\n")
+    assert cfg.daemon.opcua_stop is True
+
+
+@pytest.mark.parametrize(
+    ("daemon", "says"),
+    [
+        (
+            'token_file = "/etc/cellsync/token"\nopcua_stop = true\n',
+            "daemon.opcua_stop: needs daemon.opcua",
+        ),
+        (
+            'opcua = "127.0.0.1:4840"\nopcua_stop = true\n',
+            "daemon.opcua_stop: needs daemon.token_file",
+        ),
+        (
+            'opcua = "127.0.0.1:4840"\nopcua_stop = "yes"\n',
+            "daemon.opcua_stop: must be true or false",
+        ),
+    ],
+)
+def test_a_bad_opc_ua_stop_setting_names_the_key(daemon: str, says: str) -> None:
+    problems = _problems(GOOD + "\n[daemon]\n" + daemon)
+    assert any(p.startswith(says) for p in problems), problems

@@ -345,3 +345,122 @@ async def test_an_opc_ua_client_reads_the_cell_from_the_daemon(tmp_path: Path) -
             assert await read(*system, "Run", "InProgress") is True
             assert await read(*system, "Run", "Id") == run_id
             assert await read(*system, "Run", "Segment") >= 1
+
+
+TOKEN = "opcua-operator-token-0123456789"
+
+
+def _token_file(tmp_path: Path) -> str:
+    path = tmp_path / "token"
+    path.write_text(TOKEN + "\n")
+    path.chmod(0o600)
+    return str(path)
+
+
+def _stop_server(tmp_path: Path, port: int) -> dict[str, Any]:
+    """The [daemon] settings of an OPC UA server that offers Stop."""
+    return {"opcua": ("127.0.0.1", port), "opcua_stop": True, "token_file": _token_file(tmp_path)}
+
+
+async def _stop_node(client: Any, system: str) -> tuple[Any, Any]:
+    idx = await client.get_namespace_index("urn:cellsync")
+    node = await client.nodes.objects.get_child([f"{idx}:DeviceSet", f"{idx}:{system}"])
+    return node, await node.get_child(f"{idx}:Stop")
+
+
+async def test_an_opc_ua_operator_logged_in_with_the_token_stops_a_carry(tmp_path: Path) -> None:
+    """opcua_stop: a session with a user name and the daemon's token as its password calls
+    Stop mid-carry; every arm brakes, the run ends stopped, and the journal names the
+    operator and the way the stop came."""
+    from asyncua import Client
+
+    url = "opc.tcp://127.0.0.1:48401/cellsync/"
+    async with _serving(tmp_path, **_stop_server(tmp_path, 48401)) as (sim, daemon, live):
+        await call(tmp_path / "run", "run_carry", {"move": MOVE})
+        await asyncio.sleep(1.0)  # a second into the run: the arms are moving
+        ctls = sim.controllers.controllers
+        assert any(c.arm.moving() for c in ctls)
+        client = Client(url)
+        client.set_user("alice")
+        client.set_password(TOKEN)
+        async with client:
+            system, stop = await _stop_node(client, live.name)
+            said = await system.call_method(stop)
+        assert said == "stopped: r1, r2"
+        task = daemon.runs.task
+        assert task is not None
+        await asyncio.wait_for(asyncio.shield(task), 60)
+        assert not any(c.arm.moving() for c in ctls)
+    with Journal(tmp_path / "state" / "journal.sqlite3") as journal:
+        row = journal.runs()[0]
+    assert row.outcome.value == "stopped", row
+    assert row.fault == "stopped (all motion) by the operator 'alice' over OPC UA", row.fault
+    key = tmp_path / "state" / "opcua" / "opcua-key.pem"
+    assert key.stat().st_mode & 0o777 == 0o600  # the password's decryption key
+
+
+async def test_an_anonymous_opc_ua_session_reads_but_cannot_call_stop(tmp_path: Path) -> None:
+    """opcua_stop on: a session without a login still reads the cell, and its call of Stop
+    is refused (BadUserAccessDenied) without stopping anything: the run ends done."""
+    from asyncua import Client, ua
+
+    async with _serving(tmp_path, **_stop_server(tmp_path, 48402)) as (_, daemon, live):
+        await call(tmp_path / "run", "run_carry", {"move": MOVE})
+        await asyncio.sleep(1.0)
+        async with Client("opc.tcp://127.0.0.1:48402/cellsync/") as client:
+            system, stop = await _stop_node(client, live.name)
+            idx = await client.get_namespace_index("urn:cellsync")
+            assert await (await system.get_child(f"{idx}:Ready")).read_value() is True
+            with pytest.raises(ua.UaStatusCodeError) as refused:
+                await system.call_method(stop)
+        assert refused.value.code == ua.StatusCodes.BadUserAccessDenied
+        task = daemon.runs.task
+        assert task is not None
+        await asyncio.wait_for(asyncio.shield(task), 60)
+    with Journal(tmp_path / "state" / "journal.sqlite3") as journal:
+        row = journal.runs()[0]
+    assert row.outcome.value == "done", row
+
+
+async def test_an_opc_ua_login_with_a_wrong_password_is_refused(tmp_path: Path) -> None:
+    """opcua_stop on: a user name with a password that is not the daemon's token is
+    refused at the session's activation."""
+    from asyncua import Client, ua
+
+    async with _serving(tmp_path, **_stop_server(tmp_path, 48403)):
+        client = Client("opc.tcp://127.0.0.1:48403/cellsync/")
+        client.set_user("mallory")
+        client.set_password(TOKEN[:-1] + "x")
+        with pytest.raises(ua.UaStatusCodeError) as refused:
+            await client.connect()
+        with contextlib.suppress(Exception):
+            await client.disconnect()
+    assert refused.value.code == ua.StatusCodes.BadUserAccessDenied
+
+
+async def test_a_read_only_opc_ua_server_offers_no_stop_and_no_login(tmp_path: Path) -> None:
+    """Without opcua_stop: no Stop method, and a login with the right token is not even
+    offered (only anonymous sessions)."""
+    from asyncua import Client, ua
+
+    url = "opc.tcp://127.0.0.1:48404/cellsync/"
+    async with _serving(tmp_path, opcua=("127.0.0.1", 48404), token_file=_token_file(tmp_path)) as (
+        _,
+        _daemon,
+        live,
+    ):
+        async with Client(url) as client:
+            idx = await client.get_namespace_index("urn:cellsync")
+            system = await client.nodes.objects.get_child(
+                [f"{idx}:DeviceSet", f"{idx}:{live.name}"]
+            )
+            names = {(await n.read_browse_name()).Name for n in await system.get_children()}
+            assert "Ready" in names and "Stop" not in names
+        client = Client(url)
+        client.set_user("alice")
+        client.set_password(TOKEN)
+        with pytest.raises(ua.UaStatusCodeError) as refused:
+            await client.connect()
+        with contextlib.suppress(Exception):
+            await client.disconnect()
+    assert refused.value.code == ua.StatusCodes.BadIdentityTokenRejected
