@@ -305,7 +305,8 @@ class ControllerLink:
                 if remaining <= 0:
                     raise HandshakeFailed(self.robot, "no WELCOME in time")
                 try:
-                    data = await asyncio.wait_for(reader.read(READ_CHUNK), remaining)
+                    async with asyncio.timeout(remaining):  # not wait_for: it can lose a cancel
+                        data = await reader.read(READ_CHUNK)
                 except TimeoutError:
                     raise HandshakeFailed(self.robot, "no WELCOME in time") from None
                 except OSError as exc:

@@ -118,13 +118,14 @@ class Permissions(SimpleRoleRuleset):
         super().__init__()  # type: ignore[no-untyped-call]
 
     def check_validity(self, user: User | None, action_type: ua.NodeId, body: Any) -> bool:
-        operator = user is not None and user.role is UserRole.User
+        operator: str | None = None  # the user's name, if the user is an operator
+        if user is not None and user.role is UserRole.User:
+            operator = user.name or ""
+        calling = operator is not None and action_type == _CALL
         # Every request sets who may call now, so a value never outlives its request
         # (a session re-activated as anonymous on the same connection calls nothing).
-        _CALLER.set((user.name or "") if operator and action_type == _CALL else "")
-        if action_type in _READ_SIDE:
-            return True
-        return operator and action_type == _CALL
+        _CALLER.set(operator if calling and operator is not None else "")
+        return action_type in _READ_SIDE or calling
 
 
 class OpcUaServer:

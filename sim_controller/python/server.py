@@ -207,7 +207,8 @@ class PythonController:
         while True:
             try:
                 left = max(0.0, heard + timeout - self._loop.time())
-                data = await asyncio.wait_for(reader.read(READ_CHUNK), left)
+                async with asyncio.timeout(left):  # not wait_for: it can lose a cancel
+                    data = await reader.read(READ_CHUNK)
             except TimeoutError:
                 if self._silent.is_set():
                     await self._speaking.wait()  # a hung task notices nothing

@@ -84,6 +84,10 @@ from protocol.errors import CellsyncError
 
 log = structlog.get_logger("lockstep")
 
+# Waits with a bound use asyncio.timeout, never asyncio.wait_for: on Python 3.11,
+# wait_for loses the task's cancel when the awaited thing completes in the same loop
+# iteration (CPython bpo-42130, fixed in 3.12, where wait_for is built on timeout), and a
+# run loop that lost its cancel goes on after the daemon asked it to end.
 # How long a done line may lag behind its robot's TCP DONE before it counts as stuck:
 # two CX scans (16 ms each) of the controller publishing its output, one module update,
 # and margin for a loaded PC.
@@ -411,7 +415,8 @@ class Lockstep:
                 self._wake.clear()
                 with contextlib.suppress(TimeoutError):
                     # pacing between polls; a TCP DONE ends the pause early
-                    await asyncio.wait_for(self._wake.wait(), pause)
+                    async with asyncio.timeout(pause):
+                        await self._wake.wait()
         return clear_at
 
     async def _clear_pulse(self, k: int, deadline: float) -> bool:
@@ -446,7 +451,8 @@ class Lockstep:
                 self._probe_if_ahead(name, k - 1)
             self._wake.clear()
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._wake.wait(), self.line_lag)  # a report, or look again
+                async with asyncio.timeout(self.line_lag):  # a report, or look again
+                    await self._wake.wait()
         waited = self.clock() - t0
         if waited > PAUSE_MIN_S:
             self.pauses += 1
@@ -677,7 +683,8 @@ class Lockstep:
                 self._probe_if_ahead(name, last)
             self._wake.clear()
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._wake.wait(), min(left, self.line_lag))
+                async with asyncio.timeout(min(left, self.line_lag)):
+                    await self._wake.wait()
         if last > 0 and self.links:
             await self.audit(last, last)
 

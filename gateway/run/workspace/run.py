@@ -296,7 +296,8 @@ class WorkspaceRun:
                 ending.end(Outcome.STOPPED, self._stop_reason)
                 return
             try:
-                x, msg = await asyncio.wait_for(events.get(), self.stall_s)
+                async with asyncio.timeout(self.stall_s):  # not wait_for: see lockstep.py
+                    x, msg = await events.get()
             except TimeoutError:
                 raise RunFault(
                     f"no report from either robot for {self.stall_s:g} s: "
