@@ -133,6 +133,7 @@ def register(cmds: Commands) -> None:
     b_vplus.add_argument(
         "--seconds", type=float, default=5.0, help="how long the statement-rate workload runs"
     )
+    _clock_arg(b_vplus, "real")
     b_daemon = bench.command(
         "daemon", _bench_daemon, "the daemon's start-up, memory, idle CPU and stop time", json_help
     )
@@ -162,6 +163,13 @@ def register(cmds: Commands) -> None:
             int,
             20,
             "segments the workspace run runs before it is stopped and resumed (default 20)",
+        ),
+        (
+            "--telemetry-segments",
+            int,
+            0,
+            "segments the carry with telemetry polled runs before it is stopped "
+            "(default 0: the whole carry)",
         ),
     ):
         b_daemon.add_argument(flag, type=kind, default=default, help=what)
@@ -409,12 +417,17 @@ def _bench_daemon(args: argparse.Namespace) -> int:
         if not 1 <= value <= 10_000:
             print_json({"ok": False, "error": f"{name} must be within 1..10000, got {value}"})
             return ExitCode.BAD_INPUT
+    if not 0 <= args.telemetry_segments <= 10_000:
+        error = f"--telemetry-segments must be within 0..10000, got {args.telemetry_segments}"
+        print_json({"ok": False, "error": error})
+        return ExitCode.BAD_INPUT
     figures = bench.bench_daemon(
         args.seconds,
         args.long_segment_mm,
         args.resume_segment_deg,
         args.segments_run,
         args.resume_after,
+        args.telemetry_segments,
     )
     print_json(asyncio.run(figures))
     return ExitCode.OK
@@ -469,9 +482,13 @@ def _bench_carry(args: argparse.Namespace) -> int:
 
 
 def _bench_vplus(args: argparse.Namespace) -> int:
+    from gateway.simcell.clock import Clock, run_on
     from gateway.simcell.vplusbench import bench_vplus
 
-    print_json(asyncio.run(bench_vplus(args.seconds)))
+    clock = Clock(args.clock)
+    result = run_on(clock, bench_vplus(args.seconds))
+    result["clock"] = clock.value  # the carry's figures: the CPU times are the same on both
+    print_json(result)
     return ExitCode.OK
 
 

@@ -450,11 +450,13 @@ async def bench_daemon(
     resume_segment_deg: float = 0.7,
     segments_run: int = LONG_SEGMENTS_RUN,
     resume_after: int = RESUME_AFTER_SEGMENTS,
+    telemetry_segments: int = 0,
 ) -> dict[str, Any]:
     """`cellsync serve` connected to a simulated cell (a child process each) for
     ``seconds``: start-up to READY=1, then its resident memory and its CPU while idle.
     Then SIGTERM to exit, with every controller answering and with one that is connected
-    but answers nothing (``stop_s``)."""
+    but answers nothing (``stop_s``). ``telemetry_segments``: the carry polled by the
+    telemetry clients is stopped after that many segments (0: it runs to its end)."""
     async with simulated_cell_process(scan_ms=16.0) as cfg, _daemon(cfg) as (proc, ready_s):
         cpu0, w0 = _cpu_s(proc.pid), time.perf_counter()
         await asyncio.sleep(seconds)  # the idle period being measured
@@ -470,7 +472,7 @@ async def bench_daemon(
         **_worst_lag(
             await _long_carry(long_segment_mm, segments_run),
             await _workspace_resume(resume_segment_deg, resume_after),
-            await _telemetry_polled(),
+            await _telemetry_polled(telemetry_segments),
         ),
     }
 
@@ -617,11 +619,12 @@ async def _long_carry(segment_mm: float, segments_run: int = LONG_SEGMENTS_RUN) 
 TELEMETRY_POLL_S = 0.1  # ten times a SCADA's or a scraper's usual pace
 
 
-async def _telemetry_polled() -> dict[str, Any]:
+async def _telemetry_polled(stop_after: int = 0) -> dict[str, Any]:
     """The demo's carry through a daemon serving both telemetry endpoints while a
     Prometheus scrape (a thread) and an OPC UA client (asyncua's, reading every robot's
     pose and link) poll it every TELEMETRY_POLL_S, and a client pings it: the daemon's
-    loop lag and the pings' round trip with telemetry read (``telemetry``)."""
+    loop lag and the pings' round trip with telemetry read (``telemetry``). The carry is
+    stopped at a boundary after ``stop_after`` segments (0: it runs to its end)."""
     import threading
     import urllib.request
 
@@ -678,6 +681,13 @@ async def _telemetry_polled() -> dict[str, Any]:
                         done, _ = await asyncio.wait({pending}, timeout=TELEMETRY_POLL_S)
                         if done:  # an event: the run's end, or the next one awaited
                             event = pending.result()
+                            if (
+                                stop_after
+                                and event.get("run") == run
+                                and event["event"] == "run.segment"
+                                and event["done"] >= stop_after
+                            ):
+                                await call(ep, "run_stop")
                             if event.get("run") == run and event["event"] in (
                                 "run.done",
                                 "run.fault",

@@ -333,9 +333,11 @@ def test_bench_soak_runs_short_segments_without_a_fault() -> None:
 
 
 def test_bench_vplus_prints_the_interpreters_figures() -> None:
-    proc = run("bench", "vplus", "--json", "--seconds", "0.3", timeout=180)
+    # on the virtual clock: a smoke test of the command, its carries as fast as computed
+    proc = run("bench", "vplus", "--json", "--seconds", "0.3", "--clock", "virtual", timeout=180)
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
+    assert out["clock"] == "virtual"
     assert out["statements_per_s"] > 0 and out["segment_loop_us_p99"] > 0
     assert {"lockstep", "timed"} <= set(out["carry"])
     lock = out["carry"]["lockstep"]
@@ -360,6 +362,8 @@ def test_bench_daemon_prints_its_figures() -> None:
         "20",
         "--resume-after",
         "2",
+        "--telemetry-segments",
+        "3",
         timeout=120,
     )
     assert proc.returncode == 0, proc.stderr
@@ -372,9 +376,9 @@ def test_bench_daemon_prints_its_figures() -> None:
     # the client's pings, from a process of their own, answered all along both runs
     for part, rtt in (("long_carry", "ping_ms_max"), ("workspace_resume", "resume_ping_ms_max")):
         assert out[part]["pings"] >= 1 and out[part][rtt] > 0, out[part]
-    # the demo's carry with both telemetry endpoints polled: scraped, read, to its end
+    # the demo's carry with both telemetry endpoints polled: scraped, read, stopped at 3
     telemetry = out["telemetry"]
-    assert telemetry["ended"] in ("done", "fault"), telemetry
+    assert telemetry["ended"] in ("stopped", "fault"), telemetry
     assert telemetry["scrapes"] >= 1 and telemetry["opcua_polls"] >= 1, telemetry
 
 
