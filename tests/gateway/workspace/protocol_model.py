@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -36,8 +37,7 @@ from gateway.run.workspace.supervisor import Command, Limit, Retreat, Supervisor
 Ctrl = tuple[int, int, int, int | None, bool]
 
 
-@dataclass(frozen=True)
-class State:
+class State(NamedTuple):  # a tuple: built and hashed in C (millions of each per proof)
     sup: tuple[object, ...]
     ctrl: tuple[Ctrl, Ctrl]
     to_ctrl: tuple[tuple[Command, ...], tuple[Command, ...]]
@@ -75,6 +75,7 @@ class Model:
         **broken: bool,
     ) -> None:
         self.conflict = np.asarray(conflict, dtype=bool)
+        self._conflict_rows: list[list[bool]] = self.conflict.tolist()
         self.n = (len(durations[0]), len(durations[1]))
         self.sup = Supervisor(conflict, durations, lookahead_s, **broken)
         self.start = start
@@ -92,21 +93,25 @@ class Model:
             self.sup.key(), (ctrl[0], ctrl[1]), (to[0], to[1]), ((), ()), (True, True), False
         )
 
-    def occupancy(self, s: State, x: int) -> list[int]:
+    def occupancy(self, s: State, x: int) -> tuple[int, ...]:
         """The swept volumes the robot is inside: one while it moves; standing at the start
         of segment p, both p - 1 and p (its point is in each)."""
-        pos, motion, *_ = s.ctrl[x]
+        c = s.ctrl[x]
+        pos, motion = c[0], c[1]
         if motion > 0:
-            return [pos]
+            return (pos,)
         if motion < 0:
-            return [pos - 1]
-        return [k for k in (pos - 1, pos) if 0 <= k < self.n[x]]
+            return (pos - 1,)
+        if pos == 0:
+            return (0,) if self.n[x] > 0 else ()
+        return (pos - 1, pos) if pos < self.n[x] else (pos - 1,)
 
     def collides(self, s: State) -> bool:
         """A collision is possible only if every volume one robot is inside conflicts with
         every volume the other is inside (a point inside two volumes is in each)."""
         a, b = self.occupancy(s, 0), self.occupancy(s, 1)
-        return all(self.conflict[i, j] for i in a for j in b)
+        rows = self._conflict_rows  # lists: a numpy scalar lookup costs 20 times more
+        return all(rows[i][j] for i in a for j in b)
 
     def finished(self, s: State) -> bool:
         return all(c[0] == self.n[x] and c[1] == 0 and not s.to_gw[x] for x, c in enumerate(s.ctrl))
