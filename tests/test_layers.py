@@ -9,6 +9,7 @@ gateway.simcell imports the simulator, and gateway.vplus its V+ checker and pars
 from __future__ import annotations
 
 import ast
+import functools
 import sys
 from pathlib import Path
 
@@ -65,7 +66,11 @@ def imports(name: str, path: Path) -> set[str]:
     return found
 
 
-GRAPH = {name: imports(name, path) for name, path in MODULES.items()}
+@functools.cache
+def graph(name: str) -> set[str]:
+    """What ``name`` imports, parsed when a test first asks (not at collection: every
+    worker collects this file, one runs its tests)."""
+    return imports(name, MODULES[name])
 
 
 def layer(module: str) -> str:
@@ -76,7 +81,7 @@ def layer(module: str) -> str:
 @pytest.mark.parametrize("name", sorted(MODULES))
 def test_imports_flow_one_way(name: str) -> None:
     top = name.split(".")[0]
-    ours = {m for m in GRAPH[name] if m.split(".")[0] in PACKAGES}
+    ours = {m for m in graph(name) if m.split(".")[0] in PACKAGES}
     foreign = {m.split(".")[0] for m in ours} - {top} - TOP_LEVEL[top]
     assert not foreign, f"{name} imports {sorted(foreign)}"
     simulator = {m for m in ours if m.split(".")[0] == "sim_controller"}
@@ -99,7 +104,7 @@ def test_every_gateway_module_is_in_a_layer() -> None:
 
 @pytest.mark.parametrize("name", sorted(n for n in MODULES if layer(n) in ("protocol", "geometry")))
 def test_protocol_and_geometry_do_no_io_loop(name: str) -> None:
-    assert not {"asyncio", "socket", "selectors"} & GRAPH[name], f"{name} imports an I/O loop"
+    assert not {"asyncio", "socket", "selectors"} & graph(name), f"{name} imports an I/O loop"
 
 
 def test_no_import_cycles() -> None:
@@ -111,7 +116,7 @@ def test_no_import_cycles() -> None:
     def visit(v: str) -> None:  # Tarjan's strongly connected components
         index[v] = low[v] = len(index)
         stack.append(v)
-        for w in sorted(GRAPH[v] & MODULES.keys()):
+        for w in sorted(graph(v) & MODULES.keys()):
             if w not in index:
                 visit(w)
                 low[v] = min(low[v], low[w])
@@ -138,7 +143,7 @@ def test_no_import_cycles() -> None:
 def test_the_interpreter_imports_nothing_of_the_python_model(name: str) -> None:
     # the V+ interpreter and the Python reference model are two implementations of the
     # same programs: one borrowing from the other would make their agreement say less
-    assert not {m for m in GRAPH[name] if m.startswith("sim_controller.python")}, name
+    assert not {m for m in graph(name) if m.startswith("sim_controller.python")}, name
 
 
 @pytest.mark.parametrize(
@@ -146,5 +151,5 @@ def test_the_interpreter_imports_nothing_of_the_python_model(name: str) -> None:
 )
 def test_the_python_model_imports_nothing_of_the_interpreter_but_its_facts(name: str) -> None:
     # the facts (sim_controller/vplus/facts.py) are the manuals' numbers both follow
-    borrowed = {m for m in GRAPH[name] if m.startswith("sim_controller.vplus")}
+    borrowed = {m for m in graph(name) if m.startswith("sim_controller.vplus")}
     assert borrowed <= {"sim_controller.vplus", "sim_controller.vplus.facts"}, name

@@ -305,13 +305,25 @@ async def test_a_prometheus_scrape_reads_the_cells_state_and_the_runs_figures(
         assert samples[("cellsync_link_state", (("robot", robot), ("state", "backoff")))] == 0
 
 
+TOKEN = "opcua-operator-token-0123456789"
+
+
+def _token_file(tmp_path: Path) -> str:
+    path = tmp_path / "token"
+    path.write_text(TOKEN + "\n")
+    path.chmod(0o600)
+    return str(path)
+
+
 async def test_an_opc_ua_client_reads_the_cell_from_the_daemon(tmp_path: Path) -> None:
     """asyncua's own client, on the daemon's OPC UA server over the cell's network: the
     motion device system's readiness, each controller's link, each arm's pose and joints
-    as the simulated arm stands, and nothing it may write."""
+    as the simulated arm stands, and nothing it may write or call: without opcua_stop no
+    Stop method, and a login with the daemon's token is not even offered."""
     from asyncua import Client, ua
 
-    async with _serving(tmp_path, opcua=("127.0.0.1", 48400)) as (sim, daemon, live):
+    where = {"opcua": ("127.0.0.1", 48400), "token_file": _token_file(tmp_path)}
+    async with _serving(tmp_path, **where) as (sim, daemon, live):
         await daemon.opcua.refresh()  # every value as the daemon sees it now
         async with Client("opc.tcp://127.0.0.1:48400/cellsync/") as client:
             idx = await client.get_namespace_index("urn:cellsync")
@@ -335,6 +347,9 @@ async def test_an_opc_ua_client_reads_the_cell_from_the_daemon(tmp_path: Path) -
             node = await client.nodes.objects.get_child([f"{idx}:{p}" for p in (*system, "Ready")])
             with pytest.raises(ua.UaStatusCodeError):  # read-only
                 await node.write_value(False)
+            system_node = await node.get_parent()
+            names = {(await n.read_browse_name()).Name for n in await system_node.get_children()}
+            assert "Ready" in names and "Stop" not in names
             segment = asyncio.Event()  # the run's first segment done, as published
             daemon.api.listeners.append(
                 lambda e: segment.set() if e.get("event") == "run.segment" else None
@@ -345,16 +360,14 @@ async def test_an_opc_ua_client_reads_the_cell_from_the_daemon(tmp_path: Path) -
             assert await read(*system, "Run", "InProgress") is True
             assert await read(*system, "Run", "Id") == run_id
             assert await read(*system, "Run", "Segment") >= 1
-
-
-TOKEN = "opcua-operator-token-0123456789"
-
-
-def _token_file(tmp_path: Path) -> str:
-    path = tmp_path / "token"
-    path.write_text(TOKEN + "\n")
-    path.chmod(0o600)
-    return str(path)
+        login = Client("opc.tcp://127.0.0.1:48400/cellsync/")
+        login.set_user("alice")
+        login.set_password(TOKEN)
+        with pytest.raises(ua.UaStatusCodeError) as refused:
+            await login.connect()
+        with contextlib.suppress(Exception):
+            await login.disconnect()
+        assert refused.value.code == ua.StatusCodes.BadIdentityTokenRejected
 
 
 def _stop_server(tmp_path: Path, port: int) -> dict[str, Any]:
@@ -436,31 +449,3 @@ async def test_an_opc_ua_login_with_a_wrong_password_is_refused(tmp_path: Path) 
         with contextlib.suppress(Exception):
             await client.disconnect()
     assert refused.value.code == ua.StatusCodes.BadUserAccessDenied
-
-
-async def test_a_read_only_opc_ua_server_offers_no_stop_and_no_login(tmp_path: Path) -> None:
-    """Without opcua_stop: no Stop method, and a login with the right token is not even
-    offered (only anonymous sessions)."""
-    from asyncua import Client, ua
-
-    url = "opc.tcp://127.0.0.1:48404/cellsync/"
-    async with _serving(tmp_path, opcua=("127.0.0.1", 48404), token_file=_token_file(tmp_path)) as (
-        _,
-        _daemon,
-        live,
-    ):
-        async with Client(url) as client:
-            idx = await client.get_namespace_index("urn:cellsync")
-            system = await client.nodes.objects.get_child(
-                [f"{idx}:DeviceSet", f"{idx}:{live.name}"]
-            )
-            names = {(await n.read_browse_name()).Name for n in await system.get_children()}
-            assert "Ready" in names and "Stop" not in names
-        client = Client(url)
-        client.set_user("alice")
-        client.set_password(TOKEN)
-        with pytest.raises(ua.UaStatusCodeError) as refused:
-            await client.connect()
-        with contextlib.suppress(Exception):
-            await client.disconnect()
-    assert refused.value.code == ua.StatusCodes.BadIdentityTokenRejected
