@@ -266,7 +266,14 @@ def _jog(args: argparse.Namespace) -> int:
         params.update(mode=JogMode.WORLD, by=list(args.world))
     else:
         params.update(mode=JogMode.TOOL, by=list(args.tool))
-    return _one(args, ep, "jog", params, lambda result: print(f"{result['robot']}: jog started"))
+    return _one(args, ep, "jog", params, _say_jog)
+
+
+def _say_jog(result: dict[str, Any]) -> None:
+    said = f"{result['robot']}: jog started"
+    if result.get("replaced"):  # the step in progress ends where the arm is now
+        said += f" (it replaces the jog in progress: {result['replaced']})"
+    print(said)
 
 
 def _jog_usage(args: argparse.Namespace) -> str | None:

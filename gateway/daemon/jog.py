@@ -104,8 +104,11 @@ class Jogger:
                 m.JogWorld,
                 {"dx": by[0], "dy": by[1], "dz": by[2], "dyaw": by[3], "speed": speed},
             )
-        await self._send(robot, link, f"jog {robot} {mode} step", *msg)
-        return {"robot": robot, "started": True}
+        replaced = await self._send(robot, link, f"jog {robot} {mode} step", *msg)
+        answer: dict[str, Any] = {"robot": robot, "started": True}
+        if replaced is not None:  # said, not hidden: the step before ends where it was
+            answer["replaced"] = replaced
+        return answer
 
     async def hold(self, params: dict[str, Any]) -> dict[str, Any]:
         """{"robot", "frame", "v": [v1, v2, v3, v4]}: move at v for HOLD_TTL_MS; all zero
@@ -164,16 +167,20 @@ class Jogger:
         detail: str,
         cls: type[m.Message],
         fields: dict[str, Any],
-    ) -> None:
+    ) -> str | None:
+        """Send the jog under the privilege; the detail of the jog of this robot it replaced
+        (a new jog replaces the one in progress, as on the controller), or None."""
         try:  # built here first: a value the wire cannot carry is bad input, nothing sent
             build: Callable[..., m.Message] = cls  # every request class takes a seq
             build(seq=0, **fields)
         except ProtocolError as exc:
             raise ApiError(ApiCode.BAD_REQUEST, f"{robot}: {exc}") from None
+        held = self.privilege.grant
         try:
             grant = self.privilege.acquire(Holder.JOG, (robot,), detail)
         except PrivilegeBusy as exc:
             raise ApiError(ApiCode.BUSY, str(exc)) from None
+        replaced = held.detail if held is not None else None
         self._last_command[robot] = clocks.now()
         try:
             await link.ok(cls, **fields)
@@ -181,6 +188,7 @@ class Jogger:
             self.privilege.release(grant)
             raise ApiError(ApiCode.REFUSED, str(exc)) from None
         self._watch(robot, link, grant)
+        return replaced
 
     def _watch(self, robot: str, link: ControllerLink, grant: Grant) -> None:
         task = self._watchers.get(robot)

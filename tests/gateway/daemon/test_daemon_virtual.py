@@ -449,3 +449,22 @@ async def test_an_opc_ua_login_with_a_wrong_password_is_refused(tmp_path: Path) 
         with contextlib.suppress(Exception):
             await client.disconnect()
     assert refused.value.code == ua.StatusCodes.BadUserAccessDenied
+
+
+async def test_a_step_jog_that_replaces_one_in_progress_says_so(daemon_cell: InProcess) -> None:
+    """A second step of a robot still moving its first replaces it (as on the pendant): the
+    answer names the jog it replaced, and the first answer names none."""
+    first = await call(
+        daemon_cell.runtime,
+        "jog",
+        {"robot": "r1", "mode": "world", "by": [20, 0, 0, 0], "speed": 10},
+    )
+    assert first == {"robot": "r1", "started": True}
+    await asyncio.sleep(0.5)  # half a second into a 2 s step: r1 is moving
+    assert daemon_cell.sim.controllers["r1"].arm.moving()
+    second = await call(
+        daemon_cell.runtime,
+        "jog",
+        {"robot": "r1", "mode": "joint", "axis": 3, "delta": -5, "speed": 10},
+    )
+    assert second == {"robot": "r1", "started": True, "replaced": "jog r1 world step"}
