@@ -3,19 +3,25 @@
 Four panels over the segment number: the start skew (ms), each robot's idle gap before the
 segment (its start minus its previous end, on its own clock), the object's strain (mm,
 with the plan's linkage tolerance and the strain the plan expected), and the pauses a slow
-link caused (ms the release waited for a report). Everything comes from the journal: the
-segments table and each robot's controller times. matplotlib is the `plot` extra,
+link caused (ms the release waited for a report); the moves' boundaries on each (from the
+plan made again from the journalled files), and where a run that did not end done
+stopped. Everything comes from the journal: the segments table and each robot's
+controller times. matplotlib is the `plot` extra,
 imported only here, only when asked.
 """
 
 from __future__ import annotations
 
+import itertools
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from gateway import config
+from gateway.geometry.carry import movefile, planner
 from gateway.geometry.plot import pyplot
 from gateway.run.carry.lockstep import PAUSE_MIN_S
-from gateway.run.journal import Journal
+from gateway.run.journal import Journal, RunRow
 from gateway.run.vocabulary import RunKind
 from protocol.errors import CellsyncError
 
@@ -61,7 +67,25 @@ def series(journal: Journal, run_id: int) -> dict[str, Any]:
         "fault_segment": _fault_segment(journal, run_id) if row.outcome != "done" else None,
         "gap_ms": {n: sorted(g.items()) for n, g in gaps.items()},
         "expected_strain_mm": metrics.get("expected_strain_mm"),
+        "move_ends": _move_ends(row),
     }
+
+
+def _move_ends(row: RunRow) -> list[int]:
+    """The segments after which each move but the last ends, from the plan made again from
+    the journalled move and cell files (as `run resume` makes it); none when it cannot be
+    made again or comes out other than the run's (another planner version)."""
+    try:
+        cell = config.loads(row.cell_file, f"<the cell file of run {row.id}>")
+        req = movefile.loads(row.move_file, f"<the move file of run {row.id}>")
+        grasps = tuple(replace(g, q4=row.hints.get(g.robot, g.q4)) for g in req.grasps)
+        the_plan = planner.plan(cell, replace(req, grasps=grasps))
+    except CellsyncError:
+        return []
+    if the_plan.segments != row.segments:
+        return []
+    ends = itertools.accumulate(the_plan.segments_per_move)
+    return list(ends)[:-1]
 
 
 def _fault_segment(journal: Journal, run_id: int) -> int | None:
@@ -92,19 +116,48 @@ def plot_run(journal: Journal, run_id: int, out: str | Path, tolerance_mm: float
     a_gap.legend(loc="upper right")
     a_strain.plot(seg, clean(data["strain_mm"]), ".", ms=3, color="tab:red")
     if tolerance_mm is not None:
-        a_strain.axhline(tolerance_mm, color="k", lw=0.8, ls="--", label="linkage tolerance")
+        a_strain.axhline(
+            tolerance_mm, color="k", lw=0.8, ls="--", label=f"linkage tolerance {tolerance_mm:g} mm"
+        )
     if data["expected_strain_mm"] is not None:
         a_strain.axhline(
-            data["expected_strain_mm"], color="tab:gray", lw=0.8, ls=":", label="expected (plan)"
+            data["expected_strain_mm"],
+            color="tab:gray",
+            lw=0.8,
+            ls=":",
+            label=f"expected (plan) {data['expected_strain_mm']:.4g} mm",
+        )
+    for k, label in zip(data["move_ends"], itertools.count(2), strict=False):
+        a_skew.annotate(  # each move from the second on, named where it begins
+            f"move {label}",
+            (k + 0.5, 1.0),
+            xycoords=("data", "axes fraction"),
+            xytext=(3, -10),
+            textcoords="offset points",
+            color="tab:gray",
+            fontsize=8,
         )
     a_strain.set_ylabel("strain (mm)")
     a_strain.legend(loc="upper right")
     a_pause.bar(seg, clean(data["pause_ms"]), width=1.0, color="tab:purple")
     a_pause.set_ylabel("pause (ms)")
     a_pause.set_xlabel(f"segment (the plan has {data['segments']})")
+    if not any(data["pause_ms"]):  # an empty panel says so, not a bare axis around 0
+        a_pause.set_yticks([])
+        a_pause.text(
+            0.5,
+            0.5,
+            "no pauses",
+            transform=a_pause.transAxes,
+            ha="center",
+            va="center",
+            color="tab:gray",
+        )
     end = data["fault_segment"]
     for ax in (a_skew, a_gap, a_strain, a_pause):
         ax.set_xlim(data["first_segment"] - 1, data["segments"] + 1)  # the whole plan's length
+        for k in data["move_ends"]:  # where one move ends and the next begins
+            ax.axvline(k + 0.5, color="tab:gray", lw=0.6, ls="-", alpha=0.6)
         if end is not None:  # where it stopped, on every panel
             ax.axvline(end, color="tab:red", lw=1.2, ls="--")
     if end is not None:

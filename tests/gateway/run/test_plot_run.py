@@ -123,3 +123,25 @@ def test_a_faulted_runs_series_marks_where_it_stopped_and_drops_phantom_pauses(
     # 4 µs waits are journalled but no pause (the summary counts 4, all of 25 ms)
     assert data["pause_ms"][:9] == [0.0, 25.0, 0.0, 25.0, 0.0, 25.0, 0.0, 25.0, 0.0]
     assert b"fault at segment 10" in (tmp_path / "run.svg").read_bytes()
+
+
+async def test_a_runs_plot_marks_where_each_move_ends(tmp_path: Path) -> None:
+    """The demo's carry (three moves): the series names the segments after which moves 1
+    and 2 end, as the plan counts them; a run journalled without its cell file has none
+    (its plan cannot be made again), and its plot is still drawn."""
+    from gateway import config
+    from gateway.geometry.carry import movefile, planner
+
+    move = example_text(DEMO_CARRY)
+    async with SimulatedCell(sim_config(io_timeout_s=0.5), ephemeral=True) as sim:
+        live = sim.config()
+        with Journal.in_dir(tmp_path) as journal:
+            result = await Carry(live, journal, cell_text=CELL_TEXT).run(move)
+            bare = await Carry(live, journal, cell_text="").run(move)
+            data, without = series(journal, result.run_id), series(journal, bare.run_id)
+            plot_run(journal, bare.run_id, tmp_path / "bare.svg", None)
+    counts = planner.plan(config.loads(CELL_TEXT), movefile.loads(move)).segments_per_move
+    assert len(counts) == 3
+    assert data["move_ends"] == [counts[0], counts[0] + counts[1]]
+    assert without["move_ends"] == []
+    assert b"no pauses" in (tmp_path / "bare.svg").read_bytes()
