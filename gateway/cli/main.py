@@ -9,7 +9,15 @@ from collections.abc import Sequence
 
 from gateway.cli import logs, offline, ops, runs, serve, simulated, vplus
 from gateway.cli.args import Commands, log_level_arg
-from gateway.cli.output import ExitCode, print_json, problem, report_config_error
+from gateway.cli.output import (
+    ExitCode,
+    GuardedStdout,
+    OutputClosed,
+    output_closed,
+    print_json,
+    problem,
+    report_config_error,
+)
 from gateway.errors import ConfigError, InputError
 from protocol.errors import CellsyncError
 
@@ -71,8 +79,11 @@ def parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build()[0].parse_args(argv)
     logs.configure(sys.stderr, args.log_level)
+    stdout, sys.stdout = sys.stdout, GuardedStdout(sys.stdout)
     try:
         return int(args.handler(args))
+    except OutputClosed:  # nobody reads the output any more: said to no one, no traceback
+        return output_closed()
     except ConfigError as exc:
         return report_config_error(args, exc)
     except InputError as exc:  # nothing was sent: bad input
@@ -81,6 +92,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return problem(args, str(exc), ExitCode.FAILED)
     except KeyboardInterrupt:
         return ExitCode.FAILED
+    finally:
+        sys.stdout = stdout
 
 
 def _completion(args: argparse.Namespace) -> int:

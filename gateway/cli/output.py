@@ -16,10 +16,12 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import os
 import sys
 import textwrap
 from collections.abc import Mapping
 from enum import IntEnum
+from typing import Any
 
 from gateway.errors import ApiCode, ConfigError
 
@@ -29,6 +31,42 @@ class ExitCode(IntEnum):
     FAILED = 1  # the operation failed: a controller refused, a link was lost, a fault
     BAD_INPUT = 2  # usage, configuration, a plan or a start refused: nothing was sent
     UNREACHABLE = 3  # a controller or the daemon could not be reached
+
+
+class OutputClosed(Exception):
+    """The reader of stdout went away (`cellsync status --watch | head`). Not an OSError,
+    so that no handler of a connection's errors takes it for the daemon's."""
+
+
+class GuardedStdout:
+    """sys.stdout, whose broken pipe is OutputClosed (every other call passed through)."""
+
+    def __init__(self, stream: Any) -> None:
+        self._stream = stream
+
+    def write(self, text: str) -> int:
+        try:
+            return int(self._stream.write(text))
+        except BrokenPipeError:
+            raise OutputClosed from None
+
+    def flush(self) -> None:
+        try:
+            self._stream.flush()
+        except BrokenPipeError:
+            raise OutputClosed from None
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._stream, name)
+
+
+def output_closed() -> ExitCode:
+    """After OutputClosed: stdout pointed at /dev/null (the interpreter's last flush then
+    has nowhere to fail), and the exit code of an output nobody read (as Python's docs
+    on SIGPIPE advise)."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.__stdout__.fileno() if sys.__stdout__ is not None else 1)
+    return ExitCode.FAILED
 
 
 # The daemon answers these before anything was sent to a controller: bad input.

@@ -234,6 +234,33 @@ async def test_status_watch_prints_a_line_at_every_change(served: Served) -> Non
         await watch.wait()
 
 
+async def test_status_watch_into_a_closed_pipe_ends_quietly(served: Served) -> None:
+    """`cellsync status --watch | head -3`: once the reader has gone, the watch ends with
+    exit 1 and says nothing (not that the daemon is unreachable, not a traceback)."""
+    await served.datagram()
+    r, w = os.pipe()
+    try:
+        watch = await spawn_cellsync(
+            "status",
+            "--watch",
+            "--runtime-dir",
+            str(served.runtime),
+            stdout=w,
+            stderr=asyncio.subprocess.PIPE,
+        )
+    finally:
+        os.close(w)
+    try:
+        first = await asyncio.to_thread(os.read, r, 4096)  # the first view: the reader's part
+        assert first.startswith(b"cell "), first
+    finally:
+        os.close(r)  # the reader goes away, as head does
+    assert watch.stderr is not None
+    said = await asyncio.wait_for(watch.stderr.read(), 30)
+    assert await watch.wait() == 1
+    assert said == b"", said
+
+
 async def test_status_watch_waits_for_a_restarted_daemon(served: Served, tmp_path: Path) -> None:
     await served.datagram()
     watch = await _watching(served)
