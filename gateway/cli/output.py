@@ -104,9 +104,10 @@ def print_record(args: argparse.Namespace, record: dict[str, object]) -> None:
 
 
 def human_lines(record: dict[str, object], indent: str = "") -> list[str]:
-    """``key: value`` lines: a float rounded to what it means, None as "-", true/false as
-    yes/no, an epoch time (a key ending in ``_at``) as a local date and time, a table as
-    ``a=1, b=2``, a list of tables one indented line each."""
+    """``key: value`` lines: a float rounded to what it means (seconds, a key ending in
+    ``_s``, to the millisecond), None as "-", true/false as yes/no, an epoch time (a key
+    ending in ``_at``) as a local date and time, a table as ``a=1, b=2``, a list of tables
+    one indented line each."""
     out = []
     for key, value in record.items():
         if isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
@@ -134,6 +135,8 @@ def human(value: object, key: str = "") -> str:
         return "yes" if value else "no"
     if isinstance(value, float) and key.endswith("_at"):
         return datetime.datetime.fromtimestamp(value).astimezone().strftime("%Y-%m-%d %H:%M:%S %Z")
+    if isinstance(value, float) and key.endswith("_s"):
+        return f"{value:.3f}"  # seconds to the millisecond: the controllers' resolution
     if isinstance(value, float):
         return f"{value:.6g}"
     if isinstance(value, dict):

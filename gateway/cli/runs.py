@@ -295,6 +295,9 @@ def _runs(args: argparse.Namespace) -> int:
                     "segments_recorded": len(journal.segments(row.id)),
                     "last_completed": journal.last_completed(row.id),
                 }
+                if not args.json:  # started_at and ended_at are shown readable already
+                    detail.pop("started", None)
+                    detail.pop("ended", None)
                 print_record(args, detail)
                 return ExitCode.OK
             rows = journal.runs()

@@ -275,6 +275,12 @@ async def test_run_carry_runs_and_lists_refuses_and_shows(tmp_path: Path) -> Non
     )
     assert shown["last_completed"] == {"r1": shown["segments"], "r2": shown["segments"]}
     assert shown["metrics"]["segments"] == shown["segments"]
+    assert {"started", "started_at"} <= shown.keys()  # JSON: the epoch and the ISO instant
+    said = run("runs", "show", str(rows[0]["id"]), "--state-dir", str(tmp_path / "state"))
+    keys = [line.split(":")[0] for line in said.stdout.splitlines() if not line[:1].isspace()]
+    assert "started_at" in keys and "started" not in keys and "ended" not in keys, keys
+    line = next(x for x in said.stdout.splitlines() if x.startswith("min_total_s: "))
+    assert line == f"min_total_s: {shown['min_total_s']:.3f}"  # seconds to the millisecond
     missing = run("runs", "show", "999", "--state-dir", str(tmp_path / "state"))
     assert missing.returncode == 2 and "no run 999" in missing.stderr
 
