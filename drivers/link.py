@@ -90,6 +90,7 @@ class ControllerLink:
         self._conn: Connection | None = None
         self._writer: asyncio.StreamWriter | None = None
         self._pending: dict[int, tuple[str, asyncio.Future[Message]]] = {}
+        self._pings: dict[int, float] = {}  # a heartbeat's seq -> when it was sent
         self._seq = itertools.cycle(range(1, SEQ_MAX + 1))
         self._listeners: list[Listener] = []
         self._state_listeners: list[StateListener] = []
@@ -420,8 +421,9 @@ class ControllerLink:
         return True
 
     async def _heartbeat(self) -> None:
-        """PING at a quarter of the read timeout; silence for a whole timeout drops the
-        session (the controller has stopped the arm on its side by then, or soon will)."""
+        """PING at a tenth of the read timeout (HEARTBEATS_PER_TIMEOUT); silence for a whole
+        timeout drops the session (the controller has stopped the arm on its side by then,
+        or soon will)."""
         cfg = self.config
         interval = cfg.read_timeout / HEARTBEATS_PER_TIMEOUT
         loop = asyncio.get_running_loop()
@@ -440,19 +442,26 @@ class ControllerLink:
             conn = self._conn
             if conn is None or self._writer is None or conn.state is not SessionState.OPEN:
                 return  # gone, or BYE sent: nothing more may go out
+            now = loop.time()
+            self._forget_pings(now - cfg.read_timeout)
             seq = self._next_seq()
-            # The PONG is matched by the read loop to no pending request on purpose: a
-            # PING's only job is to keep both read timeouts fed, so it is not tracked.
+            # A PING's only job is to keep both read timeouts fed: its PONG is awaited by
+            # nobody. Its seq stays reserved for a read timeout (a late PONG then matches
+            # no other request), released by a later tick: no timer of its own, which
+            # would wake the idle daemon as often again.
             fut: asyncio.Future[Message] = loop.create_future()
             self._pending[seq] = ("PING", fut)
-            loop.call_later(cfg.read_timeout, self._forget, seq, fut)
+            self._pings[seq] = now
             self._write(conn.send(m.Ping(seq=seq)))
 
-    def _forget(self, seq: int, fut: asyncio.Future[Message]) -> None:
-        """Release a heartbeat's seq, unless it has been reused since."""
-        entry = self._pending.get(seq)
-        if entry is not None and entry[1] is fut:
-            del self._pending[seq]
+    def _forget_pings(self, before: float) -> None:
+        """Release the seqs of the heartbeats sent before ``before``."""
+        for seq, sent in list(self._pings.items()):
+            if sent < before:
+                del self._pings[seq]
+                entry = self._pending.get(seq)
+                if entry is not None and entry[0] == "PING":
+                    del self._pending[seq]
 
     def _drop(self, reason: str) -> None:
         writer, self._writer, self._conn = self._writer, None, None
@@ -463,6 +472,7 @@ class ControllerLink:
                 fut.set_exception(LinkDown(self.robot, f"{verb}: session lost ({reason})"))
                 fut.exception()  # retrieved here: a heartbeat's future has no awaiter
         self._pending.clear()
+        self._pings.clear()
 
 
 def _welcome_problem(welcome: m.Welcome, seq: int, cfg: LinkConfig) -> str | None:

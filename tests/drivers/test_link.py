@@ -440,3 +440,20 @@ async def test_a_cancelled_request_is_cancelled_even_as_its_reply_arrives(
     )
     assert swallowed == 0
     assert isinstance(await link.request(m.Ping), m.Pong)
+
+
+async def test_heartbeat_seqs_are_held_a_read_timeout_and_then_released(
+    sim: SimController, link: ControllerLink
+) -> None:
+    """Each PING's seq stays reserved (a late PONG then matches no other request) for a
+    read timeout, and is released by a later heartbeat: idle for three read timeouts, the
+    link holds only the last timeout's pings, each still reserved."""
+    from drivers.link import HEARTBEATS_PER_TIMEOUT
+
+    timeout = link.config.read_timeout
+    await asyncio.sleep(3 * timeout)  # idle: only heartbeats go out
+    now = asyncio.get_running_loop().time()
+    held = dict(link._pings)
+    assert 0 < len(held) <= HEARTBEATS_PER_TIMEOUT + 1, held
+    assert all(now - sent <= timeout + timeout / HEARTBEATS_PER_TIMEOUT for sent in held.values())
+    assert all(link._pending[seq][0] == "PING" for seq in held)
