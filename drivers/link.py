@@ -42,6 +42,14 @@ READ_CHUNK = 65536
 # delay of up to 0.9 of the read timeout (800 ms at 1 s) is a pause, not a lost session.
 # Several lost or late pings in a row still never trip the controller's timeout.
 HEARTBEATS_PER_TIMEOUT = 10
+# While the link is idle (ControllerLink.idle: its owner says nothing moves or is about to,
+# the daemon holding no motion privilege), a quarter of the timeout: a delay of up to 0.75
+# of it is still a pause, and a session lost to a longer one costs a reconnect, not a
+# motion. The idle daemon then wakes 2.5 times less often (bench daemon's idle CPU).
+IDLE_HEARTBEATS_PER_TIMEOUT = 4
+# A silent controller is found this long after its read timeout has run out (the
+# heartbeat sleeps until then at most): the check is at the deadline, not at the next tick.
+SILENCE_RESOLUTION_S = 0.001
 # close() cancels the supervisor again this often until it has ended (see close()).
 CLOSE_RETRY_S = 0.05
 # Sequence numbers wrap within the protocol's SEQ range; 0 is reserved for "no request".
@@ -91,6 +99,8 @@ class ControllerLink:
         self._writer: asyncio.StreamWriter | None = None
         self._pending: dict[int, tuple[str, asyncio.Future[Message]]] = {}
         self._pings: dict[int, float] = {}  # a heartbeat's seq -> when it was sent
+        self.idle = False  # nothing moves or is about to: the slower heartbeat (set_idle)
+        self._paced = asyncio.Event()  # the heartbeat's pace changed: it looks again now
         self._seq = itertools.cycle(range(1, SEQ_MAX + 1))
         self._listeners: list[Listener] = []
         self._state_listeners: list[StateListener] = []
@@ -420,15 +430,28 @@ class ControllerLink:
             listener(msg)
         return True
 
+    def set_idle(self, idle: bool) -> None:
+        """Whether nothing moves or is about to on this controller (the daemon: no motion
+        privilege held). Idle, the heartbeat is slower (IDLE_HEARTBEATS_PER_TIMEOUT); back
+        to busy, the next PING goes out at once, before anything can move."""
+        if idle != self.idle:
+            self.idle = idle
+            self._paced.set()
+
     async def _heartbeat(self) -> None:
-        """PING at a tenth of the read timeout (HEARTBEATS_PER_TIMEOUT); silence for a whole
-        timeout drops the session (the controller has stopped the arm on its side by then,
-        or soon will)."""
+        """PING at a tenth of the read timeout (HEARTBEATS_PER_TIMEOUT; a quarter while
+        idle); silence for a whole timeout drops the session (the controller has stopped
+        the arm on its side by then, or soon will), found at that deadline."""
         cfg = self.config
-        interval = cfg.read_timeout / HEARTBEATS_PER_TIMEOUT
         loop = asyncio.get_running_loop()
         while True:
-            await asyncio.sleep(interval)  # the heartbeat period itself
+            per = IDLE_HEARTBEATS_PER_TIMEOUT if self.idle else HEARTBEATS_PER_TIMEOUT
+            silent_in = self._last_rx + cfg.read_timeout - loop.time() + SILENCE_RESOLUTION_S
+            with contextlib.suppress(TimeoutError):
+                # the heartbeat period itself, or less: the silence deadline, a new pace
+                async with asyncio.timeout(max(0.0, min(cfg.read_timeout / per, silent_in))):
+                    await self._paced.wait()
+            self._paced.clear()
             if loop.time() - self._last_rx > cfg.read_timeout:
                 # silent, or sending nothing valid (garbage, replies to nothing): the same
                 self._silenced = (

@@ -13,6 +13,7 @@ Not a safety function: the controllers' own checks and the cell's hardware inter
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
 
@@ -49,6 +50,13 @@ class PrivilegeBusy(CellsyncError):
 class Privilege:
     def __init__(self) -> None:
         self.grant: Grant | None = None
+        # told the grant (None: free) whenever it changes hands: the daemon paces the
+        # links' heartbeats by it (drivers/link.py, ControllerLink.set_idle)
+        self.listeners: list[Callable[[Grant | None], None]] = []
+
+    def _changed(self) -> None:
+        for listener in list(self.listeners):
+            listener(self.grant)
 
     def acquire(self, holder: Holder, robots: tuple[str, ...], detail: str) -> Grant:
         """Grant motion, or raise PrivilegeBusy. A jog of the robot already being jogged
@@ -59,6 +67,7 @@ class Privilege:
             if not same_jog:
                 raise PrivilegeBusy(held)
         self.grant = Grant(holder, robots, detail)
+        self._changed()
         return self.grant
 
     def relabel(self, grant: Grant, detail: str) -> Grant:
@@ -72,3 +81,4 @@ class Privilege:
         """Give a grant back; a grant already replaced is left alone."""
         if self.grant is grant:
             self.grant = None
+            self._changed()

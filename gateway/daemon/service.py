@@ -30,7 +30,7 @@ from gateway.daemon.api import ControlServer
 from gateway.daemon.jog import Jogger
 from gateway.daemon.linkedjog import LinkedJogger
 from gateway.daemon.notify import Notifier
-from gateway.daemon.privilege import Privilege
+from gateway.daemon.privilege import Grant, Privilege
 from gateway.daemon.runs import Runs
 from gateway.daemon.status import cell_status
 from gateway.daemon.taught import TaughtPositions
@@ -147,6 +147,10 @@ class Daemon:
             runtime_dir, group=cfg.daemon.group, tcp=cfg.daemon.listen, token=token
         )
         self.privilege = Privilege()
+        # Nothing moves while no motion privilege is held: the links' heartbeats idle then,
+        # and are back at their full pace before a run or a jog sends its first command.
+        self.privilege.listeners.append(self._pace_links)
+        self._pace_links(None)
         models = {r.name: ScaraModel.from_config(r.kinematics) for r in cfg.robots}
         self.jogger = Jogger(self.cell.links, self.privilege, self.api.publish, models)
         self.notify = notifier or Notifier()
@@ -439,6 +443,10 @@ class Daemon:
         await self.opcua.start(*where)
         self.api.listeners.append(self.opcua.on_event)
         log.info("opcua", address=f"opc.tcp://{where[0]}:{where[1]}/cellsync/")
+
+    def _pace_links(self, grant: Grant | None) -> None:
+        for link in self.cell.links.values():
+            link.set_idle(grant is None)
 
     def _last_runs(self) -> list[str]:
         """The journal's last runs, a line each (the OPC UA Journal node)."""

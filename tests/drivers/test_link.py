@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
 import math
 from collections.abc import Callable
 
@@ -457,3 +458,27 @@ async def test_heartbeat_seqs_are_held_a_read_timeout_and_then_released(
     assert 0 < len(held) <= HEARTBEATS_PER_TIMEOUT + 1, held
     assert all(now - sent <= timeout + timeout / HEARTBEATS_PER_TIMEOUT for sent in held.values())
     assert all(link._pending[seq][0] == "PING" for seq in held)
+
+
+async def test_an_idle_link_pings_at_a_quarter_of_the_timeout_and_a_busy_one_at_once(
+    sim: SimController, link: ControllerLink
+) -> None:
+    """Idle (nothing moves), a PING every quarter of the read timeout; set busy, the next
+    PING goes out at that instant and then every tenth of the timeout."""
+    from drivers.link import HEARTBEATS_PER_TIMEOUT, IDLE_HEARTBEATS_PER_TIMEOUT
+
+    loop = asyncio.get_running_loop()
+    timeout = link.config.read_timeout
+    link.set_idle(True)
+    await asyncio.sleep(timeout)  # the busy pace's last pings age out of _pings
+    await asyncio.sleep(timeout)
+    sent = sorted(link._pings.values())
+    gaps = {round(b - a, 6) for a, b in itertools.pairwise(sent)}
+    assert gaps == {round(timeout / IDLE_HEARTBEATS_PER_TIMEOUT, 6)}, sent
+    busy_at = loop.time()
+    link.set_idle(False)
+    await asyncio.sleep(timeout / 2)
+    after = sorted(t for t in link._pings.values() if t >= busy_at)
+    assert after[0] == busy_at  # at once: before anything can move
+    gaps = {round(b - a, 6) for a, b in itertools.pairwise(after)}
+    assert gaps == {round(timeout / HEARTBEATS_PER_TIMEOUT, 6)}, after

@@ -407,7 +407,8 @@ async def test_an_opc_ua_operator_logged_in_with_the_token_stops_a_carry(tmp_pat
     with Journal(tmp_path / "state" / "journal.sqlite3") as journal:
         row = journal.runs()[0]
     assert row.outcome.value == "stopped", row
-    assert row.fault == "stopped (all motion) by the operator 'alice' over OPC UA", row.fault
+    said = "stopped (all motion) by the operator 'alice' over OPC UA"
+    assert row.fault is not None and row.fault.startswith(said), row.fault  # (as `stop`'s)
     key = tmp_path / "state" / "opcua" / "opcua-key.pem"
     assert key.stat().st_mode & 0o777 == 0o600  # the password's decryption key
 
@@ -468,3 +469,22 @@ async def test_a_step_jog_that_replaces_one_in_progress_says_so(daemon_cell: InP
         {"robot": "r1", "mode": "joint", "axis": 3, "delta": -5, "speed": 10},
     )
     assert second == {"robot": "r1", "started": True, "replaced": "jog r1 world step"}
+
+
+async def test_the_links_idle_while_nothing_holds_the_motion_privilege(
+    daemon_cell: InProcess,
+) -> None:
+    """Ready and still: every link on the idle heartbeat. A jog holds the privilege: the
+    links are busy from its command on, and idle again once the arm stands still."""
+    links = daemon_cell.daemon.cell.links
+    assert all(link.idle for link in links.values())
+    idled = asyncio.Event()
+    daemon_cell.daemon.privilege.listeners.append(
+        lambda grant: idled.set() if grant is None else None
+    )
+    params = {"robot": "r1", "mode": "world", "by": [5, 0, 0, 0], "speed": 10}
+    await call(daemon_cell.runtime, "jog", params)
+    assert not any(link.idle for link in links.values())  # busy before the arm moves
+    await idled.wait()  # the jog's privilege given back: the arm stands still
+    assert not daemon_cell.sim.controllers["r1"].arm.moving()
+    assert all(link.idle for link in links.values())
