@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import json
 import os
 import re
@@ -195,6 +196,7 @@ async def bench_sync(cfg: CellConfig, segments: int) -> dict[str, Any]:
             for k in range(1, segments + 1):
                 await engine.step(k, SEGMENT_DEADLINE_S)
             elapsed = time.perf_counter() - t0
+            cell_names = list(cell.links)
         finally:
             engine.close()
             for link in cell.links.values():
@@ -203,6 +205,27 @@ async def bench_sync(cfg: CellConfig, segments: int) -> dict[str, Any]:
     records = engine.records
     h50, h99 = percentiles_us([r.handshake_s for r in records])
     raw50, raw99 = percentiles_us(raw)
+    # Each segment's handshake split (issue 26): the controllers' part is what their own
+    # clocks say the last of them spent from seeing the go edge to its done (the DONE
+    # report's start and end); the gateway's is the rest, from the go write to the done
+    # read (the module's scans and the controllers' input latency included: neither
+    # clock sees them apart). Segments whose every DONE report came are counted.
+    split = [
+        (r.handshake_s - ctl, ctl)
+        for r in records
+        if len(r.controller_times) == len(cell_names) and r.done_at
+        for ctl in [max(end - start for start, end in r.controller_times.values())]
+    ]
+    g50, g99 = percentiles_us([g for g, _ in split]) if split else (None, None)
+    # The gateway's own turnaround: from the last done of segment k seen to the go write
+    # of k + 1 (its decision and bookkeeping, no I/O wait).
+    turns = [
+        b.go_at - max(a.done_at.values())
+        for a, b in itertools.pairwise(records)
+        if a.done_at and b.go_at
+    ]
+    t50, t99 = percentiles_us(turns) if turns else (None, None)
+    c50, c99 = percentiles_us([c for _, c in split]) if split else (None, None)
     via: dict[str, int] = {}
     for r in records:
         for v in r.done_via.values():
@@ -215,6 +238,14 @@ async def bench_sync(cfg: CellConfig, segments: int) -> dict[str, Any]:
         "raw_roundtrip_us_p50": raw50,
         "raw_roundtrip_us_p99": raw99,
         "overhead_ratio": round(h50 / raw50, 3),
+        "gateway_us_p50": g50,
+        "gateway_us_p99": g99,
+        "controller_us_p50": c50,
+        "controller_us_p99": c99,
+        "gateway_overhead_ratio": None if g50 is None else round(g50 / raw50, 3),
+        "split_segments": len(split),
+        "turnaround_us_p50": t50,
+        "turnaround_us_p99": t99,
         "reads_per_segment": round(sum(r.reads for r in records) / len(records), 3),
         "done_via": via,
         "backend": cfg.io.backend,

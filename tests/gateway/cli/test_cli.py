@@ -153,8 +153,13 @@ def test_bench_sync_runs_segments_through_the_engine_and_prints_json() -> None:
         "handshake_us_p99",
         "raw_roundtrip_us_p50",
         "overhead_ratio",
+        "gateway_us_p50",
+        "turnaround_us_p50",
     ):
         assert out[key] > 0
+    # the split: the controllers' part and the gateway's add up to the handshake
+    assert out["split_segments"] == 40 and out["controller_us_p50"] >= 0
+    assert out["gateway_us_p50"] <= out["handshake_us_p50"]
     assert sum(out["done_via"].values()) == 80  # both robots, every segment
 
 
