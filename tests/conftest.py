@@ -16,7 +16,7 @@ from hypothesis import settings
 
 from drivers.link import ControllerLink, LinkConfig
 from sim_controller import ProgramSpec, SimController, SimControllerSpec, virtual
-from tests.support import READING_SETS, under_readings
+from tests.support import READING_SETS, TEST_CACHE, under_readings
 
 # Every Hypothesis test draws the same examples on every run (the suite is deterministic:
 # a red run reproduces, a green one is the same check each time).
@@ -35,6 +35,7 @@ def pytest_configure(config: pytest.Config) -> None:
         os.environ[SESSION_MARK] = uuid.uuid4().hex
     else:
         os.environ.setdefault(SESSION_MARK, uuid.uuid4().hex)
+    os.environ["XDG_CACHE_HOME"] = str(TEST_CACHE)  # the tests' cache, not the user's
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

@@ -76,16 +76,20 @@ def on_virtual_clock() -> bool:
 # PYTHONDONTWRITEBYTECODE is set (common in containers), a quarter of the suite's CPU.
 # Outside the checkout, so that the tests write nothing into it; kept between runs.
 CHILD_PYCACHE = Path(tempfile.gettempdir()) / f"cellsync-tests-pycache-{os.getuid()}"
+# The tests' own cache directory (XDG_CACHE_HOME: the V+ parser's tables,
+# sim_controller/vplus/parsercache.py), for this process and its children: not the user's.
+TEST_CACHE = Path(tempfile.gettempdir()) / f"cellsync-tests-cache-{os.getuid()}"
 
 
 def env(extra: dict[str, str] | None = None) -> dict[str, str]:
     """The environment of a child: this one's (the session mark too), unbuffered, its
-    bytecode cached (CHILD_PYCACHE)."""
+    bytecode cached (CHILD_PYCACHE), its cache directory the tests' (TEST_CACHE)."""
     own = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
     return {
         **own,
         "PYTHONUNBUFFERED": "1",
         "PYTHONPYCACHEPREFIX": str(CHILD_PYCACHE),
+        "XDG_CACHE_HOME": str(TEST_CACHE),
         **(extra or {}),
     }
 

@@ -21,6 +21,7 @@ from typing import Any
 import lark
 from lark import Lark, Token, Transformer, v_args
 
+from sim_controller.vplus import parsercache
 from sim_controller.vplus.errors import VplusSyntaxError
 
 # ---------------------------------------------------------------- expressions
@@ -299,15 +300,21 @@ def dispatch(owner: object, prefix: str, node: Node, default: Any = _REQUIRED) -
 # ---------------------------------------------------------------- the parser
 
 
+PARSER_OPTIONS: dict[str, object] = {
+    "parser": "lalr",
+    "lexer": "contextual",
+    "propagate_positions": True,
+    "maybe_placeholders": True,
+}
+
+
 @functools.cache
 def _parser() -> Lark:
     grammar = resources.files("sim_controller.vplus").joinpath("grammar.lark").read_text("utf-8")
-    return Lark(
+    return parsercache.cached(
         grammar,
-        parser="lalr",
-        lexer="contextual",
-        propagate_positions=True,
-        maybe_placeholders=True,
+        PARSER_OPTIONS,
+        lambda: Lark(grammar, **PARSER_OPTIONS),
     )
 
 

@@ -1,0 +1,63 @@
+"""The V+ grammar's parser, built once per machine and kept (lark's own save and load).
+
+Building the LALR tables of grammar.lark takes some 0.2 s, in every process that parses V+
+(`cellsync sim`, `vplus check`, `vplus export`, each simulated controller's start); loading
+them takes 15 ms. The tables are kept in the user's cache directory
+(``$XDG_CACHE_HOME/cellsync``, else ``~/.cache/cellsync``), named by a digest of the
+grammar, the parser's options, lark's version and Python's, so that a change to any of
+them builds anew. lark saves with pickle: a file is loaded only from a directory that is
+this user's own and writable by nobody else (a planted file there could run code), and
+written whole or not at all (a temporary file, then renamed), so that concurrent first
+builds (the test suite's workers) never read each other's half-written files. Wherever
+the directory cannot be used, the parser is built, as without a cache.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import sys
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+import lark
+from lark import Lark
+
+
+def cache_dir() -> Path | None:
+    """The cache directory, made if need be; None unless it is this user's alone."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    where = Path(base) / "cellsync"
+    try:
+        where.mkdir(mode=0o700, parents=True, exist_ok=True)
+        st = where.stat()
+    except (OSError, RuntimeError):  # no home, a read-only one
+        return None
+    if st.st_uid != os.getuid() or st.st_mode & 0o022:
+        return None
+    return where
+
+
+def cached(grammar: str, options: dict[str, object], build: Callable[[], Lark]) -> Lark:
+    """The parser ``build`` makes for ``grammar`` with ``options``, from the cache if it
+    holds the tables of exactly these, else built and kept."""
+    where = cache_dir()
+    if where is None:
+        return build()
+    key = repr((grammar, sorted(options.items()), lark.__version__, sys.version_info[:2]))
+    path = where / f"vplus-parser-{hashlib.sha256(key.encode()).hexdigest()[:16]}.lark"
+    try:
+        with path.open("rb") as f:
+            return Lark.load(f)
+    except Exception:  # noqa: BLE001 - missing, unreadable, half a file: built anew below
+        pass
+    parser = build()
+    try:
+        fd, tmp = tempfile.mkstemp(dir=where, prefix=".vplus-parser-")
+        with os.fdopen(fd, "wb") as f:
+            parser.save(f)
+        os.replace(tmp, path)
+    except OSError:
+        pass  # not kept: the next process builds it again
+    return parser
