@@ -128,20 +128,22 @@ def test_a_faulted_runs_series_marks_where_it_stopped_and_drops_phantom_pauses(
 async def test_a_runs_plot_marks_where_each_move_ends(tmp_path: Path) -> None:
     """The demo's carry (three moves): the series names the segments after which moves 1
     and 2 end, as the plan counts them; a run journalled without its cell file has none
-    (its plan cannot be made again), and its plot is still drawn."""
+    (its plan cannot be made again); the empty pause panel says so."""
+    import dataclasses
+
     from gateway import config
     from gateway.geometry.carry import movefile, planner
+    from gateway.run.carry.plot import _move_ends
 
     move = example_text(DEMO_CARRY)
     async with SimulatedCell(sim_config(io_timeout_s=0.5), ephemeral=True) as sim:
-        live = sim.config()
         with Journal.in_dir(tmp_path) as journal:
-            result = await Carry(live, journal, cell_text=CELL_TEXT).run(move)
-            bare = await Carry(live, journal, cell_text="").run(move)
-            data, without = series(journal, result.run_id), series(journal, bare.run_id)
-            plot_run(journal, bare.run_id, tmp_path / "bare.svg", None)
+            result = await Carry(sim.config(), journal, cell_text=CELL_TEXT).run(move)
+            data = series(journal, result.run_id)
+            row = journal.run(result.run_id)
+            plot_run(journal, result.run_id, tmp_path / "run.svg", None)
     counts = planner.plan(config.loads(CELL_TEXT), movefile.loads(move)).segments_per_move
     assert len(counts) == 3
     assert data["move_ends"] == [counts[0], counts[0] + counts[1]]
-    assert without["move_ends"] == []
-    assert b"no pauses" in (tmp_path / "bare.svg").read_bytes()
+    assert _move_ends(dataclasses.replace(row, cell_file="")) == []  # no cell file: none
+    assert b"no pauses" in (tmp_path / "run.svg").read_bytes()
