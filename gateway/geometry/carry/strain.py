@@ -106,6 +106,20 @@ def lockstep_strain(
         return np.zeros(0)
     lag = np.asarray(skews, dtype=float) - float(np.min(skews))
     frac = np.linspace(0.0, 1.0, SAMPLES_PER_SEGMENT)
+    if not lag.any():
+        return _in_step(points, pair_lengths, progress(frac))
+    return _skewed(points, durations, pair_lengths, lag, frac)
+
+
+def _skewed(
+    points: Array,
+    durations: Array,
+    pair_lengths: dict[tuple[int, int], float],
+    lag: Array,
+    frac: Array,
+) -> Array:
+    """lockstep_strain's samples, each robot on its own fraction of the segment."""
+    n = durations.shape[0]
     worst = np.zeros(n)
     for k in range(0, n, CHUNK):  # bounded memory, as segment_strain
         sl = slice(k, min(k + CHUNK, n))
@@ -122,6 +136,31 @@ def lockstep_strain(
             gap = np.hypot(at[ia][0] - at[ib][0], at[ia][1] - at[ib][1])
             gap -= length
             np.maximum(part, np.abs(gap, out=gap).max(axis=1), out=part)
+    return worst
+
+
+def _in_step(points: Array, pair_lengths: dict[tuple[int, int], float], s: Array) -> Array:
+    """lockstep_strain with no skew: every robot at the same fraction ``s`` (the profile at
+    the window's samples, the same for every segment), so each pair's gap is
+    g0 + s (da - db), whose squared length is a quadratic in s with a segment's own
+    coefficients: the same samples, a quarter of the work."""
+    n = points.shape[1] - 1
+    worst = np.zeros(n)
+    for k in range(0, n, CHUNK):  # bounded memory, as segment_strain
+        sl = slice(k, min(k + CHUNK, n))
+        for (ia, ib), length in pair_lengths.items():
+            g0 = points[ia, sl] - points[ib, sl]  # (m, 2)
+            dd = (points[ia, sl.start + 1 : sl.stop + 1] - points[ia, sl]) - (
+                points[ib, sl.start + 1 : sl.stop + 1] - points[ib, sl]
+            )
+            c0 = np.einsum("ij,ij->i", g0, g0)[:, None]
+            c1 = 2.0 * np.einsum("ij,ij->i", g0, dd)[:, None]
+            c2 = np.einsum("ij,ij->i", dd, dd)[:, None]
+            sq = c0 + s[None, :] * (c1 + s[None, :] * c2)
+            np.maximum(sq, 0.0, out=sq)  # (rounding: a square is never negative)
+            gap = np.sqrt(sq, out=sq)
+            gap -= length
+            np.maximum(worst[sl], np.abs(gap, out=gap).max(axis=1), out=worst[sl])
     return worst
 
 

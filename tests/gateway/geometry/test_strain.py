@@ -132,3 +132,46 @@ def test_a_lockstep_plans_strain_in_closed_form_is_the_sampled_models(seed: int)
         closed = strain.lockstep_strain(pts, durations, pairs, skews)
         assert closed.shape == (n,)
         assert np.abs(closed - sampled).max() <= 1e-6
+
+
+def test_the_profile_is_the_two_halves_of_its_triangle() -> None:
+    """progress() in one expression is the profile as written (profile.py's docstring):
+    2 tau^2 up to the middle, 1 - 2 (1 - tau)^2 after it, 0 before the start, 1 after the
+    end, to the last bit or so."""
+    from gateway.geometry.profile import progress
+
+    tau = np.concatenate([np.linspace(-0.5, 1.5, 20001), [0.0, 0.5, 1.0, -1e-300, 1 + 1e-16]])
+    t = np.clip(tau, 0.0, 1.0)
+    written = np.where(t <= 0.5, 2.0 * t * t, 1.0 - 2.0 * (1.0 - t) ** 2)
+    assert np.abs(progress(tau) - written).max() <= 2e-16
+    assert progress(0.0) == 0.0 and progress(0.5) == 0.5 and progress(1.0) == 1.0
+    assert progress(-3.0) == 0.0 and progress(7.0) == 1.0
+    assert progress(np.array([0.25]))[0] == 0.125  # 2 tau^2
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_in_step_strain_is_the_general_samples_with_no_skew(seed: int) -> None:
+    """With no skew, lockstep_strain takes its quadratic path (_in_step); on random plans
+    of two and three grasps, rotations and slides, it gives what the general path (every
+    robot's own fraction, positions, then the gaps) gives for the same samples, to 1e-9 mm."""
+    from gateway.geometry.carry import strain as strain_mod
+
+    rng = np.random.default_rng(seed)
+    robots, n = 2 + seed % 2, 300
+    theta = np.cumsum(rng.uniform(-0.02, 0.02, n + 1))
+    centre = np.cumsum(rng.uniform(-2.0, 2.0, (n + 1, 2)), axis=0)
+    body = rng.uniform(-200.0, 200.0, (robots, 2))
+    rot = np.stack([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+    points = centre[None] + np.einsum("ijn,rj->rni", rot, body)  # (robots, n + 1, 2)
+    points += rng.normal(0.0, 0.01, points.shape)  # grasps a little off rigid
+    durations = rng.uniform(0.01, 0.2, n)
+    pairs = {
+        (a, b): float(np.linalg.norm(points[a, 0] - points[b, 0]))
+        for a in range(robots)
+        for b in range(a + 1, robots)
+    }
+    frac = np.linspace(0.0, 1.0, strain_mod.SAMPLES_PER_SEGMENT)
+    fast = strain_mod.lockstep_strain(points, durations, pairs, np.zeros(robots))
+    general = strain_mod._skewed(points, durations, pairs, np.zeros(robots), frac)
+    assert fast.max() > 1e-3  # something to compare: strained somewhere
+    assert np.abs(fast - general).max() <= 1e-9
