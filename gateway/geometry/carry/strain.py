@@ -118,25 +118,45 @@ def _skewed(
     lag: Array,
     frac: Array,
 ) -> Array:
-    """lockstep_strain's samples, each robot on its own fraction of the segment."""
+    """lockstep_strain's samples, each robot on its own fraction of the segment: a pair's
+    gap g0 + s_a da - s_b db has the squared length
+    |g0|^2 + 2 s_a g0.da - 2 s_b g0.db + s_a^2 |da|^2 - 2 s_a s_b da.db + s_b^2 |db|^2,
+    each coefficient a segment's own (no positions, no hypot per sample)."""
     n = durations.shape[0]
     worst = np.zeros(n)
     for k in range(0, n, CHUNK):  # bounded memory, as segment_strain
         sl = slice(k, min(k + CHUNK, n))
         d = durations[sl][:, None]
         window = frac[None, :] * (lag.max() + d)  # (m, samples), from the first start
-        at = []  # each robot's x and y at each sample, (m, samples) each
-        for i in range(points.shape[0]):
-            a = points[i, sl]
-            step = points[i, sl.start + 1 : sl.stop + 1] - a
-            s = progress((window - lag[i]) / d)
-            at.append((a[:, 0:1] + s * step[:, 0:1], a[:, 1:2] + s * step[:, 1:2]))
+        fraction = [progress((window - lag[i]) / d) for i in range(points.shape[0])]
+        steps = points[:, sl.start + 1 : sl.stop + 1] - points[:, sl]  # (robots, m, 2)
         part = worst[sl]
         for (ia, ib), length in pair_lengths.items():
-            gap = np.hypot(at[ia][0] - at[ib][0], at[ia][1] - at[ib][1])
+            g0 = points[ia, sl] - points[ib, sl]
+            da, db = steps[ia], steps[ib]
+            c0, c1, c2 = _dot(g0, g0), 2.0 * _dot(g0, da), -2.0 * _dot(g0, db)
+            c3, c4, c5 = _dot(da, da), -2.0 * _dot(da, db), _dot(db, db)
+            sa, sb = fraction[ia], fraction[ib]
+            sq = sa * c3
+            sq += sb * c4
+            sq += c1
+            sq *= sa
+            sq += c0
+            tb = sb * c5
+            tb += c2
+            tb *= sb
+            sq += tb
+            np.maximum(sq, 0.0, out=sq)  # (rounding: a square is never negative)
+            gap = np.sqrt(sq, out=sq)
             gap -= length
             np.maximum(part, np.abs(gap, out=gap).max(axis=1), out=part)
     return worst
+
+
+def _dot(a: Array, b: Array) -> Array:
+    """Row-wise dot products of two (m, 2) arrays, as a column (m, 1)."""
+    out: Array = (a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1])[:, None]
+    return out
 
 
 def _in_step(points: Array, pair_lengths: dict[tuple[int, int], float], s: Array) -> Array:
@@ -153,9 +173,7 @@ def _in_step(points: Array, pair_lengths: dict[tuple[int, int], float], s: Array
             dd = (points[ia, sl.start + 1 : sl.stop + 1] - points[ia, sl]) - (
                 points[ib, sl.start + 1 : sl.stop + 1] - points[ib, sl]
             )
-            c0 = np.einsum("ij,ij->i", g0, g0)[:, None]
-            c1 = 2.0 * np.einsum("ij,ij->i", g0, dd)[:, None]
-            c2 = np.einsum("ij,ij->i", dd, dd)[:, None]
+            c0, c1, c2 = _dot(g0, g0), 2.0 * _dot(g0, dd), _dot(dd, dd)
             sq = c0 + s[None, :] * (c1 + s[None, :] * c2)
             np.maximum(sq, 0.0, out=sq)  # (rounding: a square is never negative)
             gap = np.sqrt(sq, out=sq)

@@ -150,10 +150,11 @@ def test_the_profile_is_the_two_halves_of_its_triangle() -> None:
 
 
 @pytest.mark.parametrize("seed", range(6))
-def test_the_in_step_strain_is_the_general_samples_with_no_skew(seed: int) -> None:
-    """With no skew, lockstep_strain takes its quadratic path (_in_step); on random plans
-    of two and three grasps, rotations and slides, it gives what the general path (every
-    robot's own fraction, positions, then the gaps) gives for the same samples, to 1e-9 mm."""
+def test_the_quadratic_strain_paths_are_the_positional_model(seed: int) -> None:
+    """With no skew, lockstep_strain takes its quadratic path (_in_step), and with one
+    robot late its skewed one (_skewed, also a quadratic form); on random plans of two and
+    three grasps that turn and slide as a body, each gives what the positional model the
+    runs are measured with (segment_strain: positions, then the gaps) gives, to 1e-9 mm."""
     from gateway.geometry.carry import strain as strain_mod
 
     rng = np.random.default_rng(seed)
@@ -170,8 +171,11 @@ def test_the_in_step_strain_is_the_general_samples_with_no_skew(seed: int) -> No
         for a in range(robots)
         for b in range(a + 1, robots)
     }
-    frac = np.linspace(0.0, 1.0, strain_mod.SAMPLES_PER_SEGMENT)
-    fast = strain_mod.lockstep_strain(points, durations, pairs, np.zeros(robots))
-    general = strain_mod._skewed(points, durations, pairs, np.zeros(robots), frac)
-    assert fast.max() > 1e-3  # something to compare: strained somewhere
-    assert np.abs(fast - general).max() <= 1e-9
+    late = np.zeros(robots)
+    late[seed % robots] = 0.004
+    for skews in (np.zeros(robots), late):
+        fast = strain_mod.lockstep_strain(points, durations, pairs, skews)
+        starts = strain_mod.lockstep_starts(durations, skews)
+        positional = strain_mod.segment_strain(points, starts, durations, pairs)
+        assert fast.max() > 1e-3  # something to compare: strained somewhere
+        assert np.abs(fast - positional).max() <= 1e-9
