@@ -100,35 +100,27 @@ def lockstep_strain(
     last end, ``lag_max + d_k`` long) each robot is on segment k: at its start point until
     it starts, at its end point once it has ended. At the window's fraction f robot i is
     at the fraction ``tau = (f (lag_max + d_k) - lag_i) / d_k`` of its segment (clipped to
-    0..1 by the profile): the same samples as segment_strain, no absolute time needed."""
+    0..1 by the profile): the same samples as segment_strain, no absolute time needed.
+    With no skew every robot is at the profile of f itself, the same in every segment.
+
+    A pair's gap there, g0 + s_a da - s_b db, has the squared length
+    |g0|^2 + 2 s_a g0.da - 2 s_b g0.db + s_a^2 |da|^2 - 2 s_a s_b da.db + s_b^2 |db|^2, each
+    coefficient a segment's own: no positions and no hypot per sample."""
     n = durations.shape[0]
     if n == 0:
         return np.zeros(0)
     lag = np.asarray(skews, dtype=float) - float(np.min(skews))
     frac = np.linspace(0.0, 1.0, SAMPLES_PER_SEGMENT)
-    if not lag.any():
-        return _in_step(points, pair_lengths, progress(frac))
-    return _skewed(points, durations, pair_lengths, lag, frac)
-
-
-def _skewed(
-    points: Array,
-    durations: Array,
-    pair_lengths: dict[tuple[int, int], float],
-    lag: Array,
-    frac: Array,
-) -> Array:
-    """lockstep_strain's samples, each robot on its own fraction of the segment: a pair's
-    gap g0 + s_a da - s_b db has the squared length
-    |g0|^2 + 2 s_a g0.da - 2 s_b g0.db + s_a^2 |da|^2 - 2 s_a s_b da.db + s_b^2 |db|^2,
-    each coefficient a segment's own (no positions, no hypot per sample)."""
-    n = durations.shape[0]
+    in_step = progress(frac)[None, :]  # (1, samples): every robot's fraction, no skew
     worst = np.zeros(n)
     for k in range(0, n, CHUNK):  # bounded memory, as segment_strain
         sl = slice(k, min(k + CHUNK, n))
-        d = durations[sl][:, None]
-        window = frac[None, :] * (lag.max() + d)  # (m, samples), from the first start
-        fraction = [progress((window - lag[i]) / d) for i in range(points.shape[0])]
+        if lag.any():
+            d = durations[sl][:, None]
+            window = frac[None, :] * (lag.max() + d)  # (m, samples), from the first start
+            fraction = [progress((window - lag[i]) / d) for i in range(points.shape[0])]
+        else:
+            fraction = [in_step] * points.shape[0]
         steps = points[:, sl.start + 1 : sl.stop + 1] - points[:, sl]  # (robots, m, 2)
         part = worst[sl]
         for (ia, ib), length in pair_lengths.items():
@@ -137,8 +129,7 @@ def _skewed(
             c0, c1, c2 = _dot(g0, g0), 2.0 * _dot(g0, da), -2.0 * _dot(g0, db)
             c3, c4, c5 = _dot(da, da), -2.0 * _dot(da, db), _dot(db, db)
             sa, sb = fraction[ia], fraction[ib]
-            sq = sa * c3
-            sq += sb * c4
+            sq = sa * c3 + sb * c4  # (m, samples)
             sq += c1
             sq *= sa
             sq += c0
@@ -157,29 +148,6 @@ def _dot(a: Array, b: Array) -> Array:
     """Row-wise dot products of two (m, 2) arrays, as a column (m, 1)."""
     out: Array = (a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1])[:, None]
     return out
-
-
-def _in_step(points: Array, pair_lengths: dict[tuple[int, int], float], s: Array) -> Array:
-    """lockstep_strain with no skew: every robot at the same fraction ``s`` (the profile at
-    the window's samples, the same for every segment), so each pair's gap is
-    g0 + s (da - db), whose squared length is a quadratic in s with a segment's own
-    coefficients: the same samples, a quarter of the work."""
-    n = points.shape[1] - 1
-    worst = np.zeros(n)
-    for k in range(0, n, CHUNK):  # bounded memory, as segment_strain
-        sl = slice(k, min(k + CHUNK, n))
-        for (ia, ib), length in pair_lengths.items():
-            g0 = points[ia, sl] - points[ib, sl]  # (m, 2)
-            dd = (points[ia, sl.start + 1 : sl.stop + 1] - points[ia, sl]) - (
-                points[ib, sl.start + 1 : sl.stop + 1] - points[ib, sl]
-            )
-            c0, c1, c2 = _dot(g0, g0), 2.0 * _dot(g0, dd), _dot(dd, dd)
-            sq = c0 + s[None, :] * (c1 + s[None, :] * c2)
-            np.maximum(sq, 0.0, out=sq)  # (rounding: a square is never negative)
-            gap = np.sqrt(sq, out=sq)
-            gap -= length
-            np.maximum(worst[sl], np.abs(gap, out=gap).max(axis=1), out=worst[sl])
-    return worst
 
 
 def expected_strain(

@@ -151,10 +151,10 @@ def test_the_profile_is_the_two_halves_of_its_triangle() -> None:
 
 @pytest.mark.parametrize("seed", range(6))
 def test_the_quadratic_strain_paths_are_the_positional_model(seed: int) -> None:
-    """With no skew, lockstep_strain takes its quadratic path (_in_step), and with one
-    robot late its skewed one (_skewed, also a quadratic form); on random plans of two and
-    three grasps that turn and slide as a body, each gives what the positional model the
-    runs are measured with (segment_strain: positions, then the gaps) gives, to 1e-9 mm."""
+    """lockstep_strain's quadratic form of the robots' fractions, with no skew (every
+    robot at the same fraction) and with one robot late: on random plans of two and three
+    grasps that turn and slide as a body, it gives what the positional model the runs are
+    measured with (segment_strain: positions, then the gaps) gives, to 1e-9 mm."""
     from gateway.geometry.carry import strain as strain_mod
 
     rng = np.random.default_rng(seed)
