@@ -508,14 +508,18 @@ class Daemon:
         can be reached, or on the ones named; a run still being validated or planned ends
         there too, before anything is sent."""
         robots = req.robots(params, self.cell.links)
-        self.runs.brake_run("stopped (all motion) by the operator")
-        return dict(await stopreset.stop(self.cell.links, robots))
+        return dict(await self._brake(robots, "stopped (all motion) by the operator"))
+
+    async def _brake(self, robots: list[str], reason: str) -> dict[str, list[str]]:
+        """The run in progress ends for ``reason``, and every named robot brakes."""
+        self.runs.brake_run(reason)
+        return await stopreset.stop(self.cell.links, robots)
 
     async def _stop_by(self, user: str) -> str:
         """Stop all motion for an OPC UA operator (opcua.py): as `cellsync stop`, the
         journal naming who; one line saying which robots confirmed it."""
-        self.runs.brake_run(f"stopped (all motion) by the operator {user!r} over OPC UA")
-        done = await stopreset.stop(self.cell.links, list(self.cell.links))
+        reason = f"stopped (all motion) by the operator {user!r} over OPC UA"
+        done = await self._brake(list(self.cell.links), reason)
         line = "stopped: " + (", ".join(done["stopped"]) or "none")
         if done["unreachable"]:
             line += "; not reached: " + ", ".join(done["unreachable"])

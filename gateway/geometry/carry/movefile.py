@@ -30,6 +30,7 @@ Every problem is reported at once, each naming its key.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -117,3 +118,10 @@ def _move(r: Reader, t: Any, key: str) -> Move:
     return Move(
         kind=MoveKind(kind) if known else MoveKind.TRANSLATE, by=c, angle=angle, about=about
     )
+
+
+def with_hints(req: CarryRequest, hints: dict[str, float]) -> CarryRequest:
+    """The request with each grasp's joint 4 as a journalled run recorded it (its hints),
+    so that planning it again gives that run's plan (`run resume`, `plot run`)."""
+    grasps = tuple(replace(g, q4=hints.get(g.robot, g.q4)) for g in req.grasps)
+    return replace(req, grasps=grasps)

@@ -6,14 +6,12 @@ with the plan's linkage tolerance and the strain the plan expected), and the pau
 link caused (ms the release waited for a report); the moves' boundaries on each (from the
 plan made again from the journalled files), and where a run that did not end done
 stopped. Everything comes from the journal: the segments table and each robot's
-controller times. matplotlib is the `plot` extra,
-imported only here, only when asked.
+controller times. matplotlib is the `plot` extra, imported only here, only when asked.
 """
 
 from __future__ import annotations
 
 import itertools
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -78,8 +76,7 @@ def _move_ends(row: RunRow) -> list[int]:
     try:
         cell = config.loads(row.cell_file, f"<the cell file of run {row.id}>")
         req = movefile.loads(row.move_file, f"<the move file of run {row.id}>")
-        grasps = tuple(replace(g, q4=row.hints.get(g.robot, g.q4)) for g in req.grasps)
-        the_plan = planner.plan(cell, replace(req, grasps=grasps))
+        the_plan = planner.plan(cell, movefile.with_hints(req, row.hints))
     except CellsyncError:
         return []
     if the_plan.segments != row.segments:
@@ -127,9 +124,9 @@ def plot_run(journal: Journal, run_id: int, out: str | Path, tolerance_mm: float
             ls=":",
             label=f"expected (plan) {data['expected_strain_mm']:.4g} mm",
         )
-    for k, label in zip(data["move_ends"], itertools.count(2), strict=False):
+    for number, k in enumerate(data["move_ends"], 2):
         a_skew.annotate(  # each move from the second on, named where it begins
-            f"move {label}",
+            f"move {number}",
             (k + 0.5, 1.0),
             xycoords=("data", "axes fraction"),
             xytext=(3, -10),

@@ -18,7 +18,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 from collections.abc import Awaitable, Callable, Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 import structlog
@@ -241,9 +241,8 @@ class Carry:
         return states
 
     def _plan(self, req: CarryRequest, hints: dict[str, float]) -> Plan:
-        grasps = tuple(replace(g, q4=hints.get(g.robot, g.q4)) for g in req.grasps)
         try:
-            result = plan(self.cfg, replace(req, grasps=grasps))
+            result = plan(self.cfg, movefile.with_hints(req, hints))
         except PlanError as exc:
             raise CarryRefused(f"the plan is not valid: {exc}") from exc
         # The plan's speed keeps the expected strain within the linkage tolerance at the
